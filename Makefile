@@ -1,0 +1,47 @@
+# Two commands set everything up on a fresh machine: `make demo` and `make test`.
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
+export RMW_IMPLEMENTATION := rmw_fastrtps_cpp
+export MPLBACKEND := Agg
+PYTEST_ARGS ?=
+
+.PHONY: all venv demo test lint typecheck unit bench paper clean
+
+all: test
+
+$(BIN)/python:
+	$(PYTHON) -m venv $(VENV)
+
+$(STAMP): $(BIN)/python requirements.txt requirements-dev.txt constraints.txt setup.py package.xml
+	$(BIN)/pip install -qq --disable-pip-version-check setuptools==68.1.2 wheel==0.42.0
+	$(BIN)/pip install -qq --disable-pip-version-check -r requirements.txt -r requirements-dev.txt -c constraints.txt
+	$(BIN)/pip install -qq --disable-pip-version-check --no-deps --no-build-isolation -e .
+	touch $(STAMP)
+
+venv: $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/ekf-fpga-slam demo --out out/demo
+
+lint: $(STAMP)
+	$(BIN)/ruff check ekf_fpga_slam msg_adapters test launch scripts setup.py
+
+typecheck: $(STAMP)
+	$(BIN)/mypy
+
+unit: $(STAMP)
+	$(BIN)/python -m pytest $(PYTEST_ARGS)
+
+test: lint typecheck unit
+
+bench: $(STAMP)
+	$(BIN)/ekf-fpga-slam bench --out out/bench
+
+paper: $(STAMP)
+	$(BIN)/ekf-fpga-slam paper --out out/paper
+
+clean:
+	rm -rf out build install log .pytest_cache .mypy_cache .ruff_cache

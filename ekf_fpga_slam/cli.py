@@ -1,0 +1,142 @@
+"""The ``ekf-fpga-slam`` command-line tool.
+
+Each subcommand's parser is declared here; its work lives in the module named by
+``_TARGETS`` and is imported only when that subcommand runs (so ``accel-report`` never
+loads rclpy). Errors go to stderr with exit status 2 for usage and 1 for failures.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Callable, Sequence
+
+from ekf_fpga_slam.errors import EkfSlamError
+
+#: subcommand → "module:function"; the function takes the parsed namespace, returns a status.
+_TARGETS: dict[str, str] = {
+    'replay': 'ekf_fpga_slam.nodes.replay:cli_replay',
+    'sim': 'ekf_fpga_slam.bags.sim:cli_sim',
+    'convert': 'ekf_fpga_slam.bags.mrclam:cli_convert',
+    'evaluate': 'ekf_fpga_slam.evaluation.evaluate:cli_evaluate',
+    'accel-report': 'ekf_fpga_slam.accelerator.report:cli_accel_report',
+    'paper': 'ekf_fpga_slam.accelerator.paper:cli_paper',
+    'bench': 'ekf_fpga_slam.bench:cli_bench',
+    'demo': 'ekf_fpga_slam.demo:cli_demo',
+}
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f'must be an integer >= 1, not {text!r}')
+    return value
+
+
+def _nonneg_int(text: str) -> int:
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f'must be an integer >= 0, not {text!r}')
+    return value
+
+
+def _positive_float(text: str) -> float:
+    value = float(text)
+    if not value > 0.0:
+        raise argparse.ArgumentTypeError(f'must be a number > 0, not {text!r}')
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Build the argument parser with every subcommand.
+
+    :return: the parser
+    """
+    p = argparse.ArgumentParser(prog='ekf-fpga-slam',
+                                description='EKF-SLAM with an emulated FPGA accelerator.')
+    sub = p.add_subparsers(dest='command', required=True, metavar='COMMAND')
+
+    s = sub.add_parser('replay', help='replay a bag through both nodes and record the outputs')
+    s.add_argument('bag', help='rosbag2 directory or .mcap file')
+    s.add_argument('--record', required=True, metavar='OUT', help='output rosbag2 directory')
+    s.add_argument('--params', metavar='FILE', help='ROS 2 params YAML handed to both nodes')
+    s.add_argument('--rate', type=_positive_float, default=None, metavar='R',
+                   help='playback rate (1 = real time); default: lossless, as fast as possible')
+    s.add_argument('--backend', choices=('emulate', 'host'), default=None,
+                   help='accelerator backend (overrides the params file)')
+    s.add_argument('--domain-id', type=_nonneg_int, default=None,
+                   help='ROS_DOMAIN_ID for the nodes (default: the environment)')
+    s.add_argument('--timeout', type=_positive_float, default=600.0,
+                   help='give up after this many seconds without progress')
+    s.add_argument('--quiet', action='store_true', help='no progress bar')
+
+    s = sub.add_parser('sim', help='write a synthetic bag with inputs and ground truth')
+    s.add_argument('--out', required=True, metavar='BAG', help='output rosbag2 directory')
+    s.add_argument('--landmarks', type=_positive_int, default=50, metavar='N')
+    s.add_argument('--duration', type=_positive_float, default=60.0, metavar='S')
+    s.add_argument('--seed', type=int, default=0, metavar='K')
+    s.add_argument('--unknown-ids', action='store_true', help='detections carry id = -1')
+
+    s = sub.add_parser('convert', help='convert a dataset into a bag')
+    conv = s.add_subparsers(dest='format', required=True, metavar='FORMAT')
+    m = conv.add_parser('mrclam', help='a UTIAS MRCLAM robot run')
+    m.add_argument('dataset_dir', metavar='DATASET_DIR')
+    m.add_argument('--robot', type=_positive_int, required=True, metavar='N')
+    m.add_argument('--out', required=True, metavar='BAG')
+    m.add_argument('--strip-ids', action='store_true', help='write id = -1 for every detection')
+
+    s = sub.add_parser('evaluate', help='accuracy of a recorded run against ground truth')
+    s.add_argument('out', metavar='OUT', help='recorded rosbag2 directory (replay --record)')
+    s.add_argument('--truth', required=True, metavar='BAG', help='bag with ground_truth/*')
+    s.add_argument('--json', action='store_true', help='print JSON instead of a table')
+    s.add_argument('--report', metavar='DIR', help='also write report.json and PNG figures')
+
+    s = sub.add_parser('accel-report', help="the emulated accelerator's figures at N features")
+    s.add_argument('--features', type=_nonneg_int, required=True, metavar='N')
+    s.add_argument('--pes', type=_positive_int, default=4, metavar='P')
+    s.add_argument('--buffer', type=_positive_int, default=8, metavar='J')
+    s.add_argument('--clock-mhz', type=_positive_float, default=70.0, metavar='F')
+    s.add_argument('--state-size', type=_positive_int, default=2, metavar='S')
+    s.add_argument('--rate-hz', type=_positive_float, default=14.0, metavar='U')
+    s.add_argument('--banks', type=_positive_int, default=4)
+    s.add_argument('--schedule', choices=('paper', 'reuse'), default='paper',
+                   help="'paper': Table 2's schedule; 'reuse': reuse HΣ̄ of (11) in (12)")
+    s.add_argument('--json', action='store_true')
+
+    s = sub.add_parser('paper', help="reproduce the paper's tables and figures from the emulator")
+    s.add_argument('--out', default='out/paper', metavar='DIR')
+
+    s = sub.add_parser('bench', help='the performance benchmark')
+    s.add_argument('--out', default='out/bench', metavar='DIR')
+    s.add_argument('--quick', action='store_true', help='a reduced run for tests')
+    s.add_argument('--json', action='store_true', help='print JSON instead of a table')
+
+    s = sub.add_parser('demo', help='the main job: replay the bundled bag and write a report')
+    s.add_argument('--out', default='out/demo', metavar='DIR')
+    return p
+
+
+def _resolve(target: str) -> Callable[[argparse.Namespace], int]:
+    module, func = target.split(':')
+    fn: Callable[[argparse.Namespace], int] = getattr(importlib.import_module(module), func)
+    return fn
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the command line tool.
+
+    :param argv: arguments (default: ``sys.argv[1:]``)
+    :return: exit status
+    """
+    args = build_parser().parse_args(argv)
+    try:
+        return int(_resolve(_TARGETS[args.command])(args))
+    except EkfSlamError as exc:
+        print(f'ekf-fpga-slam {args.command}: error: {exc}', file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == '__main__':
+    sys.exit(main())

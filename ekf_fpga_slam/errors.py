@@ -1,0 +1,41 @@
+"""Typed errors of the ekf_fpga_slam package.
+
+Messages say what must hold and what was given.
+"""
+from __future__ import annotations
+
+
+class EkfSlamError(Exception):
+    """Base class of every error the package raises on purpose."""
+
+
+class ModelError(EkfSlamError, ValueError):
+    """A motion or measurement model was given inputs outside its domain."""
+
+
+class StateError(EkfSlamError, ValueError):
+    """An operation does not fit the filter state (index, size, shape)."""
+
+
+class NumericalError(EkfSlamError, ArithmeticError):
+    """A matrix the filter must invert or factor is not positive definite or not finite."""
+
+
+class ConfigError(EkfSlamError, ValueError):
+    """A configuration value is out of its allowed range."""
+
+
+class CapacityError(EkfSlamError, MemoryError):
+    """The accelerator's external memory cannot hold what was asked for."""
+
+
+class ProtocolError(EkfSlamError, ValueError):
+    """An offload request or reply is malformed or out of sequence."""
+
+
+class BagError(EkfSlamError, ValueError):
+    """A bag is missing, unreadable or lacks the topics a command needs."""
+
+
+class CheckpointError(EkfSlamError, ValueError):
+    """A checkpoint file is corrupt, truncated or of another format."""

@@ -1,0 +1,300 @@
+"""The offload protocol between the soft-core and the accelerator, as plain values.
+
+The soft-core sends a :class:`Request` carrying one operation; the accelerator applies it
+(fully or not at all) and answers with a :class:`Reply` holding what the soft-core needs
+next: μ_v, Σ_vv and, for the landmark indices listed in ``Request.read``, μ_fi and (when
+``marginals`` is set) the blocks Σ_vfi and Σ_fifi that data association needs.
+
+Every value is validated on construction (shape, finiteness, ranges) and a
+:class:`~ekf_fpga_slam.errors.ProtocolError` names the field that is wrong. ``msg_adapters``
+turns these values into ROS messages and back.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from enum import IntEnum
+
+import numpy as np
+import numpy.typing as npt
+
+from ekf_fpga_slam.errors import ProtocolError
+
+Array = npt.NDArray[np.float64]
+
+
+class OpCode(IntEnum):
+    """Operation codes of the offload channel."""
+
+    PREDICT = 1
+    UPDATE = 2
+    AUGMENT = 3
+    READ = 4
+    DELETE = 5
+    RESET = 6
+
+
+class Status(IntEnum):
+    """Outcome of a request."""
+
+    OK = 0
+    REJECTED = 1
+    DUPLICATE = 2
+    OUT_OF_ORDER = 3
+    CAPACITY = 4
+
+
+def as_array(name: str, value: object, shape: tuple[int, ...]) -> Array:
+    """Return ``value`` as a finite float64 array of ``shape`` (a copy).
+
+    :param name: field name for the error message
+    :param value: array-like
+    :param shape: required shape
+    :return: the array
+    :raises ProtocolError: on a wrong shape or a non-finite element
+    """
+    try:
+        arr = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ProtocolError(f'{name} must be numeric of shape {shape}, not {value!r}') from exc
+    if arr.shape != shape:
+        raise ProtocolError(f'{name} must have shape {shape}, not {arr.shape}')
+    if not np.all(np.isfinite(arr)):
+        raise ProtocolError(f'{name} must be finite, not {arr.tolist()!r}')
+    return arr
+
+
+def as_index(name: str, value: object, *, minimum: int = 0) -> int:
+    """Return ``value`` as an int ≥ ``minimum``.
+
+    :param name: field name for the error message
+    :param value: an integer
+    :param minimum: smallest allowed value
+    :return: the integer
+    :raises ProtocolError: if it is not an integer or is below ``minimum``
+    """
+    if isinstance(value, bool) or not isinstance(value, int | np.integer):
+        raise ProtocolError(f'{name} must be an integer, not {value!r}')
+    if int(value) < minimum:
+        raise ProtocolError(f'{name} must be >= {minimum}, not {value!r}')
+    return int(value)
+
+
+def _set(obj: object, name: str, value: object) -> None:
+    object.__setattr__(obj, name, value)
+
+
+@dataclass(frozen=True)
+class Predict:
+    """Prediction: μ_v ← α(...) as computed by the soft-core, (3) and (4) on Σ.
+
+    :ivar mu_v: predicted pose (3,)
+    :ivar F: motion Jacobian ∂α/∂x_v (3, 3)
+    :ivar Q: process noise G M Gᵀ (3, 3), symmetric positive semi-definite
+    """
+
+    mu_v: Array
+    F: Array
+    Q: Array
+    code = OpCode.PREDICT
+
+    def __post_init__(self) -> None:
+        """Validate shapes and values."""
+        _set(self, 'mu_v', as_array('mu_v', self.mu_v, (3,)))
+        _set(self, 'F', as_array('F', self.F, (3, 3)))
+        _set(self, 'Q', as_array('Q', self.Q, (3, 3)))
+
+
+@dataclass(frozen=True)
+class Update:
+    """Update with one observation of landmark ``index``: (11), (12), (5), (6).
+
+    :ivar index: feature index in the state, 0-based
+    :ivar nu: innovation z − z_pred (2,)
+    :ivar Hv: ∂γ/∂x_v (2, 3)
+    :ivar Hf: ∂γ/∂f_i (2, 2)
+    :ivar R: measurement noise (2, 2)
+    """
+
+    index: int
+    nu: Array
+    Hv: Array
+    Hf: Array
+    R: Array
+    code = OpCode.UPDATE
+
+    def __post_init__(self) -> None:
+        """Validate shapes and values."""
+        _set(self, 'index', as_index('index', self.index))
+        _set(self, 'nu', as_array('nu', self.nu, (2,)))
+        _set(self, 'Hv', as_array('Hv', self.Hv, (2, 3)))
+        _set(self, 'Hf', as_array('Hf', self.Hf, (2, 2)))
+        _set(self, 'R', as_array('R', self.R, (2, 2)))
+
+
+@dataclass(frozen=True)
+class Augment:
+    """State augmentation with a new landmark l = γ⁻¹(μ_v, z).
+
+    Σ_ll = G_v Σ_vv G_vᵀ + G_z R G_zᵀ and Σ_lx = G_v Σ_vx for every state block x.
+
+    :ivar landmark_id: external identity (≥ 0), or −1 when unknown
+    :ivar mu_f: landmark position (2,)
+    :ivar Gv: ∂l/∂x_v (2, 3)
+    :ivar Gz: ∂l/∂z (2, 2)
+    :ivar R: measurement noise (2, 2)
+    """
+
+    landmark_id: int
+    mu_f: Array
+    Gv: Array
+    Gz: Array
+    R: Array
+    code = OpCode.AUGMENT
+
+    def __post_init__(self) -> None:
+        """Validate shapes and values."""
+        _set(self, 'landmark_id', as_index('landmark_id', self.landmark_id, minimum=-1))
+        _set(self, 'mu_f', as_array('mu_f', self.mu_f, (2,)))
+        _set(self, 'Gv', as_array('Gv', self.Gv, (2, 3)))
+        _set(self, 'Gz', as_array('Gz', self.Gz, (2, 2)))
+        _set(self, 'R', as_array('R', self.R, (2, 2)))
+
+
+@dataclass(frozen=True)
+class Read:
+    """Read back only: μ_v, Σ_vv and the landmarks listed in ``Request.read``."""
+
+    code = OpCode.READ
+
+
+@dataclass(frozen=True)
+class Delete:
+    """Remove landmark ``index`` from the state; the store compacts.
+
+    The last landmark moves into the freed slot, so its index becomes ``index``.
+
+    :ivar index: feature index to delete
+    """
+
+    index: int
+    code = OpCode.DELETE
+
+    def __post_init__(self) -> None:
+        """Validate the index."""
+        _set(self, 'index', as_index('index', self.index))
+
+
+@dataclass(frozen=True)
+class Reset:
+    """Clear the map and restart from a pose.
+
+    :ivar mu_v: initial pose (3,)
+    :ivar Sigma_vv: initial pose covariance (3, 3)
+    """
+
+    mu_v: Array
+    Sigma_vv: Array
+    code = OpCode.RESET
+
+    def __post_init__(self) -> None:
+        """Validate shapes and values."""
+        _set(self, 'mu_v', as_array('mu_v', self.mu_v, (3,)))
+        _set(self, 'Sigma_vv', as_array('Sigma_vv', self.Sigma_vv, (3, 3)))
+
+
+Operation = Predict | Update | Augment | Read | Delete | Reset
+
+
+@dataclass(frozen=True)
+class Request:
+    """One operation sent from the soft-core to the accelerator.
+
+    :ivar seq: sequence number, 1, 2, 3, … within one soft-core ``epoch``
+    :ivar epoch: the soft-core's session id (changes when it restarts)
+    :ivar op: the operation
+    :ivar read: landmark indices whose μ_fi (and marginals) the reply must carry
+    :ivar marginals: also return Σ_vfi and Σ_fifi for ``read``
+    :ivar stamp_ns: the input stamp the operation belongs to [ns]
+    """
+
+    seq: int
+    epoch: int
+    op: Operation
+    read: tuple[int, ...] = ()
+    marginals: bool = False
+    stamp_ns: int = 0
+
+    def __post_init__(self) -> None:
+        """Validate sequence numbers and the read list."""
+        _set(self, 'seq', as_index('seq', self.seq, minimum=1))
+        _set(self, 'epoch', as_index('epoch', self.epoch))
+        _set(self, 'stamp_ns', as_index('stamp_ns', self.stamp_ns))
+        if not isinstance(self.op, Predict | Update | Augment | Read | Delete | Reset):
+            raise ProtocolError(f'op must be an Operation, not {self.op!r}')
+        _set(self, 'read', tuple(as_index('read', i) for i in self.read))
+
+
+def _empty(*shape: int) -> Array:
+    return np.zeros(shape, dtype=np.float64)
+
+
+@dataclass(frozen=True)
+class Reply:
+    """The accelerator's answer to one request.
+
+    :ivar seq: the request's sequence number
+    :ivar epoch: the request's soft-core epoch
+    :ivar accel_epoch: the accelerator's epoch (changes when it restarts from a checkpoint)
+    :ivar status: outcome
+    :ivar error: why the request was not applied ('' when OK)
+    :ivar n_features: landmarks in the state after the operation
+    :ivar mu_v: robot pose (3,)
+    :ivar Sigma_vv: robot covariance (3, 3)
+    :ivar read: landmark indices whose data follows
+    :ivar ids: their external ids (k,)
+    :ivar mu_f: their positions (k, 2)
+    :ivar Sigma_vf: cross covariances Σ_vfi (k, 3, 2), empty unless marginals were asked
+    :ivar Sigma_ff: marginals Σ_fifi (k, 2, 2), empty unless marginals were asked
+    :ivar new_index: index of the landmark an Augment added, −1 otherwise
+    :ivar cycles: emulated cycles of this operation
+    :ivar emulated_s: emulated time of this operation [s]
+    :ivar last_applied: highest sequence number applied in this epoch
+    """
+
+    seq: int
+    epoch: int
+    accel_epoch: int
+    status: Status
+    error: str = ''
+    n_features: int = 0
+    mu_v: Array = field(default_factory=lambda: _empty(3))
+    Sigma_vv: Array = field(default_factory=lambda: _empty(3, 3))
+    read: tuple[int, ...] = ()
+    ids: tuple[int, ...] = ()
+    mu_f: Array = field(default_factory=lambda: _empty(0, 2))
+    Sigma_vf: Array = field(default_factory=lambda: _empty(0, 3, 2))
+    Sigma_ff: Array = field(default_factory=lambda: _empty(0, 2, 2))
+    new_index: int = -1
+    cycles: int = 0
+    emulated_s: float = 0.0
+    last_applied: int = 0
+
+    def __post_init__(self) -> None:
+        """Validate shapes against the read list."""
+        k = len(self.read)
+        _set(self, 'status', Status(self.status))
+        _set(self, 'mu_v', as_array('mu_v', self.mu_v, (3,)))
+        _set(self, 'Sigma_vv', as_array('Sigma_vv', self.Sigma_vv, (3, 3)))
+        _set(self, 'mu_f', as_array('mu_f', self.mu_f, (k, 2)))
+        if len(self.ids) != k:
+            raise ProtocolError(f'ids must have {k} entries, not {len(self.ids)}')
+        kk = self.Sigma_vf.shape[0] if np.ndim(self.Sigma_vf) == 3 else -1
+        if kk not in (0, k):
+            raise ProtocolError(f'Sigma_vf must have 0 or {k} blocks, not {kk}')
+        _set(self, 'Sigma_vf', as_array('Sigma_vf', self.Sigma_vf, (kk, 3, 2)))
+        _set(self, 'Sigma_ff', as_array('Sigma_ff', self.Sigma_ff, (kk, 2, 2)))
+
+    @property
+    def ok(self) -> bool:
+        """Whether the operation was applied."""
+        return self.status == Status.OK

@@ -1,0 +1,182 @@
+"""A plain float64 textbook EKF-SLAM: the yardstick the accelerator is tested against.
+
+Dense matrices, the paper's equations written as they stand: prediction (2)–(4), update
+(9)–(12), (5), (6), and state augmentation with the full cross-covariance. No sparsity
+tricks, no in-place kernels: obviously right first, fast never.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from ekf_fpga_slam.errors import NumericalError, StateError
+from ekf_fpga_slam.models import (
+    Array,
+    SensorPose,
+    innovation,
+    inverse_measurement,
+    measurement_model,
+    motion_model,
+    wrap_angle,
+)
+from ekf_fpga_slam.protocol import Augment, Delete, Operation, Predict, Read, Reset, Update
+
+R_DIM = 3
+S_DIM = 2
+
+
+class ReferenceEkf:
+    """Float64 EKF-SLAM on the full state μ = (x_v, f_1, …, f_n), Σ dense.
+
+    :param mu_v: initial pose (3,)
+    :param Sigma_vv: initial pose covariance (3, 3)
+    """
+
+    def __init__(self, mu_v: Array, Sigma_vv: Array) -> None:
+        """Start with an empty map."""
+        self.mu = np.array(mu_v, dtype=np.float64).reshape(R_DIM)
+        self.Sigma = np.array(Sigma_vv, dtype=np.float64).reshape(R_DIM, R_DIM)
+        self.ids: list[int] = []
+
+    @property
+    def n_features(self) -> int:
+        """Number of landmarks in the state."""
+        return (self.mu.size - R_DIM) // S_DIM
+
+    @property
+    def mu_v(self) -> Array:
+        """Robot pose (3,)."""
+        return self.mu[:R_DIM].copy()
+
+    def landmark(self, i: int) -> Array:
+        """Return μ_fi.
+
+        :param i: feature index
+        :return: (2,)
+        :raises StateError: if i is out of range
+        """
+        self._check_index(i)
+        k = R_DIM + S_DIM * i
+        return self.mu[k:k + S_DIM].copy()
+
+    def _check_index(self, i: int) -> None:
+        if not 0 <= i < self.n_features:
+            raise StateError(f'feature index must be < {self.n_features}, not {i!r}')
+
+    # -- the operations of the offload protocol, applied literally -------------------------
+    def apply(self, op: Operation) -> int:
+        """Apply one protocol operation.
+
+        :param op: the operation
+        :return: the new landmark's index for Augment, −1 otherwise
+        :raises StateError: if a feature index is out of range
+        :raises NumericalError: if S is not positive definite
+        """
+        if isinstance(op, Predict):
+            self._predict(op.mu_v, op.F, op.Q)
+        elif isinstance(op, Update):
+            self._update(op.index, op.nu, op.Hv, op.Hf, op.R)
+        elif isinstance(op, Augment):
+            return self._augment(op.mu_f, op.Gv, op.Gz, op.R, op.landmark_id)
+        elif isinstance(op, Delete):
+            self._delete(op.index)
+        elif isinstance(op, Reset):
+            self.__init__(op.mu_v, op.Sigma_vv)  # type: ignore[misc]
+        elif not isinstance(op, Read):
+            raise StateError(f'op must be an Operation, not {op!r}')
+        return -1
+
+    def _predict(self, mu_v: Array, F: Array, Q: Array) -> None:
+        n = self.mu.size
+        Fx = np.eye(n)
+        Fx[:R_DIM, :R_DIM] = F
+        Qx = np.zeros((n, n))
+        Qx[:R_DIM, :R_DIM] = Q
+        self.mu[:R_DIM] = mu_v                                 # (2)
+        self.Sigma = Fx @ self.Sigma @ Fx.T + Qx               # (3), (4)
+
+    def _H(self, i: int, Hv: Array, Hf: Array) -> Array:
+        H = np.zeros((S_DIM, self.mu.size))                    # (8)
+        H[:, :R_DIM] = Hv
+        k = R_DIM + S_DIM * i
+        H[:, k:k + S_DIM] = Hf
+        return H
+
+    def _update(self, i: int, nu: Array, Hv: Array, Hf: Array, R: Array) -> None:
+        self._check_index(i)
+        H = self._H(i, Hv, Hf)
+        S = H @ self.Sigma @ H.T + R                           # (11)
+        try:
+            np.linalg.cholesky(S)
+        except np.linalg.LinAlgError as exc:
+            raise NumericalError(f'S must be positive definite, not {S.tolist()!r}') from exc
+        W = self.Sigma @ H.T @ np.linalg.inv(S)                # (12)
+        self.mu = self.mu + W @ nu                             # (5)
+        self.mu[2] = wrap_angle(float(self.mu[2]))
+        self.Sigma = self.Sigma - W @ S @ W.T                  # (6)
+        self.Sigma = 0.5 * (self.Sigma + self.Sigma.T)
+
+    def _augment(self, mu_f: Array, Gv: Array, Gz: Array, R: Array, landmark_id: int) -> int:
+        n = self.mu.size
+        Gx = np.zeros((S_DIM, n))
+        Gx[:, :R_DIM] = Gv
+        cross = Gx @ self.Sigma                                # Σ_lx = G_v Σ_vx
+        Sll = Gx @ self.Sigma @ Gx.T + Gz @ R @ Gz.T
+        top = np.hstack([self.Sigma, cross.T])
+        bottom = np.hstack([cross, Sll])
+        self.Sigma = np.vstack([top, bottom])
+        self.mu = np.concatenate([self.mu, mu_f])
+        self.ids.append(landmark_id)
+        return self.n_features - 1
+
+    def _delete(self, i: int) -> None:
+        self._check_index(i)
+        last = self.n_features - 1
+        order = list(range(self.mu.size))
+        a, b = R_DIM + S_DIM * i, R_DIM + S_DIM * last
+        order[a:a + S_DIM], order[b:b + S_DIM] = order[b:b + S_DIM], order[a:a + S_DIM]
+        keep = order[:-S_DIM]
+        self.mu = self.mu[keep]
+        self.Sigma = self.Sigma[np.ix_(keep, keep)]
+        self.ids[i] = self.ids[last]
+        self.ids.pop()
+
+    # -- the textbook front end: the soft-core's models and the filter in one place -------
+    def predict(self, v: float, omega: float, dt: float, v_std: float, omega_std: float) -> None:
+        """Predict with the velocity motion model over dt.
+
+        :param v: linear velocity [m/s]
+        :param omega: angular velocity [rad/s]
+        :param dt: interval [s]
+        :param v_std: std of v
+        :param omega_std: std of ω
+        """
+        m = motion_model(self.mu[:R_DIM], v, omega, dt, v_std, omega_std)
+        self._predict(m.mu_v, m.F, m.Q)
+
+    def update(self, i: int, z: Array, R: Array, sensor: SensorPose = SensorPose()) -> Array:
+        """Update with a range-bearing observation of landmark i.
+
+        :param i: feature index
+        :param z: (range, bearing)
+        :param R: measurement noise (2, 2)
+        :param sensor: sensor mounting pose
+        :return: the innovation ν
+        """
+        self._check_index(i)
+        m = measurement_model(self.mu[:R_DIM], self.landmark(i), sensor)
+        nu = innovation(z, m.z)
+        self._update(i, nu, m.Hv, m.Hf, R)
+        return nu
+
+    def augment(self, z: Array, R: Array, landmark_id: int = -1,
+                sensor: SensorPose = SensorPose()) -> int:
+        """Add a landmark initialised from a measurement.
+
+        :param z: (range, bearing)
+        :param R: measurement noise (2, 2)
+        :param landmark_id: external id
+        :param sensor: sensor mounting pose
+        :return: the new landmark's index
+        """
+        inv = inverse_measurement(self.mu[:R_DIM], z, sensor)
+        return self._augment(inv.landmark, inv.Gv, inv.Gz, R, landmark_id)
