@@ -52,3 +52,35 @@ def mrclam6() -> Path:
     if not (MRCLAM6 / 'Barcodes.dat').is_file():
         pytest.skip(f'needs {MRCLAM6} (not on this machine)')
     return MRCLAM6
+
+
+def _package_files() -> list[str]:
+    """The package's files as a fresh clone would have them (tracked + new, not ignored)."""
+    import subprocess
+
+    out = subprocess.run(['git', 'ls-files', '-co', '--exclude-standard'], cwd=REPO,
+                         check=True, capture_output=True, text=True).stdout
+    return [f for f in out.splitlines() if (REPO / f).is_file()]
+
+
+@pytest.fixture(scope='session')
+def colcon_install(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """`colcon build` of this package in a temporary workspace; returns its install/ dir."""
+    import shutil
+    import subprocess
+    import sys
+
+    ws = tmp_path_factory.mktemp('colcon_ws')
+    src = ws / 'src' / 'ekf_fpga_slam'
+    for rel in _package_files():
+        if rel.startswith(('bags/', 'test/')):
+            continue
+        dst = src / rel
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(REPO / rel, dst)
+    colcon = Path(sys.executable).parent / 'colcon'
+    env = dict(os.environ, PATH=f'{colcon.parent}:{os.environ.get("PATH", "")}')
+    proc = subprocess.run([str(colcon), 'build', '--base-paths', 'src'], cwd=ws, env=env,
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, f'colcon build failed:\n{proc.stdout}\n{proc.stderr}'
+    return ws / 'install'

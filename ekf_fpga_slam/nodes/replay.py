@@ -1,0 +1,316 @@
+"""``ekf-fpga-slam replay``: play a bag into both node processes and record their outputs.
+
+Starts ``softcore_node`` and ``accelerator_node`` as separate processes (respawned if they
+die), publishes the bag's ``odom`` and ``landmarks`` messages as stored (CDR bytes) and
+records ``slam/pose``, ``slam/path``, ``slam/landmarks`` and ``/diagnostics`` into a rosbag2
+directory with MCAP storage. The default is lossless (paced by the soft-core's
+``softcore/processed`` acknowledgements); ``--rate R`` plays in real time scaled by R with
+``/clock`` published and ``use_sim_time`` set on the nodes.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import rclpy
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from ekf_fpga_slam.bags.bagio import bag_topics, params_path
+from ekf_fpga_slam.bags.playback import LosslessGate, RealTimeClock
+from ekf_fpga_slam.bags.raw import RawMessage, RawRecorder, read_raw
+from ekf_fpga_slam.errors import BagError, ConfigError
+from ekf_fpga_slam.nodes.supervisor import ProcessSupervisor
+
+INPUT_TOPICS = ('odom', 'landmarks')
+PROCESSED_TOPIC = 'softcore/processed'
+#: topic → message type of what replay records
+RECORDED: dict[str, str] = {
+    'slam/pose': 'geometry_msgs/msg/PoseWithCovarianceStamped',
+    'slam/path': 'nav_msgs/msg/Path',
+    'slam/landmarks': 'sensor_msgs/msg/PointCloud2',
+    '/diagnostics': 'diagnostic_msgs/msg/DiagnosticArray',
+}
+NODES = {
+    'softcore_node': 'ekf_fpga_slam.nodes.softcore_node',
+    'accelerator_node': 'ekf_fpga_slam.nodes.accelerator_node',
+}
+
+
+@dataclass(frozen=True)
+class ReplayConfig:
+    """What to replay and how.
+
+    :ivar bag: input rosbag2 directory or .mcap file
+    :ivar out: output rosbag2 directory (must not exist)
+    :ivar params: params YAML for both nodes (None: the bag's own params file, if any)
+    :ivar rate: real-time rate, or None for lossless as fast as possible
+    :ivar backend: accelerator backend override, or None
+    :ivar window: lossless: inputs in flight at most
+    :ivar timeout_s: give up after this long without progress
+    :ivar quiet: no progress bar
+    :ivar extra_args: extra ``--ros-args`` for both nodes
+    """
+
+    bag: Path
+    out: Path
+    params: Path | None = None
+    rate: float | None = None
+    backend: str | None = None
+    window: int = 32
+    timeout_s: float = 600.0
+    quiet: bool = False
+    extra_args: tuple[str, ...] = ()
+
+
+@dataclass
+class ReplayResult:
+    """What a replay did.
+
+    :ivar played: input messages published, by topic
+    :ivar processed: inputs the soft-core acknowledged
+    :ivar recorded: messages recorded, by topic
+    :ivar wall_s: wall time of the playback
+    :ivar restarts: node restarts, by node
+    :ivar bag_duration_s: stamp span of the played inputs
+    """
+
+    played: dict[str, int] = field(default_factory=dict)
+    processed: int = 0
+    recorded: dict[str, int] = field(default_factory=dict)
+    wall_s: float = 0.0
+    restarts: dict[str, int] = field(default_factory=dict)
+    bag_duration_s: float = 0.0
+
+    @property
+    def real_time_factor(self) -> float:
+        """Bag time over wall time."""
+        return self.bag_duration_s / self.wall_s if self.wall_s > 0 else 0.0
+
+
+def _msg_class(msgtype: str) -> type:
+    pkg, _, name = msgtype.split('/')
+    module = __import__(f'{pkg}.msg', fromlist=[name])
+    cls: type = getattr(module, name)
+    return cls
+
+
+def _node_argv(module: str, cfg: ReplayConfig, params: Path | None, name: str) -> list[str]:
+    argv = [sys.executable, '-m', module, '--ros-args']
+    if params is not None:
+        argv += ['--params-file', str(params)]
+    argv += ['-p', f'use_sim_time:={"true" if cfg.rate is not None else "false"}']
+    if cfg.backend is not None and name == 'accelerator_node':
+        argv += ['-p', f'backend:={cfg.backend}']
+    argv += list(cfg.extra_args)
+    return argv
+
+
+class _Progress:
+    def __init__(self, total: int, enabled: bool) -> None:
+        self.total = max(total, 1)
+        self.enabled = enabled and sys.stderr.isatty()
+        self._last = 0.0
+
+    def show(self, done: int, force: bool = False) -> None:
+        now = time.monotonic()
+        if not self.enabled or (not force and now - self._last < 0.2):
+            return
+        self._last = now
+        frac = min(done / self.total, 1.0)
+        bar = '#' * int(30 * frac)
+        sys.stderr.write(f'\rreplay [{bar:<30}] {done}/{self.total}')
+        if force:
+            sys.stderr.write('\n')
+        sys.stderr.flush()
+
+
+class _ReplayNode:
+    """The player and recorder, in this process."""
+
+    def __init__(self, context: Context, recorder: RawRecorder) -> None:
+        self.node = Node('ekf_fpga_slam_replay', context=context)
+        self.recorder = recorder
+        self.processed = 0
+        self.last_output_ns = 0
+        qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
+                         history=HistoryPolicy.KEEP_LAST)
+        self.pubs = {t: self.node.create_publisher(
+            _msg_class('nav_msgs/msg/Odometry' if t == 'odom' else 'sensor_msgs/msg/PointCloud2'),
+            t, qos) for t in INPUT_TOPICS}
+        from rosgraph_msgs.msg import Clock
+        from std_msgs.msg import UInt64
+        self.clock_pub = self.node.create_publisher(Clock, '/clock', 10)
+        self._clock_cls = Clock
+        self.node.create_subscription(UInt64, PROCESSED_TOPIC, self._on_processed, qos)
+        for topic, msgtype in RECORDED.items():
+            recorder.add_topic(topic, msgtype)
+            self.node.create_subscription(_msg_class(msgtype), topic, self._recorder(topic),
+                                          qos, raw=True)
+
+    def _on_processed(self, msg: object) -> None:
+        self.processed = max(self.processed, int(msg.data))  # type: ignore[attr-defined]
+
+    def _recorder(self, topic: str) -> Callable[[bytes], None]:
+        def write(data: bytes) -> None:
+            now = time.time_ns()
+            self.recorder.write(topic, now, data)
+            self.last_output_ns = now
+        return write
+
+    def publish(self, msg: RawMessage) -> None:
+        self.pubs[msg.topic].publish(msg.data)
+
+    def publish_clock(self, stamp_ns: int) -> None:
+        clock = self._clock_cls()
+        clock.clock.sec, clock.clock.nanosec = divmod(stamp_ns, 1_000_000_000)
+        self.clock_pub.publish(clock)
+
+    def connected(self) -> bool:
+        return (all(p.get_subscription_count() > 0 for p in self.pubs.values())
+                and self.node.count_publishers(PROCESSED_TOPIC) > 0
+                and self.node.count_publishers('slam/landmarks') > 0)
+
+
+def run_replay(cfg: ReplayConfig) -> ReplayResult:
+    """Replay a bag through both node processes and record their outputs.
+
+    :param cfg: what and how
+    :return: counts and timing
+    :raises BagError: if the bag is unreadable or has no input topics, or OUT exists
+    :raises ConfigError: if the params file does not exist
+    :raises RuntimeError: if a node keeps dying or no progress is made within the timeout
+    """
+    topics = bag_topics(cfg.bag)
+    inputs = {t: topics[t][1] for t in INPUT_TOPICS if t in topics}
+    if not inputs:
+        raise BagError(f'bag {str(cfg.bag)!r} must hold {list(INPUT_TOPICS)}, it has '
+                       f'{sorted(topics)}')
+    params = cfg.params
+    if params is None and params_path(cfg.bag).is_file():
+        params = params_path(cfg.bag)
+    if params is not None and not params.is_file():
+        raise ConfigError(f'params file must exist, {str(params)!r} does not')
+    total = sum(inputs.values())
+    recorder = RawRecorder(cfg.out)
+    env = dict(os.environ)
+    env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    env.setdefault('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp')
+    sup = ProcessSupervisor(cfg.out.with_name(cfg.out.name + '.logs'), env)
+    for name, module in NODES.items():
+        sup.add(name, _node_argv(module, cfg, params, name))
+    result = ReplayResult()
+    context = Context()
+    rclpy.init(context=context)
+    recorder.open()
+    try:
+        player = _ReplayNode(context, recorder)
+        executor = SingleThreadedExecutor(context=context)
+        executor.add_node(player.node)
+        sup.start()
+        _wait(executor, player.connected, cfg.timeout_s, sup, 'the nodes to come up')
+        result = _play(cfg, executor, player, sup, total)
+        last_processed = time.monotonic()
+        _wait(executor, lambda: player.processed >= total, cfg.timeout_s, sup,
+              f'the soft-core to process all {total} inputs')
+        # the accelerator publishes the map on a timer: wait for one after the last input
+        done_ns = time.time_ns()
+        _wait(executor, lambda: player.last_output_ns > done_ns + 200_000_000
+              or time.monotonic() - last_processed > 3.0, 30.0, sup, 'the final map')
+        end = time.monotonic() + 1.0
+        while time.monotonic() < end:
+            executor.spin_once(timeout_sec=0.05)
+        result.processed = player.processed
+        result.recorded = dict(recorder.counts)
+        result.restarts = {c.name: c.restarts for c in sup.children.values()}
+        player.node.destroy_node()
+    finally:
+        sup.stop()
+        recorder.close()
+        rclpy.try_shutdown(context=context)
+    return result
+
+
+def _wait(executor: SingleThreadedExecutor, cond: Callable[[], bool], timeout_s: float,
+          sup: ProcessSupervisor, what: str) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not cond():
+        if time.monotonic() > deadline:
+            raise RuntimeError(f'timed out after {timeout_s:.0f} s waiting for {what}')
+        executor.spin_once(timeout_sec=0.01)
+        sup.poll()
+
+
+def _play(cfg: ReplayConfig, executor: SingleThreadedExecutor, player: _ReplayNode,
+          sup: ProcessSupervisor, total: int) -> ReplayResult:
+    result = ReplayResult(played={t: 0 for t in INPUT_TOPICS})
+    progress = _Progress(total, not cfg.quiet)
+    gate = LosslessGate(cfg.window)
+    clock: RealTimeClock | None = None
+    first_ns = last_ns = 0
+    t0 = time.monotonic()
+    progress_at = t0
+    seen = 0
+    for msg in read_raw(cfg.bag, INPUT_TOPICS):
+        if seen == 0:
+            first_ns = msg.log_time_ns
+            if cfg.rate is not None:
+                clock = RealTimeClock(cfg.rate, msg.log_time_ns, time.monotonic())
+        seen += 1
+        last_ns = msg.log_time_ns
+        if clock is not None:
+            due = clock.due_s(msg.log_time_ns)
+            while time.monotonic() < due:
+                executor.spin_once(timeout_sec=min(0.01, max(due - time.monotonic(), 0.0)))
+                sup.poll()
+            player.publish_clock(msg.log_time_ns)
+        else:
+            before = player.processed
+            while not gate.may_send(msg.topic, player.processed):
+                executor.spin_once(timeout_sec=0.01)
+                sup.poll()
+                if player.processed != before:
+                    before, progress_at = player.processed, time.monotonic()
+                elif time.monotonic() - progress_at > cfg.timeout_s:
+                    raise RuntimeError(f'no progress for {cfg.timeout_s:.0f} s: the soft-core '
+                                       f'acknowledged {player.processed} of {gate.sent} inputs')
+            gate.mark_sent(msg.topic)
+        player.publish(msg)
+        result.played[msg.topic] += 1
+        executor.spin_once(timeout_sec=0)
+        progress.show(player.processed if clock is None else seen)
+    progress.show(total, force=True)
+    result.wall_s = time.monotonic() - t0
+    result.bag_duration_s = (last_ns - first_ns) * 1e-9
+    return result
+
+
+def cli_replay(args: argparse.Namespace) -> int:
+    """Run ``ekf-fpga-slam replay``.
+
+    :param args: parsed arguments
+    :return: exit status
+    """
+    if args.domain_id is not None:
+        os.environ['ROS_DOMAIN_ID'] = str(args.domain_id)
+    cfg = ReplayConfig(bag=Path(args.bag), out=Path(args.record),
+                       params=Path(args.params) if args.params else None, rate=args.rate,
+                       backend=args.backend, timeout_s=args.timeout, quiet=args.quiet)
+    try:
+        res = run_replay(cfg)
+    except RuntimeError as exc:
+        print(f'ekf-fpga-slam replay: error: {exc}', file=sys.stderr)
+        return 1
+    played = ', '.join(f'{k} {v}' for k, v in res.played.items())
+    recorded = ', '.join(f'{k} {v}' for k, v in res.recorded.items())
+    print(f'played {played}; processed {res.processed}; recorded {recorded}; '
+          f'{res.wall_s:.1f} s wall, real-time factor {res.real_time_factor:.1f}'
+          + (f'; restarts {res.restarts}' if any(res.restarts.values()) else ''))
+    return 0

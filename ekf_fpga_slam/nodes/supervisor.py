@@ -1,0 +1,138 @@
+"""Start node processes and restart one that dies, as launch's ``respawn`` does."""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO
+
+
+@dataclass
+class Child:
+    """One supervised process.
+
+    :ivar name: short name (also the log file's stem)
+    :ivar argv: command line
+    :ivar respawn: restart it when it exits while the supervisor runs
+    """
+
+    name: str
+    argv: list[str]
+    respawn: bool = True
+    restarts: int = 0
+    proc: subprocess.Popen[bytes] | None = None
+    log: IO[bytes] | None = None
+    exit_codes: list[int] = field(default_factory=list)
+
+
+class ProcessSupervisor:
+    """Run node processes, log their output, respawn the ones that die.
+
+    :param log_dir: directory for ``<name>.log`` files
+    :param env: environment for the children
+    :param max_restarts: restarts allowed per child before giving up
+    :param respawn_delay_s: pause before a restart (launch's ``respawn_delay``)
+    """
+
+    def __init__(self, log_dir: Path, env: dict[str, str], max_restarts: int = 5,
+                 respawn_delay_s: float = 0.5) -> None:
+        """Prepare; nothing runs until :meth:`start`."""
+        self.log_dir = log_dir
+        self.env = env
+        self.max_restarts = max_restarts
+        self.respawn_delay_s = respawn_delay_s
+        self.children: dict[str, Child] = {}
+
+    def add(self, name: str, argv: Sequence[str], respawn: bool = True) -> None:
+        """Register a child.
+
+        :param name: short name
+        :param argv: command line
+        :param respawn: restart it when it dies
+        """
+        self.children[name] = Child(name, list(argv), respawn)
+
+    def _spawn(self, child: Child) -> None:
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        if child.log is None:
+            child.log = (self.log_dir / f'{child.name}.log').open('ab')
+        child.proc = subprocess.Popen(child.argv, env=self.env, stdout=child.log,
+                                      stderr=subprocess.STDOUT, start_new_session=True)
+
+    def start(self) -> None:
+        """Start every registered child."""
+        for child in self.children.values():
+            self._spawn(child)
+
+    def pid(self, name: str) -> int:
+        """Return the current pid of a child.
+
+        :param name: child name
+        :return: its pid (0 when not running)
+        """
+        proc = self.children[name].proc
+        return proc.pid if proc is not None else 0
+
+    def poll(self) -> list[str]:
+        """Respawn children that died.
+
+        :return: the names of the children restarted by this call
+        :raises RuntimeError: if a child died more often than ``max_restarts`` or may not respawn
+        """
+        restarted = []
+        for child in self.children.values():
+            proc = child.proc
+            if proc is None or proc.poll() is None:
+                continue
+            child.exit_codes.append(int(proc.returncode))
+            if not child.respawn or child.restarts >= self.max_restarts:
+                tail = self.log_tail(child.name)
+                raise RuntimeError(f'{child.name} exited with status {proc.returncode} '
+                                   f'(restarts {child.restarts}/{self.max_restarts}); '
+                                   f'last log lines:\n{tail}')
+            time.sleep(self.respawn_delay_s)
+            child.restarts += 1
+            self._spawn(child)
+            restarted.append(child.name)
+        return restarted
+
+    def log_tail(self, name: str, lines: int = 20) -> str:
+        """Return the last lines of a child's log.
+
+        :param name: child name
+        :param lines: how many lines
+        :return: the text
+        """
+        path = self.log_dir / f'{name}.log'
+        if not path.exists():
+            return ''
+        return '\n'.join(path.read_text(errors='replace').splitlines()[-lines:])
+
+    def stop(self, timeout_s: float = 10.0) -> None:
+        """Stop every child: SIGINT (a clean ROS shutdown), then SIGTERM, then SIGKILL.
+
+        :param timeout_s: how long to wait after each signal
+        """
+        running = [c for c in self.children.values() if c.proc and c.proc.poll() is None]
+        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
+            for child in running:
+                assert child.proc is not None
+                try:
+                    os.killpg(child.proc.pid, sig)
+                except ProcessLookupError:
+                    pass
+            deadline = time.monotonic() + timeout_s
+            while time.monotonic() < deadline and any(c.proc and c.proc.poll() is None
+                                                      for c in running):
+                time.sleep(0.05)
+            running = [c for c in running if c.proc and c.proc.poll() is None]
+            if not running:
+                break
+        for child in self.children.values():
+            if child.log is not None:
+                child.log.close()
+                child.log = None
