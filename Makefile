@@ -27,13 +27,13 @@ demo: $(STAMP)
 	$(BIN)/ekf-fpga-slam demo --out out/demo
 
 lint: $(STAMP)
-	$(BIN)/ruff check ekf_fpga_slam msg_adapters test launch scripts setup.py
+	$(BIN)/ruff check ekf_fpga_slam msg_adapters test launch setup.py
 
 typecheck: $(STAMP)
 	$(BIN)/mypy
 
 unit: $(STAMP)
-	$(BIN)/python -m pytest $(PYTEST_ARGS)
+	$(BIN)/python -m pytest -q $(PYTEST_ARGS)
 
 test: lint typecheck unit
 

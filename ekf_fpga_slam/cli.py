@@ -19,6 +19,7 @@ _TARGETS: dict[str, str] = {
     'sim': 'ekf_fpga_slam.bags.sim:cli_sim',
     'convert': 'ekf_fpga_slam.bags.mrclam:cli_convert',
     'evaluate': 'ekf_fpga_slam.evaluation.evaluate:cli_evaluate',
+    'reference': 'ekf_fpga_slam.evaluation.offline:cli_reference',
     'accel-report': 'ekf_fpga_slam.accelerator.report:cli_accel_report',
     'paper': 'ekf_fpga_slam.accelerator.paper:cli_paper',
     'bench': 'ekf_fpga_slam.bench:cli_bench',
@@ -76,6 +77,26 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument('--duration', type=_positive_float, default=60.0, metavar='S')
     s.add_argument('--seed', type=int, default=0, metavar='K')
     s.add_argument('--unknown-ids', action='store_true', help='detections carry id = -1')
+    s.add_argument('--rate-hz', type=_positive_float, default=None, metavar='HZ',
+                   help='detection frame rate (default 14)')
+    s.add_argument('--odom-hz', type=_positive_float, default=None, metavar='HZ',
+                   help='odometry rate (default 50)')
+    s.add_argument('--max-range', type=_positive_float, default=None, metavar='M',
+                   help='sensor range (default 8 m)')
+    s.add_argument('--fov', type=_positive_float, default=None, metavar='RAD',
+                   help='full field of view (default pi)')
+    s.add_argument('--in-view', type=_positive_float, default=None, metavar='K',
+                   help='target mean number of landmarks in view (sets the density, default 10)')
+    s.add_argument('--speed', type=_positive_float, default=None, metavar='V',
+                   help='nominal speed (default 1 m/s)')
+    s.add_argument('--clutter', type=float, default=None, metavar='RATE',
+                   help='mean false detections per frame (default 0)')
+    s.add_argument('--miss-rate', type=float, default=None, metavar='P',
+                   help='probability of missing a visible landmark (default 0)')
+    s.add_argument('--range-std', type=_positive_float, default=None, metavar='M')
+    s.add_argument('--bearing-std', type=_positive_float, default=None, metavar='RAD')
+    s.add_argument('--v-std', type=float, default=None, metavar='V')
+    s.add_argument('--omega-std', type=float, default=None, metavar='W')
 
     s = sub.add_parser('convert', help='convert a dataset into a bag')
     conv = s.add_subparsers(dest='format', required=True, metavar='FORMAT')
@@ -84,12 +105,27 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument('--robot', type=_positive_int, required=True, metavar='N')
     m.add_argument('--out', required=True, metavar='BAG')
     m.add_argument('--strip-ids', action='store_true', help='write id = -1 for every detection')
+    m.add_argument('--duration', type=_positive_float, default=None, metavar='S',
+                   help='only the first S seconds after the first odometry row')
 
     s = sub.add_parser('evaluate', help='accuracy of a recorded run against ground truth')
     s.add_argument('out', metavar='OUT', help='recorded rosbag2 directory (replay --record)')
     s.add_argument('--truth', required=True, metavar='BAG', help='bag with ground_truth/*')
     s.add_argument('--json', action='store_true', help='print JSON instead of a table')
     s.add_argument('--report', metavar='DIR', help='also write report.json and PNG figures')
+    s.add_argument('--match', choices=('auto', 'id', 'position'), default='auto',
+                   help='landmark matching (auto: by id when the inputs carry ids)')
+    s.add_argument('--gate', type=_positive_float, default=1.0, metavar='M',
+                   help='position matching gate (default 1 m)')
+
+    s = sub.add_parser('reference', help='run the float64 reference EKF on a bag (no ROS)')
+    s.add_argument('bag', metavar='BAG', help='input bag (rosbag2 directory or .mcap)')
+    s.add_argument('--out', required=True, metavar='OUT', help='output rosbag2 directory')
+    s.add_argument('--params', metavar='FILE', help='params YAML (default: BAG/params.yaml)')
+    s.add_argument('--map-every', type=_nonneg_int, default=0, metavar='K',
+                   help='write slam/landmarks every K frames (default: only the last)')
+    s.add_argument('--nis-gate', type=_positive_float, default=None, metavar='X',
+                   help='reject updates with innovation NIS above X (e.g. 13.8; default none)')
 
     s = sub.add_parser('accel-report', help="the emulated accelerator's figures at N features")
     s.add_argument('--features', type=_nonneg_int, required=True, metavar='N')

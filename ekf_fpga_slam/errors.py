@@ -39,3 +39,7 @@ class BagError(EkfSlamError, ValueError):
 
 class CheckpointError(EkfSlamError, ValueError):
     """A checkpoint file is corrupt, truncated or of another format."""
+
+
+class StampOrderError(StateError):
+    """An input's stamp goes back in time (the soft-core rejects it, its state untouched)."""

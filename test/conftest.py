@@ -73,7 +73,7 @@ def colcon_install(tmp_path_factory: pytest.TempPathFactory) -> Path:
     ws = tmp_path_factory.mktemp('colcon_ws')
     src = ws / 'src' / 'ekf_fpga_slam'
     for rel in _package_files():
-        if rel.startswith(('bags/', 'test/')):
+        if rel.startswith('test/'):
             continue
         dst = src / rel
         dst.parent.mkdir(parents=True, exist_ok=True)

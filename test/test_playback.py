@@ -21,12 +21,12 @@ def test_gate_pipelines_one_topic_up_to_the_window():
     assert gate.may_send('odom', processed=1)
 
 
-def test_gate_waits_for_all_acks_before_switching_topic():
-    gate = LosslessGate(window=8)
+def test_gate_window_spans_topics():
+    gate = LosslessGate(window=2)
     gate.mark_sent('odom')
-    gate.mark_sent('odom')
-    assert not gate.may_send('landmarks', processed=1)
-    assert gate.may_send('landmarks', processed=2)
+    gate.mark_sent('landmarks')
+    assert not gate.may_send('odom', processed=0)
+    assert gate.may_send('landmarks', processed=1)
 
 
 def test_gate_rejects_empty_window():

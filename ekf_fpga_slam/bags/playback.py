@@ -3,9 +3,10 @@
 Two policies, both pure:
 
 * lossless (the default): every input is processed exactly once and in order. The
-  soft-core acknowledges inputs with a running count (``softcore/processed``). Messages of
-  one topic are pipelined up to a window; before switching to another topic the player
-  waits until everything sent is acknowledged, because DDS orders messages per topic only.
+  soft-core acknowledges inputs with a running count (``softcore/processed``); at most a
+  window of inputs is unacknowledged at any time. DDS orders messages per topic only, so
+  the soft-core merges its input topics by stamp; the window must span several messages of
+  every topic, or that merge waits for its timeout.
 * real time at a rate R: message k is due at ``t0 + (stamp_k − stamp_0) / R`` on the wall
   clock, as ``ros2 bag play --rate R`` does.
 """
@@ -23,9 +24,8 @@ class LosslessGate:
     :ivar window: how many inputs may be unacknowledged at once (≥ 1)
     """
 
-    window: int = 32
+    window: int = 64
     sent: int = 0
-    _last_topic: str = ''
 
     def __post_init__(self) -> None:
         """Validate the window."""
@@ -39,18 +39,15 @@ class LosslessGate:
         :param processed: inputs the soft-core has acknowledged so far
         :return: True to publish it now
         """
-        in_flight = self.sent - processed
-        if topic != self._last_topic and in_flight > 0:
-            return False
-        return in_flight < self.window
+        return self.sent - processed < self.window
 
     def mark_sent(self, topic: str) -> None:
         """Record that a message on ``topic`` was published.
 
         :param topic: its topic
         """
+        del topic  # one window across topics
         self.sent += 1
-        self._last_topic = topic
 
 
 @dataclass(frozen=True)

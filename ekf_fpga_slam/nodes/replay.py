@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import signal
 import sys
 import time
 from collections.abc import Callable
@@ -64,7 +65,7 @@ class ReplayConfig:
     params: Path | None = None
     rate: float | None = None
     backend: str | None = None
-    window: int = 32
+    window: int = 64
     timeout_s: float = 600.0
     quiet: bool = False
     extra_args: tuple[str, ...] = ()
@@ -292,6 +293,10 @@ def _play(cfg: ReplayConfig, executor: SingleThreadedExecutor, player: _ReplayNo
     return result
 
 
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt(f'signal {signum}')
+
+
 def cli_replay(args: argparse.Namespace) -> int:
     """Run ``ekf-fpga-slam replay``.
 
@@ -300,6 +305,7 @@ def cli_replay(args: argparse.Namespace) -> int:
     """
     if args.domain_id is not None:
         os.environ['ROS_DOMAIN_ID'] = str(args.domain_id)
+    signal.signal(signal.SIGTERM, _interrupt)  # stop the nodes and close the bag on SIGTERM
     cfg = ReplayConfig(bag=Path(args.bag), out=Path(args.record),
                        params=Path(args.params) if args.params else None, rate=args.rate,
                        backend=args.backend, timeout_s=args.timeout, quiet=args.quiet)

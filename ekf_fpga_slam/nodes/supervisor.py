@@ -1,6 +1,7 @@
 """Start node processes and restart one that dies, as launch's ``respawn`` does."""
 from __future__ import annotations
 
+import ctypes
 import os
 import signal
 import subprocess
@@ -9,6 +10,16 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO
+
+_PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent() -> None:
+    """In the child: ask Linux to send SIGTERM when the supervisor dies (no orphans)."""
+    try:
+        ctypes.CDLL('libc.so.6', use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+    except OSError:
+        pass
 
 
 @dataclass
@@ -61,7 +72,8 @@ class ProcessSupervisor:
         if child.log is None:
             child.log = (self.log_dir / f'{child.name}.log').open('ab')
         child.proc = subprocess.Popen(child.argv, env=self.env, stdout=child.log,
-                                      stderr=subprocess.STDOUT, start_new_session=True)
+                                      stderr=subprocess.STDOUT, start_new_session=True,
+                                      preexec_fn=_die_with_parent)
 
     def start(self) -> None:
         """Start every registered child."""

@@ -1,0 +1,62 @@
+# ekf_fpga_slam parameters, read by BOTH softcore_node and accelerator_node.
+# Each node declares the shared parameters and its own; it ignores the other node's.
+# Units SI, angles in radians, REP-103 axes. Write floats with a decimal point.
+/**:
+  ros__parameters:
+    # frames
+    map_frame: map
+    odom_frame: odom
+    base_frame: base_link
+    # the sensor's pose in the robot base frame
+    sensor_x: 0.0
+    sensor_y: 0.0
+    sensor_yaw: 0.0
+    # measurement noise R = diag(range_std^2, bearing_std^2)
+    range_std: 0.1
+    bearing_std: 0.02
+    # odometry noise per sample, M = diag(v_std^2, omega_std^2), Q = G M G^T
+    v_std: 0.1
+    omega_std: 0.1
+    # initial robot pose in map and its standard deviations
+    init_x: 0.0
+    init_y: 0.0
+    init_yaw: 0.0
+    init_pos_std: 0.001
+    init_yaw_std: 0.001
+    # the emulated accelerator (the paper's platform)
+    pes: 4
+    buffer: 8
+    banks: 4
+    clock_mhz: 70.0
+    precision: float32        # float32 | float64
+    backend: emulate          # emulate (bit-exact PEs) | host (BLAS)
+    schedule: paper           # paper (Table 2) | reuse
+    capacity: 2000            # landmarks the external memory holds
+    rate_hz: 14.0             # target iteration rate for the real-time margin
+    autostart: true           # configure + activate at start-up
+    # softcore_node
+    request_timeout_s: 2.0
+    path_max_length: 0
+    path_period_s: 0.5
+    input_reliability: reliable   # reliable | best_effort
+    input_depth: 1000
+    input_merge_timeout_s: 0.1
+    gate_confidence: 0.99
+    new_landmark_confidence: 0.9999
+    tentative_hits: 2
+    tentative_window: 5
+    delete_misses: 10
+    delete_known: false
+    max_range: 0.0            # 0: unbounded
+    fov: 6.283185307179586
+    view_margin: 0.5
+    use_jcbb: false
+    jcbb_max_nodes: 10000
+    grid_cell: 0.0
+    start: reset              # reset | resume
+    # accelerator_node
+    map_period_s: 0.5
+    markers_period_s: 1.0
+    markers_max: 200
+    # both
+    diagnostics_period_s: 1.0

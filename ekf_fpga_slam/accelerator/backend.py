@@ -1,0 +1,328 @@
+"""Functional backends: what computes the results of a `Schedule` on the `BankedStore`.
+
+Every backend works on the same store and the same schedules, so the timing report (from
+:mod:`ekf_fpga_slam.accelerator.timing`) and the per-bank traffic counters are the same
+whichever computes the numbers; only the arithmetic differs:
+
+- ``emulate`` (:mod:`~ekf_fpga_slam.accelerator.emulate`): bit-exact to the PE array;
+- ``reference``: float64 textbook products (numpy matmul) on the same store;
+- ``host``: the fast BLAS path, :mod:`ekf_fpga_slam.accelerator.host` (registered lazily).
+
+A backend implements :meth:`Backend.predict`, :meth:`Backend.innovation` (the steps of an
+update before the S check), :meth:`Backend.correct` (the steps after it) and
+:meth:`Backend.augment`; data movement (delete, read, reset), the traffic accounting and
+the divider are shared here.
+"""
+from __future__ import annotations
+
+import importlib
+import math
+from abc import ABC, abstractmethod
+from typing import Any, ClassVar
+
+import numpy as np
+
+from ekf_fpga_slam.accelerator.config import R_DIM, S_DIM, AcceleratorConfig
+from ekf_fpga_slam.accelerator.schedule import MatOp, Schedule, SmOp, Step
+from ekf_fpga_slam.accelerator.store import BankedStore, FloatArray, IntArray, Ref, idx
+from ekf_fpga_slam.errors import ConfigError, NumericalError, StateError
+from ekf_fpga_slam.models import wrap_angle
+
+
+def charge(store: BankedStore, steps: tuple[Step, ...] | list[Step]) -> None:
+    """Count the external traffic of ``steps`` in the store, as the PE array streams it.
+
+    A MatOp reads A's row once per block (``a_per_block``), B and C once, and writes every
+    destination once; a SmOp reads its sources and writes its destinations.
+
+    :param store: the store whose counters advance
+    :param steps: the steps executed
+    """
+    j = store.map.block
+    for op in steps:
+        if isinstance(op, MatOp):
+            store.count(op.a, times=math.ceil(op.q / j) if op.a_per_block else 1)
+            store.count(op.b)
+            if op.c is not None:
+                store.count(op.c)
+            for o in op.outs:
+                store.count(o, write=True)
+        else:
+            for ref in op.src:
+                store.count(ref)
+            for ref in op.dst:
+                store.count(ref, write=True)
+
+
+def invert(S: FloatArray, dtype: np.dtype[Any]) -> FloatArray:
+    """Invert a 2 × 2 S on the state machine's divider, in the configured precision.
+
+    det = S00·S11 − S01·S10 (two MULT, one SUB, each rounded), then four divisions; the
+    negations are exact. S must be finite with S00 > 0, S11 > 0 and det > 0.
+
+    :param S: innovation covariance (2, 2)
+    :param dtype: precision
+    :return: S⁻¹ (2, 2) in ``dtype``
+    :raises NumericalError: if S is not positive definite or not finite
+    """
+    S = np.asarray(S, dtype=dtype)
+    if S.shape != (S_DIM, S_DIM):
+        raise StateError(f'S must have shape {(S_DIM, S_DIM)}, not {S.shape}')
+    a, b, c, d = S[0, 0], S[0, 1], S[1, 0], S[1, 1]
+    det = a * d - b * c
+    if not (np.all(np.isfinite(S)) and a > 0 and d > 0 and det > 0
+            and np.isfinite(det)):
+        raise NumericalError(f'S must be positive definite, not {S.tolist()!r}')
+    out = np.empty((S_DIM, S_DIM), dtype=dtype)
+    out[0, 0] = d / det
+    out[0, 1] = -b / det
+    out[1, 0] = -c / det
+    out[1, 1] = a / det
+    return out
+
+
+def wrap_word(value: np.floating[Any], dtype: np.dtype[Any]) -> np.floating[Any]:
+    """Wrap θ to [−π, π), leaving a word that is already inside untouched (bit for bit).
+
+    :param value: θ as stored
+    :param dtype: precision
+    :return: the wrapped word
+    """
+    v = float(value)
+    if -math.pi <= v < math.pi:
+        return dtype.type(value)  # type: ignore[no-any-return]
+    w = dtype.type(wrap_angle(v))
+    return w if w < math.pi else dtype.type(-math.pi)  # type: ignore[no-any-return]
+
+
+class Backend(ABC):
+    """How a schedule's results are computed; traffic and timing are shared.
+
+    :param config: the accelerator configuration
+    """
+
+    name: ClassVar[str] = ''
+
+    def __init__(self, config: AcceleratorConfig) -> None:
+        """Keep the configuration."""
+        self.config = config
+        self.dtype = config.dtype
+
+    # -- what a backend implements ----------------------------------------------------------
+    @abstractmethod
+    def predict(self, store: BankedStore, sched: Schedule, mu_v: FloatArray, F: FloatArray,
+                Q: FloatArray) -> None:
+        """Run (2), (3) and (4) on the store.
+
+        :param store: the store
+        :param sched: the prediction schedule
+        :param mu_v: predicted pose (3,)
+        :param F: motion Jacobian (3, 3)
+        :param Q: process noise (3, 3)
+        """
+
+    @abstractmethod
+    def innovation(self, store: BankedStore, sched: Schedule, H: FloatArray,
+                   R: FloatArray) -> FloatArray:
+        """Run the steps of (11) that produce S; nothing of the state is written.
+
+        :param store: the store
+        :param sched: the update schedule
+        :param H: the non-zero columns of H, [H_v H_fi] (2, 5)
+        :param R: measurement noise (2, 2)
+        :return: S (2, 2) in the configured precision
+        """
+
+    @abstractmethod
+    def correct(self, store: BankedStore, sched: Schedule, H: FloatArray, Sinv: FloatArray,
+                nu: FloatArray) -> None:
+        """Run (12), (5) and (6) after S was checked and inverted.
+
+        :param store: the store
+        :param sched: the update schedule
+        :param H: [H_v H_fi] (2, 5)
+        :param Sinv: S⁻¹ (2, 2)
+        :param nu: innovation (2,)
+        """
+
+    @abstractmethod
+    def augment(self, store: BankedStore, sched: Schedule, mu_f: FloatArray, Gv: FloatArray,
+                Gz: FloatArray, R: FloatArray) -> None:
+        """Append a landmark: its mean, Σ_lx and Σ_ll.
+
+        :param store: the store (capacity already checked)
+        :param sched: the augmentation schedule
+        :param mu_f: landmark position (2,)
+        :param Gv: ∂l/∂x_v (2, 3)
+        :param Gz: ∂l/∂z (2, 2)
+        :param R: measurement noise (2, 2)
+        """
+
+    # -- shared data movement ---------------------------------------------------------------
+    def cast(self, value: object) -> FloatArray:
+        """Round an input to the configured precision (what the soft-core sends).
+
+        :param value: array-like
+        :return: the array in the store's precision
+        """
+        with np.errstate(over='ignore'):       # the caller rejects non-finite words
+            return np.asarray(value, dtype=np.float64).astype(self.dtype)
+
+    def copy(self, store: BankedStore, op: SmOp, chip: dict[str, FloatArray]) -> list[
+            FloatArray]:
+        """Execute a 'copy' step: read every source first, then write the destinations.
+
+        :param store: the store
+        :param op: the step
+        :param chip: on-chip registers by name
+        :return: the values read
+        """
+        values = [store.read(ref) if ref.external else _chip(chip, ref) for ref in op.src]
+        for ref, val in zip(op.dst, values, strict=False):
+            if ref.external:
+                store.write(ref, val)
+            else:
+                chip[ref.space] = np.array(val, dtype=self.dtype)
+        return values
+
+    def delete(self, store: BankedStore, sched: Schedule) -> None:
+        """Move the last landmark into the deleted slot and shrink the state.
+
+        :param store: the store
+        :param sched: the delete schedule
+        """
+        for op in sched.steps:
+            if isinstance(op, SmOp):
+                self.copy(store, op, {})
+        store.dim = sched.new_dim
+
+    def read(self, store: BankedStore, sched: Schedule) -> list[FloatArray]:
+        """Read back what a read schedule lists.
+
+        :param store: the store
+        :param sched: the read schedule
+        :return: the values, in the schedule's order
+        """
+        out: list[FloatArray] = []
+        for op in sched.steps:
+            if isinstance(op, SmOp):
+                out.extend(self.copy(store, op, {}))
+        return out
+
+    def reset(self, store: BankedStore, sched: Schedule, mu_v: FloatArray,
+              Sigma_vv: FloatArray) -> None:
+        """Load a pose and empty the map.
+
+        :param store: the store
+        :param sched: the reset schedule
+        :param mu_v: pose (3,)
+        :param Sigma_vv: pose covariance (3, 3)
+        """
+        chip = {'mu_v': self.cast(mu_v).reshape(R_DIM, 1), 'Svv': self.cast(Sigma_vv)}
+        for op in sched.steps:
+            if isinstance(op, SmOp):
+                self.copy(store, op, chip)
+        store.dim = sched.new_dim
+
+
+def _chip(chip: dict[str, FloatArray], ref: Ref) -> FloatArray:
+    arr = chip[ref.space]
+    out = arr[np.ix_(ref.rows, ref.cols)]
+    return out.T if ref.t else out
+
+
+class ReferenceBackend(Backend):
+    """Float64 textbook products (numpy matmul, BLAS) on the same store and schedules."""
+
+    name = 'reference'
+
+    def __init__(self, config: AcceleratorConfig) -> None:
+        """Check the precision.
+
+        :param config: the configuration (precision must be float64)
+        :raises ConfigError: otherwise
+        """
+        super().__init__(config)
+        if self.dtype != np.float64:
+            raise ConfigError(f"backend 'reference' needs precision 'float64', "
+                              f'not {config.precision!r}')
+        self._Y: FloatArray = np.zeros((S_DIM, 0))
+
+    def predict(self, store: BankedStore, sched: Schedule, mu_v: FloatArray, F: FloatArray,
+                Q: FloatArray) -> None:
+        """See :meth:`Backend.predict`."""
+        m, S = store.dim, store.Sigma
+        charge(store, sched.steps)
+        store.mu[:R_DIM, 0] = mu_v
+        T = F @ S[:R_DIM, :m]
+        S[:R_DIM, :R_DIM] = T[:, :R_DIM] @ F.T + Q
+        S[:R_DIM, R_DIM:m] = T[:, R_DIM:]
+        S[R_DIM:m, :R_DIM] = T[:, R_DIM:].T
+
+    def innovation(self, store: BankedStore, sched: Schedule, H: FloatArray,
+                   R: FloatArray) -> FloatArray:
+        """See :meth:`Backend.innovation`."""
+        m, nz = store.dim, _nonzero(sched)
+        charge(store, sched.steps[:sched.split])
+        self._Y = H @ store.Sigma[nz, :m]
+        return np.asarray(self._Y[:, nz] @ H.T + R)
+
+    def correct(self, store: BankedStore, sched: Schedule, H: FloatArray, Sinv: FloatArray,
+                nu: FloatArray) -> None:
+        """See :meth:`Backend.correct`."""
+        m, nz, S = store.dim, _nonzero(sched), store.Sigma
+        charge(store, sched.steps[sched.split:])
+        W = self._Y.T if self.config.schedule == 'reuse' else S[:m, nz] @ H.T
+        store.W[:m] = W
+        store.mu[:m, 0] += W @ (Sinv @ nu)
+        store.mu[2, 0] = wrap_word(store.mu[2, 0], self.dtype)
+        B = Sinv @ W.T
+        step = max(1, (1 << 20) // max(m, 1))
+        for r0 in range(0, m, step):
+            r1 = min(m, r0 + step)
+            S[r0:r1, :m] -= W[r0:r1] @ B
+
+    def augment(self, store: BankedStore, sched: Schedule, mu_f: FloatArray, Gv: FloatArray,
+                Gz: FloatArray, R: FloatArray) -> None:
+        """See :meth:`Backend.augment`."""
+        m, S = store.dim, store.Sigma
+        charge(store, sched.steps)
+        L = Gv @ S[:R_DIM, :m]
+        S[m:m + S_DIM, :m] = L
+        S[:m, m:m + S_DIM] = L.T
+        S[m:m + S_DIM, m:m + S_DIM] = Gz @ R @ Gz.T + L[:, :R_DIM] @ Gv.T
+        store.mu[m:m + S_DIM, 0] = mu_f
+        store.dim = sched.new_dim
+
+
+def _nonzero(sched: Schedule) -> IntArray:
+    k = R_DIM + S_DIM * sched.meta['index']
+    return np.concatenate([idx(0, R_DIM), idx(k, k + S_DIM)])
+
+
+#: name → "module:Class" of every backend the Accelerator can load
+BACKEND_TARGETS: dict[str, str] = {
+    'emulate': 'ekf_fpga_slam.accelerator.emulate:EmulateBackend',
+    'reference': 'ekf_fpga_slam.accelerator.backend:ReferenceBackend',
+    'host': 'ekf_fpga_slam.accelerator.host:HostBackend',
+}
+
+
+def make_backend(config: AcceleratorConfig) -> Backend:
+    """Instantiate the backend ``config.backend`` names.
+
+    :param config: the configuration
+    :return: the backend
+    :raises ConfigError: if the backend's module is not available
+    """
+    target = BACKEND_TARGETS.get(config.backend)
+    if target is None:
+        raise ConfigError(f'backend must be one of {tuple(BACKEND_TARGETS)}, '
+                          f'not {config.backend!r}')
+    module, cls = target.split(':')
+    try:
+        kind: type[Backend] = getattr(importlib.import_module(module), cls)
+    except (ImportError, AttributeError) as exc:
+        raise ConfigError(f'backend {config.backend!r} must be importable as {target}, '
+                          f'it is not: {exc}') from exc
+    return kind(config)

@@ -1,0 +1,148 @@
+"""Configuration of the emulated accelerator and the constants of its timing model.
+
+The defaults are the paper's platform (Bonato et al., Sections 4 and 5): 4 PEs with an
+on-chip buffer of 8 words, 4 external SRAM banks, a 70 MHz system clock, single precision,
+MULT and ADD latency 3 and a minimal PE latency of 4 (Table 4), and ≈3 % of the cycles
+lost to the state machine's loop control (Section 5.1).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ekf_fpga_slam.errors import ConfigError
+
+#: robot state size r (x, y, θ)
+R_DIM = 3
+#: feature state size s of the functional model (x, y)
+S_DIM = 2
+
+PRECISIONS = ('float32', 'float64')
+SCHEDULES = ('paper', 'reuse')
+#: backends the Accelerator knows; 'host' is registered by ekf_fpga_slam.accelerator.host
+BACKENDS = ('emulate', 'reference', 'host')
+
+
+def _check_int(name: str, value: object, minimum: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, int | np.integer):
+        raise ConfigError(f'{name} must be an integer >= {minimum}, not {value!r}')
+    if int(value) < minimum:
+        raise ConfigError(f'{name} must be an integer >= {minimum}, not {value!r}')
+
+
+def _check_pos(name: str, value: object) -> None:
+    if isinstance(value, bool) or not isinstance(value, int | float | np.floating | np.integer):
+        raise ConfigError(f'{name} must be a finite number > 0, not {value!r}')
+    if not (math.isfinite(float(value)) and float(value) > 0.0):
+        raise ConfigError(f'{name} must be a finite number > 0, not {value!r}')
+
+
+@dataclass(frozen=True)
+class TimingParams:
+    """Latencies and overheads of the cycle model.
+
+    :ivar mult_latency: MULT pipeline depth [cycles] (Table 4: 3)
+    :ivar add_latency: ADD/SUB pipeline depth [cycles] (Table 4: 3)
+    :ivar pe_min_latency: minimal latency of the whole PE [cycles] (Table 4: 4)
+    :ivar div_latency: latency of the state machine's divider [cycles] (not in the paper;
+        taken equal to the ADD unit's)
+    :ivar loop_idle: fraction of streaming cycles in which the state machine sends no data
+        because of its loop control (Section 5.1: "approximately 3 %")
+    :ivar words_per_cycle: words each external bank moves per system clock cycle (1: the
+        banks run at the 70 MHz system clock; the paper's 400 MB/s SRAM would be 100/70)
+    """
+
+    mult_latency: int = 3
+    add_latency: int = 3
+    pe_min_latency: int = 4
+    div_latency: int = 3
+    loop_idle: float = 0.03
+    words_per_cycle: float = 1.0
+
+    def __post_init__(self) -> None:
+        """Validate every field."""
+        for name in ('mult_latency', 'add_latency', 'pe_min_latency', 'div_latency'):
+            _check_int(name, getattr(self, name), 1)
+        _check_pos('words_per_cycle', self.words_per_cycle)
+        if not (isinstance(self.loop_idle, int | float) and 0.0 <= self.loop_idle < 1.0):
+            raise ConfigError(f'loop_idle must be in [0, 1), not {self.loop_idle!r}')
+
+    @property
+    def flush_cycles(self) -> int:
+        """Cycles to drain the PE pipelines (FIFO flush) at a change of matrix operation."""
+        return max(self.pe_min_latency, self.mult_latency + self.add_latency)
+
+
+@dataclass(frozen=True)
+class AcceleratorConfig:
+    """What the emulated accelerator is built from.
+
+    :ivar pes: number of processing elements
+    :ivar buffer: words of each PE's on-chip buffer (j, the block width)
+    :ivar banks: number of external memory banks
+    :ivar clock_mhz: system clock [MHz]
+    :ivar precision: 'float32' (the paper's) or 'float64'
+    :ivar backend: functional backend: 'emulate' (PE-exact), 'reference' (float64 textbook
+        products on the same store) or 'host' (BLAS, ekf_fpga_slam.accelerator.host)
+    :ivar capacity: maximum number of landmarks the store holds
+    :ivar schedule: 'paper' (Table 2's schedule) or 'reuse' (reuse HΣ̄ of (11) in (12))
+    :ivar rate_hz: the EKF iteration rate the real-time margin is measured against
+    :ivar bank_words: capacity of each bank in words; 0 = exactly what ``capacity`` needs
+    :ivar timing: latencies and overheads of the cycle model
+    """
+
+    pes: int = 4
+    buffer: int = 8
+    banks: int = 4
+    clock_mhz: float = 70.0
+    precision: str = 'float32'
+    backend: str = 'emulate'
+    capacity: int = 2000
+    schedule: str = 'paper'
+    rate_hz: float = 14.0
+    bank_words: int = 0
+    timing: TimingParams = TimingParams()
+
+    def __post_init__(self) -> None:
+        """Validate every field; a ConfigError names the field."""
+        _check_int('pes', self.pes, 1)
+        _check_int('buffer', self.buffer, 1)
+        _check_int('banks', self.banks, 1)
+        _check_int('capacity', self.capacity, 0)
+        _check_int('bank_words', self.bank_words, 0)
+        _check_pos('clock_mhz', self.clock_mhz)
+        _check_pos('rate_hz', self.rate_hz)
+        if self.precision not in PRECISIONS:
+            raise ConfigError(f'precision must be one of {PRECISIONS}, not {self.precision!r}')
+        if self.schedule not in SCHEDULES:
+            raise ConfigError(f'schedule must be one of {SCHEDULES}, not {self.schedule!r}')
+        if self.backend not in BACKENDS:
+            raise ConfigError(f'backend must be one of {BACKENDS}, not {self.backend!r}')
+        if self.backend == 'reference' and self.precision != 'float64':
+            raise ConfigError(f"backend 'reference' needs precision 'float64', "
+                              f'not {self.precision!r}')
+        if not isinstance(self.timing, TimingParams):
+            raise ConfigError(f'timing must be a TimingParams, not {self.timing!r}')
+
+    @property
+    def dtype(self) -> np.dtype[Any]:
+        """The numpy dtype of the configured precision."""
+        return np.dtype(self.precision)
+
+    @property
+    def word_bytes(self) -> int:
+        """Bytes of one word in the external memories."""
+        return int(self.dtype.itemsize)
+
+    @property
+    def clock_hz(self) -> float:
+        """The system clock [Hz]."""
+        return float(self.clock_mhz) * 1e6
+
+    @property
+    def cap_dim(self) -> int:
+        """State dimension at full capacity, 3 + 2·capacity."""
+        return R_DIM + S_DIM * int(self.capacity)

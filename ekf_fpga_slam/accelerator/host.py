@@ -1,0 +1,682 @@
+"""The ``host`` functional backend: the EKF done the way the hardware wishes it could.
+
+Same operations and results as the ``emulate`` backend (to float32 accuracy), but the
+O(n²) work is ONE in-place pass over the covariance's lower triangle per update:
+
+* Σ − W S Wᵀ with W = Σ̄Hᵀ S⁻¹ equals Σ − ℓ ℓᵀ with ℓ = (Σ̄Hᵀ) chol(S)⁻ᵀ (m × 2), so an
+  update is a rank-2 symmetric downdate (:mod:`ekf_fpga_slam.accelerator.host_kernels`)
+  plus μ += Wν. Σ̄Hᵀ with the sparse H needs only the robot rows and the two columns of
+  feature i, gathered from the stored triangle in O(m).
+* Storage (:class:`HostStore`): Σ_vv (3 × 3, float64, always current), Σ_vf (3 × d, the
+  store's dtype, dense) and the lower triangle of Σ_ff (d × d, d = 2n) panel-packed in
+  one flat preallocated array; μ (float64). Nothing moves when a landmark is added.
+* Lazy work: predictions are not applied to Σ_vf; their Jacobians compose
+  (Σ_vf ← F_k…F_1 Σ_vf) and are applied when an update, augment or read needs Σ_vf.
+  Downdates can be deferred too (``fuse`` > 1): the factors ℓ of several observations
+  stack into L (r × m, r ≤ 8) and one pass applies Σ ← Σ − LᵀL. Every read accounts for
+  what is pending, so the state is always exactly
+  ``Σ_vf = F_acc·Σ_vf[store] − L_vᵀ L_f`` and ``Σ_ff = Σ_ff[store] − L_fᵀ L_f``.
+* No temporaries of the covariance's size anywhere; every accessor (means, 2 × 2
+  marginals, cross-covariances) is O(n) or O(k).
+
+Timing (cycles, FLOPs, bytes per bank) does not come from here: the Accelerator derives it
+from the same Schedule for every backend.
+"""
+from __future__ import annotations
+
+import weakref
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from ekf_fpga_slam.accelerator.backend import Backend, charge
+from ekf_fpga_slam.accelerator.config import AcceleratorConfig
+from ekf_fpga_slam.accelerator.host_kernels import (
+    MAX_RANK,
+    PANEL_ROWS,
+    Downdater,
+    PanelLayout,
+)
+from ekf_fpga_slam.accelerator.schedule import Schedule, SmOp
+from ekf_fpga_slam.accelerator.store import BankedStore, FloatArray, Ref
+from ekf_fpga_slam.errors import CapacityError, ConfigError, NumericalError, StateError
+from ekf_fpga_slam.models import wrap_angle
+from ekf_fpga_slam.protocol import Augment, Delete, Operation, Predict, Read, Reset, Update
+
+Array = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
+AnyArray = npt.NDArray[Any]
+
+R_DIM = 3
+S_DIM = 2
+
+
+def _sym(a: Array) -> Array:
+    return 0.5 * (a + a.T)
+
+
+class HostStore:
+    """EKF-SLAM state with a one-pass, in-place, symmetric covariance update.
+
+    :param capacity: the most landmarks the store holds
+    :param dtype: 'float32' (default, the paper's precision) or 'float64'
+    :param kernel: 'auto', 'c' or 'blas' (see :class:`~.host_kernels.Downdater`)
+    :param threads: kernel threads (default: the CPUs this process may use)
+    :param fuse: observations whose downdates one pass applies (1 = a pass per update,
+        at most MAX_RANK // 2)
+    :param mu_v: initial pose (3,)
+    :param Sigma_vv: initial pose covariance (3, 3)
+    :param panel_rows: rows per panel of the packed triangle
+    :raises ConfigError: on a bad capacity, dtype, kernel or fuse
+    """
+
+    def __init__(self, capacity: int, dtype: str = 'float32', *, kernel: str = 'auto',
+                 threads: int | None = None, fuse: int = 1,
+                 mu_v: AnyArray | None = None, Sigma_vv: AnyArray | None = None,
+                 panel_rows: int = PANEL_ROWS) -> None:
+        """Allocate the store (pages never touched cost no resident memory)."""
+        if isinstance(capacity, bool) or not isinstance(capacity, int) or capacity < 0:
+            raise ConfigError(f'capacity must be an integer >= 0, not {capacity!r}')
+        if dtype not in ('float32', 'float64'):
+            raise ConfigError(f"dtype must be 'float32' or 'float64', not {dtype!r}")
+        if isinstance(fuse, bool) or not isinstance(fuse, int) or not 1 <= fuse <= MAX_RANK // 2:
+            raise ConfigError(f'fuse must be an integer in [1, {MAX_RANK // 2}], not {fuse!r}')
+        self.capacity = capacity
+        self.dtype = np.dtype(dtype)
+        self.fuse = fuse
+        self.d_cap = S_DIM * capacity
+        self.layout = PanelLayout(self.d_cap, panel_rows)
+        self.kernel = Downdater(self.layout, self.dtype, kernel, threads)
+        self._finalizer = weakref.finalize(self, self.kernel.close)
+        self.ff: AnyArray = np.zeros(self.layout.size, dtype=self.dtype)
+        self.Svf: AnyArray = np.zeros((R_DIM, self.d_cap), dtype=self.dtype)
+        self.mu: Array = np.zeros(R_DIM + self.d_cap, dtype=np.float64)
+        self.ids: IntArray = np.full(capacity, -1, dtype=np.int64)
+        self.Svv: Array = np.zeros((R_DIM, R_DIM))
+        self._Lf: AnyArray = np.zeros((MAX_RANK, self.d_cap), dtype=self.dtype)
+        self._Lv: Array = np.zeros((MAX_RANK, R_DIM))
+        self._rank = 0
+        self._F: Array | None = None
+        self._pending: tuple[int, int, Array, Array, Array] | None = None
+        self.n_features = 0
+        #: O(m²) passes over the triangle so far
+        self.passes = 0
+        self.reset(np.zeros(3) if mu_v is None else mu_v,
+                   np.eye(3) * 1e-6 if Sigma_vv is None else Sigma_vv)
+
+    # -- geometry and plain accessors -------------------------------------------------------
+    @property
+    def kernel_name(self) -> str:
+        """The downdate kernel in use: 'c' or 'blas'."""
+        return self.kernel.name
+
+    @property
+    def dim(self) -> int:
+        """State dimension m = 3 + 2n."""
+        return R_DIM + S_DIM * self.n_features
+
+    @property
+    def pending_rank(self) -> int:
+        """Rank of the downdate not yet applied to the stored triangle."""
+        return self._rank
+
+    @property
+    def mu_v(self) -> Array:
+        """Robot pose (3,), a copy."""
+        return self.mu[:R_DIM].copy()
+
+    @property
+    def Sigma_vv(self) -> Array:
+        """Robot covariance (3, 3), a copy."""
+        return self.Svv.copy()
+
+    def mean(self) -> Array:
+        """Return the whole state mean μ (m,), a copy.
+
+        :return: μ
+        """
+        return self.mu[:self.dim].copy()
+
+    def landmark_means(self) -> Array:
+        """Return every landmark's position, O(n).
+
+        :return: (n, 2), a copy
+        """
+        return self.mu[R_DIM:self.dim].reshape(self.n_features, S_DIM).copy()
+
+    def landmark_ids(self) -> IntArray:
+        """Return every landmark's external id (−1 = unknown).
+
+        :return: (n,), a copy
+        """
+        return self.ids[:self.n_features].copy()
+
+    def _indices(self, indices: object) -> IntArray:
+        n = self.n_features
+        if indices is None:
+            return np.arange(n, dtype=np.int64)
+        ix = np.asarray(indices)
+        if ix.size == 0:
+            return np.zeros(0, dtype=np.int64)
+        if ix.dtype.kind not in 'iu' or ix.ndim != 1:
+            raise StateError(f'feature indices must be a 1-D integer sequence, not {indices!r}')
+        bad = ix[(ix < 0) | (ix >= n)]
+        if bad.size:
+            raise StateError(f'feature index must be < {n}, not {int(bad[0])!r}')
+        return ix.astype(np.int64)
+
+    def _check_index(self, i: int) -> None:
+        if not 0 <= i < self.n_features:
+            raise StateError(f'feature index must be < {self.n_features}, not {i!r}')
+
+    def marginals(self, indices: object = None) -> Array:
+        """Return the 2 × 2 marginal covariances Σ_fifi, O(k) (all landmarks: O(n)).
+
+        :param indices: feature indices (default: every landmark)
+        :return: (k, 2, 2) float64
+        :raises StateError: on an index out of range
+        """
+        ix = self._indices(indices)
+        a = S_DIM * ix
+        ro = self.layout.row_offset
+        out = np.empty((ix.size, 2, 2))
+        out[:, 0, 0] = self.ff[ro[a] + a]
+        out[:, 1, 0] = self.ff[ro[a + 1] + a]
+        out[:, 1, 1] = self.ff[ro[a + 1] + a + 1]
+        r = self._rank
+        if r:
+            La = self._Lf[:r, a].astype(np.float64)
+            Lb = self._Lf[:r, a + 1].astype(np.float64)
+            out[:, 0, 0] -= np.einsum('rk,rk->k', La, La)
+            out[:, 1, 0] -= np.einsum('rk,rk->k', Lb, La)
+            out[:, 1, 1] -= np.einsum('rk,rk->k', Lb, Lb)
+        out[:, 0, 1] = out[:, 1, 0]
+        return out
+
+    def _vf_cols(self, cols: IntArray) -> Array:
+        """Return the true Σ_vf[:, cols] (3, len(cols)), every pending term applied."""
+        v = self.Svf[:, cols].astype(np.float64)
+        if self._F is not None:
+            v = self._F @ v
+        r = self._rank
+        if r:
+            v -= self._Lv[:r].T @ self._Lf[:r, cols].astype(np.float64)
+        return v
+
+    def cross(self, indices: object = None) -> Array:
+        """Return the robot–landmark cross covariances Σ_vfi, O(k).
+
+        :param indices: feature indices (default: every landmark)
+        :return: (k, 3, 2) float64
+        :raises StateError: on an index out of range
+        """
+        ix = self._indices(indices)
+        cols = (S_DIM * ix[:, None] + np.arange(S_DIM)).reshape(-1)
+        v = self._vf_cols(cols)
+        return np.ascontiguousarray(v.reshape(R_DIM, ix.size, S_DIM).transpose(1, 0, 2))
+
+    def _ff_cols(self, a: int, width: int) -> Array:
+        """Return the true Σ_ff[:, a:a+width] (d, width) over the active d, O(d·width)."""
+        d = S_DIM * self.n_features
+        out = np.empty((d, width))
+        for k in range(width):
+            out[:, k] = self.ff[self.layout.column_index(a + k, d)]
+        r = self._rank
+        if r:
+            out -= self._Lf[:r, :d].T @ self._Lf[:r, a:a + width].astype(np.float64)
+        return out
+
+    def row(self, s: int) -> Array:
+        """Return row s of the whole state covariance Σ (m,), O(m).
+
+        :param s: state index (0..2 robot, 3 + 2i + k landmark i)
+        :return: Σ[s, :]
+        :raises StateError: if s is out of range
+        """
+        m = self.dim
+        if not 0 <= s < m:
+            raise StateError(f'state index must be < {m}, not {s!r}')
+        d = m - R_DIM
+        out = np.empty(m)
+        if s < R_DIM:
+            out[:R_DIM] = self.Svv[s]
+            out[R_DIM:] = self._vf_cols(np.arange(d, dtype=np.int64))[s]
+        else:
+            a = s - R_DIM
+            out[:R_DIM] = self._vf_cols(np.array([a], dtype=np.int64))[:, 0]
+            out[R_DIM:] = self._ff_cols(a, 1)[:, 0]
+        return out
+
+    def to_dense(self, max_dim: int = 4096) -> Array:
+        """Return the whole covariance Σ (m, m) in float64 — for tests and small maps.
+
+        :param max_dim: refuse larger states (the dense copy costs 8·m² bytes)
+        :return: Σ
+        :raises StateError: if m > max_dim
+        """
+        m = self.dim
+        if m > max_dim:
+            raise StateError(f'state dimension must be <= {max_dim} for a dense copy, '
+                             f'not {m}')
+        d = m - R_DIM
+        out = np.empty((m, m))
+        out[:R_DIM, :R_DIM] = self.Svv
+        vf = self._vf_cols(np.arange(d, dtype=np.int64))
+        out[:R_DIM, R_DIM:] = vf
+        out[R_DIM:, :R_DIM] = vf.T
+        i, j = np.tril_indices(d)
+        ff = np.empty((d, d))
+        ff[i, j] = self.ff[self.layout.row_offset[i] + j]
+        ff[j, i] = ff[i, j]
+        r = self._rank
+        if r:
+            Lf = self._Lf[:r, :d].astype(np.float64)
+            ff -= Lf.T @ Lf
+        out[R_DIM:, R_DIM:] = ff
+        return out
+
+    def gather(self, rows: object, cols: object, pairs: bool = False) -> Array:
+        """Return elements of the whole covariance Σ, read from the valid triangle.
+
+        :param rows: state row indices
+        :param cols: state column indices
+        :param pairs: elements (rows[k], cols[k]) instead of the block rows × cols
+        :return: (len(rows), len(cols)), or (len(rows),) for pairs, float64
+        :raises StateError: on an index outside the state or mismatched pairs
+        """
+        r_ix = np.asarray(rows, dtype=np.int64).reshape(-1)
+        c_ix = np.asarray(cols, dtype=np.int64).reshape(-1)
+        m = self.dim
+        for name, ix in (('row', r_ix), ('column', c_ix)):
+            if ix.size and (int(ix.min()) < 0 or int(ix.max()) >= m):
+                raise StateError(f'{name} indices must be in [0, {m}), not '
+                                 f'{int(ix.min())}..{int(ix.max())}')
+        if pairs:
+            if r_ix.shape != c_ix.shape:
+                raise StateError(f'pairs need equal lengths, not {r_ix.size} and {c_ix.size}')
+            R, C = r_ix, c_ix
+        else:
+            R, C = (g.reshape(-1) for g in np.meshgrid(r_ix, c_ix, indexing='ij'))
+        hi, lo = np.maximum(R, C), np.minimum(R, C)
+        out = np.empty(R.shape)
+        vv = hi < R_DIM
+        out[vv] = self.Svv[hi[vv], lo[vv]]
+        vf = (lo < R_DIM) & ~vv
+        if np.any(vf):
+            cols_f = hi[vf] - R_DIM
+            out[vf] = self._vf_cols(cols_f)[lo[vf], np.arange(cols_f.size)]
+        ff = lo >= R_DIM
+        if np.any(ff):
+            a, b = hi[ff] - R_DIM, lo[ff] - R_DIM
+            val = self.ff[self.layout.row_offset[a] + b].astype(np.float64)
+            r = self._rank
+            if r:
+                val -= np.einsum('rk,rk->k', self._Lf[:r, a].astype(np.float64),
+                                 self._Lf[:r, b].astype(np.float64))
+            out[ff] = val
+        return out if pairs else out.reshape(r_ix.size, c_ix.size)
+
+    # -- the operations ---------------------------------------------------------------------
+    def apply(self, op: Operation) -> int:
+        """Apply one protocol operation (fully or not at all).
+
+        :param op: the operation
+        :return: the new landmark's index for Augment, −1 otherwise
+        :raises StateError: on an index out of range
+        :raises CapacityError: when an Augment exceeds the capacity
+        :raises NumericalError: if S is not positive definite
+        """
+        if isinstance(op, Predict):
+            self.predict(op.mu_v, op.F, op.Q)
+        elif isinstance(op, Update):
+            self.update(op.index, op.nu, op.Hv, op.Hf, op.R)
+        elif isinstance(op, Augment):
+            return self.augment(op.mu_f, op.Gv, op.Gz, op.R, op.landmark_id)
+        elif isinstance(op, Delete):
+            self.delete(op.index)
+        elif isinstance(op, Reset):
+            self.reset(op.mu_v, op.Sigma_vv)
+        elif not isinstance(op, Read):
+            raise StateError(f'op must be an Operation, not {op!r}')
+        return -1
+
+    def reset(self, mu_v: AnyArray, Sigma_vv: AnyArray) -> None:
+        """Clear the map and restart from a pose (O(1): the triangle is not cleared).
+
+        :param mu_v: pose (3,)
+        :param Sigma_vv: pose covariance (3, 3)
+        """
+        self.mu[:R_DIM] = np.asarray(mu_v, dtype=np.float64).reshape(R_DIM)
+        self.Svv = _sym(np.asarray(Sigma_vv, dtype=np.float64).reshape(R_DIM, R_DIM))
+        self.n_features = 0
+        self._rank = 0
+        self._F = None
+        self._pending = None
+
+    def predict(self, mu_v: AnyArray, F: AnyArray, Q: AnyArray) -> None:
+        """Prediction (2)–(4): μ_v, Σ_vv now; Σ_vf ← F Σ_vf deferred (composed), O(1).
+
+        :param mu_v: predicted pose (3,)
+        :param F: motion Jacobian (3, 3)
+        :param Q: process noise (3, 3)
+        """
+        F = np.asarray(F, dtype=np.float64)
+        self.mu[:R_DIM] = mu_v
+        self.Svv = _sym(F @ self.Svv @ F.T + np.asarray(Q, dtype=np.float64))
+        self._F = F.copy() if self._F is None else F @ self._F
+        r = self._rank
+        if r:
+            self._Lv[:r] = self._Lv[:r] @ F.T
+
+    def _apply_F(self) -> None:
+        """Apply the composed predictions to the stored Σ_vf (O(d))."""
+        if self._F is None:
+            return
+        d = S_DIM * self.n_features
+        if d:
+            vf = self.Svf[:, :d]
+            vf[...] = self._F @ vf.astype(np.float64)
+        self._F = None
+
+    def flush(self) -> None:
+        """Apply everything pending: the composed predictions and the stacked downdates."""
+        self._apply_F()
+        r = self._rank
+        if not r:
+            return
+        d = S_DIM * self.n_features
+        self.kernel(self.ff, d, self._Lf[:r])
+        if d:
+            vf = self.Svf[:, :d]
+            vf[...] = vf.astype(np.float64) - self._Lv[:r].T @ self._Lf[:r, :d]
+        self._rank = 0
+        self.passes += 1
+
+    def innovation(self, i: int, Hv: AnyArray, Hf: AnyArray, R: AnyArray) -> Array:
+        """First half of an update: Σ̄Hᵀ (O(m) gathers) and S (11); the state is untouched.
+
+        :param i: feature index
+        :param Hv: ∂γ/∂x_v (2, 3)
+        :param Hf: ∂γ/∂f_i (2, 2)
+        :param R: measurement noise (2, 2)
+        :return: S (2, 2) float64
+        :raises StateError: if i is out of range
+        """
+        self._check_index(i)
+        Hv = np.asarray(Hv, dtype=np.float64)
+        Hf = np.asarray(Hf, dtype=np.float64)
+        d = S_DIM * self.n_features
+        a = S_DIM * i
+        self._apply_F()                                              # same Σ, stored differently
+        vf = self._vf_cols(np.arange(d, dtype=np.int64))          # Σ_vf (3, d)
+        cf = self._ff_cols(a, S_DIM)                                 # Σ_ff[:, a:a+2] (d, 2)
+        Pv = self.Svv @ Hv.T + vf[:, a:a + S_DIM] @ Hf.T             # Σ̄Hᵀ, robot rows
+        Pf = vf.T @ Hv.T + cf @ Hf.T                                 # Σ̄Hᵀ, feature rows
+        S = _sym(Hv @ Pv + Hf @ Pf[a:a + S_DIM] + np.asarray(R, dtype=np.float64))
+        self._pending = (i, d, Pv, Pf, S)
+        return S
+
+    def correct(self, nu: AnyArray) -> None:
+        """Second half of the update :meth:`innovation` prepared: (12), (5), (6).
+
+        :param nu: innovation (2,)
+        :raises StateError: without a prepared innovation, or if the state changed since
+        :raises NumericalError: if S is not positive definite (state untouched)
+        """
+        if self._pending is None:
+            raise StateError('correct() must follow innovation(), not come on its own')
+        i, d, Pv, Pf, S = self._pending
+        self._pending = None
+        if d != S_DIM * self.n_features or self._F is not None:
+            raise StateError(f'the state must not change between innovation() and correct() '
+                             f'(feature {i})')
+        try:
+            C = np.linalg.cholesky(S)
+        except np.linalg.LinAlgError as exc:
+            raise NumericalError(f'S must be positive definite, not {S.tolist()!r}') from exc
+        if not np.all(np.isfinite(C)):
+            raise NumericalError(f'S must be finite, not {S.tolist()!r}')
+        Ci = np.linalg.inv(C)
+        lv = Pv @ Ci.T                                               # ℓ = Σ̄Hᵀ C⁻ᵀ
+        lf = Pf @ Ci.T
+        g = Ci @ np.asarray(nu, dtype=np.float64)                     # Wν = ℓ C⁻¹ν
+        if self._rank + S_DIM > MAX_RANK:
+            self.flush()
+        self.mu[:R_DIM] += lv @ g                                    # (5)
+        self.mu[R_DIM:R_DIM + d] += lf @ g
+        self.mu[2] = wrap_angle(float(self.mu[2]))
+        self.Svv = _sym(self.Svv - lv @ lv.T)                         # (6), robot block
+        r = self._rank
+        self._Lv[r:r + S_DIM] = lv.T
+        self._Lf[r:r + S_DIM, :d] = lf.T
+        self._rank = r + S_DIM
+        if self._rank >= S_DIM * self.fuse:
+            self.flush()                                             # (6), one pass
+
+    def update(self, i: int, nu: AnyArray, Hv: AnyArray, Hf: AnyArray, R: AnyArray) -> None:
+        """Update with one observation of landmark i: (11), (12), (5), (6).
+
+        :param i: feature index
+        :param nu: innovation (2,)
+        :param Hv: ∂γ/∂x_v (2, 3)
+        :param Hf: ∂γ/∂f_i (2, 2)
+        :param R: measurement noise (2, 2)
+        :raises StateError: if i is out of range
+        :raises NumericalError: if S is not positive definite (state untouched)
+        """
+        self.innovation(i, Hv, Hf, R)
+        self.correct(nu)
+
+    def augment(self, mu_f: AnyArray, Gv: AnyArray, Gz: AnyArray, R: AnyArray,
+                landmark_id: int) -> int:
+        """Add landmark l: Σ_ll = G_v Σ_vv G_vᵀ + G_z R G_zᵀ, Σ_lx = G_v Σ_vx, O(m).
+
+        Pending downdates stay pending (the new rows get their share of L).
+
+        :param mu_f: position (2,)
+        :param Gv: ∂l/∂x_v (2, 3)
+        :param Gz: ∂l/∂z (2, 2)
+        :param R: measurement noise (2, 2)
+        :param landmark_id: external id (−1 unknown)
+        :return: the new landmark's index
+        :raises CapacityError: if the store is full
+        """
+        n = self.n_features
+        if n >= self.capacity:
+            raise CapacityError(f'landmarks must be <= capacity {self.capacity}, not {n + 1}')
+        Gv = np.asarray(Gv, dtype=np.float64)
+        Gz = np.asarray(Gz, dtype=np.float64)
+        self._apply_F()
+        d = S_DIM * n
+        r = self._rank
+        Lv = self._Lv[:r]
+        Lf_new = (Lv @ Gv.T).astype(self.dtype)                      # (r, 2)
+        Lf_new64 = Lf_new.astype(np.float64)
+        Sll = _sym(Gv @ self.Svv @ Gv.T + Gz @ np.asarray(R, dtype=np.float64) @ Gz.T)
+        ll = Sll + Lf_new64.T @ Lf_new64
+        lf = Gv @ self.Svf[:, :d].astype(np.float64)                # stored Σ_lf (2, d)
+        ro = self.layout.row_offset
+        self.ff[ro[d]:ro[d] + d] = lf[0]
+        self.ff[ro[d] + d] = ll[0, 0]
+        self.ff[ro[d + 1]:ro[d + 1] + d] = lf[1]
+        self.ff[ro[d + 1] + d] = ll[1, 0]
+        self.ff[ro[d + 1] + d + 1] = ll[1, 1]
+        self.Svf[:, d:d + S_DIM] = self.Svv @ Gv.T + Lv.T @ Lf_new64
+        self._Lf[:r, d:d + S_DIM] = Lf_new
+        self.mu[R_DIM + d:R_DIM + d + S_DIM] = mu_f
+        self.ids[n] = landmark_id
+        self.n_features = n + 1
+        return n
+
+    def delete(self, i: int) -> None:
+        """Remove landmark i; the last landmark moves into its slot, O(m).
+
+        :param i: feature index
+        :raises StateError: if i is out of range
+        """
+        self._check_index(i)
+        self.flush()
+        last = self.n_features - 1
+        if i != last:
+            d_old = S_DIM * self.n_features
+            a, b = S_DIM * i, S_DIM * last
+            rows = self._ff_cols(b, S_DIM).T                         # Σ_ff[b:b+2, :] (2, d)
+            rows[:, a:a + S_DIM] = rows[:, b:b + S_DIM]
+            d_new = d_old - S_DIM
+            j = np.arange(d_new, dtype=np.int64)
+            for k in range(S_DIM):
+                self.ff[self.layout.index(np.full(d_new, a + k), j)] = rows[k, :d_new]
+            self.Svf[:, a:a + S_DIM] = self.Svf[:, b:b + S_DIM]
+            self.mu[R_DIM + a:R_DIM + a + S_DIM] = self.mu[R_DIM + b:R_DIM + b + S_DIM]
+            self.ids[i] = self.ids[last]
+        self.ids[last] = -1
+        self.n_features = last
+
+
+class HostBackend(Backend):
+    """The ``host`` backend of the Accelerator: :class:`HostStore` behind the Backend API.
+
+    The BankedStore still receives every traffic count (``charge``), the schedule still
+    gives the timing, and ``store.mu`` / ``store.dim`` / ``store.Sigma[:3, :3]`` are kept
+    current; the covariance itself lives in the HostStore (one valid triangle, packed), so
+    ``store.Sigma`` beyond the robot block is NOT maintained: read Σ through
+    :meth:`read` (the shared read schedule), :meth:`gather`, :meth:`marginals`,
+    :meth:`cross` or :meth:`to_dense`.
+
+    :param config: the accelerator configuration (precision, capacity)
+    :param kernel: 'auto', 'c' or 'blas'
+    :param threads: kernel threads
+    :param fuse: observations per pass (see :class:`HostStore`)
+    """
+
+    name = 'host'
+
+    def __init__(self, config: AcceleratorConfig, kernel: str = 'auto',
+                 threads: int | None = None, fuse: int = 1) -> None:
+        """Allocate the host store for ``config.capacity`` landmarks."""
+        super().__init__(config)
+        self.host = HostStore(int(config.capacity), config.precision, kernel=kernel,
+                              threads=threads, fuse=fuse)
+
+    def _sync_robot(self, store: BankedStore) -> None:
+        store.mu[:R_DIM, 0] = self.host.mu[:R_DIM]
+        store.Sigma[:R_DIM, :R_DIM] = self.host.Svv
+
+    def _sync_mu(self, store: BankedStore) -> None:
+        m = self.host.dim
+        store.mu[:m, 0] = self.host.mu[:m]
+        store.Sigma[:R_DIM, :R_DIM] = self.host.Svv
+        store.dim = m
+
+    def predict(self, store: BankedStore, sched: Schedule, mu_v: FloatArray, F: FloatArray,
+                Q: FloatArray) -> None:
+        """See :meth:`Backend.predict`; Σ_vf ← F Σ_vf is deferred."""
+        charge(store, sched.steps)
+        self.host.predict(np.asarray(mu_v, dtype=np.float64), F, Q)
+        self._sync_robot(store)
+
+    def innovation(self, store: BankedStore, sched: Schedule, H: FloatArray,
+                   R: FloatArray) -> FloatArray:
+        """See :meth:`Backend.innovation`."""
+        charge(store, sched.steps[:sched.split])
+        H64 = np.asarray(H, dtype=np.float64)
+        S = self.host.innovation(int(sched.meta['index']), H64[:, :R_DIM], H64[:, R_DIM:],
+                                 np.asarray(R, dtype=np.float64))
+        return S.astype(self.dtype)
+
+    def correct(self, store: BankedStore, sched: Schedule, H: FloatArray, Sinv: FloatArray,
+                nu: FloatArray) -> None:
+        """See :meth:`Backend.correct`: μ += Wν and one in-place pass Σ −= ℓℓᵀ."""
+        charge(store, sched.steps[sched.split:])
+        self.host.correct(np.asarray(nu, dtype=np.float64))
+        self._sync_mu(store)
+
+    def augment(self, store: BankedStore, sched: Schedule, mu_f: FloatArray, Gv: FloatArray,
+                Gz: FloatArray, R: FloatArray) -> None:
+        """See :meth:`Backend.augment`."""
+        charge(store, sched.steps)
+        self.host.augment(np.asarray(mu_f, dtype=np.float64), Gv, Gz, R, -1)
+        self._sync_mu(store)
+
+    def delete(self, store: BankedStore, sched: Schedule) -> None:
+        """Move the last landmark into the deleted slot (O(m)), in the host store."""
+        charge(store, sched.steps)
+        self.host.delete(int(sched.meta['index']))
+        self._sync_mu(store)
+
+    def read(self, store: BankedStore, sched: Schedule) -> list[FloatArray]:
+        """Read what the schedule lists from the host store's valid triangle."""
+        charge(store, sched.steps)
+        out: list[FloatArray] = []
+        for op in sched.steps:
+            if not isinstance(op, SmOp):
+                continue
+            for ref in op.src:
+                out.append(self._value(ref))
+        return out
+
+    def _value(self, ref: Ref) -> FloatArray:
+        if ref.space == 'mu':
+            val = self.host.mu[ref.rows][:, None][:, np.zeros(ref.cols.size, dtype=np.int64)]
+        elif ref.space == 'sigma':
+            pairs = bool(getattr(ref, 'pairs', False))
+            val = self.host.gather(ref.rows, ref.cols, pairs=pairs)
+            if pairs:
+                return val.reshape(-1, 1).astype(self.dtype)     # logical shape (len, 1)
+        else:
+            raise StateError(f"the host backend reads 'mu' and 'sigma', not {ref.space!r}")
+        return (val.T if ref.t else val).astype(self.dtype)
+
+    def reset(self, store: BankedStore, sched: Schedule, mu_v: FloatArray,
+              Sigma_vv: FloatArray) -> None:
+        """Load a pose and empty the map."""
+        charge(store, sched.steps)
+        self.host.reset(np.asarray(mu_v, dtype=np.float64), Sigma_vv)
+        self._sync_mu(store)
+
+    # -- vectorised accessors for the node (O(n) or O(k), never O(n²)) -----------------------
+    def landmark_means(self) -> Array:
+        """Return every landmark's position (n, 2).
+
+        :return: a copy
+        """
+        return self.host.landmark_means()
+
+    def marginals(self, indices: object = None) -> Array:
+        """Return the 2 × 2 marginals Σ_fifi (k, 2, 2).
+
+        :param indices: feature indices (default all)
+        :return: float64
+        """
+        return self.host.marginals(indices)
+
+    def cross(self, indices: object = None) -> Array:
+        """Return the cross covariances Σ_vfi (k, 3, 2).
+
+        :param indices: feature indices (default all)
+        :return: float64
+        """
+        return self.host.cross(indices)
+
+    def gather(self, rows: object, cols: object, pairs: bool = False) -> Array:
+        """Return elements of Σ (see :meth:`HostStore.gather`).
+
+        :param rows: state rows
+        :param cols: state columns
+        :param pairs: element pairs instead of a block
+        :return: float64 values
+        """
+        return self.host.gather(rows, cols, pairs)
+
+    def to_dense(self, max_dim: int = 4096) -> Array:
+        """Return the whole Σ as a dense float64 copy (small states only).
+
+        :param max_dim: refuse larger states
+        :return: Σ (m, m)
+        """
+        return self.host.to_dense(max_dim)
+
+    def flush(self) -> None:
+        """Apply every deferred prediction and downdate to the stored triangle."""
+        self.host.flush()

@@ -1,0 +1,344 @@
+"""The `Accelerator`: the EKF state machine that owns the filter state.
+
+It applies the offload protocol's operations (ekf_fpga_slam.protocol) to the
+:class:`~ekf_fpga_slam.accelerator.store.BankedStore`: it validates an operation completely
+(index range, capacity, finiteness in the configured precision, S positive definite) before
+anything of the state is written, builds its :class:`~ekf_fpga_slam.accelerator.schedule.
+Schedule`, lets the functional backend compute the results and the timing model time the
+same schedule. :meth:`Accelerator.handle` adds the channel's sequencing on top.
+
+This is what ``accelerator_node`` and the soft-core call; it never imports rclpy.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from ekf_fpga_slam.accelerator.backend import invert, make_backend
+from ekf_fpga_slam.accelerator.config import R_DIM, S_DIM, AcceleratorConfig
+from ekf_fpga_slam.accelerator.schedule import (
+    Schedule,
+    augment_schedule,
+    delete_schedule,
+    predict_schedule,
+    read_schedule,
+    reset_schedule,
+    update_schedule,
+)
+from ekf_fpga_slam.accelerator.store import BankedStore, FloatArray, idx
+from ekf_fpga_slam.accelerator.timing import OpReport, time_schedule
+from ekf_fpga_slam.errors import (
+    CapacityError,
+    EkfSlamError,
+    NumericalError,
+    StateError,
+)
+from ekf_fpga_slam.protocol import (
+    Array,
+    Augment,
+    Delete,
+    Operation,
+    Predict,
+    Read,
+    Reply,
+    Request,
+    Reset,
+    Status,
+    Update,
+)
+
+
+@dataclass(frozen=True)
+class OpResult:
+    """The outcome of one applied operation.
+
+    :ivar kind: 'predict', 'update', 'augment', 'read', 'delete' or 'reset'
+    :ivar report: its cycles, time, FLOPs and bank traffic
+    :ivar new_index: the new landmark's index for Augment, −1 otherwise
+    :ivar n_features: landmarks after the operation
+    """
+
+    kind: str
+    report: OpReport
+    new_index: int = -1
+    n_features: int = 0
+
+
+def _check_pd(name: str, M: Array) -> None:
+    if not np.allclose(M, M.T, rtol=1e-6, atol=1e-12 * max(1.0, float(np.abs(M).max()))):
+        raise NumericalError(f'{name} must be symmetric, not {M.tolist()!r}')
+    try:
+        np.linalg.cholesky(0.5 * (M + M.T))
+    except np.linalg.LinAlgError as exc:
+        raise NumericalError(f'{name} must be positive definite, not {M.tolist()!r}') from exc
+
+
+def _check_psd(name: str, M: Array) -> None:
+    if not np.allclose(M, M.T, rtol=1e-6, atol=1e-12 * max(1.0, float(np.abs(M).max()))):
+        raise NumericalError(f'{name} must be symmetric, not {M.tolist()!r}')
+    w = np.linalg.eigvalsh(0.5 * (M + M.T))
+    if float(w.min()) < -1e-9 * max(1.0, float(np.abs(w).max())):
+        raise NumericalError(f'{name} must be positive semi-definite, not {M.tolist()!r}')
+
+
+class Accelerator:
+    """The emulated FPGA EKF accelerator.
+
+    :param config: the accelerator configuration
+    :param mu_v: initial pose (3,)
+    :param Sigma_vv: initial pose covariance (3, 3), symmetric positive definite
+    :param accel_epoch: this accelerator's epoch (default: derived from the clock, so a
+        restarted accelerator answers with a new one)
+    :raises ConfigError: if the backend cannot be loaded
+    :raises NumericalError: if Sigma_vv is not positive definite
+    """
+
+    def __init__(self, config: AcceleratorConfig, mu_v: Array, Sigma_vv: Array, *,
+                 accel_epoch: int | None = None) -> None:
+        """Allocate the store and load the initial pose."""
+        self.config = config
+        self.store = BankedStore(config)
+        self.backend = make_backend(config)
+        self.ids: npt.NDArray[np.int64] = np.full(config.capacity, -1, dtype=np.int64)
+        self._accel_epoch = int(time.time()) & 0x7FFFFFFF if accel_epoch is None \
+            else int(accel_epoch)
+        self._epoch: int | None = None
+        self._last = 0
+        self.last_report: OpReport | None = None
+        self.last_predict: OpReport | None = None
+        self.last_update: OpReport | None = None
+        self.apply(Reset(mu_v, Sigma_vv))
+
+    # -- state ------------------------------------------------------------------------------
+    @property
+    def n_features(self) -> int:
+        """Landmarks in the state."""
+        return self.store.n_features
+
+    @property
+    def accel_epoch(self) -> int:
+        """The accelerator's epoch."""
+        return self._accel_epoch
+
+    @property
+    def last_applied(self) -> int:
+        """Highest sequence number handled in the current soft-core epoch."""
+        return self._last
+
+    @property
+    def epoch(self) -> int | None:
+        """The soft-core epoch currently followed (None before the first request)."""
+        return self._epoch
+
+    def pose(self) -> tuple[Array, Array]:
+        """Read μ_v and Σ_vv (counted as 'read' traffic).
+
+        :return: mu_v (3,), Sigma_vv (3, 3), float64
+        """
+        values = self.backend.read(self.store, read_schedule(self.store.dim, (), False))
+        return (values[0][:, 0].astype(np.float64), values[1].astype(np.float64))
+
+    def landmarks(self) -> tuple[npt.NDArray[np.int64], Array, Array]:
+        """Read every landmark's mean and 2 × 2 marginal, vectorised (for the map topic).
+
+        :return: ids (n,), xy (n, 2), cov (n, 2, 2), float64
+        """
+        n = self.n_features
+        f = idx(0, n)
+        values = self.backend.read(self.store, read_schedule(self.store.dim, f, True))
+        if n == 0:
+            return (np.zeros(0, dtype=np.int64), np.zeros((0, 2)), np.zeros((0, 2, 2)))
+        xy = values[2][:, 0].reshape(n, S_DIM).astype(np.float64)
+        cov = values[4][:, 0].reshape(n, S_DIM, S_DIM).astype(np.float64)
+        return self.ids[:n].copy(), xy, cov
+
+    def landmark_blocks(self, features: tuple[int, ...], marginals: bool) -> tuple[
+            Array, Array, Array, OpReport]:
+        """Read μ_fi (and Σ_vfi, Σ_fifi) of the listed features.
+
+        :param features: feature indices
+        :param marginals: also read Σ_vfi and Σ_fifi
+        :return: mu_f (k, 2), Sigma_vf (k or 0, 3, 2), Sigma_ff (k or 0, 2, 2), the report
+        :raises StateError: if an index is out of range
+        """
+        k = len(features)
+        sched = read_schedule(self.store.dim, features, marginals)
+        values = self.backend.read(self.store, sched)
+        rep = time_schedule(sched, self.config)
+        if k == 0:
+            return np.zeros((0, 2)), np.zeros((0, 3, 2)), np.zeros((0, 2, 2)), rep
+        mu_f = values[2][:, 0].reshape(k, S_DIM).astype(np.float64)
+        if not marginals:
+            return mu_f, np.zeros((0, 3, 2)), np.zeros((0, 2, 2)), rep
+        vf = values[3].astype(np.float64).reshape(R_DIM, k, S_DIM).transpose(1, 0, 2)
+        ff = values[4][:, 0].reshape(k, S_DIM, S_DIM).astype(np.float64)
+        return mu_f, np.ascontiguousarray(vf), ff, rep
+
+    def covariance(self) -> Array:
+        """Return a float64 copy of the active Σ (tests and small maps only: O(m²)).
+
+        :return: Σ (m, m)
+        """
+        return self.store.sigma_view().astype(np.float64)
+
+    def mean(self) -> Array:
+        """Return a float64 copy of μ.
+
+        :return: μ (m,)
+        """
+        return self.store.mu[:self.store.dim, 0].astype(np.float64)
+
+    # -- reports ----------------------------------------------------------------------------
+    def iteration_report(self) -> OpReport | None:
+        """Return the last prediction and the last update together (None until both ran).
+
+        :return: the combined report
+        """
+        if self.last_predict is None or self.last_update is None:
+            return None
+        return OpReport.combine('iteration', [self.last_predict, self.last_update],
+                                self.config.clock_hz)
+
+    def real_time_margin_s(self) -> float | None:
+        """1 / rate_hz minus the emulated time of the last prediction + update.
+
+        :return: the margin [s] (negative: the iteration does not fit), None if unknown
+        """
+        it = self.iteration_report()
+        return None if it is None else 1.0 / self.config.rate_hz - it.time_s
+
+    # -- operations -------------------------------------------------------------------------
+    def _cast(self, name: str, value: Array) -> FloatArray:
+        out = self.backend.cast(value)
+        if not np.all(np.isfinite(out)):
+            raise NumericalError(f'{name} must be finite in {self.config.precision}, '
+                                 f'not {np.asarray(value).tolist()!r}')
+        return out
+
+    def _n_after(self, op: Operation) -> int:
+        n = self.n_features
+        if isinstance(op, Augment):
+            return n + 1
+        if isinstance(op, Delete):
+            return n - 1
+        if isinstance(op, Reset):
+            return 0
+        return n
+
+    def apply(self, op: Operation) -> OpResult:
+        """Apply one operation fully, or raise and leave the state exactly as it was.
+
+        :param op: Predict, Update, Augment, Read, Delete or Reset
+        :return: the result and its report
+        :raises StateError: if a feature index is out of range
+        :raises CapacityError: if an Augment exceeds the store
+        :raises NumericalError: if S (or an input) is not positive definite / finite
+        """
+        store, be, m = self.store, self.backend, self.store.dim
+        new_index = -1
+        sched: Schedule
+        if isinstance(op, Predict):
+            _check_psd('Q', op.Q)
+            mu_v, F, Q = self._cast('mu_v', op.mu_v), self._cast('F', op.F), \
+                self._cast('Q', op.Q)
+            sched = predict_schedule(m, self.config.buffer)
+            be.predict(store, sched, mu_v, F, Q)
+        elif isinstance(op, Update):
+            sched = update_schedule(m, op.index, self.config.buffer, self.config.schedule)
+            H = self._cast('H', np.hstack([op.Hv, op.Hf]))
+            R = self._cast('R', op.R)
+            nu = self._cast('nu', op.nu)
+            S = be.innovation(store, sched, H, R)
+            Sinv = invert(S, store.dtype)         # raises before anything is written
+            be.correct(store, sched, H, Sinv, nu)
+        elif isinstance(op, Augment):
+            _check_psd('R', op.R)
+            store.require(m + S_DIM)
+            mu_f, Gv, Gz, R = (self._cast(nm, v) for nm, v in
+                               (('mu_f', op.mu_f), ('Gv', op.Gv), ('Gz', op.Gz),
+                                ('R', op.R)))
+            sched = augment_schedule(m, self.config.buffer)
+            new_index = self.n_features
+            be.augment(store, sched, mu_f, Gv, Gz, R)
+            self.ids[new_index] = op.landmark_id
+        elif isinstance(op, Delete):
+            sched = delete_schedule(m, op.index)
+            last = self.n_features - 1
+            be.delete(store, sched)
+            self.ids[op.index] = self.ids[last]
+            self.ids[last] = -1
+        elif isinstance(op, Reset):
+            _check_pd('Sigma_vv', op.Sigma_vv)
+            mu_v, Svv = self._cast('mu_v', op.mu_v), self._cast('Sigma_vv', op.Sigma_vv)
+            sched = reset_schedule()
+            be.reset(store, sched, mu_v, Svv)
+            self.ids[:] = -1
+        elif isinstance(op, Read):
+            sched = read_schedule(m, (), False)
+            be.read(store, sched)
+        else:
+            raise StateError(f'op must be an Operation, not {op!r}')
+        report = time_schedule(sched, self.config)
+        self.last_report = report
+        if sched.kind == 'predict':
+            self.last_predict = report
+        elif sched.kind == 'update':
+            self.last_update = report
+        return OpResult(sched.kind, report, new_index, self.n_features)
+
+    def handle(self, request: Request) -> Reply:
+        """Apply a request in sequence and answer it.
+
+        Within one soft-core epoch only seq == last_applied + 1 is applied; a request of a
+        new epoch with seq 1 restarts the count. seq ≤ last_applied → DUPLICATE (not
+        re-applied), a gap → OUT_OF_ORDER; an invalid operation → REJECTED (CAPACITY when
+        the store is full) with the error text and the state untouched. A rejected request
+        still consumes its sequence number (its outcome is final; a resend is DUPLICATE).
+
+        :param request: the request
+        :return: the reply
+        """
+        if request.epoch != self._epoch:
+            if request.seq != 1:
+                return self._reply(request, Status.OUT_OF_ORDER,
+                                   f'seq must be 1 for a new epoch {request.epoch}, '
+                                   f'not {request.seq}')
+            self._epoch, self._last = request.epoch, 0
+        if request.seq <= self._last:
+            return self._reply(request, Status.DUPLICATE,
+                               f'seq must be > {self._last}, not {request.seq} (duplicate)')
+        if request.seq != self._last + 1:
+            return self._reply(request, Status.OUT_OF_ORDER,
+                               f'seq must be {self._last + 1}, not {request.seq}')
+        try:
+            n_after = self._n_after(request.op)
+            bad = [i for i in request.read if i >= n_after]
+            if bad:
+                raise StateError(f'read index must be < {n_after}, not {bad[0]!r}')
+            result = self.apply(request.op)
+        except CapacityError as exc:
+            self._last = request.seq
+            return self._reply(request, Status.CAPACITY, str(exc))
+        except EkfSlamError as exc:
+            self._last = request.seq
+            return self._reply(request, Status.REJECTED, str(exc))
+        self._last = request.seq
+        return self._reply(request, Status.OK, '', result)
+
+    def _reply(self, request: Request, status: Status, error: str,
+               result: OpResult | None = None) -> Reply:
+        mu_v, Svv = self.pose()
+        read: tuple[int, ...] = request.read if result is not None else ()
+        mu_f, vf, ff, _ = self.landmark_blocks(read, request.marginals)
+        return Reply(
+            seq=request.seq, epoch=request.epoch, accel_epoch=self._accel_epoch,
+            status=status, error=error, n_features=self.n_features, mu_v=mu_v,
+            Sigma_vv=Svv, read=read, ids=tuple(int(self.ids[i]) for i in read),
+            mu_f=mu_f, Sigma_vf=vf, Sigma_ff=ff,
+            new_index=result.new_index if result is not None else -1,
+            cycles=result.report.cycles if result is not None else 0,
+            emulated_s=result.report.time_s if result is not None else 0.0,
+            last_applied=self._last)

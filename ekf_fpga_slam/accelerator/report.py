@@ -1,0 +1,94 @@
+"""`ekf-fpga-slam accel-report`: the emulated accelerator's figures for one EKF iteration.
+
+Built from the timing model on the schedule for N features (one prediction + one update);
+no N-sized covariance is allocated.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+
+from ekf_fpga_slam.accelerator.config import R_DIM, AcceleratorConfig
+from ekf_fpga_slam.accelerator.schedule import EQ_KEYS
+from ekf_fpga_slam.accelerator.timing import iteration_report, max_features_at_rate
+
+#: the equations of Table 2, in the paper's row order
+TABLE2_KEYS = ('2', '3', '4', '10', '11', '12', '5', '6')
+
+
+def accel_report(features: int, config: AcceleratorConfig, state_size: int = 2) -> dict[
+        str, object]:
+    """Return the figures of one iteration at ``features`` features as JSON-ready values.
+
+    :param features: N
+    :param config: PEs, buffer, banks, clock, schedule and rate
+    :param state_size: feature state size s
+    :return: the report (features, state_dim, flops, bank_bytes, bandwidth_bytes_per_s,
+        cycles, time_s, max_features_at_rate, …)
+    :raises ConfigError: if features < 0
+    """
+    rep = iteration_report(features, config, state_size)
+    total_bytes = rep.read_bytes + rep.write_bytes
+    flops = {k: rep.flops[k] for k in EQ_KEYS}
+    flops['total'] = rep.total_flops
+    budget = 1.0 / config.rate_hz
+    return {
+        'features': features,
+        'state_dim': R_DIM + state_size * features,
+        'state_size': state_size,
+        'pes': config.pes, 'buffer': config.buffer, 'banks': config.banks,
+        'clock_mhz': config.clock_mhz, 'rate_hz': config.rate_hz,
+        'schedule': config.schedule, 'precision': config.precision,
+        'flops': flops,
+        'adds': rep.adds, 'muls': rep.muls, 'divs': rep.divs,
+        'bank_bytes': [{'bank': b.bank, 'read': b.read_bytes, 'write': b.write_bytes}
+                       for b in rep.bank_bytes],
+        'bytes_per_iteration': total_bytes,
+        'bandwidth_bytes_per_s': total_bytes * config.rate_hz,
+        'cycles': rep.cycles,
+        'time_s': rep.time_s,
+        'compute_cycles': rep.compute_cycles,
+        'memory_cycles': rep.memory_cycles,
+        'idle_cycles': rep.idle_cycles,
+        'flush_cycles': rep.flush_cycles,
+        'fifo_flushes': rep.fifo_flushes,
+        'dummy_slots': rep.dummy_slots,
+        'sustained_flops_per_s': rep.total_flops / rep.time_s if rep.time_s else 0.0,
+        'real_time_margin_s': budget - rep.time_s,
+        'max_features_at_rate': max_features_at_rate(config, config.rate_hz, state_size),
+    }
+
+
+def _table(rep: dict[str, object]) -> str:
+    flops = rep['flops']
+    assert isinstance(flops, dict)
+    lines = [f"accelerator: {rep['pes']} PEs, buffer {rep['buffer']}, {rep['banks']} banks, "
+             f"{rep['clock_mhz']} MHz, schedule {rep['schedule']}",
+             f"features {rep['features']} (state {rep['state_dim']}, s = {rep['state_size']})",
+             'FLOPs per equation:']
+    lines += [f'  ({k}) {flops[k]}' for k in TABLE2_KEYS] + [f"  total {flops['total']}"]
+    banks = rep['bank_bytes']
+    assert isinstance(banks, list)
+    lines.append('bytes per bank (read / write):')
+    lines += [f"  bank {b['bank']}: {b['read']} / {b['write']}" for b in banks]
+    lines += [f"bandwidth {float(str(rep['bandwidth_bytes_per_s'])) / 1e6:.1f} MB/s "
+              f"at {rep['rate_hz']} Hz",
+              f"cycles {rep['cycles']}  time {float(str(rep['time_s'])) * 1e3:.3f} ms",
+              f"max features at {rep['rate_hz']} Hz: {rep['max_features_at_rate']}"]
+    return '\n'.join(lines)
+
+
+def cli_accel_report(args: argparse.Namespace) -> int:
+    """Run ``accel-report``.
+
+    :param args: parsed arguments (features, pes, buffer, clock_mhz, state_size, rate_hz,
+        banks, schedule, json)
+    :return: exit status 0
+    :raises ConfigError: on an invalid configuration
+    """
+    config = AcceleratorConfig(pes=args.pes, buffer=args.buffer, banks=args.banks,
+                               clock_mhz=args.clock_mhz, rate_hz=args.rate_hz,
+                               schedule=args.schedule, capacity=0)
+    rep = accel_report(args.features, config, args.state_size)
+    print(json.dumps(rep, indent=2) if args.json else _table(rep))
+    return 0

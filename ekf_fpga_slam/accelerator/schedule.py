@@ -1,0 +1,375 @@
+"""The EKF state machine as a `Schedule` of block operations (paper, Sections 2.1 and 4).
+
+A :class:`MatOp` is one matrix operation of Table 3 executed on the PE array,
+``R = A·B`` (code 00), ``R = C + A·B`` (10) or ``R = C − A·B`` (11), already in the
+orientation the state machine sends to the FIFOs: when B has fewer than j columns and A more
+rows than B columns it is re-ordered into ``Rᵀ = Cᵀ ± BᵀAᵀ`` (Section 4.1). The PE array
+partitions it into blocks of 1×M of A, M×j of B and 1×j of C, dealt round-robin to the PEs.
+A :class:`SmOp` is work of the state machine itself: copies between memories, the divider
+(inversion of S) and the wrap of θ.
+
+The sparsity of H (8) is used exactly as Section 2.1 says: H = [H_v 0 H_fi 0] has r + s
+non-zero columns, so HΣ̄ streams only those r + s rows of Σ̄ (inner dimension r + s, not m),
+and Σ̄Hᵀ only those columns. Schedules are built from dimensions alone (index arrays of
+O(m)), so the timing model can evaluate 12,000 landmarks without allocating Σ; the
+functional backends execute the same steps on the store.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ekf_fpga_slam.accelerator.config import R_DIM, S_DIM
+from ekf_fpga_slam.accelerator.store import IntArray, Ref, idx
+from ekf_fpga_slam.errors import StateError
+
+#: every key a FLOP/traffic report carries: Table 2's equations plus the other operations
+EQ_KEYS = ('2', '3', '4', '10', '11', '12', '5', '6', 'augment', 'read', 'delete', 'reset')
+CODES = ('00', '10', '11')
+
+
+@dataclass(frozen=True, eq=False)
+class MatOp:
+    """One PE-array matrix operation ``outs = C ± A·B`` (or ``A·B``).
+
+    :ivar eq: equation key (see EQ_KEYS)
+    :ivar label: human-readable name
+    :ivar code: Table 3 operation code: '00' R = AB, '10' R = C + AB, '11' R = C − AB
+    :ivar a: A (p × M) — each block holds one row of it, reused j times
+    :ivar b: B (M × q) — each block holds an M × j slice of it
+    :ivar c: C (p × q) or None for code '00'
+    :ivar outs: destinations of R (p × q); the first defines the shape
+    :ivar transposed: the state machine re-ordered the operation into Rᵀ = Cᵀ ± BᵀAᵀ
+    :ivar a_per_block: A's row is fetched once per block (Eq. 17's m²s/j term), else once
+    """
+
+    eq: str
+    label: str
+    code: str
+    a: Ref
+    b: Ref
+    c: Ref | None
+    outs: tuple[Ref, ...]
+    transposed: bool = False
+    a_per_block: bool = True
+
+    @property
+    def p(self) -> int:
+        """Rows of R."""
+        return self.a.shape[0]
+
+    @property
+    def inner(self) -> int:
+        """Inner dimension M."""
+        return self.a.shape[1]
+
+    @property
+    def q(self) -> int:
+        """Columns of R."""
+        return self.b.shape[1]
+
+
+@dataclass(frozen=True, eq=False)
+class SmOp:
+    """Work of the state machine: 'copy' src → dst, 'inv' (divider: S⁻¹) or 'wrap' (θ).
+
+    :ivar eq: equation key
+    :ivar label: human-readable name
+    :ivar kind: 'copy', 'inv' or 'wrap'
+    :ivar src: sources (read; external ones are counted)
+    :ivar dst: destinations (written), same logical shapes as ``src``
+    :ivar adds: additions/subtractions
+    :ivar muls: multiplications
+    :ivar divs: divisions
+    """
+
+    eq: str
+    label: str
+    kind: str
+    src: tuple[Ref, ...] = ()
+    dst: tuple[Ref, ...] = ()
+    adds: int = 0
+    muls: int = 0
+    divs: int = 0
+
+
+Step = MatOp | SmOp
+
+
+@dataclass(frozen=True, eq=False)
+class Schedule:
+    """The steps of one protocol operation.
+
+    :ivar kind: 'predict', 'update', 'augment', 'delete', 'read' or 'reset'
+    :ivar dim: state dimension m before the operation
+    :ivar steps: the steps, in order
+    :ivar split: for an update, the number of steps that produce S; the state machine
+        checks S (positive definite) before it runs the rest, so nothing is written first
+    :ivar new_dim: state dimension after the operation
+    """
+
+    kind: str
+    dim: int
+    steps: tuple[Step, ...]
+    split: int = 0
+    new_dim: int = 0
+    meta: dict[str, int] = field(default_factory=dict)
+
+
+def sigma(rows: IntArray, cols: IntArray) -> Ref:
+    """Return a reference to a block of Σ.
+
+    :param rows: physical rows
+    :param cols: physical columns
+    :return: the reference
+    """
+    return Ref('sigma', rows, cols)
+
+
+def mu(rows: IntArray) -> Ref:
+    """Return a reference to a slice of μ as a column vector.
+
+    :param rows: state indices
+    :return: the reference
+    """
+    return Ref('mu', rows, idx(0, 1))
+
+
+def gain(m: int, s: int) -> Ref:
+    """Return a reference to the gain W' (m × s) in banks 2 and 3.
+
+    :param m: rows
+    :param s: columns
+    :return: the reference
+    """
+    return Ref('w', idx(0, m), idx(0, s))
+
+
+def matop(eq: str, label: str, code: str, a: Ref, b: Ref, c: Ref | None,
+          outs: tuple[Ref, ...], j: int, *, a_per_block: bool = True) -> MatOp:
+    """Build a MatOp in the orientation the state machine uses (Section 4.1).
+
+    :param eq: equation key
+    :param label: name
+    :param code: '00', '10' or '11'
+    :param a: A (p × M)
+    :param b: B (M × q)
+    :param c: C (p × q) or None
+    :param outs: destinations, each (p × q)
+    :param j: PE buffer size
+    :param a_per_block: fetch A's row once per block
+    :return: the operation, transposed when B has fewer than j columns and A more rows
+    :raises StateError: on inconsistent shapes or a code without/with C
+    """
+    p, M = a.shape
+    if b.shape[0] != M:
+        raise StateError(f'{label}: B must have {M} rows, not {b.shape[0]}')
+    q = b.shape[1]
+    for o in ((c,) if c is not None else ()) + outs:
+        if o.shape != (p, q):
+            raise StateError(f'{label}: C and R must have shape {(p, q)}, not {o.shape}')
+    if code not in CODES or (code == '00') != (c is None):
+        raise StateError(f'{label}: code must be 00 without C or 10/11 with C, not {code!r}')
+    if q < j and p > q:
+        return MatOp(eq, label, code, b.T, a.T, None if c is None else c.T,
+                     tuple(o.T for o in outs), True, a_per_block)
+    return MatOp(eq, label, code, a, b, c, outs, False, a_per_block)
+
+
+def inverse_flops(s: int) -> tuple[int, int, int]:
+    """FLOPs of the state machine's s × s inversion (adds, muls, divs).
+
+    s = 2 uses the closed form (det: 2 mul + 1 sub, then 4 divisions; negation is free);
+    other sizes Gauss–Jordan elimination without pivoting (timing model only).
+
+    :param s: size of S
+    :return: (adds, muls, divs)
+    """
+    if s == 1:
+        return 0, 0, 1
+    if s == 2:
+        return 1, 2, 4
+    return s * (s - 1) * s, s * (s - 1) * s + s * (s - 1), s * s
+
+
+def predict_schedule(m: int, j: int, r: int = R_DIM) -> Schedule:
+    """(2), (3) and (4) for a state of dimension m.
+
+    :param m: state dimension
+    :param j: PE buffer size
+    :param r: robot state size
+    :return: the schedule
+    """
+    v = idx(0, r)
+    steps: list[Step] = [SmOp('2', 'mu_v <- alpha', 'copy', (Ref.chip('mu_v', r, 1),),
+                              (mu(v),))]
+    steps.append(matop('3', 'T = F Svv', '00', Ref.chip('F', r, r), sigma(v, v), None,
+                       (Ref.chip('T', r, r),), j))
+    steps.append(matop('3', 'Svv = Q + T Ft', '10', Ref.chip('T', r, r),
+                       Ref.chip('F', r, r).T, Ref.chip('Q', r, r), (sigma(v, v),), j))
+    if m > r:
+        f = idx(r, m)
+        steps.append(matop('4', 'Svf = F Svf', '00', Ref.chip('F', r, r), sigma(v, f), None,
+                           (sigma(v, f), sigma(f, v).T), j))
+    return Schedule('predict', m, tuple(steps), new_dim=m)
+
+
+def update_schedule(m: int, i: int, j: int, schedule: str = 'paper', r: int = R_DIM,
+                    s: int = S_DIM) -> Schedule:
+    """(11), the inversion of S, (12), (5) and (6) for an observation of feature i.
+
+    'paper': (11) S = HΣ̄Hᵀ + R with HΣ̄ streamed through; (12) W' = Σ̄Hᵀ recomputed;
+    (5) μ += W'(S⁻¹ν); (6) B = S⁻¹W'ᵀ, Σ −= W'B. 'reuse': (11) keeps W' = (HΣ̄)ᵀ in banks
+    2–3 and (12) costs nothing.
+
+    :param m: state dimension
+    :param i: feature index
+    :param j: PE buffer size
+    :param schedule: 'paper' or 'reuse'
+    :param r: robot state size
+    :param s: feature state size
+    :return: the schedule
+    :raises StateError: if i is out of range
+    """
+    n = (m - r) // s
+    if not 0 <= i < n:
+        raise StateError(f'feature index must be < {n}, not {i!r}')
+    k = r + s * i
+    nz = np.concatenate([idx(0, r), idx(k, k + s)])     # the non-zero columns of H
+    all_m = idx(0, m)
+    H = Ref.chip('H', s, r + s)
+    Y = Ref.chip('Y', s, m)
+    outs11 = (Y, gain(m, s).T) if schedule == 'reuse' else (Y,)
+    steps: list[Step] = [
+        matop('11', 'Y = H Sbar', '00', H, sigma(nz, all_m), None, outs11, j),
+        matop('11', 'S = R + Y Ht', '10', Ref('Y', idx(0, s), nz), H.T, Ref.chip('R', s, s),
+              (Ref.chip('S', s, s),), j),
+    ]
+    split = len(steps)
+    adds, muls, divs = inverse_flops(s)
+    steps.append(SmOp('11', 'Sinv = S^-1 (divider)', 'inv', (Ref.chip('S', s, s),),
+                      (Ref.chip('Sinv', s, s),), adds, muls, divs))
+    if schedule == 'paper':
+        steps.append(matop('12', "W' = Sbar Ht", '00', sigma(all_m, nz), H.T, None,
+                           (gain(m, s),), j))
+    Sinv = Ref.chip('Sinv', s, s)
+    steps.append(matop('5', 't = Sinv nu', '00', Sinv, Ref.chip('nu', s, 1), None,
+                       (Ref.chip('t', s, 1),), j))
+    steps.append(matop('5', "mu = mu + W' t", '10', gain(m, s), Ref.chip('t', s, 1),
+                       mu(all_m), (mu(all_m),), j))
+    steps.append(SmOp('5', 'wrap theta', 'wrap', (mu(idx(2, 3)),), (mu(idx(2, 3)),)))
+    steps.append(matop('6', "B = Sinv W't", '00', Sinv, gain(m, s).T, None,
+                       (Ref.chip('B', s, m),), j))
+    steps.append(matop('6', "Sigma = Sigma - W' B", '11', gain(m, s), Ref.chip('B', s, m),
+                       sigma(all_m, all_m), (sigma(all_m, all_m),), j))
+    return Schedule('update', m, tuple(steps), split=split, new_dim=m,
+                    meta={'index': i})
+
+
+def augment_schedule(m: int, j: int, r: int = R_DIM, s: int = S_DIM) -> Schedule:
+    """State augmentation: Σ_lx = G_v Σ_vx, Σ_ll = G_z R G_zᵀ + (G_v Σ_vv) G_vᵀ.
+
+    :param m: state dimension before
+    :param j: PE buffer size
+    :param r: robot state size
+    :param s: feature state size
+    :return: the schedule (new_dim = m + s)
+    """
+    v, all_m, new = idx(0, r), idx(0, m), idx(m, m + s)
+    steps: list[Step] = [
+        matop('augment', 'L = Gv Sv.', '00', Ref.chip('Gv', s, r), sigma(v, all_m), None,
+              (sigma(new, all_m), sigma(all_m, new).T, Ref.chip('L', s, m)), j),
+        matop('augment', 'N = Gz R', '00', Ref.chip('Gz', s, s), Ref.chip('R', s, s), None,
+              (Ref.chip('N', s, s),), j),
+        matop('augment', 'N2 = N Gzt', '00', Ref.chip('N', s, s), Ref.chip('Gz', s, s).T,
+              None, (Ref.chip('N2', s, s),), j),
+        matop('augment', 'Sll = N2 + Lv Gvt', '10', Ref('L', idx(0, s), v),
+              Ref.chip('Gv', s, r).T, Ref.chip('N2', s, s), (sigma(new, new),), j),
+        SmOp('augment', 'mu_l', 'copy', (Ref.chip('mu_f', s, 1),), (mu(new),)),
+    ]
+    return Schedule('augment', m, tuple(steps), new_dim=m + s)
+
+
+def delete_schedule(m: int, i: int, r: int = R_DIM, s: int = S_DIM) -> Schedule:
+    """Delete feature i: the last feature moves into its slot (O(m) words, not O(m²)).
+
+    :param m: state dimension before
+    :param i: feature index
+    :param r: robot state size
+    :param s: feature state size
+    :return: the schedule (new_dim = m − s)
+    :raises StateError: if i is out of range
+    """
+    n = (m - r) // s
+    if not 0 <= i < n:
+        raise StateError(f'feature index must be < {n}, not {i!r}')
+    k, last = r + s * i, m - s
+    new = m - s
+    steps: list[Step] = []
+    if k != last:
+        order = idx(0, new)
+        order[k:k + s] = idx(last, m)                  # Σ'[x, y] = Σ[order[x], order[y]]
+        kk, ll = idx(k, k + s), idx(last, m)
+        steps.append(SmOp('delete', 'move last feature into the slot', 'copy',
+                          (sigma(ll, order), sigma(order, ll), mu(ll)),
+                          (sigma(kk, idx(0, new)), sigma(idx(0, new), kk), mu(kk))))
+    return Schedule('delete', m, tuple(steps), new_dim=new, meta={'index': i})
+
+
+def read_schedule(m: int, features: tuple[int, ...] | IntArray, marginals: bool,
+                  r: int = R_DIM, s: int = S_DIM) -> Schedule:
+    """Read back μ_v, Σ_vv and, for each listed feature, μ_fi (and Σ_vfi, Σ_fifi).
+
+    The diagonal blocks Σ_fifi of k features are read as one vectorised access.
+
+    :param m: state dimension
+    :param features: feature indices
+    :param marginals: also read Σ_vfi and Σ_fifi
+    :param r: robot state size
+    :param s: feature state size
+    :return: the schedule
+    :raises StateError: if a feature index is out of range
+    """
+    n = (m - r) // s
+    f = np.asarray(features, dtype=np.int64).reshape(-1)
+    if f.size and (int(f.min()) < 0 or int(f.max()) >= n):
+        bad = int(f[(f < 0) | (f >= n)][0])
+        raise StateError(f'feature index must be < {n}, not {bad!r}')
+    v = idx(0, r)
+    cols = (r + s * f[:, None] + np.arange(s)[None, :]).reshape(-1)   # (k·s,)
+    src: list[Ref] = [mu(v), sigma(v, v)]
+    if f.size:
+        src.append(mu(cols))
+        if marginals:
+            src.append(sigma(v, cols))
+            # Σ_fifi blocks: rows repeated s times against their own block's columns
+            rr = np.repeat(cols, s)
+            cc = (r + s * np.repeat(f, s * s) + np.tile(np.arange(s), s * f.size))
+            src.append(Ref('sigma', rr, cc, pairs=True))
+    steps: tuple[Step, ...] = (SmOp('read', 'read back', 'copy', tuple(src), ()),)
+    return Schedule('read', m, steps, new_dim=m, meta={'k': int(f.size)})
+
+
+def reset_schedule(r: int = R_DIM) -> Schedule:
+    """Restart from a pose: write μ_v and Σ_vv, the map becomes empty.
+
+    :param r: robot state size
+    :return: the schedule
+    """
+    v = idx(0, r)
+    steps: tuple[Step, ...] = (SmOp('reset', 'load pose', 'copy',
+                                    (Ref.chip('mu_v', r, 1), Ref.chip('Svv', r, r)),
+                                    (mu(v), sigma(v, v))),)
+    return Schedule('reset', r, steps, new_dim=r)
+
+
+def blocks(op: MatOp, j: int) -> int:
+    """Count the PE blocks of a MatOp: p rows × ⌈q / j⌉ column blocks.
+
+    :param op: the operation
+    :param j: PE buffer size
+    :return: the block count
+    """
+    return op.p * math.ceil(op.q / j)

@@ -1,0 +1,349 @@
+"""The accelerator's external memories: one preallocated store, a logical bank mapping.
+
+Placement (paper, Fig. 1): Σ is distributed over all banks so that the PEs stream in
+parallel, μ lives in bank 0 and the gain W' (m × s) in banks 2 and 3 (column a of W' in
+bank 2 + a mod 2). Σ's bank mapping is block-cyclic and skewed,
+
+    bank(Σ[r, c]) = (r + c // j) mod B,
+
+so that a row of Σ (what (4), (11) and (6) stream) and a column of Σ (what (12) streams in
+its transposed form) are both spread over all B banks.
+
+Σ is ONE contiguous (cap_dim × cap_dim) array created with ``np.zeros`` (pages never
+touched cost no resident memory); the active block is the top-left (3 + 2n)². Banks are a
+mapping, not separate arrays, so a fast backend can run BLAS in place on ``store.Sigma``.
+Every access goes through :meth:`BankedStore.read`, :meth:`BankedStore.write` or
+:meth:`BankedStore.count`, which count words per bank with histograms (O(rows + cols) work
+per rectangular access, no per-element Python).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from ekf_fpga_slam.accelerator.config import R_DIM, S_DIM, AcceleratorConfig
+from ekf_fpga_slam.errors import CapacityError, StateError
+
+IntArray = npt.NDArray[np.int64]
+FloatArray = npt.NDArray[np.floating[Any]]
+
+#: the external spaces; anything else is an on-chip register file
+SPACES = ('sigma', 'mu', 'w')
+
+
+def idx(a: int, b: int) -> IntArray:
+    """Return the index range a..b−1 as an int64 array.
+
+    :param a: first index
+    :param b: one past the last index
+    :return: the indices
+    """
+    return np.arange(a, b, dtype=np.int64)
+
+
+@dataclass(frozen=True, eq=False)
+class Ref:
+    """A reference to a logical matrix operand: ``space[rows][:, cols]`` (transposed if t).
+
+    Element (i, k) of the logical matrix is ``arr[rows[i], cols[k]]`` when ``t`` is false and
+    ``arr[rows[k], cols[i]]`` when it is true. ``space`` is 'sigma', 'mu' (a column vector),
+    'w' (the gain, m × s) or the name of an on-chip register (no external traffic).
+
+    :ivar space: where the data lives
+    :ivar rows: physical row indices
+    :ivar cols: physical column indices
+    :ivar t: whether the logical matrix is the transpose of the physical selection
+    :ivar pairs: the words are the pairs (rows[e], cols[e]) (logical shape (len, 1))
+    """
+
+    space: str
+    rows: IntArray
+    cols: IntArray
+    t: bool = False
+    pairs: bool = False
+
+    @property
+    def external(self) -> bool:
+        """Whether the operand lives in the external memories."""
+        return self.space in SPACES
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """Shape of the logical matrix."""
+        if self.pairs:
+            return (int(self.rows.size), 1)
+        p, q = int(self.rows.size), int(self.cols.size)
+        return (q, p) if self.t else (p, q)
+
+    @property
+    def T(self) -> Ref:
+        """The same data seen as the transposed logical matrix."""
+        return Ref(self.space, self.rows, self.cols, not self.t)
+
+    def sub(self, i: IntArray | None = None, k: IntArray | None = None) -> Ref:
+        """Return the logical sub-matrix of rows i and columns k.
+
+        :param i: logical row positions (None = all)
+        :param k: logical column positions (None = all)
+        :return: the reference
+        """
+        li, lk = (self.cols, self.rows) if self.t else (self.rows, self.cols)
+        li = li if i is None else li[i]
+        lk = lk if k is None else lk[k]
+        return Ref(self.space, lk, li, True) if self.t else Ref(self.space, li, lk, False)
+
+    @staticmethod
+    def chip(name: str, p: int, q: int) -> Ref:
+        """Return a reference to an on-chip register matrix of shape (p, q).
+
+        :param name: register name
+        :param p: rows
+        :param q: columns
+        :return: the reference
+        """
+        return Ref(name, idx(0, p), idx(0, q))
+
+
+class BankMap:
+    """Which bank holds which word: the placement of Fig. 1 as a pure function.
+
+    :param banks: number of banks B
+    :param block: column block width j of Σ's mapping
+    """
+
+    def __init__(self, banks: int, block: int) -> None:
+        """Store the geometry."""
+        self.banks = int(banks)
+        self.block = int(block)
+        self.w_banks = tuple(b % self.banks for b in (2, 3))
+        b = np.arange(self.banks, dtype=np.int64)
+        self._conv = ((b[:, None] + b[None, :]) % self.banks).ravel()
+
+    def words(self, space: str, rows: IntArray, cols: IntArray) -> IntArray:
+        """Count the words of the physical selection rows × cols in each bank.
+
+        :param space: 'sigma', 'mu' or 'w'
+        :param rows: physical rows
+        :param cols: physical columns
+        :return: words per bank (B,)
+        :raises StateError: on an unknown space
+        """
+        B = self.banks
+        out = np.zeros(B, dtype=np.int64)
+        if rows.size == 0 or cols.size == 0:
+            return out
+        if space == 'sigma':
+            hr = np.bincount(rows % B, minlength=B).astype(np.int64)
+            hc = np.bincount((cols // self.block) % B, minlength=B).astype(np.int64)
+            np.add.at(out, self._conv, np.outer(hr, hc).ravel())   # cyclic convolution
+        elif space == 'mu':
+            out[0] = rows.size * cols.size
+        elif space == 'w':
+            hw = np.bincount(cols % len(self.w_banks), minlength=len(self.w_banks))
+            for a, n_a in enumerate(hw):
+                out[self.w_banks[a]] += int(n_a) * rows.size
+        else:
+            raise StateError(f'space must be one of sigma, mu, w, not {space!r}')
+        return out
+
+    def ref_words(self, ref: Ref) -> IntArray:
+        """Count the words of a reference per bank (0 for on-chip registers).
+
+        :param ref: the operand
+        :return: words per bank (B,)
+        """
+        if not ref.external:
+            return np.zeros(self.banks, dtype=np.int64)
+        if ref.pairs:
+            return self.pair_words(ref.space, ref.rows, ref.cols)
+        return self.words(ref.space, ref.rows, ref.cols)
+
+    def pair_words(self, space: str, rows: IntArray, cols: IntArray) -> IntArray:
+        """Count the words (rows[e], cols[e]) per bank.
+
+        :param space: 'sigma', 'mu' or 'w'
+        :param rows: physical rows
+        :param cols: physical columns, same length
+        :return: words per bank (B,)
+        """
+        B = self.banks
+        if space == 'sigma':
+            bank = (rows + cols // self.block) % B
+        elif space == 'mu':
+            bank = np.zeros(rows.size, dtype=np.int64)
+        else:
+            bank = np.asarray(self.w_banks, dtype=np.int64)[cols % len(self.w_banks)]
+        return np.bincount(bank, minlength=B).astype(np.int64)
+
+    def bank_of(self, space: str, r: int, c: int) -> int:
+        """Return the bank of one word (used by the element-by-element executor).
+
+        :param space: 'sigma', 'mu' or 'w'
+        :param r: row
+        :param c: column
+        :return: the bank index
+        """
+        if space == 'sigma':
+            return (r + c // self.block) % self.banks
+        if space == 'mu':
+            return 0
+        return self.w_banks[c % len(self.w_banks)]
+
+    def required(self, dim: int, s: int = S_DIM) -> IntArray:
+        """Words each bank must hold for a state of dimension ``dim``.
+
+        :param dim: state dimension m
+        :param s: feature state size (columns of W')
+        :return: words per bank (B,)
+        """
+        a = idx(0, dim)
+        return (self.words('sigma', a, a) + self.words('mu', a, idx(0, 1))
+                + self.words('w', a, idx(0, s)))
+
+
+class BankedStore:
+    """μ, Σ and the gain W' in one preallocated set of arrays, with per-bank counters.
+
+    :param config: the accelerator configuration (banks, j, precision, capacity)
+    :raises CapacityError: if ``config.bank_words`` cannot hold an empty map
+    """
+
+    def __init__(self, config: AcceleratorConfig) -> None:
+        """Allocate the store (untouched pages cost no RSS)."""
+        self.config = config
+        self.map = BankMap(config.banks, config.buffer)
+        self.cap_dim = config.cap_dim
+        self.dtype = config.dtype
+        need = self.map.required(self.cap_dim)
+        self.bank_words = int(config.bank_words) if config.bank_words else int(need.max())
+        self.Sigma: FloatArray = np.zeros((self.cap_dim, self.cap_dim), dtype=self.dtype)
+        self.mu: FloatArray = np.zeros((self.cap_dim, 1), dtype=self.dtype)
+        self.W: FloatArray = np.zeros((self.cap_dim, S_DIM), dtype=self.dtype)
+        self.dim = R_DIM
+        self.reads = np.zeros(config.banks, dtype=np.int64)
+        self.writes = np.zeros(config.banks, dtype=np.int64)
+        self.require(R_DIM)
+
+    # -- geometry ---------------------------------------------------------------------------
+    @property
+    def n_features(self) -> int:
+        """Landmarks in the active state."""
+        return (self.dim - R_DIM) // S_DIM
+
+    def require(self, dim: int) -> None:
+        """Check that a state of dimension ``dim`` fits, before anything is written.
+
+        :param dim: the state dimension m an operation would produce
+        :raises CapacityError: if it exceeds the landmark capacity or a bank's words
+        """
+        if dim > self.cap_dim:
+            n = (dim - R_DIM) // S_DIM
+            raise CapacityError(f'landmarks must be <= capacity {self.config.capacity}, '
+                                f'not {n}')
+        need = self.map.required(dim)
+        worst = int(np.argmax(need))
+        if int(need[worst]) > self.bank_words:
+            raise CapacityError(f'bank {worst} must hold <= {self.bank_words} words, '
+                                f'a state of dimension {dim} needs {int(need[worst])}')
+
+    def _array(self, space: str) -> FloatArray:
+        if space == 'sigma':
+            return self.Sigma
+        if space == 'mu':
+            return self.mu
+        if space == 'w':
+            return self.W
+        raise StateError(f'space must be one of sigma, mu, w, not {space!r}')
+
+    def _check(self, ref: Ref) -> None:
+        arr = self._array(ref.space)
+        for name, ix, lim in (('row', ref.rows, arr.shape[0]), ('column', ref.cols,
+                                                                  arr.shape[1])):
+            if ix.size and (int(ix.max()) >= lim or int(ix.min()) < 0):
+                raise CapacityError(f'{ref.space} {name} addresses must be in [0, {lim}), '
+                                    f'not {int(ix.min())}..{int(ix.max())}')
+
+    # -- counted access ---------------------------------------------------------------------
+    def count(self, ref: Ref, *, write: bool = False, times: int = 1) -> None:
+        """Count an access of every word of ``ref`` (``times`` times) without moving data.
+
+        Used by kernels that work in place on views and by the element-by-element executor.
+
+        :param ref: the words accessed
+        :param write: count writes instead of reads
+        :param times: how many times each word is accessed
+        """
+        if not ref.external or times == 0:
+            return
+        self._check(ref)
+        words = self.map.ref_words(ref) * int(times)
+        if write:
+            self.writes += words
+        else:
+            self.reads += words
+
+    def count_word(self, space: str, r: int, c: int, *, write: bool = False) -> None:
+        """Count one word access (the element-by-element executor's path).
+
+        :param space: 'sigma', 'mu' or 'w'
+        :param r: row
+        :param c: column
+        :param write: count a write instead of a read
+        """
+        arr = self._array(space)
+        if not (0 <= r < arr.shape[0] and 0 <= c < arr.shape[1]):
+            raise CapacityError(f'{space} address must be inside {arr.shape}, not ({r}, {c})')
+        b = self.map.bank_of(space, r, c)
+        if write:
+            self.writes[b] += 1
+        else:
+            self.reads[b] += 1
+
+    def read(self, ref: Ref, *, times: int = 1) -> FloatArray:
+        """Read the logical matrix of ``ref`` (a copy) and count it.
+
+        :param ref: the operand
+        :param times: how many times each word is streamed from the bank
+        :return: the values, shape ``ref.shape``
+        """
+        self.count(ref, times=times)
+        arr = self._array(ref.space)
+        if ref.pairs:
+            return arr[ref.rows, ref.cols][:, None]
+        out = arr[np.ix_(ref.rows, ref.cols)]
+        return out.T if ref.t else out
+
+    def write(self, ref: Ref, values: FloatArray) -> None:
+        """Write the logical matrix of ``ref`` (rounded to the store's precision), count it.
+
+        :param ref: the destination
+        :param values: values of shape ``ref.shape``
+        :raises StateError: on a shape mismatch
+        """
+        v = np.asarray(values)
+        if v.shape != ref.shape:
+            raise StateError(f'values must have shape {ref.shape}, not {v.shape}')
+        self.count(ref, write=True)
+        arr = self._array(ref.space)
+        if ref.pairs:
+            arr[ref.rows, ref.cols] = v[:, 0]
+            return
+        arr[np.ix_(ref.rows, ref.cols)] = v.T if ref.t else v
+
+    def traffic(self) -> tuple[IntArray, IntArray]:
+        """Return copies of the words read and written per bank so far.
+
+        :return: (reads, writes), each (B,)
+        """
+        return self.reads.copy(), self.writes.copy()
+
+    # -- uncounted views for the functional kernels (they count with count()) ---------------
+    def sigma_view(self) -> FloatArray:
+        """Return the active block of Σ as a view (no counting: the caller counts).
+
+        :return: Σ[:m, :m]
+        """
+        return self.Sigma[:self.dim, :self.dim]

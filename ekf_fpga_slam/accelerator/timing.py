@@ -1,0 +1,335 @@
+"""The timing model: cycles, FLOPs, bytes per bank and FIFO flushes of a `Schedule`.
+
+Computed from the schedule alone (dimensions and index arrays, never the data), apart from
+the functional model. The cycle model of one matrix operation (paper, Sections 4.1 and 5.1):
+
+- each PE issues one MULT and one ADD per cycle (2 FLOP/cycle); a block of 1×M of A and
+  M×j of B occupies its PE for M·max(j, L_add) cycles: the j accumulators of the block
+  interleave to hide the ADD latency, and the PE's control always streams j columns (a
+  narrower block is filled with dummy data, whose results are rejected);
+- blocks are dealt round-robin, so the PE array needs ⌈blocks / P⌉ · M · max(j, L_add);
+- each bank moves one word per cycle, so the operation also needs max over banks of the
+  words it reads and writes there; the operation takes the larger of the two bounds;
+- the state machine leaves ≈3 % of those streaming cycles idle for its loop control;
+- the FIFOs are flushed at the end of each matrix operation: the pipelines drain
+  (max(PE minimal latency, L_mult + L_add) cycles).
+
+State-machine steps (copies, the divider) take their memory words plus their arithmetic,
+serially, plus the latency of each unit they use.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ekf_fpga_slam.accelerator.config import R_DIM, S_DIM, AcceleratorConfig
+from ekf_fpga_slam.accelerator.schedule import (
+    EQ_KEYS,
+    MatOp,
+    Schedule,
+    SmOp,
+    predict_schedule,
+    update_schedule,
+)
+from ekf_fpga_slam.accelerator.store import BankMap, IntArray
+from ekf_fpga_slam.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class BankTraffic:
+    """Bytes read from and written to one external bank.
+
+    :ivar bank: bank index
+    :ivar read_bytes: bytes read
+    :ivar write_bytes: bytes written
+    """
+
+    bank: int
+    read_bytes: int
+    write_bytes: int
+
+
+@dataclass(frozen=True)
+class StepTiming:
+    """The timing of one step of a schedule.
+
+    :ivar eq: equation key
+    :ivar label: the step's name
+    :ivar cycles: total cycles of the step
+    :ivar compute_cycles: PE-array bound
+    :ivar memory_cycles: busiest bank's bound
+    :ivar flops: useful floating-point operations
+    """
+
+    eq: str
+    label: str
+    cycles: int
+    compute_cycles: int
+    memory_cycles: int
+    flops: int
+
+
+@dataclass(frozen=True)
+class OpReport:
+    """Cycles, time, FLOPs and traffic of one operation (or a sum of operations).
+
+    :ivar kind: what was timed ('predict', 'update', …, 'iteration')
+    :ivar cycles: total cycles
+    :ivar time_s: cycles / clock [s]
+    :ivar flops: useful FLOPs per equation key (every key of EQ_KEYS present)
+    :ivar adds: additions and subtractions
+    :ivar muls: multiplications
+    :ivar divs: divisions
+    :ivar bank_bytes: bytes read and written per bank
+    :ivar fifo_flushes: FIFO flushes (one per matrix operation)
+    :ivar compute_cycles: sum over steps of the PE-array bound
+    :ivar memory_cycles: sum over steps of the busiest bank's bound
+    :ivar idle_cycles: loop-control idle cycles
+    :ivar flush_cycles: cycles spent draining the pipelines
+    :ivar dummy_slots: MULT slots filled with dummy data
+    :ivar steps: per-step timing
+    """
+
+    kind: str
+    cycles: int
+    time_s: float
+    flops: dict[str, int]
+    adds: int
+    muls: int
+    divs: int
+    bank_bytes: tuple[BankTraffic, ...]
+    fifo_flushes: int
+    compute_cycles: int
+    memory_cycles: int
+    idle_cycles: int
+    flush_cycles: int
+    dummy_slots: int
+    steps: tuple[StepTiming, ...] = field(default=(), repr=False)
+
+    @property
+    def total_flops(self) -> int:
+        """All useful FLOPs."""
+        return self.adds + self.muls + self.divs
+
+    @property
+    def read_bytes(self) -> int:
+        """Bytes read over all banks."""
+        return sum(b.read_bytes for b in self.bank_bytes)
+
+    @property
+    def write_bytes(self) -> int:
+        """Bytes written over all banks."""
+        return sum(b.write_bytes for b in self.bank_bytes)
+
+    def to_dict(self) -> dict[str, object]:
+        """Return the report as JSON-ready values.
+
+        :return: a dict
+        """
+        return {
+            'kind': self.kind, 'cycles': self.cycles, 'time_s': self.time_s,
+            'flops': {**self.flops, 'total': self.total_flops},
+            'adds': self.adds, 'muls': self.muls, 'divs': self.divs,
+            'bank_bytes': [{'bank': b.bank, 'read': b.read_bytes, 'write': b.write_bytes}
+                           for b in self.bank_bytes],
+            'fifo_flushes': self.fifo_flushes, 'compute_cycles': self.compute_cycles,
+            'memory_cycles': self.memory_cycles, 'idle_cycles': self.idle_cycles,
+            'flush_cycles': self.flush_cycles, 'dummy_slots': self.dummy_slots,
+        }
+
+    @staticmethod
+    def combine(kind: str, reports: list[OpReport], clock_hz: float) -> OpReport:
+        """Sum reports (e.g. one prediction and one update make an iteration).
+
+        :param kind: the new report's kind
+        :param reports: reports with the same number of banks
+        :param clock_hz: clock to convert cycles into time
+        :return: the sum
+        """
+        banks = max((len(r.bank_bytes) for r in reports), default=0)
+        rd = [0] * banks
+        wr = [0] * banks
+        flops = dict.fromkeys(EQ_KEYS, 0)
+        for r in reports:
+            for b in r.bank_bytes:
+                rd[b.bank] += b.read_bytes
+                wr[b.bank] += b.write_bytes
+            for key, value in r.flops.items():
+                flops[key] += value
+        cycles = sum(r.cycles for r in reports)
+        return OpReport(
+            kind, cycles, cycles / clock_hz, flops,
+            sum(r.adds for r in reports), sum(r.muls for r in reports),
+            sum(r.divs for r in reports),
+            tuple(BankTraffic(b, rd[b], wr[b]) for b in range(banks)),
+            sum(r.fifo_flushes for r in reports), sum(r.compute_cycles for r in reports),
+            sum(r.memory_cycles for r in reports), sum(r.idle_cycles for r in reports),
+            sum(r.flush_cycles for r in reports), sum(r.dummy_slots for r in reports),
+            tuple(s for r in reports for s in r.steps))
+
+
+def block_slots(inner: int, code: str, j: int, add_latency: int) -> int:
+    """Cycles one PE is busy with one block (1×M of A, M×j of B).
+
+    :param inner: inner dimension M
+    :param code: Table 3 code
+    :param j: PE buffer size
+    :param add_latency: ADD pipeline depth
+    :return: issue cycles, bubbles included when j < L_add
+    """
+    accumulates = inner > 1 or code != '00'
+    return inner * (max(j, add_latency) if accumulates else j)
+
+
+def matop_words(op: MatOp, bank_map: BankMap) -> tuple[IntArray, IntArray]:
+    """Words the operation reads and writes in each bank.
+
+    A's row is fetched once per block when ``a_per_block`` (otherwise once); B, C are read
+    once (B is held in the PEs' on-chip memories across the blocks of a row); every
+    destination is written once.
+
+    :param op: the operation
+    :param bank_map: the placement
+    :return: (reads, writes) per bank
+    """
+    nb = math.ceil(op.q / bank_map.block)
+    reads = bank_map.ref_words(op.a) * (nb if op.a_per_block else 1)
+    reads = reads + bank_map.ref_words(op.b)
+    if op.c is not None:
+        reads = reads + bank_map.ref_words(op.c)
+    writes = np.zeros(bank_map.banks, dtype=np.int64)
+    for o in op.outs:
+        writes = writes + bank_map.ref_words(o)
+    return reads, writes
+
+
+def smop_words(op: SmOp, bank_map: BankMap) -> tuple[IntArray, IntArray]:
+    """Words a state-machine step reads and writes in each bank.
+
+    :param op: the step
+    :param bank_map: the placement
+    :return: (reads, writes) per bank
+    """
+    reads = np.zeros(bank_map.banks, dtype=np.int64)
+    writes = np.zeros(bank_map.banks, dtype=np.int64)
+    for ref in op.src:
+        reads = reads + bank_map.ref_words(ref)
+    for ref in op.dst:
+        writes = writes + bank_map.ref_words(ref)
+    return reads, writes
+
+
+def time_schedule(schedule: Schedule, config: AcceleratorConfig) -> OpReport:
+    """Evaluate the timing model on one schedule.
+
+    :param schedule: the steps
+    :param config: PEs, buffer, banks, clock, precision and latencies
+    :return: the report
+    """
+    tp = config.timing
+    j, P = config.buffer, config.pes
+    bank_map = BankMap(config.banks, j)
+    flops = dict.fromkeys(EQ_KEYS, 0)
+    reads = np.zeros(config.banks, dtype=np.int64)
+    writes = np.zeros(config.banks, dtype=np.int64)
+    tot = {'cycles': 0, 'adds': 0, 'muls': 0, 'divs': 0, 'flushes': 0, 'compute': 0,
+           'memory': 0, 'idle': 0, 'flush': 0, 'dummy': 0}
+    steps: list[StepTiming] = []
+    for op in schedule.steps:
+        if isinstance(op, MatOp):
+            r, w = matop_words(op, bank_map)
+            nblk = op.p * math.ceil(op.q / j)
+            compute = math.ceil(nblk / P) * block_slots(op.inner, op.code, j, tp.add_latency)
+            memory = math.ceil(int((r + w).max()) / tp.words_per_cycle)
+            stream = max(compute, memory)
+            idle = math.ceil(stream * tp.loop_idle)
+            cycles = stream + idle + tp.flush_cycles
+            muls = op.p * op.q * op.inner
+            adds = op.p * op.q * (op.inner - 1 if op.code == '00' else op.inner)
+            divs = 0
+            tot['flushes'] += 1
+            tot['idle'] += idle
+            tot['flush'] += tp.flush_cycles
+            tot['dummy'] += nblk * op.inner * j - op.p * op.q * op.inner
+        else:
+            r, w = smop_words(op, bank_map)
+            memory = math.ceil(int((r + w).max()) / tp.words_per_cycle)
+            adds, muls, divs = op.adds, op.muls, op.divs
+            latency = ((tp.mult_latency if muls else 0) + (tp.add_latency if adds else 0)
+                       + (tp.div_latency if divs else 0))
+            compute = adds + muls + divs + latency
+            cycles = memory + compute
+        reads += r
+        writes += w
+        flops[op.eq] += adds + muls + divs
+        tot['cycles'] += cycles
+        tot['adds'] += adds
+        tot['muls'] += muls
+        tot['divs'] += divs
+        tot['compute'] += compute
+        tot['memory'] += memory
+        steps.append(StepTiming(op.eq, op.label, cycles, compute, memory, adds + muls + divs))
+    wb = config.word_bytes
+    bank_bytes = tuple(BankTraffic(b, int(reads[b]) * wb, int(writes[b]) * wb)
+                       for b in range(config.banks))
+    return OpReport(schedule.kind, tot['cycles'], tot['cycles'] / config.clock_hz, flops,
+                    tot['adds'], tot['muls'], tot['divs'], bank_bytes, tot['flushes'],
+                    tot['compute'], tot['memory'], tot['idle'], tot['flush'], tot['dummy'],
+                    tuple(steps))
+
+
+def iteration_report(n: int, config: AcceleratorConfig, s: int = S_DIM,
+                     r: int = R_DIM) -> OpReport:
+    """One EKF iteration (a prediction and an update of the last feature) at n features.
+
+    Timing model only: nothing of size n² is allocated.
+
+    :param n: number of features
+    :param config: the accelerator configuration
+    :param s: feature state size
+    :param r: robot state size
+    :return: the combined report (kind 'iteration'); with n = 0 only the prediction
+    :raises ConfigError: if n < 0
+    """
+    if n < 0:
+        raise ConfigError(f'features must be >= 0, not {n!r}')
+    m = r + s * n
+    reports = [time_schedule(predict_schedule(m, config.buffer, r), config)]
+    if n > 0:
+        reports.append(time_schedule(
+            update_schedule(m, n - 1, config.buffer, config.schedule, r, s), config))
+    return OpReport.combine('iteration', reports, config.clock_hz)
+
+
+def max_features_at_rate(config: AcceleratorConfig, rate_hz: float, s: int = S_DIM,
+                         r: int = R_DIM, limit: int = 1 << 22) -> int:
+    """Find the largest n whose iteration fits in 1 / rate_hz (search over the model).
+
+    :param config: the accelerator configuration
+    :param rate_hz: iteration rate [Hz]
+    :param s: feature state size
+    :param r: robot state size
+    :param limit: give up above this many features
+    :return: the largest n, or −1 if not even an empty map fits
+    """
+    budget = 1.0 / rate_hz
+
+    def fits(n: int) -> bool:
+        return iteration_report(n, config, s, r).time_s <= budget
+
+    if not fits(0):
+        return -1
+    lo, hi = 0, 1
+    while hi < limit and fits(hi):
+        lo, hi = hi, hi * 2
+    if hi >= limit and fits(limit):
+        return limit
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if fits(mid):
+            lo = mid
+        else:
+            hi = mid
+    return lo

@@ -1,0 +1,295 @@
+"""Convert a UTIAS MRCLAM robot run into an input bag (``odom``, ``landmarks``, ground truth).
+
+The dataset (K. Leung et al., 2009): per robot ``RobotN_Odometry.dat`` (t, v, ω: commanded
+velocities, several rows may share a stamp), ``RobotN_Measurement.dat`` (t, barcode, range,
+bearing; rows sharing a stamp are one camera frame), ``RobotN_Groundtruth.dat`` (Vicon t, x,
+y, θ) and the shared ``Barcodes.dat`` (subject → barcode) and ``Landmark_Groundtruth.dat``.
+
+The conversion maps barcodes to subjects, drops the other robots (subjects 1–5, they move)
+and barcodes not in ``Barcodes.dat`` (spurious), groups measurement rows by stamp into one
+PointCloud2 per frame (ids = subject numbers, or −1 with ``strip_ids``), keeps odometry rows
+in file order, and writes ``params.yaml`` with the initial pose = ground truth interpolated
+at the first odometry stamp and noise values fitted to the data (:func:`fit_noise`).
+"""
+from __future__ import annotations
+
+import argparse
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ekf_fpga_slam.bags.bagio import (
+    DetectionFrame,
+    FloatArray,
+    InputBag,
+    IntArray,
+    LandmarkMap,
+    OdomSeries,
+    PoseSeries,
+    write_input_bag,
+)
+from ekf_fpga_slam.errors import BagError, ConfigError
+from ekf_fpga_slam.models import wrap_angles
+
+#: Subjects 1–5 are the robots.
+ROBOT_SUBJECTS = range(1, 6)
+#: Odometry noise is fitted over windows of this length [s] (about the frame interval).
+FIT_WINDOW_S = 1.0
+#: Inflation of the fitted values. The odometry errors of the data are correlated and
+#: heavy-tailed and the camera has range biases, none of which the white models describe;
+#: these factors were chosen so that the float64 reference filter (with a χ²₂ 99.9 % gate) is
+#: close to consistent on Dataset 6 (see the report of the converter's author).
+ODOM_INFLATION = 3.0
+MEAS_INFLATION = 1.5
+#: Measurement residuals farther than this many MADs from the median are outliers.
+OUTLIER_MADS = 5.0
+#: Lower bounds on the fitted noise (keep the filter well conditioned).
+MIN_NOISE = {'range_std': 0.02, 'bearing_std': 0.005, 'v_std': 0.01, 'omega_std': 0.01}
+
+
+@dataclass
+class MrclamRun:
+    """One converted robot run.
+
+    :ivar robot: robot number
+    :ivar data: inputs and ground truth
+    :ivar params: node parameters (initial pose, fitted noise)
+    :ivar dropped_robot_rows: measurement rows of other robots (dropped)
+    :ivar dropped_spurious_rows: measurement rows with unknown barcodes (dropped)
+    :ivar measurement_rows: measurement rows kept
+    """
+
+    robot: int
+    data: InputBag
+    params: dict[str, float]
+    dropped_robot_rows: int
+    dropped_spurious_rows: int
+    measurement_rows: int
+
+
+def _load(path: Path, cols: int) -> FloatArray:
+    if not path.is_file():
+        raise BagError(f'dataset file must exist, {str(path)!r} does not')
+    a = np.loadtxt(path, comments='#', ndmin=2)
+    if a.shape[1] < cols:
+        raise BagError(f'{path.name} must have {cols} columns, not {a.shape[1]}')
+    return np.asarray(a[:, :cols], dtype=np.float64)
+
+
+def seconds_to_ns(t: FloatArray) -> IntArray:
+    """Convert Unix seconds (ms resolution in the files) to int64 ns without float loss.
+
+    :param t: seconds
+    :return: nanoseconds, rounded to the microsecond
+    """
+    return np.round(np.asarray(t, dtype=np.float64) * 1e6).astype(np.int64) * 1000
+
+
+def _interp_truth(truth: PoseSeries, stamps: IntArray) -> FloatArray:
+    t0 = int(truth.stamps[0])
+    tt = (truth.stamps - t0).astype(np.float64)
+    q = (stamps - t0).astype(np.float64)
+    yaw = np.unwrap(truth.poses[:, 2])
+    return np.stack([np.interp(q, tt, truth.poses[:, 0]), np.interp(q, tt, truth.poses[:, 1]),
+                     wrap_angles(np.interp(q, tt, yaw))], axis=1)
+
+
+def robust_rms(res: FloatArray) -> float:
+    """Return the RMS about 0 of the residuals within :data:`OUTLIER_MADS` MADs of the median.
+
+    :param res: residuals
+    :return: the RMS (0 for no residuals)
+    """
+    if res.size == 0:
+        return 0.0
+    med = float(np.median(res))
+    mad = 1.4826 * float(np.median(np.abs(res - med)))
+    keep = np.abs(res - med) <= OUTLIER_MADS * mad if mad > 0.0 else np.ones(res.size, bool)
+    return float(np.sqrt(np.mean(res[keep] ** 2)))
+
+
+def fit_noise(data: InputBag, window_s: float = FIT_WINDOW_S) -> dict[str, float]:
+    """Fit the filter's noise values to a run against its ground truth.
+
+    Measurement noise: the RMS (bias included) of the (range, bearing) residuals against the
+    truth (robot pose interpolated at the frame stamp, surveyed landmark positions), outliers
+    (:data:`OUTLIER_MADS`) left out, times :data:`MEAS_INFLATION`.
+    Odometry noise: per window of ``window_s``, the travelled distance and heading change
+    from odometry minus the truth's; with white per-sample noise of σ held over intervals
+    dt_k the residual variance is σ² Σ dt_k², so σ = std(residual) / sqrt(mean Σ dt_k²),
+    times :data:`ODOM_INFLATION`.
+
+    :param data: inputs with ground truth (truth poses and map, known ids)
+    :param window_s: odometry window [s]
+    :return: range_std, bearing_std, v_std, omega_std (each at least :data:`MIN_NOISE`)
+    :raises BagError: if the data lacks ground truth or measurements of known landmarks
+    """
+    if data.truth is None or data.truth_map is None or len(data.truth) < 2:
+        raise BagError('noise fitting needs ground truth poses and landmarks, not None')
+    tm = data.truth_map
+    lut = {int(i): k for k, i in enumerate(tm.ids.tolist())}
+    fr_st, fr_r, fr_b, fr_l = [], [], [], []
+    for f in data.frames:
+        for j, lid in enumerate(f.ids.tolist()):
+            if lid in lut:
+                fr_st.append(f.stamp_ns)
+                fr_l.append(lut[lid])
+                fr_r.append(float(f.ranges[j]))
+                fr_b.append(float(f.bearings[j]))
+    if not fr_st:
+        raise BagError('noise fitting needs detections of known landmarks, not none')
+    pose = _interp_truth(data.truth, np.asarray(fr_st, dtype=np.int64))
+    d = tm.xy[np.asarray(fr_l)] - pose[:, :2]
+    r_res = np.asarray(fr_r) - np.hypot(d[:, 0], d[:, 1])
+    b_res = wrap_angles(np.asarray(fr_b) - (np.arctan2(d[:, 1], d[:, 0]) - pose[:, 2]))
+    out = {'range_std': MEAS_INFLATION * robust_rms(r_res),
+           'bearing_std': MEAS_INFLATION * robust_rms(b_res)}
+    # odometry over windows
+    o = data.odom
+    t = (o.stamps - o.stamps[0]).astype(np.float64) * 1e-9
+    dt = np.diff(t, append=t[-1])
+    win = np.floor(t / window_s).astype(np.int64)
+    n_w = int(win[-1])  # the last window may be partial: leave it out
+    if n_w >= 2:
+        keep = win < n_w
+        d_odo = np.bincount(win[keep], weights=(o.v * dt)[keep], minlength=n_w)
+        th_odo = np.bincount(win[keep], weights=(o.omega * dt)[keep], minlength=n_w)
+        sdt2 = np.bincount(win[keep], weights=(dt * dt)[keep], minlength=n_w)
+        edges = o.stamps[0] + np.round(np.arange(n_w + 1) * window_s * 1e9).astype(np.int64)
+        gt = _interp_truth(data.truth, edges)
+        yaw_u = np.unwrap(gt[:, 2])
+        step = np.diff(gt[:, :2], axis=0)
+        heading = gt[:-1, 2]
+        d_true = step[:, 0] * np.cos(heading) + step[:, 1] * np.sin(heading)
+        th_true = np.diff(yaw_u)
+        inside = (edges[:-1] >= data.truth.stamps[0]) & (edges[1:] <= data.truth.stamps[-1])
+        m = float(np.mean(sdt2[inside])) if np.any(inside) else 0.0
+        if m > 0.0:
+            out['v_std'] = ODOM_INFLATION * float(np.std((d_odo - d_true)[inside]) / math.sqrt(m))
+            out['omega_std'] = ODOM_INFLATION * float(np.std((th_odo - th_true)[inside])
+                                                      / math.sqrt(m))
+    for k, lo in MIN_NOISE.items():
+        out[k] = max(out.get(k, lo), lo)
+    return out
+
+
+def starts_empty() -> IntArray:
+    """Return an empty index array.
+
+    :return: int64 array of length 0
+    """
+    return np.zeros(0, dtype=np.int64)
+
+
+def load_run(dataset_dir: str | Path, robot: int, *, strip_ids: bool = False,
+             duration: float | None = None) -> MrclamRun:
+    """Load and convert one robot's run (pure: arrays in memory, no bag written).
+
+    :param dataset_dir: the ``MRCLAM_DatasetK`` directory
+    :param robot: robot number 1–5
+    :param strip_ids: write id −1 for every detection (noise is fitted with the ids)
+    :param duration: keep only this many seconds after the first odometry row
+    :return: the run
+    :raises ConfigError: if robot or duration is out of range
+    :raises BagError: if a file is missing or malformed
+    """
+    if robot not in ROBOT_SUBJECTS:
+        raise ConfigError(f'robot must be 1..5, not {robot!r}')
+    if duration is not None and not duration > 0.0:
+        raise ConfigError(f'duration must be > 0, not {duration!r}')
+    d = Path(dataset_dir)
+    bc = _load(d / 'Barcodes.dat', 2).astype(np.int64)
+    lm = _load(d / 'Landmark_Groundtruth.dat', 3)
+    od = _load(d / f'Robot{robot}_Odometry.dat', 3)
+    ms = _load(d / f'Robot{robot}_Measurement.dat', 4)
+    gt = _load(d / f'Robot{robot}_Groundtruth.dat', 4)
+    od_ns = seconds_to_ns(od[:, 0])
+    if od_ns.size == 0:
+        raise BagError(f'Robot{robot}_Odometry.dat must have rows, it has none')
+    o_order = np.argsort(od_ns, kind='stable')           # file order within equal stamps
+    od_ns, od = od_ns[o_order], od[o_order]
+    t_start = int(od_ns[0])
+    t_end = int(od_ns[-1]) if duration is None else t_start + round(duration * 1e9)
+    ko = od_ns <= t_end
+    odom = OdomSeries(od_ns[ko], od[ko, 1].copy(), od[ko, 2].copy())
+    # ground truth: from the last sample at or before the first odometry row to t_end
+    g_ns = seconds_to_ns(gt[:, 0])
+    g_order = np.argsort(g_ns, kind='stable')
+    g_ns, gt = g_ns[g_order], gt[g_order]
+    first = max(int(np.searchsorted(g_ns, t_start, side='right')) - 1, 0)
+    last = int(np.searchsorted(g_ns, t_end, side='right')) + 1
+    truth = PoseSeries(g_ns[first:last], gt[first:last, 1:4].copy())
+    if len(truth) < 2 or truth.stamps[0] > t_start:
+        raise BagError(f'ground truth must cover the first odometry stamp {t_start} ns, '
+                       f'robot {robot} truth starts at {int(g_ns[0]) if g_ns.size else None}')
+    truth_map = LandmarkMap(lm[:, 0].astype(np.int64), lm[:, 1:3].copy())
+    # measurements: barcode → subject, drop robots and spurious barcodes, group by stamp
+    lut = dict(zip(bc[:, 1].tolist(), bc[:, 0].tolist(), strict=True))
+    m_ns = seconds_to_ns(ms[:, 0])
+    m_order = np.argsort(m_ns, kind='stable')
+    m_ns, ms = m_ns[m_order], ms[m_order]
+    inwin = (m_ns >= t_start) & (m_ns <= t_end)
+    m_ns, ms = m_ns[inwin], ms[inwin]
+    subj = np.array([lut.get(int(b), -1) for b in ms[:, 1].astype(np.int64).tolist()],
+                    dtype=np.int64)
+    spurious = subj < 0
+    robots = np.isin(subj, np.asarray(ROBOT_SUBJECTS))
+    keep = ~spurious & ~robots
+    m_ns, ms, subj = m_ns[keep], ms[keep], subj[keep]
+    ids = np.full_like(subj, -1) if strip_ids else subj
+    frames: list[DetectionFrame] = []
+    known: list[DetectionFrame] = []                      # with the ids, for noise fitting
+    starts = np.flatnonzero(np.r_[True, m_ns[1:] != m_ns[:-1]]) if m_ns.size else starts_empty()
+    ends = np.r_[starts[1:], m_ns.size].astype(np.int64)
+    for a, b in zip(starts.tolist(), ends.tolist(), strict=True):
+        f = DetectionFrame.from_range_bearing(int(m_ns[a]), ms[a:b, 2], ms[a:b, 3], ids[a:b],
+                                              'camera')
+        frames.append(f)
+        known.append(DetectionFrame(f.stamp_ns, f.xy, subj[a:b], f.frame_id))
+    data = InputBag(odom, frames, truth, truth_map)
+    noise_src = InputBag(odom, known, truth, truth_map)
+    noise = fit_noise(noise_src)
+    p0 = _interp_truth(truth, np.array([t_start], dtype=np.int64))[0]
+    params = {'sensor_x': 0.0, 'sensor_y': 0.0, 'sensor_yaw': 0.0, **noise,
+              'init_x': float(p0[0]), 'init_y': float(p0[1]), 'init_yaw': float(p0[2]),
+              'init_pos_std': 0.001, 'init_yaw_std': 0.001}
+    return MrclamRun(robot, data, params, int(robots.sum()), int(spurious.sum()),
+                     int(keep.sum()))
+
+
+def convert(dataset_dir: str | Path, robot: int, out: str | Path, *, strip_ids: bool = False,
+            duration: float | None = None) -> MrclamRun:
+    """Convert one robot's run into a rosbag2 directory (MCAP) with ``out/params.yaml``.
+
+    :param dataset_dir: the ``MRCLAM_DatasetK`` directory
+    :param robot: robot number 1–5
+    :param out: the bag directory to create
+    :param strip_ids: write id −1 for every detection
+    :param duration: keep only this many seconds after the first odometry row
+    :return: the converted run
+    """
+    run = load_run(dataset_dir, robot, strip_ids=strip_ids, duration=duration)
+    write_input_bag(out, run.data, params=run.params, with_ids=True)
+    return run
+
+
+def cli_convert(args: argparse.Namespace) -> int:
+    """Run ``ekf-fpga-slam convert mrclam DATASET_DIR --robot N --out BAG [--strip-ids]``.
+
+    :param args: parsed arguments
+    :return: exit status 0
+    :raises ConfigError: for a format other than mrclam
+    """
+    if args.format != 'mrclam':
+        raise ConfigError(f"format must be 'mrclam', not {args.format!r}")
+    run = convert(args.dataset_dir, args.robot, args.out, strip_ids=args.strip_ids,
+                  duration=getattr(args, 'duration', None))
+    p = run.params
+    print(f'wrote {args.out}: robot {run.robot}, {len(run.data.odom)} odometry rows, '
+          f'{len(run.data.frames)} frames ({run.measurement_rows} detections; dropped '
+          f'{run.dropped_robot_rows} robot and {run.dropped_spurious_rows} spurious rows); '
+          f"noise range {p['range_std']:.3g} m, bearing {p['bearing_std']:.3g} rad, "
+          f"v {p['v_std']:.3g} m/s, omega {p['omega_std']:.3g} rad/s")
+    return 0

@@ -1,0 +1,62 @@
+"""Helpers shared by the two lifecycle nodes: autostart and the Jazzy ``main`` idiom."""
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import rclpy
+from rclpy.exceptions import ParameterException
+from rclpy.executors import ExternalShutdownException
+from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
+
+
+def autostart(node: LifecycleNode) -> bool:
+    """Configure and activate ``node`` when its ``autostart`` parameter is true.
+
+    :param node: the lifecycle node (declares ``autostart``)
+    :return: True when the node ended up active
+    """
+    if not node.get_parameter('autostart').value:
+        node.get_logger().info('autostart is false: waiting for lifecycle transitions')
+        return False
+    if node.trigger_configure() != TransitionCallbackReturn.SUCCESS:
+        node.get_logger().error('autostart: configure failed')
+        return False
+    if node.trigger_activate() != TransitionCallbackReturn.SUCCESS:
+        node.get_logger().error('autostart: activate failed')
+        return False
+    return True
+
+
+def run_node(factory: Callable[[], Any], name: str, argv: Sequence[str] | None) -> int:
+    """Run one node until shutdown (rclpy.init / spin / destroy_node / try_shutdown).
+
+    A parameter refused at start-up, or a failed autostart, ends the process with status 1
+    and the reason on stderr.
+
+    :param factory: builds the node (after rclpy.init)
+    :param name: the node's name for messages
+    :param argv: command line (default ``sys.argv``), ROS arguments included
+    :return: exit status
+    """
+    rclpy.init(args=list(argv) if argv is not None else sys.argv)
+    node = None
+    status = 0
+    try:
+        node = factory()
+        if node.get_parameter('autostart').value and not node.is_active:
+            print(f'{name}: autostart failed (see the log above)', file=sys.stderr)
+            status = 1
+        else:
+            rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except ParameterException as exc:
+        print(f'{name}: parameter refused: {exc}', file=sys.stderr)
+        status = 1
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return status

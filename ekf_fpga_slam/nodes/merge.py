@@ -1,0 +1,113 @@
+"""Merge input streams into one stamp-ordered stream (no rclpy).
+
+DDS keeps the order within one topic but not across topics: an ``odom`` message and a
+``landmarks`` frame published in stamp order may be delivered the other way round. The
+soft-core needs one time-ordered stream, so :class:`StampMerger` holds each message until
+it is known to be the earliest: a queued message is released when every other stream
+either has a message queued (necessarily not earlier) or has already delivered one with a
+stamp at or after it (its watermark). A stream that stays silent would hold the others
+forever, so a message that has waited ``timeout_s`` (wall clock) is released anyway. Equal
+stamps keep their arrival order.
+"""
+from __future__ import annotations
+
+import heapq
+import itertools
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Generic, TypeVar
+
+from ekf_fpga_slam.errors import ConfigError
+
+T = TypeVar('T')
+
+
+@dataclass(order=True)
+class _Entry(Generic[T]):
+    stamp_ns: int
+    order: int
+    stream: str = field(compare=False)
+    arrived_s: float = field(compare=False)
+    item: T = field(compare=False)
+
+
+class StampMerger(Generic[T]):
+    """A k-way merge of time-stamped streams with watermarks and a wait limit.
+
+    :param streams: the stream names
+    :param timeout_s: release a message after it has waited this long [s], > 0
+    :raises ConfigError: on no streams or a timeout ≤ 0
+    """
+
+    def __init__(self, streams: Sequence[str], timeout_s: float) -> None:
+        """Start with empty queues and no watermarks."""
+        if not streams:
+            raise ConfigError('streams must not be empty')
+        if not timeout_s > 0.0:
+            raise ConfigError(f'timeout_s must be > 0, not {timeout_s!r}')
+        self.timeout_s = float(timeout_s)
+        self._heap: list[_Entry[T]] = []
+        self._queued = dict.fromkeys(streams, 0)
+        self._watermark: dict[str, int | None] = dict.fromkeys(streams, None)
+        self._order = itertools.count()
+        self.released_by_timeout = 0
+
+    def __len__(self) -> int:
+        """Return the number of messages held."""
+        return len(self._heap)
+
+    def push(self, stream: str, stamp_ns: int, item: T, now_s: float) -> None:
+        """Queue a message.
+
+        :param stream: its stream
+        :param stamp_ns: its stamp [ns]
+        :param item: the payload
+        :param now_s: the current wall-clock time [s]
+        :raises ConfigError: for an unknown stream
+        """
+        if stream not in self._queued:
+            raise ConfigError(f'stream must be one of {list(self._queued)}, not {stream!r}')
+        heapq.heappush(self._heap, _Entry(int(stamp_ns), next(self._order), stream, now_s, item))
+        self._queued[stream] += 1
+        mark = self._watermark[stream]
+        if mark is None or stamp_ns > mark:
+            self._watermark[stream] = int(stamp_ns)
+
+    def _safe(self, head: _Entry[T]) -> bool:
+        for name, count in self._queued.items():
+            if name == head.stream or count > 0:
+                continue  # a queued message of another stream is not earlier than head
+            mark = self._watermark[name]
+            if mark is None or mark < head.stamp_ns:
+                return False
+        return True
+
+    def pop_ready(self, now_s: float) -> list[tuple[str, int, T]]:
+        """Release every message known to be next, and those that waited too long.
+
+        :param now_s: the current wall-clock time [s]
+        :return: (stream, stamp_ns, item) in stamp order
+        """
+        out: list[tuple[str, int, T]] = []
+        while self._heap:
+            head = self._heap[0]
+            if not self._safe(head):
+                if now_s - head.arrived_s < self.timeout_s:
+                    break
+                self.released_by_timeout += 1
+            heapq.heappop(self._heap)
+            self._queued[head.stream] -= 1
+            out.append((head.stream, head.stamp_ns, head.item))
+        return out
+
+    def flush(self) -> list[tuple[str, int, T]]:
+        """Release everything held, in stamp order.
+
+        :return: (stream, stamp_ns, item)
+        """
+        out = []
+        while self._heap:
+            e = heapq.heappop(self._heap)
+            self._queued[e.stream] -= 1
+            out.append((e.stream, e.stamp_ns, e.item))
+        return out

@@ -1,0 +1,427 @@
+"""softcore_node: the paper's soft-core (motion/measurement models) as a managed ROS 2 node.
+
+Wires :class:`~ekf_fpga_slam.softcore.core.SoftCore` to ROS: ``odom`` and ``landmarks``
+inputs are queued into the core in arrival order (never dropped; a malformed or
+out-of-order input is counted and skipped), its requests go out one at a time on
+``accelerator/request`` and the replies come back on ``accelerator/reply``; an unanswered
+request is sent again after ``request_timeout_s`` (the accelerator answers a resend as a
+duplicate and never applies it twice). Publishes ``slam/pose`` after every applied
+prediction and update, ``slam/path`` (throttled), the progress counter
+``softcore/processed`` (inputs fully processed, for a player's flow control), the
+map → odom transform (tf2 when importable, and always on ``slam/map_to_odom``) and its
+health on ``/diagnostics``.
+"""
+from __future__ import annotations
+
+import sys
+import time
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import asdict
+from typing import Any
+
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseWithCovarianceStamped, TransformStamped
+from nav_msgs.msg import Odometry, Path
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import PointCloud2
+from std_msgs.msg import Float64MultiArray, UInt64
+
+from ekf_fpga_slam.errors import EkfSlamError
+from ekf_fpga_slam.nodes import params
+from ekf_fpga_slam.nodes.accelerator_node import DIAG_QOS, OFFLOAD_QOS
+from ekf_fpga_slam.nodes.common import autostart, run_node
+from ekf_fpga_slam.nodes.merge import StampMerger
+from ekf_fpga_slam.protocol import Predict, Status, Update
+from ekf_fpga_slam.softcore.core import SoftCore
+from msg_adapters import diagnostics as diag
+from msg_adapters.clouds import Detections, detections_from_cloud
+from msg_adapters.errors import AdapterError
+from msg_adapters.geometry import (
+    OdomFrame,
+    append_path,
+    map_to_odom,
+    odometry_input,
+    pose_with_covariance,
+    transform_stamped,
+)
+from msg_adapters.offload import msg_to_reply, request_to_msg
+
+NAME = 'softcore_node'
+
+#: QoS of the progress counter: reliable, the latest value kept for late joiners.
+PROGRESS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                          reliability=ReliabilityPolicy.RELIABLE,
+                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
+#: QoS of slam/pose: reliable and deep (a recorder keeps every estimate).
+POSE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
+                      reliability=ReliabilityPolicy.RELIABLE)
+_TICK_S = 0.05
+
+
+def tf_broadcaster_class() -> Any:
+    """Return tf2_ros.TransformBroadcaster when tf2 is importable, else None.
+
+    :return: the class or None
+    """
+    try:
+        from tf2_ros import TransformBroadcaster
+    except ImportError:
+        return None
+    return TransformBroadcaster
+
+
+class SoftcoreNode(LifecycleNode):
+    """The soft-core node.
+
+    :param node_name: node name
+    :param kwargs: forwarded to ``LifecycleNode`` (``parameter_overrides``, ``context``…)
+    """
+
+    def __init__(self, node_name: str = NAME, **kwargs: Any) -> None:
+        """Declare the parameters; configure and activate when ``autostart``."""
+        super().__init__(node_name, **kwargs)
+        params.declare(self, params.SOFTCORE)
+        self.config: params.SoftcoreNodeParams | None = None
+        self.core: SoftCore | None = None
+        self._pubs: dict[str, Any] = {}
+        self._subs: list[Any] = []
+        self._timers: list[Any] = []
+        self._tf: Any = None
+        self.is_active = False
+        self._reset_counters()
+        autostart(self)
+
+    def _reset_counters(self) -> None:
+        self.rejected_inputs = 0
+        self._pending_rejects: deque[int] = deque()
+        self._rejects_done = 0
+        self._accepted = 0
+        self.bad_replies = 0
+        self.protocol_errors = 0
+        self.resends = 0
+        self.poses_published = 0
+        self.last_error = ''
+        self._sent_at = 0.0
+        self._last_processed = -1
+        self._last_path = 0.0
+        self._path_dirty = False
+        self._odom = OdomFrame()
+        self._path = Path()
+        timeout = self.config.input_merge_timeout_s if self.config else 0.1
+        self._merger: StampMerger[tuple[float, float] | Detections] = StampMerger(
+            ('odom', 'landmarks'), timeout)
+
+    # -- lifecycle -----------------------------------------------------------------------
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Read the parameters, build the soft-core and the publishers.
+
+        :param state: the previous state
+        :return: SUCCESS, or FAILURE when the configuration is refused
+        """
+        try:
+            cfg = params.SoftcoreNodeParams.from_values(params.read(self, params.SOFTCORE))
+            core = SoftCore(cfg.softcore_config())
+        except EkfSlamError as exc:
+            self.get_logger().error(f'configuration refused: {exc}')
+            return TransitionCallbackReturn.FAILURE
+        self.config, self.core = cfg, core
+        self._reset_counters()
+        self._path.header.frame_id = cfg.shared.map_frame
+        self._pubs = {
+            'request': self.create_lifecycle_publisher(Float64MultiArray, 'accelerator/request',
+                                                       OFFLOAD_QOS),
+            'pose': self.create_lifecycle_publisher(PoseWithCovarianceStamped, 'slam/pose',
+                                                    POSE_QOS),
+            'path': self.create_lifecycle_publisher(Path, 'slam/path', PROGRESS_QOS),
+            'processed': self.create_lifecycle_publisher(UInt64, 'softcore/processed',
+                                                         PROGRESS_QOS),
+            'map_to_odom': self.create_lifecycle_publisher(TransformStamped,
+                                                           'slam/map_to_odom', POSE_QOS),
+            'diag': self.create_lifecycle_publisher(DiagnosticArray, '/diagnostics', DIAG_QOS),
+        }
+        broadcaster = tf_broadcaster_class()
+        self._tf = broadcaster(self) if broadcaster is not None else None
+        self.get_logger().info(
+            'TF: ' + ('on (tf2_ros): broadcasting map -> odom' if self._tf is not None else
+                      'off (tf2_ros not importable): map -> odom only on slam/map_to_odom'))
+        self.get_logger().info(f'configured: epoch {core.epoch}, start={cfg.start}, '
+                               f'R = diag({cfg.shared.range_std}^2, {cfg.shared.bearing_std}^2)')
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Subscribe to the inputs and the replies; start the timers.
+
+        :param state: the previous state
+        :return: SUCCESS
+        """
+        cfg = self.config
+        assert cfg is not None
+        reliability = (ReliabilityPolicy.RELIABLE if cfg.input_reliability == 'reliable'
+                       else ReliabilityPolicy.BEST_EFFORT)
+        inputs = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=cfg.input_depth,
+                            reliability=reliability)
+        self._subs = [
+            self.create_subscription(Odometry, 'odom', self._on_odom, inputs),
+            self.create_subscription(PointCloud2, 'landmarks', self._on_landmarks, inputs),
+            self.create_subscription(Float64MultiArray, 'accelerator/reply', self._on_reply,
+                                     OFFLOAD_QOS),
+        ]
+        self._timers = [
+            self.create_timer(_TICK_S, self._on_tick),
+            self.create_timer(cfg.diagnostics_period_s, self._publish_health),
+        ]
+        super().on_activate(state)
+        self.is_active = True
+        self._publish_progress(force=True)
+        self._pump()
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Stop taking inputs (queued ones stay queued until reactivation).
+
+        :param state: the previous state
+        :return: SUCCESS
+        """
+        self._stop()
+        self.is_active = False
+        super().on_deactivate(state)
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Drop the soft-core and the publishers.
+
+        :param state: the previous state
+        :return: SUCCESS
+        """
+        self._stop()
+        for pub in self._pubs.values():
+            self.destroy_lifecycle_publisher(pub)
+        self._pubs = {}
+        self.core = None
+        self.config = None
+        self._tf = None
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Release everything.
+
+        :param state: the previous state
+        :return: SUCCESS
+        """
+        return self.on_cleanup(state)
+
+    def _stop(self) -> None:
+        for sub in self._subs:
+            self.destroy_subscription(sub)
+        self._subs = []
+        for t in self._timers:
+            self.destroy_timer(t)
+        self._timers = []
+
+    # -- inputs --------------------------------------------------------------------------
+    def _reject_input(self, what: str, exc: Exception) -> None:
+        self.rejected_inputs += 1
+        self._pending_rejects.append(self._accepted)
+        self.last_error = f'{what} refused: {exc}'
+        self.get_logger().warn(self.last_error, throttle_duration_sec=1.0)
+        self._publish_progress()
+
+    def _on_odom(self, msg: Odometry) -> None:
+        if self.core is None:
+            return
+        try:
+            stamp, v, w = odometry_input(msg)
+        except AdapterError as exc:
+            self._reject_input('odom', exc)
+            return
+        self._merger.push('odom', stamp, (v, w), time.monotonic())
+        self._feed()
+
+    def _on_landmarks(self, msg: PointCloud2) -> None:
+        if self.core is None:
+            return
+        try:
+            det = detections_from_cloud(msg)
+        except AdapterError as exc:
+            self._reject_input('landmarks', exc)
+            return
+        self._merger.push('landmarks', det.stamp_ns, det, time.monotonic())
+        self._feed()
+
+    def _feed(self) -> None:
+        """Hand the inputs that are next in stamp order to the core, then pump."""
+        core = self.core
+        if core is None:
+            return
+        for stream, stamp, item in self._merger.pop_ready(time.monotonic()):
+            try:
+                if isinstance(item, Detections):
+                    core.on_frame(stamp, item.xyz, item.ids)
+                else:
+                    core.on_odom(stamp, item[0], item[1])
+            except EkfSlamError as exc:
+                self._reject_input(stream, exc)
+                continue
+            self._accepted += 1
+            if stream == 'odom' and not isinstance(item, Detections):
+                self._odom.add(stamp, item[0], item[1])
+        self._pump()
+
+    # -- the offload round trip ----------------------------------------------------------
+    def _link_ready(self) -> bool:
+        """Whether the accelerator's request subscription and reply publisher are matched."""
+        return bool(self._pubs['request'].get_subscription_count() > 0
+                    and self._subs and self._subs[2].get_publisher_count() > 0)
+
+    def _pump(self) -> None:
+        core = self.core
+        if core is None or not self.is_active or core.outstanding is not None:
+            return
+        if not self._link_ready():
+            return  # the tick timer retries once the accelerator is matched
+        try:
+            req = core.next_request()
+        except EkfSlamError as exc:
+            self._protocol_error(exc)
+            return
+        if req is not None:
+            self._pubs['request'].publish(request_to_msg(req))
+            self._sent_at = time.monotonic()
+        self._publish_progress()
+
+    def _on_reply(self, msg: Float64MultiArray) -> None:
+        core = self.core
+        if core is None:
+            return
+        try:
+            reply = msg_to_reply(msg)
+        except AdapterError as exc:
+            self.bad_replies += 1
+            self.last_error = f'reply refused: {exc}'
+            self.get_logger().warn(self.last_error, throttle_duration_sec=1.0)
+            return
+        req = core.outstanding
+        try:
+            consumed = core.on_reply(reply)
+        except EkfSlamError as exc:
+            self._protocol_error(exc)
+            consumed = False
+        if consumed and req is not None:
+            if reply.status not in (Status.OK, Status.DUPLICATE):
+                self.last_error = (f'request {req.seq} ({type(req.op).__name__}) answered '
+                                   f'{reply.status.name}: {reply.error}')
+                self.get_logger().warn(self.last_error, throttle_duration_sec=1.0)
+            elif isinstance(req.op, Predict | Update):
+                self._publish_pose(req.stamp_ns)
+        self._pump()
+
+    def _protocol_error(self, exc: Exception) -> None:
+        self.protocol_errors += 1
+        self.last_error = f'offload protocol error: {exc}'
+        self.get_logger().error(self.last_error, throttle_duration_sec=1.0)
+
+    def _on_tick(self) -> None:
+        core, cfg = self.core, self.config
+        if core is None or cfg is None:
+            return
+        out = core.outstanding
+        if out is not None and time.monotonic() - self._sent_at > cfg.request_timeout_s:
+            if self._link_ready():
+                self.resends += 1
+                self.get_logger().warn(f'no reply to request {out.seq} after '
+                                       f'{cfg.request_timeout_s} s: sending it again',
+                                       throttle_duration_sec=1.0)
+                self._pubs['request'].publish(request_to_msg(out))
+                self._sent_at = time.monotonic()
+        else:
+            self._feed()
+        if self._path_dirty and (core.idle or time.monotonic() - self._last_path
+                                 >= cfg.path_period_s):
+            self._publish_path()
+
+    # -- outputs -------------------------------------------------------------------------
+    def _publish_pose(self, stamp_ns: int) -> None:
+        core, cfg = self.core, self.config
+        assert core is not None and cfg is not None
+        mu_v = core.mu_v
+        s = cfg.shared
+        self._pubs['pose'].publish(pose_with_covariance(stamp_ns, s.map_frame, mu_v,
+                                                        core.Sigma_vv))
+        self.poses_published += 1
+        t = transform_stamped(stamp_ns, s.map_frame, s.odom_frame,
+                              map_to_odom(mu_v, self._odom.pose_at(stamp_ns)))
+        self._pubs['map_to_odom'].publish(t)
+        if self._tf is not None:
+            self._tf.sendTransform(t)
+
+    def _publish_progress(self, force: bool = False) -> None:
+        core = self.core
+        if core is None:
+            return
+        n_in = core.processed
+        new = False
+        while self._pending_rejects and self._pending_rejects[0] <= n_in:
+            self._pending_rejects.popleft()
+            self._rejects_done += 1
+            new = True
+        if n_in != self._last_processed:
+            if self._last_processed >= 0 and n_in > self._last_processed and self.poses_published:
+                assert self.config is not None
+                append_path(self._path, core.stamp_ns, core.mu_v, self.config.path_max_length)
+                self._path_dirty = True
+            self._last_processed = n_in
+            new = True
+        if new or force:
+            self._pubs['processed'].publish(UInt64(data=self.processed))
+
+    @property
+    def processed(self) -> int:
+        """Inputs fully processed: by the core, or refused (counted in arrival order)."""
+        core = self.core
+        return (core.processed if core is not None else 0) + self._rejects_done
+
+    def _publish_path(self) -> None:
+        self._pubs['path'].publish(self._path)
+        self._last_path = time.monotonic()
+        self._path_dirty = False
+
+    def _publish_health(self) -> None:
+        core = self.core
+        if core is None:
+            return
+        out = core.outstanding
+        values: dict[str, object] = {
+            'state': 'active' if self.is_active else 'inactive',
+            'epoch': core.epoch, 'processed': self.processed, 'queued': core.queued,
+            'outstanding_seq': out.seq if out is not None else 0,
+            'link_ready': self._link_ready(), 'resends': self.resends,
+            'held_for_order': len(self._merger),
+            'released_by_timeout': self._merger.released_by_timeout,
+            'rejected_inputs': self.rejected_inputs, 'bad_replies': self.bad_replies,
+            'protocol_errors': self.protocol_errors, 'n_features': core.n_features,
+            'poses_published': self.poses_published, 'tf': self._tf is not None,
+        }
+        values.update({f'total_{k}': v for k, v in asdict(core.totals).items()})
+        if core.last_stats is not None:
+            values.update({f'frame_{k}': v for k, v in asdict(core.last_stats).items()})
+        bad = self.rejected_inputs + self.bad_replies + self.protocol_errors
+        level = diag.OK if bad == 0 else diag.WARN
+        text = 'ok' if bad == 0 else self.last_error
+        self._pubs['diag'].publish(diag.array(int(self.get_clock().now().nanoseconds), [
+            diag.status(f'{self.get_name()}: health', 'soft-core (host CPU)', level, text,
+                        values)]))
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run softcore_node (the ``softcore_node`` console script).
+
+    :param argv: command line (default ``sys.argv``), ROS arguments included
+    :return: exit status
+    """
+    return run_node(SoftcoreNode, NAME, argv)
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,919 @@
+"""The soft-core's pure logic: a driver-agnostic state machine over the offload protocol.
+
+The soft-core is the paper's embedded processor. It takes odometry and landmark frames, runs
+the motion model α and the measurement model γ (:mod:`ekf_fpga_slam.models`), associates
+observations with landmarks (:mod:`ekf_fpga_slam.softcore.association`) and sends the
+accelerator one :class:`~ekf_fpga_slam.protocol.Request` at a time, consuming each
+:class:`~ekf_fpga_slam.protocol.Reply` before the next. It never holds the covariance: only
+what the replies give it (μ_v, Σ_vv, the μ_fi and marginal blocks it asked for), its id → index
+map, tentative landmarks, the queued inputs and the one request awaiting its reply.
+
+Driving it::
+
+    core.on_odom(stamp_ns, v, omega)          # queue inputs (stamps must not go back)
+    core.on_frame(stamp_ns, xyz, ids)
+    while (req := core.next_request()) is not None:
+        core.on_reply(accelerator.handle(req))  # or publish req, call on_reply when it comes
+
+Semantics. Odometry k holds (v, ω) from its stamp to the next odometry stamp: every later input
+first predicts over the time elapsed since the last prediction with the held (v, ω)
+(Thrun's velocity model, M = diag(v_std², ω_std²) per predicted interval, Q = G M Gᵀ); dt = 0
+predicts nothing. A frame at t then, in this order: predicts to t, reading back the candidate
+landmarks (``read``, with ``marginals`` when association needs them); associates; updates
+(one Update per pair, each built from the μ_v and μ_fi of the previous reply: the next pair's
+landmark is in the current request's ``read``); augments new landmarks (known unseen ids and
+promoted tentative ones); deletes landmarks that keep being predicted in view but are never
+seen (descending index order, following the store's swap-last compaction).
+"""
+from __future__ import annotations
+
+import math
+import time
+from collections import deque
+from collections.abc import Callable, Generator
+from dataclasses import dataclass, field, fields
+
+import numpy as np
+import numpy.typing as npt
+
+from ekf_fpga_slam.errors import ConfigError, ModelError, ProtocolError, StampOrderError, StateError
+from ekf_fpga_slam.models import (
+    MotionResult,
+    SensorPose,
+    innovation,
+    inverse_measurement,
+    measurement_model,
+    motion_model,
+)
+from ekf_fpga_slam.protocol import (
+    Augment,
+    Delete,
+    Operation,
+    Predict,
+    Read,
+    Reply,
+    Request,
+    Reset,
+    Status,
+    Update,
+)
+from ekf_fpga_slam.softcore.association import (
+    Association,
+    chi2_gate,
+    innovation_covariances,
+    jcbb,
+    mahalanobis,
+    nearest_neighbour,
+    predict_measurements,
+)
+from ekf_fpga_slam.softcore.landmarks import LandmarkTable, TentativeSet
+
+Array = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
+
+TWO_PI = 2.0 * math.pi
+_APPLIED = (Status.OK, Status.DUPLICATE)
+
+
+@dataclass(frozen=True, kw_only=True)
+class SoftCoreConfig:
+    """Everything the soft-core needs, validated on construction.
+
+    :ivar range_std: σ of a range [m], > 0; R = diag(range_std², bearing_std²)
+    :ivar bearing_std: σ of a bearing [rad], > 0
+    :ivar v_std: σ of each odometry sample's v [m/s], ≥ 0
+    :ivar omega_std: σ of each odometry sample's ω [rad/s], ≥ 0
+    :ivar sensor: the sensor's pose in the robot base frame
+    :ivar init_x: initial x in ``map`` [m]
+    :ivar init_y: initial y [m]
+    :ivar init_yaw: initial yaw [rad]
+    :ivar init_pos_std: σ of the initial x and y [m], ≥ 0
+    :ivar init_yaw_std: σ of the initial yaw [rad], ≥ 0
+    :ivar gate_confidence: χ² confidence of the association gate (2 dof), in (0, 1)
+    :ivar new_landmark_confidence: an unassociated observation starts a landmark only when it is
+        beyond this second, larger χ² threshold from every candidate; in (gate_confidence, 1)
+    :ivar tentative_hits: sightings a new landmark needs before it is augmented (k), ≥ 1;
+        1 augments at the first sighting
+    :ivar tentative_window: frames within which those k sightings must fall, ≥ tentative_hits
+    :ivar tentative_mode: where tentative landmarks live: 'softcore' (held here, augmented at
+        the k-th sighting; the first k − 1 sightings are not used for the update) or
+        'provisional' (augmented at the first sighting and deleted again unless seen k times
+        within the window; augmenting then deleting a landmark no update used leaves the rest
+        of the state exactly as it was, so clutter costs nothing and no sighting is lost)
+    :ivar delete_misses: delete a landmark after this many consecutive frames in which it was
+        predicted well inside the field of view but nothing compatible was observed; 0 never
+    :ivar delete_known: the deletion policy also applies to landmarks with a known id
+    :ivar max_range: the sensor's range [m], > 0 (inf: unbounded, and nothing is ever
+        considered in view for deletion)
+    :ivar fov: the sensor's field of view [rad], in (0, 2π], centred on the sensor's x axis
+    :ivar view_margin: margin [m] added to the candidate region and taken off the in-view
+        region of the deletion policy, ≥ 0
+    :ivar ambiguity_margin: nearest neighbour refuses a pair unless it beats every other gated
+        candidate of its detection, and every other gated detection of its landmark, by this
+        much in d², ≥ 0 (0: plain nearest neighbour; inf: only pairs unique within the gate)
+    :ivar use_jcbb: associate by joint compatibility branch and bound instead of nearest neighbour
+    :ivar jcbb_max_nodes: JCBB search budget per frame, ≥ 1
+    :ivar grid_cell: cell of the spatial index [m], ≥ 0; 0 picks max_range / 2 (10 m if unbounded)
+    :ivar start: 'reset' (the first request resets the accelerator to the initial pose) or
+        'resume' (read the accelerator's state and carry on with its map)
+    """
+
+    range_std: float
+    bearing_std: float
+    v_std: float
+    omega_std: float
+    sensor: SensorPose = field(default_factory=SensorPose)
+    init_x: float = 0.0
+    init_y: float = 0.0
+    init_yaw: float = 0.0
+    init_pos_std: float = 0.001
+    init_yaw_std: float = 0.001
+    gate_confidence: float = 0.99
+    new_landmark_confidence: float = 0.9999
+    tentative_hits: int = 2
+    tentative_window: int = 5
+    tentative_mode: str = 'softcore'
+    delete_misses: int = 10
+    delete_known: bool = False
+    max_range: float = math.inf
+    fov: float = TWO_PI
+    view_margin: float = 0.5
+    ambiguity_margin: float = 0.0
+    use_jcbb: bool = False
+    jcbb_max_nodes: int = 10000
+    grid_cell: float = 0.0
+    start: str = 'reset'
+
+    def __post_init__(self) -> None:
+        """Validate every field.
+
+        :raises ConfigError: naming the first field out of its range
+        """
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.name in ('delete_known', 'use_jcbb'):
+                if not isinstance(v, bool):
+                    raise ConfigError(f'{f.name} must be a bool, not {v!r}')
+            elif f.name in ('tentative_hits', 'tentative_window', 'delete_misses',
+                            'jcbb_max_nodes'):
+                if isinstance(v, bool) or not isinstance(v, int | np.integer):
+                    raise ConfigError(f'{f.name} must be an integer, not {v!r}')
+            elif f.name == 'sensor':
+                if not isinstance(v, SensorPose):
+                    raise ConfigError(f'sensor must be a SensorPose, not {v!r}')
+                for c in (v.x, v.y, v.yaw):
+                    if not math.isfinite(c):
+                        raise ConfigError(f'sensor pose must be finite, not {v!r}')
+            elif f.name == 'tentative_mode':
+                if v not in ('softcore', 'provisional'):
+                    raise ConfigError(f"tentative_mode must be 'softcore' or 'provisional', "
+                                      f'not {v!r}')
+            elif f.name == 'start':
+                if v not in ('reset', 'resume'):
+                    raise ConfigError(f"start must be 'reset' or 'resume', not {v!r}")
+            elif isinstance(v, bool) or not isinstance(v, int | float):
+                raise ConfigError(f'{f.name} must be a number, not {v!r}')
+            elif math.isnan(v) or (math.isinf(v) and f.name not in ('max_range',
+                                                                   'ambiguity_margin')):
+                raise ConfigError(f'{f.name} must be finite, not {v!r}')
+        positive = ('range_std', 'bearing_std', 'max_range')
+        non_negative = ('v_std', 'omega_std', 'init_pos_std', 'init_yaw_std', 'view_margin',
+                        'grid_cell', 'delete_misses', 'ambiguity_margin')
+        for name in positive:
+            if not getattr(self, name) > 0:
+                raise ConfigError(f'{name} must be > 0, not {getattr(self, name)!r}')
+        for name in non_negative:
+            if not getattr(self, name) >= 0:
+                raise ConfigError(f'{name} must be >= 0, not {getattr(self, name)!r}')
+        if not 0.0 < self.gate_confidence < 1.0:
+            raise ConfigError(f'gate_confidence must be in (0, 1), not {self.gate_confidence!r}')
+        if not self.gate_confidence < self.new_landmark_confidence < 1.0:
+            raise ConfigError(f'new_landmark_confidence must be in (gate_confidence = '
+                              f'{self.gate_confidence}, 1), not {self.new_landmark_confidence!r}')
+        if self.tentative_hits < 1:
+            raise ConfigError(f'tentative_hits must be >= 1, not {self.tentative_hits!r}')
+        if self.tentative_window < self.tentative_hits:
+            raise ConfigError(f'tentative_window must be >= tentative_hits = '
+                              f'{self.tentative_hits}, not {self.tentative_window!r}')
+        if self.jcbb_max_nodes < 1:
+            raise ConfigError(f'jcbb_max_nodes must be >= 1, not {self.jcbb_max_nodes!r}')
+        if not 0.0 < self.fov <= TWO_PI:
+            raise ConfigError(f'fov must be in (0, 2π], not {self.fov!r}')
+
+    @property
+    def R(self) -> Array:
+        """Measurement noise diag(range_std², bearing_std²) (2, 2)."""
+        return np.diag([self.range_std ** 2, self.bearing_std ** 2])
+
+    @property
+    def mu_v0(self) -> Array:
+        """Initial pose (3,)."""
+        return np.array([self.init_x, self.init_y, self.init_yaw], dtype=np.float64)
+
+    @property
+    def Sigma_vv0(self) -> Array:
+        """Initial pose covariance (3, 3)."""
+        return np.diag([self.init_pos_std ** 2, self.init_pos_std ** 2, self.init_yaw_std ** 2])
+
+    @property
+    def cell(self) -> float:
+        """The spatial index's cell edge [m]."""
+        if self.grid_cell > 0.0:
+            return self.grid_cell
+        return self.max_range / 2.0 if math.isfinite(self.max_range) else 10.0
+
+
+@dataclass(frozen=True)
+class FrameStats:
+    """What one landmark frame did (for /diagnostics).
+
+    :ivar stamp_ns: the frame's stamp
+    :ivar observations: detections in the frame
+    :ivar known: detections with a known id (≥ 0)
+    :ivar candidates: mapped landmarks considered for the frame (read back)
+    :ivar associated: unknown-id detections associated with a mapped landmark
+    :ivar updates: Update requests applied
+    :ivar rejected: detections discarded: ambiguous (inside the new-landmark threshold but not
+        assigned), duplicated known ids, or invalid (range ≈ 0)
+    :ivar new_landmarks: landmarks augmented into the accelerator's state
+    :ivar tentative_created: tentative landmarks started
+    :ivar tentative_expired: tentative landmarks dropped unconfirmed
+    :ivar tentative: tentative landmarks held after the frame
+    :ivar deleted: landmarks deleted
+    :ivar failed_ops: requests the accelerator did not apply
+    :ivar jcbb: whether JCBB decided the association
+    :ivar jcbb_nodes: JCBB search nodes expanded
+    :ivar n_features: landmarks in the state after the frame
+    """
+
+    stamp_ns: int
+    observations: int
+    known: int
+    candidates: int
+    associated: int
+    updates: int
+    rejected: int
+    new_landmarks: int
+    tentative_created: int
+    tentative_expired: int
+    tentative: int
+    deleted: int
+    failed_ops: int
+    jcbb: bool
+    jcbb_nodes: int
+    n_features: int
+
+
+@dataclass(frozen=True)
+class AssociationPair:
+    """One observation matched to a landmark in the last frame (for markers).
+
+    :ivar obs: the detection's position in the frame
+    :ivar index: the landmark's feature index at association time
+    :ivar landmark_id: its external id (−1 when unknown)
+    :ivar d2: the pair's squared Mahalanobis distance (0 for known ids)
+    :ivar observed: where the detection puts the landmark in ``map`` (2,)
+    :ivar landmark: the landmark's mean at association time (2,)
+    """
+
+    obs: int
+    index: int
+    landmark_id: int
+    d2: float
+    observed: tuple[float, float]
+    landmark: tuple[float, float]
+
+
+@dataclass
+class Totals:
+    """Counters since start (for /diagnostics)."""
+
+    odometry: int = 0
+    frames: int = 0
+    requests: int = 0
+    replies: int = 0
+    ignored_replies: int = 0
+    updates: int = 0
+    associated: int = 0
+    rejected: int = 0
+    new_landmarks: int = 0
+    deleted: int = 0
+    failed_ops: int = 0
+
+
+@dataclass(frozen=True)
+class _Odom:
+    stamp_ns: int
+    v: float
+    omega: float
+
+
+@dataclass(frozen=True)
+class _Frame:
+    stamp_ns: int
+    z: Array          # (k, 2) range, bearing
+    ids: IntArray     # (k,)
+    valid: npt.NDArray[np.bool_]
+
+
+@dataclass
+class _Count:
+    associated: int = 0
+    updates: int = 0
+    rejected: int = 0
+    new: int = 0
+    created: int = 0
+    expired: int = 0
+    deleted: int = 0
+    failed: int = 0
+
+
+Task = Generator[Request, Reply, None]
+
+
+def _as_stamp(stamp_ns: object) -> int:
+    if isinstance(stamp_ns, bool) or not isinstance(stamp_ns, int | np.integer):
+        raise StateError(f'stamp_ns must be an integer, not {stamp_ns!r}')
+    if int(stamp_ns) < 0:
+        raise StateError(f'stamp_ns must be >= 0, not {stamp_ns!r}')
+    return int(stamp_ns)
+
+
+class SoftCore:
+    """The soft-core state machine (see the module docstring).
+
+    :param config: the configuration
+    :param epoch: this session's id, carried by every request (default: from the clock)
+    """
+
+    def __init__(self, config: SoftCoreConfig, epoch: int | None = None) -> None:
+        """Start idle, with the reset (or resume) sequence as the first task."""
+        if not isinstance(config, SoftCoreConfig):
+            raise ConfigError(f'config must be a SoftCoreConfig, not {config!r}')
+        if epoch is None:
+            epoch = time.time_ns() // 1_000_000 % (2 ** 31)
+        if isinstance(epoch, bool) or not isinstance(epoch, int) or epoch < 0:
+            raise ConfigError(f'epoch must be an integer >= 0, not {epoch!r}')
+        self.config = config
+        self.epoch = epoch
+        self.processed = 0
+        self.totals = Totals()
+        self.table = LandmarkTable(config.cell)
+        self.tentative = TentativeSet()
+        self._R = config.R
+        self._gate = chi2_gate(config.gate_confidence, 2)
+        self._new_gate = chi2_gate(config.new_landmark_confidence, 2)
+        self._mu_v = config.mu_v0
+        self._Sigma_vv = config.Sigma_vv0
+        self._stamp_ns = 0
+        self._last_input: int | None = None
+        self._t_pred: int | None = None
+        self._u = (0.0, 0.0)
+        self._seq = 0
+        self._frame_no = 0
+        self._queue: deque[_Odom | _Frame] = deque()
+        self._task: Task | None = (self._reset_task() if config.start == 'reset'
+                                   else self._resume_task())
+        self._task_counts = False
+        self._outstanding: Request | None = None
+        self._sent = False
+        self._primed = False
+        self._synced = config.start == 'reset'
+        self._fresh: dict[int, Array] = {}
+        self.last_stats: FrameStats | None = None
+        self.last_pairs: tuple[AssociationPair, ...] = ()
+
+    # -- inputs ---------------------------------------------------------------------------
+    def _check_stamp(self, stamp_ns: object) -> int:
+        s = _as_stamp(stamp_ns)
+        if self._last_input is not None and s < self._last_input:
+            raise StampOrderError(f'stamp_ns must be >= the last input stamp '
+                                  f'{self._last_input}, not {s}')
+        return s
+
+    def on_odom(self, stamp_ns: int, v: float, omega: float) -> None:
+        """Queue an odometry sample: (v, ω) is held from ``stamp_ns`` to the next one.
+
+        :param stamp_ns: its stamp [ns], not before the last input's
+        :param v: linear velocity [m/s]
+        :param omega: angular velocity [rad/s]
+        :raises StampOrderError: if the stamp goes back in time (nothing is queued)
+        :raises ModelError: if v or ω is not finite
+        """
+        s = self._check_stamp(stamp_ns)
+        vf, wf = float(v), float(omega)
+        if not (math.isfinite(vf) and math.isfinite(wf)):
+            raise ModelError(f'v and omega must be finite, not {v!r}, {omega!r}')
+        self._queue.append(_Odom(s, vf, wf))
+        self._last_input = s
+
+    def on_frame(self, stamp_ns: int, xyz: npt.ArrayLike, ids: npt.ArrayLike | None = None
+                 ) -> None:
+        """Queue a frame of point detections in the sensor frame.
+
+        range = hypot(x, y), bearing = atan2(y, x); z is ignored.
+
+        :param stamp_ns: its stamp [ns], not before the last input's
+        :param xyz: detections (k, 3) (or (k, 2))
+        :param ids: their ids (k,), ≥ 0 known, −1 unknown; None: all unknown
+        :raises StampOrderError: if the stamp goes back in time (nothing is queued)
+        :raises StateError: on wrong shapes or ids below −1
+        :raises ModelError: if a coordinate is not finite
+        """
+        s = self._check_stamp(stamp_ns)
+        p = np.asarray(xyz, dtype=np.float64)
+        if p.size == 0:
+            p = p.reshape(0, 3)
+        if p.ndim != 2 or p.shape[1] not in (2, 3):
+            raise StateError(f'xyz must have shape (k, 3), not {p.shape}')
+        k = p.shape[0]
+        if not np.all(np.isfinite(p[:, :2])):
+            raise ModelError(f'detections must be finite, not {p.tolist()!r}')
+        if ids is None:
+            idv = np.full(k, -1, dtype=np.int64)
+        else:
+            raw = np.asarray(ids)
+            if raw.size == 0:
+                raw = raw.reshape(0).astype(np.int64)
+            if raw.shape != (k,) or not np.issubdtype(raw.dtype, np.integer):
+                raise StateError(f'ids must be integers of shape ({k},), not {raw.dtype} '
+                                 f'{raw.shape}')
+            idv = raw.astype(np.int64)
+            if k and int(idv.min()) < -1:
+                raise StateError(f'ids must be >= -1, not {idv.tolist()!r}')
+        z = np.empty((k, 2))
+        z[:, 0] = np.hypot(p[:, 0], p[:, 1])
+        z[:, 1] = np.arctan2(p[:, 1], p[:, 0])
+        self._queue.append(_Frame(s, z, idv, z[:, 0] > 1e-6))
+        self._last_input = s
+
+    # -- the driver interface -------------------------------------------------------------
+    @property
+    def outstanding(self) -> Request | None:
+        """The request awaiting its reply (to re-send after a timeout), or None."""
+        return self._outstanding if self._sent else None
+
+    @property
+    def queued(self) -> int:
+        """Inputs queued and not yet fully processed (including the one in progress)."""
+        return len(self._queue) + (1 if self._task is not None and self._task_counts else 0)
+
+    @property
+    def idle(self) -> bool:
+        """Whether every queued input is processed and nothing awaits a reply."""
+        return self._task is None and not self._queue and self._outstanding is None
+
+    def next_request(self) -> Request | None:
+        """Return the next request to send, or None while waiting for a reply or idle.
+
+        :return: the request; each is returned once (see :attr:`outstanding` to re-send)
+        """
+        if self._outstanding is None:
+            self._advance(None)
+        if self._outstanding is None or self._sent:
+            return None
+        self._sent = True
+        self.totals.requests += 1
+        return self._outstanding
+
+    def on_reply(self, reply: Reply) -> bool:
+        """Consume the reply to the outstanding request and drive the next step.
+
+        Replies of another soft-core epoch, and late duplicates of replies already consumed,
+        are ignored.
+
+        :param reply: the accelerator's reply
+        :return: True when consumed, False when ignored
+        :raises ProtocolError: if the reply answers a request not sent, or contradicts its
+            request (read list, marginals, feature count), or a Reset was not applied
+        """
+        req = self._outstanding
+        if reply.epoch != self.epoch or (req is not None and reply.seq < req.seq) or (
+                req is None and reply.seq <= self._seq):
+            self.totals.ignored_replies += 1
+            return False
+        if req is None or not self._sent or reply.seq != req.seq:
+            raise ProtocolError(f'reply seq must answer the request sent '
+                                f'({req.seq if req is not None and self._sent else "none"}), '
+                                f'not {reply.seq}')
+        applied = reply.status in _APPLIED
+        if applied:
+            self._check_reply(req, reply)
+        self._outstanding = None
+        self._sent = False
+        self.totals.replies += 1
+        if applied:
+            self._mu_v = reply.mu_v.copy()
+            self._Sigma_vv = reply.Sigma_vv.copy()
+            self._stamp_ns = req.stamp_ns
+            self._fresh = {i: reply.mu_f[r].copy() for r, i in enumerate(reply.read)}
+            inside = [r for r, i in enumerate(reply.read) if i < len(self.table)]
+            if inside and self._synced and not isinstance(req.op, Reset):
+                self.table.set_means(tuple(reply.read[r] for r in inside), reply.mu_f[inside])
+        self._advance(reply)
+        return True
+
+    def run_with(self, handle: Callable[[Request], Reply]) -> None:
+        """Drain every queued input through ``handle`` (in-process driver).
+
+        :param handle: sends a request and returns its reply (e.g. ``Accelerator.handle``)
+        """
+        while (req := self.next_request()) is not None:
+            self.on_reply(handle(req))
+
+    def _check_reply(self, req: Request, reply: Reply) -> None:
+        if tuple(reply.read) != tuple(req.read):
+            raise ProtocolError(f'reply read must be {req.read!r}, not {reply.read!r}')
+        if req.marginals and req.read and reply.Sigma_vf.shape[0] != len(req.read):
+            raise ProtocolError(f'reply must carry {len(req.read)} marginal blocks, '
+                                f'not {reply.Sigma_vf.shape[0]}')
+        if not self._synced:
+            return
+        n = len(self.table)
+        expect = {Augment: n + 1, Delete: n - 1, Reset: 0}.get(type(req.op), n)
+        if reply.n_features != expect:
+            raise ProtocolError(f'reply n_features must be {expect} after {type(req.op).__name__}'
+                                f', not {reply.n_features}')
+        if isinstance(req.op, Augment) and reply.new_index != n:
+            raise ProtocolError(f'reply new_index must be {n}, not {reply.new_index}')
+
+    def _advance(self, reply: Reply | None) -> None:
+        """Feed ``reply`` to the current task, starting queued tasks until one yields."""
+        while True:
+            if self._task is None:
+                if not self._queue:
+                    return
+                item = self._queue.popleft()
+                self._task = self._odom_task(item) if isinstance(item, _Odom) \
+                    else self._frame_task(item)
+                self._task_counts = True
+                self._primed = False
+            try:
+                if self._primed:
+                    assert reply is not None
+                    req = self._task.send(reply)
+                else:
+                    self._primed = True
+                    req = next(self._task)
+            except StopIteration:
+                if self._task_counts:
+                    self.processed += 1
+                self._task = None
+                reply = None
+                continue
+            except BaseException:
+                self._task = None
+                raise
+            self._outstanding = req
+            self._sent = False
+            return
+
+    # -- accessors ------------------------------------------------------------------------
+    @property
+    def mu_v(self) -> Array:
+        """The robot pose from the last applied reply (3,)."""
+        return self._mu_v.copy()
+
+    @property
+    def Sigma_vv(self) -> Array:
+        """The robot covariance from the last applied reply (3, 3)."""
+        return self._Sigma_vv.copy()
+
+    @property
+    def stamp_ns(self) -> int:
+        """The input stamp of the last applied reply [ns]."""
+        return self._stamp_ns
+
+    @property
+    def n_features(self) -> int:
+        """Landmarks in the accelerator's state (as the soft-core tracks them)."""
+        return len(self.table)
+
+    @property
+    def landmark_means(self) -> Array:
+        """The last returned mean of every landmark (n, 2) (a copy)."""
+        return np.array(self.table.means)
+
+    @property
+    def landmark_ids(self) -> IntArray:
+        """External ids of the landmarks (n,), −1 when found by association (a copy)."""
+        return np.array(self.table.ids)
+
+    # -- tasks ----------------------------------------------------------------------------
+    def _request(self, op: Operation, stamp_ns: int, read: tuple[int, ...] = (),
+                 marginals: bool = False) -> Request:
+        self._seq += 1
+        return Request(self._seq, self.epoch, op, read, marginals, stamp_ns)
+
+    def _reset_task(self) -> Task:
+        reply = yield self._request(Reset(self.config.mu_v0, self.config.Sigma_vv0), 0)
+        if reply.status not in _APPLIED:
+            raise ProtocolError(f'Reset must be applied, not answered {reply.status.name}: '
+                                f'{reply.error}')
+        self.table.clear()
+        self.tentative.clear()
+
+    def _resume_task(self) -> Task:
+        reply = yield self._request(Read(), 0)
+        if reply.status not in _APPLIED:
+            raise ProtocolError(f'Read must be applied to resume, not answered '
+                                f'{reply.status.name}: {reply.error}')
+        n = reply.n_features
+        self.table.clear()
+        if n:
+            reply = yield self._request(Read(), 0, tuple(range(n)))
+            if reply.status not in _APPLIED:
+                raise ProtocolError(f'Read must be applied to resume, not answered '
+                                    f'{reply.status.name}: {reply.error}')
+            for i in range(n):
+                lid = int(reply.ids[i])
+                if lid >= 0 and self.table.index_of(lid) is not None:
+                    lid = -1  # a repeated id cannot be told apart: keep it as unknown
+                self.table.append(reply.mu_f[i], lid)
+        self._synced = True
+
+    def _motion(self, stamp_ns: int) -> MotionResult | None:
+        """Predict locally from the last prediction time to ``stamp_ns`` with the held (v, ω)."""
+        t0, self._t_pred = self._t_pred, stamp_ns
+        if t0 is None or stamp_ns == t0:
+            return None
+        v, w = self._u
+        cfg = self.config
+        return motion_model(self._mu_v, v, w, (stamp_ns - t0) * 1e-9, cfg.v_std, cfg.omega_std)
+
+    def _odom_task(self, od: _Odom) -> Task:
+        self.totals.odometry += 1
+        m = self._motion(od.stamp_ns)
+        if m is not None:
+            reply = yield self._request(Predict(m.mu_v, m.F, m.Q), od.stamp_ns)
+            if reply.status not in _APPLIED:
+                self.totals.failed_ops += 1
+        self._u = (od.v, od.omega)
+
+    def _sensor_frame(self, mu_v: Array) -> tuple[Array, float]:
+        s = self.config.sensor
+        c, si = math.cos(float(mu_v[2])), math.sin(float(mu_v[2]))
+        pos = np.array([mu_v[0] + c * s.x - si * s.y, mu_v[1] + si * s.x + c * s.y])
+        return pos, float(mu_v[2]) + s.yaw
+
+    def _candidates(self, mu_v: Array, Sigma_vv: Array, fr: _Frame) -> IntArray:
+        """Landmarks whose stored mean may fall in the sensor's range and field of view."""
+        cfg = self.config
+        if len(self.table) == 0:
+            return np.zeros(0, dtype=np.int64)
+        zr = fr.z[fr.valid]
+        reach = max(cfg.max_range, float(zr[:, 0].max()) if zr.size else 0.0)
+        pos_std = math.sqrt(max(float(Sigma_vv[0, 0] + Sigma_vv[1, 1]), 0.0))
+        yaw_std = math.sqrt(max(float(Sigma_vv[2, 2]), 0.0))
+        margin = cfg.view_margin + 3.0 * pos_std
+        if math.isfinite(reach):
+            margin += 3.0 * yaw_std * reach
+        centre, heading = self._sensor_frame(mu_v)
+        idx = self.table.grid.query_disc(centre, reach + margin)
+        half = max(cfg.fov / 2.0, float(np.abs(zr[:, 1]).max()) if zr.size else 0.0)
+        if idx.size == 0 or half + 3.0 * yaw_std >= math.pi:
+            return idx
+        d = self.table.means[idx] - centre
+        r = np.hypot(d[:, 0], d[:, 1])
+        b = np.abs((np.arctan2(d[:, 1], d[:, 0]) - heading + math.pi) % TWO_PI - math.pi)
+        slack = np.arcsin(np.minimum(1.0, margin / np.maximum(r, 1e-9))) + 3.0 * yaw_std
+        return idx[b <= half + slack]
+
+    def _in_view(self, mu_v: Array, means: Array) -> npt.NDArray[np.bool_]:
+        """Which landmarks are predicted well inside the range and field of view."""
+        cfg = self.config
+        if not math.isfinite(cfg.max_range) or means.shape[0] == 0:
+            return np.zeros(means.shape[0], dtype=np.bool_)
+        centre, heading = self._sensor_frame(mu_v)
+        d = means - centre
+        r = np.hypot(d[:, 0], d[:, 1])
+        inside = (r <= cfg.max_range - cfg.view_margin) & (r > cfg.view_margin)
+        if cfg.fov < TWO_PI:
+            b = np.abs((np.arctan2(d[:, 1], d[:, 0]) - heading + math.pi) % TWO_PI - math.pi)
+            slack = np.arcsin(np.minimum(1.0, cfg.view_margin / np.maximum(r, 1e-9)))
+            inside &= b <= cfg.fov / 2.0 - slack
+        return np.asarray(inside, dtype=np.bool_)
+
+    def _frame_task(self, fr: _Frame) -> Task:
+        cfg = self.config
+        cnt = _Count()
+        self._frame_no += 1
+        self.totals.frames += 1
+        k = fr.z.shape[0]
+        stamp = fr.stamp_ns
+        m = self._motion(stamp)
+        mu_pred = m.mu_v if m is not None else self._mu_v
+        Sigma_pred = (m.F @ self._Sigma_vv @ m.F.T + m.Q) if m is not None else self._Sigma_vv
+
+        # Known ids: index via the id map; duplicates within the frame are rejected.
+        valid = fr.valid.copy()
+        cnt.rejected += int((~valid).sum())
+        known_obs: list[tuple[int, int]] = []       # (obs, index) to update
+        new_known: list[tuple[int, int]] = []       # (obs, id) to augment
+        claimed: set[int] = set()
+        seen_ids: set[int] = set()
+        for j in np.flatnonzero(valid & (fr.ids >= 0)).tolist():
+            lid = int(fr.ids[j])
+            if lid in seen_ids:
+                cnt.rejected += 1
+                continue
+            seen_ids.add(lid)
+            idx = self.table.index_of(lid)
+            if idx is None:
+                new_known.append((j, lid))
+            else:
+                known_obs.append((j, idx))
+                claimed.add(idx)
+        unknown = np.flatnonzero(valid & (fr.ids < 0))
+        need_cands = unknown.size > 0 or (
+            cfg.delete_misses > 0 and math.isfinite(cfg.max_range) and len(self.table) > 0
+            and (cfg.delete_known or bool(np.any(self.table.ids < 0))))
+        cand = self._candidates(mu_pred, Sigma_pred, fr) if need_cands else \
+            np.zeros(0, dtype=np.int64)
+        read = tuple(sorted(set(cand.tolist()) | claimed))
+        marginals = unknown.size > 0 and cand.size > 0
+        reply: Reply | None = None
+        if m is not None:
+            reply = yield self._request(Predict(m.mu_v, m.F, m.Q), stamp, read, marginals)
+            if reply.status not in _APPLIED:
+                cnt.failed += 1
+                reply = None
+        if reply is None and read:
+            reply = yield self._request(Read(), stamp, read, marginals)
+            if reply.status not in _APPLIED:
+                cnt.failed += 1
+                reply = None
+        fetched = reply is not None or not read  # False: the read-back failed
+        if reply is None or not reply.read:
+            cand = np.zeros(0, dtype=np.int64)
+
+        # Association of the unknown-id detections with the candidates.
+        pairs: list[tuple[int, int, float]] = [(j, i, 0.0) for j, i in known_obs]
+        used_jcbb = False
+        nodes = 0
+        mu_v = self._mu_v
+        claimed_arr = np.fromiter(claimed, np.int64, len(claimed))
+        seen_cand = np.isin(cand, claimed_arr)
+        pos = np.zeros(0, dtype=np.int64)
+        cmu = np.zeros((0, 2))
+        if reply is not None and cand.size:
+            pos = np.searchsorted(np.asarray(reply.read, dtype=np.int64), cand)
+            cmu = reply.mu_f[pos]
+        if unknown.size:
+            assoc: Association | None = None
+            if reply is not None and cand.size and reply.Sigma_vf.shape[0]:
+                pred = predict_measurements(mu_v, cmu, cfg.sensor)
+                Svf, Sff = reply.Sigma_vf[pos], reply.Sigma_ff[pos]
+                S = innovation_covariances(pred, self._Sigma_vv, Svf, Sff, self._R)
+                nu, d2 = mahalanobis(fr.z[unknown], pred.z, S, pred.valid)
+                usable = ~seen_cand
+                if cfg.use_jcbb and unknown.size > 1:
+                    assoc = jcbb(nu, d2, pred, self._Sigma_vv, Svf, Sff, self._R,
+                                 cfg.gate_confidence, usable, cfg.jcbb_max_nodes)
+                    nodes = assoc.nodes
+                    used_jcbb = True
+                    if not assoc.complete and not np.any(assoc.assignment >= 0):
+                        assoc = nearest_neighbour(d2, self._gate, usable,
+                                                  cfg.ambiguity_margin)
+                        used_jcbb = False
+                else:
+                    assoc = nearest_neighbour(d2, self._gate, usable, cfg.ambiguity_margin)
+                seen_cand |= np.any(d2 <= self._new_gate, axis=0)
+            new_obs: list[int] = []
+            for u, j in enumerate(unknown.tolist()):
+                if not fetched:
+                    cnt.rejected += 1  # no marginals to associate with: never guess "new"
+                elif assoc is not None and assoc.assignment[u] >= 0:
+                    a = int(assoc.assignment[u])
+                    pairs.append((j, int(cand[a]), float(assoc.d2[u])))
+                    cnt.associated += 1
+                elif assoc is None or assoc.min_d2[u] > self._new_gate:
+                    new_obs.append(j)
+                else:
+                    cnt.rejected += 1
+        else:
+            new_obs = []
+        promote = self._tentative_step(mu_v, fr, new_obs, cnt)
+
+        # Sighting counters and the deletion policy, over the candidates read back.
+        obs_idx = np.array([i for _, i, _ in pairs], dtype=np.int64)
+        self.table.hits[obs_idx] += 1
+        to_delete: list[int] = []
+        if reply is not None and cand.size:
+            misses = self.table.misses
+            seen_cand |= np.isin(cand, obs_idx)
+            misses[cand[seen_cand]] = 0
+            missed = cand[self._in_view(mu_v, cmu) & ~seen_cand]
+            misses[missed] += 1
+            if cfg.delete_misses > 0:
+                gone = missed[misses[missed] >= cfg.delete_misses]
+                if not cfg.delete_known:
+                    gone = gone[self.table.ids[gone] < 0]
+                to_delete = gone.tolist()
+        if cfg.tentative_mode == 'provisional' and cfg.tentative_hits > 1 and len(self.table):
+            tab = self.table
+            unconfirmed = (tab.ids < 0) & (tab.hits < cfg.tentative_hits) & (
+                self._frame_no - tab.born + 1 >= cfg.tentative_window)
+            expired = np.flatnonzero(unconfirmed)
+            cnt.expired += int(expired.size)
+            to_delete.extend(expired.tolist())
+        to_delete = sorted(set(to_delete), reverse=True)
+
+        # Markers of the last frame's pairs.
+        out: list[AssociationPair] = []
+        for j, i, d2v in pairs:
+            obs_xy = inverse_measurement(mu_v, fr.z[j], cfg.sensor).landmark
+            lm = self._fresh.get(i, self.table.means[i])
+            out.append(AssociationPair(j, i, int(self.table.ids[i]), d2v,
+                                       (float(obs_xy[0]), float(obs_xy[1])),
+                                       (float(lm[0]), float(lm[1]))))
+        self.last_pairs = tuple(out)
+
+        # Updates, one per pair, each from the previous reply's μ_v and μ_fi.
+        for n, (j, i, _) in enumerate(pairs):
+            mu_f = self._fresh.get(i)
+            if mu_f is None:
+                r = yield self._request(Read(), stamp, (i,))
+                if r.status not in _APPLIED:
+                    cnt.failed += 1
+                    continue
+                mu_f = self._fresh[i]
+            try:
+                mm = measurement_model(self._mu_v, mu_f, cfg.sensor)
+            except ModelError:
+                cnt.rejected += 1
+                continue
+            nxt = (pairs[n + 1][1],) if n + 1 < len(pairs) else ()
+            nu_j = innovation(fr.z[j], mm.z)
+            r = yield self._request(Update(i, nu_j, mm.Hv, mm.Hf, self._R), stamp, nxt)
+            if r.status in _APPLIED:
+                cnt.updates += 1
+            else:
+                cnt.failed += 1
+
+        # Augments: known unseen ids, then confirmed tentative landmarks.
+        for j, lid in [*new_known, *((j, -1) for j in promote)]:
+            inv = inverse_measurement(self._mu_v, fr.z[j], cfg.sensor)
+            r = yield self._request(Augment(lid, inv.landmark, inv.Gv, inv.Gz, self._R), stamp)
+            if r.status in _APPLIED:
+                self.table.append(inv.landmark, lid, self._frame_no)
+                cnt.new += 1
+            else:
+                cnt.failed += 1
+
+        # Deletions, highest index first: the store's swap-last leaves the others in place.
+        for i in to_delete:
+            r = yield self._request(Delete(i), stamp)
+            if r.status in _APPLIED:
+                self.table.swap_remove(i)
+                self._fresh = {}
+                cnt.deleted += 1
+            else:
+                cnt.failed += 1
+
+        t = self.totals
+        t.updates += cnt.updates
+        t.associated += cnt.associated
+        t.rejected += cnt.rejected
+        t.new_landmarks += cnt.new
+        t.deleted += cnt.deleted
+        t.failed_ops += cnt.failed
+        self.last_stats = FrameStats(
+            stamp, k, int(np.count_nonzero(fr.ids >= 0)), int(cand.size), cnt.associated,
+            cnt.updates, cnt.rejected, cnt.new, cnt.created, cnt.expired, len(self.tentative),
+            cnt.deleted, cnt.failed, used_jcbb, nodes, len(self.table))
+
+    def _tentative_step(self, mu_v: Array, fr: _Frame, new_obs: list[int], cnt: _Count
+                        ) -> list[int]:
+        """Match new sightings with tentative landmarks; return the detections to augment."""
+        cfg = self.config
+        promote: list[int] = []
+        if new_obs:
+            P = np.empty((len(new_obs), 2))
+            C = np.empty((len(new_obs), 2, 2))
+            for q, j in enumerate(new_obs):
+                inv = inverse_measurement(mu_v, fr.z[j], cfg.sensor)
+                P[q] = inv.landmark
+                C[q] = inv.Gv @ self._Sigma_vv @ inv.Gv.T + inv.Gz @ self._R @ inv.Gz.T
+            if cfg.tentative_hits == 1 or cfg.tentative_mode == 'provisional':
+                promote = list(new_obs)
+                cnt.created += len(new_obs) if cfg.tentative_hits > 1 else 0
+            else:
+                d2 = self.tentative.distances(P, C)
+                match = nearest_neighbour(d2, self._gate).assignment
+                done = np.zeros(len(self.tentative), dtype=np.bool_)
+                for q, j in enumerate(new_obs):
+                    a = int(match[q])
+                    if a >= 0:
+                        self.tentative.fuse(a, P[q], C[q])
+                        if self.tentative.hits[a] >= cfg.tentative_hits:
+                            done[a] = True
+                            promote.append(j)
+                    else:
+                        self.tentative.add(P[q], C[q], self._frame_no)
+                        done = np.append(done, False)
+                        cnt.created += 1
+                self.tentative.remove(done)
+        old = (self._frame_no - self.tentative.first + 1) >= cfg.tentative_window
+        cnt.expired += self.tentative.remove(old & (self.tentative.hits < cfg.tentative_hits))
+        return promote

@@ -1,0 +1,282 @@
+"""Planar poses ⇄ geometry/nav messages, and the map → odom transform as a pure function.
+
+A planar pose is (x, y, yaw). In a 6×6 ROS pose covariance (x, y, z, roll, pitch, yaw,
+row-major) the planar 3×3 block sits at indices (0, 1, 5).
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+import numpy.typing as npt
+from geometry_msgs.msg import (
+    Pose,
+    PoseStamped,
+    PoseWithCovarianceStamped,
+    Quaternion,
+    TransformStamped,
+)
+from nav_msgs.msg import Odometry, Path
+
+from ekf_fpga_slam.models import motion_model, wrap_angle
+from msg_adapters.errors import FieldError
+from msg_adapters.stamps import ns_to_stamp, stamp_to_ns
+
+Array = npt.NDArray[np.float64]
+
+#: Indices of (x, y, yaw) in a 6×6 ROS pose covariance.
+PLANAR = (0, 1, 5)
+_IDX = np.ix_(PLANAR, PLANAR)
+
+
+def yaw_to_quaternion(yaw: float) -> Quaternion:
+    """Return the rotation about z by ``yaw``.
+
+    :param yaw: angle [rad]
+    :return: the unit quaternion
+    """
+    return Quaternion(x=0.0, y=0.0, z=math.sin(0.5 * yaw), w=math.cos(0.5 * yaw))
+
+
+def quaternion_to_yaw(q: Quaternion) -> float:
+    """Return the yaw of a quaternion (its rotation about z, REP-103).
+
+    :param q: a quaternion (need not be normalised)
+    :return: yaw in [−π, π)
+    :raises FieldError: if the quaternion is zero or not finite
+    """
+    vals = (q.x, q.y, q.z, q.w)
+    if not all(math.isfinite(v) for v in vals) or not any(vals):
+        raise FieldError(f'orientation must be a finite non-zero quaternion, not {vals!r}')
+    siny = 2.0 * (q.w * q.z + q.x * q.y)
+    cosy = 1.0 - 2.0 * (q.y * q.y + q.z * q.z)
+    return wrap_angle(math.atan2(siny, cosy))
+
+
+def _pose(x: float, y: float, yaw: float) -> Pose:
+    p = Pose()
+    p.position.x, p.position.y, p.position.z = float(x), float(y), 0.0
+    p.orientation = yaw_to_quaternion(float(yaw))
+    return p
+
+
+def pose_stamped(stamp_ns: int, frame_id: str, mu_v: Sequence[float] | Array) -> PoseStamped:
+    """Build a PoseStamped from a planar pose.
+
+    :param stamp_ns: stamp [ns]
+    :param frame_id: frame
+    :param mu_v: (x, y, yaw)
+    :return: the message
+    """
+    msg = PoseStamped()
+    msg.header.stamp = ns_to_stamp(stamp_ns)
+    msg.header.frame_id = frame_id
+    msg.pose = _pose(mu_v[0], mu_v[1], mu_v[2])
+    return msg
+
+
+def pose_with_covariance(stamp_ns: int, frame_id: str, mu_v: Array,
+                         Sigma_vv: Array) -> PoseWithCovarianceStamped:
+    """Build the ``slam/pose`` message.
+
+    :param stamp_ns: stamp [ns]
+    :param frame_id: the map frame
+    :param mu_v: (x, y, yaw)
+    :param Sigma_vv: its 3×3 covariance
+    :return: the message (z, roll and pitch variances 0)
+    :raises FieldError: if the shapes are wrong
+    """
+    mu = np.asarray(mu_v, dtype=np.float64)
+    cov = np.asarray(Sigma_vv, dtype=np.float64)
+    if mu.shape != (3,) or cov.shape != (3, 3):
+        raise FieldError(f'mu_v and Sigma_vv must have shapes (3,), (3, 3), '
+                         f'not {mu.shape}, {cov.shape}')
+    msg = PoseWithCovarianceStamped()
+    msg.header.stamp = ns_to_stamp(stamp_ns)
+    msg.header.frame_id = frame_id
+    msg.pose.pose = _pose(mu[0], mu[1], mu[2])
+    full = np.zeros((6, 6))
+    full[_IDX] = cov
+    msg.pose.covariance = full.ravel()
+    return msg
+
+
+def pose_from_msg(msg: PoseWithCovarianceStamped) -> tuple[int, Array, Array]:
+    """Read a planar pose and covariance back.
+
+    :param msg: a PoseWithCovarianceStamped
+    :return: stamp [ns], (x, y, yaw), 3×3 covariance
+    :raises FieldError: if the orientation is not a valid quaternion
+    """
+    p = msg.pose.pose
+    mu = np.array([p.position.x, p.position.y, quaternion_to_yaw(p.orientation)])
+    cov = np.asarray(msg.pose.covariance, dtype=np.float64).reshape(6, 6)[_IDX]
+    return stamp_to_ns(msg.header.stamp), mu, cov
+
+
+def append_path(path: Path, stamp_ns: int, mu_v: Sequence[float] | Array,
+                max_length: int = 0) -> None:
+    """Append a pose to a Path in place (dropping the oldest beyond ``max_length``).
+
+    :param path: the path message (its header.frame_id is used for the pose)
+    :param stamp_ns: stamp [ns]
+    :param mu_v: (x, y, yaw)
+    :param max_length: keep at most this many poses (0: unbounded)
+    """
+    path.poses.append(pose_stamped(stamp_ns, path.header.frame_id, mu_v))
+    if max_length and len(path.poses) > max_length:
+        del path.poses[:len(path.poses) - max_length]
+    path.header.stamp = ns_to_stamp(stamp_ns)
+
+
+def odometry_input(msg: Odometry) -> tuple[int, float, float]:
+    """Read the velocity input of an ``odom`` message.
+
+    :param msg: the odometry message
+    :return: stamp [ns], v = twist.twist.linear.x [m/s], ω = twist.twist.angular.z [rad/s]
+    :raises FieldError: if v or ω is not finite
+    """
+    v = float(msg.twist.twist.linear.x)
+    w = float(msg.twist.twist.angular.z)
+    if not math.isfinite(v):
+        raise FieldError(f'odom twist.twist.linear.x must be finite, not {v!r}')
+    if not math.isfinite(w):
+        raise FieldError(f'odom twist.twist.angular.z must be finite, not {w!r}')
+    return stamp_to_ns(msg.header.stamp), v, w
+
+
+def odometry_msg(stamp_ns: int, v: float, omega: float, frame_id: str = 'odom',
+                 child_frame_id: str = 'base_link') -> Odometry:
+    """Build an ``odom`` input message (twist only).
+
+    :param stamp_ns: stamp [ns]
+    :param v: linear velocity [m/s]
+    :param omega: angular velocity [rad/s]
+    :param frame_id: odometry frame
+    :param child_frame_id: robot base frame
+    :return: the message
+    """
+    msg = Odometry()
+    msg.header.stamp = ns_to_stamp(stamp_ns)
+    msg.header.frame_id = frame_id
+    msg.child_frame_id = child_frame_id
+    msg.twist.twist.linear.x = float(v)
+    msg.twist.twist.angular.z = float(omega)
+    msg.pose.pose.orientation.w = 1.0
+    return msg
+
+
+# -- planar transforms -------------------------------------------------------------------
+def compose(a: Sequence[float] | Array, b: Sequence[float] | Array) -> Array:
+    """Return the planar transform a ∘ b (b expressed in a's frame).
+
+    :param a: (x, y, yaw) of frame B in frame A
+    :param b: (x, y, yaw) of frame C in frame B
+    :return: (x, y, yaw) of frame C in frame A
+    """
+    c, s = math.cos(a[2]), math.sin(a[2])
+    return np.array([a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1],
+                     wrap_angle(float(a[2]) + float(b[2]))])
+
+
+def invert(a: Sequence[float] | Array) -> Array:
+    """Return the inverse of a planar transform.
+
+    :param a: (x, y, yaw) of frame B in frame A
+    :return: (x, y, yaw) of frame A in frame B
+    """
+    c, s = math.cos(a[2]), math.sin(a[2])
+    return np.array([-c * a[0] - s * a[1], s * a[0] - c * a[1], wrap_angle(-float(a[2]))])
+
+
+def map_to_odom(map_base: Sequence[float] | Array, odom_base: Sequence[float] | Array) -> Array:
+    """Return the map → odom transform T_map_odom = T_map_base ∘ T_odom_base⁻¹.
+
+    :param map_base: the robot base pose in ``map`` (the SLAM estimate)
+    :param odom_base: the robot base pose in ``odom`` (dead-reckoned odometry)
+    :return: (x, y, yaw) of ``odom`` in ``map``
+    """
+    return compose(map_base, invert(odom_base))
+
+
+def dead_reckon(odom_base: Array, v: float, omega: float, dt: float) -> Array:
+    """Advance the odometry-frame pose by (v, ω) held over dt (noise-free velocity model).
+
+    :param odom_base: base pose in ``odom`` (x, y, yaw)
+    :param v: linear velocity [m/s]
+    :param omega: angular velocity [rad/s]
+    :param dt: interval [s], ≥ 0
+    :return: the new base pose in ``odom``
+    """
+    return motion_model(odom_base, v, omega, dt).mu_v
+
+
+def transform_stamped(stamp_ns: int, parent: str, child: str,
+                      pose: Sequence[float] | Array) -> TransformStamped:
+    """Build a TransformStamped from a planar transform.
+
+    :param stamp_ns: stamp [ns]
+    :param parent: parent frame (header.frame_id)
+    :param child: child frame
+    :param pose: (x, y, yaw) of child in parent
+    :return: the message
+    """
+    msg = TransformStamped()
+    msg.header.stamp = ns_to_stamp(stamp_ns)
+    msg.header.frame_id = parent
+    msg.child_frame_id = child
+    msg.transform.translation.x = float(pose[0])
+    msg.transform.translation.y = float(pose[1])
+    msg.transform.rotation = yaw_to_quaternion(float(pose[2]))
+    return msg
+
+
+class OdomFrame:
+    """The ``odom`` frame: the robot base pose dead-reckoned from the odometry inputs.
+
+    Odometry samples are queued as they arrive (:meth:`add`); :meth:`pose_at` integrates
+    the queued samples up to a stamp (each (v, ω) held from its stamp to the next), so the
+    map → odom transform can be computed for the stamp of each estimate, in order.
+    """
+
+    def __init__(self) -> None:
+        """Start at the origin of ``odom``, before any sample."""
+        self._pending: list[tuple[int, float, float]] = []
+        self._next = 0
+        self._pose = np.zeros(3)
+        self._t: int | None = None
+        self._u = (0.0, 0.0)
+
+    def add(self, stamp_ns: int, v: float, omega: float) -> None:
+        """Queue an odometry sample.
+
+        :param stamp_ns: its stamp [ns]
+        :param v: linear velocity [m/s]
+        :param omega: angular velocity [rad/s]
+        """
+        self._pending.append((int(stamp_ns), float(v), float(omega)))
+
+    def _advance(self, stamp_ns: int) -> None:
+        if self._t is not None and stamp_ns > self._t:
+            v, w = self._u
+            self._pose = dead_reckon(self._pose, v, w, (stamp_ns - self._t) * 1e-9)
+        if self._t is None or stamp_ns > self._t:
+            self._t = stamp_ns
+
+    def pose_at(self, stamp_ns: int) -> Array:
+        """Return the base pose in ``odom`` at ``stamp_ns`` (stamps must not go back).
+
+        :param stamp_ns: the stamp [ns]
+        :return: (x, y, yaw) in ``odom``
+        """
+        while self._next < len(self._pending) and self._pending[self._next][0] <= stamp_ns:
+            t, v, w = self._pending[self._next]
+            self._advance(t)
+            self._u = (v, w)
+            self._next += 1
+        if self._next > 1024:
+            del self._pending[:self._next]
+            self._next = 0
+        self._advance(stamp_ns)
+        return self._pose.copy()

@@ -1,0 +1,196 @@
+"""Test helper: synthetic worlds for the soft-core, generated from ekf_fpga_slam.models.
+
+A robot drives a lawn-mower pattern of arcs through a field of point landmarks (some placed
+in pairs closer than 3σ of the sensor). Odometry reports the true (v, ω) plus white noise per
+sample, held over the sample's interval; frames detect the landmarks in range and field of
+view with range-bearing noise, miss some, and add clutter (false detections) at a rate per
+frame. Ids are the true ones or −1 (unknown); clutter is always −1.
+
+:func:`drive` feeds a world through a SoftCore and a ReferenceHandler; :func:`map_quality`
+scores the final map against the true landmarks.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from reference_handler import ReferenceHandler
+from scipy.optimize import linear_sum_assignment
+
+from ekf_fpga_slam.models import SensorPose, motion_model
+from ekf_fpga_slam.reference import R_DIM, S_DIM
+from ekf_fpga_slam.softcore.core import SoftCore, SoftCoreConfig
+
+
+@dataclass
+class World:
+    landmarks: np.ndarray                       # (N, 2) true positions
+    events: list = field(default_factory=list)  # ('odom', t, v, w) | ('frame', t, xyz, ids, true)
+    truth: dict = field(default_factory=dict)   # frame stamp -> true pose (3,)
+    sightings: np.ndarray | None = None         # (N,) true detections per landmark
+
+
+def make_world(*, n_landmarks=60, size=(30.0, 20.0), duration=60.0, speed=1.0, odom_hz=20.0,
+               frame_every=4, max_range=6.0, fov=math.pi, range_std=0.05, bearing_std=0.01,
+               v_std=0.05, omega_std=0.02, miss=0.0, clutter=0.0, close_pairs=0,
+               close_dist=0.1, unknown=True, seed=0, sensor=SensorPose()):
+    rng = np.random.default_rng(seed)
+    w, h = size
+    lm = rng.uniform([0.0, 0.0], [w, h], size=(n_landmarks, 2))
+    if close_pairs:
+        base = lm[:close_pairs]
+        ang = rng.uniform(0, 2 * math.pi, close_pairs)
+        twins = base + close_dist * np.stack([np.cos(ang), np.sin(ang)], axis=1)
+        lm = np.vstack([lm, twins])
+    world = World(lm)
+    # Lanes along x, spaced so that the sensor covers the field; turn between lanes.
+    lane = max(2.0, 0.8 * max_range)
+    ys = np.arange(lane / 2, h, lane)
+    pose = np.array([0.0, ys[0], 0.0])
+    dt = 1.0 / odom_hz
+    steps = round(duration * odom_hz)
+    lane_i, direction = 0, 1.0
+    sightings = np.zeros(lm.shape[0], dtype=np.int64)
+    for k in range(steps):
+        t_ns = round(k * dt * 1e9)
+        # Steering: hold the lane heading, turn around past the field's ends.
+        target_y = ys[lane_i]
+        heading = 0.0 if direction > 0 else math.pi
+        if (direction > 0 and pose[0] > w) or (direction < 0 and pose[0] < 0.0):
+            lane_i = (lane_i + 1) % len(ys)
+            direction = -direction
+            heading = 0.0 if direction > 0 else math.pi
+            target_y = ys[lane_i]
+        err_y = target_y - pose[1]
+        desired = heading + direction * math.atan2(err_y, 3.0)
+        herr = (desired - pose[2] + math.pi) % (2 * math.pi) - math.pi
+        v_true = speed
+        w_true = float(np.clip(1.5 * herr, -1.0, 1.0))
+        v_meas = v_true + rng.normal(0, v_std)
+        w_meas = w_true + rng.normal(0, omega_std)
+        if k % frame_every == 0 and k > 0:
+            world.events.append(('frame', t_ns, *_detect(rng, pose, lm, max_range, fov,
+                                 range_std, bearing_std, miss, clutter, unknown, sensor,
+                                 sightings)))
+            world.truth[t_ns] = pose.copy()
+        world.events.append(('odom', t_ns, v_meas, w_meas))
+        pose = motion_model(pose, v_true, w_true, dt).mu_v
+    world.sightings = sightings
+    return world
+
+
+def _detect(rng, pose, lm, max_range, fov, range_std, bearing_std, miss, clutter, unknown,
+            sensor, sightings):
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    sx = pose[0] + c * sensor.x - s * sensor.y
+    sy = pose[1] + s * sensor.x + c * sensor.y
+    d = lm - np.array([sx, sy])
+    r = np.hypot(d[:, 0], d[:, 1])
+    b = (np.arctan2(d[:, 1], d[:, 0]) - pose[2] - sensor.yaw + math.pi) % (2 * math.pi) - math.pi
+    vis = (r < max_range) & (np.abs(b) < fov / 2) & (r > 0.2)
+    vis &= rng.uniform(size=r.size) >= miss
+    idx = np.flatnonzero(vis)
+    sightings[idx] += 1
+    zr = r[idx] + rng.normal(0, range_std, idx.size)
+    zb = b[idx] + rng.normal(0, bearing_std, idx.size)
+    n_cl = rng.poisson(clutter) if clutter > 0 else 0
+    cr = rng.uniform(0.5, max_range, n_cl)
+    cb = rng.uniform(-fov / 2, fov / 2, n_cl)
+    zr, zb = np.concatenate([zr, cr]), np.concatenate([zb, cb])
+    true_ids = np.concatenate([idx, np.full(n_cl, -1)]).astype(np.int64)
+    order = rng.permutation(zr.size)
+    zr, zb, true_ids = zr[order], zb[order], true_ids[order]
+    xyz = np.stack([zr * np.cos(zb), zr * np.sin(zb), np.zeros_like(zr)], axis=1)
+    ids = np.full(zr.size, -1, dtype=np.int64) if unknown else true_ids.copy()
+    return xyz, ids, true_ids
+
+
+def config_for(world_kw, **over):
+    kw = dict(range_std=world_kw.get('range_std', 0.05),
+              bearing_std=world_kw.get('bearing_std', 0.01),
+              v_std=world_kw.get('v_std', 0.05), omega_std=world_kw.get('omega_std', 0.02),
+              max_range=world_kw.get('max_range', 6.0), fov=world_kw.get('fov', math.pi),
+              init_y=first_lane(world_kw))
+    kw.update(over)
+    return SoftCoreConfig(**kw)
+
+
+def first_lane(world_kw):
+    max_range = world_kw.get('max_range', 6.0)
+    return max(2.0, 0.8 * max_range) / 2
+
+
+@dataclass
+class Run:
+    core: SoftCore
+    handler: ReferenceHandler
+    errors: np.ndarray        # (frames,) position error after each frame
+
+
+def drive(world, config, *, known_ids=False, drop_clutter=False, fast=True, epoch=1):
+    """Run the world through a SoftCore over a ReferenceHandler."""
+    core = SoftCore(config, epoch=epoch)
+    h = ReferenceHandler(config.mu_v0, config.Sigma_vv0, fast=fast)
+    errs = []
+    for ev in world.events:
+        if ev[0] == 'odom':
+            core.on_odom(ev[1], ev[2], ev[3])
+            continue
+        _, t, xyz, ids, true = ev
+        if known_ids:
+            ids = true.copy()
+        if drop_clutter:
+            keep = true >= 0
+            xyz, ids = xyz[keep], ids[keep]
+        core.on_frame(t, xyz, ids)
+        core.run_with(h)
+        errs.append(float(np.hypot(*(core.mu_v[:2] - world.truth[t][:2]))))
+    core.run_with(h)
+    return Run(core, h, np.asarray(errs))
+
+
+def ate(run):
+    return float(np.sqrt(np.mean(run.errors ** 2)))
+
+
+@dataclass
+class MapQuality:
+    true_total: int
+    true_observed: int        # true landmarks seen often enough to be mappable
+    estimates: int
+    mapped: int               # observed true landmarks matched one-to-one within 3σ
+    spurious: int             # estimates with no true landmark within 3σ
+    duplicated: int           # unmatched estimates within 3σ of a true landmark (a 2nd copy)
+
+
+def map_quality(run, world, *, min_sightings=3, sigma=3.0):
+    """Score the accelerator's final map (the handler's EKF) against the true landmarks.
+
+    Estimates and true landmarks are matched one-to-one (Hungarian, Mahalanobis distance under
+    the estimate's marginal Σ_ff, gated at ``sigma``). An estimate left over is a duplicate when
+    some true landmark is within ``sigma`` of it (that landmark already has its estimate), and
+    spurious otherwise.
+    """
+    e = run.handler.ekf
+    n = e.n_features
+    truth = world.landmarks
+    obs = world.sightings >= min_sightings
+    if n == 0:
+        return MapQuality(truth.shape[0], int(obs.sum()), 0, 0, 0, 0)
+    est = e.mu[R_DIM:].reshape(n, S_DIM)
+    both = R_DIM + S_DIM * np.arange(n)[:, None] + np.arange(2)[None, :]
+    cov = e.Sigma[both[:, :, None], both[:, None, :]]
+    d = truth[:, None, :] - est[None, :, :]                      # (N, n, 2)
+    d2 = np.einsum('tni,nij,tnj->tn', d, np.linalg.inv(cov), d)
+    within = d2 <= sigma ** 2
+    cost = np.where(within, np.sqrt(np.maximum(d2, 0.0)), 1e6)
+    rows, cols = linear_sum_assignment(cost)
+    good = cost[rows, cols] < 1e6
+    matched_est = np.zeros(n, dtype=bool)
+    matched_est[cols[good]] = True
+    near_any = within.any(axis=0)
+    return MapQuality(
+        true_total=truth.shape[0], true_observed=int(obs.sum()), estimates=n,
+        mapped=int(obs[rows[good]].sum()), spurious=int(np.count_nonzero(~near_any)),
+        duplicated=int(np.count_nonzero(~matched_est & near_any)))

@@ -1,0 +1,135 @@
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ekf_fpga_slam.bags import bagio
+from ekf_fpga_slam.bags.bagio import (
+    DetectionFrame,
+    DiagnosticRecord,
+    Estimates,
+    InputBag,
+    LandmarkMap,
+    OdomSeries,
+    PoseSeries,
+)
+from ekf_fpga_slam.errors import BagError
+
+T0 = 1_700_000_000_000_000_000
+
+
+def _inputs() -> InputBag:
+    st = T0 + np.array([0, 10, 10, 20, 30], dtype=np.int64) * 1_000_000
+    odom = OdomSeries(st, np.array([0.1, 0.2, 0.3, 0.4, 0.5]), np.array([0.0, -0.1, 0.1, 0.2, 0.3]))
+    frames = [DetectionFrame.from_range_bearing(T0 + 15_000_000, np.array([1.0, 2.0]),
+                                                np.array([0.1, -0.2]), np.array([3, -1])),
+              DetectionFrame(T0 + 25_000_000, np.zeros((0, 2)), np.zeros(0, dtype=np.int64))]
+    truth = PoseSeries(st, np.stack([np.arange(5.0), np.zeros(5), np.linspace(-3, 3, 5)], 1))
+    tmap = LandmarkMap(np.array([3, 4]), np.array([[1.0, 2.0], [3.0, -4.0]]))
+    return InputBag(odom, frames, truth, tmap)
+
+
+def test_pointcloud2_roundtrip_structured() -> None:
+    pts = np.zeros(4, dtype=[('x', '<f4'), ('y', '<f4'), ('z', '<f4'), ('id', '<i4'),
+                             ('cov_xx', '<f4')])
+    pts['x'] = [1, 2, 3, 4]
+    pts['id'] = [0, -1, 7, 9]
+    msg = bagio.pointcloud2_msg(T0, 'map', pts)
+    assert msg.point_step == 20 and msg.width == 4 and msg.row_step == 80
+    assert [(f.name, f.offset, f.datatype) for f in msg.fields] == [
+        ('x', 0, 7), ('y', 4, 7), ('z', 8, 7), ('id', 12, 5), ('cov_xx', 16, 7)]
+    back = bagio.pointcloud2_array(msg)
+    assert back.dtype.names == pts.dtype.names
+    np.testing.assert_array_equal(back['id'], pts['id'])
+    np.testing.assert_array_equal(back['x'], pts['x'])
+
+
+def test_pointcloud2_rejects_plain_array() -> None:
+    with pytest.raises(BagError, match='must be a 1-D structured array'):
+        bagio.pointcloud2_msg(T0, 'map', np.zeros(3))
+
+
+def test_quaternion_yaw_roundtrip() -> None:
+    for yaw in (-3.1, -1.0, 0.0, 0.5, 3.1):
+        assert bagio.quaternion_yaw(bagio.yaw_quaternion(yaw)) == pytest.approx(yaw)
+
+
+def test_input_bag_roundtrip(tmp_path: Path) -> None:
+    data = _inputs()
+    counts = bagio.write_input_bag(tmp_path / 'b', data, params={'range_std': 0.1, 'v_std': 0.2})
+    assert counts == {'ground_truth/landmarks': 1, 'ground_truth/odom': 5, 'odom': 5,
+                      'landmarks': 2}
+    assert bagio.read_params(tmp_path / 'b' / 'params.yaml') == {'range_std': 0.1,
+                                                                  'v_std': 0.2}
+    topics = bagio.bag_topics(tmp_path / 'b')
+    assert topics['odom'] == ('nav_msgs/msg/Odometry', 5)
+    assert topics['landmarks'] == ('sensor_msgs/msg/PointCloud2', 2)
+    back = bagio.read_input_bag(tmp_path / 'b')
+    np.testing.assert_array_equal(back.odom.stamps, data.odom.stamps)
+    np.testing.assert_array_equal(back.odom.v, data.odom.v)  # order kept at equal stamps
+    np.testing.assert_array_equal(back.odom.omega, data.odom.omega)
+    assert [f.stamp_ns for f in back.frames] == [f.stamp_ns for f in data.frames]
+    np.testing.assert_array_equal(back.frames[0].ids, [3, -1])
+    np.testing.assert_allclose(back.frames[0].ranges, [1.0, 2.0], rtol=1e-6)
+    np.testing.assert_allclose(back.frames[0].bearings, [0.1, -0.2], atol=1e-6)
+    assert back.frames[1].ids.size == 0
+    assert back.truth is not None and back.truth_map is not None
+    np.testing.assert_allclose(back.truth.poses, data.truth.poses, atol=1e-12)  # type: ignore
+    np.testing.assert_array_equal(back.truth_map.ids, [3, 4])
+
+
+def test_bare_mcap_read(tmp_path: Path) -> None:
+    bagio.write_input_bag(tmp_path / 'b', _inputs())
+    mcap = next((tmp_path / 'b').glob('*.mcap'))
+    back = bagio.read_input_bag(mcap)
+    assert len(back.odom) == 5 and len(back.frames) == 2
+    assert bagio.bag_topics(mcap)['odom'][1] == 5
+
+
+def test_estimate_bag_roundtrip(tmp_path: Path) -> None:
+    st = T0 + np.arange(3, dtype=np.int64) * 1_000_000_000
+    cov = np.stack([np.diag([1.0, 2.0, 3.0]) * (k + 1) for k in range(3)])
+    cov[:, 0, 2] = cov[:, 2, 0] = 0.1
+    est = Estimates(PoseSeries(st, np.array([[0, 0, 0], [1, 0, 1], [2, 1, -2.0]]), cov),
+                    final_map=LandmarkMap(np.array([5, 6]), np.array([[1.0, 1.0], [2.0, 2.0]]),
+                                          np.stack([np.eye(2), 2 * np.eye(2)])),
+                    diagnostics=[DiagnosticRecord(int(st[1]), 'accelerator', 0, 'ok',
+                                                  {'emulated_cycles': '123'})])
+    counts = bagio.write_estimate_bag(tmp_path / 'o', est)
+    assert counts == {'slam/pose': 3, 'slam/landmarks': 1, 'slam/path': 1, '/diagnostics': 1}
+    back = bagio.read_estimate_bag(tmp_path / 'o')
+    np.testing.assert_allclose(back.poses.poses, est.poses.poses, atol=1e-12)
+    np.testing.assert_allclose(back.poses.cov, cov)  # type: ignore[arg-type]
+    assert back.final_map is not None and back.final_map.cov is not None
+    np.testing.assert_allclose(back.final_map.cov[1], 2 * np.eye(2))
+    assert back.diagnostics[0].values == {'emulated_cycles': '123'}
+    assert back.map_sizes.tolist() == [2]
+
+
+def test_errors(tmp_path: Path) -> None:
+    with pytest.raises(BagError, match='must exist'):
+        list(bagio.read_bag(tmp_path / 'nope'))
+    (tmp_path / 'empty').mkdir()
+    with pytest.raises(BagError, match=r'must hold metadata\.yaml'):
+        list(bagio.read_bag(tmp_path / 'empty'))
+    bagio.write_input_bag(tmp_path / 'b', _inputs())
+    with pytest.raises(BagError, match='must not exist yet'):
+        bagio.write_input_bag(tmp_path / 'b', _inputs())
+    with pytest.raises(BagError, match="must have messages on 'slam/pose'"):
+        bagio.read_estimate_bag(tmp_path / 'b')
+    with pytest.raises(BagError, match='params file must exist'):
+        bagio.read_params(tmp_path / 'x.yaml')
+    with pytest.raises(BagError, match='log time must be >= 0'):
+        with bagio.BagWriter(tmp_path / 'c') as w:
+            w.write('odom', -1, bagio.odometry_msg(0, 0.0, 0.0))
+
+
+def test_merge_streams_stable() -> None:
+    a = [('a', 1, 0), ('a', 2, 1), ('a', 2, 2)]
+    b = [('b', 0, 0), ('b', 2, 1)]
+    out = list(bagio.merge_streams(a, b))
+    assert [(t, s) for t, s, _ in out] == [('b', 0), ('a', 1), ('a', 2), ('a', 2), ('b', 2)]
+    assert math.isclose(bagio.time_to_ns(bagio.ns_to_time(T0 + 7)), T0 + 7)

@@ -1,0 +1,96 @@
+"""The benchmark: its arithmetic, its search, and the --quick run's JSON."""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from ekf_fpga_slam import bench
+from ekf_fpga_slam.cli import main
+
+
+def test_triangle_bytes_and_bound() -> None:
+    m = 3 + 2 * 12000
+    assert bench.triangle_bytes(12000) == pytest.approx(4 * m * (m + 1))
+    for gb_s in (1.0, 10.0, 48.7, 200.0):
+        n = bench.bound_features(gb_s)
+        budget = gb_s * 1e9 / bench.RATE_HZ
+        assert bench.triangle_bytes(n) <= budget < bench.triangle_bytes(n + 1)
+    assert bench.bound_features(1e-9) == 0
+
+
+@pytest.mark.parametrize('true_max', [0, 7, 1234, 5000, 12000, 20000])
+def test_search_bisects_measured_times(true_max: int) -> None:
+    calls: list[int] = []
+
+    def measure(n: int, repeats: int) -> float:
+        calls.append(n)
+        return 0.05 if n <= true_max else 0.09        # a step at true_max
+
+    s = bench.Search(measure, 1 / 14, limit=16000)
+    for n in (500, 1000, 1800):
+        s.time_at(n)
+    best, note = s.max_features(tolerance=0.0)
+    if true_max >= 16000:
+        assert best == 16000 and 'capped' in note
+    elif true_max == 0:
+        assert best == 0 and note == 'not even one landmark fits'
+    else:
+        assert best == true_max and note == ''
+    assert len(calls) == len(set(calls))               # every n measured once
+    assert len(calls) < 3 + 40
+
+
+def test_search_tolerance_stops_early() -> None:
+    s = bench.Search(lambda n, r: n / 1e6, 1 / 14, limit=1 << 20)
+    s.time_at(1000)
+    best, _ = s.max_features(tolerance=0.05)
+    exact = int(1e6 / 14)
+    assert 0.95 * exact <= best <= exact
+
+
+def test_dense_numpy_iteration_runs() -> None:
+    assert bench.dense_numpy_iteration(20, repeats=2) > 0.0
+
+
+@pytest.fixture(scope='module')
+def quick(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict[str, Any], str]:
+    out = tmp_path_factory.mktemp('bench')
+    rc = main(['bench', '--quick', '--out', str(out)])
+    assert rc == 0
+    return json.loads((Path(out) / 'bench.json').read_text()), str(out)
+
+
+def test_quick_json_has_the_interface_fields(quick: tuple[dict[str, Any], str]) -> None:
+    res, _ = quick
+    mach = res['machine']
+    assert mach['cpu_model'] and mach['cores'] >= 1 and mach['numpy']
+    assert res['bandwidth_gb_s'] > 0.1
+    assert res['bound_features_at_14hz'] == bench.bound_features(res['bandwidth_gb_s'])
+    for name in ('emulate', 'host'):
+        rec = res['backends'][name]
+        assert set(rec['iteration_s']) == {str(n) for n in bench.QUICK_GRID}
+        assert all(math.isfinite(t) and t > 0 for t in rec['iteration_s'].values())
+        assert isinstance(rec['max_features_at_14hz'], int)
+        assert rec['max_features_at_14hz'] >= 0
+        assert rec['over_paper_fpga_1800'] == pytest.approx(rec['max_features_at_14hz'] / 1800)
+        assert rec['achieved_over_bound_features'] is not None
+    assert res['backends']['host']['kernel'] in ('c', 'blas')
+    e = res['end_to_end']
+    assert e['method'].startswith('in-process') or 'replay' in e['method']
+    assert e['landmarks'] > 0 and e['real_time_factor'] > 0
+    assert 0 < e['update_latency_p50_s'] <= e['update_latency_p99_s']
+    assert res['dense_numpy']['iteration_s'] > 0
+    mem = res['memory']
+    assert mem['peak_rss_bytes'] > 0 and mem['ratio_to_covariance'] > 0
+    assert set(res['targets']) >= {'host_max_features_at_14hz', 'peak_rss_over_covariance'}
+    assert res['quick'] is True
+
+
+def test_quick_table_prints(quick: tuple[dict[str, Any], str]) -> None:
+    res, _ = quick
+    text = bench.format_table(res)
+    assert 'bandwidth' in text and 'host' in text and 'emulate' in text

@@ -1,0 +1,83 @@
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ekf_fpga_slam.bags import bagio
+from ekf_fpga_slam.bags.mrclam import load_run, robust_rms, seconds_to_ns
+from ekf_fpga_slam.cli import main
+from ekf_fpga_slam.errors import BagError, ConfigError
+
+
+def _rows(path: Path, cols: int) -> np.ndarray:
+    return np.loadtxt(path, comments='#', ndmin=2)[:, :cols]
+
+
+def test_seconds_to_ns_exact() -> None:
+    assert seconds_to_ns(np.array([1248444187.156])).tolist() == [1248444187156000000]
+
+
+def test_robust_rms_drops_outliers() -> None:
+    res = np.r_[np.tile([-0.1, 0.1], 50), 10.0]
+    assert robust_rms(res) == pytest.approx(0.1)
+
+
+def test_convert_robot1_slice(mrclam6: Path, tmp_path: Path) -> None:
+    out = tmp_path / 'r1'
+    assert main(['convert', 'mrclam', str(mrclam6), '--robot', '1', '--out', str(out),
+                 '--duration', '60']) == 0
+    data = bagio.read_input_bag(out)
+    # the raw rows of the same window
+    od = _rows(mrclam6 / 'Robot1_Odometry.dat', 3)
+    t0 = seconds_to_ns(od[:1, 0])[0]
+    t_end = t0 + 60 * 10**9
+    od_ns = seconds_to_ns(od[:, 0])
+    keep = od_ns <= t_end
+    assert len(data.odom) == int(keep.sum())
+    np.testing.assert_array_equal(data.odom.stamps, od_ns[keep])
+    np.testing.assert_array_equal(data.odom.v, od[keep, 1])           # file order kept
+    ms = _rows(mrclam6 / 'Robot1_Measurement.dat', 4)
+    m_ns = seconds_to_ns(ms[:, 0])
+    win = (m_ns >= t0) & (m_ns <= t_end)
+    bc = _rows(mrclam6 / 'Barcodes.dat', 2).astype(int)
+    lut = dict(zip(bc[:, 1], bc[:, 0], strict=True))
+    subj = np.array([lut.get(int(b), -1) for b in ms[win, 1]])
+    landmark_rows = (subj >= 6)
+    assert np.any(subj < 0) or np.any((subj >= 1) & (subj <= 5))     # something to drop
+    ids = np.concatenate([f.ids for f in data.frames])
+    assert ids.size == int(landmark_rows.sum())
+    assert ids.min() >= 6 and ids.max() <= 20                         # robots, spurious gone
+    # frames: one per distinct stamp of the kept rows, rows grouped
+    assert len(data.frames) == np.unique(m_ns[win][landmark_rows]).size
+    assert len({f.stamp_ns for f in data.frames}) == len(data.frames)
+    assert max(f.ids.size for f in data.frames) > 1
+    f0 = data.frames[0]
+    first = win & (m_ns == f0.stamp_ns)
+    rows = ms[first][np.array([lut.get(int(b), -1) for b in ms[first, 1]]) >= 6]
+    np.testing.assert_allclose(f0.ranges, rows[:, 2], rtol=1e-6)
+    np.testing.assert_allclose(f0.bearings, rows[:, 3], atol=1e-6)
+    # ground truth and params
+    assert data.truth is not None and data.truth_map is not None
+    assert data.truth.stamps[0] <= t0 <= data.truth.stamps[-1]
+    assert sorted(data.truth_map.ids.tolist()) == list(range(6, 21))
+    p = bagio.read_params(out / 'params.yaml')
+    gt = _rows(mrclam6 / 'Robot1_Groundtruth.dat', 4)
+    j = np.searchsorted(seconds_to_ns(gt[:, 0]), t0)
+    assert abs(p['init_x'] - gt[j, 1]) < 0.02 and abs(p['init_y'] - gt[j, 2]) < 0.02
+    assert 0.05 < p['range_std'] < 0.5 and 0.005 <= p['bearing_std'] < 0.1
+    assert p['v_std'] > 0 and p['omega_std'] > 0
+
+
+def test_strip_ids(mrclam6: Path) -> None:
+    run = load_run(mrclam6, 2, strip_ids=True, duration=20)
+    assert all(np.all(f.ids == -1) for f in run.data.frames)
+    assert run.measurement_rows == sum(f.ids.size for f in run.data.frames) > 0
+
+
+def test_errors(mrclam6: Path, tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match=r'robot must be 1\.\.5'):
+        load_run(mrclam6, 6)
+    with pytest.raises(BagError, match='dataset file must exist'):
+        load_run(tmp_path, 1)
