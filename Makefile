@@ -18,7 +18,7 @@ $(BIN)/python:
 $(STAMP): $(BIN)/python requirements.txt requirements-dev.txt constraints.txt setup.py package.xml
 	$(BIN)/pip install -qq --disable-pip-version-check setuptools==68.1.2 wheel==0.42.0
 	$(BIN)/pip install -qq --disable-pip-version-check -r requirements.txt -r requirements-dev.txt -c constraints.txt
-	$(BIN)/pip install -qq --disable-pip-version-check --no-deps --no-build-isolation -e .
+	$(BIN)/pip install -qq --disable-pip-version-check --no-deps --no-build-isolation --config-settings editable_mode=compat -e .
 	touch $(STAMP)
 
 venv: $(STAMP)

@@ -258,7 +258,13 @@ class Reply:
     :ivar new_index: index of the landmark an Augment added, −1 otherwise
     :ivar cycles: emulated cycles of this operation
     :ivar emulated_s: emulated time of this operation [s]
-    :ivar last_applied: highest sequence number applied in this epoch
+    :ivar last_applied: highest sequence number applied in this epoch (0 when the
+        accelerator follows another soft-core epoch)
+    :ivar checkpoint_seq: every operation of this epoch up to this seq is in every
+        checkpoint the accelerator would restore from (0: none); the soft-core may forget
+        the operations up to it
+    :ivar map_generation: how many times the map was cleared by the accelerator's ``reset``
+        service (the soft-core clears its own map when it changes)
     """
 
     seq: int
@@ -278,10 +284,14 @@ class Reply:
     cycles: int = 0
     emulated_s: float = 0.0
     last_applied: int = 0
+    checkpoint_seq: int = 0
+    map_generation: int = 0
 
     def __post_init__(self) -> None:
         """Validate shapes against the read list."""
         k = len(self.read)
+        for name in ('last_applied', 'checkpoint_seq', 'map_generation'):
+            _set(self, name, as_index(name, getattr(self, name)))
         _set(self, 'status', Status(self.status))
         _set(self, 'mu_v', as_array('mu_v', self.mu_v, (3,)))
         _set(self, 'Sigma_vv', as_array('Sigma_vv', self.Sigma_vv, (3, 3)))

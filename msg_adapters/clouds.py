@@ -6,7 +6,7 @@ and ``ndarray.tobytes`` back): no per-point Python.
 from __future__ import annotations
 
 import array
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -14,7 +14,14 @@ import numpy as np
 import numpy.typing as npt
 from sensor_msgs.msg import PointCloud2, PointField
 
-from msg_adapters.errors import FieldError
+from msg_adapters.errors import (
+    FieldError,
+    FieldTypeError,
+    LayoutError,
+    NonFiniteError,
+    RangeError,
+    TooManyPointsError,
+)
 from msg_adapters.stamps import ns_to_stamp, stamp_to_ns
 
 Array = npt.NDArray[np.float64]
@@ -41,52 +48,76 @@ MAP_DTYPE = np.dtype([('x', '<f4'), ('y', '<f4'), ('z', '<f4'), ('id', '<i4'),
 DETECTION_DTYPE = np.dtype([('x', '<f4'), ('y', '<f4'), ('z', '<f4'), ('id', '<i4')])
 
 
-def cloud_to_array(msg: PointCloud2) -> np.ndarray:
+def cloud_to_array(msg: PointCloud2, names: Collection[str] | None = None,
+                   max_points: int | None = None) -> np.ndarray:
     """View a PointCloud2's points as a 1-D numpy structured array (a copy, native order).
 
+    The layout is checked before any point is read: field names unique, each used field of a
+    known datatype with count 1 and inside ``point_step``; ``point_step`` ≥ 1 when there are
+    points, ``row_step`` ≥ ``width * point_step`` and ``data`` exactly ``row_step * height``
+    bytes long.
+
     :param msg: the cloud
+    :param names: read only these fields (others are skipped unchecked); None: all fields
+    :param max_points: refuse a cloud with more than this many points (``width * height``)
     :return: one record per point with the cloud's named fields
-    :raises FieldError: on an unknown datatype, fields not fitting ``point_step``, or
-        ``data`` shorter than ``row_step * height``
+    :raises TooManyPointsError: if ``width * height`` exceeds ``max_points``
+    :raises FieldTypeError: on a repeated field name, an unknown datatype or a count ≠ 1
+    :raises LayoutError: on a field not fitting ``point_step``, ``point_step`` 0,
+        ``row_step`` below ``width * point_step`` or ``data`` not ``row_step * height`` bytes
+    :raises FieldError: if ``msg`` is not a PointCloud2
     """
     if not isinstance(msg, PointCloud2):
         raise FieldError(f'cloud must be a sensor_msgs/msg/PointCloud2, not {type(msg).__name__}')
+    n_w, n_h = int(msg.width), int(msg.height)
+    n = n_w * n_h
+    if max_points is not None and n > max_points:
+        raise TooManyPointsError(f'cloud width * height must be <= max_points_per_frame = '
+                                 f'{max_points}, not {n_w} * {n_h} = {n}')
+    all_names = [f.name for f in msg.fields]
+    if len(set(all_names)) != len(all_names):
+        repeated = sorted({x for x in all_names if all_names.count(x) > 1})
+        raise FieldTypeError(f'cloud field names must be unique, not repeated {repeated!r}')
+    point_step, row_step = int(msg.point_step), int(msg.row_step)
     order = '>' if msg.is_bigendian else '<'
-    names: list[str] = []
+    used: list[str] = []
     formats: list[str] = []
     offsets: list[int] = []
     for f in msg.fields:
+        if names is not None and f.name not in names:
+            continue
         if f.datatype not in _DTYPES:
-            raise FieldError(f'field {f.name!r} datatype must be one of {sorted(_DTYPES)}, '
-                             f'not {f.datatype!r}')
+            raise FieldTypeError(f'field {f.name!r} datatype must be one of {sorted(_DTYPES)}, '
+                                 f'not {f.datatype!r}')
         if f.count != 1:
-            raise FieldError(f'field {f.name!r} count must be 1, not {f.count!r}')
+            raise FieldTypeError(f'field {f.name!r} count must be 1, not {f.count!r}')
         size = np.dtype(_DTYPES[f.datatype]).itemsize
-        if f.offset + size > msg.point_step:
-            raise FieldError(f'field {f.name!r} must fit in point_step = {msg.point_step}, '
-                             f'its offset is {f.offset} and size {size}')
-        names.append(f.name)
+        if f.offset + size > point_step:
+            raise LayoutError(f'field {f.name!r} must fit in point_step = {point_step}, '
+                              f'its offset is {f.offset} and size {size}')
+        used.append(f.name)
         formats.append(order + _DTYPES[f.datatype])
-        offsets.append(f.offset)
-    n_w, n_h = int(msg.width), int(msg.height)
-    n = n_w * n_h
+        offsets.append(int(f.offset))
+    if n > 0 and point_step < 1:
+        raise LayoutError(f'point_step must be >= 1 for {n} points, not {point_step}')
+    if row_step < n_w * point_step:
+        raise LayoutError(f'row_step must be >= width * point_step = {n_w * point_step}, '
+                          f'not {row_step}')
+    n_bytes = len(msg.data)
+    if n_bytes != row_step * n_h:
+        raise LayoutError(f'data must hold row_step * height = {row_step * n_h} bytes, '
+                          f'not {n_bytes}')
+    native = np.dtype({'names': used, 'formats': [np.dtype(f).newbyteorder('=')
+                                                  for f in formats]})
     if n == 0:
-        return np.zeros(0, dtype=np.dtype({'names': names, 'formats': formats}))
-    if msg.row_step < n_w * msg.point_step:
-        raise FieldError(f'row_step must be >= width * point_step = {n_w * msg.point_step}, '
-                         f'not {msg.row_step}')
+        return np.zeros(0, dtype=native)
     raw = np.frombuffer(msg.data, dtype=np.uint8)
-    if raw.size < msg.row_step * n_h:
-        raise FieldError(f'data must hold row_step * height = {msg.row_step * n_h} bytes, '
-                         f'not {raw.size}')
-    rows = raw[:msg.row_step * n_h].reshape(n_h, msg.row_step)[:, :n_w * msg.point_step]
-    dtype = np.dtype({'names': names, 'formats': formats, 'offsets': offsets,
-                      'itemsize': msg.point_step})
+    rows = raw.reshape(n_h, row_step)[:, :n_w * point_step]
+    dtype = np.dtype({'names': used, 'formats': formats, 'offsets': offsets,
+                      'itemsize': point_step})
     points = np.ascontiguousarray(rows).view(dtype).reshape(n)
-    native = np.dtype({'names': names, 'formats': [np.dtype(f).newbyteorder('=')
-                                                   for f in formats]})
     out = np.empty(n, dtype=native)
-    for name in names:
+    for name in used:
         out[name] = points[name]
     return out
 
@@ -151,35 +182,49 @@ def _require(msg: PointCloud2, name: str, datatypes: tuple[int, ...]) -> PointFi
         if f.name == name:
             if f.datatype not in datatypes:
                 want = ' or '.join(_NAMES[d] for d in datatypes)
-                raise FieldError(f'landmarks field {name!r} must be {want}, '
-                                 f'not {_NAMES.get(f.datatype, f.datatype)!r}')
+                raise FieldTypeError(f'landmarks field {name!r} must be {want}, '
+                                     f'not {_NAMES.get(f.datatype, f.datatype)!r}')
             return f
     return None
 
 
-def detections_from_cloud(msg: PointCloud2) -> Detections:
+def detections_from_cloud(msg: PointCloud2, max_points: int | None = None) -> Detections:
     """Read one landmark frame: FLOAT32 ``x``, ``y``, ``z`` and the optional INT32 ``id``.
 
+    Other fields are ignored (not even their datatype is checked).
+
     :param msg: the ``landmarks`` cloud
+    :param max_points: refuse a frame with more points than this (None: no limit)
     :return: the detections (ids all −1 when the cloud has no ``id`` field)
-    :raises FieldError: if x, y or z is missing or not FLOAT32, ``id`` is not INT32, a
-        coordinate is not finite, or an id is below −1
+    :raises FieldTypeError: if x, y or z is missing or not FLOAT32, or ``id`` is not INT32
+    :raises NonFiniteError: if a coordinate (x, y or z) is NaN or ±Inf
+    :raises RangeError: if an id is below −1
+    :raises TooManyPointsError: if the frame holds more than ``max_points`` points
+    :raises LayoutError: if the cloud's sizes disagree with its data (see
+        :func:`cloud_to_array`)
+    :raises StampFieldError: if the header stamp is malformed
     """
+    if not isinstance(msg, PointCloud2):
+        raise FieldError(f'landmarks must be a sensor_msgs/msg/PointCloud2, '
+                         f'not {type(msg).__name__}')
     for name in ('x', 'y', 'z'):
         if _require(msg, name, (PointField.FLOAT32,)) is None:
-            raise FieldError(f'landmarks must have a FLOAT32 field {name!r}, it has '
-                             f'{[f.name for f in msg.fields]}')
+            raise FieldTypeError(f'landmarks must have a FLOAT32 field {name!r}, it has '
+                                 f'{[f.name for f in msg.fields]}')
     has_id = _require(msg, 'id', (PointField.INT32,)) is not None
-    points = cloud_to_array(msg)
+    stamp_ns = stamp_to_ns(msg.header.stamp)
+    wanted = ('x', 'y', 'z', 'id') if has_id else ('x', 'y', 'z')
+    points = cloud_to_array(msg, wanted, max_points)
     xyz = np.stack([points['x'], points['y'], points['z']], axis=1).astype(np.float64)
     bad = np.flatnonzero(~np.all(np.isfinite(xyz), axis=1))
     if bad.size:
-        raise FieldError(f'landmarks points must be finite, not at indices {bad[:10].tolist()}')
+        raise NonFiniteError(f'landmarks points must be finite, not at indices '
+                             f'{bad[:10].tolist()} (first: {xyz[bad[0]].tolist()!r})')
     ids = (points['id'].astype(np.int64) if has_id
            else np.full(points.shape[0], -1, dtype=np.int64))
     if ids.size and ids.min() < -1:
-        raise FieldError(f'landmarks field \'id\' must be >= -1, not {int(ids.min())}')
-    return Detections(stamp_to_ns(msg.header.stamp), msg.header.frame_id, xyz, ids)
+        raise RangeError(f'landmarks field \'id\' must be >= -1, not {int(ids.min())}')
+    return Detections(stamp_ns, msg.header.frame_id, xyz, ids)
 
 
 def detections_to_cloud(stamp_ns: int, frame_id: str, xyz: Array,

@@ -11,7 +11,8 @@ A :class:`~ekf_fpga_slam.protocol.Request` carries the fields ``op`` (an
 :class:`~ekf_fpga_slam.protocol.OpCode`), ``seq``, ``epoch``, ``stamp_sec``,
 ``stamp_nanosec``, ``marginals`` (0/1), ``read`` (k indices), followed by the operation's
 own fields (see :data:`OP_FIELDS`). A :class:`~ekf_fpga_slam.protocol.Reply` carries the
-fields of :data:`REPLY_FIELDS`.
+fields of :data:`REPLY_FIELDS` (a decoder takes the ones of :data:`OPTIONAL_REPLY_FIELDS` as
+0 when they are absent).
 
 Decoding validates everything (labels known and not repeated, sizes matching the data and
 the operation's shapes, integers integral and in range, values finite, a known operation)
@@ -67,7 +68,10 @@ OP_FIELDS: dict[OpCode, tuple[tuple[str, int | None], ...]] = {
 REPLY_FIELDS: tuple[str, ...] = (
     'seq', 'epoch', 'accel_epoch', 'status', 'n_features', 'new_index', 'cycles',
     'last_applied', 'emulated_s', 'error', 'mu_v', 'Sigma_vv', 'read', 'ids', 'mu_f',
-    'Sigma_vf', 'Sigma_ff')
+    'Sigma_vf', 'Sigma_ff', 'checkpoint_seq', 'map_generation')
+
+#: Reply fields a decoder accepts as absent (an older encoder), with their value then.
+OPTIONAL_REPLY_FIELDS: dict[str, int] = {'checkpoint_seq': 0, 'map_generation': 0}
 
 _NS = 1_000_000_000
 
@@ -143,6 +147,8 @@ def reply_to_msg(reply: Reply) -> Float64MultiArray:
         ('mu_f', reply.mu_f.ravel()),
         ('Sigma_vf', reply.Sigma_vf.ravel()),
         ('Sigma_ff', reply.Sigma_ff.ravel()),
+        ('checkpoint_seq', _scalar(reply.checkpoint_seq)),
+        ('map_generation', _scalar(reply.map_generation)),
     ]
     return _pack(fields)
 
@@ -329,6 +335,8 @@ def msg_to_reply(msg: object) -> Reply:
     if len(ids) != k:
         raise FieldError(f"reply field 'ids' must have {k} elements (one per read index), "
                          f'not {len(ids)}')
+    extra = {name: f.int(name) if name in f.slices else default
+             for name, default in OPTIONAL_REPLY_FIELDS.items()}
     kk = f.raw('Sigma_vf').size // 6
     if kk not in (0, k):
         raise FieldError(f"reply field 'Sigma_vf' must have 0 or {6 * k} elements, "
@@ -343,7 +351,8 @@ def msg_to_reply(msg: object) -> Reply:
             Sigma_ff=f.floats('Sigma_ff', (kk, 2, 2)),
             new_index=f.int('new_index', minimum=-1), cycles=f.int('cycles'),
             emulated_s=float(f.floats('emulated_s', (1,))[0]),
-            last_applied=f.int('last_applied'))
+            last_applied=f.int('last_applied'), checkpoint_seq=extra['checkpoint_seq'],
+            map_generation=extra['map_generation'])
     except ProtocolError as exc:
         raise FieldError(f'reply {exc}') from exc
 

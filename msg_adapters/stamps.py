@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from builtin_interfaces.msg import Time
 
-from msg_adapters.errors import FieldError
+from msg_adapters.errors import FieldError, StampFieldError
 
 _NS = 1_000_000_000
 _MAX_SEC = 2 ** 31 - 1
@@ -14,12 +14,12 @@ def stamp_to_ns(stamp: Time) -> int:
 
     :param stamp: the ROS time stamp
     :return: sec * 10⁹ + nanosec
-    :raises FieldError: if nanosec is out of [0, 10⁹) or sec is negative
+    :raises StampFieldError: if nanosec is out of [0, 10⁹) or sec is negative
     """
     if not 0 <= stamp.nanosec < _NS:
-        raise FieldError(f'stamp.nanosec must be in [0, {_NS}), not {stamp.nanosec!r}')
+        raise StampFieldError(f'stamp.nanosec must be in [0, {_NS}), not {stamp.nanosec!r}')
     if stamp.sec < 0:
-        raise FieldError(f'stamp.sec must be >= 0, not {stamp.sec!r}')
+        raise StampFieldError(f'stamp.sec must be >= 0, not {stamp.sec!r}')
     return int(stamp.sec) * _NS + int(stamp.nanosec)
 
 

@@ -1,0 +1,90 @@
+"""End to end: sim → replay through both node processes → recorded MCAP bag → evaluate."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+
+from ekf_fpga_slam.bags.bagio import bag_topics, read_bag
+from ekf_fpga_slam.cli import main as cli
+
+pytestmark = pytest.mark.ros
+
+
+@pytest.fixture(scope='module')
+def small_bag(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    bag = tmp_path_factory.mktemp('sim') / 'world'
+    assert cli(['sim', '--out', str(bag), '--landmarks', '15', '--duration', '8', '--seed', '3',
+                '--rate-hz', '5', '--odom-hz', '20']) == 0
+    return bag
+
+
+def _replay(args: list[str]) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, '-m', 'ekf_fpga_slam.cli', 'replay', *args,
+                           '--quiet', '--timeout', '120'],
+                          capture_output=True, text=True, timeout=300)
+
+
+def test_lossless_replay_processes_every_input_once_and_records_mcap(
+        small_bag: Path, tmp_path: Path, ros_domain: int):
+    inputs = bag_topics(small_bag)
+    n_in = inputs['odom'][1] + inputs['landmarks'][1]
+    out = tmp_path / 'run'
+    proc = _replay([str(small_bag), '--record', str(out)])
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert f"played odom {inputs['odom'][1]}, landmarks {inputs['landmarks'][1]}; " \
+           f'processed {n_in};' in proc.stdout
+    # a rosbag2 directory with MCAP storage, readable by rosbags and by the mcap library
+    assert (out / 'metadata.yaml').is_file()
+    rec = bag_topics(out)
+    for topic in ('slam/pose', 'slam/path', 'slam/landmarks', '/diagnostics'):
+        assert rec[topic][1] > 0, f'{topic} not recorded'
+    with next(out.glob('*.mcap')).open('rb') as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None
+    assert {c.topic for c in summary.channels.values()} >= {'slam/pose', 'slam/landmarks'}
+    # every input produced its estimate: one pose per prediction and per update, in order
+    stamps = [m.msg.header.stamp.sec * 10**9 + m.msg.header.stamp.nanosec
+              for m in read_bag(out, ['slam/pose'])]
+    assert stamps == sorted(stamps)
+    assert len(stamps) >= n_in - 1
+    # the soft-core's own count on /diagnostics agrees
+    processed = None
+    for m in read_bag(out, ['/diagnostics']):
+        for st in m.msg.status:
+            for kv in st.values:
+                if st.name.startswith('softcore_node') and kv.key == 'processed':
+                    processed = int(kv.value)
+    assert processed == n_in
+    report = tmp_path / 'report'
+    assert cli(['evaluate', str(out), '--truth', str(small_bag), '--report', str(report)]) == 0
+    data = json.loads((report / 'report.json').read_text())
+    assert data['pose']['ate_rmse_m'] < 0.2
+    assert data['map']['landmarks_estimated'] == data['map']['landmarks_matched']
+    assert sorted(p.name for p in report.glob('*.png')) == ['accelerator.png', 'errors.png',
+                                                              'map.png']
+
+
+def test_real_time_replay_of_a_bare_mcap_file(small_bag: Path, tmp_path: Path, ros_domain: int):
+    mcap = next(small_bag.glob('*.mcap'))
+    out = tmp_path / 'rt'
+    proc = _replay([str(mcap), '--record', str(out), '--rate', '4',
+                    '--params', str(small_bag / 'params.yaml')])
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    # 8 s of bag at 4x: about 2 s of playback, every input still delivered
+    wall = float(proc.stdout.split(' s wall')[0].rsplit(' ', 1)[-1])
+    assert 1.5 < wall < 20.0
+    assert bag_topics(out)['slam/pose'][1] > 0
+
+
+def test_replay_errors_name_the_problem(tmp_path: Path, small_bag: Path):
+    proc = _replay([str(tmp_path / 'missing'), '--record', str(tmp_path / 'o')])
+    assert proc.returncode == 1
+    assert 'bag must exist' in proc.stderr and 'missing' in proc.stderr
+    proc = _replay([str(small_bag), '--record', str(small_bag)])
+    assert proc.returncode == 1
+    assert 'output bag must not exist yet' in proc.stderr
