@@ -41,6 +41,10 @@
     input_reliability: reliable   # reliable | best_effort
     input_depth: 1000
     input_merge_timeout_s: 0.1
+    reset_on_time_jump: false     # true: a stamp jump back (bag loop) resets the filter
+    max_points_per_frame: 10000   # larger landmarks clouds are refused
+    max_speed: 100.0              # odom |v| above this is refused [m/s]
+    max_yaw_rate: 100.0           # odom |omega| above this is refused [rad/s]
     gate_confidence: 0.99
     new_landmark_confidence: 0.9999
     tentative_hits: 2

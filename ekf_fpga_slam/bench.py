@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import cProfile
+import gc
 import io
 import json
 import math
@@ -532,12 +533,20 @@ b = IterationBench(backend, n)
 b.resize(n)
 t = b.measure(3)
 peak_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-print(json.dumps({'n': n, 'peak_rss_bytes': peak_kb * 1024, 'iteration_s': t}))
+hwm_kb = next((int(l.split()[1]) for l in open('/proc/self/status')
+               if l.startswith('VmHWM')), -1)
+print(json.dumps({'n': n, 'peak_rss_bytes': peak_kb * 1024, 'vm_hwm_bytes': hwm_kb * 1024,
+                  'iteration_s': t}))
 '''
 
 
 def peak_rss(n: int, backend: str = 'host', timeout_s: float = 900.0) -> dict[str, Any]:
     """Peak RSS of a fresh process holding an accelerator with n landmarks.
+
+    ``peak_rss_bytes`` is the child's ``getrusage(RUSAGE_SELF).ru_maxrss``. Linux carries
+    the pre-exec high-water mark of a forked child over the exec, so call this while the
+    parent is small (the bench does it first); ``vm_hwm_bytes`` (/proc/self/status VmHWM,
+    reset by exec) is the cross-check.
 
     :param n: landmarks
     :param backend: accelerator backend
@@ -634,6 +643,9 @@ def run(quick: bool = False, log: Callable[[str], None] = _log,
     repeats = 3 if quick else REPEATS
     out: dict[str, Any] = {'quick': quick, 'rate_hz': RATE_HZ, 'machine': machine_info(),
                            'load_average_start': list(os.getloadavg())}
+    mem_n = 300 if quick else 12000          # first, while this process is small
+    out['memory'] = peak_rss(mem_n, 'host')
+    log(f'peak RSS at {mem_n}: {out["memory"].get("peak_rss_bytes", 0) / 1e9:.2f} GB')
     bw_n = 2000 if quick else 12000
     bw = measure_bandwidth(bw_n, repeats)
     out['bandwidth_gb_s'] = bw['gb_s']
@@ -647,6 +659,7 @@ def run(quick: bool = False, log: Callable[[str], None] = _log,
     backends: dict[str, Any] = {}
     for name, limit in (('host', host_limit), ('emulate', emu_limit)):
         backends[name] = run_backend(name, grid, limit, repeats, 0.05 if quick else 0.01)
+        gc.collect()                              # free that backend's store now
     for rec in backends.values():
         best = rec['max_features_at_14hz']
         rec['achieved_over_bound_features'] = best / bound if bound else None
@@ -694,9 +707,6 @@ def run(quick: bool = False, log: Callable[[str], None] = _log,
     out['end_to_end'] = e2e
     log(f'end to end: {out["end_to_end"]["landmarks"]} landmarks, RTF '
         f'{out["end_to_end"]["real_time_factor"]:.2f}')
-    mem_n = 300 if quick else 12000
-    out['memory'] = peak_rss(mem_n, 'host')
-    log(f'peak RSS at {mem_n}: {out["memory"].get("peak_rss_bytes", 0) / 1e9:.2f} GB')
     if not quick:
         out['emulate_profile_at_1800'] = profile_iteration('emulate', 1800)
     out['targets'] = targets(out)

@@ -20,7 +20,7 @@ from geometry_msgs.msg import (
 from nav_msgs.msg import Odometry, Path
 
 from ekf_fpga_slam.models import motion_model, wrap_angle
-from msg_adapters.errors import FieldError
+from msg_adapters.errors import FieldError, NonFiniteError, RangeError
 from msg_adapters.stamps import ns_to_stamp, stamp_to_ns
 
 Array = npt.NDArray[np.float64]
@@ -130,19 +130,33 @@ def append_path(path: Path, stamp_ns: int, mu_v: Sequence[float] | Array,
     path.header.stamp = ns_to_stamp(stamp_ns)
 
 
-def odometry_input(msg: Odometry) -> tuple[int, float, float]:
+def odometry_input(msg: Odometry, max_speed: float = math.inf,
+                   max_yaw_rate: float = math.inf) -> tuple[int, float, float]:
     """Read the velocity input of an ``odom`` message.
 
     :param msg: the odometry message
+    :param max_speed: refuse |v| above this [m/s]
+    :param max_yaw_rate: refuse |ω| above this [rad/s]
     :return: stamp [ns], v = twist.twist.linear.x [m/s], ω = twist.twist.angular.z [rad/s]
-    :raises FieldError: if v or ω is not finite
+    :raises NonFiniteError: if v or ω is not finite
+    :raises RangeError: if |v| > ``max_speed`` or |ω| > ``max_yaw_rate``
+    :raises StampFieldError: if the header stamp is malformed
+    :raises FieldError: if ``msg`` is not an Odometry
     """
+    if not isinstance(msg, Odometry):
+        raise FieldError(f'odom must be a nav_msgs/msg/Odometry, not {type(msg).__name__}')
     v = float(msg.twist.twist.linear.x)
     w = float(msg.twist.twist.angular.z)
     if not math.isfinite(v):
-        raise FieldError(f'odom twist.twist.linear.x must be finite, not {v!r}')
+        raise NonFiniteError(f'odom twist.twist.linear.x must be finite, not {v!r}')
     if not math.isfinite(w):
-        raise FieldError(f'odom twist.twist.angular.z must be finite, not {w!r}')
+        raise NonFiniteError(f'odom twist.twist.angular.z must be finite, not {w!r}')
+    if abs(v) > max_speed:
+        raise RangeError(f'odom twist.twist.linear.x must be within +-max_speed = '
+                         f'{max_speed} m/s, not {v!r}')
+    if abs(w) > max_yaw_rate:
+        raise RangeError(f'odom twist.twist.angular.z must be within +-max_yaw_rate = '
+                         f'{max_yaw_rate} rad/s, not {w!r}')
     return stamp_to_ns(msg.header.stamp), v, w
 
 

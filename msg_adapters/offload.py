@@ -43,7 +43,16 @@ from ekf_fpga_slam.protocol import (
     Status,
     Update,
 )
-from msg_adapters.errors import FieldError, UnknownOperationError
+from msg_adapters.errors import (
+    FieldError,
+    FieldTypeError,
+    IndexRangeError,
+    LayoutError,
+    NonFiniteError,
+    RangeError,
+    ShapeError,
+    UnknownOperationError,
+)
 
 Array = npt.NDArray[np.float64]
 
@@ -162,7 +171,7 @@ class _Fields:
             raise FieldError(f'{what} must be a std_msgs/msg/Float64MultiArray, '
                              f'not {type(msg).__name__}')
         if msg.layout.data_offset != 0:
-            raise FieldError(f'layout.data_offset must be 0, not {msg.layout.data_offset!r}')
+            raise LayoutError(f'layout.data_offset must be 0, not {msg.layout.data_offset!r}')
         data = np.frombuffer(msg.data, dtype=np.float64) if len(msg.data) else np.zeros(0)
         self.what = what
         self.slices: dict[str, Array] = {}
@@ -170,35 +179,39 @@ class _Fields:
         for dim in msg.layout.dim:
             label = dim.label
             if label in self.slices:
-                raise FieldError(f'{what} field labels must be unique, {label!r} repeats')
+                raise FieldTypeError(f'{what} field labels must be unique, {label!r} repeats')
+            if dim.stride != dim.size:
+                raise LayoutError(f'{what} field {label!r} stride must equal its size '
+                                  f'{dim.size}, not {dim.stride}')
             self.slices[label] = data[start:start + dim.size]
             start += dim.size
         if start != data.size:
-            raise FieldError(f'{what} data must hold the sum of layout.dim sizes = {start} '
+            raise LayoutError(f'{what} data must hold the sum of layout.dim sizes = {start} '
                              f'elements, not {data.size}')
         self.all_finite = bool(np.isfinite(data).all())
 
     def check_labels(self, allowed: set[str]) -> None:
         extra = sorted(set(self.slices) - allowed)
         if extra:
-            raise FieldError(f'{self.what} fields must be among {sorted(allowed)}, '
+            raise FieldTypeError(f'{self.what} fields must be among {sorted(allowed)}, '
                              f'not {extra!r}')
 
     def raw(self, name: str) -> Array:
         try:
             return self.slices[name]
         except KeyError:
-            raise FieldError(f'{self.what} must have the field {name!r}; it has '
+            raise FieldTypeError(f'{self.what} must have the field {name!r}; it has '
                              f'{list(self.slices)}') from None
 
     def floats(self, name: str, shape: tuple[int, ...]) -> Array:
         a = self.raw(name)
         size = math.prod(shape)
         if a.size != size:
-            raise FieldError(f'{self.what} field {name!r} must have {size} elements '
+            raise ShapeError(f'{self.what} field {name!r} must have {size} elements '
                              f'(shape {shape}), not {a.size}')
         if not self.all_finite and not np.all(np.isfinite(a)):
-            raise FieldError(f'{self.what} field {name!r} must be finite, not {a.tolist()!r}')
+            raise NonFiniteError(f'{self.what} field {name!r} must be finite, '
+                                 f'not {a.tolist()!r}')
         return a.reshape(shape).copy()
 
     def ints(self, name: str, *, minimum: int = 0) -> tuple[int, ...]:
@@ -212,17 +225,17 @@ class _Fields:
             in_range = integral and bool(a.min() >= minimum and a.max() < MAX_EXACT_INT)
             vals = a.tolist()
         if not integral:
-            raise FieldError(f'{self.what} field {name!r} must hold integers, '
+            raise RangeError(f'{self.what} field {name!r} must hold integers, '
                              f'not {a.tolist()!r}')
         if not in_range:
-            raise FieldError(f'{self.what} field {name!r} must hold integers in '
+            raise RangeError(f'{self.what} field {name!r} must hold integers in '
                              f'[{minimum}, 2**53), not {a.tolist()!r}')
         return tuple(int(v) for v in vals)
 
     def int(self, name: str, *, minimum: int = 0) -> int:
         values = self.ints(name, minimum=minimum)
         if len(values) != 1:
-            raise FieldError(f'{self.what} field {name!r} must have 1 element, '
+            raise ShapeError(f'{self.what} field {name!r} must have 1 element, '
                              f'not {len(values)}')
         return values[0]
 
@@ -285,21 +298,21 @@ def msg_to_request(msg: object, *, max_index: int | None = None) -> Request:
     sec = f.int('stamp_sec')
     nsec = f.int('stamp_nanosec')
     if nsec >= _NS:
-        raise FieldError(f"request field 'stamp_nanosec' must be < {_NS}, not {nsec!r}")
+        raise RangeError(f"request field 'stamp_nanosec' must be < {_NS}, not {nsec!r}")
     marginals = f.int('marginals')
     if marginals > 1:
-        raise FieldError(f"request field 'marginals' must be 0 or 1, not {marginals!r}")
+        raise RangeError(f"request field 'marginals' must be 0 or 1, not {marginals!r}")
     read = f.ints('read')
     try:
         op = _operation(code, f)
         if max_index is not None:
             index = getattr(op, 'index', None)
             if index is not None and index >= max_index:
-                raise FieldError(f"request field 'index' must be < {max_index}, "
+                raise IndexRangeError(f"request field 'index' must be < {max_index}, "
                                  f'not {index!r}')
             bad = [i for i in read if i >= max_index]
             if bad:
-                raise FieldError(f"request field 'read' must hold indices < {max_index}, "
+                raise IndexRangeError(f"request field 'read' must hold indices < {max_index}, "
                                  f'not {bad!r}')
         return Request(seq=seq, epoch=epoch, op=op, read=read, marginals=bool(marginals),
                        stamp_ns=sec * _NS + nsec)
@@ -320,11 +333,11 @@ def msg_to_reply(msg: object) -> Reply:
     try:
         status = Status(status_code)
     except ValueError:
-        raise FieldError(f"reply field 'status' must be one of {[s.value for s in Status]}, "
+        raise RangeError(f"reply field 'status' must be one of {[s.value for s in Status]}, "
                          f'not {status_code!r}') from None
     err_bytes = f.ints('error')
     if any(b > 255 for b in err_bytes):
-        raise FieldError(f"reply field 'error' must hold bytes 0..255, not {err_bytes!r}")
+        raise RangeError(f"reply field 'error' must hold bytes 0..255, not {err_bytes!r}")
     try:
         error = bytes(err_bytes).decode('utf-8')
     except UnicodeDecodeError as exc:
@@ -333,13 +346,13 @@ def msg_to_reply(msg: object) -> Reply:
     k = len(read)
     ids = f.ints('ids', minimum=-1)
     if len(ids) != k:
-        raise FieldError(f"reply field 'ids' must have {k} elements (one per read index), "
+        raise ShapeError(f"reply field 'ids' must have {k} elements (one per read index), "
                          f'not {len(ids)}')
     extra = {name: f.int(name) if name in f.slices else default
              for name, default in OPTIONAL_REPLY_FIELDS.items()}
     kk = f.raw('Sigma_vf').size // 6
     if kk not in (0, k):
-        raise FieldError(f"reply field 'Sigma_vf' must have 0 or {6 * k} elements, "
+        raise ShapeError(f"reply field 'Sigma_vf' must have 0 or {6 * k} elements, "
                          f"not {f.raw('Sigma_vf').size}")
     try:
         return Reply(

@@ -5,20 +5,31 @@ It applies the offload protocol's operations (ekf_fpga_slam.protocol) to the
 (index range, capacity, finiteness in the configured precision, S positive definite) before
 anything of the state is written, builds its :class:`~ekf_fpga_slam.accelerator.schedule.
 Schedule`, lets the functional backend compute the results and the timing model time the
-same schedule. :meth:`Accelerator.handle` adds the channel's sequencing on top.
+same schedule. :meth:`Accelerator.handle` adds the channel's sequencing on top: every
+operation is applied exactly once (a resend of the last applied request is answered with
+its original reply, read blocks included; older resends get a DUPLICATE reply the
+soft-core ignores; a gap is refused as OUT_OF_ORDER with ``last_applied`` so the soft-core
+can re-send what is missing). Optionally it checkpoints its state
+(:mod:`~ekf_fpga_slam.accelerator.checkpoint`) every K operations and restores the newest
+valid checkpoint on start, and checks the covariance's numerical health
+(:mod:`~ekf_fpga_slam.accelerator.health`) every K operations.
 
 This is what ``accelerator_node`` and the soft-core call; it never imports rclpy.
 """
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
 
 from ekf_fpga_slam.accelerator.backend import invert, make_backend
+from ekf_fpga_slam.accelerator.checkpoint import CheckpointDir, CheckpointInfo, SequenceState
 from ekf_fpga_slam.accelerator.config import R_DIM, S_DIM, AcceleratorConfig
+from ekf_fpga_slam.accelerator.health import HealthConfig, HealthMonitor, HealthReport
 from ekf_fpga_slam.accelerator.schedule import (
     Schedule,
     augment_schedule,
@@ -32,6 +43,8 @@ from ekf_fpga_slam.accelerator.store import BankedStore, FloatArray, idx
 from ekf_fpga_slam.accelerator.timing import OpReport, time_schedule
 from ekf_fpga_slam.errors import (
     CapacityError,
+    CheckpointError,
+    ConfigError,
     EkfSlamError,
     NumericalError,
     StateError,
@@ -84,6 +97,26 @@ def _check_psd(name: str, M: Array) -> None:
         raise NumericalError(f'{name} must be positive semi-definite, not {M.tolist()!r}')
 
 
+def same_request(a: Request, b: Request | None) -> bool:
+    """Whether ``b`` is a resend of ``a``: same seq, epoch, stamp, read list and operation.
+
+    :param a: a request
+    :param b: another request (None: never the same)
+    :return: True when every field is equal (arrays element-wise)
+    """
+    if b is None or (a.seq, a.epoch, a.stamp_ns, a.read, a.marginals) != (
+            b.seq, b.epoch, b.stamp_ns, b.read, b.marginals) or type(a.op) is not type(b.op):
+        return False
+    for f in dataclasses.fields(a.op):
+        x, y = getattr(a.op, f.name), getattr(b.op, f.name)
+        if isinstance(x, np.ndarray):
+            if not np.array_equal(x, y):
+                return False
+        elif x != y:
+            return False
+    return True
+
+
 class Accelerator:
     """The emulated FPGA EKF accelerator.
 
@@ -92,25 +125,68 @@ class Accelerator:
     :param Sigma_vv: initial pose covariance (3, 3), symmetric positive definite
     :param accel_epoch: this accelerator's epoch (default: derived from the clock, so a
         restarted accelerator answers with a new one)
-    :raises ConfigError: if the backend cannot be loaded
+    :param checkpoints: where to checkpoint (None: never); the newest valid checkpoint
+        there is restored now (refused files are listed in ``checkpoints.refused``)
+    :param checkpoint_every_ops: checkpoint after every this many sequenced requests
+        (0: only when :meth:`checkpoint` is called)
+    :param health: numerical health checks (None: the defaults of HealthConfig)
+    :raises ConfigError: if the backend cannot be loaded, or checkpoints are asked of the
+        host backend (its covariance does not live in the banked store)
     :raises NumericalError: if Sigma_vv is not positive definite
     """
 
     def __init__(self, config: AcceleratorConfig, mu_v: Array, Sigma_vv: Array, *,
-                 accel_epoch: int | None = None) -> None:
-        """Allocate the store and load the initial pose."""
+                 accel_epoch: int | None = None, checkpoints: CheckpointDir | None = None,
+                 checkpoint_every_ops: int = 0, health: HealthConfig | None = None) -> None:
+        """Allocate the store, load the initial pose, restore a checkpoint if any."""
         self.config = config
         self.store = BankedStore(config)
         self.backend = make_backend(config)
         self.ids: npt.NDArray[np.int64] = np.full(config.capacity, -1, dtype=np.int64)
-        self._accel_epoch = int(time.time()) & 0x7FFFFFFF if accel_epoch is None \
+        self._accel_epoch = time.time_ns() // 1_000_000 & 0x7FFFFFFF if accel_epoch is None \
             else int(accel_epoch)
         self._epoch: int | None = None
         self._last = 0
+        self._last_reply: Reply | None = None
+        self._last_request: Request | None = None
+        self._generation = 0
+        self._reset_notice = False
+        self._init = (np.array(mu_v, dtype=np.float64), np.array(Sigma_vv, dtype=np.float64))
+        if isinstance(checkpoint_every_ops, bool) or not isinstance(checkpoint_every_ops, int) \
+                or checkpoint_every_ops < 0:
+            raise ConfigError(f'checkpoint_every_ops must be an integer >= 0, '
+                              f'not {checkpoint_every_ops!r}')
+        if checkpoints is not None and self.backend.name == 'host':
+            raise ConfigError("checkpoints need the 'emulate' or 'reference' backend (the "
+                              "host backend keeps Σ outside the banked store), not 'host'")
+        self.checkpoints = checkpoints
+        self.checkpoint_every_ops = checkpoint_every_ops
+        self._since_checkpoint = 0
+        self._checkpoint_seq = 0
+        self.last_checkpoint_s = time.monotonic()
+        self.health = HealthMonitor(health)
+        self.capacity_refused = 0
+        #: whether the last :meth:`handle` answered a resend with the stored reply
+        self.answered_resend = False
+        self.restored: CheckpointInfo | None = None
         self.last_report: OpReport | None = None
         self.last_predict: OpReport | None = None
         self.last_update: OpReport | None = None
         self.apply(Reset(mu_v, Sigma_vv))
+        if checkpoints is not None:
+            self._restore(checkpoints)
+
+    def _restore(self, checkpoints: CheckpointDir) -> None:
+        out = checkpoints.restore(self.store, self.ids)
+        if out is None:
+            return
+        info, seq = out
+        self.restored = info
+        self._epoch, self._last, self._generation = seq.epoch, seq.last_applied, \
+            seq.map_generation
+        self._last_reply = seq.last_reply
+        self._last_request = seq.last_request
+        self._checkpoint_seq = checkpoints.safe_seq(self._epoch)
 
     # -- state ------------------------------------------------------------------------------
     @property
@@ -132,6 +208,21 @@ class Accelerator:
     def epoch(self) -> int | None:
         """The soft-core epoch currently followed (None before the first request)."""
         return self._epoch
+
+    @property
+    def map_generation(self) -> int:
+        """How many times :meth:`service_reset` cleared the map."""
+        return self._generation
+
+    @property
+    def checkpoint_seq(self) -> int:
+        """Seq (of the current epoch) that every retained checkpoint covers (0: none)."""
+        return self._checkpoint_seq
+
+    @property
+    def health_ok(self) -> bool:
+        """Whether the covariance never needed a repair and never was found non-finite."""
+        return self.health.stats.problems == 0
 
     def pose(self) -> tuple[Array, Array]:
         """Read μ_v and Σ_vv (counted as 'read' traffic).
@@ -293,46 +384,151 @@ class Accelerator:
         """Apply a request in sequence and answer it.
 
         Within one soft-core epoch only seq == last_applied + 1 is applied; a request of a
-        new epoch with seq 1 restarts the count. seq ≤ last_applied → DUPLICATE (not
-        re-applied), a gap → OUT_OF_ORDER; an invalid operation → REJECTED (CAPACITY when
+        new epoch with seq 1 restarts the count. A resend of seq == last_applied is answered
+        with the reply it got (read blocks included), without applying anything; older
+        resends → DUPLICATE (no read blocks: the soft-core has consumed their replies); a
+        gap → OUT_OF_ORDER with ``last_applied`` (0 for an epoch not followed) so the
+        soft-core re-sends what is missing. An invalid operation → REJECTED (CAPACITY when
         the store is full) with the error text and the state untouched. A rejected request
-        still consumes its sequence number (its outcome is final; a resend is DUPLICATE).
+        still consumes its sequence number (its outcome is final). After the
+        :meth:`service_reset`, the next request is refused (REJECTED, seq consumed) with
+        the new ``map_generation``, so the soft-core clears its map before going on.
 
         :param request: the request
         :return: the reply
         """
+        if request.epoch == self._epoch and request.seq == self._last \
+                and self._last_reply is not None and self._last_reply.seq == request.seq \
+                and self._last_reply.epoch == request.epoch \
+                and same_request(request, self._last_request):
+            self.answered_resend = True
+            return self._last_reply
+        self.answered_resend = False
         if request.epoch != self._epoch:
             if request.seq != 1:
                 return self._reply(request, Status.OUT_OF_ORDER,
                                    f'seq must be 1 for a new epoch {request.epoch}, '
                                    f'not {request.seq}')
             self._epoch, self._last = request.epoch, 0
+            self._checkpoint_seq = 0
         if request.seq <= self._last:
             return self._reply(request, Status.DUPLICATE,
                                f'seq must be > {self._last}, not {request.seq} (duplicate)')
         if request.seq != self._last + 1:
             return self._reply(request, Status.OUT_OF_ORDER,
                                f'seq must be {self._last + 1}, not {request.seq}')
-        try:
-            n_after = self._n_after(request.op)
-            bad = [i for i in request.read if i >= n_after]
-            if bad:
-                raise StateError(f'read index must be < {n_after}, not {bad[0]!r}')
-            result = self.apply(request.op)
-        except CapacityError as exc:
-            self._last = request.seq
-            return self._reply(request, Status.CAPACITY, str(exc))
-        except EkfSlamError as exc:
-            self._last = request.seq
-            return self._reply(request, Status.REJECTED, str(exc))
+        result: OpResult | None = None
+        if self._reset_notice:
+            self._reset_notice = False
+            status, error = Status.REJECTED, (
+                f'map reset by the reset service (map_generation {self._generation}): the '
+                f'soft-core must clear its map; request {request.seq} not applied')
+        else:
+            try:
+                n_after = self._n_after(request.op)
+                bad = [i for i in request.read if i >= n_after]
+                if bad:
+                    raise StateError(f'read index must be < {n_after}, not {bad[0]!r}')
+                result = self.apply(request.op)
+                status, error = Status.OK, ''
+            except CapacityError as exc:
+                self.capacity_refused += 1
+                status, error = Status.CAPACITY, str(exc)
+            except EkfSlamError as exc:
+                status, error = Status.REJECTED, str(exc)
         self._last = request.seq
-        return self._reply(request, Status.OK, '', result)
+        if result is not None and self.health.due(request.seq):
+            self.check_health()
+        reply = self._reply(request, status, error, result)
+        self._last_reply = reply
+        self._last_request = request
+        self._since_checkpoint += 1
+        if self.checkpoints is not None and self.checkpoint_every_ops \
+                and self._since_checkpoint >= self.checkpoint_every_ops:
+            self.checkpoint()
+            reply = self._last_reply
+        return reply
+
+    # -- reliability ------------------------------------------------------------------------
+    def check_health(self, *, sweep: bool | None = None) -> HealthReport | None:
+        """Check (and repair) the covariance's diagonal blocks now (see health.py).
+
+        :param sweep: force or skip the whole-matrix symmetry sweep (None: on schedule)
+        :return: the report, or None for the host backend (Σ is not in the banked store)
+        """
+        if self.backend.name == 'host':
+            return None
+        return self.health.run(self.store.Sigma, self.store.dim, sweep=sweep)
+
+    def sequence_state(self) -> SequenceState:
+        """Return the channel state a checkpoint saves.
+
+        :return: epoch, last_applied, map_generation, the last reply
+        """
+        return SequenceState(self._epoch, self._last, self._generation, self._last_reply,
+                             self._last_request)
+
+    def checkpoint(self) -> CheckpointInfo | None:
+        """Write a checkpoint now (when a checkpoint directory is configured).
+
+        The reply of the last request is updated to carry the new ``checkpoint_seq``.
+
+        :return: the new file's header, or None without a checkpoint directory
+        :raises CheckpointError: if the file cannot be written
+        """
+        if self.checkpoints is None:
+            return None
+        info = self.checkpoints.write(self.store, self.ids, self.sequence_state(),
+                                      self._accel_epoch)
+        self._since_checkpoint = 0
+        self.last_checkpoint_s = time.monotonic()
+        self._checkpoint_seq = self.checkpoints.safe_seq(self._epoch)
+        if self._last_reply is not None:
+            self._last_reply = dataclasses.replace(self._last_reply,
+                                                   checkpoint_seq=self._checkpoint_seq)
+        return info
+
+    @property
+    def uncheckpointed_ops(self) -> int:
+        """Sequenced requests handled since the last checkpoint."""
+        return self._since_checkpoint
+
+    def maybe_checkpoint(self, period_s: float, now_s: float | None = None) -> bool:
+        """Checkpoint when requests were handled and ``period_s`` passed since the last one.
+
+        :param period_s: the period [s] (≤ 0: never by time)
+        :param now_s: the monotonic time (default: now)
+        :return: whether a checkpoint was written
+        :raises CheckpointError: if the file cannot be written
+        """
+        now = time.monotonic() if now_s is None else now_s
+        if self.checkpoints is None or period_s <= 0 or self._since_checkpoint == 0 \
+                or now - self.last_checkpoint_s < period_s:
+            return False
+        self.checkpoint()
+        return True
+
+    def service_reset(self) -> None:
+        """Clear the map and restart from the initial pose (the node's ``reset`` service).
+
+        The sequence state is kept; ``map_generation`` grows and the next request is refused
+        so the soft-core learns of the reset (see :meth:`handle`). A checkpoint is written
+        at once when checkpoints are configured, so a restart cannot bring the old map back.
+
+        :raises CheckpointError: if that checkpoint cannot be written
+        """
+        self.apply(Reset(*self._init))
+        self._generation += 1
+        self._reset_notice = True
+        if self.checkpoints is not None:
+            self.checkpoint()
 
     def _reply(self, request: Request, status: Status, error: str,
                result: OpResult | None = None) -> Reply:
         mu_v, Svv = self.pose()
         read: tuple[int, ...] = request.read if result is not None else ()
         mu_f, vf, ff, _ = self.landmark_blocks(read, request.marginals)
+        ours = request.epoch == self._epoch
         return Reply(
             seq=request.seq, epoch=request.epoch, accel_epoch=self._accel_epoch,
             status=status, error=error, n_features=self.n_features, mu_v=mu_v,
@@ -341,4 +537,22 @@ class Accelerator:
             new_index=result.new_index if result is not None else -1,
             cycles=result.report.cycles if result is not None else 0,
             emulated_s=result.report.time_s if result is not None else 0.0,
-            last_applied=self._last)
+            last_applied=self._last if ours else 0,
+            checkpoint_seq=self._checkpoint_seq if ours else 0,
+            map_generation=self._generation)
+
+
+def open_checkpoints(directory: str | Path, keep: int = 3) -> CheckpointDir | None:
+    """Return the checkpoint directory of a parameter value ('' = checkpoints off).
+
+    :param directory: path, or '' for none
+    :param keep: files retained
+    :return: the directory, or None
+    :raises CheckpointError: if it cannot be created
+    """
+    if not str(directory):
+        return None
+    return CheckpointDir(Path(directory), keep)
+
+
+__all__ = ['Accelerator', 'CheckpointError', 'OpResult', 'open_checkpoints']

@@ -8,6 +8,11 @@ either has a message queued (necessarily not earlier) or has already delivered o
 stamp at or after it (its watermark). A stream that stays silent would hold the others
 forever, so a message that has waited ``timeout_s`` (wall clock) is released anyway. Equal
 stamps keep their arrival order.
+
+Time jumps: every message carries a ``timeline`` (0 unless given), the number of times its
+stream's clock has jumped back. Messages are ordered by (timeline, stamp), so after a bag
+loops, the messages of the old timeline that are still held (or still in flight on the other
+topic) are released before any message of the new one.
 """
 from __future__ import annotations
 
@@ -24,6 +29,7 @@ T = TypeVar('T')
 
 @dataclass(order=True)
 class _Entry(Generic[T]):
+    timeline: int
     stamp_ns: int
     order: int
     stream: str = field(compare=False)
@@ -48,7 +54,7 @@ class StampMerger(Generic[T]):
         self.timeout_s = float(timeout_s)
         self._heap: list[_Entry[T]] = []
         self._queued = dict.fromkeys(streams, 0)
-        self._watermark: dict[str, int | None] = dict.fromkeys(streams, None)
+        self._watermark: dict[str, tuple[int, int] | None] = dict.fromkeys(streams, None)
         self._order = itertools.count()
         self.released_by_timeout = 0
 
@@ -56,29 +62,33 @@ class StampMerger(Generic[T]):
         """Return the number of messages held."""
         return len(self._heap)
 
-    def push(self, stream: str, stamp_ns: int, item: T, now_s: float) -> None:
+    def push(self, stream: str, stamp_ns: int, item: T, now_s: float,
+             timeline: int = 0) -> None:
         """Queue a message.
 
         :param stream: its stream
         :param stamp_ns: its stamp [ns]
         :param item: the payload
         :param now_s: the current wall-clock time [s]
+        :param timeline: its stream's time-jump count (ordered before the stamp)
         :raises ConfigError: for an unknown stream
         """
         if stream not in self._queued:
             raise ConfigError(f'stream must be one of {list(self._queued)}, not {stream!r}')
-        heapq.heappush(self._heap, _Entry(int(stamp_ns), next(self._order), stream, now_s, item))
+        key = (int(timeline), int(stamp_ns))
+        heapq.heappush(self._heap, _Entry(key[0], key[1], next(self._order), stream, now_s,
+                                          item))
         self._queued[stream] += 1
         mark = self._watermark[stream]
-        if mark is None or stamp_ns > mark:
-            self._watermark[stream] = int(stamp_ns)
+        if mark is None or key > mark:
+            self._watermark[stream] = key
 
     def _safe(self, head: _Entry[T]) -> bool:
         for name, count in self._queued.items():
             if name == head.stream or count > 0:
                 continue  # a queued message of another stream is not earlier than head
             mark = self._watermark[name]
-            if mark is None or mark < head.stamp_ns:
+            if mark is None or mark < (head.timeline, head.stamp_ns):
                 return False
         return True
 

@@ -7,9 +7,9 @@ check (a duplicate is never applied twice, a gap is refused); the server only ad
 * validation of the message (``msg_adapters.offload``): a malformed request is counted and
   answered with ``Status.REJECTED`` when its ``seq``/``epoch`` are readable; the
   accelerator's state is not touched;
-* the answer to a resend: when the accelerator reports a request as a duplicate of the last
-  one it applied, the original reply is sent again (so a soft-core whose reply was lost
-  gets what it needs), still without applying anything;
+* counting resends: the accelerator answers a resend of the last applied request with its
+  original reply (read blocks included, nothing applied); older resends get DUPLICATE;
+* pause: while paused, requests are queued unanswered and applied in order on resume;
 * per-iteration accounting: an iteration is every operation of one input (same
   ``stamp_ns`` and epoch): emulated cycles and time, host compute time, FLOPs per equation,
   bytes per bank, and the real-time margin at the configured rate.
@@ -17,7 +17,7 @@ check (a duplicate is never applied twice, a gap is refused); the server only ad
 from __future__ import annotations
 
 import time
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -26,7 +26,7 @@ from std_msgs.msg import Float64MultiArray
 
 from ekf_fpga_slam.accelerator.machine import Accelerator
 from ekf_fpga_slam.protocol import Reply, Request, Status
-from msg_adapters.errors import AdapterError
+from msg_adapters.errors import AdapterError, reason_of
 from msg_adapters.offload import msg_to_request, reply_to_msg, request_header
 
 
@@ -102,6 +102,12 @@ def _flops_order(key: str) -> tuple[int, str]:
     return (int(key), '') if key.isdigit() else (10 ** 6, key)
 
 
+#: Reasons a malformed request is counted under (``requests_malformed_<reason>``).
+MALFORMED_REASONS: tuple[str, ...] = (
+    'unknown_op', 'bad_fields', 'bad_layout', 'bad_shape', 'nonfinite', 'out_of_range',
+    'index_out_of_range', 'invalid')
+
+
 @dataclass
 class ServerStats:
     """Counters of the offload channel (accelerator side)."""
@@ -115,15 +121,22 @@ class ServerStats:
     capacity: int = 0
     malformed: int = 0
     unanswerable: int = 0
+    dropped_while_paused: int = 0
     last_error: str = ''
+    malformed_by_reason: Counter[str] = field(default_factory=Counter)
 
     def values(self) -> dict[str, object]:
         """Return the counters as diagnostic key/values.
 
-        :return: key → value
+        :return: key → value (``requests_malformed_<reason>`` for every reason)
         """
-        return {f'requests_{k}' if k != 'last_error' else k: v
-                for k, v in self.__dict__.items()}
+        out: dict[str, object] = {f'requests_{k}' if k != 'last_error' else k: v
+                                  for k, v in self.__dict__.items()
+                                  if k != 'malformed_by_reason'}
+        by = self.malformed_by_reason
+        for r in [*MALFORMED_REASONS, *sorted(set(by) - set(MALFORMED_REASONS))]:
+            out[f'requests_malformed_{r}'] = by[r]
+        return out
 
 
 class OffloadServer:
@@ -131,9 +144,11 @@ class OffloadServer:
 
     :param accelerator: the emulated accelerator (it owns the state and the seq check)
     :param rate_hz: the target iteration rate for the real-time margin
+    :param max_held: requests queued at most while paused (the oldest are dropped beyond)
     """
 
-    def __init__(self, accelerator: Accelerator, rate_hz: float) -> None:
+    def __init__(self, accelerator: Accelerator, rate_hz: float, max_held: int = 10_000
+                 ) -> None:
         """Wrap an accelerator."""
         self.accelerator = accelerator
         self.rate_hz = rate_hz
@@ -142,6 +157,8 @@ class OffloadServer:
         self._open: Iteration | None = None
         self.finished: list[Iteration] = []
         self.dirty = True
+        self._paused = False
+        self._held: deque[object] = deque(maxlen=max_held)
 
     # -- requests ------------------------------------------------------------------------
     def _state_reply(self, seq: int, epoch: int, status: Status, error: str) -> Reply:
@@ -150,17 +167,51 @@ class OffloadServer:
                      status=status, error=error, n_features=self.accelerator.n_features,
                      mu_v=mu_v, Sigma_vv=Sigma_vv, last_applied=self.accelerator.last_applied)
 
+    # -- pause ---------------------------------------------------------------------------
+    @property
+    def paused(self) -> bool:
+        """Whether requests are queued instead of applied."""
+        return self._paused
+
+    @property
+    def held(self) -> int:
+        """Requests queued while paused."""
+        return len(self._held)
+
+    def pause(self) -> None:
+        """Stop applying requests: queue them (unanswered) until :meth:`resume`."""
+        self._paused = True
+
+    def resume(self) -> list[Float64MultiArray]:
+        """Apply the queued requests in arrival order and return their replies.
+
+        :return: the reply messages (the unanswerable ones left out)
+        """
+        self._paused = False
+        out: list[Float64MultiArray] = []
+        while self._held:
+            reply = self.handle_msg(self._held.popleft())
+            if reply is not None:
+                out.append(reply)
+        return out
+
     def handle_msg(self, msg: object) -> Float64MultiArray | None:
-        """Decode, apply and answer one request message.
+        """Decode, apply and answer one request message (queue it while paused).
 
         :param msg: the ``accelerator/request`` message
-        :return: the reply message, or None for a request too broken to answer
+        :return: the reply message, or None for a request too broken to answer or held
         """
+        if self._paused:
+            if len(self._held) == self._held.maxlen:
+                self.stats.dropped_while_paused += 1   # the soft-core re-sends on timeout
+            self._held.append(msg)
+            return None
         self.stats.received += 1
         try:
             request = msg_to_request(msg, max_index=self.accelerator.config.capacity)
         except AdapterError as exc:
             self.stats.malformed += 1
+            self.stats.malformed_by_reason[reason_of(exc)] += 1
             self.stats.last_error = str(exc)
             header = request_header(msg)
             if header is None:
@@ -180,6 +231,11 @@ class OffloadServer:
         reply = self.accelerator.handle(request)
         host_s = time.perf_counter() - t0
         status = reply.status
+        if self.accelerator.answered_resend:
+            # a resend of the last applied request: its original reply, nothing applied
+            self.stats.duplicates += 1
+            self.stats.resent_replies += 1
+            return reply
         if status == Status.OK:
             self.stats.applied += 1
             self._last_ok = reply
@@ -187,10 +243,6 @@ class OffloadServer:
             self._account(request, reply, host_s)
         elif status == Status.DUPLICATE:
             self.stats.duplicates += 1
-            last = self._last_ok
-            if last is not None and (last.seq, last.epoch) == (request.seq, request.epoch):
-                self.stats.resent_replies += 1
-                reply = last
         elif status == Status.OUT_OF_ORDER:
             self.stats.out_of_order += 1
         elif status == Status.CAPACITY:

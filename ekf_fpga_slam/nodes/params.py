@@ -161,6 +161,17 @@ SPECS: tuple[ParamSpec, ...] = (
               0.001, 60.0, nodes=frozenset({_S})),
     ParamSpec('input_depth', 1000, 'history depth of the odom and landmarks subscriptions',
               1, 1_000_000, read_only=True, nodes=frozenset({_S})),
+    # softcore_node: input validation (docs/input_validation.md)
+    ParamSpec('reset_on_time_jump', False, 'when an input topic\'s stamps jump back (a bag '
+              'looping): true resets the filter (accelerator Reset, maps cleared, initial '
+              'pose) and carries on from the new stamps; false refuses those inputs',
+              nodes=frozenset({_S})),
+    ParamSpec('max_points_per_frame', 10_000, 'a landmarks cloud with more points '
+              '(width * height) is refused', 1, 10_000_000, nodes=frozenset({_S})),
+    ParamSpec('max_speed', 100.0, 'an odom message with |twist.linear.x| above this is '
+              'refused [m/s]', 0.001, 1e6, nodes=frozenset({_S})),
+    ParamSpec('max_yaw_rate', 100.0, 'an odom message with |twist.angular.z| above this is '
+              'refused [rad/s]', 0.001, 1e6, nodes=frozenset({_S})),
     # softcore_node: data association and landmark management (ekf_fpga_slam.softcore)
     ParamSpec('gate_confidence', 0.99, 'chi-square confidence of the association gate '
               '(2 dof)', 1e-6, 0.999999, nodes=frozenset({_S})),
@@ -326,6 +337,11 @@ class SoftcoreNodeParams:
     :ivar path_max_length: poses kept in slam/path (0 all)
     :ivar path_period_s: least time between slam/path messages [s]
     :ivar diagnostics_period_s: health status period [s]
+    :ivar reset_on_time_jump: reset the filter when an input stream's stamps jump back
+        (else refuse those inputs)
+    :ivar max_points_per_frame: refuse a landmarks cloud with more points
+    :ivar max_speed: refuse odometry with |v| above this [m/s]
+    :ivar max_yaw_rate: refuse odometry with |ω| above this [rad/s]
     """
 
     shared: SharedParams = SharedParams()
@@ -336,6 +352,10 @@ class SoftcoreNodeParams:
     input_reliability: str = 'reliable'
     input_depth: int = 1000
     input_merge_timeout_s: float = 0.1
+    reset_on_time_jump: bool = False
+    max_points_per_frame: int = 10_000
+    max_speed: float = 100.0
+    max_yaw_rate: float = 100.0
     gate_confidence: float = 0.99
     new_landmark_confidence: float = 0.9999
     tentative_hits: int = 2

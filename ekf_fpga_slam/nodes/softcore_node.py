@@ -28,10 +28,16 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Float64MultiArray, UInt64
 
-from ekf_fpga_slam.errors import EkfSlamError
+from ekf_fpga_slam.errors import EkfSlamError, StampOrderError
 from ekf_fpga_slam.nodes import params
 from ekf_fpga_slam.nodes.accelerator_node import DIAG_QOS, OFFLOAD_QOS
 from ekf_fpga_slam.nodes.common import autostart, run_node
+from ekf_fpga_slam.nodes.input_guard import (
+    INPUT_REASONS,
+    RejectCounts,
+    TimeJumpTracker,
+    input_reason,
+)
 from ekf_fpga_slam.nodes.merge import StampMerger
 from ekf_fpga_slam.protocol import Predict, Status, Update
 from ekf_fpga_slam.softcore.core import SoftCore
@@ -95,6 +101,14 @@ class SoftcoreNode(LifecycleNode):
 
     def _reset_counters(self) -> None:
         self.rejected_inputs = 0
+        self.rejected_by_reason = RejectCounts(INPUT_REASONS)
+        self.time_jump_resets = 0
+        self.duplicate_stamps = 0
+        self._timeline = 0
+        self._odom_next: list[OdomFrame] = []
+        self._odom_restarts = 0
+        self._stamp_order = TimeJumpTracker(('odom', 'landmarks'),
+                                      self.config.reset_on_time_jump if self.config else False)
         self._pending_rejects: deque[int] = deque()
         self._rejects_done = 0
         self._accepted = 0
@@ -110,7 +124,7 @@ class SoftcoreNode(LifecycleNode):
         self._odom = OdomFrame()
         self._path = Path()
         timeout = self.config.input_merge_timeout_s if self.config else 0.1
-        self._merger: StampMerger[tuple[float, float] | Detections] = StampMerger(
+        self._merger: StampMerger[tuple[int, tuple[float, float] | Detections]] = StampMerger(
             ('odom', 'landmarks'), timeout)
 
     # -- lifecycle -----------------------------------------------------------------------
@@ -222,51 +236,93 @@ class SoftcoreNode(LifecycleNode):
 
     # -- inputs --------------------------------------------------------------------------
     def _reject_input(self, what: str, exc: Exception) -> None:
+        """Count and log a refused input; the soft-core's state is untouched."""
+        reason = input_reason(exc)
         self.rejected_inputs += 1
+        self.rejected_by_reason.add(reason)
         self._pending_rejects.append(self._accepted)
-        self.last_error = f'{what} refused: {exc}'
-        self.get_logger().warn(self.last_error, throttle_duration_sec=1.0)
+        self.last_error = f'{what} refused ({reason}): {exc}'
+        if reason == 'internal_error':
+            self.get_logger().error(f'{self.last_error} ({type(exc).__name__})',
+                                    throttle_duration_sec=1.0)
+        else:
+            self.get_logger().warn(self.last_error, throttle_duration_sec=1.0)
         self._publish_progress()
 
     def _on_odom(self, msg: Odometry) -> None:
-        if self.core is None:
+        cfg = self.config
+        if self.core is None or cfg is None:
             return
         try:
-            stamp, v, w = odometry_input(msg)
-        except AdapterError as exc:
+            stamp, v, w = odometry_input(msg, cfg.max_speed, cfg.max_yaw_rate)
+            timeline, duplicate = self._stamp_order.admit('odom', stamp)
+        except Exception as exc:  # typed (AdapterError, EkfSlamError) or, last resort, any
             self._reject_input('odom', exc)
             return
-        self._merger.push('odom', stamp, (v, w), time.monotonic())
+        self.duplicate_stamps += duplicate
+        self._merger.push('odom', stamp, (timeline, (v, w)), time.monotonic(), timeline)
         self._feed()
 
     def _on_landmarks(self, msg: PointCloud2) -> None:
-        if self.core is None:
+        cfg = self.config
+        if self.core is None or cfg is None:
             return
         try:
-            det = detections_from_cloud(msg)
-        except AdapterError as exc:
+            det = detections_from_cloud(msg, cfg.max_points_per_frame)
+            timeline, duplicate = self._stamp_order.admit('landmarks', det.stamp_ns)
+        except Exception as exc:  # typed (AdapterError, EkfSlamError) or, last resort, any
             self._reject_input('landmarks', exc)
             return
-        self._merger.push('landmarks', det.stamp_ns, det, time.monotonic())
+        self.duplicate_stamps += duplicate
+        self._merger.push('landmarks', det.stamp_ns, (timeline, det), time.monotonic(), timeline)
         self._feed()
+
+    def _start_timeline(self, stream: str, stamp: int, timeline: int) -> None:
+        """Restart the filter for the first input of a new timeline (a clock jump back)."""
+        core = self.core
+        assert core is not None
+        core.restart()
+        self._timeline = timeline
+        self._odom_next.append(OdomFrame())
+        self.time_jump_resets += 1
+        self.get_logger().warn(f'{stream} stamp jumped back to {stamp} ns (reset_on_time_jump):'
+                               f' restarting the filter from the initial pose, timeline '
+                               f'{timeline}')
+
+    def _sync_timeline(self) -> None:
+        """Switch the odom frame and the path once the core has done its queued restarts."""
+        core = self.core
+        while core is not None and self._odom_next and self._odom_restarts < core.restarts:
+            self._odom = self._odom_next.pop(0)
+            self._odom_restarts += 1
+            self._path.poses = []
+            self._path_dirty = True
 
     def _feed(self) -> None:
         """Hand the inputs that are next in stamp order to the core, then pump."""
         core = self.core
         if core is None:
             return
-        for stream, stamp, item in self._merger.pop_ready(time.monotonic()):
+        for stream, stamp, (timeline, item) in self._merger.pop_ready(time.monotonic()):
+            if timeline < self._timeline:
+                self._reject_input(stream, StampOrderError(
+                    f'{stream} header.stamp {stamp} ns is from before the last clock jump '
+                    f'(timeline {timeline} < {self._timeline})'))
+                continue
+            if timeline > self._timeline:
+                self._start_timeline(stream, stamp, timeline)
             try:
                 if isinstance(item, Detections):
                     core.on_frame(stamp, item.xyz, item.ids)
                 else:
                     core.on_odom(stamp, item[0], item[1])
-            except EkfSlamError as exc:
+            except Exception as exc:  # typed (EkfSlamError) or, last resort, any
                 self._reject_input(stream, exc)
                 continue
             self._accepted += 1
-            if stream == 'odom' and not isinstance(item, Detections):
-                self._odom.add(stamp, item[0], item[1])
+            if not isinstance(item, Detections):
+                (self._odom_next[-1] if self._odom_next else self._odom).add(
+                    stamp, item[0], item[1])
         self._pump()
 
     # -- the offload round trip ----------------------------------------------------------
@@ -345,6 +401,7 @@ class SoftcoreNode(LifecycleNode):
     def _publish_pose(self, stamp_ns: int) -> None:
         core, cfg = self.core, self.config
         assert core is not None and cfg is not None
+        self._sync_timeline()
         mu_v = core.mu_v
         s = cfg.shared
         self._pubs['pose'].publish(pose_with_covariance(stamp_ns, s.map_frame, mu_v,
@@ -360,6 +417,7 @@ class SoftcoreNode(LifecycleNode):
         core = self.core
         if core is None:
             return
+        self._sync_timeline()
         n_in = core.processed
         new = False
         while self._pending_rejects and self._pending_rejects[0] <= n_in:
@@ -399,7 +457,11 @@ class SoftcoreNode(LifecycleNode):
             'link_ready': self._link_ready(), 'resends': self.resends,
             'held_for_order': len(self._merger),
             'released_by_timeout': self._merger.released_by_timeout,
-            'rejected_inputs': self.rejected_inputs, 'bad_replies': self.bad_replies,
+            'rejected_inputs': self.rejected_inputs,
+            **self.rejected_by_reason.values('rejected_inputs'),
+            'duplicate_stamps': self.duplicate_stamps, 'time_jump_resets': self.time_jump_resets,
+            'reset_on_time_jump': self._stamp_order.reset_on_jump,
+            'bad_replies': self.bad_replies,
             'protocol_errors': self.protocol_errors, 'n_features': core.n_features,
             'poses_published': self.poses_published, 'tf': self._tf is not None,
         }

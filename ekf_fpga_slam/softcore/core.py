@@ -72,7 +72,7 @@ Array = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
 
 TWO_PI = 2.0 * math.pi
-_APPLIED = (Status.OK, Status.DUPLICATE)
+_APPLIED = (Status.OK,)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -116,6 +116,9 @@ class SoftCoreConfig:
     :ivar grid_cell: cell of the spatial index [m], ≥ 0; 0 picks max_range / 2 (10 m if unbounded)
     :ivar start: 'reset' (the first request resets the accelerator to the initial pose) or
         'resume' (read the accelerator's state and carry on with its map)
+    :ivar replay_log_limit: operations kept for re-sending after an accelerator restart
+        (the log is trimmed to the accelerator's ``checkpoint_seq``; beyond this many the
+        oldest are forgotten and a restart that needs them is a ProtocolError), ≥ 1
     """
 
     range_std: float
@@ -143,6 +146,7 @@ class SoftCoreConfig:
     jcbb_max_nodes: int = 10000
     grid_cell: float = 0.0
     start: str = 'reset'
+    replay_log_limit: int = 10_000
 
     def __post_init__(self) -> None:
         """Validate every field.
@@ -155,7 +159,7 @@ class SoftCoreConfig:
                 if not isinstance(v, bool):
                     raise ConfigError(f'{f.name} must be a bool, not {v!r}')
             elif f.name in ('tentative_hits', 'tentative_window', 'delete_misses',
-                            'jcbb_max_nodes'):
+                            'jcbb_max_nodes', 'replay_log_limit'):
                 if isinstance(v, bool) or not isinstance(v, int | np.integer):
                     raise ConfigError(f'{f.name} must be an integer, not {v!r}')
             elif f.name == 'sensor':
@@ -195,6 +199,8 @@ class SoftCoreConfig:
         if self.tentative_window < self.tentative_hits:
             raise ConfigError(f'tentative_window must be >= tentative_hits = '
                               f'{self.tentative_hits}, not {self.tentative_window!r}')
+        if self.replay_log_limit < 1:
+            raise ConfigError(f'replay_log_limit must be >= 1, not {self.replay_log_limit!r}')
         if self.jcbb_max_nodes < 1:
             raise ConfigError(f'jcbb_max_nodes must be >= 1, not {self.jcbb_max_nodes!r}')
         if not 0.0 < self.fov <= TWO_PI:
@@ -299,6 +305,11 @@ class Totals:
     new_landmarks: int = 0
     deleted: int = 0
     failed_ops: int = 0
+    capacity_refused: int = 0
+    accel_restarts: int = 0
+    replayed_ops: int = 0
+    replay_mismatches: int = 0
+    map_resets: int = 0
 
 
 @dataclass(frozen=True)
@@ -314,6 +325,11 @@ class _Frame:
     z: Array          # (k, 2) range, bearing
     ids: IntArray     # (k,)
     valid: npt.NDArray[np.bool_]
+
+
+@dataclass(frozen=True)
+class _Restart:
+    """Queue marker of :meth:`SoftCore.restart` (not an input)."""
 
 
 @dataclass
@@ -371,12 +387,23 @@ class SoftCore:
         self._u = (0.0, 0.0)
         self._seq = 0
         self._frame_no = 0
-        self._queue: deque[_Odom | _Frame] = deque()
+        self._queue: deque[_Odom | _Frame | _Restart] = deque()
+        self._restarts_queued = 0
+        self.restarts = 0
         self._task: Task | None = (self._reset_task() if config.start == 'reset'
                                    else self._resume_task())
         self._task_counts = False
         self._outstanding: Request | None = None
         self._sent = False
+        # exactly-once offload: the request in flight, the consumed requests not yet in a
+        # checkpoint (with their outcome), and what must be re-sent after a restart
+        self._inflight: Request | None = None
+        self._log: deque[tuple[Request, Status]] = deque()
+        self._log_floor = 0          # seqs <= this were forgotten (limit), never re-sendable
+        self._replay: deque[tuple[Request, Status]] = deque()
+        self._accel_epoch: int | None = None
+        self._generation: int | None = None
+        self.last_reply_kind = ''
         self._primed = False
         self._synced = config.start == 'reset'
         self._fresh: dict[int, Array] = {}
@@ -421,7 +448,10 @@ class SoftCore:
         :raises ModelError: if a coordinate is not finite
         """
         s = self._check_stamp(stamp_ns)
-        p = np.asarray(xyz, dtype=np.float64)
+        try:
+            p = np.asarray(xyz, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise StateError(f'xyz must be numeric of shape (k, 3), not {xyz!r}') from exc
         if p.size == 0:
             p = p.reshape(0, 3)
         if p.ndim != 2 or p.shape[1] not in (2, 3):
@@ -447,11 +477,24 @@ class SoftCore:
         self._queue.append(_Frame(s, z, idv, z[:, 0] > 1e-6))
         self._last_input = s
 
+    def restart(self) -> None:
+        """Restart the filter after a clock jump (e.g. a bag looping), in input order.
+
+        The inputs queued so far are processed first; then the accelerator is sent a Reset to
+        the initial pose, the landmark maps (table and tentative set) are cleared and the
+        motion model forgets its held (v, ω) and prediction time, exactly as at start-up.
+        Inputs queued after this call may start again from any stamp. :attr:`restarts`
+        counts the restarts done.
+        """
+        self._queue.append(_Restart())
+        self._restarts_queued += 1
+        self._last_input = None
+
     # -- the driver interface -------------------------------------------------------------
     @property
     def outstanding(self) -> Request | None:
         """The request awaiting its reply (to re-send after a timeout), or None."""
-        return self._outstanding if self._sent else None
+        return self._inflight
 
     @property
     def queued(self) -> int:
@@ -461,47 +504,110 @@ class SoftCore:
     @property
     def idle(self) -> bool:
         """Whether every queued input is processed and nothing awaits a reply."""
-        return self._task is None and not self._queue and self._outstanding is None
+        return (self._task is None and not self._queue and self._outstanding is None
+                and not self._replay and self._inflight is None)
+
+    @property
+    def log_length(self) -> int:
+        """Operations kept for re-sending (not yet covered by a confirmed checkpoint)."""
+        return len(self._log)
+
+    @property
+    def replaying(self) -> int:
+        """Operations still to re-send after an accelerator restart."""
+        return len(self._replay)
+
+    @property
+    def accel_epoch(self) -> int | None:
+        """The accelerator epoch of the last reply consumed (None before the first)."""
+        return self._accel_epoch
 
     def next_request(self) -> Request | None:
         """Return the next request to send, or None while waiting for a reply or idle.
 
+        After an accelerator restart the operations it lost are returned first (in seq
+        order), then the operation that was in flight, then new ones.
+
         :return: the request; each is returned once (see :attr:`outstanding` to re-send)
         """
-        if self._outstanding is None:
-            self._advance(None)
-        if self._outstanding is None or self._sent:
+        if self._inflight is not None:
             return None
-        self._sent = True
+        if self._replay:
+            req = self._replay[0][0]
+            self.totals.replayed_ops += 1
+        else:
+            if self._outstanding is None:
+                self._advance(None)
+            if self._outstanding is None:
+                return None
+            req = self._outstanding
+            self._sent = True
+        self._inflight = req
         self.totals.requests += 1
-        return self._outstanding
+        return req
 
     def on_reply(self, reply: Reply) -> bool:
-        """Consume the reply to the outstanding request and drive the next step.
+        """Consume the reply to the request in flight and drive the next step.
 
-        Replies of another soft-core epoch, and late duplicates of replies already consumed,
-        are ignored.
+        Replies of another soft-core epoch, replies to requests already answered (late
+        duplicates, answers to resends) are ignored and counted in ``ignored_replies``.
+        An OUT_OF_ORDER reply to the request in flight means the accelerator lost
+        operations (it restarted from an older checkpoint): every logged operation after its
+        ``last_applied`` is re-sent, then the request in flight. A change of
+        ``map_generation`` means the accelerator's map was reset under the soft-core: its
+        own map is cleared and the input in progress is abandoned (counted as processed).
+        :attr:`last_reply_kind` says what the reply was: 'ignored', 'task', 'replay',
+        'recovery' or 'map_reset'.
 
         :param reply: the accelerator's reply
         :return: True when consumed, False when ignored
-        :raises ProtocolError: if the reply answers a request not sent, or contradicts its
-            request (read list, marginals, feature count), or a Reset was not applied
+        :raises ProtocolError: if the reply answers a request not sent, contradicts its
+            request (read list, marginals, feature count), a Reset was not applied, or the
+            operations a restarted accelerator needs are no longer in the log
         """
-        req = self._outstanding
+        req = self._inflight
         if reply.epoch != self.epoch or (req is not None and reply.seq < req.seq) or (
                 req is None and reply.seq <= self._seq):
             self.totals.ignored_replies += 1
+            self.last_reply_kind = 'ignored'
             return False
-        if req is None or not self._sent or reply.seq != req.seq:
+        if req is None or reply.seq != req.seq:
             raise ProtocolError(f'reply seq must answer the request sent '
-                                f'({req.seq if req is not None and self._sent else "none"}), '
+                                f'({req.seq if req is not None else "none"}), '
                                 f'not {reply.seq}')
+        replay = bool(self._replay) and req is self._replay[0][0]
+        reset = self._generation is not None and reply.map_generation != self._generation
+        if reply.status == Status.DUPLICATE:
+            raise ProtocolError(f'reply to request {req.seq} must carry its outcome, not '
+                                f'DUPLICATE: {reply.error}')
         applied = reply.status in _APPLIED
-        if applied:
+        if applied and not replay and not reset:
             self._check_reply(req, reply)
+        self.totals.replies += 1
+        if self._accel_epoch is not None and reply.accel_epoch != self._accel_epoch:
+            self.totals.accel_restarts += 1
+        self._accel_epoch = reply.accel_epoch
+        self._inflight = None
+        if reply.status == Status.OUT_OF_ORDER:
+            self._plan_replay(reply)
+            self.last_reply_kind = 'recovery'
+            return True
+        self._trim(reply.checkpoint_seq)
+        if reset:
+            self._generation = reply.map_generation
+            self._map_reset(reply)
+            self.last_reply_kind = 'map_reset'
+            return True
+        self._generation = reply.map_generation
+        if replay:
+            _, status = self._replay.popleft()
+            if reply.status != status:
+                self.totals.replay_mismatches += 1
+            self.last_reply_kind = 'replay'
+            return True
         self._outstanding = None
         self._sent = False
-        self.totals.replies += 1
+        self._log_append(req, reply.status)
         if applied:
             self._mu_v = reply.mu_v.copy()
             self._Sigma_vv = reply.Sigma_vv.copy()
@@ -510,8 +616,51 @@ class SoftCore:
             inside = [r for r, i in enumerate(reply.read) if i < len(self.table)]
             if inside and self._synced and not isinstance(req.op, Reset):
                 self.table.set_means(tuple(reply.read[r] for r in inside), reply.mu_f[inside])
+        self.last_reply_kind = 'task'
         self._advance(reply)
         return True
+
+    def _log_append(self, req: Request, status: Status) -> None:
+        self._log.append((req, status))
+        while len(self._log) > self.config.replay_log_limit:
+            self._log_floor = self._log.popleft()[0].seq
+
+    def _trim(self, checkpoint_seq: int) -> None:
+        log = self._log
+        while log and log[0][0].seq <= checkpoint_seq:
+            log.popleft()
+
+    def _plan_replay(self, reply: Reply) -> None:
+        """Queue every consumed operation after the accelerator's ``last_applied``."""
+        last = reply.last_applied
+        first = self._log[0][0].seq if self._log else None
+        if last < self._log_floor or (first is not None and last + 1 < first):
+            have = f'{first}..{self._log[-1][0].seq}' if self._log else 'nothing'
+            raise ProtocolError(
+                f'the accelerator restarted with seq {last} applied (error: {reply.error}); '
+                f're-sending needs the log to hold seq {last + 1} on, it holds {have}')
+        self._replay = deque(e for e in self._log if e[0].seq > last)
+
+    def _map_reset(self, reply: Reply) -> None:
+        """Follow the accelerator whose map its reset service cleared."""
+        self.totals.map_resets += 1
+        self._replay.clear()
+        self._log.clear()
+        self._log_floor = self._seq
+        if self._task is not None:
+            self._task.close()
+            if self._task_counts:
+                self.processed += 1
+        self._task = None
+        self._outstanding = None
+        self._sent = False
+        self.table.clear()
+        self.tentative.clear()
+        self._fresh = {}
+        self._mu_v = reply.mu_v.copy()
+        self._Sigma_vv = reply.Sigma_vv.copy()
+        self._synced = True
+        self._advance(None)
 
     def run_with(self, handle: Callable[[Request], Reply]) -> None:
         """Drain every queued input through ``handle`` (in-process driver).
@@ -544,9 +693,14 @@ class SoftCore:
                 if not self._queue:
                     return
                 item = self._queue.popleft()
-                self._task = self._odom_task(item) if isinstance(item, _Odom) \
-                    else self._frame_task(item)
-                self._task_counts = True
+                if isinstance(item, _Restart):
+                    self._restarts_queued -= 1
+                    self._task = self._restart_task()
+                    self._task_counts = False
+                else:
+                    self._task = self._odom_task(item) if isinstance(item, _Odom) \
+                        else self._frame_task(item)
+                    self._task_counts = True
                 self._primed = False
             try:
                 if self._primed:
@@ -612,6 +766,16 @@ class SoftCore:
                                 f'{reply.error}')
         self.table.clear()
         self.tentative.clear()
+
+    def _restart_task(self) -> Task:
+        yield from self._reset_task()
+        self._t_pred = None
+        self._u = (0.0, 0.0)
+        self._frame_no = 0
+        self._fresh = {}
+        self._synced = True
+        self.last_pairs = ()
+        self.restarts += 1
 
     def _resume_task(self) -> Task:
         reply = yield self._request(Read(), 0)
@@ -858,6 +1022,8 @@ class SoftCore:
             if r.status in _APPLIED:
                 self.table.append(inv.landmark, lid, self._frame_no)
                 cnt.new += 1
+            elif r.status == Status.CAPACITY:
+                self.totals.capacity_refused += 1   # the store is full: drop, keep tracking
             else:
                 cnt.failed += 1
 

@@ -1,0 +1,323 @@
+"""Numerical health of the covariance in the store: check, repair, count.
+
+The accelerator already refuses an update whose innovation covariance S is not positive
+definite (:func:`~ekf_fpga_slam.accelerator.backend.invert`). Periodically it also checks:
+
+* the diagonal blocks, vectorised over all landmarks: the robot's 3 × 3 Σ_vv and every
+  landmark's 2 × 2 Σ_fifi: finite, symmetric (|Σ_ab − Σ_ba| ≤ ``asym_tol``·√(Σ_aa Σ_bb)),
+  variances ≥ ``variance_floor`` and smallest eigenvalue ≥ ``variance_floor``;
+* every ``sweep_every`` checks, the symmetry of the whole active Σ (the store keeps both
+  triangles), in row blocks (no covariance-sized temporary).
+
+Repairs (when ``repair`` is set): an asymmetric pair is replaced by its mean in both
+triangles; a variance below the floor is raised to the floor; a diagonal block whose
+smallest eigenvalue is still below the floor gets (floor − λ_min) added to its diagonal
+(adding a positive diagonal never makes Σ less positive definite). A non-finite block
+cannot be repaired: it is counted. Everything is counted in :class:`HealthStats`
+(published on /diagnostics by the node). This module never imports rclpy.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from ekf_fpga_slam.accelerator.config import R_DIM, S_DIM
+from ekf_fpga_slam.errors import ConfigError
+
+FloatArray = npt.NDArray[np.floating[Any]]
+_SWEEP_ELEMENTS = 1 << 20
+
+
+@dataclass(frozen=True)
+class HealthConfig:
+    """When and how strictly to check.
+
+    :ivar every_ops: check after every this many applied operations (by seq; 0 = never)
+    :ivar sweep_every: also sweep the whole Σ for symmetry every this many checks (0 never)
+    :ivar variance_floor: smallest variance / eigenvalue allowed [m², rad²], > 0
+    :ivar asym_tol: relative asymmetry tolerated, > 0
+    :ivar repair: repair what can be repaired (else only count)
+    """
+
+    every_ops: int = 50
+    sweep_every: int = 20
+    variance_floor: float = 1e-12
+    asym_tol: float = 1e-3
+    repair: bool = True
+
+    def __post_init__(self) -> None:
+        """Validate.
+
+        :raises ConfigError: naming the field out of range
+        """
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.name == 'repair':
+                if not isinstance(v, bool):
+                    raise ConfigError(f'repair must be a bool, not {v!r}')
+            elif f.name in ('every_ops', 'sweep_every'):
+                if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                    raise ConfigError(f'{f.name} must be an integer >= 0, not {v!r}')
+            elif isinstance(v, bool) or not isinstance(v, int | float) or not (
+                    math.isfinite(v) and v > 0):
+                raise ConfigError(f'{f.name} must be a finite number > 0, not {v!r}')
+
+
+@dataclass
+class HealthStats:
+    """Counters since start.
+
+    :ivar checks: diagonal-block checks run
+    :ivar sweeps: whole-matrix symmetry sweeps run
+    :ivar blocks_checked: diagonal blocks inspected in total
+    :ivar repairs: checks that repaired something
+    :ivar symmetrised: element pairs made symmetric
+    :ivar floored: variances raised to the floor
+    :ivar loaded: diagonal blocks loaded to lift their smallest eigenvalue
+    :ivar non_finite: blocks found non-finite (not repairable)
+    :ivar min_eigenvalue: smallest eigenvalue of a diagonal block seen (before repair)
+    :ivar max_asymmetry: largest relative asymmetry seen
+    :ivar last_problem: what the last repair or failure was
+    """
+
+    checks: int = 0
+    sweeps: int = 0
+    blocks_checked: int = 0
+    repairs: int = 0
+    symmetrised: int = 0
+    floored: int = 0
+    loaded: int = 0
+    non_finite: int = 0
+    min_eigenvalue: float = math.inf
+    max_asymmetry: float = 0.0
+    last_problem: str = ''
+
+    @property
+    def problems(self) -> int:
+        """Repairs plus unrepairable findings."""
+        return self.repairs + self.non_finite
+
+    def values(self) -> dict[str, object]:
+        """Return the counters as diagnostic key/values (prefixed ``health_``).
+
+        :return: key → value
+        """
+        out: dict[str, object] = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            out[f'health_{f.name}'] = (v if not isinstance(v, float) or math.isfinite(v)
+                                       else 'none')
+        return out
+
+
+@dataclass(frozen=True)
+class HealthReport:
+    """The outcome of one check.
+
+    :ivar blocks: diagonal blocks inspected
+    :ivar symmetrised: element pairs made symmetric
+    :ivar floored: variances raised
+    :ivar loaded: blocks loaded
+    :ivar non_finite: non-finite blocks
+    :ivar min_eigenvalue: smallest block eigenvalue before repair
+    :ivar max_asymmetry: largest relative asymmetry before repair
+    """
+
+    blocks: int
+    symmetrised: int
+    floored: int
+    loaded: int
+    non_finite: int
+    min_eigenvalue: float
+    max_asymmetry: float
+
+    @property
+    def repaired(self) -> bool:
+        """Whether anything was changed."""
+        return bool(self.symmetrised or self.floored or self.loaded)
+
+
+def _eig2_min(a: FloatArray, b: FloatArray, d: FloatArray) -> FloatArray:
+    """Smallest eigenvalue of [[a, b], [b, d]], vectorised, in float64."""
+    a64, b64, d64 = (np.asarray(x, dtype=np.float64) for x in (a, b, d))
+    half = 0.5 * (a64 + d64)
+    r = np.hypot(0.5 * (a64 - d64), b64)
+    return np.asarray(half - r, dtype=np.float64)
+
+
+def check_blocks(S: FloatArray, dim: int, config: HealthConfig) -> HealthReport:
+    """Check (and, if configured, repair in place) the diagonal blocks of the active Σ.
+
+    O(n) work: the robot block plus one 2 × 2 block per landmark, gathered by fancy
+    indexing.
+
+    :param S: the store's Σ array (cap_dim, cap_dim); the active block is S[:dim, :dim]
+    :param dim: the state dimension
+    :param config: tolerances
+    :return: what was found and done
+    """
+    floor, tol, fix = config.variance_floor, config.asym_tol, config.repair
+    dt = S.dtype
+    n = (dim - R_DIM) // S_DIM
+    i = R_DIM + S_DIM * np.arange(n, dtype=np.int64)
+    j = i + 1
+    a, d, b, c = S[i, i], S[j, j], S[i, j], S[j, i]
+    finite = np.isfinite(a) & np.isfinite(b) & np.isfinite(c) & np.isfinite(d)
+    scale = np.sqrt(np.abs(a.astype(np.float64) * d.astype(np.float64)))
+    asym = np.abs(b.astype(np.float64) - c.astype(np.float64))
+    rel = np.where(finite, asym / np.maximum(scale, np.finfo(np.float64).tiny), 0.0)
+    bad_sym = finite & (asym > tol * scale)
+    lam = np.where(finite, _eig2_min(a, 0.5 * (b + c), d), np.inf)
+    # the robot block
+    V = S[:R_DIM, :R_DIM].astype(np.float64)
+    v_finite = bool(np.all(np.isfinite(V)))
+    v_scale = np.sqrt(np.abs(np.outer(np.diag(V), np.diag(V))))
+    v_asym = np.abs(V - V.T)
+    v_bad = (v_asym > tol * v_scale) & v_finite
+    v_rel = float((v_asym / np.maximum(v_scale, np.finfo(np.float64).tiny)).max()) \
+        if v_finite else 0.0
+    v_lam = float(np.linalg.eigvalsh(0.5 * (V + V.T)).min()) if v_finite else math.inf
+    min_eig = min(v_lam, float(lam.min()) if n else math.inf)
+    max_asym = max(v_rel, float(rel.max()) if n else 0.0)
+    symmetrised = int(bad_sym.sum()) + int(np.triu(v_bad, 1).sum())
+    non_finite = int((~finite).sum()) + (0 if v_finite else 1)
+    floored = loaded = 0
+    if fix:
+        if symmetrised:
+            k = np.flatnonzero(bad_sym)
+            m = (0.5 * (b[k].astype(np.float64) + c[k].astype(np.float64))).astype(dt)
+            S[i[k], j[k]] = m
+            S[j[k], i[k]] = m
+            if v_bad.any():
+                S[:R_DIM, :R_DIM] = (0.5 * (V + V.T)).astype(dt)
+        ok = np.flatnonzero(finite)
+        for idx in (i[ok], j[ok]):
+            low = idx[S[idx, idx] < floor]
+            floored += int(low.size)
+            S[low, low] = dt.type(floor)
+        if v_finite:
+            dv = np.arange(R_DIM)
+            low_v = dv[S[dv, dv] < floor]
+            floored += int(low_v.size)
+            S[low_v, low_v] = dt.type(floor)
+        # eigenvalue floor after the repairs above
+        a2, d2 = S[i[ok], i[ok]], S[j[ok], j[ok]]
+        b2 = S[i[ok], j[ok]]
+        lam2 = _eig2_min(a2, b2, d2)
+        under = np.flatnonzero(lam2 < floor)
+        if under.size:
+            add = (floor - lam2[under]) * (1.0 + 1e-3) + floor
+            for idx in (i[ok][under], j[ok][under]):
+                S[idx, idx] = (S[idx, idx].astype(np.float64) + add).astype(dt)
+            loaded += int(under.size)
+        if v_finite:
+            V2 = S[:R_DIM, :R_DIM].astype(np.float64)
+            lv = float(np.linalg.eigvalsh(0.5 * (V2 + V2.T)).min())
+            if lv < floor:
+                add_v = (floor - lv) * (1.0 + 1e-3) + floor
+                S[:R_DIM, :R_DIM] = (V2 + add_v * np.eye(R_DIM)).astype(dt)
+                loaded += 1
+    else:
+        floored = int((a[finite] < floor).sum() + (d[finite] < floor).sum()) + (
+            int((np.diag(V) < floor).sum()) if v_finite else 0)
+        loaded = int((lam < floor).sum()) + (1 if v_lam < floor else 0)
+    return HealthReport(n + 1, symmetrised, floored, loaded, non_finite, min_eig, max_asym)
+
+
+def sweep_symmetry(S: FloatArray, dim: int, config: HealthConfig) -> HealthReport:
+    """Check (and repair) the symmetry of the whole active Σ, in row blocks.
+
+    :param S: the store's Σ array; the active block is S[:dim, :dim]
+    :param dim: the state dimension
+    :param config: tolerances
+    :return: pairs found asymmetric (symmetrised when repairing) and the largest asymmetry
+    """
+    tol, fix = config.asym_tol, config.repair
+    diag = np.sqrt(np.abs(np.diagonal(S)[:dim].astype(np.float64)))
+    rows = max(1, _SWEEP_ELEMENTS // max(dim, 1))
+    bad_total = 0
+    non_finite = 0
+    worst = 0.0
+    for r0 in range(0, dim, rows):
+        r1 = min(dim, r0 + rows)
+        L = S[r0:r1, :r1].astype(np.float64)
+        U = S[:r1, r0:r1].T.astype(np.float64)
+        diff = np.abs(L - U)
+        scale = np.outer(diag[r0:r1], diag[:r1])
+        lower = np.arange(r1)[None, :] < np.arange(r0, r1)[:, None]
+        fin = np.isfinite(diff)
+        non_finite += int((~fin & lower).sum())
+        bad = fin & lower & (diff > tol * scale)
+        with np.errstate(divide='ignore', invalid='ignore'):
+            rel = np.where(fin & lower, diff / np.maximum(scale, np.finfo(np.float64).tiny),
+                           0.0)
+        if rel.size:
+            worst = max(worst, float(rel.max()))
+        nb = int(bad.sum())
+        bad_total += nb
+        if nb and fix:
+            rr, cc = np.nonzero(bad)
+            mean = (0.5 * (L[rr, cc] + U[rr, cc])).astype(S.dtype)
+            S[r0 + rr, cc] = mean
+            S[cc, r0 + rr] = mean
+    return HealthReport(0, bad_total, 0, 0, non_finite, math.inf, worst)
+
+
+class HealthMonitor:
+    """Run the checks on schedule and keep the counters.
+
+    :param config: when and how
+    """
+
+    def __init__(self, config: HealthConfig | None = None) -> None:
+        """Start with zero counters."""
+        self.config = config if config is not None else HealthConfig()
+        self.stats = HealthStats()
+
+    def due(self, seq: int) -> bool:
+        """Whether the check runs after the operation with sequence number ``seq``.
+
+        :param seq: the applied request's seq
+        :return: True every ``every_ops`` operations
+        """
+        k = self.config.every_ops
+        return k > 0 and seq % k == 0
+
+    def run(self, S: FloatArray, dim: int, *, sweep: bool | None = None) -> HealthReport:
+        """Check now (and sweep the whole matrix when due or asked), update the counters.
+
+        :param S: the store's Σ array
+        :param dim: the state dimension
+        :param sweep: force (True) or skip (False) the whole-matrix sweep; None: on schedule
+        :return: the diagonal-block report merged with the sweep's
+        """
+        st, cfg = self.stats, self.config
+        rep = check_blocks(S, dim, cfg)
+        st.checks += 1
+        st.blocks_checked += rep.blocks
+        do_sweep = sweep if sweep is not None else (
+            cfg.sweep_every > 0 and st.checks % cfg.sweep_every == 0)
+        if do_sweep:
+            sw = sweep_symmetry(S, dim, cfg)
+            st.sweeps += 1
+            rep = HealthReport(rep.blocks, rep.symmetrised + sw.symmetrised, rep.floored,
+                               rep.loaded, rep.non_finite + sw.non_finite, rep.min_eigenvalue,
+                               max(rep.max_asymmetry, sw.max_asymmetry))
+        st.min_eigenvalue = min(st.min_eigenvalue, rep.min_eigenvalue)
+        st.max_asymmetry = max(st.max_asymmetry, rep.max_asymmetry)
+        st.symmetrised += rep.symmetrised
+        st.floored += rep.floored
+        st.loaded += rep.loaded
+        st.non_finite += rep.non_finite
+        if rep.repaired or rep.non_finite:
+            if rep.repaired and cfg.repair:
+                st.repairs += 1
+            st.last_problem = (f'{rep.symmetrised} asymmetric pairs, {rep.floored} variances '
+                               f'< {cfg.variance_floor}, {rep.loaded} blocks with eigenvalue '
+                               f'< {cfg.variance_floor}, {rep.non_finite} non-finite'
+                               + (' (repaired)' if cfg.repair else ' (not repaired)'))
+        return rep
