@@ -8,7 +8,7 @@ export RMW_IMPLEMENTATION := rmw_fastrtps_cpp
 export MPLBACKEND := Agg
 PYTEST_ARGS ?=
 
-.PHONY: all venv demo test lint typecheck unit bench paper clean
+.PHONY: all venv demo test lint typecheck unit bench paper mrclam clean
 
 all: test
 
@@ -42,6 +42,10 @@ bench: $(STAMP)
 
 paper: $(STAMP)
 	$(BIN)/ekf-fpga-slam paper --out out/paper
+
+DATASETS ?= ../shared/datasets
+mrclam: $(STAMP)
+	$(BIN)/python -m ekf_fpga_slam.evaluation.mrclam_table $(DATASETS)/MRCLAM_Dataset6 --out out/mrclam
 
 clean:
 	rm -rf out build install log .pytest_cache .mypy_cache .ruff_cache

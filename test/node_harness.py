@@ -25,6 +25,7 @@ from rclpy.parameter import Parameter
 
 from ekf_fpga_slam.nodes.accelerator_node import AcceleratorNode
 from ekf_fpga_slam.nodes.softcore_node import SoftcoreNode
+from msg_adapters.offload import request_to_msg
 
 
 class FakePub:
@@ -66,7 +67,13 @@ class NodePair:
         self.acc._pubs = {k: FakePub() for k in self.acc._pubs}
         self.acc._pubs['reply'] = FakePub(sink=self.replies)
         self.sc._link_ready = lambda: True  # type: ignore[method-assign]
-        self.sc._pump()  # the start-up Reset
+        # The start-up Reset may already have gone out on the real publisher (the accelerator
+        # in this context matched it): hand it over again, as a resend would.
+        out = self.core.outstanding
+        if out is not None:
+            self.requests.append(request_to_msg(out))
+        else:
+            self.sc._pump()
 
     @property
     def core(self) -> Any:

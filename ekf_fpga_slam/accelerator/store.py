@@ -15,9 +15,17 @@ mapping, not separate arrays, so a fast backend can run BLAS in place on ``store
 Every access goes through :meth:`BankedStore.read`, :meth:`BankedStore.write` or
 :meth:`BankedStore.count`, which count words per bank with histograms (O(rows + cols) work
 per rectangular access, no per-element Python).
+
+Per-operation overhead: a :class:`Ref` whose index arrays are read-only (what the schedule
+builders make, see :func:`frozen_range`) is immutable, so what is derived from it is
+memoised by identity — its words per bank (per :class:`BankMap`), its bounds check against a
+store, and the numpy index that selects it (plain slices for contiguous ranges). Refs over
+writable arrays are recomputed on every access, exactly as before.
 """
 from __future__ import annotations
 
+import functools
+import weakref
 from dataclasses import dataclass
 from typing import Any
 
@@ -42,6 +50,79 @@ def idx(a: int, b: int) -> IntArray:
     :return: the indices
     """
     return np.arange(a, b, dtype=np.int64)
+
+
+def freeze(a: IntArray) -> IntArray:
+    """Make an index array read-only (so Refs over it are memoised) and return it.
+
+    :param a: the array (its flag is changed in place)
+    :return: the same array
+    """
+    a.flags.writeable = False
+    return a
+
+
+@functools.lru_cache(maxsize=512)
+def frozen_range(a: int, b: int) -> IntArray:
+    """Return the index range a..b−1 as a shared, read-only int64 array.
+
+    :param a: first index
+    :param b: one past the last index
+    :return: the indices (never write to them)
+    """
+    return freeze(idx(a, b))
+
+
+def is_frozen(ref: Ref) -> bool:
+    """Whether a reference's index arrays are read-only (then it is memoised).
+
+    :param ref: the reference
+    :return: True if neither rows nor cols can be written
+    """
+    return not (ref.rows.flags.writeable or ref.cols.flags.writeable)
+
+
+def _as_slice(a: IntArray) -> slice | None:
+    n = int(a.size)
+    if n == 0:
+        return slice(0, 0)
+    first = int(a[0])
+    if first < 0 or int(a[-1]) - first != n - 1:
+        return None
+    if n > 2 and not bool(np.all(a[1:] - a[:-1] == 1)):
+        return None
+    return slice(first, first + n)
+
+
+def _make_index(ref: Ref) -> tuple[Any, ...]:
+    if ref.pairs:
+        return (ref.rows, ref.cols)
+    rs, cs = _as_slice(ref.rows), _as_slice(ref.cols)
+    if rs is not None and cs is not None:
+        return (rs, cs)
+    return tuple(np.ix_(ref.rows, ref.cols))
+
+
+#: memoised numpy index of frozen Refs (see :func:`_make_index`)
+_INDEX: weakref.WeakKeyDictionary[Ref, tuple[Any, ...]] = weakref.WeakKeyDictionary()
+
+
+def ref_index(ref: Ref) -> tuple[Any, ...]:
+    """Return the numpy index that selects ``ref``'s physical words (memoised if frozen).
+
+    ``arr[ref_index(ref)]`` is ``arr[np.ix_(rows, cols)]`` (a plain slice view for
+    contiguous ranges) or, for ``pairs``, ``arr[rows, cols]``; the caller transposes.
+
+    :param ref: the reference
+    :return: the index tuple
+    """
+    got = _INDEX.get(ref)
+    if got is not None:
+        return got
+    out = _make_index(ref)
+    if is_frozen(ref):
+        _INDEX[ref] = out
+    return out
 
 
 @dataclass(frozen=True, eq=False)
@@ -121,6 +202,8 @@ class BankMap:
         self.w_banks = tuple(b % self.banks for b in (2, 3))
         b = np.arange(self.banks, dtype=np.int64)
         self._conv = ((b[:, None] + b[None, :]) % self.banks).ravel()
+        self._none = freeze(np.zeros(self.banks, dtype=np.int64))
+        self._memo: weakref.WeakKeyDictionary[Ref, IntArray] = weakref.WeakKeyDictionary()
 
     def words(self, space: str, rows: IntArray, cols: IntArray) -> IntArray:
         """Count the words of the physical selection rows × cols in each bank.
@@ -152,14 +235,24 @@ class BankMap:
     def ref_words(self, ref: Ref) -> IntArray:
         """Count the words of a reference per bank (0 for on-chip registers).
 
+        Memoised for frozen references (:func:`is_frozen`); the result is then read-only
+        and shared, so callers must not modify it in place.
+
         :param ref: the operand
         :return: words per bank (B,)
         """
         if not ref.external:
-            return np.zeros(self.banks, dtype=np.int64)
+            return self._none
+        got = self._memo.get(ref)
+        if got is not None:
+            return got
         if ref.pairs:
-            return self.pair_words(ref.space, ref.rows, ref.cols)
-        return self.words(ref.space, ref.rows, ref.cols)
+            out = self.pair_words(ref.space, ref.rows, ref.cols)
+        else:
+            out = self.words(ref.space, ref.rows, ref.cols)
+        if is_frozen(ref):
+            self._memo[ref] = freeze(out)
+        return out
 
     def pair_words(self, space: str, rows: IntArray, cols: IntArray) -> IntArray:
         """Count the words (rows[e], cols[e]) per bank.
@@ -204,6 +297,17 @@ class BankMap:
                 + self.words('w', a, idx(0, s)))
 
 
+@functools.lru_cache(maxsize=64)
+def bank_map(banks: int, block: int) -> BankMap:
+    """Return the shared :class:`BankMap` of a geometry (its memo persists across calls).
+
+    :param banks: number of banks B
+    :param block: column block width j
+    :return: the map
+    """
+    return BankMap(banks, block)
+
+
 class BankedStore:
     """μ, Σ and the gain W' in one preallocated set of arrays, with per-bank counters.
 
@@ -214,7 +318,8 @@ class BankedStore:
     def __init__(self, config: AcceleratorConfig) -> None:
         """Allocate the store (untouched pages cost no RSS)."""
         self.config = config
-        self.map = BankMap(config.banks, config.buffer)
+        self.map = bank_map(int(config.banks), int(config.buffer))
+        self._checked: weakref.WeakSet[Ref] = weakref.WeakSet()
         self.cap_dim = config.cap_dim
         self.dtype = config.dtype
         need = self.map.required(self.cap_dim)
@@ -259,12 +364,16 @@ class BankedStore:
         raise StateError(f'space must be one of sigma, mu, w, not {space!r}')
 
     def _check(self, ref: Ref) -> None:
+        if ref in self._checked:             # frozen and already inside this store
+            return
         arr = self._array(ref.space)
         for name, ix, lim in (('row', ref.rows, arr.shape[0]), ('column', ref.cols,
                                                                   arr.shape[1])):
             if ix.size and (int(ix.max()) >= lim or int(ix.min()) < 0):
                 raise CapacityError(f'{ref.space} {name} addresses must be in [0, {lim}), '
                                     f'not {int(ix.min())}..{int(ix.max())}')
+        if is_frozen(ref):
+            self._checked.add(ref)
 
     # -- counted access ---------------------------------------------------------------------
     def count(self, ref: Ref, *, write: bool = False, times: int = 1) -> None:
@@ -279,7 +388,9 @@ class BankedStore:
         if not ref.external or times == 0:
             return
         self._check(ref)
-        words = self.map.ref_words(ref) * int(times)
+        words = self.map.ref_words(ref)
+        if times != 1:
+            words = words * int(times)
         if write:
             self.writes += words
         else:
@@ -311,9 +422,12 @@ class BankedStore:
         """
         self.count(ref, times=times)
         arr = self._array(ref.space)
+        index = ref_index(ref)
+        out = arr[index]
         if ref.pairs:
-            return arr[ref.rows, ref.cols][:, None]
-        out = arr[np.ix_(ref.rows, ref.cols)]
+            return out[:, None]
+        if isinstance(index[0], slice):
+            out = out.copy()                 # a view of the store: the caller gets a copy
         return out.T if ref.t else out
 
     def write(self, ref: Ref, values: FloatArray) -> None:
@@ -331,7 +445,7 @@ class BankedStore:
         if ref.pairs:
             arr[ref.rows, ref.cols] = v[:, 0]
             return
-        arr[np.ix_(ref.rows, ref.cols)] = v.T if ref.t else v
+        arr[ref_index(ref)] = v.T if ref.t else v
 
     def traffic(self) -> tuple[IntArray, IntArray]:
         """Return copies of the words read and written per bank so far.

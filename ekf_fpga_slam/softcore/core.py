@@ -499,7 +499,8 @@ class SoftCore:
     @property
     def queued(self) -> int:
         """Inputs queued and not yet fully processed (including the one in progress)."""
-        return len(self._queue) + (1 if self._task is not None and self._task_counts else 0)
+        return len(self._queue) - self._restarts_queued + (
+            1 if self._task is not None and self._task_counts else 0)
 
     @property
     def idle(self) -> bool:
@@ -549,8 +550,9 @@ class SoftCore:
     def on_reply(self, reply: Reply) -> bool:
         """Consume the reply to the request in flight and drive the next step.
 
-        Replies of another soft-core epoch, replies to requests already answered (late
-        duplicates, answers to resends) are ignored and counted in ``ignored_replies``.
+        Replies of another soft-core epoch and replies to any request sent before other than
+        the one in flight (late duplicates, answers to resends, answers that a restart made
+        stale) are ignored and counted in ``ignored_replies``.
         An OUT_OF_ORDER reply to the request in flight means the accelerator lost
         operations (it restarted from an older checkpoint): every logged operation after its
         ``last_applied`` is re-sent, then the request in flight. A change of
@@ -566,8 +568,8 @@ class SoftCore:
             operations a restarted accelerator needs are no longer in the log
         """
         req = self._inflight
-        if reply.epoch != self.epoch or (req is not None and reply.seq < req.seq) or (
-                req is None and reply.seq <= self._seq):
+        if reply.epoch != self.epoch or (reply.seq <= self._seq and (
+                req is None or reply.seq != req.seq)):
             self.totals.ignored_replies += 1
             self.last_reply_kind = 'ignored'
             return False
