@@ -42,7 +42,9 @@
     input_depth: 1000
     input_merge_timeout_s: 0.1
     reset_on_time_jump: false     # true: a stamp jump back (bag loop) resets the filter
+    time_jump_threshold_s: 1.0    # a step back > this is a jump; smaller ones are refused
     max_points_per_frame: 10000   # larger landmarks clouds are refused
+    max_point_range: 10000.0      # a cloud with a point farther from the sensor is refused [m]
     max_speed: 100.0              # odom |v| above this is refused [m/s]
     max_yaw_rate: 100.0           # odom |omega| above this is refused [rad/s]
     gate_confidence: 0.99

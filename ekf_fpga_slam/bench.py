@@ -195,6 +195,9 @@ class IterationBench:
     added with an Augment from a range-bearing observation. One iteration is what the node
     does per frame: a Predict request (its reply carries the association candidates' means
     and marginals), the spatial query that finds those candidates, and one Update request.
+    The host backend's covariance pass may overlap the next request (whose first read of
+    the triangle waits for it), so the median over consecutive iterations is the sustained
+    rate, every pass included.
 
     :param backend: 'emulate' or 'host'
     :param capacity: landmarks the store is built for
@@ -395,7 +398,9 @@ def end_to_end_inprocess(landmarks: int, duration: float, backend: str = 'host',
     """Run a synthetic world through the soft-core and the accelerator in one process.
 
     No DDS: ``SoftCore`` (the node's pure core) talks to ``Accelerator.handle`` directly,
-    inputs are fed in stamp order, and every request/reply round trip is timed.
+    inputs are fed in stamp order. An update's latency is its request/reply round trip
+    plus, for the host backend, the wait for its covariance pass (which otherwise overlaps
+    the reply and the next request).
 
     :param landmarks: landmarks of the simulated world
     :param duration: simulated seconds
@@ -427,10 +432,14 @@ def end_to_end_inprocess(landmarks: int, duration: float, backend: str = 'host',
     update_lat: list[float] = []
     frame_lat: list[float] = []
 
+    host = getattr(accel.backend, 'host', None)
+
     def handle(req: Request) -> Any:
         t0 = time.perf_counter()
         rep = accel.handle(req)
         if isinstance(req.op, Update):
+            if host is not None:
+                host.sync()             # count the whole pass, even if it overlaps the reply
             update_lat.append(time.perf_counter() - t0)
         return rep
 

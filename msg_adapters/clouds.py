@@ -6,6 +6,7 @@ and ``ndarray.tobytes`` back): no per-point Python.
 from __future__ import annotations
 
 import array
+import math
 from collections.abc import Collection, Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -188,17 +189,19 @@ def _require(msg: PointCloud2, name: str, datatypes: tuple[int, ...]) -> PointFi
     return None
 
 
-def detections_from_cloud(msg: PointCloud2, max_points: int | None = None) -> Detections:
+def detections_from_cloud(msg: PointCloud2, max_points: int | None = None,
+                          max_range: float = math.inf) -> Detections:
     """Read one landmark frame: FLOAT32 ``x``, ``y``, ``z`` and the optional INT32 ``id``.
 
     Other fields are ignored (not even their datatype is checked).
 
     :param msg: the ``landmarks`` cloud
     :param max_points: refuse a frame with more points than this (None: no limit)
+    :param max_range: refuse a frame with a point farther than this from the sensor [m]
     :return: the detections (ids all −1 when the cloud has no ``id`` field)
     :raises FieldTypeError: if x, y or z is missing or not FLOAT32, or ``id`` is not INT32
     :raises NonFiniteError: if a coordinate (x, y or z) is NaN or ±Inf
-    :raises RangeError: if an id is below −1
+    :raises RangeError: if an id is below −1 or a point is beyond ``max_range``
     :raises TooManyPointsError: if the frame holds more than ``max_points`` points
     :raises LayoutError: if the cloud's sizes disagree with its data (see
         :func:`cloud_to_array`)
@@ -220,6 +223,13 @@ def detections_from_cloud(msg: PointCloud2, max_points: int | None = None) -> De
     if bad.size:
         raise NonFiniteError(f'landmarks points must be finite, not at indices '
                              f'{bad[:10].tolist()} (first: {xyz[bad[0]].tolist()!r})')
+    if xyz.size and math.isfinite(max_range):
+        dist = np.sqrt(np.einsum('ij,ij->i', xyz, xyz))
+        far = np.flatnonzero(dist > max_range)
+        if far.size:
+            raise RangeError(f'landmarks points must be within max_point_range = {max_range} m '
+                             f'of the sensor, not {float(dist[far[0]])!r} m at indices '
+                             f'{far[:10].tolist()}')
     ids = (points['id'].astype(np.int64) if has_id
            else np.full(points.shape[0], -1, dtype=np.int64))
     if ids.size and ids.min() < -1:

@@ -74,6 +74,7 @@ class NodePair:
             self.requests.append(request_to_msg(out))
         else:
             self.sc._pump()
+        self.drain()
 
     @property
     def core(self) -> Any:

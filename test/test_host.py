@@ -175,6 +175,7 @@ def test_update_makes_one_pass_in_place() -> None:
     h.update(0, np.array([0.01, 0.0]), np.array([[-1.0, 0, 0], [0, -1, -1.0]]), np.eye(2),
              R_NOISE)
     assert h.passes == passes + 1
+    h.sync()                                           # the pass may still be in flight
     assert h.ff is ff and h.Svf is svf and np.shares_memory(view, h.ff)
     assert not np.array_equal(view, before)
 

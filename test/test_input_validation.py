@@ -269,7 +269,7 @@ def _tf(pair: NodePair) -> list:
 
 @pytest.fixture
 def looping_pair(ros_domain: int):
-    p = NodePair({**OVERRIDES, 'reset_on_time_jump': True})
+    p = NodePair({**OVERRIDES, 'reset_on_time_jump': True, 'time_jump_threshold_s': 0.5})
     yield p
     p.close()
 
@@ -442,16 +442,48 @@ def test_odometry_limits() -> None:
 
 
 def test_time_jump_tracker() -> None:
-    t = TimeJumpTracker(('a', 'b'), reset_on_jump=False)
+    t = TimeJumpTracker(('a', 'b'), reset_on_jump=False, threshold_ns=2)
     assert t.admit('a', 10) == (0, False) and t.admit('a', 10) == (0, True)
     assert t.admit('b', 3) == (0, False)      # streams are independent
     with pytest.raises(StampOrderError, match=r'a header.stamp must be >= the previous a '
-                                              r'stamp 10 ns, not 9 ns'):
-        t.admit('a', 9)
+                                              r'stamp 10 ns, not 1 ns .*reset_on_time_jump '
+                                              r'is false'):
+        t.admit('a', 1)
     assert t.last_stamp('a') == 10 and t.jumps == 0
-    r = TimeJumpTracker(('a',), reset_on_jump=True)
-    assert r.admit('a', 10) == (0, False) and r.admit('a', 0) == (1, False)
-    assert r.admit('a', 5) == (1, False) and r.admit('a', 1) == (2, False) and r.jumps == 2
+    r = TimeJumpTracker(('a', 'b'), reset_on_jump=True, threshold_ns=2)
+    assert r.admit('a', 10) == (0, False) and r.admit('b', 11) == (0, False)
+    assert r.admit('a', 0) == (1, False) and r.jumps == 1       # back 10 ns: a jump
+    assert r.admit('a', 5) == (1, False)
+    with pytest.raises(StampOrderError, match=r'not a clock jump: <= time_jump_threshold_s'):
+        r.admit('a', 3)                                          # back 2 ns: not > 2
+    assert r.admit('b', 12) == (0, False)     # far from timeline 1's newest stamp (5): stays
+    assert r.admit('b', 7) == (1, False)      # within 2 ns of it: joins timeline 1
+    assert (r.jumps, r.joins, r.timeline('b')) == (1, 1, 1)
+    assert r.admit('b', 7) == (1, True)       # its own previous stamp is now 7
+
+
+def test_stale_message_reset_then_the_other_stream_joins(looping_pair):
+    pair = looping_pair
+    for k in range(10):
+        pair.sc._on_odom(odometry_msg(k * _S // 5, 0.4, 0.1))
+        if k % 3 == 1:
+            pair.sc._on_landmarks(_cloud(k * _S // 5 + _S // 50))
+    pair.settle()
+    t = 9 * _S // 5
+    pair.sc._on_landmarks(_cloud(t - 3 * _S // 2))     # one stale frame: a jump, a reset
+    pair.settle()
+    assert pair.core.restarts == 1 and pair.sc.rejected_inputs == 0
+    pair.sc._on_odom(odometry_msg(t + _S // 10, 0.4, 0.1))   # far from the stale frame
+    pair.settle()
+    assert pair.sc.rejected_by_reason['stamp_backwards'] == 1
+    assert 'is from before the last clock jump' in pair.sc.last_error
+    pair.sc._on_landmarks(_cloud(t + _S // 7))        # landmarks resumes: forward
+    pair.sc._on_odom(odometry_msg(t + _S // 5, 0.4, 0.1))   # odometry joins the timeline
+    pair.sc._on_odom(odometry_msg(t + _S // 4, 0.4, 0.1))
+    pair.settle()
+    assert pair.sc.rejected_inputs == 1 and pair.core.restarts == 1
+    assert pair.sc._stamp_order.timeline('odom') == pair.sc._stamp_order.timeline('landmarks')
+    assert pair.core.idle and pair.sc.processed == pair.core.processed + 1
 
 
 def test_merge_releases_the_old_timeline_first() -> None:

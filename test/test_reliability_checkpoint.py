@@ -140,12 +140,12 @@ def test_restore_falls_back_to_the_next_older_valid_checkpoint(tmp_path: Path) -
 
 def test_checkpoint_of_another_precision_or_too_many_landmarks_is_refused(tmp_path: Path
                                                                           ) -> None:
-    a, path = _one_checkpoint(tmp_path)
+    _, path = _one_checkpoint(tmp_path)
     small = Accelerator(AcceleratorConfig(capacity=2), MU0, S0)
     with pytest.raises(CheckpointError, match='n_features must be <= capacity 2, found 3'):
         load_checkpoint(path, small.store, small.ids)
     f64 = Accelerator(AcceleratorConfig(capacity=10, precision='float64'), MU0, S0)
-    with pytest.raises(CheckpointError, match='dtype must be float64 .* found float32'):
+    with pytest.raises(CheckpointError, match=r'dtype must be float64 .* found float32'):
         load_checkpoint(path, f64.store, f64.ids)
     np.testing.assert_array_equal(f64.mean(), MU0)          # untouched
 

@@ -23,8 +23,9 @@ from typing import Any, ClassVar
 import numpy as np
 
 from ekf_fpga_slam.accelerator.config import R_DIM, S_DIM, AcceleratorConfig
-from ekf_fpga_slam.accelerator.schedule import MatOp, Schedule, SmOp, Step
-from ekf_fpga_slam.accelerator.store import BankedStore, FloatArray, IntArray, Ref, idx
+from ekf_fpga_slam.accelerator.schedule import Schedule, SmOp, Step, nonzero_columns
+from ekf_fpga_slam.accelerator.store import BankedStore, FloatArray, IntArray, Ref
+from ekf_fpga_slam.accelerator.timing import step_words
 from ekf_fpga_slam.errors import ConfigError, NumericalError, StateError
 from ekf_fpga_slam.models import wrap_angle
 
@@ -35,48 +36,50 @@ def charge(store: BankedStore, steps: tuple[Step, ...] | list[Step]) -> None:
     A MatOp reads A's row once per block (``a_per_block``), B and C once, and writes every
     destination once; a SmOp reads its sources and writes its destinations.
 
+    The words of each step come from :func:`~ekf_fpga_slam.accelerator.timing.step_words`
+    (the timing model's own count, memoised for a schedule builder's steps), and the store
+    bounds-checks every step's operands before anything is counted (once per memoised step).
+
     :param store: the store whose counters advance
     :param steps: the steps executed
+    :raises CapacityError: if an operand addresses words outside the store
     """
-    j = store.map.block
-    for op in steps:
-        if isinstance(op, MatOp):
-            store.count(op.a, times=math.ceil(op.q / j) if op.a_per_block else 1)
-            store.count(op.b)
-            if op.c is not None:
-                store.count(op.c)
-            for o in op.outs:
-                store.count(o, write=True)
-        else:
-            for ref in op.src:
-                store.count(ref)
-            for ref in op.dst:
-                store.count(ref, write=True)
+    bmap = store.map
+    words = [step_words(op, bmap) for op in steps]
+    for op, sw in zip(steps, words, strict=True):
+        store.check_refs(sw.refs, op if sw.frozen else None)
+    for sw in words:
+        store.count_words(sw.reads, sw.writes, ())
 
 
 def invert(S: FloatArray, dtype: np.dtype[Any]) -> FloatArray:
     """Invert a 2 × 2 S on the state machine's divider, in the configured precision.
 
-    det = S00·S11 − S01·S10 (two MULT, one SUB, each rounded), then four divisions; the
-    negations are exact. S must be finite with S00 > 0, S11 > 0 and det > 0.
+    S is an innovation covariance, symmetric by definition, so the divider reads its upper
+    triangle only: det = S00·S11 − S01·S01 (two MULT, one SUB, each rounded), then four
+    divisions; the negations are exact. Reading S01 for S10 matters in float32: the
+    computed HΣ̄Hᵀ is not exactly symmetric, and an asymmetric S⁻¹ in (6) feeds the
+    covariance's antisymmetric part back with the gain K (E ← E + K H E Hᵀ Kᵀ), so rounding
+    asymmetry would grow geometrically instead of staying at rounding level.
+    S must be finite with S00 > 0, S11 > 0 and det > 0.
 
     :param S: innovation covariance (2, 2)
     :param dtype: precision
-    :return: S⁻¹ (2, 2) in ``dtype``
+    :return: S⁻¹ (2, 2) in ``dtype``, exactly symmetric
     :raises NumericalError: if S is not positive definite or not finite
     """
     S = np.asarray(S, dtype=dtype)
     if S.shape != (S_DIM, S_DIM):
         raise StateError(f'S must have shape {(S_DIM, S_DIM)}, not {S.shape}')
-    a, b, c, d = S[0, 0], S[0, 1], S[1, 0], S[1, 1]
-    det = a * d - b * c
+    a, b, d = S[0, 0], S[0, 1], S[1, 1]
+    det = a * d - b * b
     if not (np.all(np.isfinite(S)) and a > 0 and d > 0 and det > 0
             and np.isfinite(det)):
         raise NumericalError(f'S must be positive definite, not {S.tolist()!r}')
     out = np.empty((S_DIM, S_DIM), dtype=dtype)
     out[0, 0] = d / det
     out[0, 1] = -b / det
-    out[1, 0] = -c / det
+    out[1, 0] = -b / det
     out[1, 1] = a / det
     return out
 
@@ -296,8 +299,7 @@ class ReferenceBackend(Backend):
 
 
 def _nonzero(sched: Schedule) -> IntArray:
-    k = R_DIM + S_DIM * sched.meta['index']
-    return np.concatenate([idx(0, R_DIM), idx(k, k + S_DIM)])
+    return nonzero_columns(sched.meta['index'], R_DIM, S_DIM)
 
 
 #: name → "module:Class" of every backend the Accelerator can load

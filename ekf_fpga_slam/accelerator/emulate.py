@@ -9,8 +9,10 @@ rounded, no fused multiply-add):
 
 The loop runs over the inner dimension k in Python (M ≤ 5 here) and is vectorised over the
 elements; the re-ordered forms Rᵀ = Cᵀ ± BᵀAᵀ give the same bits (IEEE products commute,
-the k order is unchanged). Equation (6) runs in place on ``store.Sigma`` in row chunks
-through a preallocated scratch, so there is no covariance-sized temporary.
+the k order is unchanged). Equation (6) runs in place on ``store.Sigma`` in row blocks
+through a preallocated scratch, so there is no covariance-sized temporary; a block is sized
+(:data:`SCRATCH_ELEMENTS` words) so that it and the scratch stay in the core's L2 cache
+between the s passes, and Σ streams from memory once per update.
 :mod:`ekf_fpga_slam.accelerator.pe` executes the same schedules element by element through
 :class:`~ekf_fpga_slam.accelerator.pe.ProcessingElement` objects; the tests compare bits.
 """
@@ -23,8 +25,10 @@ from ekf_fpga_slam.accelerator.config import R_DIM, S_DIM, AcceleratorConfig
 from ekf_fpga_slam.accelerator.schedule import Schedule
 from ekf_fpga_slam.accelerator.store import BankedStore, FloatArray
 
-#: elements of the (6) scratch (rows × cap_dim ≈ 4 MB in float32)
-SCRATCH_ELEMENTS = 1 << 20
+#: words of one row block of (6) and of its scratch (256 KiB in float32: both stay in L2)
+SCRATCH_ELEMENTS = 1 << 16
+#: fewest rows of a block of (6) (bounds the Python loop at very large m)
+MIN_BLOCK_ROWS = 8
 
 
 def mm00(A: FloatArray, B: FloatArray) -> FloatArray:
@@ -67,10 +71,20 @@ class EmulateBackend(Backend):
     def __init__(self, config: AcceleratorConfig) -> None:
         """Preallocate the scratch of (6)."""
         super().__init__(config)
-        cap = config.cap_dim
-        self.chunk = max(1, SCRATCH_ELEMENTS // max(cap, 1))
-        self._scratch: FloatArray = np.zeros((min(self.chunk, cap), cap), dtype=self.dtype)
+        cap = max(config.cap_dim, 1)
+        self._scratch: FloatArray = np.zeros(
+            min(max(SCRATCH_ELEMENTS, MIN_BLOCK_ROWS * cap), cap * cap), dtype=self.dtype)
         self._Y: FloatArray = np.zeros((S_DIM, 0), dtype=self.dtype)
+
+    def block_rows(self, m: int) -> int:
+        """Rows of one block of (6) at state dimension m.
+
+        :param m: state dimension
+        :return: rows per block (the scratch holds rows × m words)
+        """
+        m = max(m, 1)
+        return max(1, min(m, max(MIN_BLOCK_ROWS, SCRATCH_ELEMENTS // m),
+                          self._scratch.size // m))
 
     def predict(self, store: BankedStore, sched: Schedule, mu_v: FloatArray, F: FloatArray,
                 Q: FloatArray) -> None:
@@ -131,13 +145,15 @@ class EmulateBackend(Backend):
         store.mu[:m, 0] = mmacc(store.mu[:m, 0][None, :], t.T, WT, +1)[0]
         store.mu[2, 0] = wrap_word(store.mu[2, 0], self.dtype)
         Bm = mm00(Sinv, WT)                          # (6) B = S⁻¹W'ᵀ, on chip
-        scr = self._scratch
-        for r0 in range(0, m, self.chunk):
-            r1 = min(m, r0 + self.chunk)
+        rows = self.block_rows(m)
+        scr = self._scratch[:rows * m].reshape(rows, m)
+        Bk = [Bm[k:k + 1, :] for k in range(S_DIM)]
+        for r0 in range(0, m, rows):
+            r1 = min(m, r0 + rows)
             blk = S[r0:r1, :m]
-            tmp = scr[:r1 - r0, :m]
+            tmp = scr[:r1 - r0]
             for k in range(S_DIM):
-                np.multiply(W[r0:r1, k:k + 1], Bm[k:k + 1, :], out=tmp)
+                np.multiply(W[r0:r1, k:k + 1], Bk[k], out=tmp)
                 np.subtract(blk, tmp, out=blk)
 
     def augment(self, store: BankedStore, sched: Schedule, mu_f: FloatArray, Gv: FloatArray,

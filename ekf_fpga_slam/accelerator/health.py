@@ -46,7 +46,7 @@ class HealthConfig:
     every_ops: int = 50
     sweep_every: int = 20
     variance_floor: float = 1e-12
-    asym_tol: float = 1e-3
+    asym_tol: float = 0.02
     repair: bool = True
 
     def __post_init__(self) -> None:

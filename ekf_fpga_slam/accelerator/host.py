@@ -25,6 +25,7 @@ from the same Schedule for every backend.
 from __future__ import annotations
 
 import weakref
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -99,6 +100,7 @@ class HostStore:
         self._rank = 0
         self._F: Array | None = None
         self._pending: tuple[int, int, Array, Array, Array] | None = None
+        self._inflight: Callable[[], None] | None = None
         self.n_features = 0
         #: O(m²) passes over the triangle so far
         self.passes = 0
@@ -120,6 +122,17 @@ class HostStore:
     def pending_rank(self) -> int:
         """Rank of the downdate not yet applied to the stored triangle."""
         return self._rank
+
+    def sync(self) -> None:
+        """Wait for the pass in flight (if any): afterwards ``ff`` and ``_Lf`` are quiescent.
+
+        Every method that reads or writes the triangle or the factors calls this first, so
+        only code touching ``ff`` directly needs it.
+        """
+        w = self._inflight
+        if w is not None:
+            self._inflight = None
+            w()
 
     @property
     def mu_v(self) -> Array:
@@ -178,6 +191,7 @@ class HostStore:
         :raises StateError: on an index out of range
         """
         ix = self._indices(indices)
+        self.sync()
         a = S_DIM * ix
         ro = self.layout.row_offset
         out = np.empty((ix.size, 2, 2))
@@ -218,6 +232,7 @@ class HostStore:
 
     def _ff_cols(self, a: int, width: int) -> Array:
         """Return the true Σ_ff[:, a:a+width] (d, width) over the active d, O(d·width)."""
+        self.sync()
         d = S_DIM * self.n_features
         out = np.empty((d, width))
         for k in range(width):
@@ -265,6 +280,7 @@ class HostStore:
         vf = self._vf_cols(np.arange(d, dtype=np.int64))
         out[:R_DIM, R_DIM:] = vf
         out[R_DIM:, :R_DIM] = vf.T
+        self.sync()
         i, j = np.tril_indices(d)
         ff = np.empty((d, d))
         ff[i, j] = self.ff[self.layout.row_offset[i] + j]
@@ -308,6 +324,7 @@ class HostStore:
             out[vf] = self._vf_cols(cols_f)[lo[vf], np.arange(cols_f.size)]
         ff = lo >= R_DIM
         if np.any(ff):
+            self.sync()
             a, b = hi[ff] - R_DIM, lo[ff] - R_DIM
             val = self.ff[self.layout.row_offset[a] + b].astype(np.float64)
             r = self._rank
@@ -347,6 +364,7 @@ class HostStore:
         :param mu_v: pose (3,)
         :param Sigma_vv: pose covariance (3, 3)
         """
+        self.sync()
         self.mu[:R_DIM] = np.asarray(mu_v, dtype=np.float64).reshape(R_DIM)
         self.Svv = _sym(np.asarray(Sigma_vv, dtype=np.float64).reshape(R_DIM, R_DIM))
         self.n_features = 0
@@ -386,7 +404,9 @@ class HostStore:
         if not r:
             return
         d = S_DIM * self.n_features
-        self.kernel(self.ff, d, self._Lf[:r])
+        self.sync()                                  # one pass at a time on the triangle
+        # the pass runs on the kernel's workers; the next access to ff or _Lf waits for it
+        self._inflight = self.kernel.submit(self.ff, d, self._Lf[:r])
         if d:
             vf = self.Svf[:, :d]
             vf[...] = vf.astype(np.float64) - self._Lv[:r].T @ self._Lf[:r, :d]
@@ -409,7 +429,10 @@ class HostStore:
         d = S_DIM * self.n_features
         a = S_DIM * i
         self._apply_F()                                              # same Σ, stored differently
-        vf = self._vf_cols(np.arange(d, dtype=np.int64))          # Σ_vf (3, d)
+        vf = self.Svf[:, :d].astype(np.float64)                      # Σ_vf (3, d)
+        r = self._rank
+        if r:
+            vf -= self._Lv[:r].T @ self._Lf[:r, :d]
         cf = self._ff_cols(a, S_DIM)                                 # Σ_ff[:, a:a+2] (d, 2)
         Pv = self.Svv @ Hv.T + vf[:, a:a + S_DIM] @ Hf.T             # Σ̄Hᵀ, robot rows
         Pf = vf.T @ Hv.T + cf @ Hf.T                                 # Σ̄Hᵀ, feature rows
@@ -443,6 +466,7 @@ class HostStore:
         g = Ci @ np.asarray(nu, dtype=np.float64)                     # Wν = ℓ C⁻¹ν
         if self._rank + S_DIM > MAX_RANK:
             self.flush()
+        self.sync()                                  # _Lf is about to change
         self.mu[:R_DIM] += lv @ g                                    # (5)
         self.mu[R_DIM:R_DIM + d] += lf @ g
         self.mu[2] = wrap_angle(float(self.mu[2]))
@@ -488,6 +512,7 @@ class HostStore:
         Gv = np.asarray(Gv, dtype=np.float64)
         Gz = np.asarray(Gz, dtype=np.float64)
         self._apply_F()
+        self.sync()
         d = S_DIM * n
         r = self._rank
         Lv = self._Lv[:r]
@@ -517,6 +542,7 @@ class HostStore:
         """
         self._check_index(i)
         self.flush()
+        self.sync()
         last = self.n_features - 1
         if i != last:
             d_old = S_DIM * self.n_features
@@ -678,5 +704,6 @@ class HostBackend(Backend):
         return self.host.to_dense(max_dim)
 
     def flush(self) -> None:
-        """Apply every deferred prediction and downdate to the stored triangle."""
+        """Apply every deferred prediction and downdate to the stored triangle, and wait."""
         self.host.flush()
+        self.host.sync()

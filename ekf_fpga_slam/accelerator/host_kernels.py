@@ -28,6 +28,7 @@ import shutil
 import subprocess
 import tempfile
 import threading
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -267,6 +268,10 @@ def _capsule_fn(name: str, nargs: int) -> Any:
     return proto(get_ptr(cap, get_name(cap)))
 
 
+def _done() -> None:
+    """Wait for nothing (a pass that already finished)."""
+
+
 class Downdater:
     """Applies Σ_ff −= Lᵀ L in place on a panel-packed array, in one pass.
 
@@ -320,6 +325,21 @@ class Downdater:
         :param L: (r, ld) C-contiguous of ``dtype``, ld ≥ d, 1 ≤ r ≤ MAX_RANK
         :raises StateError: on a wrong shape, dtype or layout
         """
+        self.submit(S, d, L)()
+
+    def submit(self, S: AnyArray, d: int, L: AnyArray) -> Callable[[], None]:
+        """Start S ← S − Lᵀ L (see :meth:`__call__`) and return a function that waits for it.
+
+        With the compiled kernel and a thread pool the pass runs on the workers while the
+        caller goes on; S and L must not be touched until the returned waiter was called.
+        Otherwise the pass is done before this returns.
+
+        :param S: the flat packed array
+        :param d: active dimension
+        :param L: (r, ld) factors
+        :return: the waiter (re-raises a worker's exception)
+        :raises StateError: on a wrong shape, dtype or layout
+        """
         r = int(L.shape[0])
         if S.dtype != self.dtype or L.dtype != self.dtype:
             raise StateError(f'S and L must be {self.dtype}, not {S.dtype} and {L.dtype}')
@@ -332,13 +352,13 @@ class Downdater:
             raise StateError(f'L must be (r, >= {d}) with 1 <= r <= {MAX_RANK}, '
                              f'not {L.shape}')
         if d == 0:
-            return
+            return _done
         if self.name == 'c':
-            self._c(S, d, L)
-        else:
-            self._blas(S, d, L)
+            return self._c(S, d, L)
+        self._blas(S, d, L)
+        return _done
 
-    def _c(self, S: AnyArray, d: int, L: AnyArray) -> None:
+    def _c(self, S: AnyArray, d: int, L: AnyArray) -> Callable[[], None]:
         ct = ctypes.c_float if self.dtype == np.float32 else ctypes.c_double
         sp = S.ctypes.data_as(ctypes.POINTER(ct))
         lp = L.ctypes.data_as(ctypes.POINTER(ct))
@@ -350,11 +370,15 @@ class Downdater:
         if self._pool is None or len(ranges) == 1:
             for p0, p1 in ranges:
                 self._fn(sp, h, d, lp, ld, r, p0, p1)
-            return
+            return _done
         futures = [self._pool.submit(self._fn, sp, h, d, lp, ld, r, p0, p1)
                    for p0, p1 in ranges]
-        for f in futures:
-            f.result()
+
+        def wait() -> None:
+            for f in futures:
+                f.result()
+
+        return wait
 
     def _blas(self, S: AnyArray, d: int, L: AnyArray) -> None:
         # Panel p, seen column-major, is a w × h matrix with leading dimension w:

@@ -13,17 +13,30 @@ non-zero columns, so HΣ̄ streams only those r + s rows of Σ̄ (inner dimensio
 and Σ̄Hᵀ only those columns. Schedules are built from dimensions alone (index arrays of
 O(m)), so the timing model can evaluate 12,000 landmarks without allocating Σ; the
 functional backends execute the same steps on the store.
+
+Schedules are values: their index arrays are read-only (so what the store and the timing
+model derive from them is memoised, see :mod:`ekf_fpga_slam.accelerator.store`), and the
+builders of the operations that repeat at one dimension (predict, update, augment, small
+reads, reset) return a shared schedule from a bounded cache. Each carries its ``key``, the
+builder's arguments, which the timing model uses to memoise its report.
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
 from ekf_fpga_slam.accelerator.config import R_DIM, S_DIM
-from ekf_fpga_slam.accelerator.store import IntArray, Ref, idx
+from ekf_fpga_slam.accelerator.store import IntArray, Ref, freeze, frozen_range, idx
 from ekf_fpga_slam.errors import StateError
+
+#: cached schedules per builder (bounded: the index arrays of size m are shared ranges)
+CACHE_SIZE = 2048
+#: reads of at most this many features are cached
+READ_CACHE_MAX_FEATURES = 64
 
 #: every key a FLOP/traffic report carries: Table 2's equations plus the other operations
 EQ_KEYS = ('2', '3', '4', '10', '11', '12', '5', '6', 'augment', 'read', 'delete', 'reset')
@@ -108,6 +121,9 @@ class Schedule:
     :ivar split: for an update, the number of steps that produce S; the state machine
         checks S (positive definite) before it runs the rest, so nothing is written first
     :ivar new_dim: state dimension after the operation
+    :ivar meta: the operation's parameters ('index' of an update or delete, 'k' of a read)
+    :ivar key: the builder and its arguments, e.g. ``('update', m, i, j, 'paper', r, s)``;
+        None for a hand-made schedule (the timing model then never memoises it)
     """
 
     kind: str
@@ -116,6 +132,7 @@ class Schedule:
     split: int = 0
     new_dim: int = 0
     meta: dict[str, int] = field(default_factory=dict)
+    key: tuple[Any, ...] | None = None
 
 
 def sigma(rows: IntArray, cols: IntArray) -> Ref:
@@ -134,7 +151,7 @@ def mu(rows: IntArray) -> Ref:
     :param rows: state indices
     :return: the reference
     """
-    return Ref('mu', rows, idx(0, 1))
+    return Ref('mu', rows, frozen_range(0, 1))
 
 
 def gain(m: int, s: int) -> Ref:
@@ -142,9 +159,23 @@ def gain(m: int, s: int) -> Ref:
 
     :param m: rows
     :param s: columns
+    :return: the reference (over shared read-only ranges)
+    """
+    return Ref('w', frozen_range(0, m), frozen_range(0, s))
+
+
+def chip(name: str, p: int, q: int) -> Ref:
+    """Return a reference to an on-chip register matrix of shape (p, q), read-only indices.
+
+    :param name: register name
+    :param p: rows
+    :param q: columns
     :return: the reference
     """
-    return Ref('w', idx(0, m), idx(0, s))
+    return Ref(name, frozen_range(0, p), frozen_range(0, q))
+
+
+_rng = frozen_range
 
 
 def matop(eq: str, label: str, code: str, a: Ref, b: Ref, c: Ref | None,
@@ -200,20 +231,25 @@ def predict_schedule(m: int, j: int, r: int = R_DIM) -> Schedule:
     :param m: state dimension
     :param j: PE buffer size
     :param r: robot state size
-    :return: the schedule
+    :return: the schedule (shared: cached by its arguments)
     """
-    v = idx(0, r)
-    steps: list[Step] = [SmOp('2', 'mu_v <- alpha', 'copy', (Ref.chip('mu_v', r, 1),),
+    return _predict_schedule(int(m), int(j), int(r))
+
+
+@functools.lru_cache(maxsize=CACHE_SIZE)
+def _predict_schedule(m: int, j: int, r: int) -> Schedule:
+    v = _rng(0, r)
+    steps: list[Step] = [SmOp('2', 'mu_v <- alpha', 'copy', (chip('mu_v', r, 1),),
                               (mu(v),))]
-    steps.append(matop('3', 'T = F Svv', '00', Ref.chip('F', r, r), sigma(v, v), None,
-                       (Ref.chip('T', r, r),), j))
-    steps.append(matop('3', 'Svv = Q + T Ft', '10', Ref.chip('T', r, r),
-                       Ref.chip('F', r, r).T, Ref.chip('Q', r, r), (sigma(v, v),), j))
+    steps.append(matop('3', 'T = F Svv', '00', chip('F', r, r), sigma(v, v), None,
+                       (chip('T', r, r),), j))
+    steps.append(matop('3', 'Svv = Q + T Ft', '10', chip('T', r, r),
+                       chip('F', r, r).T, chip('Q', r, r), (sigma(v, v),), j))
     if m > r:
-        f = idx(r, m)
-        steps.append(matop('4', 'Svf = F Svf', '00', Ref.chip('F', r, r), sigma(v, f), None,
+        f = _rng(r, m)
+        steps.append(matop('4', 'Svf = F Svf', '00', chip('F', r, r), sigma(v, f), None,
                            (sigma(v, f), sigma(f, v).T), j))
-    return Schedule('predict', m, tuple(steps), new_dim=m)
+    return Schedule('predict', m, tuple(steps), new_dim=m, key=('predict', m, j, r))
 
 
 def update_schedule(m: int, i: int, j: int, schedule: str = 'paper', r: int = R_DIM,
@@ -230,42 +266,62 @@ def update_schedule(m: int, i: int, j: int, schedule: str = 'paper', r: int = R_
     :param schedule: 'paper' or 'reuse'
     :param r: robot state size
     :param s: feature state size
-    :return: the schedule
+    :return: the schedule (shared: cached by its arguments)
     :raises StateError: if i is out of range
     """
     n = (m - r) // s
     if not 0 <= i < n:
         raise StateError(f'feature index must be < {n}, not {i!r}')
-    k = r + s * i
-    nz = np.concatenate([idx(0, r), idx(k, k + s)])     # the non-zero columns of H
-    all_m = idx(0, m)
-    H = Ref.chip('H', s, r + s)
-    Y = Ref.chip('Y', s, m)
+    return _update_schedule(int(m), int(i), int(j), str(schedule), int(r), int(s))
+
+
+@functools.lru_cache(maxsize=CACHE_SIZE)
+def _nonzero_cols(k: int, r: int, s: int) -> IntArray:
+    return freeze(np.concatenate([idx(0, r), idx(k, k + s)]))
+
+
+def nonzero_columns(i: int, r: int = R_DIM, s: int = S_DIM) -> IntArray:
+    """Return the state indices of the non-zero columns of H for feature i (read-only).
+
+    :param i: feature index
+    :param r: robot state size
+    :param s: feature state size
+    :return: [0 … r−1, k … k+s−1] with k = r + s·i
+    """
+    return _nonzero_cols(r + s * int(i), r, s)
+
+
+@functools.lru_cache(maxsize=CACHE_SIZE)
+def _update_schedule(m: int, i: int, j: int, schedule: str, r: int, s: int) -> Schedule:
+    nz = nonzero_columns(i, r, s)                         # the non-zero columns of H
+    all_m = _rng(0, m)
+    H = chip('H', s, r + s)
+    Y = chip('Y', s, m)
     outs11 = (Y, gain(m, s).T) if schedule == 'reuse' else (Y,)
     steps: list[Step] = [
         matop('11', 'Y = H Sbar', '00', H, sigma(nz, all_m), None, outs11, j),
-        matop('11', 'S = R + Y Ht', '10', Ref('Y', idx(0, s), nz), H.T, Ref.chip('R', s, s),
-              (Ref.chip('S', s, s),), j),
+        matop('11', 'S = R + Y Ht', '10', Ref('Y', _rng(0, s), nz), H.T, chip('R', s, s),
+              (chip('S', s, s),), j),
     ]
     split = len(steps)
     adds, muls, divs = inverse_flops(s)
-    steps.append(SmOp('11', 'Sinv = S^-1 (divider)', 'inv', (Ref.chip('S', s, s),),
-                      (Ref.chip('Sinv', s, s),), adds, muls, divs))
+    steps.append(SmOp('11', 'Sinv = S^-1 (divider)', 'inv', (chip('S', s, s),),
+                      (chip('Sinv', s, s),), adds, muls, divs))
     if schedule == 'paper':
         steps.append(matop('12', "W' = Sbar Ht", '00', sigma(all_m, nz), H.T, None,
                            (gain(m, s),), j))
-    Sinv = Ref.chip('Sinv', s, s)
-    steps.append(matop('5', 't = Sinv nu', '00', Sinv, Ref.chip('nu', s, 1), None,
-                       (Ref.chip('t', s, 1),), j))
-    steps.append(matop('5', "mu = mu + W' t", '10', gain(m, s), Ref.chip('t', s, 1),
+    Sinv = chip('Sinv', s, s)
+    steps.append(matop('5', 't = Sinv nu', '00', Sinv, chip('nu', s, 1), None,
+                       (chip('t', s, 1),), j))
+    steps.append(matop('5', "mu = mu + W' t", '10', gain(m, s), chip('t', s, 1),
                        mu(all_m), (mu(all_m),), j))
-    steps.append(SmOp('5', 'wrap theta', 'wrap', (mu(idx(2, 3)),), (mu(idx(2, 3)),)))
+    steps.append(SmOp('5', 'wrap theta', 'wrap', (mu(_rng(2, 3)),), (mu(_rng(2, 3)),)))
     steps.append(matop('6', "B = Sinv W't", '00', Sinv, gain(m, s).T, None,
-                       (Ref.chip('B', s, m),), j))
-    steps.append(matop('6', "Sigma = Sigma - W' B", '11', gain(m, s), Ref.chip('B', s, m),
+                       (chip('B', s, m),), j))
+    steps.append(matop('6', "Sigma = Sigma - W' B", '11', gain(m, s), chip('B', s, m),
                        sigma(all_m, all_m), (sigma(all_m, all_m),), j))
     return Schedule('update', m, tuple(steps), split=split, new_dim=m,
-                    meta={'index': i})
+                    meta={'index': i}, key=('update', m, i, j, schedule, r, s))
 
 
 def augment_schedule(m: int, j: int, r: int = R_DIM, s: int = S_DIM) -> Schedule:
@@ -275,21 +331,27 @@ def augment_schedule(m: int, j: int, r: int = R_DIM, s: int = S_DIM) -> Schedule
     :param j: PE buffer size
     :param r: robot state size
     :param s: feature state size
-    :return: the schedule (new_dim = m + s)
+    :return: the schedule (new_dim = m + s; shared: cached by its arguments)
     """
-    v, all_m, new = idx(0, r), idx(0, m), idx(m, m + s)
+    return _augment_schedule(int(m), int(j), int(r), int(s))
+
+
+@functools.lru_cache(maxsize=64)
+def _augment_schedule(m: int, j: int, r: int, s: int) -> Schedule:
+    v, all_m, new = _rng(0, r), _rng(0, m), _rng(m, m + s)
     steps: list[Step] = [
-        matop('augment', 'L = Gv Sv.', '00', Ref.chip('Gv', s, r), sigma(v, all_m), None,
-              (sigma(new, all_m), sigma(all_m, new).T, Ref.chip('L', s, m)), j),
-        matop('augment', 'N = Gz R', '00', Ref.chip('Gz', s, s), Ref.chip('R', s, s), None,
-              (Ref.chip('N', s, s),), j),
-        matop('augment', 'N2 = N Gzt', '00', Ref.chip('N', s, s), Ref.chip('Gz', s, s).T,
-              None, (Ref.chip('N2', s, s),), j),
-        matop('augment', 'Sll = N2 + Lv Gvt', '10', Ref('L', idx(0, s), v),
-              Ref.chip('Gv', s, r).T, Ref.chip('N2', s, s), (sigma(new, new),), j),
-        SmOp('augment', 'mu_l', 'copy', (Ref.chip('mu_f', s, 1),), (mu(new),)),
+        matop('augment', 'L = Gv Sv.', '00', chip('Gv', s, r), sigma(v, all_m), None,
+              (sigma(new, all_m), sigma(all_m, new).T, chip('L', s, m)), j),
+        matop('augment', 'N = Gz R', '00', chip('Gz', s, s), chip('R', s, s), None,
+              (chip('N', s, s),), j),
+        matop('augment', 'N2 = N Gzt', '00', chip('N', s, s), chip('Gz', s, s).T,
+              None, (chip('N2', s, s),), j),
+        matop('augment', 'Sll = N2 + Lv Gvt', '10', Ref('L', _rng(0, s), v),
+              chip('Gv', s, r).T, chip('N2', s, s), (sigma(new, new),), j),
+        SmOp('augment', 'mu_l', 'copy', (chip('mu_f', s, 1),), (mu(new),)),
     ]
-    return Schedule('augment', m, tuple(steps), new_dim=m + s)
+    return Schedule('augment', m, tuple(steps), new_dim=m + s,
+                    key=('augment', m, j, r, s))
 
 
 def delete_schedule(m: int, i: int, r: int = R_DIM, s: int = S_DIM) -> Schedule:
@@ -311,11 +373,13 @@ def delete_schedule(m: int, i: int, r: int = R_DIM, s: int = S_DIM) -> Schedule:
     if k != last:
         order = idx(0, new)
         order[k:k + s] = idx(last, m)                  # Σ'[x, y] = Σ[order[x], order[y]]
-        kk, ll = idx(k, k + s), idx(last, m)
+        order = freeze(order)
+        kk, ll = _rng(k, k + s), _rng(last, m)
         steps.append(SmOp('delete', 'move last feature into the slot', 'copy',
                           (sigma(ll, order), sigma(order, ll), mu(ll)),
-                          (sigma(kk, idx(0, new)), sigma(idx(0, new), kk), mu(kk))))
-    return Schedule('delete', m, tuple(steps), new_dim=new, meta={'index': i})
+                          (sigma(kk, _rng(0, new)), sigma(_rng(0, new), kk), mu(kk))))
+    return Schedule('delete', m, tuple(steps), new_dim=new, meta={'index': i},
+                    key=('delete', m, i, r, s))
 
 
 def read_schedule(m: int, features: tuple[int, ...] | IntArray, marginals: bool,
@@ -329,40 +393,63 @@ def read_schedule(m: int, features: tuple[int, ...] | IntArray, marginals: bool,
     :param marginals: also read Σ_vfi and Σ_fifi
     :param r: robot state size
     :param s: feature state size
-    :return: the schedule
+    :return: the schedule (shared for at most READ_CACHE_MAX_FEATURES features)
     :raises StateError: if a feature index is out of range
     """
     n = (m - r) // s
+    if isinstance(features, tuple) and len(features) <= READ_CACHE_MAX_FEATURES:
+        if all(isinstance(x, int) and 0 <= x < n for x in features):
+            return _read_schedule(int(m), features, bool(marginals), int(r), int(s))
     f = np.asarray(features, dtype=np.int64).reshape(-1)
     if f.size and (int(f.min()) < 0 or int(f.max()) >= n):
         bad = int(f[(f < 0) | (f >= n)][0])
         raise StateError(f'feature index must be < {n}, not {bad!r}')
-    v = idx(0, r)
-    cols = (r + s * f[:, None] + np.arange(s)[None, :]).reshape(-1)   # (k·s,)
+    if f.size <= READ_CACHE_MAX_FEATURES:
+        return _read_schedule(int(m), tuple(int(x) for x in f), bool(marginals), int(r),
+                              int(s))
+    return _build_read(m, f, bool(marginals), r, s, None)
+
+
+@functools.lru_cache(maxsize=CACHE_SIZE)
+def _read_schedule(m: int, features: tuple[int, ...], marginals: bool, r: int,
+                   s: int) -> Schedule:
+    f = np.asarray(features, dtype=np.int64).reshape(-1)
+    return _build_read(m, f, marginals, r, s, ('read', m, features, marginals, r, s))
+
+
+def _build_read(m: int, f: IntArray, marginals: bool, r: int, s: int,
+                key: tuple[Any, ...] | None) -> Schedule:
+    v = _rng(0, r)
+    cols = freeze((r + s * f[:, None] + np.arange(s)[None, :]).reshape(-1))   # (k·s,)
     src: list[Ref] = [mu(v), sigma(v, v)]
     if f.size:
         src.append(mu(cols))
         if marginals:
             src.append(sigma(v, cols))
             # Σ_fifi blocks: rows repeated s times against their own block's columns
-            rr = np.repeat(cols, s)
-            cc = (r + s * np.repeat(f, s * s) + np.tile(np.arange(s), s * f.size))
+            rr = freeze(np.repeat(cols, s))
+            cc = freeze(r + s * np.repeat(f, s * s) + np.tile(np.arange(s), s * f.size))
             src.append(Ref('sigma', rr, cc, pairs=True))
     steps: tuple[Step, ...] = (SmOp('read', 'read back', 'copy', tuple(src), ()),)
-    return Schedule('read', m, steps, new_dim=m, meta={'k': int(f.size)})
+    return Schedule('read', m, steps, new_dim=m, meta={'k': int(f.size)}, key=key)
 
 
 def reset_schedule(r: int = R_DIM) -> Schedule:
     """Restart from a pose: write μ_v and Σ_vv, the map becomes empty.
 
     :param r: robot state size
-    :return: the schedule
+    :return: the schedule (shared)
     """
-    v = idx(0, r)
+    return _reset_schedule(int(r))
+
+
+@functools.lru_cache(maxsize=8)
+def _reset_schedule(r: int) -> Schedule:
+    v = _rng(0, r)
     steps: tuple[Step, ...] = (SmOp('reset', 'load pose', 'copy',
-                                    (Ref.chip('mu_v', r, 1), Ref.chip('Svv', r, r)),
+                                    (chip('mu_v', r, 1), chip('Svv', r, r)),
                                     (mu(v), sigma(v, v))),)
-    return Schedule('reset', r, steps, new_dim=r)
+    return Schedule('reset', r, steps, new_dim=r, key=('reset', r))
 
 
 def blocks(op: MatOp, j: int) -> int:

@@ -53,11 +53,14 @@ def idx(a: int, b: int) -> IntArray:
 
 
 def freeze(a: IntArray) -> IntArray:
-    """Make an index array read-only (so Refs over it are memoised) and return it.
+    """Return an index array that owns its data, made read-only (Refs over it are memoised).
 
-    :param a: the array (its flag is changed in place)
-    :return: the same array
+    :param a: the array (its flag is changed in place when it owns its data; a view is
+        copied first, so that nothing else can change the words behind it)
+    :return: ``a`` itself, or its copy
     """
+    if a.base is not None:
+        a = a.copy()
     a.flags.writeable = False
     return a
 
@@ -77,9 +80,10 @@ def is_frozen(ref: Ref) -> bool:
     """Whether a reference's index arrays are read-only (then it is memoised).
 
     :param ref: the reference
-    :return: True if neither rows nor cols can be written
+    :return: True if rows and cols are read-only arrays that own their data
     """
-    return not (ref.rows.flags.writeable or ref.cols.flags.writeable)
+    r, c = ref.rows, ref.cols
+    return not (r.flags.writeable or c.flags.writeable) and r.base is None and c.base is None
 
 
 def _as_slice(a: IntArray) -> slice | None:
@@ -251,7 +255,8 @@ class BankMap:
         else:
             out = self.words(ref.space, ref.rows, ref.cols)
         if is_frozen(ref):
-            self._memo[ref] = freeze(out)
+            out = freeze(out)
+            self._memo[ref] = out
         return out
 
     def pair_words(self, space: str, rows: IntArray, cols: IntArray) -> IntArray:
@@ -319,7 +324,7 @@ class BankedStore:
         """Allocate the store (untouched pages cost no RSS)."""
         self.config = config
         self.map = bank_map(int(config.banks), int(config.buffer))
-        self._checked: weakref.WeakSet[Ref] = weakref.WeakSet()
+        self._checked: weakref.WeakSet[object] = weakref.WeakSet()
         self.cap_dim = config.cap_dim
         self.dtype = config.dtype
         need = self.map.required(self.cap_dim)
@@ -396,6 +401,39 @@ class BankedStore:
         else:
             self.reads += words
 
+    def count_words(self, reads: IntArray, writes: IntArray, refs: tuple[Ref, ...],
+                    token: object | None = None) -> None:
+        """Add precomputed words per bank of a group of accesses (one schedule step).
+
+        Every operand in ``refs`` is bounds-checked first, so nothing is counted when one
+        is outside the store; with a ``token`` (an immutable group, e.g. a memoised step)
+        the check runs once per token and store.
+
+        :param reads: words read per bank (B,)
+        :param writes: words written per bank (B,)
+        :param refs: the external operands the words belong to
+        :param token: identifies an immutable group whose check may be remembered
+        :raises CapacityError: if an operand addresses words outside the store
+        """
+        self.check_refs(refs, token)
+        self.reads += reads
+        self.writes += writes
+
+    def check_refs(self, refs: tuple[Ref, ...], token: object | None = None) -> None:
+        """Check that every operand addresses words inside the store.
+
+        :param refs: the operands
+        :param token: identifies an immutable group whose check may be remembered
+        :raises CapacityError: if an operand addresses words outside the store
+        """
+        if token is not None and token in self._checked:
+            return
+        for ref in refs:
+            if ref.external:
+                self._check(ref)
+        if token is not None:
+            self._checked.add(token)
+
     def count_word(self, space: str, r: int, c: int, *, write: bool = False) -> None:
         """Count one word access (the element-by-element executor's path).
 
@@ -423,7 +461,7 @@ class BankedStore:
         self.count(ref, times=times)
         arr = self._array(ref.space)
         index = ref_index(ref)
-        out = arr[index]
+        out: FloatArray = arr[index]
         if ref.pairs:
             return out[:, None]
         if isinstance(index[0], slice):

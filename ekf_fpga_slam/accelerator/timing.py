@@ -16,11 +16,20 @@ the functional model. The cycle model of one matrix operation (paper, Sections 4
 
 State-machine steps (copies, the divider) take their memory words plus their arithmetic,
 serially, plus the latency of each unit they use.
+
+The report of a schedule depends on its dimensions, the configuration and, through the bank
+placement only, on where a feature's rows and columns fall: for an update of feature i that
+is k = r + s·i modulo j·B (rows land in bank (row mod B), columns in ((col // j) mod B)).
+:func:`time_schedule` therefore memoises reports by (schedule key with i reduced to that
+class, configuration); a schedule without a key is always evaluated.
 """
 from __future__ import annotations
 
 import math
+import threading
+import weakref
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -30,10 +39,18 @@ from ekf_fpga_slam.accelerator.schedule import (
     MatOp,
     Schedule,
     SmOp,
+    Step,
     predict_schedule,
     update_schedule,
 )
-from ekf_fpga_slam.accelerator.store import BankMap, IntArray
+from ekf_fpga_slam.accelerator.store import (
+    BankMap,
+    IntArray,
+    Ref,
+    bank_map,
+    freeze,
+    is_frozen,
+)
 from ekf_fpga_slam.errors import ConfigError
 
 
@@ -221,16 +238,114 @@ def smop_words(op: SmOp, bank_map: BankMap) -> tuple[IntArray, IntArray]:
     return reads, writes
 
 
-def time_schedule(schedule: Schedule, config: AcceleratorConfig) -> OpReport:
-    """Evaluate the timing model on one schedule.
+#: memoised reports (bounded; oldest entries leave first)
+REPORT_CACHE_SIZE = 4096
+_REPORTS: dict[tuple[Any, ...], OpReport] = {}
+_REPORTS_LOCK = threading.Lock()
+
+
+def timing_key(key: tuple[Any, ...], config: AcceleratorConfig) -> tuple[Any, ...]:
+    """Reduce a schedule key to what its report depends on (the memo's key).
+
+    An update's feature index i only matters through k = r + s·i modulo j·B, the period of
+    the bank placement of its rows (k mod B) and columns ((k // j) mod B).
+
+    :param key: :attr:`Schedule.key`
+    :param config: the configuration (j = buffer, B = banks)
+    :return: the reduced key
+    """
+    if key[0] == 'update':
+        _, m, i, j, sched, r, s = key
+        return ('update', m, (r + s * i) % (config.buffer * config.banks), j, sched, r, s)
+    return key
+
+
+@dataclass(frozen=True, eq=False)
+class StepWords:
+    """Words one step reads and writes per bank, and the external operands it touches.
+
+    :ivar reads: words read per bank (B,), read-only when ``frozen``
+    :ivar writes: words written per bank (B,), read-only when ``frozen``
+    :ivar refs: the step's external operands (what a store must bounds-check)
+    :ivar frozen: every operand is frozen, so this value is memoised and shared
+    """
+
+    reads: IntArray
+    writes: IntArray
+    refs: tuple[Ref, ...]
+    frozen: bool
+
+
+_STEP_MEMO: weakref.WeakKeyDictionary[Step, dict[tuple[int, int], StepWords]] = \
+    weakref.WeakKeyDictionary()
+
+
+def step_refs(op: Step) -> tuple[Ref, ...]:
+    """Return the external operands of a step (sources and destinations).
+
+    :param op: the step
+    :return: the references that live in the external memories
+    """
+    refs: tuple[Ref | None, ...]
+    if isinstance(op, MatOp):
+        refs = (op.a, op.b, op.c, *op.outs)
+    else:
+        refs = (*op.src, *op.dst)
+    return tuple(r for r in refs if r is not None and r.external)
+
+
+def step_words(op: Step, bmap: BankMap) -> StepWords:
+    """Words a step reads and writes per bank: :func:`matop_words` or :func:`smop_words`.
+
+    Memoised per step and geometry (banks, block) when every operand is frozen.
+
+    :param op: the step
+    :param bmap: the placement
+    :return: the traffic
+    """
+    geo = (bmap.banks, bmap.block)
+    memo = _STEP_MEMO.get(op)
+    if memo is not None:
+        got = memo.get(geo)
+        if got is not None:
+            return got
+    r, w = matop_words(op, bmap) if isinstance(op, MatOp) else smop_words(op, bmap)
+    refs = step_refs(op)
+    frozen = all(is_frozen(x) for x in refs)
+    out = StepWords(freeze(r) if frozen else r, freeze(w) if frozen else w, refs, frozen)
+    if frozen:
+        if memo is None:
+            memo = _STEP_MEMO.setdefault(op, {})
+        memo[geo] = out
+    return out
+
+
+def time_schedule(schedule: Schedule, config: AcceleratorConfig, *,
+                  memo: bool = True) -> OpReport:
+    """Evaluate the timing model on one schedule (memoised by its key, see the module).
 
     :param schedule: the steps
     :param config: PEs, buffer, banks, clock, precision and latencies
-    :return: the report
+    :param memo: use and fill the memo (False: always evaluate the model)
+    :return: the report (a shared value when memoised: do not modify its ``flops``)
     """
+    if not memo or schedule.key is None:
+        return _time_schedule(schedule, config)
+    key = (timing_key(schedule.key, config), config)
+    rep = _REPORTS.get(key)
+    if rep is None:
+        rep = _time_schedule(schedule, config)
+        with _REPORTS_LOCK:
+            while len(_REPORTS) >= REPORT_CACHE_SIZE:
+                del _REPORTS[next(iter(_REPORTS))]
+            _REPORTS[key] = rep
+    return rep
+
+
+def _time_schedule(schedule: Schedule, config: AcceleratorConfig) -> OpReport:
     tp = config.timing
     j, P = config.buffer, config.pes
-    bank_map = BankMap(config.banks, j)
+    bmap = bank_map(int(config.banks), int(j))
     flops = dict.fromkeys(EQ_KEYS, 0)
     reads = np.zeros(config.banks, dtype=np.int64)
     writes = np.zeros(config.banks, dtype=np.int64)
@@ -238,8 +353,9 @@ def time_schedule(schedule: Schedule, config: AcceleratorConfig) -> OpReport:
            'memory': 0, 'idle': 0, 'flush': 0, 'dummy': 0}
     steps: list[StepTiming] = []
     for op in schedule.steps:
+        sw = step_words(op, bmap)
+        r, w = sw.reads, sw.writes
         if isinstance(op, MatOp):
-            r, w = matop_words(op, bank_map)
             nblk = op.p * math.ceil(op.q / j)
             compute = math.ceil(nblk / P) * block_slots(op.inner, op.code, j, tp.add_latency)
             memory = math.ceil(int((r + w).max()) / tp.words_per_cycle)
@@ -254,7 +370,6 @@ def time_schedule(schedule: Schedule, config: AcceleratorConfig) -> OpReport:
             tot['flush'] += tp.flush_cycles
             tot['dummy'] += nblk * op.inner * j - op.p * op.q * op.inner
         else:
-            r, w = smop_words(op, bank_map)
             memory = math.ceil(int((r + w).max()) / tp.words_per_cycle)
             adds, muls, divs = op.adds, op.muls, op.divs
             latency = ((tp.mult_latency if muls else 0) + (tp.add_latency if adds else 0)

@@ -5,16 +5,28 @@ Subscribes ``accelerator/request`` and answers on ``accelerator/reply`` (the off
 :class:`~ekf_fpga_slam.accelerator.machine.Accelerator`. Publishes the map on
 ``slam/landmarks`` (throttled, and always once more when idle), covariance ellipses on
 ``slam/landmark_markers`` (throttled, capped to the landmarks nearest the robot), the
-timing of every iteration and its health on ``/diagnostics``.
+timing of every iteration and its health on ``/diagnostics`` (channel counters, numerical
+health, checkpoints, capacity: WARN once the store refused a landmark).
+
+Reliability (docs/failure_behaviour.md): with ``checkpoint_dir`` set, the accelerator
+restores the newest valid checkpoint there on configure and writes one every
+``checkpoint_every_ops`` requests, every ``checkpoint_period_s`` seconds when requests were
+handled, and on deactivate / shutdown. Services (``std_srvs/srv/Trigger``): ``save_map``
+(the map to ``map_file`` as YAML), ``reset`` (clear the map, back to the initial pose) and
+``pause`` (toggle: requests are queued unanswered while paused).
 """
 from __future__ import annotations
 
+import os
 import sys
 import time
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
+import yaml
 from diagnostic_msgs.msg import DiagnosticArray
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.qos import (
     DurabilityPolicy,
@@ -24,9 +36,10 @@ from rclpy.qos import (
 )
 from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Float64MultiArray
+from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
-from ekf_fpga_slam.errors import EkfSlamError
+from ekf_fpga_slam.errors import ConfigError, EkfSlamError
 from ekf_fpga_slam.nodes import params
 from ekf_fpga_slam.nodes.common import autostart, run_node
 from ekf_fpga_slam.nodes.offload_server import Iteration, OffloadServer
@@ -49,6 +62,71 @@ DIAG_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
 NAME = 'accelerator_node'
 _IDLE_S = 0.1
 
+#: accelerator_node's reliability parameters (declared here, next to their only user)
+RELIABILITY_SPECS: tuple[params.ParamSpec, ...] = (
+    params.ParamSpec('checkpoint_dir', '', "directory of the accelerator's checkpoints "
+                     "('' = no checkpoints); the newest valid one is restored at start",
+                     read_only=True, nodes=frozenset({params.ACCELERATOR})),
+    params.ParamSpec('checkpoint_every_ops', 200, 'checkpoint after this many requests '
+                     '(0: only by time and at shutdown)', 0, 100_000_000,
+                     nodes=frozenset({params.ACCELERATOR})),
+    params.ParamSpec('checkpoint_period_s', 5.0, 'checkpoint at least this often while '
+                     'requests arrive [s] (0: never by time)', 0.0, 86_400.0,
+                     nodes=frozenset({params.ACCELERATOR})),
+    params.ParamSpec('checkpoint_keep', 3, 'checkpoint files retained (the newest)', 1, 1000,
+                     read_only=True, nodes=frozenset({params.ACCELERATOR})),
+    params.ParamSpec('map_file', 'map.yaml', 'where the save_map service writes the map',
+                     nodes=frozenset({params.ACCELERATOR})),
+    params.ParamSpec('health_every_ops', 50, 'check the covariance diagonal blocks every '
+                     'this many requests (0: never)', 0, 100_000_000, read_only=True,
+                     nodes=frozenset({params.ACCELERATOR})),
+    params.ParamSpec('health_sweep_every', 20, 'sweep the whole covariance for symmetry '
+                     'every this many checks (0: never)', 0, 100_000_000, read_only=True,
+                     nodes=frozenset({params.ACCELERATOR})),
+    params.ParamSpec('health_variance_floor', 1e-12, 'smallest variance / block eigenvalue '
+                     'kept by the health repair [m^2, rad^2]', 1e-30, 1.0, read_only=True,
+                     nodes=frozenset({params.ACCELERATOR})),
+)
+_REL_BY_NAME = {s.name: s for s in RELIABILITY_SPECS}
+
+
+def _check_reliability(parameters: Sequence[Any]) -> SetParametersResult:
+    for p in parameters:
+        spec = _REL_BY_NAME.get(p.name)
+        if spec is None:
+            continue
+        try:
+            spec.check(p.value)
+        except ConfigError as exc:
+            return SetParametersResult(successful=False, reason=str(exc))
+    return SetParametersResult(successful=True)
+
+
+def map_document(ids: Any, xy: Any, cov: Any, mu_v: Any, Sigma_vv: Any, stamp_ns: int,
+                 frame_id: str) -> dict[str, object]:
+    """Return the map as the documented save_map YAML document.
+
+    :param ids: landmark ids (n,)
+    :param xy: means (n, 2)
+    :param cov: 2 × 2 marginals (n, 2, 2)
+    :param mu_v: robot pose (3,)
+    :param Sigma_vv: robot covariance (3, 3)
+    :param stamp_ns: when the map was saved [ns]
+    :param frame_id: the map frame
+    :return: ``format``, ``stamp_ns``, ``frame_id``, ``pose``, ``landmarks``
+    """
+    return {
+        'format': 'ekf_fpga_slam map 1',
+        'stamp_ns': int(stamp_ns),
+        'frame_id': frame_id,
+        'pose': {'x': float(mu_v[0]), 'y': float(mu_v[1]), 'yaw': float(mu_v[2]),
+                 'covariance': [[float(v) for v in row] for row in Sigma_vv]},
+        'landmarks': [{'id': int(i), 'x': float(p[0]), 'y': float(p[1]),
+                       'covariance': [[float(c[0, 0]), float(c[0, 1])],
+                                      [float(c[1, 0]), float(c[1, 1])]]}
+                      for i, p, c in zip(ids, xy, cov, strict=True)],
+    }
+
 
 class AcceleratorNode(LifecycleNode):
     """The accelerator node.
@@ -61,6 +139,11 @@ class AcceleratorNode(LifecycleNode):
         """Declare the parameters; configure and activate when ``autostart``."""
         super().__init__(node_name, **kwargs)
         params.declare(self, params.ACCELERATOR)
+        self.add_on_set_parameters_callback(_check_reliability)
+        for spec in RELIABILITY_SPECS:
+            self.declare_parameter(spec.name, spec.default, params.descriptor(spec))
+        self.rel: dict[str, Any] = {}
+        self._services: list[Any] = []
         self.config: params.AcceleratorNodeParams | None = None
         self.server: OffloadServer | None = None
         self._pubs: dict[str, Any] = {}
@@ -80,16 +163,35 @@ class AcceleratorNode(LifecycleNode):
         :param state: the previous state
         :return: SUCCESS, or FAILURE when the configuration is refused
         """
-        from ekf_fpga_slam.accelerator.machine import Accelerator
+        from ekf_fpga_slam.accelerator.health import HealthConfig
+        from ekf_fpga_slam.accelerator.machine import Accelerator, open_checkpoints
         try:
             cfg = params.AcceleratorNodeParams.from_values(params.read(self, params.ACCELERATOR))
+            rel = {s.name: s.check(self.get_parameter(s.name).value)
+                   for s in RELIABILITY_SPECS}
             shared = cfg.shared
+            ckpt = open_checkpoints(str(rel['checkpoint_dir']), int(rel['checkpoint_keep']))
+            health = HealthConfig(every_ops=int(rel['health_every_ops']),
+                                  sweep_every=int(rel['health_sweep_every']),
+                                  variance_floor=float(rel['health_variance_floor']))
             accel = Accelerator(shared.accelerator_config(), shared.init_mu_v,
-                                shared.init_Sigma_vv)
+                                shared.init_Sigma_vv, checkpoints=ckpt,
+                                checkpoint_every_ops=int(rel['checkpoint_every_ops']),
+                                health=health)
         except EkfSlamError as exc:
             self.get_logger().error(f'configuration refused: {exc}')
             return TransitionCallbackReturn.FAILURE
         self.config = cfg
+        self.rel = rel
+        if ckpt is not None:
+            for path, why in ckpt.refused:
+                self.get_logger().error(f'checkpoint {path.name} refused: {why}')
+            r = accel.restored
+            self.get_logger().info(
+                f'restored checkpoint {r.path.name}: {r.n_features} landmarks, soft-core '
+                f'epoch {r.epoch}, last applied seq {r.last_applied}; accel_epoch now '
+                f'{accel.accel_epoch}' if r is not None else
+                f'no valid checkpoint in {ckpt.directory}: starting from the initial pose')
         self.server = OffloadServer(accel, shared.rate_hz)
         self._pubs = {
             'reply': self.create_lifecycle_publisher(Float64MultiArray, 'accelerator/reply',
@@ -119,6 +221,14 @@ class AcceleratorNode(LifecycleNode):
             self.create_timer(_IDLE_S, self._on_idle_timer),
             self.create_timer(self.config.diagnostics_period_s, self._publish_health),
         ]
+        period = float(self.rel.get('checkpoint_period_s', 0.0))
+        if period > 0 and self.server is not None and self.server.accelerator.checkpoints:
+            self._timers.append(self.create_timer(min(period, 1.0), self._on_checkpoint_timer))
+        self._services = [
+            self.create_service(Trigger, '~/save_map', self._srv_save_map),
+            self.create_service(Trigger, '~/reset', self._srv_reset),
+            self.create_service(Trigger, '~/pause', self._srv_pause),
+        ]
         super().on_activate(state)
         self.is_active = True
         self._publish_map(force=True)
@@ -131,6 +241,7 @@ class AcceleratorNode(LifecycleNode):
         :return: SUCCESS
         """
         self._stop()
+        self._final_checkpoint()
         self.is_active = False
         super().on_deactivate(state)
         return TransitionCallbackReturn.SUCCESS
@@ -142,6 +253,7 @@ class AcceleratorNode(LifecycleNode):
         :return: SUCCESS
         """
         self._stop()
+        self._final_checkpoint()
         for pub in self._pubs.values():
             self.destroy_lifecycle_publisher(pub)
         self._pubs = {}
@@ -157,7 +269,29 @@ class AcceleratorNode(LifecycleNode):
         """
         return self.on_cleanup(state)
 
+    def destroy_node(self) -> None:
+        """Checkpoint what is not yet checkpointed, then destroy the node."""
+        self._final_checkpoint()
+        super().destroy_node()
+
+    def _final_checkpoint(self) -> None:
+        server = self.server
+        if server is None or server.accelerator.checkpoints is None \
+                or server.accelerator.uncheckpointed_ops == 0:
+            return
+        try:
+            info = server.accelerator.checkpoint()
+        except EkfSlamError as exc:
+            self.get_logger().error(f'final checkpoint failed: {exc}')
+            return
+        if info is not None:
+            self.get_logger().info(f'checkpoint {info.path.name} written at shutdown '
+                                   f'(seq {info.last_applied})')
+
     def _stop(self) -> None:
+        for srv in self._services:
+            self.destroy_service(srv)
+        self._services = []
         if self._sub is not None:
             self.destroy_subscription(self._sub)
             self._sub = None
@@ -179,6 +313,83 @@ class AcceleratorNode(LifecycleNode):
             self._pubs['reply'].publish(reply)
         self._publish_iterations(server.take_finished())
         self._publish_map()
+
+    def _on_checkpoint_timer(self) -> None:
+        server = self.server
+        if server is None:
+            return
+        try:
+            server.accelerator.maybe_checkpoint(float(self.rel['checkpoint_period_s']))
+        except EkfSlamError as exc:
+            self.get_logger().error(f'checkpoint failed: {exc}', throttle_duration_sec=5.0)
+
+    # -- services ------------------------------------------------------------------------
+    def _srv_save_map(self, request: Trigger.Request, response: Trigger.Response
+                      ) -> Trigger.Response:
+        server, cfg = self.server, self.config
+        if server is None or cfg is None:
+            response.success, response.message = False, 'not configured'
+            return response
+        accel = server.accelerator
+        ids, xy, cov = accel.landmarks()
+        mu_v, Svv = accel.pose()
+        doc = map_document(ids, xy, cov, mu_v, Svv, self._now_ns(), cfg.shared.map_frame)
+        path = Path(str(self.get_parameter('map_file').value)).expanduser()
+        tmp = path.with_name(f'.{path.name}.tmp')
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            with open(tmp, 'w', encoding='utf-8') as f:
+                yaml.safe_dump(doc, f, sort_keys=False)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
+        except OSError as exc:
+            response.success = False
+            response.message = f'map_file {str(path)!r} must be writable: {exc}'
+            return response
+        response.success = True
+        response.message = f'saved {len(ids)} landmarks and the pose to {path}'
+        return response
+
+    def _srv_reset(self, request: Trigger.Request, response: Trigger.Response
+                   ) -> Trigger.Response:
+        server = self.server
+        if server is None:
+            response.success, response.message = False, 'not configured'
+            return response
+        n = server.accelerator.n_features
+        try:
+            server.accelerator.service_reset()
+        except EkfSlamError as exc:
+            response.success, response.message = False, f'reset failed: {exc}'
+            return response
+        server.dirty = True
+        self._publish_map(force=True)
+        response.success = True
+        response.message = (f'map of {n} landmarks cleared, pose back to the initial pose; '
+                            f'map_generation {server.accelerator.map_generation}')
+        return response
+
+    def _srv_pause(self, request: Trigger.Request, response: Trigger.Response
+                   ) -> Trigger.Response:
+        server = self.server
+        if server is None:
+            response.success, response.message = False, 'not configured'
+            return response
+        response.success = True
+        if not server.paused:
+            server.pause()
+            response.message = ('paused: requests are queued unanswered until the next '
+                                'pause call')
+            return response
+        held = server.held
+        replies = server.resume()
+        for reply in replies:
+            self._pubs['reply'].publish(reply)
+        self._publish_iterations(server.take_finished())
+        self._publish_map()
+        response.message = f'resumed: {held} queued requests applied in order'
+        return response
 
     def _on_idle_timer(self) -> None:
         server = self.server
@@ -213,14 +424,38 @@ class AcceleratorNode(LifecycleNode):
         if server is None:
             return
         st = server.stats
+        accel = server.accelerator
+        hs = accel.health.stats
+        ck = accel.checkpoints
         values: dict[str, object] = {
-            'state': 'active', 'n_features': server.accelerator.n_features,
-            'accel_epoch': server.accelerator.accel_epoch,
-            'last_applied': server.accelerator.last_applied, 'iterations': self._iterations,
-            **st.values()}
+            'state': 'paused' if server.paused else 'active',
+            'n_features': accel.n_features, 'capacity': accel.config.capacity,
+            'capacity_refused': accel.capacity_refused,
+            'accel_epoch': accel.accel_epoch,
+            'last_applied': accel.last_applied, 'iterations': self._iterations,
+            'map_generation': accel.map_generation, 'held_while_paused': server.held,
+            'checkpoint_seq': accel.checkpoint_seq,
+            'checkpoints_written': ck.written if ck is not None else 0,
+            'checkpoints_refused': len(ck.refused) if ck is not None else 0,
+            'restored_from': accel.restored.path.name if accel.restored is not None else '',
+            **st.values(), **hs.values()}
         bad = st.malformed + st.rejected + st.out_of_order + st.capacity
-        level = diag.OK if bad == 0 else diag.WARN
-        text = 'ok' if bad == 0 else f'{bad} requests refused; last: {st.last_error}'
+        problems = []
+        level = diag.OK
+        if bad:
+            level = diag.WARN
+            problems.append(f'{bad} requests refused; last: {st.last_error}')
+        if accel.capacity_refused:
+            level = diag.WARN
+            problems.append(f'store full: capacity {accel.config.capacity} landmarks, '
+                            f'{accel.capacity_refused} new landmarks refused')
+        if hs.repairs:
+            level = diag.WARN
+            problems.append(f'covariance repaired {hs.repairs} times: {hs.last_problem}')
+        if hs.non_finite:
+            level = diag.ERROR
+            problems.append(f'{hs.non_finite} non-finite covariance blocks')
+        text = 'ok' if not problems else '; '.join(problems)
         self._pubs['diag'].publish(diag.array(self._now_ns(), [
             diag.status(f'{self.get_name()}: health', self._hardware_id(), level, text,
                         values)]))

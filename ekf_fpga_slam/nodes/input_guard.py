@@ -4,8 +4,9 @@ Every input the node refuses is counted under one *reason* (the keys of
 ``rejected_inputs_<reason>`` in ``/diagnostics``, see docs/input_validation.md):
 :func:`input_reason` maps the typed error that refused it to that reason.
 :class:`TimeJumpTracker` watches each input stream's stamps: a stamp before the stream's
-previous one is a clock jump back (a bag looping), refused, or, with ``reset_on_time_jump``,
-the start of a new *timeline* on which the filter restarts.
+previous one is refused, unless ``reset_on_time_jump`` is set and it goes back by more than
+``time_jump_threshold_s``: that is a clock jump (a bag looping), the start of the stream's next
+*timeline*, on which the filter restarts.
 """
 from __future__ import annotations
 
@@ -88,19 +89,27 @@ class TimeJumpTracker:
     means is the soft-core's policy: see docs/input_validation.md).
 
     :param streams: the stream names
-    :param reset_on_jump: a stamp before the stream's previous one starts the stream's next
-        timeline (True) or is refused (False)
-    :raises ConfigError: on no streams
+    :param reset_on_jump: a stamp more than ``threshold_ns`` before the stream's previous one
+        starts the stream's next timeline (True) or is refused (False)
+    :param threshold_ns: smallest step back that is a clock jump [ns], ≥ 0; a smaller step
+        back is always refused
+    :raises ConfigError: on no streams or a negative threshold
     """
 
-    def __init__(self, streams: Sequence[str], reset_on_jump: bool) -> None:
+    def __init__(self, streams: Sequence[str], reset_on_jump: bool,
+                 threshold_ns: int = 0) -> None:
         """Start every stream on timeline 0 with no stamp seen."""
         if not streams:
             raise ConfigError('streams must not be empty')
+        if threshold_ns < 0:
+            raise ConfigError(f'threshold_ns must be >= 0, not {threshold_ns!r}')
+        self.threshold_ns = int(threshold_ns)
         self.reset_on_jump = bool(reset_on_jump)
         self._last: dict[str, int | None] = dict.fromkeys(streams, None)
         self._timeline = dict.fromkeys(streams, 0)
+        self._newest: dict[int, int] = {}
         self.jumps = 0
+        self.joins = 0
 
     def last_stamp(self, stream: str) -> int | None:
         """Return the last stamp admitted on a stream.
@@ -113,25 +122,51 @@ class TimeJumpTracker:
     def admit(self, stream: str, stamp_ns: int) -> tuple[int, bool]:
         """Admit one message's stamp (nothing changes when it is refused).
 
+        With ``reset_on_jump``, a stream on an older timeline than another's *joins* the
+        newest timeline when its stamp is within ``threshold_ns`` of the newest stamp seen on
+        it (the stream did not jump itself: e.g. one stale message on the other topic started
+        the new timeline); further from it, its messages stay on their old timeline.
+
         :param stream: its stream
         :param stamp_ns: its stamp [ns]
         :return: (its timeline, whether the stamp duplicates the stream's previous one)
         :raises ConfigError: for an unknown stream
-        :raises StampOrderError: if the stamp is before the stream's previous one and
-            ``reset_on_jump`` is false
+        :raises StampOrderError: if the stamp is before the stream's previous one, and
+            ``reset_on_jump`` is false or the step back is not more than ``threshold_ns``
         """
         if stream not in self._last:
             raise ConfigError(f'stream must be one of {list(self._last)}, not {stream!r}')
         last = self._last[stream]
         timeline = self._timeline[stream]
+        top = max(self._timeline.values())
+        joined = False
+        if self.reset_on_jump and timeline < top:
+            ref = self._newest.get(top)
+            if ref is not None and abs(stamp_ns - ref) <= self.threshold_ns:
+                timeline, last, joined = top, None, True
         if last is not None and stamp_ns < last:
-            if not self.reset_on_jump:
+            back = last - stamp_ns
+            if not self.reset_on_jump or back <= self.threshold_ns:
+                why = ('reset_on_time_jump is false' if not self.reset_on_jump else
+                       f'not a clock jump: <= time_jump_threshold_s = '
+                       f'{self.threshold_ns * 1e-9} s')
                 raise StampOrderError(
                     f'{stream} header.stamp must be >= the previous {stream} stamp {last} ns, '
-                    f'not {stamp_ns} ns (back {(last - stamp_ns) * 1e-9:.9f} s; '
-                    f'reset_on_time_jump is false)')
+                    f'not {stamp_ns} ns (back {back * 1e-9:.9f} s; {why})')
             timeline += 1
             self.jumps += 1
-            self._timeline[stream] = timeline
+        self.joins += joined
+        self._timeline[stream] = timeline
         self._last[stream] = stamp_ns
+        self._newest[timeline] = max(self._newest.get(timeline, stamp_ns), stamp_ns)
+        for old in [t for t in self._newest if t < min(self._timeline.values())]:
+            del self._newest[old]
         return timeline, last is not None and stamp_ns == last
+
+    def timeline(self, stream: str) -> int:
+        """Return a stream's current timeline.
+
+        :param stream: the stream
+        :return: the number of clock jumps it has seen, or the newer timeline it joined
+        """
+        return self._timeline[stream]

@@ -166,8 +166,13 @@ SPECS: tuple[ParamSpec, ...] = (
               'looping): true resets the filter (accelerator Reset, maps cleared, initial '
               'pose) and carries on from the new stamps; false refuses those inputs',
               nodes=frozenset({_S})),
+    ParamSpec('time_jump_threshold_s', 1.0, 'a stamp going back by more than this on one '
+              'input topic is a clock jump (see reset_on_time_jump); a smaller step back is '
+              'always refused as out of order [s]', 0.0, 1e6, nodes=frozenset({_S})),
     ParamSpec('max_points_per_frame', 10_000, 'a landmarks cloud with more points '
               '(width * height) is refused', 1, 10_000_000, nodes=frozenset({_S})),
+    ParamSpec('max_point_range', 1e4, 'a landmarks cloud with a point farther than this from '
+              'the sensor (hypot(x, y, z)) is refused [m]', 1.0, 1e7, nodes=frozenset({_S})),
     ParamSpec('max_speed', 100.0, 'an odom message with |twist.linear.x| above this is '
               'refused [m/s]', 0.001, 1e6, nodes=frozenset({_S})),
     ParamSpec('max_yaw_rate', 100.0, 'an odom message with |twist.angular.z| above this is '
@@ -339,7 +344,9 @@ class SoftcoreNodeParams:
     :ivar diagnostics_period_s: health status period [s]
     :ivar reset_on_time_jump: reset the filter when an input stream's stamps jump back
         (else refuse those inputs)
+    :ivar time_jump_threshold_s: a step back larger than this is a clock jump [s]
     :ivar max_points_per_frame: refuse a landmarks cloud with more points
+    :ivar max_point_range: refuse a landmarks cloud with a point farther than this [m]
     :ivar max_speed: refuse odometry with |v| above this [m/s]
     :ivar max_yaw_rate: refuse odometry with |ω| above this [rad/s]
     """
@@ -353,7 +360,9 @@ class SoftcoreNodeParams:
     input_depth: int = 1000
     input_merge_timeout_s: float = 0.1
     reset_on_time_jump: bool = False
+    time_jump_threshold_s: float = 1.0
     max_points_per_frame: int = 10_000
+    max_point_range: float = 1e4
     max_speed: float = 100.0
     max_yaw_rate: float = 100.0
     gate_confidence: float = 0.99

@@ -107,8 +107,10 @@ class SoftcoreNode(LifecycleNode):
         self._timeline = 0
         self._odom_next: list[OdomFrame] = []
         self._odom_restarts = 0
-        self._stamp_order = TimeJumpTracker(('odom', 'landmarks'),
-                                      self.config.reset_on_time_jump if self.config else False)
+        cfg = self.config
+        self._stamp_order = TimeJumpTracker(
+            ('odom', 'landmarks'), cfg.reset_on_time_jump if cfg else False,
+            round(cfg.time_jump_threshold_s * 1e9) if cfg else 0)
         self._pending_rejects: deque[int] = deque()
         self._rejects_done = 0
         self._accepted = 0
@@ -268,7 +270,7 @@ class SoftcoreNode(LifecycleNode):
         if self.core is None or cfg is None:
             return
         try:
-            det = detections_from_cloud(msg, cfg.max_points_per_frame)
+            det = detections_from_cloud(msg, cfg.max_points_per_frame, cfg.max_point_range)
             timeline, duplicate = self._stamp_order.admit('landmarks', det.stamp_ns)
         except Exception as exc:  # typed (AdapterError, EkfSlamError) or, last resort, any
             self._reject_input('landmarks', exc)
@@ -364,8 +366,20 @@ class SoftcoreNode(LifecycleNode):
         except EkfSlamError as exc:
             self._protocol_error(exc)
             consumed = False
-        if consumed and req is not None:
-            if reply.status not in (Status.OK, Status.DUPLICATE):
+        kind = core.last_reply_kind
+        if consumed and req is not None and kind == 'recovery':
+            self.get_logger().warn(
+                f'the accelerator (epoch {reply.accel_epoch}) has applied up to seq '
+                f'{reply.last_applied}: re-sending {core.replaying} logged operations, then '
+                f'request {req.seq}', throttle_duration_sec=1.0)
+        elif consumed and req is not None and kind == 'map_reset':
+            self.get_logger().warn(f'the accelerator map was reset (map_generation '
+                                   f'{reply.map_generation}): map cleared, input abandoned')
+        elif consumed and req is not None and kind == 'task':
+            if reply.status == Status.CAPACITY:
+                self.get_logger().warn(f'landmark store full: {reply.error}; observation '
+                                       f'dropped', throttle_duration_sec=5.0)
+            elif reply.status != Status.OK:
                 self.last_error = (f'request {req.seq} ({type(req.op).__name__}) answered '
                                    f'{reply.status.name}: {reply.error}')
                 self.get_logger().warn(self.last_error, throttle_duration_sec=1.0)
@@ -455,6 +469,8 @@ class SoftcoreNode(LifecycleNode):
             'epoch': core.epoch, 'processed': self.processed, 'queued': core.queued,
             'outstanding_seq': out.seq if out is not None else 0,
             'link_ready': self._link_ready(), 'resends': self.resends,
+            'replay_log': core.log_length, 'replaying': core.replaying,
+            'accel_epoch': core.accel_epoch if core.accel_epoch is not None else -1,
             'held_for_order': len(self._merger),
             'released_by_timeout': self._merger.released_by_timeout,
             'rejected_inputs': self.rejected_inputs,
