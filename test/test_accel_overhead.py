@@ -230,3 +230,37 @@ def test_read_copies_and_slices():
 def test_ops_cover_every_kind():
     kinds = {type(op) for op in _ops(3, 10, 14)}
     assert {Predict, Update, Augment, Delete, Read} <= kinds
+
+
+def test_overhead_measurements_run_and_validate(capsys):
+    from ekf_fpga_slam.accelerator import overhead
+    from ekf_fpga_slam.errors import ConfigError
+    small = overhead.small_map_overhead(n=3, ops=6, batches=2)
+    it = overhead.iteration_time(n=12, reps=2)
+    for rep in (small, it):
+        assert all(np.isfinite(v) and v >= 0 for v in rep.values())
+    assert set(small) == {'n', 'predict_s', 'update_read_s', 'predict_wall_s',
+                          'update_read_wall_s'}
+    assert it['iteration_s'] >= it['predict_s'] and it['n'] == 12
+    acc = Accelerator(AcceleratorConfig(capacity=9), np.zeros(3), np.eye(3) * 1e-3,
+                      accel_epoch=0)
+    overhead.fill_store(acc, 9)
+    assert acc.n_features == 9
+    np.linalg.cholesky(acc.covariance())                # positive definite
+    with pytest.raises(ConfigError, match='n must be <= capacity 9, not 10'):
+        overhead.fill_store(acc, 10)
+    with pytest.raises(ConfigError, match='ops must be >= 4, not 3'):
+        overhead.small_map_overhead(n=2, ops=3, batches=4)
+    with pytest.raises(ConfigError, match='n must be >= 1, not 0'):
+        overhead.iteration_time(n=0)
+    assert overhead.main(['--small', '2', '--ops', '10', '--features', '5']) == 0
+    assert '"iteration"' in capsys.readouterr().out
+
+
+def test_derived_schedule_is_not_timed_from_the_memo():
+    cfg = CONFIGS['a']
+    full = update_schedule(203, 5, cfg.buffer)
+    time_schedule(full, cfg)
+    only6 = dataclasses.replace(full, steps=tuple(s for s in full.steps if s.eq == '6'))
+    assert time_schedule(only6, cfg) == time_schedule(_fresh(only6), cfg, memo=False)
+    assert time_schedule(only6, cfg).cycles < time_schedule(full, cfg).cycles

@@ -58,16 +58,16 @@ class Clock:
 
     def __init__(self, jumps: bool) -> None:
         self.t = 1000 * _S   # far from 0: jumps back are not clamped
-        self.kinds = ['fwd'] * 6 + ['dup', 'glitch'] + (['jump'] if jumps else [])
+        self.jumps = jumps
 
     def next(self, data: st.DataObject) -> int:
-        kind = data.draw(st.sampled_from(self.kinds), label='dt')
-        if kind == 'fwd':
+        kind = data.draw(st.integers(0, 9 if self.jumps else 7), label='dt kind')
+        if kind <= 5:
             self.t += data.draw(st.integers(1, _S // 5))
-        elif kind == 'glitch':
-            return max(0, self.t - data.draw(st.integers(1, 2 * _S)))
-        elif kind == 'jump':
-            self.t = max(0, self.t - data.draw(st.integers(1, 5 * _S)))
+        elif kind == 7:   # one message from the past (by less or more than the threshold)
+            return max(0, self.t - data.draw(st.sampled_from([_S // 10, _S // 2, 2 * _S])))
+        elif kind >= 8:   # the clock jumps back (a bag loop) and stays there
+            self.t = max(0, self.t - data.draw(st.sampled_from([3 * _S // 2, 4 * _S, 30 * _S])))
         return self.t
 
     def stamp(self, data: st.DataObject, header: object) -> None:

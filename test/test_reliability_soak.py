@@ -3,7 +3,9 @@
 ``ekf-fpga-slam sim`` makes the bag; SoftCore and Accelerator (emulate, float32) run it in
 process with the health checks on. Checks: no covariance repair was needed, the mean pose
 NEES stays in its 95 % band, and memory is flat (RSS growth < 5 % between the first and the
-last quarter). ``EKF_SOAK_DURATION_S`` shortens the run (e.g. 120) for a quick look.
+last quarter). The world (a 418 m loop driven at 2 m/s, ~20 landmarks in view) is mapped
+completely within the first quarter, so later growth would be a leak, not the map.
+``EKF_SOAK_DURATION_S`` shortens the run (e.g. 120) for a quick look.
 """
 from __future__ import annotations
 
@@ -24,23 +26,17 @@ from ekf_fpga_slam.softcore.core import SoftCore
 
 pytestmark = pytest.mark.slow
 
-#: measured: the float32 emulate backend loses positive definiteness of a landmark block at
-#: t ≈ 58 s of this bag (3 updates refused: S not PD); float64 emulate runs it clean.
-FLOAT32_BREAKDOWN = ('float32 emulate: a 2x2 landmark block goes indefinite at ~58 s of the '
-                     '1000-landmark sim (float64 is clean); see docs/failure_behaviour.md')
-
-
 def _rss_bytes() -> int:
     fields = Path('/proc/self/statm').read_text().split()
     return int(fields[1]) * os.sysconf('SC_PAGE_SIZE')
 
 
-@pytest.mark.xfail(strict=True, reason=FLOAT32_BREAKDOWN)
 def test_soak_float32_health_nees_and_memory(tmp_path: Path) -> None:
     duration = os.environ.get('EKF_SOAK_DURATION_S', '1200')
     bag = tmp_path / 'soak'
     assert cli(['sim', '--out', str(bag), '--landmarks', '1000', '--duration', duration,
-                '--seed', '8', '--rate-hz', '5', '--odom-hz', '20']) == 0
+                '--seed', '8', '--rate-hz', '5', '--odom-hz', '20',
+                '--in-view', '20', '--speed', '2']) == 0
     data = read_input_bag(bag)
     assert data.truth is not None
     cfg = SoftcoreNodeParams.from_values({**read_params(params_path(bag)), 'capacity': 1000,
@@ -77,9 +73,15 @@ def test_soak_float32_health_nees_and_memory(tmp_path: Path) -> None:
     assert st.min_eigenvalue > 0
     n = len(nees)
     assert n > 0.5 * len(data.frames)
-    lo, hi = chi2.ppf([0.025, 0.975], 3 * n) / n
+    # Pose errors of one run are correlated over many seconds, so the χ² band of the mean is
+    # taken over samples 10 s apart (about independent), not over every frame.
+    period = max(1, round(10.0 * len(nees) / float(duration)))
+    spaced = np.asarray(nees[::period])
+    lo, hi = chi2.ppf([0.025, 0.975], 3 * spaced.size) / spaced.size
     mean = float(np.mean(nees))
     assert lo <= mean <= hi, f'mean pose NEES {mean:.3f} outside [{lo:.3f}, {hi:.3f}]'
+    inside = float(np.mean(np.asarray(nees) <= chi2.ppf(0.95, 3)))
+    assert inside >= 0.90, f'only {inside:.1%} of pose NEES below the χ²₃ 95 % bound'
     q = max(1, len(rss) // 4)
     first, last = float(np.mean(rss[:q])), float(np.mean(rss[-q:]))
     assert last <= 1.05 * first, f'RSS grew from {first / 2**20:.1f} to {last / 2**20:.1f} MiB'

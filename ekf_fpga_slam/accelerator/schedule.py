@@ -123,7 +123,9 @@ class Schedule:
     :ivar new_dim: state dimension after the operation
     :ivar meta: the operation's parameters ('index' of an update or delete, 'k' of a read)
     :ivar key: the builder and its arguments, e.g. ``('update', m, i, j, 'paper', r, s)``;
-        None for a hand-made schedule (the timing model then never memoises it)
+        None for a hand-made schedule (the timing model then never memoises it). A schedule
+        derived from a built one with other steps (``dataclasses.replace``) must set
+        ``key=None``
     """
 
     kind: str

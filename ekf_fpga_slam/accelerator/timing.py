@@ -333,6 +333,8 @@ def time_schedule(schedule: Schedule, config: AcceleratorConfig, *,
         return _time_schedule(schedule, config)
     key = (timing_key(schedule.key, config), config)
     rep = _REPORTS.get(key)
+    if rep is not None and len(rep.steps) != len(schedule.steps):
+        return _time_schedule(schedule, config)   # steps replaced under a copied key
     if rep is None:
         rep = _time_schedule(schedule, config)
         with _REPORTS_LOCK:
