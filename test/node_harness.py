@@ -23,8 +23,11 @@ import rclpy
 from rclpy.context import Context
 from rclpy.parameter import Parameter
 
+from ekf_fpga_slam.accelerator.machine import Accelerator
 from ekf_fpga_slam.nodes.accelerator_node import AcceleratorNode
+from ekf_fpga_slam.nodes.params import SOFTCORE, SoftcoreNodeParams, specs_for
 from ekf_fpga_slam.nodes.softcore_node import SoftcoreNode
+from ekf_fpga_slam.softcore.core import SoftCore
 from msg_adapters.offload import request_to_msg
 
 
@@ -146,9 +149,27 @@ def freeze(obj: Any, depth: int = 0) -> Any:
 
 
 def core_state(core: Any) -> Any:
-    """The SoftCore's full state, without its diagnostic counters."""
-    skip = {'totals', 'last_stats'}
+    """The SoftCore's full state, without its diagnostics (counters, last reply's kind)."""
+    skip = {'totals', 'last_stats', 'last_reply_kind'}
     return tuple((k, freeze(v)) for k, v in sorted(vars(core).items()) if k not in skip)
+
+
+def pure_run(log: list[tuple], overrides: dict[str, object]) -> tuple[SoftCore, Accelerator]:
+    """Feed a spied input log to a pure SoftCore + Accelerator with the nodes' parameters."""
+    names = {sp.name for sp in specs_for(SOFTCORE)}
+    cfg = SoftcoreNodeParams.from_values({k: v for k, v in overrides.items() if k in names})
+    s = cfg.shared
+    core = SoftCore(cfg.softcore_config(), epoch=1)
+    accel = Accelerator(s.accelerator_config(), s.init_mu_v, s.init_Sigma_vv)
+    for kind, *args in log:
+        if kind == 'odom':
+            core.on_odom(*args)
+        elif kind == 'frame':
+            core.on_frame(*args)
+        else:
+            core.restart()
+        core.run_with(accel.handle)
+    return core, accel
 
 
 def spy_core(core: Any) -> list[tuple]:

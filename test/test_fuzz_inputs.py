@@ -19,13 +19,10 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
-from node_harness import NodePair, core_state, spy_core
+from node_harness import NodePair, core_state, pure_run, spy_core
 from node_inputs import PARAMS
 from sensor_msgs.msg import PointCloud2, PointField
 
-from ekf_fpga_slam.accelerator.machine import Accelerator
-from ekf_fpga_slam.nodes.params import SOFTCORE, SoftcoreNodeParams, specs_for
-from ekf_fpga_slam.softcore.core import SoftCore
 from msg_adapters.clouds import detections_to_cloud
 from msg_adapters.geometry import odometry_msg
 
@@ -148,23 +145,6 @@ def _odom(data: st.DataObject, clock: Clock):
     return msg
 
 
-def _pure(log: list[tuple]) -> tuple[SoftCore, Accelerator]:
-    names = {sp.name for sp in specs_for(SOFTCORE)}
-    cfg = SoftcoreNodeParams.from_values({k: v for k, v in OVERRIDES.items() if k in names})
-    s = cfg.shared
-    core = SoftCore(cfg.softcore_config(), epoch=1)
-    accel = Accelerator(s.accelerator_config(), s.init_mu_v, s.init_Sigma_vv)
-    for kind, *args in log:
-        if kind == 'odom':
-            core.on_odom(*args)
-        elif kind == 'frame':
-            core.on_frame(*args)
-        else:
-            core.restart()
-        core.run_with(accel.handle)
-    return core, accel
-
-
 def _fuzz(pair: NodePair, examples: int, jumps: bool) -> list[tuple]:
     log = spy_core(pair.core)
     clock = Clock(jumps)
@@ -227,7 +207,7 @@ def _finish_and_compare(pair: NodePair, log: list[tuple]) -> None:
     assert sc.processed == pair.core.processed + sc.rejected_inputs
     assert sc.rejected_by_reason['internal_error'] == 0 and sc.protocol_errors == 0
     # The node did exactly what the pure cores do with the inputs it accepted.
-    core, accel = _pure(log)
+    core, accel = pure_run(log, OVERRIDES)
     np.testing.assert_array_equal(pair.core.mu_v, core.mu_v)
     np.testing.assert_array_equal(pair.core.Sigma_vv, core.Sigma_vv)
     np.testing.assert_array_equal(pair.core.landmark_means, core.landmark_means)

@@ -273,6 +273,10 @@ class Accelerator:
 
         :return: Σ (m, m)
         """
+        to_dense = getattr(self.backend, 'to_dense', None)
+        if to_dense is not None:  # the host backend keeps Σ outside the banked store
+            dense: Array = to_dense()
+            return dense
         return self.store.sigma_view().astype(np.float64)
 
     def mean(self) -> Array:
