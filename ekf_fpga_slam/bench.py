@@ -787,6 +787,50 @@ def format_table(out: dict[str, Any]) -> str:
     return '\n'.join(lines)
 
 
+def write_figure(out: dict[str, Any], path: Path) -> Path:
+    """Plot host time of one iteration against n for both backends, beside the paper.
+
+    The paper's points are its real-time limits (1.8k features on the FPGA, 572 on the
+    Pentium M, at 1/14 s per iteration); the emulated FPGA's own time per iteration comes from
+    the timing model at the paper's platform (4 PEs, j = 8, 70 MHz).
+
+    :param out: the bench result
+    :param path: PNG file to write
+    :return: the path
+    """
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+
+    from ekf_fpga_slam.accelerator.config import AcceleratorConfig
+    from ekf_fpga_slam.accelerator.timing import iteration_report
+
+    rate = float(out.get('rate_hz', RATE_HZ))
+    fig, ax = plt.subplots(figsize=(7.5, 5.0))
+    ns_all: list[int] = []
+    for name, style in (('host', 'o-'), ('emulate', 's-')):
+        it = out['backends'].get(name, {}).get('iteration_s', {})
+        ns = sorted(int(k) for k in it)
+        ns_all += ns
+        ax.loglog(ns, [it[str(n)] for n in ns], style, label=f'{name} backend (host time)')
+    grid = sorted(set(ns_all)) or [500, 1000, 1800, 5000, 12000]
+    cfg = AcceleratorConfig()
+    ax.loglog(grid, [iteration_report(n, cfg).time_s for n in grid], 'd--',
+              label='emulated FPGA, 4 PEs at 70 MHz (timing model)')
+    ax.loglog([1800], [1 / rate], 'k*', ms=14, label='paper: FPGA, 1.8k at 14 Hz')
+    ax.loglog([572], [1 / rate], 'kP', ms=11, label='paper: Pentium M, 572 at 14 Hz')
+    ax.axhline(1 / rate, color='grey', lw=0.8, ls=':')
+    ax.set_xlabel('features n')
+    ax.set_ylabel('seconds per iteration (prediction + update)')
+    ax.set_title(f'one EKF iteration against map size (budget 1/{rate:g} s dotted)')
+    ax.grid(True, which='both', alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def cli_bench(args: argparse.Namespace) -> int:
     """``ekf-fpga-slam bench [--out DIR] [--quick] [--json]``.
 
@@ -797,5 +841,6 @@ def cli_bench(args: argparse.Namespace) -> int:
     path.mkdir(parents=True, exist_ok=True)
     out = run(quick=bool(args.quick), replay_dir=None if args.quick else path / 'replay')
     (path / 'bench.json').write_text(json.dumps(out, indent=2, default=float) + '\n')
+    write_figure(out, path / 'iteration_time.png')
     print(json.dumps(out, indent=2, default=float) if args.json else format_table(out))
     return 0

@@ -101,38 +101,38 @@ def _random_layout(data: st.DataObject) -> Float64MultiArray:
     return msg
 
 
-def _pick(data: st.DataObject, n: int) -> int:
-    """An index below n drawn independently of n (n may depend on external state)."""
-    return data.draw(st.integers(0, 10_000)) % n
+#: A mutation recipe, drawn before the message it applies to (whose size may depend on the
+#: nodes' state): (kind, an index reduced modulo the size, a value, a few more values).
+MUTATIONS = st.lists(st.tuples(
+    st.sampled_from(['value', 'value', 'size', 'label', 'drop', 'dup', 'truncate', 'extend',
+                     'stride', 'offset']),
+    st.integers(0, 10_000), VALUES, st.lists(VALUES, max_size=4), st.sampled_from(LABELS)),
+    min_size=1, max_size=3)
 
 
-def _mutate(data: st.DataObject, msg: Float64MultiArray) -> Float64MultiArray:
+def _mutate(recipe: list[tuple], msg: Float64MultiArray) -> Float64MultiArray:
     values = list(msg.data)
     dims = list(msg.layout.dim)
-    for kind in data.draw(st.lists(st.sampled_from(
-            ['value', 'value', 'size', 'label', 'drop', 'dup', 'truncate', 'extend',
-             'stride', 'offset']), min_size=1, max_size=3), label='mutations'):
+    for kind, k, value, more, label in recipe:
         if kind == 'value' and values:
-            i = _pick(data, len(values))
-            values[i] = data.draw(VALUES)
+            values[k % len(values)] = value
         elif kind == 'size' and dims:
-            dims[_pick(data, len(dims))].size = data.draw(st.integers(0, 12))
+            dims[k % len(dims)].size = k % 13
         elif kind == 'label' and dims:
-            dims[_pick(data, len(dims))].label = data.draw(
-                st.sampled_from(LABELS))
+            dims[k % len(dims)].label = label
         elif kind == 'drop' and dims:
-            del dims[_pick(data, len(dims))]
+            del dims[k % len(dims)]
         elif kind == 'dup' and dims:
-            d = dims[_pick(data, len(dims))]
+            d = dims[k % len(dims)]
             dims.append(MultiArrayDimension(label=d.label, size=d.size, stride=d.stride))
         elif kind == 'truncate':
-            values = values[:_pick(data, len(values) + 1)]
+            values = values[:k % (len(values) + 1)]
         elif kind == 'extend':
-            values += data.draw(st.lists(VALUES, max_size=4))
+            values += more
         elif kind == 'stride' and dims:
-            dims[0].stride = data.draw(st.integers(0, 20))
+            dims[0].stride = k % 21
         elif kind == 'offset':
-            msg.layout.data_offset = data.draw(st.integers(0, 2))
+            msg.layout.data_offset = k % 3
     msg.layout.dim = dims
     msg.data = array.array('d', values)
     return msg
@@ -193,8 +193,9 @@ def test_fuzz_accelerator_requests(pair: NodePair) -> None:
             msg = request_to_msg(Request(seq=max(1, nxt), epoch=epoch, op=op,
                                          read=read, stamp_ns=7 * _S,
                                          marginals=data.draw(st.booleans())))
+            recipe = data.draw(MUTATIONS, label='mutations')
             if data.draw(st.integers(0, 3), label='keep valid') > 0:
-                msg = _mutate(data, msg)
+                msg = _mutate(recipe, msg)
         before = _map_state(pair)
         malformed = server.stats.malformed
         pair.acc._on_request(msg)
@@ -252,10 +253,10 @@ def test_fuzz_softcore_replies(ros_domain: int) -> None:
             if data.draw(st.booleans(), label='random layout'):
                 msg = _random_layout(data)
             else:
-                msg = _mutate(data, Float64MultiArray(layout=genuine.layout,
-                                                      data=array.array('d', genuine.data)))
-                if data.draw(st.booleans(), label='wrong seq/epoch'):
-                    msg = _mutate_header(data, msg)
+                recipe = data.draw(MUTATIONS, label='mutations')
+                delta = data.draw(st.sampled_from([0.0, -1.0, 1.0, 3.0, 1e6]), label='seq')
+                msg = _mutate_header(delta, _mutate(recipe, Float64MultiArray(
+                    layout=genuine.layout, data=array.array('d', genuine.data))))
             try:
                 rep = msg_to_reply(msg)
             except ValueError:
@@ -284,13 +285,13 @@ def test_fuzz_softcore_replies(ros_domain: int) -> None:
         pair.close()
 
 
-def _mutate_header(data: st.DataObject, msg: Float64MultiArray) -> Float64MultiArray:
-    """Change seq or epoch (if the fields are where a reply has them)."""
+def _mutate_header(delta: float, msg: Float64MultiArray) -> Float64MultiArray:
+    """Add delta to seq and epoch (where the layout says they are)."""
     values = list(msg.data)
     start = 0
     for d in msg.layout.dim:
         if d.label in ('seq', 'epoch') and d.size == 1 and start < len(values):
-            values[start] += data.draw(st.sampled_from([-1.0, 1.0, 3.0, 1e6]))
+            values[start] += delta
         start += d.size
     msg.data = array.array('d', values)
     return msg
