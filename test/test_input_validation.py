@@ -17,12 +17,13 @@ from node_inputs import PARAMS, make_inputs
 from sensor_msgs.msg import PointCloud2, PointField
 from std_msgs.msg import Float64MultiArray
 
+from ekf_fpga_slam.accelerator.config import AcceleratorConfig
 from ekf_fpga_slam.accelerator.machine import Accelerator
 from ekf_fpga_slam.errors import StampOrderError
 from ekf_fpga_slam.nodes.input_guard import INPUT_REASONS, TimeJumpTracker, input_reason
 from ekf_fpga_slam.nodes.merge import StampMerger
 from ekf_fpga_slam.nodes.params import SOFTCORE, SoftcoreNodeParams, specs_for
-from ekf_fpga_slam.protocol import Predict, Read, Request, Status, Update
+from ekf_fpga_slam.protocol import Predict, Read, Request, Reset, Status, Update
 from ekf_fpga_slam.softcore.core import SoftCore
 from msg_adapters import clouds
 from msg_adapters.errors import (
@@ -524,3 +525,18 @@ def test_core_restart_is_ordered_after_queued_inputs() -> None:
     for a, b in zip(once[:3], twice[:3], strict=True):
         np.testing.assert_array_equal(a, b)
     assert (once[3], twice[3]) == (0, 1) and twice[4] == 2 * once[4]
+
+
+@pytest.mark.parametrize('backend', ['emulate', 'host'])
+def test_predict_overflowing_float32_is_refused_whole(backend: str) -> None:
+    accel = Accelerator(AcceleratorConfig(capacity=10, backend=backend), np.zeros(3),
+                        np.eye(3) * 1e-4)
+    assert accel.handle(Request(1, 5, Reset(np.zeros(3), np.eye(3) * 1e-4))).ok
+    before = accel.covariance().copy()
+    reply = accel.handle(Request(2, 5, Predict(np.zeros(3), np.eye(3) * 1e25,
+                                               np.eye(3) * 1e-4)))
+    assert reply.status == Status.REJECTED
+    assert 'the predicted covariance must stay below' in reply.error
+    np.testing.assert_array_equal(accel.covariance(), before)
+    ok = accel.handle(Request(3, 5, Predict(np.zeros(3), np.eye(3), np.eye(3) * 1e-4)))
+    assert ok.ok

@@ -97,6 +97,11 @@ def _check_psd(name: str, M: Array) -> None:
         raise NumericalError(f'{name} must be positive semi-definite, not {M.tolist()!r}')
 
 
+def _row_norm(M: npt.ArrayLike) -> float:
+    """Return the ∞-norm (largest absolute row sum) of a small matrix, in float64."""
+    return float(np.abs(np.asarray(M, dtype=np.float64)).sum(axis=1).max())
+
+
 def same_request(a: Request, b: Request | None) -> bool:
     """Whether ``b`` is a resend of ``a``: same seq, epoch, stamp, read list and operation.
 
@@ -169,6 +174,7 @@ class Accelerator:
         #: whether the last :meth:`handle` answered a resend with the stored reply
         self.answered_resend = False
         self.restored: CheckpointInfo | None = None
+        self._vf_bound: float | None = None
         self.last_report: OpReport | None = None
         self.last_predict: OpReport | None = None
         self.last_update: OpReport | None = None
@@ -323,6 +329,65 @@ class Accelerator:
             return 0
         return n
 
+    def _landmark_variance_bound(self) -> float:
+        """Return the largest landmark variance (bounds every |Σ_fifj| of a PSD Σ).
+
+        Read exactly (an O(m) pass over the diagonal, host-side bookkeeping, not counted as
+        emulated traffic) after construction, a restore or a reset; then carried: an update
+        only lowers variances, an augment adds its new landmark's.
+        """
+        if self._vf_bound is None:
+            v = 0.0
+            marginals = getattr(self.backend, 'marginals', None)
+            if marginals is not None:  # the host backend keeps Σ_ff outside the banked store
+                ff = np.asarray(marginals())
+                if ff.size:
+                    v = float(np.abs(ff[:, [0, 1], [0, 1]]).max())
+            elif self.store.dim > R_DIM:
+                v = float(np.abs(np.diagonal(self.store.sigma_view())[R_DIM:]).max())
+            self._vf_bound = v
+        return self._vf_bound
+
+    def _check_fits(self, name: str, bound: float) -> None:
+        """Refuse an operation whose result could overflow the configured precision.
+
+        :param name: what the bound is for
+        :param bound: an upper bound on the magnitude of the words the op would write
+        :raises NumericalError: if the bound exceeds finfo(dtype).max / 16
+        """
+        limit = float(np.finfo(self.store.dtype).max) / 16.0
+        if not bound < limit:
+            raise NumericalError(f'{name} must stay below {limit:.3g} in '
+                                 f'{self.config.precision}, but could reach {bound:.3g}')
+
+    def _guard(self, op: Operation, Sinv: FloatArray | None = None) -> float | None:
+        """Refuse an op whose words could overflow (|Σ_ij| ≤ the larger variance, Σ PSD).
+
+        :return: the landmark variance bound after the op (None: unchanged)
+        """
+        Svv = np.asarray(self.store.sigma_view()[:R_DIM, :R_DIM], dtype=np.float64)
+        vf = self._landmark_variance_bound()
+        v = max(float(np.abs(np.diagonal(Svv)).max()), vf)
+        if isinstance(op, Predict):
+            F = np.asarray(op.F, dtype=np.float64)
+            after = F @ Svv @ F.T + op.Q
+            self._check_fits('the predicted covariance',
+                             max(float(np.abs(after).max()), _row_norm(F) * v))
+        elif isinstance(op, Augment):
+            Gv = np.asarray(op.Gv, dtype=np.float64)
+            Sll = Gv @ Svv @ Gv.T + op.Gz @ op.R @ op.Gz.T
+            self._check_fits('the new landmark covariance',
+                             max(float(np.abs(Sll).max()), _row_norm(Gv) * v))
+            return max(vf, float(np.abs(np.diagonal(Sll)).max()))
+        elif isinstance(op, Update) and Sinv is not None:
+            # Σ − W S Wᵀ with both terms PSD keeps every word ≤ 2v; only the intermediate
+            # W' = Σ̄Hᵀ, B = S⁻¹W'ᵀ and the mean correction can overflow.
+            w = _row_norm(np.hstack([op.Hv, op.Hf])) * v
+            b = _row_norm(np.asarray(Sinv, dtype=np.float64)) * w
+            self._check_fits("the gain W' = Σ̄Hᵀ and S⁻¹W'ᵀ", max(w, b))
+            self._check_fits('the mean correction', 2.0 * b * float(np.abs(op.nu).max()))
+        return None
+
     def apply(self, op: Operation) -> OpResult:
         """Apply one operation fully, or raise and leave the state exactly as it was.
 
@@ -334,11 +399,13 @@ class Accelerator:
         """
         store, be, m = self.store, self.backend, self.store.dim
         new_index = -1
+        bound: float | None = None
         sched: Schedule
         if isinstance(op, Predict):
             _check_psd('Q', op.Q)
             mu_v, F, Q = self._cast('mu_v', op.mu_v), self._cast('F', op.F), \
                 self._cast('Q', op.Q)
+            bound = self._guard(op)
             sched = predict_schedule(m, self.config.buffer)
             be.predict(store, sched, mu_v, F, Q)
         elif isinstance(op, Update):
@@ -348,6 +415,7 @@ class Accelerator:
             nu = self._cast('nu', op.nu)
             S = be.innovation(store, sched, H, R)
             Sinv = invert(S, store.dtype)         # raises before anything is written
+            bound = self._guard(op, Sinv)
             be.correct(store, sched, H, Sinv, nu)
         elif isinstance(op, Augment):
             _check_psd('R', op.R)
@@ -355,6 +423,7 @@ class Accelerator:
             mu_f, Gv, Gz, R = (self._cast(nm, v) for nm, v in
                                (('mu_f', op.mu_f), ('Gv', op.Gv), ('Gz', op.Gz),
                                 ('R', op.R)))
+            bound = self._guard(op)
             sched = augment_schedule(m, self.config.buffer)
             new_index = self.n_features
             be.augment(store, sched, mu_f, Gv, Gz, R)
@@ -376,6 +445,10 @@ class Accelerator:
             be.read(store, sched)
         else:
             raise StateError(f'op must be an Operation, not {op!r}')
+        if sched.kind == 'reset':
+            self._vf_bound = None
+        elif bound is not None:
+            self._vf_bound = bound
         report = time_schedule(sched, self.config)
         self.last_report = report
         if sched.kind == 'predict':
