@@ -129,6 +129,9 @@ def freeze(obj: Any, depth: int = 0) -> Any:
     if isinstance(obj, dict):
         return tuple((k, freeze(v, depth + 1)) for k, v in obj.items())
     if isinstance(obj, list | tuple | deque):
+        if len(obj) > 64:  # a long log of immutable records: identities, and the tail's values
+            return (type(obj).__name__, len(obj), tuple(map(id, obj)),
+                    tuple(freeze(v, depth + 1) for v in list(obj)[-4:]))
         return (type(obj).__name__, tuple(freeze(v, depth + 1) for v in obj))
     if isinstance(obj, set | frozenset):
         return ('set', tuple(sorted(freeze(v, depth + 1) for v in obj)))

@@ -18,6 +18,8 @@ import numpy as np
 from reference_handler import ReferenceHandler
 from scipy.optimize import linear_sum_assignment
 
+from ekf_fpga_slam.bags.bagio import LandmarkMap
+from ekf_fpga_slam.evaluation.evaluate import landmark_metrics
 from ekf_fpga_slam.models import SensorPose, motion_model
 from ekf_fpga_slam.reference import R_DIM, S_DIM
 from ekf_fpga_slam.softcore.core import SoftCore, SoftCoreConfig
@@ -162,15 +164,25 @@ class MapQuality:
     mapped: int               # observed true landmarks matched one-to-one within 3σ
     spurious: int             # estimates with no true landmark within 3σ
     duplicated: int           # unmatched estimates within 3σ of a true landmark (a 2nd copy)
+    unmatched: int = 0        # as `evaluate` counts spurious: estimates left unmatched by
+    #                           greedy nearest-pair matching to true landmarks within `gate` m
+    gate: float = 1.0
+
+    @property
+    def spurious_share(self):
+        """The share of estimates `evaluate` reports as spurious (unmatched within the gate)."""
+        return self.unmatched / self.estimates if self.estimates else 0.0
 
 
-def map_quality(run, world, *, min_sightings=3, sigma=3.0):
+def map_quality(run, world, *, min_sightings=3, sigma=3.0, gate=1.0):
     """Score the accelerator's final map (the handler's EKF) against the true landmarks.
 
     Estimates and true landmarks are matched one-to-one (Hungarian, Mahalanobis distance under
     the estimate's marginal Σ_ff, gated at ``sigma``). An estimate left over is a duplicate when
     some true landmark is within ``sigma`` of it (that landmark already has its estimate), and
-    spurious otherwise.
+    spurious otherwise. ``unmatched`` counts spurious estimates the way ``evaluate`` does
+    (``landmark_metrics(by_id=False, gate=gate)``: greedy nearest pairs within ``gate`` metres,
+    every estimate left over, duplicates included).
     """
     e = run.handler.ekf
     n = e.n_features
@@ -190,7 +202,11 @@ def map_quality(run, world, *, min_sightings=3, sigma=3.0):
     matched_est = np.zeros(n, dtype=bool)
     matched_est[cols[good]] = True
     near_any = within.any(axis=0)
+    lm = landmark_metrics(LandmarkMap(np.full(n, -1, dtype=np.int64), est, cov),
+                          LandmarkMap(np.arange(truth.shape[0], dtype=np.int64), truth),
+                          by_id=False, gate=gate)
     return MapQuality(
         true_total=truth.shape[0], true_observed=int(obs.sum()), estimates=n,
         mapped=int(obs[rows[good]].sum()), spurious=int(np.count_nonzero(~near_any)),
-        duplicated=int(np.count_nonzero(~matched_est & near_any)))
+        duplicated=int(np.count_nonzero(~matched_est & near_any)),
+        unmatched=n - int(lm['landmarks_matched']), gate=gate)

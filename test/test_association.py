@@ -232,14 +232,26 @@ def test_jcbb_finds_the_largest_jointly_compatible_hypothesis(seed):
     res = jcbb(nu, d2, pred, Svv, Svf, Sff, R, 0.99)
     gate = chi2_gate(0.99)
     best = (0, 0.0)
+    order = sorted(range(k), key=lambda j: int(np.count_nonzero(d2[j] <= gate)))
     for hyp in itertools.product(range(-1, m), repeat=k):
         used = [a for a in hyp if a >= 0]
         if len(set(used)) != len(used) or any(a >= 0 and d2[j, a] > gate
                                               for j, a in enumerate(hyp)):
             continue
-        pairs = [(j, a) for j, a in enumerate(hyp) if a >= 0]
-        jd = dense_joint_d2(pairs, nu, pred, Svv, Svf, Sff) if pairs else 0.0
-        if pairs and jd > chi2_gate(0.99, 2 * len(pairs)):
+        # JCBB grows a hypothesis observation by observation, the most constrained first,
+        # and prunes it as soon as its joint d² leaves the χ² gate of its size: a hypothesis
+        # is found when each of its prefixes in that order is jointly compatible (a subset
+        # can fail its smaller gate while the whole passes: then JCBB never reaches it).
+        pairs = sorted(((j, a) for j, a in enumerate(hyp) if a >= 0),
+                       key=lambda p: order.index(p[0]))
+        jd = 0.0
+        for n in range(1, len(pairs) + 1):
+            jd = dense_joint_d2(pairs[:n], nu, pred, Svv, Svf, Sff)
+            if jd > chi2_gate(0.99, 2 * n):
+                break
+        else:
+            n = 0
+        if n:
             continue
         if len(pairs) > best[0] or (len(pairs) == best[0] and jd < best[1]):
             best = (len(pairs), jd)

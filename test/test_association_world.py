@@ -27,17 +27,16 @@ def clutter_fraction(world):
 def test_small_worlds_no_duplicates_and_ate_close_to_known_ids(use_jcbb):
     """Unknown ids with clutter, misses and close pairs: a clean map, and the pose as good.
 
-    Tentative landmarks are 'provisional' (augmented at once, deleted unless confirmed): with
-    the default 'softcore' mode the first sighting of every landmark is spent on confirmation,
-    which costs about 40 % ATE on average in these exploration-heavy worlds (measured, see the
-    report), so that mode is checked for a clean map only.
+    The default tentative mode ('softcore': held in the soft-core until the 2nd sighting,
+    whose earlier sightings then update the filter) is the one measured for ATE; 'provisional'
+    is checked for a clean map. Spurious estimates are counted as ``evaluate`` counts them.
     """
     known, unknown = [], []
     for seed in (1, 2, 3):
         kw = dict(SMALL, seed=seed)
         world = make_world(**kw)
         assert 0.03 < clutter_fraction(world) < 0.12
-        config = config_for(kw, use_jcbb=use_jcbb, tentative_mode='provisional')
+        config = config_for(kw, use_jcbb=use_jcbb)
         ref = drive(world, config, known_ids=True, drop_clutter=True)
         run = drive(world, config)
         q = map_quality(run, world)
@@ -46,14 +45,16 @@ def test_small_worlds_no_duplicates_and_ate_close_to_known_ids(use_jcbb):
         # < 3σ of the sensor), within 3σ of both: allowed on close pairs only, and reported.
         assert q.duplicated <= (SMALL['close_pairs'] if use_jcbb else 0), q
         assert q.mapped >= min(0.9 * q.true_observed, qk.mapped - 2), (q, qk)
-        assert q.spurious <= qk.spurious + max(2, 0.05 * q.estimates), (q, qk)
+        assert q.unmatched <= qk.unmatched + max(1, 0.02 * q.estimates), (q, qk)
         assert run.core.totals.associated > 0.8 * ref.core.totals.updates
+        assert run.core.totals.deferred_updates >= 0.8 * run.core.totals.new_landmarks
         if use_jcbb:
             assert run.core.totals.frames > 0 and run.core.last_stats.jcbb_nodes >= 0
-        held = drive(world, config_for(kw, use_jcbb=use_jcbb))      # tentative_mode='softcore'
-        qh = map_quality(held, world)
-        assert qh.duplicated <= (SMALL['close_pairs'] if use_jcbb else 0), qh
-        assert qh.spurious <= qk.spurious + max(3, 0.05 * qh.estimates), qh
+        else:
+            prov = drive(world, config_for(kw, tentative_mode='provisional'))
+            qp = map_quality(prov, world)
+            assert qp.duplicated == 0, qp
+            assert qp.unmatched <= qk.unmatched + max(3, 0.05 * qp.estimates), qp
         known.append(ate(ref))
         unknown.append(ate(run))
     assert np.mean(unknown) <= 1.25 * np.mean(known), (known, unknown)
@@ -88,7 +89,7 @@ def test_stats_account_for_every_detection():
         sightings = s.observations - s.associated - s.rejected
         assert sightings >= s.tentative_created + s.new_landmarks
         assert s.tentative == len(core.tentative)
-        assert s.updates == s.associated
+        assert s.updates == s.associated + s.deferred
         assert s.n_features == core.n_features
         assert len(core.last_pairs) == s.associated
         for p in core.last_pairs:
@@ -98,12 +99,13 @@ def test_stats_account_for_every_detection():
 
 @pytest.mark.slow
 def test_target_500_landmarks_unknown_ids_clutter_misses():
-    """The issue-7 target: ≥ 95 % mapped, ≤ 2 % spurious, ATE within 25 % of known ids."""
+    """The issue-7 target in the default mode: ≥ 95 % mapped, ≤ 2 % spurious (counted as
+    ``evaluate`` counts them), ATE within 25 % of known ids (docs/association.md)."""
     kw = dict(n_landmarks=500, size=(60.0, 40.0), duration=560.0, miss=0.1, clutter=0.6,
               seed=500)
     world = make_world(**kw)
     frac = clutter_fraction(world)
-    config = config_for(kw, tentative_mode='provisional')
+    config = config_for(kw)
     ref = drive(world, config, known_ids=True, drop_clutter=True)
     run = drive(world, config)
     q = map_quality(run, world)
@@ -111,6 +113,7 @@ def test_target_500_landmarks_unknown_ids_clutter_misses():
     print(run.core.totals)
     assert 0.04 < frac < 0.07
     assert q.mapped >= 0.95 * q.true_observed
+    assert q.unmatched <= 0.02 * q.estimates
     assert q.spurious <= 0.02 * q.estimates
     assert q.duplicated == 0
     assert ate(run) <= 1.25 * ate(ref)

@@ -216,7 +216,7 @@ def _finish_and_compare(pair: NodePair, log: list[tuple]) -> None:
     assert pair.core.processed == core.processed
 
 
-@pytest.mark.parametrize(('reset', 'examples'), [(False, 700), (True, 300)])
+@pytest.mark.parametrize(('reset', 'examples'), [(False, 1000), (True, 400)])
 def test_fuzz_softcore_inputs(ros_domain: int, reset: bool, examples: int) -> None:
     pair = NodePair({**OVERRIDES, 'reset_on_time_jump': reset})
     try:

@@ -33,8 +33,9 @@ def _rss_bytes() -> int:
 
 #: measured (this file's world, 1200 s, seed 8): float32 loses positive definiteness of the
 #: robot block after several loop closures — emulate at t ≈ 495 s, host at t ≈ 737 s (the
-#: yaw variance goes negative once the pose is known to ~1e-3); float64 does not. The
-#: divider fix (symmetric S⁻¹) removed the earlier breakdown at 58 s; this one remains.
+#: yaw variance goes negative after the pose has been pinned down near the start area); the
+#: float64 run of this world was not completed. The divider fix (symmetric S⁻¹) removed the
+#: earlier breakdown at 58 s of another world; this one remains.
 FLOAT32_BREAKDOWN = ('float32 loses positive definiteness of the robot block after repeated '
                      'loop closures (emulate ~495 s, host ~737 s of the 1200 s soak)')
 

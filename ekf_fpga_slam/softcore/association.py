@@ -22,7 +22,7 @@ candidates × observations, pure numpy/scipy, float64.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import lru_cache
 
 import numpy as np
@@ -336,3 +336,45 @@ def jcbb(nu: Array, d2: Array, pred: Predicted, Sigma_vv: Array, Sigma_vf: Array
     chosen[sel] = dd[np.flatnonzero(sel), assignment[sel]]
     return Association(assignment, chosen, np.asarray(min_d2, dtype=np.float64),
                        best_d2 if best_pairs else 0.0, nodes, complete)
+
+
+def associate(z: Array, mu_v: Array, Sigma_vv: Array, mu_f: Array, Sigma_vf: Array,
+              Sigma_ff: Array, R: Array, sensor: SensorPose, usable: BoolArray | None = None,
+              *, gate_confidence: float = 0.99, use_jcbb: bool = False,
+              jcbb_max_nodes: int = 10000, ambiguity_margin: float = 0.0
+              ) -> tuple[Association, Array, bool]:
+    """Associate k observations with m candidates from their marginal blocks.
+
+    The soft-core's per-frame association: individual gate, then nearest neighbour or JCBB.
+    JCBB is used when asked for and k > 1; when it stops at its budget with nothing paired,
+    nearest neighbour decides (the returned ``nodes`` still count JCBB's search).
+
+    :param z: observations (range, bearing) (k, 2)
+    :param mu_v: robot pose (3,)
+    :param Sigma_vv: robot covariance (3, 3)
+    :param mu_f: candidate means (m, 2)
+    :param Sigma_vf: Σ_vfa (m, 3, 2)
+    :param Sigma_ff: Σ_fafa (m, 2, 2)
+    :param R: measurement noise (2, 2)
+    :param sensor: the sensor's mounting pose
+    :param usable: candidates that may be assigned (m,)
+    :param gate_confidence: χ² confidence of the gate
+    :param use_jcbb: joint compatibility instead of nearest neighbour
+    :param jcbb_max_nodes: JCBB search budget
+    :param ambiguity_margin: nearest neighbour's ambiguity margin (:func:`nearest_neighbour`)
+    :return: the association, d² (k, m) of every pair, and whether JCBB decided
+    :raises StateError: if the block shapes do not match the candidates
+    :raises ConfigError: on a bad gate, budget or margin
+    """
+    pred = predict_measurements(mu_v, mu_f, sensor)
+    S = innovation_covariances(pred, Sigma_vv, Sigma_vf, Sigma_ff, R)
+    nu, d2 = mahalanobis(z, pred.z, S, pred.valid)
+    gate = chi2_gate(gate_confidence, 2)
+    if use_jcbb and d2.shape[0] > 1:
+        jc = jcbb(nu, d2, pred, Sigma_vv, Sigma_vf, Sigma_ff, R, gate_confidence, usable,
+                  jcbb_max_nodes)
+        if jc.complete or np.any(jc.assignment >= 0):
+            return jc, d2, True
+        nn = nearest_neighbour(d2, gate, usable, ambiguity_margin)
+        return replace(nn, nodes=jc.nodes, complete=False), d2, False
+    return nearest_neighbour(d2, gate, usable, ambiguity_margin), d2, False

@@ -59,14 +59,17 @@ from ekf_fpga_slam.protocol import (
 )
 from ekf_fpga_slam.softcore.association import (
     Association,
+    associate,
     chi2_gate,
-    innovation_covariances,
-    jcbb,
-    mahalanobis,
     nearest_neighbour,
-    predict_measurements,
 )
-from ekf_fpga_slam.softcore.landmarks import LandmarkTable, TentativeSet
+from ekf_fpga_slam.softcore.landmarks import (
+    LandmarkTable,
+    TentativeSet,
+    compose_jacobians,
+    local_motion,
+    se2_compose,
+)
 
 Array = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -95,8 +98,10 @@ class SoftCoreConfig:
     :ivar tentative_hits: sightings a new landmark needs before it is augmented (k), ≥ 1;
         1 augments at the first sighting
     :ivar tentative_window: frames within which those k sightings must fall, ≥ tentative_hits
-    :ivar tentative_mode: where tentative landmarks live: 'softcore' (held here, augmented at
-        the k-th sighting; the first k − 1 sightings are not used for the update) or
+    :ivar tentative_mode: where tentative landmarks live: 'softcore' (held here, robot-centric,
+        augmented at the k-th sighting from that sighting; the first k − 1 sightings are then
+        applied as updates through the odometry since they were taken, see
+        ``SoftCore._deferred_updates``, so none is lost) or
         'provisional' (augmented at the first sighting and deleted again unless seen k times
         within the window; augmenting then deleting a landmark no update used leaves the rest
         of the state exactly as it was, so clutter costs nothing and no sighting is lost)
@@ -250,6 +255,8 @@ class FrameStats:
     :ivar jcbb: whether JCBB decided the association
     :ivar jcbb_nodes: JCBB search nodes expanded
     :ivar n_features: landmarks in the state after the frame
+    :ivar deferred: earlier sightings of the landmarks confirmed in this frame applied as
+        updates (counted in ``updates`` too; see ``tentative_mode``)
     """
 
     stamp_ns: int
@@ -268,6 +275,7 @@ class FrameStats:
     jcbb: bool
     jcbb_nodes: int
     n_features: int
+    deferred: int = 0
 
 
 @dataclass(frozen=True)
@@ -310,6 +318,8 @@ class Totals:
     replayed_ops: int = 0
     replay_mismatches: int = 0
     map_resets: int = 0
+    deferred_updates: int = 0
+    deferred_refused: int = 0
 
 
 @dataclass(frozen=True)
@@ -342,9 +352,12 @@ class _Count:
     expired: int = 0
     deleted: int = 0
     failed: int = 0
+    deferred: int = 0
+    deferred_refused: int = 0
 
 
 Task = Generator[Request, Reply, None]
+_Sightings = tuple[Array, Array, Array]   # TentativeSet.sightings: z, relative pose, its Σ
 
 
 def _as_stamp(stamp_ns: object) -> int:
@@ -805,7 +818,11 @@ class SoftCore:
             return None
         v, w = self._u
         cfg = self.config
-        return motion_model(self._mu_v, v, w, (stamp_ns - t0) * 1e-9, cfg.v_std, cfg.omega_std)
+        dt = (stamp_ns - t0) * 1e-9
+        m = motion_model(self._mu_v, v, w, dt, cfg.v_std, cfg.omega_std)
+        if len(self.tentative):  # robot-centric tentative landmarks follow the robot
+            self.tentative.propagate(*local_motion(v, w, dt, cfg.v_std, cfg.omega_std))
+        return m
 
     def _odom_task(self, od: _Odom) -> Task:
         self.totals.odometry += 1
@@ -928,22 +945,12 @@ class SoftCore:
         if unknown.size:
             assoc: Association | None = None
             if reply is not None and cand.size and reply.Sigma_vf.shape[0]:
-                pred = predict_measurements(mu_v, cmu, cfg.sensor)
-                Svf, Sff = reply.Sigma_vf[pos], reply.Sigma_ff[pos]
-                S = innovation_covariances(pred, self._Sigma_vv, Svf, Sff, self._R)
-                nu, d2 = mahalanobis(fr.z[unknown], pred.z, S, pred.valid)
-                usable = ~seen_cand
-                if cfg.use_jcbb and unknown.size > 1:
-                    assoc = jcbb(nu, d2, pred, self._Sigma_vv, Svf, Sff, self._R,
-                                 cfg.gate_confidence, usable, cfg.jcbb_max_nodes)
-                    nodes = assoc.nodes
-                    used_jcbb = True
-                    if not assoc.complete and not np.any(assoc.assignment >= 0):
-                        assoc = nearest_neighbour(d2, self._gate, usable,
-                                                  cfg.ambiguity_margin)
-                        used_jcbb = False
-                else:
-                    assoc = nearest_neighbour(d2, self._gate, usable, cfg.ambiguity_margin)
+                assoc, d2, used_jcbb = associate(
+                    fr.z[unknown], mu_v, self._Sigma_vv, cmu, reply.Sigma_vf[pos],
+                    reply.Sigma_ff[pos], self._R, cfg.sensor, ~seen_cand,
+                    gate_confidence=cfg.gate_confidence, use_jcbb=cfg.use_jcbb,
+                    jcbb_max_nodes=cfg.jcbb_max_nodes, ambiguity_margin=cfg.ambiguity_margin)
+                nodes = assoc.nodes
                 seen_cand |= np.any(d2 <= self._new_gate, axis=0)
             new_obs: list[int] = []
             for u, j in enumerate(unknown.tolist()):
@@ -959,7 +966,7 @@ class SoftCore:
                     cnt.rejected += 1
         else:
             new_obs = []
-        promote = self._tentative_step(mu_v, fr, new_obs, cnt)
+        promote = self._tentative_step(fr, new_obs, cnt)
 
         # Sighting counters and the deletion policy, over the candidates read back.
         obs_idx = np.array([i for _, i, _ in pairs], dtype=np.int64)
@@ -1017,13 +1024,20 @@ class SoftCore:
             else:
                 cnt.failed += 1
 
-        # Augments: known unseen ids, then confirmed tentative landmarks.
-        for j, lid in [*new_known, *((j, -1) for j in promote)]:
+        # Augments: known unseen ids, then confirmed tentative landmarks, each initialised
+        # from this frame's sighting; a confirmed landmark's earlier sightings then update it.
+        no_sightings: _Sightings | None = None
+        for j, lid, seen in [*((j, lid, no_sightings) for j, lid in new_known), *promote]:
             inv = inverse_measurement(self._mu_v, fr.z[j], cfg.sensor)
-            r = yield self._request(Augment(lid, inv.landmark, inv.Gv, inv.Gz, self._R), stamp)
+            n_now = len(self.table)
+            deferred = seen is not None and seen[0].shape[0] > 0
+            r = yield self._request(Augment(lid, inv.landmark, inv.Gv, inv.Gz, self._R), stamp,
+                                    (n_now,) if deferred else (), deferred)
             if r.status in _APPLIED:
                 self.table.append(inv.landmark, lid, self._frame_no)
                 cnt.new += 1
+                if deferred and seen is not None:
+                    yield from self._deferred_updates(n_now, seen, r, stamp, cnt)
             elif r.status == Status.CAPACITY:
                 self.totals.capacity_refused += 1   # the store is full: drop, keep tracking
             else:
@@ -1046,39 +1060,98 @@ class SoftCore:
         t.new_landmarks += cnt.new
         t.deleted += cnt.deleted
         t.failed_ops += cnt.failed
+        t.deferred_updates += cnt.deferred
+        t.deferred_refused += cnt.deferred_refused
         self.last_stats = FrameStats(
             stamp, k, int(np.count_nonzero(fr.ids >= 0)), int(cand.size), cnt.associated,
             cnt.updates, cnt.rejected, cnt.new, cnt.created, cnt.expired, len(self.tentative),
-            cnt.deleted, cnt.failed, used_jcbb, nodes, len(self.table))
+            cnt.deleted, cnt.failed, used_jcbb, nodes, len(self.table), cnt.deferred)
 
-    def _tentative_step(self, mu_v: Array, fr: _Frame, new_obs: list[int], cnt: _Count
-                        ) -> list[int]:
-        """Match new sightings with tentative landmarks; return the detections to augment."""
+    def _deferred_updates(self, i: int, seen: _Sightings, reply: Reply, stamp: int,
+                          cnt: _Count) -> Task:
+        """Apply the earlier sightings of landmark ``i``, just augmented, as updates.
+
+        Sighting s was taken from the pose x_s = x_v ⊕ d_s, d_s its pose relative to the
+        current robot frame by odometry alone (:class:`TentativeSet`), with covariance P_s.
+        It is predicted as γ(x_v ⊕ d_s, f_i), so H_v = ∂γ/∂x_s · ∂(x_v ⊕ d_s)/∂x_v, and the
+        odometry noise of d_s is added to the measurement noise:
+        R_s = R + J P_s Jᵀ with J = ∂γ/∂x_s · ∂(x_v ⊕ d_s)/∂d_s. A sighting outside the χ²
+        gate of the landmark it confirmed is not applied.
+        """
         cfg = self.config
-        promote: list[int] = []
+        zs, poses, covs = seen
+        mu_f = reply.mu_f[0]
+        Svf, Sff = reply.Sigma_vf[0], reply.Sigma_ff[0]
+        todo = zs.shape[0]
+        for q in range(todo):
+            x_v = self._mu_v
+            x_s = se2_compose(x_v, poses[q])
+            try:
+                mm = measurement_model(x_s, mu_f, cfg.sensor)
+            except ModelError:
+                cnt.deferred_refused += 1
+                continue
+            Ja, Jb = compose_jacobians(x_v, poses[q:q + 1])
+            Hv = mm.Hv @ Ja[0]
+            HJ = mm.Hv @ Jb
+            R_s = self._R + HJ @ covs[q] @ HJ.T
+            R_s = 0.5 * (R_s + R_s.T)
+            nu = innovation(zs[q], mm.z)
+            B = Hv @ Svf @ mm.Hf.T
+            S = Hv @ self._Sigma_vv @ Hv.T + B + B.T + mm.Hf @ Sff @ mm.Hf.T + R_s
+            try:
+                d2 = float(nu @ np.linalg.solve(S, nu))
+            except np.linalg.LinAlgError:
+                d2 = math.inf
+            if not d2 <= self._gate:
+                cnt.deferred_refused += 1
+                continue
+            more = q + 1 < todo
+            r = yield self._request(Update(i, nu, Hv, mm.Hf, R_s), stamp,
+                                    (i,) if more else (), more)
+            if r.status not in _APPLIED:
+                cnt.failed += 1
+                return
+            cnt.updates += 1
+            cnt.deferred += 1
+            if more:
+                mu_f, Svf, Sff = r.mu_f[0], r.Sigma_vf[0], r.Sigma_ff[0]
+
+    def _tentative_step(self, fr: _Frame, new_obs: list[int], cnt: _Count
+                        ) -> list[tuple[int, int, _Sightings | None]]:
+        """Match new sightings with tentative landmarks; return the detections to augment.
+
+        Sightings and tentative landmarks are compared in the robot frame, where their only
+        relative error is the measurement noise and the odometry between them (the robot's
+        absolute uncertainty is common to both). Each detection to augment comes with the
+        earlier sightings of its tentative landmark (None when there are none).
+        """
+        cfg = self.config
+        promote: list[tuple[int, int, _Sightings | None]] = []
         if new_obs:
-            P = np.empty((len(new_obs), 2))
-            C = np.empty((len(new_obs), 2, 2))
-            for q, j in enumerate(new_obs):
-                inv = inverse_measurement(mu_v, fr.z[j], cfg.sensor)
-                P[q] = inv.landmark
-                C[q] = inv.Gv @ self._Sigma_vv @ inv.Gv.T + inv.Gz @ self._R @ inv.Gz.T
             if cfg.tentative_hits == 1 or cfg.tentative_mode == 'provisional':
-                promote = list(new_obs)
+                promote = [(j, -1, None) for j in new_obs]
                 cnt.created += len(new_obs) if cfg.tentative_hits > 1 else 0
             else:
+                origin = np.zeros(3)
+                P = np.empty((len(new_obs), 2))
+                C = np.empty((len(new_obs), 2, 2))
+                for q, j in enumerate(new_obs):
+                    inv = inverse_measurement(origin, fr.z[j], cfg.sensor)
+                    P[q] = inv.landmark
+                    C[q] = inv.Gz @ self._R @ inv.Gz.T
                 d2 = self.tentative.distances(P, C)
                 match = nearest_neighbour(d2, self._gate).assignment
                 done = np.zeros(len(self.tentative), dtype=np.bool_)
                 for q, j in enumerate(new_obs):
                     a = int(match[q])
                     if a >= 0:
-                        self.tentative.fuse(a, P[q], C[q])
-                        if self.tentative.hits[a] >= cfg.tentative_hits:
+                        if self.tentative.hits[a] + 1 >= cfg.tentative_hits:
                             done[a] = True
-                            promote.append(j)
+                            promote.append((j, -1, self.tentative.sightings(a)))
+                        self.tentative.fuse(a, P[q], C[q], fr.z[j])
                     else:
-                        self.tentative.add(P[q], C[q], self._frame_no)
+                        self.tentative.add(P[q], C[q], self._frame_no, fr.z[j])
                         done = np.append(done, False)
                         cnt.created += 1
                 self.tentative.remove(done)

@@ -7,14 +7,19 @@ spatial index of the means. Deletion follows the store's compaction: the last la
 into the freed slot.
 
 :class:`TentativeSet` holds candidate landmarks seen fewer than k times: they live only in
-the soft-core until they are promoted (augmented into the accelerator's state) or expire.
+the soft-core until they are promoted (augmented into the accelerator's state) or expire. It
+is robot-centric and keeps each candidate's sightings, so that a confirmed landmark's earlier
+sightings still update the filter (see :class:`TentativeSet`).
 """
 from __future__ import annotations
+
+import math
 
 import numpy as np
 import numpy.typing as npt
 
 from ekf_fpga_slam.errors import StateError
+from ekf_fpga_slam.models import motion_model
 from ekf_fpga_slam.softcore.spatial import GridIndex
 
 Array = npt.NDArray[np.float64]
@@ -144,11 +149,83 @@ class LandmarkTable:
         self.__init__(self.grid.cell)  # type: ignore[misc]
 
 
+def se2_compose(a: Array, b: Array) -> Array:
+    """Return a ⊕ b for poses (…, 3): b expressed in a's frame, taken to a's parent frame.
+
+    :param a: poses (…, 3)
+    :param b: poses (…, 3) (broadcast against a)
+    :return: the composed poses (…, 3), angle not wrapped
+    """
+    c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[..., 0] = a[..., 0] + c * b[..., 0] - s * b[..., 1]
+    out[..., 1] = a[..., 1] + s * b[..., 0] + c * b[..., 1]
+    out[..., 2] = a[..., 2] + b[..., 2]
+    return out
+
+
+def se2_inverse(a: Array) -> Array:
+    """Return ⊖a for poses (…, 3), so that a ⊕ ⊖a = 0.
+
+    :param a: poses (…, 3)
+    :return: the inverses (…, 3)
+    """
+    c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
+    out = np.empty(a.shape)
+    out[..., 0] = -c * a[..., 0] - s * a[..., 1]
+    out[..., 1] = s * a[..., 0] - c * a[..., 1]
+    out[..., 2] = -a[..., 2]
+    return out
+
+
+def compose_jacobians(a: Array, b: Array) -> tuple[Array, Array]:
+    """Return ∂(a ⊕ b)/∂a and ∂(a ⊕ b)/∂b for one pose a (3,) and poses b (m, 3).
+
+    :param a: pose (3,)
+    :param b: poses (m, 3)
+    :return: J_a (m, 3, 3) and J_b (3, 3), the same for every b
+    """
+    c, s = math.cos(float(a[2])), math.sin(float(a[2]))
+    m = b.shape[0]
+    Ja = np.tile(np.eye(3), (m, 1, 1))
+    Ja[:, 0, 2] = -s * b[:, 0] - c * b[:, 1]
+    Ja[:, 1, 2] = c * b[:, 0] - s * b[:, 1]
+    Jb = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return Ja, Jb
+
+
+def local_motion(v: float, omega: float, dt: float, v_std: float, omega_std: float
+                 ) -> tuple[Array, Array]:
+    """Return one prediction step's motion in the robot frame it starts from, and its noise.
+
+    The velocity model α is invariant under moving the start pose, so the step from the
+    origin is the step from any pose expressed in that pose's frame (models.motion_model).
+
+    :param v: linear velocity [m/s]
+    :param omega: angular velocity [rad/s]
+    :param dt: interval [s], ≥ 0
+    :param v_std: σ of v [m/s]
+    :param omega_std: σ of ω [rad/s]
+    :return: δ (3,) and its covariance Q_δ (3, 3), both in the frame at the step's start
+    """
+    m = motion_model(np.zeros(3), v, omega, dt, v_std, omega_std)
+    return m.mu_v, m.Q
+
+
 class TentativeSet:
     """Landmark candidates held by the soft-core until seen k times within a window.
 
-    Each has a position estimate in ``map`` with its covariance (the fusion of its sightings),
-    a hit count and the frame number of its first sighting.
+    Everything here is robot-centric: positions are in the robot's base frame at the last
+    prediction, and :meth:`propagate` carries them along with every prediction step (the
+    odometry between two sightings is their only relative error, so two sightings of one
+    landmark are compared without the robot's absolute uncertainty, which they share).
+
+    Each tentative landmark has a position estimate ``pos`` with covariance ``cov`` (the
+    fusion of its sightings), a hit count and the frame number of its first sighting. Its
+    sightings are kept too (:meth:`sightings`): the range-bearing measurement, the pose of
+    the robot that took it relative to the current robot frame, and that relative pose's
+    covariance (the odometry noise since), so that once the landmark is confirmed the
+    sightings can still be applied to the filter as updates instead of being thrown away.
     """
 
     def __init__(self) -> None:
@@ -157,24 +234,93 @@ class TentativeSet:
         self.cov = np.zeros((0, 2, 2))
         self.hits = np.zeros(0, dtype=np.int64)
         self.first = np.zeros(0, dtype=np.int64)
+        self.uid = np.zeros(0, dtype=np.int64)
+        self._next_uid = 0
+        self._s_owner = np.zeros(0, dtype=np.int64)
+        self._s_z = np.zeros((0, 2))
+        self._s_pose = np.zeros((0, 3))
+        self._s_cov = np.zeros((0, 3, 3))
 
     def __len__(self) -> int:
         """Return the number of tentative landmarks."""
         return int(self.hits.shape[0])
 
-    def add(self, pos: Array, cov: Array, frame: int) -> int:
+    @property
+    def n_sightings(self) -> int:
+        """Sightings buffered over every tentative landmark."""
+        return int(self._s_owner.shape[0])
+
+    def add(self, pos: Array, cov: Array, frame: int, z: Array | None = None) -> int:
         """Start a tentative landmark from one sighting.
 
-        :param pos: position in ``map`` (2,)
+        :param pos: position in the robot frame (2,)
         :param cov: its covariance (2, 2)
         :param frame: frame number
+        :param z: the sighting's (range, bearing), buffered when given
         :return: its index in the set
         """
         self.pos = np.vstack([self.pos, np.asarray(pos, dtype=np.float64).reshape(1, 2)])
         self.cov = np.concatenate([self.cov, np.asarray(cov, dtype=np.float64).reshape(1, 2, 2)])
         self.hits = np.append(self.hits, 1)
         self.first = np.append(self.first, int(frame))
-        return len(self) - 1
+        self.uid = np.append(self.uid, self._next_uid)
+        self._next_uid += 1
+        i = len(self) - 1
+        if z is not None:
+            self._record(i, z)
+        return i
+
+    def _record(self, i: int, z: Array) -> None:
+        self._s_owner = np.append(self._s_owner, self.uid[i])
+        self._s_z = np.vstack([self._s_z, np.asarray(z, dtype=np.float64).reshape(1, 2)])
+        self._s_pose = np.vstack([self._s_pose, np.zeros((1, 3))])
+        self._s_cov = np.concatenate([self._s_cov, np.zeros((1, 3, 3))])
+
+    def sightings(self, i: int) -> tuple[Array, Array, Array]:
+        """Return the buffered sightings of tentative landmark ``i``, oldest first.
+
+        :param i: index in the set
+        :return: z (s, 2) (range, bearing); the pose of the robot that took each (s, 3) in
+            the current robot frame; its covariance (s, 3, 3)
+        :raises StateError: if i is out of range
+        """
+        if not 0 <= i < len(self):
+            raise StateError(f'tentative index must be < {len(self)}, not {i!r}')
+        sel = self._s_owner == self.uid[i]
+        return self._s_z[sel].copy(), self._s_pose[sel].copy(), self._s_cov[sel].copy()
+
+    def propagate(self, delta: Array, Q: Array) -> None:
+        """Move everything into the robot frame after one prediction step.
+
+        :param delta: the step in the frame it starts from (3,) (see :func:`local_motion`)
+        :param Q: its covariance (3, 3)
+        """
+        if len(self) == 0:
+            return
+        e = se2_inverse(np.asarray(delta, dtype=np.float64).reshape(3))
+        c, s = math.cos(float(e[2])), math.sin(float(e[2]))
+        Rot = np.array([[c, -s], [s, c]])
+        dx, dy = float(delta[0]), float(delta[1])
+        cd, sd = math.cos(float(delta[2])), math.sin(float(delta[2]))
+        De = np.array([[-cd, -sd, sd * dx - cd * dy],       # ∂(⊖δ)/∂δ
+                       [sd, -cd, cd * dx + sd * dy],
+                       [0.0, 0.0, -1.0]])
+        Qe = De @ Q @ De.T                                   # covariance of ⊖δ
+        # points: p' = e ⊕ p
+        p = self.pos
+        Jp = np.zeros((p.shape[0], 2, 3))
+        Jp[:, 0, 0] = Jp[:, 1, 1] = 1.0
+        Jp[:, 0, 2] = -s * p[:, 0] - c * p[:, 1]
+        Jp[:, 1, 2] = c * p[:, 0] - s * p[:, 1]
+        self.pos = p @ Rot.T + e[:2]
+        cov = Rot @ self.cov @ Rot.T + Jp @ Qe @ Jp.transpose(0, 2, 1)
+        self.cov = 0.5 * (cov + cov.transpose(0, 2, 1))
+        # sighting poses: d' = e ⊕ d
+        if self.n_sightings:
+            Ja, Jb = compose_jacobians(e, self._s_pose)
+            self._s_pose = se2_compose(e, self._s_pose)
+            P = Jb @ self._s_cov @ Jb.T + Ja @ Qe @ Ja.transpose(0, 2, 1)
+            self._s_cov = 0.5 * (P + P.transpose(0, 2, 1))
 
     def distances(self, pos: Array, cov: Array) -> Array:
         """Return d² between sightings and tentative landmarks (independent errors assumed).
@@ -194,12 +340,13 @@ class TentativeSet:
         d2 = (c * d[..., 0] ** 2 - 2.0 * b * d[..., 0] * d[..., 1] + a * d[..., 1] ** 2)
         return np.asarray(np.where(ok, d2 / np.where(ok, det, 1.0), np.inf), dtype=np.float64)
 
-    def fuse(self, i: int, pos: Array, cov: Array) -> None:
+    def fuse(self, i: int, pos: Array, cov: Array, z: Array | None = None) -> None:
         """Fuse one more sighting into tentative landmark ``i`` (information form).
 
         :param i: index in the set
         :param pos: sighting position (2,)
         :param cov: its covariance (2, 2)
+        :param z: the sighting's (range, bearing), buffered when given
         """
         Ia = np.linalg.inv(self.cov[i])
         Ib = np.linalg.inv(cov)
@@ -207,17 +354,24 @@ class TentativeSet:
         self.pos[i] = P @ (Ia @ self.pos[i] + Ib @ pos)
         self.cov[i] = 0.5 * (P + P.T)
         self.hits[i] += 1
+        if z is not None:
+            self._record(i, z)
 
     def remove(self, mask: npt.NDArray[np.bool_]) -> int:
-        """Drop the tentative landmarks where ``mask`` is set.
+        """Drop the tentative landmarks where ``mask`` is set, with their sightings.
 
         :param mask: (t,) bool
         :return: how many were dropped
         """
         keep = ~mask
         dropped = int(mask.sum())
+        if self.n_sightings:
+            alive = np.isin(self._s_owner, self.uid[keep])
+            self._s_owner, self._s_z = self._s_owner[alive], self._s_z[alive]
+            self._s_pose, self._s_cov = self._s_pose[alive], self._s_cov[alive]
         self.pos, self.cov = self.pos[keep], self.cov[keep]
         self.hits, self.first = self.hits[keep], self.first[keep]
+        self.uid = self.uid[keep]
         return dropped
 
     def clear(self) -> None:
