@@ -223,20 +223,27 @@ def run_reference(source: str | Path | InputBag, params: Mapping[str, Any] | Non
                 continue
             predict_to(f.stamp_ns)
             r, b = f.ranges, f.bearings
-            for j, lid in enumerate(f.ids.tolist()):
-                if lid < 0:
+            ids = f.ids.tolist()
+            # as the soft-core does: update with the mapped landmarks first, then add the
+            # new ones (each id once per frame: a repeated id cannot be told apart)
+            counts = {lid: ids.count(lid) for lid in set(ids)}
+            new: list[tuple[int, int]] = []
+            for j, lid in enumerate(ids):
+                if lid < 0 or counts[lid] > 1:
                     n_unknown += 1
                     continue
                 z = np.array([r[j], b[j]])
                 i = index.get(lid)
                 if i is None:
-                    index[lid] = ekf.augment(z, R, lid, sensor)
-                    n_aug += 1
+                    new.append((j, lid))
                 elif nis_gate is not None and innovation_nis(ekf, i, z, R, sensor) > nis_gate:
                     n_rej += 1
                 else:
                     ekf.update(i, z, R, sensor)
                     n_upd += 1
+            for j, lid in new:
+                index[lid] = ekf.augment(np.array([r[j], b[j]]), R, lid, sensor)
+                n_aug += 1
             emit(f.stamp_ns)
             if map_every and fi % map_every == 0:
                 maps.append((f.stamp_ns, current_map(ekf)))
