@@ -8,7 +8,7 @@ Subscribes ``accelerator/request`` and answers on ``accelerator/reply`` (the off
 timing of every iteration and its health on ``/diagnostics`` (channel counters, numerical
 health, checkpoints, capacity: WARN once the store refused a landmark).
 
-Reliability (docs/failure_behaviour.md): with ``checkpoint_dir`` set, the accelerator
+Reliability (README "Failure behaviour"): with ``checkpoint_dir`` set, the accelerator
 restores the newest valid checkpoint there on configure and writes one every
 ``checkpoint_every_ops`` requests, every ``checkpoint_period_s`` seconds when requests were
 handled, and on deactivate / shutdown. Services (``std_srvs/srv/Trigger``): ``save_map``
