@@ -1,4 +1,4 @@
-"""Measure the issue-7 association targets (the figures of docs/association.md).
+"""Measure the issue-7 association targets (the figures in the README's association section).
 
 Not a test (pytest does not collect it); run from the repository root:
 
