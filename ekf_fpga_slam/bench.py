@@ -716,6 +716,14 @@ def run(quick: bool = False, log: Callable[[str], None] = _log,
     out['end_to_end'] = e2e
     log(f'end to end: {out["end_to_end"]["landmarks"]} landmarks, RTF '
         f'{out["end_to_end"]["real_time_factor"]:.2f}')
+    from ekf_fpga_slam.softcore.assoc_bench import association_benchmark
+    sizes = (100, 1000) if quick else (1000, 12000)
+    nn = association_benchmark(sizes=sizes, frames=20 if quick else 100)
+    out['association'] = {
+        'method': 'soft-core association per frame (candidate query, marginal gather, '
+                  'gate, nearest neighbour), ~40 candidates per frame at every map size; '
+                  'median seconds', 'seconds_per_frame': {str(n): t for n, t in nn.items()}}
+    log('association per frame: ' + ', '.join(f'n={n} {t * 1e3:.2f} ms' for n, t in nn.items()))
     if not quick:
         out['emulate_profile_at_1800'] = profile_iteration('emulate', 1800)
     out['targets'] = targets(out)
