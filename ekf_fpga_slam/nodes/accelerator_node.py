@@ -27,7 +27,7 @@ from typing import Any
 import yaml
 from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.msg import SetParametersResult
-from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
+from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
 from rclpy.qos import (
     DurabilityPolicy,
     HistoryPolicy,
@@ -41,7 +41,7 @@ from visualization_msgs.msg import MarkerArray
 
 from ekf_fpga_slam.errors import ConfigError, EkfSlamError
 from ekf_fpga_slam.nodes import params
-from ekf_fpga_slam.nodes.common import autostart, run_node
+from ekf_fpga_slam.nodes.common import ManagedNode, autostart, run_node
 from ekf_fpga_slam.nodes.offload_server import Iteration, OffloadServer
 from msg_adapters import diagnostics as diag
 from msg_adapters.clouds import map_to_cloud
@@ -128,7 +128,7 @@ def map_document(ids: Any, xy: Any, cov: Any, mu_v: Any, Sigma_vv: Any, stamp_ns
     }
 
 
-class AcceleratorNode(LifecycleNode):
+class AcceleratorNode(ManagedNode):
     """The accelerator node.
 
     :param node_name: node name
@@ -234,40 +234,12 @@ class AcceleratorNode(LifecycleNode):
         self._publish_map(force=True)
         return TransitionCallbackReturn.SUCCESS
 
-    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
-        """Stop serving requests.
-
-        :param state: the previous state
-        :return: SUCCESS
-        """
-        self._stop()
+    def _flush(self) -> None:
         self._final_checkpoint()
-        self.is_active = False
-        super().on_deactivate(state)
-        return TransitionCallbackReturn.SUCCESS
 
-    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
-        """Drop the accelerator and the publishers.
-
-        :param state: the previous state
-        :return: SUCCESS
-        """
-        self._stop()
-        self._final_checkpoint()
-        for pub in self._pubs.values():
-            self.destroy_lifecycle_publisher(pub)
-        self._pubs = {}
+    def _release(self) -> None:
         self.server = None
         self.config = None
-        return TransitionCallbackReturn.SUCCESS
-
-    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
-        """Release everything.
-
-        :param state: the previous state
-        :return: SUCCESS
-        """
-        return self.on_cleanup(state)
 
     def destroy_node(self) -> None:
         """Checkpoint what is not yet checkpointed, then destroy the node."""

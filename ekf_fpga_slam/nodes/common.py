@@ -1,4 +1,4 @@
-"""Helpers shared by the two lifecycle nodes: autostart and the Jazzy ``main`` idiom."""
+"""Helpers shared by the two lifecycle nodes: the lifecycle teardown, autostart, ``main``."""
 from __future__ import annotations
 
 import sys
@@ -8,7 +8,62 @@ from typing import Any
 import rclpy
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
-from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
+
+
+class ManagedNode(LifecycleNode):
+    """The teardown both managed nodes share; subclasses fill in the three hooks.
+
+    ``_stop`` removes what activation created (subscriptions, timers, services),
+    ``_flush`` saves what must survive (the accelerator's final checkpoint), and ``_release``
+    drops what configuration built (the core and its config).
+    """
+
+    _pubs: dict[str, Any]
+    is_active: bool
+
+    def _stop(self) -> None:
+        """Remove what activation created."""
+
+    def _flush(self) -> None:
+        """Save what must outlive deactivation."""
+
+    def _release(self) -> None:
+        """Drop what configuration built."""
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Stop serving (what is queued stays queued until reactivation).
+
+        :param state: the previous state
+        :return: SUCCESS
+        """
+        self._stop()
+        self._flush()
+        self.is_active = False
+        super().on_deactivate(state)
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Drop the core and the publishers.
+
+        :param state: the previous state
+        :return: SUCCESS
+        """
+        self._stop()
+        self._flush()
+        for pub in self._pubs.values():
+            self.destroy_lifecycle_publisher(pub)
+        self._pubs = {}
+        self._release()
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Release everything.
+
+        :param state: the previous state
+        :return: SUCCESS
+        """
+        return self.on_cleanup(state)
 
 
 def autostart(node: LifecycleNode) -> bool:

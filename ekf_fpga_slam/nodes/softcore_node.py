@@ -23,7 +23,7 @@ from typing import Any
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseWithCovarianceStamped, TransformStamped
 from nav_msgs.msg import Odometry, Path
-from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
+from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Float64MultiArray, UInt64
@@ -31,7 +31,7 @@ from std_msgs.msg import Float64MultiArray, UInt64
 from ekf_fpga_slam.errors import EkfSlamError, StampOrderError
 from ekf_fpga_slam.nodes import params
 from ekf_fpga_slam.nodes.accelerator_node import DIAG_QOS, OFFLOAD_QOS
-from ekf_fpga_slam.nodes.common import autostart, run_node
+from ekf_fpga_slam.nodes.common import ManagedNode, autostart, run_node
 from ekf_fpga_slam.nodes.input_guard import (
     INPUT_REASONS,
     RejectCounts,
@@ -78,7 +78,7 @@ def tf_broadcaster_class() -> Any:
     return TransformBroadcaster
 
 
-class SoftcoreNode(LifecycleNode):
+class SoftcoreNode(ManagedNode):
     """The soft-core node.
 
     :param node_name: node name
@@ -194,39 +194,10 @@ class SoftcoreNode(LifecycleNode):
         self._pump()
         return TransitionCallbackReturn.SUCCESS
 
-    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
-        """Stop taking inputs (queued ones stay queued until reactivation).
-
-        :param state: the previous state
-        :return: SUCCESS
-        """
-        self._stop()
-        self.is_active = False
-        super().on_deactivate(state)
-        return TransitionCallbackReturn.SUCCESS
-
-    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
-        """Drop the soft-core and the publishers.
-
-        :param state: the previous state
-        :return: SUCCESS
-        """
-        self._stop()
-        for pub in self._pubs.values():
-            self.destroy_lifecycle_publisher(pub)
-        self._pubs = {}
+    def _release(self) -> None:
         self.core = None
         self.config = None
         self._tf = None
-        return TransitionCallbackReturn.SUCCESS
-
-    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
-        """Release everything.
-
-        :param state: the previous state
-        :return: SUCCESS
-        """
-        return self.on_cleanup(state)
 
     def _stop(self) -> None:
         for sub in self._subs:
