@@ -789,6 +789,10 @@ def format_table(out: dict[str, Any]) -> str:
     if 'peak_rss_bytes' in mem:
         lines.append(f"peak RSS at {mem['n']} landmarks: {mem['peak_rss_bytes'] / 1e9:.2f} GB "
                      f"= {mem['ratio_to_covariance']:.2f} × the float32 covariance")
+    assoc = out.get('association', {}).get('seconds_per_frame', {})
+    if assoc:
+        lines.append('association per frame: ' + ', '.join(
+            f'n={n} {t * 1e3:.2f} ms' for n, t in assoc.items()))
     lines.append('')
     for k, v in out['targets'].items():
         lines.append(f"{'ok  ' if v['met'] else 'MISS'} {k}: {v['value']} (target {v['target']})")
