@@ -49,6 +49,7 @@
     max_yaw_rate: 100.0           # odom |omega| above this is refused [rad/s]
     gate_confidence: 0.99
     new_landmark_confidence: 0.9999
+    known_gate_confidence: 0.0    # innovation gate for known ids (0: off)
     tentative_hits: 2
     tentative_window: 5
     delete_misses: 10

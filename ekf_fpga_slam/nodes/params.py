@@ -183,6 +183,9 @@ SPECS: tuple[ParamSpec, ...] = (
     ParamSpec('new_landmark_confidence', 0.9999, 'an unassociated detection starts a '
               'landmark only beyond this larger chi-square threshold (> gate_confidence)',
               1e-6, 0.99999999, nodes=frozenset({_S})),
+    ParamSpec('known_gate_confidence', 0.0, 'chi-square confidence (2 dof) of an innovation '
+              'gate for known-id detections; 0: use every one', 0.0, 0.999999,
+              nodes=frozenset({_S})),
     ParamSpec('tentative_hits', 2, 'sightings a new unknown-id landmark needs before it '
               'enters the map (1: at once)', 1, 1000, nodes=frozenset({_S})),
     ParamSpec('tentative_window', 5, 'frames within which those sightings must fall '
@@ -367,6 +370,7 @@ class SoftcoreNodeParams:
     max_yaw_rate: float = 100.0
     gate_confidence: float = 0.99
     new_landmark_confidence: float = 0.9999
+    known_gate_confidence: float = 0.0
     tentative_hits: int = 2
     tentative_window: int = 5
     delete_misses: int = 10
@@ -402,6 +406,7 @@ class SoftcoreNodeParams:
             init_yaw=s.init_yaw, init_pos_std=s.init_pos_std, init_yaw_std=s.init_yaw_std,
             gate_confidence=self.gate_confidence,
             new_landmark_confidence=self.new_landmark_confidence,
+            known_gate_confidence=self.known_gate_confidence,
             tentative_hits=self.tentative_hits, tentative_window=self.tentative_window,
             delete_misses=self.delete_misses, delete_known=self.delete_known,
             max_range=self.max_range if self.max_range > 0.0 else math.inf, fov=self.fov,

@@ -61,7 +61,10 @@ from ekf_fpga_slam.softcore.association import (
     Association,
     associate,
     chi2_gate,
+    innovation_covariances,
+    mahalanobis,
     nearest_neighbour,
+    predict_measurements,
 )
 from ekf_fpga_slam.softcore.landmarks import (
     LandmarkTable,
@@ -95,6 +98,9 @@ class SoftCoreConfig:
     :ivar gate_confidence: χ² confidence of the association gate (2 dof), in (0, 1)
     :ivar new_landmark_confidence: an unassociated observation starts a landmark only when it is
         beyond this second, larger χ² threshold from every candidate; in (gate_confidence, 1)
+    :ivar known_gate_confidence: χ² confidence (2 dof) of an innovation gate for observations
+        with a known id: one farther than that from its landmark is not used (counted as
+        rejected); 0 (the default) uses every known-id observation, as the textbook filter
     :ivar tentative_hits: sightings a new landmark needs before it is augmented (k), ≥ 1;
         1 augments at the first sighting
     :ivar tentative_window: frames within which those k sightings must fall, ≥ tentative_hits
@@ -138,6 +144,7 @@ class SoftCoreConfig:
     init_yaw_std: float = 0.001
     gate_confidence: float = 0.99
     new_landmark_confidence: float = 0.9999
+    known_gate_confidence: float = 0.0
     tentative_hits: int = 2
     tentative_window: int = 5
     tentative_mode: str = 'softcore'
@@ -196,6 +203,9 @@ class SoftCoreConfig:
                 raise ConfigError(f'{name} must be >= 0, not {getattr(self, name)!r}')
         if not 0.0 < self.gate_confidence < 1.0:
             raise ConfigError(f'gate_confidence must be in (0, 1), not {self.gate_confidence!r}')
+        if not 0.0 <= self.known_gate_confidence < 1.0:
+            raise ConfigError(f'known_gate_confidence must be in [0, 1), not '
+                              f'{self.known_gate_confidence!r}')
         if not self.gate_confidence < self.new_landmark_confidence < 1.0:
             raise ConfigError(f'new_landmark_confidence must be in (gate_confidence = '
                               f'{self.gate_confidence}, 1), not {self.new_landmark_confidence!r}')
@@ -392,6 +402,8 @@ class SoftCore:
         self._R = config.R
         self._gate = chi2_gate(config.gate_confidence, 2)
         self._new_gate = chi2_gate(config.new_landmark_confidence, 2)
+        self._known_gate = chi2_gate(config.known_gate_confidence, 2) \
+            if config.known_gate_confidence > 0.0 else math.inf
         self._mu_v = config.mu_v0
         self._Sigma_vv = config.Sigma_vv0
         self._stamp_ns = 0
@@ -914,7 +926,8 @@ class SoftCore:
         cand = self._candidates(mu_pred, Sigma_pred, fr) if need_cands else \
             np.zeros(0, dtype=np.int64)
         read = tuple(sorted(set(cand.tolist()) | claimed))
-        marginals = unknown.size > 0 and cand.size > 0
+        gate_known = bool(known_obs) and math.isfinite(self._known_gate)
+        marginals = (unknown.size > 0 and cand.size > 0) or gate_known
         reply: Reply | None = None
         if m is not None:
             reply = yield self._request(Predict(m.mu_v, m.F, m.Q), stamp, read, marginals)
@@ -930,6 +943,18 @@ class SoftCore:
         if reply is None or not reply.read:
             cand = np.zeros(0, dtype=np.int64)
 
+        # Known ids: optionally gate the innovation (outliers are not used).
+        if gate_known and reply is not None and reply.Sigma_vf.shape[0]:
+            kj = np.array([j for j, _ in known_obs], dtype=np.int64)
+            kpos = np.searchsorted(np.asarray(reply.read, dtype=np.int64),
+                                   np.array([i for _, i in known_obs], dtype=np.int64))
+            pred = predict_measurements(self._mu_v, reply.mu_f[kpos], cfg.sensor)
+            S = innovation_covariances(pred, self._Sigma_vv, reply.Sigma_vf[kpos],
+                                       reply.Sigma_ff[kpos], self._R)
+            _, d2 = mahalanobis(fr.z[kj], pred.z, S, pred.valid)
+            keep = np.diagonal(d2) <= self._known_gate
+            cnt.rejected += int((~keep).sum())
+            known_obs = [o for o, ok in zip(known_obs, keep.tolist(), strict=True) if ok]
         # Association of the unknown-id detections with the candidates.
         pairs: list[tuple[int, int, float]] = [(j, i, 0.0) for j, i in known_obs]
         used_jcbb = False
