@@ -28,6 +28,7 @@ from ekf_fpga_slam.bags.bagio import (
     LandmarkMap,
     OdomSeries,
     PoseSeries,
+    interpolate_poses,
     write_input_bag,
 )
 from ekf_fpga_slam.errors import BagError, ConfigError
@@ -87,15 +88,6 @@ def seconds_to_ns(t: FloatArray) -> IntArray:
     return np.round(np.asarray(t, dtype=np.float64) * 1e6).astype(np.int64) * 1000
 
 
-def _interp_truth(truth: PoseSeries, stamps: IntArray) -> FloatArray:
-    t0 = int(truth.stamps[0])
-    tt = (truth.stamps - t0).astype(np.float64)
-    q = (stamps - t0).astype(np.float64)
-    yaw = np.unwrap(truth.poses[:, 2])
-    return np.stack([np.interp(q, tt, truth.poses[:, 0]), np.interp(q, tt, truth.poses[:, 1]),
-                     wrap_angles(np.interp(q, tt, yaw))], axis=1)
-
-
 def robust_rms(res: FloatArray) -> float:
     """Return the RMS about 0 of the residuals within :data:`OUTLIER_MADS` MADs of the median.
 
@@ -140,7 +132,7 @@ def fit_noise(data: InputBag, window_s: float = FIT_WINDOW_S) -> dict[str, float
                 fr_b.append(float(f.bearings[j]))
     if not fr_st:
         raise BagError('noise fitting needs detections of known landmarks, not none')
-    pose = _interp_truth(data.truth, np.asarray(fr_st, dtype=np.int64))
+    pose = interpolate_poses(data.truth, np.asarray(fr_st, dtype=np.int64))[0]
     d = tm.xy[np.asarray(fr_l)] - pose[:, :2]
     r_res = np.asarray(fr_r) - np.hypot(d[:, 0], d[:, 1])
     b_res = wrap_angles(np.asarray(fr_b) - (np.arctan2(d[:, 1], d[:, 0]) - pose[:, 2]))
@@ -158,7 +150,7 @@ def fit_noise(data: InputBag, window_s: float = FIT_WINDOW_S) -> dict[str, float
         th_odo = np.bincount(win[keep], weights=(o.omega * dt)[keep], minlength=n_w)
         sdt2 = np.bincount(win[keep], weights=(dt * dt)[keep], minlength=n_w)
         edges = o.stamps[0] + np.round(np.arange(n_w + 1) * window_s * 1e9).astype(np.int64)
-        gt = _interp_truth(data.truth, edges)
+        gt = interpolate_poses(data.truth, edges)[0]
         yaw_u = np.unwrap(gt[:, 2])
         step = np.diff(gt[:, :2], axis=0)
         heading = gt[:-1, 2]
@@ -251,7 +243,7 @@ def load_run(dataset_dir: str | Path, robot: int, *, strip_ids: bool = False,
     data = InputBag(odom, frames, truth, truth_map)
     noise_src = InputBag(odom, known, truth, truth_map)
     noise = fit_noise(noise_src)
-    p0 = _interp_truth(truth, np.array([t_start], dtype=np.int64))[0]
+    p0 = interpolate_poses(truth, np.array([t_start], dtype=np.int64))[0][0]
     params = {'sensor_x': 0.0, 'sensor_y': 0.0, 'sensor_yaw': 0.0, **noise,
               'init_x': float(p0[0]), 'init_y': float(p0[1]), 'init_yaw': float(p0[2]),
               'init_pos_std': 0.001, 'init_yaw_std': 0.001}

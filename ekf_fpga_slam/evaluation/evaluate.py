@@ -36,6 +36,7 @@ from ekf_fpga_slam.bags.bagio import (
     IntArray,
     LandmarkMap,
     PoseSeries,
+    interpolate_poses,
     pointcloud2_array,
     read_bag,
     read_estimate_bag,
@@ -62,26 +63,6 @@ _BANK_RE = re.compile(r'bank_?(\d+).*bytes|bytes.*bank_?(\d+)')
 
 
 # -- pose metrics ----------------------------------------------------------------------------
-def interpolate_poses(truth: PoseSeries, stamps: IntArray) -> tuple[FloatArray, np.ndarray]:
-    """Interpolate true poses at stamps (linear in x, y and unwrapped yaw).
-
-    :param truth: the true pose stream (stamps non-decreasing)
-    :param stamps: (m,) query stamps [ns]
-    :return: (m, 3) poses and an (m,) bool mask of stamps within the truth's time span
-    :raises BagError: if the truth has fewer than 2 poses
-    """
-    if len(truth) < 2:
-        raise BagError(f'ground truth must hold >= 2 poses, not {len(truth)}')
-    t0 = int(truth.stamps[0])
-    tt = (truth.stamps - t0).astype(np.float64)
-    q = (np.asarray(stamps, dtype=np.int64) - t0).astype(np.float64)
-    yaw = np.unwrap(truth.poses[:, 2])
-    out = np.stack([np.interp(q, tt, truth.poses[:, 0]), np.interp(q, tt, truth.poses[:, 1]),
-                    wrap_angles(np.interp(q, tt, yaw))], axis=1)
-    valid = (q >= tt[0]) & (q <= tt[-1])
-    return out, valid
-
-
 def pose_errors(est: FloatArray, truth: FloatArray) -> FloatArray:
     """Return estimate − truth per pose with the yaw difference wrapped to [−π, π).
 

@@ -140,7 +140,6 @@ class _ReplayNode:
         self.node = Node('ekf_fpga_slam_replay', context=context)
         self.recorder = recorder
         self.processed = 0
-        self.last_output_ns = 0
         qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
                          history=HistoryPolicy.KEEP_LAST)
         self.pubs = {t: self.node.create_publisher(
@@ -161,9 +160,7 @@ class _ReplayNode:
 
     def _recorder(self, topic: str) -> Callable[[bytes], None]:
         def write(data: bytes) -> None:
-            now = time.time_ns()
-            self.recorder.write(topic, now, data)
-            self.last_output_ns = now
+            self.recorder.write(topic, time.time_ns(), data)
         return write
 
     def publish(self, msg: RawMessage) -> None:
@@ -218,14 +215,10 @@ def run_replay(cfg: ReplayConfig) -> ReplayResult:
         sup.start()
         _wait(executor, player.connected, cfg.timeout_s, sup, 'the nodes to come up')
         result = _play(cfg, executor, player, sup, total)
-        last_processed = time.monotonic()
         _wait(executor, lambda: player.processed >= total, cfg.timeout_s, sup,
               f'the soft-core to process all {total} inputs')
-        # the accelerator publishes the map on a timer: wait for one after the last input
-        done_ns = time.time_ns()
-        _wait(executor, lambda: player.last_output_ns > done_ns + 200_000_000
-              or time.monotonic() - last_processed > 3.0, 30.0, sup, 'the final map')
-        end = time.monotonic() + 1.0
+        # the nodes publish the final map and path on their timers: record for a short while
+        end = time.monotonic() + 1.5
         while time.monotonic() < end:
             executor.spin_once(timeout_sec=0.05)
         result.processed = player.processed
