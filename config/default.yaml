@@ -11,9 +11,10 @@
     sensor_x: 0.0
     sensor_y: 0.0
     sensor_yaw: 0.0
-    # measurement noise R = diag(range_std^2, bearing_std^2)
+    # measurement noise R = diag(range_std^2 + (range_std_per_m * r)^2, bearing_std^2)
     range_std: 0.1
     bearing_std: 0.02
+    range_std_per_m: 0.0          # softcore_node; 0: constant range noise
     # odometry noise per sample, M = diag(v_std^2, omega_std^2), Q = G M G^T
     v_std: 0.1
     omega_std: 0.1
@@ -50,6 +51,8 @@
     gate_confidence: 0.99
     new_landmark_confidence: 0.9999
     known_gate_confidence: 0.0    # innovation gate for known ids (0: off)
+    tentative_mode: softcore      # softcore | provisional
+    ambiguity_margin: 0.0         # nearest neighbour: required lead over rivals in d^2
     tentative_hits: 2
     tentative_window: 5
     delete_misses: 10

@@ -1,12 +1,19 @@
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from ekf_fpga_slam.bags import bagio
-from ekf_fpga_slam.bags.mrclam import load_run, robust_rms, seconds_to_ns
+from ekf_fpga_slam.bags.mrclam import (
+    KNOWN_GATE_CONFIDENCE,
+    fit_range_noise,
+    load_run,
+    robust_rms,
+    seconds_to_ns,
+)
 from ekf_fpga_slam.cli import main
 from ekf_fpga_slam.errors import BagError, ConfigError
 
@@ -66,8 +73,20 @@ def test_convert_robot1_slice(mrclam6: Path, tmp_path: Path) -> None:
     gt = _rows(mrclam6 / 'Robot1_Groundtruth.dat', 4)
     j = np.searchsorted(seconds_to_ns(gt[:, 0]), t0)
     assert abs(p['init_x'] - gt[j, 1]) < 0.02 and abs(p['init_y'] - gt[j, 2]) < 0.02
-    assert 0.05 < p['range_std'] < 0.5 and 0.005 <= p['bearing_std'] < 0.1
+    sigma_3m = math.hypot(p['range_std'], 3.0 * p['range_std_per_m'])
+    assert 0.05 < sigma_3m < 0.5 and 0.005 <= p['bearing_std'] < 0.1
+    assert p['known_gate_confidence'] == KNOWN_GATE_CONFIDENCE
     assert p['v_std'] > 0 and p['omega_std'] > 0
+
+
+def test_fit_range_noise_recovers_growth() -> None:
+    rng = np.random.default_rng(3)
+    r = rng.uniform(0.5, 6.0, 20000)
+    res = rng.normal(0.0, np.sqrt(0.05 ** 2 + (0.04 * r) ** 2))
+    res[:50] = 30.0                                    # gross outliers are left out
+    a, b = fit_range_noise(r, res)
+    assert a == pytest.approx(0.05, rel=0.15) and b == pytest.approx(0.04, rel=0.05)
+    assert fit_range_noise(np.zeros(0), np.zeros(0)) == (0.0, 0.0)
 
 
 def test_strip_ids(mrclam6: Path) -> None:

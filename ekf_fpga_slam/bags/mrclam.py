@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from scipy.optimize import nnls
 
 from ekf_fpga_slam.bags.bagio import (
     DetectionFrame,
@@ -44,6 +45,10 @@ FIT_WINDOW_S = 1.0
 #: close to consistent on Dataset 6 (see the report of the converter's author).
 ODOM_INFLATION = 3.0
 MEAS_INFLATION = 1.5
+#: The innovation gate for the known ids written to params.yaml. The camera's data hold
+#: gross outliers (wrong barcode readings, occlusions): without a gate the filters of robots
+#: 3 and 5 diverge (ATE 4.0 m and 1.7 m); with the χ²₂ 99.9 % gate they track (0.4 m, 1.0 m).
+KNOWN_GATE_CONFIDENCE = 0.999
 #: Measurement residuals farther than this many MADs from the median are outliers.
 OUTLIER_MADS = 5.0
 #: Lower bounds on the fitted noise (keep the filter well conditioned).
@@ -102,12 +107,34 @@ def robust_rms(res: FloatArray) -> float:
     return float(np.sqrt(np.mean(res[keep] ** 2)))
 
 
+def fit_range_noise(ranges: FloatArray, res: FloatArray) -> tuple[float, float]:
+    """Fit σ_r(r)² = a² + (b·r)² to range residuals by non-negative least squares.
+
+    Residuals farther than :data:`OUTLIER_MADS` MADs from the median are left out; the
+    squared residuals (bias included) are regressed on [1, r²].
+
+    :param ranges: measured ranges r [m]
+    :param res: their residuals against the truth [m]
+    :return: (a, b): the σ at range 0 [m] and its growth per metre of range
+    """
+    if res.size == 0:
+        return 0.0, 0.0
+    med = float(np.median(res))
+    mad = 1.4826 * float(np.median(np.abs(res - med)))
+    keep = np.abs(res - med) <= OUTLIER_MADS * mad if mad > 0.0 else np.ones(res.size, bool)
+    A = np.column_stack([np.ones(int(keep.sum())), ranges[keep] ** 2])
+    coef, _ = nnls(A, res[keep] ** 2)
+    return math.sqrt(float(coef[0])), math.sqrt(float(coef[1]))
+
+
 def fit_noise(data: InputBag, window_s: float = FIT_WINDOW_S) -> dict[str, float]:
     """Fit the filter's noise values to a run against its ground truth.
 
-    Measurement noise: the RMS (bias included) of the (range, bearing) residuals against the
-    truth (robot pose interpolated at the frame stamp, surveyed landmark positions), outliers
-    (:data:`OUTLIER_MADS`) left out, times :data:`MEAS_INFLATION`.
+    Measurement noise from the (range, bearing) residuals against the truth (robot pose
+    interpolated at the frame stamp, surveyed landmark positions), outliers
+    (:data:`OUTLIER_MADS`) left out, times :data:`MEAS_INFLATION`: the range σ grows with
+    the range (:func:`fit_range_noise`: range_std, range_std_per_m), the bearing σ is the
+    RMS (bias included).
     Odometry noise: per window of ``window_s``, the travelled distance and heading change
     from odometry minus the truth's; with white per-sample noise of σ held over intervals
     dt_k the residual variance is σ² Σ dt_k², so σ = std(residual) / sqrt(mean Σ dt_k²),
@@ -115,7 +142,8 @@ def fit_noise(data: InputBag, window_s: float = FIT_WINDOW_S) -> dict[str, float
 
     :param data: inputs with ground truth (truth poses and map, known ids)
     :param window_s: odometry window [s]
-    :return: range_std, bearing_std, v_std, omega_std (each at least :data:`MIN_NOISE`)
+    :return: range_std, range_std_per_m, bearing_std, v_std, omega_std (each at least
+        :data:`MIN_NOISE`)
     :raises BagError: if the data lacks ground truth or measurements of known landmarks
     """
     if data.truth is None or data.truth_map is None or len(data.truth) < 2:
@@ -136,7 +164,8 @@ def fit_noise(data: InputBag, window_s: float = FIT_WINDOW_S) -> dict[str, float
     d = tm.xy[np.asarray(fr_l)] - pose[:, :2]
     r_res = np.asarray(fr_r) - np.hypot(d[:, 0], d[:, 1])
     b_res = wrap_angles(np.asarray(fr_b) - (np.arctan2(d[:, 1], d[:, 0]) - pose[:, 2]))
-    out = {'range_std': MEAS_INFLATION * robust_rms(r_res),
+    r_std, r_per_m = fit_range_noise(np.asarray(fr_r), r_res)
+    out = {'range_std': MEAS_INFLATION * r_std, 'range_std_per_m': MEAS_INFLATION * r_per_m,
            'bearing_std': MEAS_INFLATION * robust_rms(b_res)}
     # odometry over windows
     o = data.odom
@@ -245,6 +274,7 @@ def load_run(dataset_dir: str | Path, robot: int, *, strip_ids: bool = False,
     noise = fit_noise(noise_src)
     p0 = interpolate_poses(truth, np.array([t_start], dtype=np.int64))[0][0]
     params = {'sensor_x': 0.0, 'sensor_y': 0.0, 'sensor_yaw': 0.0, **noise,
+              'known_gate_confidence': KNOWN_GATE_CONFIDENCE,
               'init_x': float(p0[0]), 'init_y': float(p0[1]), 'init_yaw': float(p0[2]),
               'init_pos_std': 0.001, 'init_yaw_std': 0.001}
     return MrclamRun(robot, data, params, int(robots.sum()), int(spurious.sum()),
@@ -282,6 +312,7 @@ def cli_convert(args: argparse.Namespace) -> int:
     print(f'wrote {args.out}: robot {run.robot}, {len(run.data.odom)} odometry rows, '
           f'{len(run.data.frames)} frames ({run.measurement_rows} detections; dropped '
           f'{run.dropped_robot_rows} robot and {run.dropped_spurious_rows} spurious rows); '
-          f"noise range {p['range_std']:.3g} m, bearing {p['bearing_std']:.3g} rad, "
+          f"noise range {p['range_std']:.3g} m + {p['range_std_per_m']:.3g}·r, "
+          f"bearing {p['bearing_std']:.3g} rad, "
           f"v {p['v_std']:.3g} m/s, omega {p['omega_std']:.3g} rad/s")
     return 0

@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from scipy.stats import chi2
 
 from ekf_fpga_slam.bags.bagio import (
     Estimates,
@@ -40,6 +41,7 @@ PARAM_DEFAULTS: dict[str, float | None] = {
     'range_std': None, 'bearing_std': None, 'v_std': None, 'omega_std': None,
     'init_x': 0.0, 'init_y': 0.0, 'init_yaw': 0.0,
     'init_pos_std': 0.001, 'init_yaw_std': 0.001,
+    'range_std_per_m': 0.0, 'known_gate_confidence': 0.0,
 }
 
 
@@ -103,7 +105,7 @@ def resolve_params(params: Mapping[str, Any] | None) -> dict[str, float]:
     for name in ('range_std', 'bearing_std'):
         if not out[name] > 0.0:
             raise ConfigError(f'{name} must be > 0, not {out[name]!r}')
-    for name in ('v_std', 'omega_std', 'init_pos_std', 'init_yaw_std'):
+    for name in ('v_std', 'omega_std', 'init_pos_std', 'init_yaw_std', 'range_std_per_m'):
         if not out[name] >= 0.0:
             raise ConfigError(f'{name} must be >= 0, not {out[name]!r}')
     return out
@@ -124,6 +126,17 @@ def current_map(ekf: ReferenceEkf) -> LandmarkMap:
     cov[:, 1, 0] = ekf.Sigma[idx + 1, idx]
     cov[:, 1, 1] = ekf.Sigma[idx + 1, idx + 1]
     return LandmarkMap(np.asarray(ekf.ids, dtype=np.int64), xy, cov)
+
+
+def predicted_range(ekf: ReferenceEkf, i: int, sensor: SensorPose) -> float:
+    """Return the range at which landmark i is predicted from the current pose.
+
+    :param ekf: the filter
+    :param i: feature index
+    :param sensor: sensor pose
+    :return: the predicted range [m]
+    """
+    return float(measurement_model(ekf.mu[:R_DIM], ekf.landmark(i), sensor).z[0])
 
 
 def innovation_nis(ekf: ReferenceEkf, i: int, z: Array, R: Array, sensor: SensorPose) -> float:
@@ -159,6 +172,7 @@ def run_reference(source: str | Path | InputBag, params: Mapping[str, Any] | Non
         equivalent pose-block one
     :param map_every: keep a map snapshot every this many frames (0: none)
     :param nis_gate: reject an update whose innovation νᵀS⁻¹ν exceeds this (None: the
+        params' ``known_gate_confidence`` as the soft-core uses it, and with that 0 the
         textbook filter, no gate; e.g. 13.8 = χ²₂ 99.9 %)
     :return: the estimate streams, the final filter and counters
     :raises BagError: if params are not given and the bag has no params file
@@ -179,7 +193,15 @@ def run_reference(source: str | Path | InputBag, params: Mapping[str, Any] | Non
             params = read_params(pf)
     p = resolve_params(params)
     sensor = SensorPose(p['sensor_x'], p['sensor_y'], p['sensor_yaw'])
-    R = np.diag([p['range_std'] ** 2, p['bearing_std'] ** 2])
+    if not 0.0 <= p['known_gate_confidence'] < 1.0:
+        raise ConfigError(f"known_gate_confidence must be in [0, 1), not "
+                          f"{p['known_gate_confidence']!r}")
+    if nis_gate is None and p['known_gate_confidence'] > 0.0:
+        nis_gate = float(chi2.ppf(p['known_gate_confidence'], 2))
+
+    def R_at(r: float) -> Array:
+        return np.diag([p['range_std'] ** 2 + (p['range_std_per_m'] * r) ** 2,
+                        p['bearing_std'] ** 2])
     cls = ReferenceEkf if dense else PoseBlockEkf
     ekf = cls(np.array([p['init_x'], p['init_y'], p['init_yaw']]),
               np.diag([p['init_pos_std'] ** 2, p['init_pos_std'] ** 2, p['init_yaw_std'] ** 2]))
@@ -236,13 +258,15 @@ def run_reference(source: str | Path | InputBag, params: Mapping[str, Any] | Non
                 i = index.get(lid)
                 if i is None:
                     new.append((j, lid))
-                elif nis_gate is not None and innovation_nis(ekf, i, z, R, sensor) > nis_gate:
+                    continue
+                R = R_at(predicted_range(ekf, i, sensor))
+                if nis_gate is not None and innovation_nis(ekf, i, z, R, sensor) > nis_gate:
                     n_rej += 1
                 else:
                     ekf.update(i, z, R, sensor)
                     n_upd += 1
             for j, lid in new:
-                index[lid] = ekf.augment(np.array([r[j], b[j]]), R, lid, sensor)
+                index[lid] = ekf.augment(np.array([r[j], b[j]]), R_at(r[j]), lid, sensor)
                 n_aug += 1
             emit(f.stamp_ns)
             if map_every and fi % map_every == 0:

@@ -120,6 +120,9 @@ SPECS: tuple[ParamSpec, ...] = (
     ParamSpec('range_std', 0.1, 'range noise std: R = diag(range_std², bearing_std²) [m]',
               1e-6, 100.0),
     ParamSpec('bearing_std', 0.02, 'bearing noise std [rad]', 1e-6, _PI),
+    ParamSpec('range_std_per_m', 0.0, 'growth of the range noise std with the range r: '
+              'variance range_std² + (range_std_per_m·r)² (0: constant) [m/m]', 0.0, 10.0,
+              nodes=frozenset({_S})),
     ParamSpec('v_std', 0.1, 'std of each odometry sample\'s v, M = diag(v_std², omega_std²) '
               '[m/s]', 0.0, 100.0),
     ParamSpec('omega_std', 0.1, "std of each odometry sample's omega [rad/s]", 0.0, 100.0),
@@ -186,6 +189,12 @@ SPECS: tuple[ParamSpec, ...] = (
     ParamSpec('known_gate_confidence', 0.0, 'chi-square confidence (2 dof) of an innovation '
               'gate for known-id detections; 0: use every one', 0.0, 0.999999,
               nodes=frozenset({_S})),
+    ParamSpec('tentative_mode', 'softcore', "where tentative landmarks live: 'softcore' (held "
+              "in the soft-core until confirmed) or 'provisional' (augmented at once, deleted "
+              "unless confirmed)", choices=('softcore', 'provisional'), nodes=frozenset({_S})),
+    ParamSpec('ambiguity_margin', 0.0, 'nearest neighbour refuses a pair unless it beats '
+              'every rival in its gate by this much in d² (0: plain nearest neighbour)',
+              0.0, 1e6, nodes=frozenset({_S})),
     ParamSpec('tentative_hits', 2, 'sightings a new unknown-id landmark needs before it '
               'enters the map (1: at once)', 1, 1000, nodes=frozenset({_S})),
     ParamSpec('tentative_window', 5, 'frames within which those sightings must fall '
@@ -371,6 +380,9 @@ class SoftcoreNodeParams:
     gate_confidence: float = 0.99
     new_landmark_confidence: float = 0.9999
     known_gate_confidence: float = 0.0
+    range_std_per_m: float = 0.0
+    tentative_mode: str = 'softcore'
+    ambiguity_margin: float = 0.0
     tentative_hits: int = 2
     tentative_window: int = 5
     delete_misses: int = 10
@@ -407,7 +419,9 @@ class SoftcoreNodeParams:
             gate_confidence=self.gate_confidence,
             new_landmark_confidence=self.new_landmark_confidence,
             known_gate_confidence=self.known_gate_confidence,
-            tentative_hits=self.tentative_hits, tentative_window=self.tentative_window,
+            range_std_per_m=self.range_std_per_m, tentative_mode=self.tentative_mode,
+            ambiguity_margin=self.ambiguity_margin, tentative_hits=self.tentative_hits,
+            tentative_window=self.tentative_window,
             delete_misses=self.delete_misses, delete_known=self.delete_known,
             max_range=self.max_range if self.max_range > 0.0 else math.inf, fov=self.fov,
             view_margin=self.view_margin, use_jcbb=self.use_jcbb,

@@ -121,7 +121,7 @@ def innovation_covariances(pred: Predicted, Sigma_vv: Array, Sigma_vf: Array,
     :param Sigma_vv: robot covariance (3, 3)
     :param Sigma_vf: cross covariances Σ_vfa (m, 3, 2)
     :param Sigma_ff: marginals Σ_fafa (m, 2, 2)
-    :param R: measurement noise (2, 2)
+    :param R: measurement noise, (2, 2) or one per candidate (m, 2, 2)
     :return: S (m, 2, 2), symmetric
     :raises StateError: if the block shapes do not match the candidates
     """
@@ -252,7 +252,7 @@ def jcbb(nu: Array, d2: Array, pred: Predicted, Sigma_vv: Array, Sigma_vf: Array
     :param Sigma_vv: robot covariance (3, 3)
     :param Sigma_vf: Σ_vfa (m, 3, 2)
     :param Sigma_ff: Σ_fafa (m, 2, 2)
-    :param R: measurement noise (2, 2)
+    :param R: measurement noise, (2, 2) or one per candidate (m, 2, 2)
     :param confidence: χ² confidence of the individual and joint tests
     :param usable: candidates that may be assigned (m,)
     :param max_nodes: search budget; past it the best hypothesis found so far is returned
@@ -355,7 +355,7 @@ def associate(z: Array, mu_v: Array, Sigma_vv: Array, mu_f: Array, Sigma_vf: Arr
     :param mu_f: candidate means (m, 2)
     :param Sigma_vf: Σ_vfa (m, 3, 2)
     :param Sigma_ff: Σ_fafa (m, 2, 2)
-    :param R: measurement noise (2, 2)
+    :param R: measurement noise, (2, 2) or one per candidate (m, 2, 2)
     :param sensor: the sensor's mounting pose
     :param usable: candidates that may be assigned (m,)
     :param gate_confidence: χ² confidence of the gate

@@ -85,7 +85,11 @@ _APPLIED = (Status.OK,)
 class SoftCoreConfig:
     """Everything the soft-core needs, validated on construction.
 
-    :ivar range_std: σ of a range [m], > 0; R = diag(range_std², bearing_std²)
+    :ivar range_std: σ of a range at range 0 [m], > 0
+    :ivar range_std_per_m: growth of the range σ with the range r, ≥ 0: the range variance is
+        range_std² + (range_std_per_m · r)², so R(r) = diag(that, bearing_std²); r is the
+        predicted range for an update (and for gating), the measured one for a new landmark;
+        0 (the default) is the constant R = diag(range_std², bearing_std²)
     :ivar bearing_std: σ of a bearing [rad], > 0
     :ivar v_std: σ of each odometry sample's v [m/s], ≥ 0
     :ivar omega_std: σ of each odometry sample's ω [rad/s], ≥ 0
@@ -136,6 +140,7 @@ class SoftCoreConfig:
     bearing_std: float
     v_std: float
     omega_std: float
+    range_std_per_m: float = 0.0
     sensor: SensorPose = field(default_factory=SensorPose)
     init_x: float = 0.0
     init_y: float = 0.0
@@ -193,8 +198,9 @@ class SoftCoreConfig:
                                                                    'ambiguity_margin')):
                 raise ConfigError(f'{f.name} must be finite, not {v!r}')
         positive = ('range_std', 'bearing_std', 'max_range')
-        non_negative = ('v_std', 'omega_std', 'init_pos_std', 'init_yaw_std', 'view_margin',
-                        'grid_cell', 'delete_misses', 'ambiguity_margin')
+        non_negative = ('range_std_per_m', 'v_std', 'omega_std', 'init_pos_std',
+                        'init_yaw_std', 'view_margin', 'grid_cell', 'delete_misses',
+                        'ambiguity_margin')
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ConfigError(f'{name} must be > 0, not {getattr(self, name)!r}')
@@ -223,8 +229,20 @@ class SoftCoreConfig:
 
     @property
     def R(self) -> Array:
-        """Measurement noise diag(range_std², bearing_std²) (2, 2)."""
+        """Measurement noise at range 0, diag(range_std², bearing_std²) (2, 2)."""
         return np.diag([self.range_std ** 2, self.bearing_std ** 2])
+
+    def R_at(self, ranges: npt.ArrayLike) -> Array:
+        """Return the measurement noise R(r) for each range.
+
+        :param ranges: ranges r [m], any shape (...)
+        :return: R(r) = diag(range_std² + (range_std_per_m · r)², bearing_std²), (..., 2, 2)
+        """
+        r = np.asarray(ranges, dtype=np.float64)
+        out = np.zeros((*r.shape, 2, 2))
+        out[..., 0, 0] = self.range_std ** 2 + (self.range_std_per_m * r) ** 2
+        out[..., 1, 1] = self.bearing_std ** 2
+        return out
 
     @property
     def mu_v0(self) -> Array:
@@ -399,7 +417,6 @@ class SoftCore:
         self.totals = Totals()
         self.table = LandmarkTable(config.cell)
         self.tentative = TentativeSet()
-        self._R = config.R
         self._gate = chi2_gate(config.gate_confidence, 2)
         self._new_gate = chi2_gate(config.new_landmark_confidence, 2)
         self._known_gate = chi2_gate(config.known_gate_confidence, 2) \
@@ -874,6 +891,12 @@ class SoftCore:
         slack = np.arcsin(np.minimum(1.0, margin / np.maximum(r, 1e-9))) + 3.0 * yaw_std
         return idx[b <= half + slack]
 
+    def _R_candidates(self, mu_v: Array, means: Array) -> Array:
+        """R at each candidate's predicted range (m, 2, 2), for gating."""
+        centre, _ = self._sensor_frame(mu_v)
+        d = means - centre
+        return self.config.R_at(np.hypot(d[:, 0], d[:, 1]))
+
     def _in_view(self, mu_v: Array, means: Array) -> npt.NDArray[np.bool_]:
         """Which landmarks are predicted well inside the range and field of view."""
         cfg = self.config
@@ -950,7 +973,7 @@ class SoftCore:
                                    np.array([i for _, i in known_obs], dtype=np.int64))
             pred = predict_measurements(self._mu_v, reply.mu_f[kpos], cfg.sensor)
             S = innovation_covariances(pred, self._Sigma_vv, reply.Sigma_vf[kpos],
-                                       reply.Sigma_ff[kpos], self._R)
+                                       reply.Sigma_ff[kpos], cfg.R_at(pred.z[:, 0]))
             _, d2 = mahalanobis(fr.z[kj], pred.z, S, pred.valid)
             keep = np.diagonal(d2) <= self._known_gate
             cnt.rejected += int((~keep).sum())
@@ -972,7 +995,7 @@ class SoftCore:
             if reply is not None and cand.size and reply.Sigma_vf.shape[0]:
                 assoc, d2, used_jcbb = associate(
                     fr.z[unknown], mu_v, self._Sigma_vv, cmu, reply.Sigma_vf[pos],
-                    reply.Sigma_ff[pos], self._R, cfg.sensor, ~seen_cand,
+                    reply.Sigma_ff[pos], self._R_candidates(mu_v, cmu), cfg.sensor, ~seen_cand,
                     gate_confidence=cfg.gate_confidence, use_jcbb=cfg.use_jcbb,
                     jcbb_max_nodes=cfg.jcbb_max_nodes, ambiguity_margin=cfg.ambiguity_margin)
                 nodes = assoc.nodes
@@ -1043,7 +1066,8 @@ class SoftCore:
                 continue
             nxt = (pairs[n + 1][1],) if n + 1 < len(pairs) else ()
             nu_j = innovation(fr.z[j], mm.z)
-            r = yield self._request(Update(i, nu_j, mm.Hv, mm.Hf, self._R), stamp, nxt)
+            R_j = cfg.R_at(mm.z[0])
+            r = yield self._request(Update(i, nu_j, mm.Hv, mm.Hf, R_j), stamp, nxt)
             if r.status in _APPLIED:
                 cnt.updates += 1
             else:
@@ -1056,7 +1080,8 @@ class SoftCore:
             inv = inverse_measurement(self._mu_v, fr.z[j], cfg.sensor)
             n_now = len(self.table)
             deferred = seen is not None and seen[0].shape[0] > 0
-            r = yield self._request(Augment(lid, inv.landmark, inv.Gv, inv.Gz, self._R), stamp,
+            R_j = cfg.R_at(fr.z[j, 0])
+            r = yield self._request(Augment(lid, inv.landmark, inv.Gv, inv.Gz, R_j), stamp,
                                     (n_now,) if deferred else (), deferred)
             if r.status in _APPLIED:
                 self.table.append(inv.landmark, lid, self._frame_no)
@@ -1119,7 +1144,7 @@ class SoftCore:
             Ja, Jb = compose_jacobians(x_v, poses[q:q + 1])
             Hv = mm.Hv @ Ja[0]
             HJ = mm.Hv @ Jb
-            R_s = self._R + HJ @ covs[q] @ HJ.T
+            R_s = cfg.R_at(mm.z[0]) + HJ @ covs[q] @ HJ.T
             R_s = 0.5 * (R_s + R_s.T)
             nu = innovation(zs[q], mm.z)
             B = Hv @ Svf @ mm.Hf.T
@@ -1164,7 +1189,7 @@ class SoftCore:
                 for q, j in enumerate(new_obs):
                     inv = inverse_measurement(origin, fr.z[j], cfg.sensor)
                     P[q] = inv.landmark
-                    C[q] = inv.Gz @ self._R @ inv.Gz.T
+                    C[q] = inv.Gz @ cfg.R_at(fr.z[j, 0]) @ inv.Gz.T
                 d2 = self.tentative.distances(P, C)
                 match = nearest_neighbour(d2, self._gate).assignment
                 done = np.zeros(len(self.tentative), dtype=np.bool_)
