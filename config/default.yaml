@@ -18,6 +18,14 @@
     # odometry noise per sample, M = diag(v_std^2, omega_std^2), Q = G M G^T
     v_std: 0.1
     omega_std: 0.1
+    # softcore_node: odometry noise densities, adding (d^2 + (d_per * u)^2) / dt to the
+    # variances of v and omega for an interval dt (0: the per-sample model alone)
+    v_density: 0.0
+    omega_density: 0.0
+    v_density_per_v: 0.0
+    omega_density_per_omega: 0.0
+    # softcore_node: first-estimate Jacobians (FEJ-EKF); false: the textbook EKF
+    first_estimate_jacobians: false
     # initial robot pose in map and its standard deviations
     init_x: 0.0
     init_y: 0.0

@@ -132,6 +132,61 @@ def motion_model(mu_v: Array, v: float, omega: float, dt: float,
 
 
 @dataclass(frozen=True)
+class OdometryNoise:
+    """The noise of odometry (v, ω) held over one prediction interval of length dt.
+
+    Two terms per input: white noise of each odometry sample (``v_std``, ``omega_std``, held
+    over the sample's interval: the interface's M = diag(v_std², omega_std²)), and a noise
+    density (σ² per second, constant plus proportional to the commanded speed) whose effect
+    grows with the interval's length only, not with how often odometry is sampled:
+
+    σ_v² = v_std² + (v_density² + (v_density_per_v · v)²) / dt
+    σ_ω² = omega_std² + (omega_density² + (omega_density_per_omega · ω)²) / dt
+
+    so that Q = G diag(σ_v², σ_ω²) Gᵀ (G ∝ dt) grows as dt for the density terms. With the
+    density terms 0 (the default) this is the interface's per-sample model.
+
+    :ivar v_std: σ of each sample's v [m/s], ≥ 0
+    :ivar omega_std: σ of each sample's ω [rad/s], ≥ 0
+    :ivar v_density: constant density of v [m/s·√s], ≥ 0
+    :ivar omega_density: constant density of ω [rad/s·√s], ≥ 0
+    :ivar v_density_per_v: density of v per unit of |v| [√s], ≥ 0
+    :ivar omega_density_per_omega: density of ω per unit of |ω| [√s], ≥ 0
+    """
+
+    v_std: float = 0.0
+    omega_std: float = 0.0
+    v_density: float = 0.0
+    omega_density: float = 0.0
+    v_density_per_v: float = 0.0
+    omega_density_per_omega: float = 0.0
+
+    def __post_init__(self) -> None:
+        """Validate.
+
+        :raises ModelError: naming a value that is negative or not finite
+        """
+        for name, value in vars(self).items():
+            if not (math.isfinite(value) and value >= 0.0):
+                raise ModelError(f'{name} must be finite and >= 0, not {value!r}')
+
+    def stds(self, v: float, omega: float, dt: float) -> tuple[float, float]:
+        """Return σ_v and σ_ω for (v, ω) held over dt.
+
+        :param v: linear velocity [m/s]
+        :param omega: angular velocity [rad/s]
+        :param dt: interval [s]; ≤ 0 gives (0, 0) (no motion, no noise)
+        :return: (σ_v, σ_ω)
+        """
+        if not dt > 0.0:
+            return 0.0, 0.0
+        rv = self.v_density ** 2 + (self.v_density_per_v * v) ** 2
+        rw = self.omega_density ** 2 + (self.omega_density_per_omega * omega) ** 2
+        return (math.sqrt(self.v_std ** 2 + rv / dt),
+                math.sqrt(self.omega_std ** 2 + rw / dt))
+
+
+@dataclass(frozen=True)
 class SensorPose:
     """The sensor's pose in the robot base frame.
 

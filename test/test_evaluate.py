@@ -63,6 +63,43 @@ def test_nees_non_pd_is_nan_and_band() -> None:
         ev.nees_mean_band(0)
 
 
+@pytest.mark.parametrize('rho', [0.0, 0.5, 0.9])
+def test_autocorrelation_time_of_ar1(rho: float) -> None:
+    # AR(1) x_k = ρ x_{k-1} + e_k has τ = (1 + ρ) / (1 − ρ)
+    rng = np.random.default_rng(11)
+    e = rng.normal(size=200_000)
+    x = np.empty_like(e)
+    x[0] = e[0]
+    for k in range(1, e.size):
+        x[k] = rho * x[k - 1] + e[k]
+    tau = ev.integrated_autocorrelation_time(x)
+    assert tau == pytest.approx((1 + rho) / (1 - rho), rel=0.1, abs=0.1)
+
+
+def test_autocorrelation_time_edges() -> None:
+    assert ev.integrated_autocorrelation_time(np.ones(50)) == 1.0
+    assert ev.integrated_autocorrelation_time(np.array([1.0, 2.0])) == 1.0
+    with pytest.raises(ConfigError, match=r'window must be > 0, not 0\.0'):
+        ev.integrated_autocorrelation_time(np.ones(5), window=0.0)
+
+
+def test_nees_band_widens_with_correlation() -> None:
+    # a slowly varying NEES series (10 s correlation) gets a wider band than 1 Hz samples
+    rng = np.random.default_rng(5)
+    n = 600
+    st = T0 + np.arange(n) * S
+    drift = np.convolve(rng.normal(size=n + 30), np.ones(30) / 30, mode='valid')[:n]
+    err = np.column_stack([np.sqrt(3.0) * (1.0 + drift), np.zeros(n), np.zeros(n)])
+    est = PoseSeries(st, err, np.tile(np.eye(3), (n, 1, 1)))
+    s = ev.pose_metrics(est, PoseSeries(st, np.zeros((n, 3)))).summary()
+    assert s['nees_autocorrelation_s'] > 5.0
+    assert s['nees_effective_samples'] == pytest.approx(n / s['nees_autocorrelation_s'])
+    lo, hi = s['nees_mean_band_95']
+    lo1, hi1 = s['nees_mean_band_95_independent_1hz']
+    assert lo < lo1 < hi1 < hi
+    assert (lo, hi) == pytest.approx(ev.nees_mean_band(s['nees_effective_samples']))
+
+
 def test_landmark_matching() -> None:
     truth = LandmarkMap(np.array([10, 11, 12]), np.array([[0.0, 0.0], [5.0, 0.0], [0.0, 5.0]]))
     est = LandmarkMap(np.array([11, 10, 99, 10]),

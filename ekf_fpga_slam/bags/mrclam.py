@@ -40,15 +40,21 @@ ROBOT_SUBJECTS = range(1, 6)
 #: Odometry noise is fitted over windows of this length [s] (about the frame interval).
 FIT_WINDOW_S = 1.0
 #: Inflation of the fitted values. The odometry errors of the data are correlated and
-#: heavy-tailed and the camera has range biases, none of which the white models describe;
-#: these factors were chosen so that the float64 reference filter (with a χ²₂ 99.9 % gate) is
-#: close to consistent on Dataset 6 (see the report of the converter's author).
-ODOM_INFLATION = 3.0
+#: heavy-tailed and the camera has range biases, none of which the white models describe.
+#: One pair of factors for all five robots of Dataset 6, chosen so that the float64
+#: reference filter with first-estimate Jacobians (:data:`FIRST_ESTIMATE_JACOBIANS`) and the
+#: χ²₂ 99.9 % gate is consistent on them (README, "MRCLAM Dataset 6").
+ODOM_INFLATION = 2.0
 MEAS_INFLATION = 1.5
 #: The innovation gate for the known ids written to params.yaml. The camera's data hold
 #: gross outliers (wrong barcode readings, occlusions): without a gate the filters of robots
 #: 3 and 5 diverge (ATE 4.0 m and 1.7 m); with the χ²₂ 99.9 % gate they track (0.4 m, 1.0 m).
 KNOWN_GATE_CONFIDENCE = 0.999
+#: Linearise as the first-estimates Jacobian EKF (``first_estimate_jacobians``) on this data.
+#: The textbook EKF becomes overconfident in the heading once landmarks first seen from an
+#: uncertain pose are re-observed (mean pose NEES 7.3, 9.9 and 44 for robots 3–5, ATE up to
+#: 1.0 m); FEJ keeps it consistent and halves the ATE of robots 1, 3, 4 and 5.
+FIRST_ESTIMATE_JACOBIANS = True
 #: Measurement residuals farther than this many MADs from the median are outliers.
 OUTLIER_MADS = 5.0
 #: Lower bounds on the fitted noise (keep the filter well conditioned).
@@ -275,6 +281,7 @@ def load_run(dataset_dir: str | Path, robot: int, *, strip_ids: bool = False,
     p0 = interpolate_poses(truth, np.array([t_start], dtype=np.int64))[0][0]
     params = {'sensor_x': 0.0, 'sensor_y': 0.0, 'sensor_yaw': 0.0, **noise,
               'known_gate_confidence': KNOWN_GATE_CONFIDENCE,
+              'first_estimate_jacobians': FIRST_ESTIMATE_JACOBIANS,
               'init_x': float(p0[0]), 'init_y': float(p0[1]), 'init_yaw': float(p0[2]),
               'init_pos_std': 0.001, 'init_yaw_std': 0.001}
     return MrclamRun(robot, data, params, int(robots.sum()), int(spurious.sum()),

@@ -6,8 +6,11 @@ Metrics (pure functions over numpy arrays):
   of the estimated ``slam/pose`` against ``ground_truth/odom`` interpolated at the pose
   stamps (poses outside the truth's time span are left out and counted);
 - consistency: 3-dof pose NEES eᵀP⁻¹e with P the (x, y, yaw) block of the pose covariance,
-  its mean, the share of poses below the 95 % χ²₃ bound, and the 95 % band of the mean for
-  samples taken 1 s apart (assumed independent);
+  its mean, the share of poses below the 95 % χ²₃ bound, and the 95 % band of the mean.
+  One run's NEES is correlated over many seconds, so the band is that of the mean of
+  n_eff = n / τ independent χ²₃ samples, n the samples taken 1 s apart and τ their
+  integrated autocorrelation time (:func:`integrated_autocorrelation_time`); the band that
+  treats the 1 s samples as independent (τ = 1, narrower) is reported beside it;
 - map: landmark RMSE over matched landmarks, matched by id (known ids) or by position
   (greedy nearest pairs within a gate, unknown ids), with the matched and spurious shares;
 - accelerator: emulated cycles and time per iteration, bytes per bank and real-time margin
@@ -118,10 +121,10 @@ def nees(err: FloatArray, cov: FloatArray) -> FloatArray:
     return out
 
 
-def nees_mean_band(n: int, dof: int = 3, conf: float = 0.95) -> tuple[float, float]:
+def nees_mean_band(n: float, dof: int = 3, conf: float = 0.95) -> tuple[float, float]:
     """Two-sided band of the mean of n independent χ²_dof samples.
 
-    :param n: number of samples, ≥ 1
+    :param n: number of samples (an effective number may be fractional), ≥ 1
     :param dof: degrees of freedom
     :param conf: confidence
     :return: (low, high)
@@ -131,6 +134,34 @@ def nees_mean_band(n: int, dof: int = 3, conf: float = 0.95) -> tuple[float, flo
         raise ConfigError(f'n must be >= 1, not {n!r}')
     a = 0.5 * (1.0 - conf)
     return float(chi2.ppf(a, dof * n) / n), float(chi2.ppf(1.0 - a, dof * n) / n)
+
+
+def integrated_autocorrelation_time(x: FloatArray, window: float = 5.0) -> float:
+    """Return the integrated autocorrelation time τ = 1 + 2 Σ_k ρ_k of a series, in samples.
+
+    The sum runs over lags k ≤ M with Sokal's automatic window: the smallest M ≥ window·τ(M)
+    (A. Sokal, "Monte Carlo methods in statistical mechanics", 1997). The mean of n samples
+    then has the variance of n / τ independent ones.
+
+    :param x: the series (n,)
+    :param window: Sokal's c, > 0
+    :return: τ ≥ 1 (1 for fewer than 3 samples or a constant series)
+    :raises ConfigError: if window is not > 0
+    """
+    if not window > 0.0:
+        raise ConfigError(f'window must be > 0, not {window!r}')
+    y = np.asarray(x, dtype=np.float64)
+    n = y.size
+    y = y - y.mean() if n else y
+    if n < 3 or not np.any(y):
+        return 1.0
+    f = np.fft.rfft(y, 2 * n)
+    acf = np.fft.irfft(f * np.conj(f))[:n]
+    rho = acf / acf[0]
+    tau = np.cumsum(2.0 * rho[1:]) + 1.0          # τ(M) for M = 1 … n − 1
+    ok = np.flatnonzero(np.arange(1, n) >= window * tau)
+    m = int(ok[0]) if ok.size else n - 2
+    return max(1.0, float(tau[m]))
 
 
 def subsample_every(stamps: IntArray, period_ns: int) -> IntArray:
@@ -181,14 +212,26 @@ class PoseMetrics:
             'max_position_error_m': _num(float(pos.max())) if pos.size else None,
             'nees_mean': None, 'nees_share_in_95': None, 'nees_bound_95': NEES_BOUND_95,
             'nees_mean_band_95': None, 'nees_samples_1hz': 0,
+            'nees_autocorrelation_s': None, 'nees_effective_samples': None,
+            'nees_mean_band_95_independent_1hz': None,
         }
         if np.any(good):
             out['nees_mean'] = float(np.mean(self.nees[good]))
             out['nees_share_in_95'] = float(np.mean(self.nees[good] <= NEES_BOUND_95))
-            n1 = subsample_every(self.stamps[good], 1_000_000_000).size
-            out['nees_samples_1hz'] = int(n1)
-            out['nees_mean_band_95'] = list(nees_mean_band(max(n1, 1)))
+            idx = subsample_every(self.stamps[good], 1_000_000_000)
+            n1 = max(idx.size, 1)
+            tau = integrated_autocorrelation_time(self.nees[good][idx])
+            n_eff = max(n1 / tau, 1.0)
+            out['nees_samples_1hz'] = int(idx.size)
+            out['nees_autocorrelation_s'] = tau
+            out['nees_effective_samples'] = n_eff
+            out['nees_mean_band_95'] = list(nees_mean_band(n_eff))
+            out['nees_mean_band_95_independent_1hz'] = list(nees_mean_band(n1))
         return out
+
+
+def _band(b: list[float] | None) -> str:
+    return '—' if b is None else f'[{b[0]:.3g}, {b[1]:.3g}]'
 
 
 def _num(x: float) -> float | None:
@@ -493,9 +536,10 @@ def format_table(report: dict[str, Any]) -> str:
         ('final position error', _fmt(p['final_position_error_m'], ' m')),
         ('max position error', _fmt(p['max_position_error_m'], ' m')),
         ('mean pose NEES (3 dof)', _fmt(p['nees_mean'])),
-        ('  95 % band of the mean (1 Hz samples)',
-         '—' if p['nees_mean_band_95'] is None
-         else f"[{p['nees_mean_band_95'][0]:.3g}, {p['nees_mean_band_95'][1]:.3g}]"),
+        ('  95 % band of the mean (autocorrelation τ = '
+         f"{_fmt(p['nees_autocorrelation_s'], ' s')})", _band(p['nees_mean_band_95'])),
+        ('  95 % band if 1 Hz samples were independent',
+         _band(p['nees_mean_band_95_independent_1hz'])),
         (f"  share of NEES <= {NEES_BOUND_95:.3g} (expect 0.95)", _fmt(p['nees_share_in_95'])),
     ]
     m = report.get('map')

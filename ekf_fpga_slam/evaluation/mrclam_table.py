@@ -28,7 +28,8 @@ from ekf_fpga_slam.evaluation.pipeline import run_pipeline
 def _pose(report: dict[str, Any]) -> dict[str, Any]:
     p = report['pose']
     keys = ('ate_rmse_m', 'heading_rmse_rad', 'nees_mean', 'nees_mean_band_95',
-            'nees_share_in_95', 'max_position_error_m')
+            'nees_mean_band_95_independent_1hz', 'nees_autocorrelation_s', 'nees_share_in_95',
+            'max_position_error_m')
     out = {k: p[k] for k in keys}
     if report.get('map'):
         out['landmark_rmse_m'] = report['map']['landmark_rmse_m']
@@ -87,19 +88,24 @@ def markdown(rows: list[dict[str, Any]]) -> str:
     """
     head = ('| robot | ATE replay f32 [m] | ATE reference f64 [m] | replay / reference | '
             'ATE in-process f32 | ATE in-process f64 | f32 / f64 − 1 | mean NEES (replay) | '
-            '95 % band | inside | landmark RMSE [m] |')
-    lines = [head, '|' + '---|' * 11]
+            'τ [s] | 95 % band | inside | band if 1 Hz independent | inside | '
+            'landmark RMSE [m] |')
+    lines = [head, '|' + '---|' * 14]
     for r in rows:
         main = r.get('replay_f32') or r['inprocess_float32']
         a32, a64 = r['inprocess_float32']['ate_rmse_m'], r['inprocess_float64']['ate_rmse_m']
-        band = main['nees_mean_band_95']
+        band, band1 = main['nees_mean_band_95'], main['nees_mean_band_95_independent_1hz']
         inside = band is not None and band[0] <= main['nees_mean'] <= band[1]
+        inside1 = band1 is not None and band1[0] <= main['nees_mean'] <= band1[1]
         lines.append('| ' + ' | '.join([
             str(r['robot']), _fmt(main['ate_rmse_m']), _fmt(r['reference_f64']['ate_rmse_m']),
             _fmt(main['ate_rmse_m'] / r['reference_f64']['ate_rmse_m']), _fmt(a32), _fmt(a64),
             f'{(a32 / a64 - 1) * 100:+.3f} %', _fmt(main['nees_mean']),
+            f"{main['nees_autocorrelation_s']:.0f}" if main['nees_autocorrelation_s'] else '—',
             '—' if band is None else f'[{band[0]:.2f}, {band[1]:.2f}]',
-            'yes' if inside else 'no', _fmt(main.get('landmark_rmse_m'))]) + ' |')
+            'yes' if inside else 'no',
+            '—' if band1 is None else f'[{band1[0]:.2f}, {band1[1]:.2f}]',
+            'yes' if inside1 else 'no', _fmt(main.get('landmark_rmse_m'))]) + ' |')
     return '\n'.join(lines) + '\n'
 
 

@@ -30,7 +30,14 @@ from ekf_fpga_slam.bags.bagio import (
     write_estimate_bag,
 )
 from ekf_fpga_slam.errors import BagError, ConfigError
-from ekf_fpga_slam.models import SensorPose, innovation, measurement_model
+from ekf_fpga_slam.models import (
+    OdometryNoise,
+    SensorPose,
+    innovation,
+    measurement_model,
+    motion_model,
+)
+from ekf_fpga_slam.protocol import Predict, Update
 from ekf_fpga_slam.reference import R_DIM, ReferenceEkf
 
 Array = np.ndarray[Any, np.dtype[np.float64]]
@@ -42,6 +49,8 @@ PARAM_DEFAULTS: dict[str, float | None] = {
     'init_x': 0.0, 'init_y': 0.0, 'init_yaw': 0.0,
     'init_pos_std': 0.001, 'init_yaw_std': 0.001,
     'range_std_per_m': 0.0, 'known_gate_confidence': 0.0,
+    'v_density': 0.0, 'omega_density': 0.0, 'v_density_per_v': 0.0,
+    'omega_density_per_omega': 0.0, 'first_estimate_jacobians': 0.0,
 }
 
 
@@ -105,7 +114,8 @@ def resolve_params(params: Mapping[str, Any] | None) -> dict[str, float]:
     for name in ('range_std', 'bearing_std'):
         if not out[name] > 0.0:
             raise ConfigError(f'{name} must be > 0, not {out[name]!r}')
-    for name in ('v_std', 'omega_std', 'init_pos_std', 'init_yaw_std', 'range_std_per_m'):
+    for name in ('v_std', 'omega_std', 'init_pos_std', 'init_yaw_std', 'range_std_per_m',
+                 'v_density', 'omega_density', 'v_density_per_v', 'omega_density_per_omega'):
         if not out[name] >= 0.0:
             raise ConfigError(f'{name} must be >= 0, not {out[name]!r}')
     return out
@@ -126,17 +136,6 @@ def current_map(ekf: ReferenceEkf) -> LandmarkMap:
     cov[:, 1, 0] = ekf.Sigma[idx + 1, idx]
     cov[:, 1, 1] = ekf.Sigma[idx + 1, idx + 1]
     return LandmarkMap(np.asarray(ekf.ids, dtype=np.int64), xy, cov)
-
-
-def predicted_range(ekf: ReferenceEkf, i: int, sensor: SensorPose) -> float:
-    """Return the range at which landmark i is predicted from the current pose.
-
-    :param ekf: the filter
-    :param i: feature index
-    :param sensor: sensor pose
-    :return: the predicted range [m]
-    """
-    return float(measurement_model(ekf.mu[:R_DIM], ekf.landmark(i), sensor).z[0])
 
 
 def innovation_nis(ekf: ReferenceEkf, i: int, z: Array, R: Array, sensor: SensorPose) -> float:
@@ -199,6 +198,9 @@ def run_reference(source: str | Path | InputBag, params: Mapping[str, Any] | Non
     if nis_gate is None and p['known_gate_confidence'] > 0.0:
         nis_gate = float(chi2.ppf(p['known_gate_confidence'], 2))
 
+    noise = OdometryNoise(p['v_std'], p['omega_std'], p['v_density'], p['omega_density'],
+                          p['v_density_per_v'], p['omega_density_per_omega'])
+
     def R_at(r: float) -> Array:
         return np.diag([p['range_std'] ** 2 + (p['range_std_per_m'] * r) ** 2,
                         p['bearing_std'] ** 2])
@@ -223,10 +225,23 @@ def run_reference(source: str | Path | InputBag, params: Mapping[str, Any] | Non
     t_last = int(odom.stamps[0])
     held: tuple[float, float] | None = None
 
+    fej = bool(p['first_estimate_jacobians'])
+    lin = ekf.mu[:R_DIM].copy()        # the last predicted pose (first-estimate Jacobians)
+    first: dict[int, Array] = {}       # feature index → first estimate
+
     def predict_to(t: int) -> None:
-        nonlocal t_last, n_pred
+        nonlocal t_last, n_pred, lin
         if held is not None and t > t_last:
-            ekf.predict(held[0], held[1], (t - t_last) * 1e-9, p['v_std'], p['omega_std'])
+            dt = (t - t_last) * 1e-9
+            m = motion_model(ekf.mu[:R_DIM], held[0], held[1], dt,
+                             *noise.stds(held[0], held[1], dt))
+            F = m.F
+            if fej:
+                F = F.copy()
+                F[0, 2] = -(m.mu_v[1] - lin[1])
+                F[1, 2] = m.mu_v[0] - lin[0]
+            ekf.apply(Predict(m.mu_v, F, m.Q))
+            lin = m.mu_v.copy()
             n_pred += 1
             emit(t)
         t_last = max(t_last, t)
@@ -259,14 +274,20 @@ def run_reference(source: str | Path | InputBag, params: Mapping[str, Any] | Non
                 if i is None:
                     new.append((j, lid))
                     continue
-                R = R_at(predicted_range(ekf, i, sensor))
+                mm = measurement_model(ekf.mu[:R_DIM], ekf.landmark(i), sensor)
+                R = R_at(float(mm.z[0]))
                 if nis_gate is not None and innovation_nis(ekf, i, z, R, sensor) > nis_gate:
                     n_rej += 1
-                else:
-                    ekf.update(i, z, R, sensor)
-                    n_upd += 1
+                    continue
+                Hv, Hf = mm.Hv, mm.Hf
+                if fej:
+                    fe = measurement_model(lin, first[i], sensor)
+                    Hv, Hf = fe.Hv, fe.Hf
+                ekf.apply(Update(i, innovation(z, mm.z), Hv, Hf, R))
+                n_upd += 1
             for j, lid in new:
                 index[lid] = ekf.augment(np.array([r[j], b[j]]), R_at(r[j]), lid, sensor)
+                first[index[lid]] = ekf.landmark(index[lid]).copy()
                 n_aug += 1
             emit(f.stamp_ns)
             if map_every and fi % map_every == 0:

@@ -126,6 +126,15 @@ SPECS: tuple[ParamSpec, ...] = (
     ParamSpec('v_std', 0.1, 'std of each odometry sample\'s v, M = diag(v_std², omega_std²) '
               '[m/s]', 0.0, 100.0),
     ParamSpec('omega_std', 0.1, "std of each odometry sample's omega [rad/s]", 0.0, 100.0),
+    ParamSpec('v_density', 0.0, 'odometry noise density of v: adds v_density²/dt to σ_v² '
+              'for an interval dt [m/s·√s]', 0.0, 100.0, nodes=frozenset({_S})),
+    ParamSpec('omega_density', 0.0, 'noise density of omega: adds omega_density²/dt to '
+              'σ_ω² [rad/s·√s]', 0.0, 100.0, nodes=frozenset({_S})),
+    ParamSpec('v_density_per_v', 0.0, 'density of v per unit of |v|: adds '
+              '(v_density_per_v·v)²/dt to σ_v² [√s]', 0.0, 100.0, nodes=frozenset({_S})),
+    ParamSpec('omega_density_per_omega', 0.0, 'density of omega per unit of |omega|: adds '
+              '(omega_density_per_omega·ω)²/dt to σ_ω² [√s]', 0.0, 100.0,
+              nodes=frozenset({_S})),
     # initial pose
     ParamSpec('init_x', 0.0, 'initial robot x in map [m]', -1e6, 1e6),
     ParamSpec('init_y', 0.0, 'initial robot y in map [m]', -1e6, 1e6),
@@ -189,6 +198,9 @@ SPECS: tuple[ParamSpec, ...] = (
     ParamSpec('known_gate_confidence', 0.0, 'chi-square confidence (2 dof) of an innovation '
               'gate for known-id detections; 0: use every one', 0.0, 0.999999,
               nodes=frozenset({_S})),
+    ParamSpec('first_estimate_jacobians', False, 'linearise updates at the predicted pose '
+              'and the landmarks\' first estimates, and F at the last predicted pose '
+              '(FEJ-EKF); false: the textbook EKF', nodes=frozenset({_S})),
     ParamSpec('tentative_mode', 'softcore', "where tentative landmarks live: 'softcore' (held "
               "in the soft-core until confirmed) or 'provisional' (augmented at once, deleted "
               "unless confirmed)", choices=('softcore', 'provisional'), nodes=frozenset({_S})),
@@ -381,6 +393,11 @@ class SoftcoreNodeParams:
     new_landmark_confidence: float = 0.9999
     known_gate_confidence: float = 0.0
     range_std_per_m: float = 0.0
+    v_density: float = 0.0
+    omega_density: float = 0.0
+    v_density_per_v: float = 0.0
+    omega_density_per_omega: float = 0.0
+    first_estimate_jacobians: bool = False
     tentative_mode: str = 'softcore'
     ambiguity_margin: float = 0.0
     tentative_hits: int = 2
@@ -419,7 +436,11 @@ class SoftcoreNodeParams:
             gate_confidence=self.gate_confidence,
             new_landmark_confidence=self.new_landmark_confidence,
             known_gate_confidence=self.known_gate_confidence,
-            range_std_per_m=self.range_std_per_m, tentative_mode=self.tentative_mode,
+            range_std_per_m=self.range_std_per_m, v_density=self.v_density,
+            omega_density=self.omega_density, v_density_per_v=self.v_density_per_v,
+            omega_density_per_omega=self.omega_density_per_omega,
+            first_estimate_jacobians=self.first_estimate_jacobians,
+            tentative_mode=self.tentative_mode,
             ambiguity_margin=self.ambiguity_margin, tentative_hits=self.tentative_hits,
             tentative_window=self.tentative_window,
             delete_misses=self.delete_misses, delete_known=self.delete_known,

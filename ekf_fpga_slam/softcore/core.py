@@ -31,7 +31,7 @@ import math
 import time
 from collections import deque
 from collections.abc import Callable, Generator
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 import numpy.typing as npt
@@ -39,6 +39,7 @@ import numpy.typing as npt
 from ekf_fpga_slam.errors import ConfigError, ModelError, ProtocolError, StampOrderError, StateError
 from ekf_fpga_slam.models import (
     MotionResult,
+    OdometryNoise,
     SensorPose,
     innovation,
     inverse_measurement,
@@ -93,12 +94,26 @@ class SoftCoreConfig:
     :ivar bearing_std: σ of a bearing [rad], > 0
     :ivar v_std: σ of each odometry sample's v [m/s], ≥ 0
     :ivar omega_std: σ of each odometry sample's ω [rad/s], ≥ 0
+    :ivar v_density: odometry noise density of v [m/s·√s], ≥ 0 (see
+        :class:`~ekf_fpga_slam.models.OdometryNoise`; 0: none)
+    :ivar omega_density: noise density of ω [rad/s·√s], ≥ 0
+    :ivar v_density_per_v: noise density of v per unit of |v| [√s], ≥ 0
+    :ivar omega_density_per_omega: noise density of ω per unit of |ω| [√s], ≥ 0
     :ivar sensor: the sensor's pose in the robot base frame
     :ivar init_x: initial x in ``map`` [m]
     :ivar init_y: initial y [m]
     :ivar init_yaw: initial yaw [rad]
     :ivar init_pos_std: σ of the initial x and y [m], ≥ 0
     :ivar init_yaw_std: σ of the initial yaw [rad], ≥ 0
+    :ivar first_estimate_jacobians: linearise as the first-estimates Jacobian EKF (FEJ-EKF,
+        Huang, Mourikis and Roumeliotis, ICRA 2008) instead of at the latest estimates: the
+        measurement Jacobians H_v, H_f of an update at the robot's predicted pose of that
+        frame and the landmark's first estimate (its mean at augmentation), and the motion
+        Jacobian F with the last predicted pose in place of the updated one
+        (F[0, 2] = −(ŷ' − ŷ⁻), F[1, 2] = x̂' − x̂⁻), so that the filter does not gain
+        information about the unobservable global pose from its own linearisation; the
+        innovations and gates still use the latest estimates. False (the default) is the
+        textbook EKF of the interface
     :ivar gate_confidence: χ² confidence of the association gate (2 dof), in (0, 1)
     :ivar new_landmark_confidence: an unassociated observation starts a landmark only when it is
         beyond this second, larger χ² threshold from every candidate; in (gate_confidence, 1)
@@ -141,6 +156,11 @@ class SoftCoreConfig:
     v_std: float
     omega_std: float
     range_std_per_m: float = 0.0
+    v_density: float = 0.0
+    omega_density: float = 0.0
+    v_density_per_v: float = 0.0
+    omega_density_per_omega: float = 0.0
+    first_estimate_jacobians: bool = False
     sensor: SensorPose = field(default_factory=SensorPose)
     init_x: float = 0.0
     init_y: float = 0.0
@@ -172,7 +192,7 @@ class SoftCoreConfig:
         """
         for f in fields(self):
             v = getattr(self, f.name)
-            if f.name in ('delete_known', 'use_jcbb'):
+            if f.name in ('delete_known', 'use_jcbb', 'first_estimate_jacobians'):
                 if not isinstance(v, bool):
                     raise ConfigError(f'{f.name} must be a bool, not {v!r}')
             elif f.name in ('tentative_hits', 'tentative_window', 'delete_misses',
@@ -198,7 +218,8 @@ class SoftCoreConfig:
                                                                    'ambiguity_margin')):
                 raise ConfigError(f'{f.name} must be finite, not {v!r}')
         positive = ('range_std', 'bearing_std', 'max_range')
-        non_negative = ('range_std_per_m', 'v_std', 'omega_std', 'init_pos_std',
+        non_negative = ('range_std_per_m', 'v_std', 'omega_std', 'v_density', 'omega_density',
+                        'v_density_per_v', 'omega_density_per_omega', 'init_pos_std',
                         'init_yaw_std', 'view_margin', 'grid_cell', 'delete_misses',
                         'ambiguity_margin')
         for name in positive:
@@ -231,6 +252,12 @@ class SoftCoreConfig:
     def R(self) -> Array:
         """Measurement noise at range 0, diag(range_std², bearing_std²) (2, 2)."""
         return np.diag([self.range_std ** 2, self.bearing_std ** 2])
+
+    @property
+    def odometry_noise(self) -> OdometryNoise:
+        """The odometry noise model (per-sample and density terms)."""
+        return OdometryNoise(self.v_std, self.omega_std, self.v_density, self.omega_density,
+                             self.v_density_per_v, self.omega_density_per_omega)
 
     def R_at(self, ranges: npt.ArrayLike) -> Array:
         """Return the measurement noise R(r) for each range.
@@ -419,9 +446,11 @@ class SoftCore:
         self.tentative = TentativeSet()
         self._gate = chi2_gate(config.gate_confidence, 2)
         self._new_gate = chi2_gate(config.new_landmark_confidence, 2)
+        self._odometry_noise = config.odometry_noise
         self._known_gate = chi2_gate(config.known_gate_confidence, 2) \
             if config.known_gate_confidence > 0.0 else math.inf
         self._mu_v = config.mu_v0
+        self._lin = config.mu_v0      # the last predicted pose (first-estimate Jacobians)
         self._Sigma_vv = config.Sigma_vv0
         self._stamp_ns = 0
         self._last_input: int | None = None
@@ -655,6 +684,8 @@ class SoftCore:
         if applied:
             self._mu_v = reply.mu_v.copy()
             self._Sigma_vv = reply.Sigma_vv.copy()
+            if isinstance(req.op, Predict | Reset) or not self._synced:
+                self._lin = self._mu_v
             self._stamp_ns = req.stamp_ns
             self._fresh = {i: reply.mu_f[r].copy() for r, i in enumerate(reply.read)}
             inside = [r for r, i in enumerate(reply.read) if i < len(self.table)]
@@ -702,6 +733,7 @@ class SoftCore:
         self.tentative.clear()
         self._fresh = {}
         self._mu_v = reply.mu_v.copy()
+        self._lin = self._mu_v
         self._Sigma_vv = reply.Sigma_vv.copy()
         self._synced = True
         self._advance(None)
@@ -846,11 +878,16 @@ class SoftCore:
         if t0 is None or stamp_ns == t0:
             return None
         v, w = self._u
-        cfg = self.config
         dt = (stamp_ns - t0) * 1e-9
-        m = motion_model(self._mu_v, v, w, dt, cfg.v_std, cfg.omega_std)
+        sv, sw = self._odometry_noise.stds(v, w, dt)
+        m = motion_model(self._mu_v, v, w, dt, sv, sw)
+        if self.config.first_estimate_jacobians:
+            F = m.F.copy()
+            F[0, 2] = -(m.mu_v[1] - self._lin[1])
+            F[1, 2] = m.mu_v[0] - self._lin[0]
+            m = replace(m, F=F)
         if len(self.tentative):  # robot-centric tentative landmarks follow the robot
-            self.tentative.propagate(*local_motion(v, w, dt, cfg.v_std, cfg.omega_std))
+            self.tentative.propagate(*local_motion(v, w, dt, sv, sw))
         return m
 
     def _odom_task(self, od: _Odom) -> Task:
@@ -1067,7 +1104,14 @@ class SoftCore:
             nxt = (pairs[n + 1][1],) if n + 1 < len(pairs) else ()
             nu_j = innovation(fr.z[j], mm.z)
             R_j = cfg.R_at(mm.z[0])
-            r = yield self._request(Update(i, nu_j, mm.Hv, mm.Hf, R_j), stamp, nxt)
+            Hv, Hf = mm.Hv, mm.Hf
+            if cfg.first_estimate_jacobians:
+                try:
+                    fe = measurement_model(self._lin, self.table.first[i], cfg.sensor)
+                    Hv, Hf = fe.Hv, fe.Hf
+                except ModelError:
+                    pass  # the first estimate sits on the sensor: the latest one is used
+            r = yield self._request(Update(i, nu_j, Hv, Hf, R_j), stamp, nxt)
             if r.status in _APPLIED:
                 cnt.updates += 1
             else:

@@ -40,6 +40,7 @@ class LandmarkTable:
         self._hits = np.zeros(16, dtype=np.int64)
         self._misses = np.zeros(16, dtype=np.int64)
         self._born = np.zeros(16, dtype=np.int64)
+        self._first = np.zeros((16, 2))
         self._index_of: dict[int, int] = {}
 
     def __len__(self) -> int:
@@ -67,6 +68,15 @@ class LandmarkTable:
     def misses(self) -> IntArray:
         """Consecutive frames each landmark was predicted in view but not observed (n,)."""
         return self._misses[:self._n]
+
+    @property
+    def first(self) -> Array:
+        """Each landmark's first estimate (n, 2), for first-estimate Jacobians.
+
+        That is its mean when it was augmented, or when the soft-core learnt of it from the
+        accelerator (resume).
+        """
+        return self._first[:self._n]
 
     @property
     def born(self) -> IntArray:
@@ -102,7 +112,9 @@ class LandmarkTable:
             self._hits = np.concatenate([self._hits, np.zeros(grow, dtype=np.int64)])
             self._misses = np.concatenate([self._misses, np.zeros(grow, dtype=np.int64)])
             self._born = np.concatenate([self._born, np.zeros(grow, dtype=np.int64)])
+            self._first = np.concatenate([self._first, np.zeros((grow, 2))])
         self._ids[i] = lid
+        self._first[i] = mean
         self._born[i] = int(frame)
         self._hits[i] = 1
         self._misses[i] = 0
@@ -139,6 +151,7 @@ class LandmarkTable:
             self._hits[i] = self._hits[last]
             self._misses[i] = self._misses[last]
             self._born[i] = self._born[last]
+            self._first[i] = self._first[last]
             if moved >= 0:
                 self._index_of[moved] = i
         self._n = n - 1
