@@ -4,10 +4,12 @@ An in-process channel between SoftCore and Accelerator drops, duplicates and reo
 requests and replies (seeded); the soft-core re-sends its request in flight when nothing is
 left in the channel (its timeout). Every run must end bit-identical (emulate backend, float32)
 to the clean run. The crash variant also throws the accelerator away at random points and
-builds a new one from its checkpoint directory.
+builds a new one from its checkpoint directory, with the emulate and the host backend (each
+against its own clean run).
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -58,8 +60,9 @@ def _config() -> SoftCoreConfig:
     return config_for(WORLD)
 
 
-def _new_accel(cfg: SoftCoreConfig, ckpt: Path | None = None, every: int = 0) -> Accelerator:
-    return Accelerator(ACCEL, cfg.mu_v0, cfg.Sigma_vv0,
+def _new_accel(cfg: SoftCoreConfig, ckpt: Path | None = None, every: int = 0,
+               backend: str = 'emulate') -> Accelerator:
+    return Accelerator(dataclasses.replace(ACCEL, backend=backend), cfg.mu_v0, cfg.Sigma_vv0,
                        checkpoints=CheckpointDir(ckpt) if ckpt is not None else None,
                        checkpoint_every_ops=every)
 
@@ -70,25 +73,34 @@ def _outcome(core: SoftCore, accel: Accelerator) -> Outcome:
                    core.processed, core.totals.failed_ops, core, accel)
 
 
-@pytest.fixture(scope='module')
-def clean() -> Outcome:
+def _clean_run(backend: str) -> Outcome:
     cfg = _config()
     core = SoftCore(cfg, epoch=1)
-    accel = _new_accel(cfg)
+    accel = _new_accel(cfg, backend=backend)
     n = _feed(core, _world())
     core.run_with(accel.handle)
     assert core.idle and core.processed == n
     return _outcome(core, accel)
 
 
+@pytest.fixture(scope='module')
+def clean() -> Outcome:
+    return _clean_run('emulate')
+
+
+@pytest.fixture(scope='module')
+def clean_host() -> Outcome:
+    return _clean_run('host')
+
+
 def run_lossy(seed: int, *, p_drop: float = 0.2, p_dup: float = 0.2, p_reorder: float = 0.5,
               p_early_resend: float = 0.05, ckpt: Path | None = None, p_crash: float = 0.0,
-              every: int = 5) -> Outcome:
+              every: int = 5, backend: str = 'emulate') -> Outcome:
     """Drive a SoftCore and an Accelerator through a lossy channel until idle."""
     rng = np.random.default_rng(seed)
     cfg = _config()
     core = SoftCore(cfg, epoch=1)
-    accel = _new_accel(cfg, ckpt, every)
+    accel = _new_accel(cfg, ckpt, every, backend)
     _feed(core, _world())
     to_accel: list[Request] = []
     to_core: list[Reply] = []
@@ -113,7 +125,7 @@ def run_lossy(seed: int, *, p_drop: float = 0.2, p_dup: float = 0.2, p_reorder: 
             send(to_accel, req)
         if ckpt is not None and rng.random() < p_crash:
             # the accelerator process dies: its state and everything in flight is lost
-            accel = _new_accel(cfg, ckpt, every)
+            accel = _new_accel(cfg, ckpt, every, backend)
             to_accel.clear()
             to_core.clear()
             continue
@@ -155,11 +167,13 @@ def test_lossy_channel_is_exactly_once(clean: Outcome, seed: int) -> None:
     assert t.replay_mismatches == 0 and t.accel_restarts == 0
 
 
-@pytest.mark.parametrize('seed', range(3))
-def test_accelerator_crashes_are_recovered_from_checkpoints(clean: Outcome, tmp_path: Path,
-                                                            seed: int) -> None:
-    out = run_lossy(100 + seed, p_drop=0.1, p_dup=0.1, ckpt=tmp_path, p_crash=0.01, every=7)
-    _assert_same(out, clean)
+@pytest.mark.parametrize(('backend', 'seed'), [('emulate', 0), ('emulate', 1), ('emulate', 2),
+                                               ('host', 0), ('host', 1)])
+def test_accelerator_crashes_are_recovered_from_checkpoints(
+        request: pytest.FixtureRequest, tmp_path: Path, backend: str, seed: int) -> None:
+    out = run_lossy(100 + seed, p_drop=0.1, p_dup=0.1, ckpt=tmp_path, p_crash=0.01, every=7,
+                    backend=backend)
+    _assert_same(out, request.getfixturevalue('clean_host' if backend == 'host' else 'clean'))
     t = out.core.totals
     assert t.accel_restarts > 0 and t.replayed_ops > 0 and t.replay_mismatches == 0
     # the log was trimmed to the checkpoints: it never holds much more than 3 × 7 operations

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import json
 import struct
+import zlib
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -11,14 +13,18 @@ import pytest
 from ekf_fpga_slam.accelerator.checkpoint import (
     MAGIC,
     CheckpointDir,
+    SequenceState,
     list_checkpoints,
     load_checkpoint,
     read_header,
     verify_checkpoint,
+    write_checkpoint,
 )
 from ekf_fpga_slam.accelerator.config import AcceleratorConfig
+from ekf_fpga_slam.accelerator.host import HostBackend, HostStore
 from ekf_fpga_slam.accelerator.machine import Accelerator
-from ekf_fpga_slam.errors import CheckpointError, ConfigError
+from ekf_fpga_slam.accelerator.store import BankedStore
+from ekf_fpga_slam.errors import CheckpointError, StateError
 from ekf_fpga_slam.protocol import Augment, Predict, Read, Request, Status, Update
 
 CFG = AcceleratorConfig(capacity=10)
@@ -108,7 +114,6 @@ def test_truncated_file_and_bad_magic_and_bad_header_are_refused(tmp_path: Path)
     h = json.loads(raw[16:16 + hlen])
     h['version'] = 99
     head = json.dumps(h).encode()
-    import zlib
     path.write_bytes(MAGIC + struct.pack('<I', len(head)) + head
                      + struct.pack('<I', zlib.crc32(head)) + raw[16 + hlen + 4:])
     with pytest.raises(CheckpointError, match='version must be 1, found 99'):
@@ -157,13 +162,6 @@ def test_no_temporary_files_are_left_and_keep_is_validated(tmp_path: Path) -> No
         CheckpointDir(tmp_path, keep=0)
 
 
-def test_host_backend_refuses_checkpoints(tmp_path: Path) -> None:
-    with pytest.raises(ConfigError, match="checkpoints need the 'emulate' or 'reference' "
-                                          "backend"):
-        Accelerator(AcceleratorConfig(capacity=4, backend='host'), MU0, S0,
-                    checkpoints=CheckpointDir(tmp_path))
-
-
 def test_service_reset_bumps_the_generation_and_refuses_the_next_request(tmp_path: Path
                                                                          ) -> None:
     a = Accelerator(CFG, MU0, S0, checkpoints=CheckpointDir(tmp_path))
@@ -177,3 +175,249 @@ def test_service_reset_bumps_the_generation_and_refuses_the_next_request(tmp_pat
     assert a.handle(Request(len(_ops()) + 2, 7, Read())).ok
     b = Accelerator(CFG, MU0, S0, checkpoints=CheckpointDir(tmp_path))
     assert b.n_features == 0 and b.map_generation == 1     # the reset was checkpointed
+
+
+# -- the host backend (packed-lower layout) ----------------------------------------------------
+BACKENDS = ('emulate', 'host')
+
+
+def _cfg(backend: str, capacity: int = 10) -> AcceleratorConfig:
+    return AcceleratorConfig(capacity=capacity, backend=backend)
+
+
+def _host(acc: Accelerator) -> HostStore:
+    assert isinstance(acc.backend, HostBackend)
+    return acc.backend.host
+
+
+def _assert_same_state(a: Accelerator, b: Accelerator) -> None:
+    """μ, Σ, ids equal bit for bit; for the host backend also its stored words and pending
+    work (μ and Σ_vv in float64, Σ_vf and the triangle in float32)."""
+    np.testing.assert_array_equal(b.mean(), a.mean())
+    np.testing.assert_array_equal(b.covariance(), a.covariance())
+    assert b.ids.tolist() == a.ids.tolist() and b.n_features == a.n_features
+    if a.backend.name == 'host':
+        ha, hb = _host(a), _host(b)
+        d = 2 * ha.n_features
+        np.testing.assert_array_equal(hb.mu[:ha.dim], ha.mu[:ha.dim])
+        np.testing.assert_array_equal(hb.Svv, ha.Svv)
+        np.testing.assert_array_equal(hb.Svf[:, :d], ha.Svf[:, :d])
+        np.testing.assert_array_equal(hb.triangle_rows(0, d), ha.triangle_rows(0, d))
+        for x, y in zip(ha.pending_state(), hb.pending_state(), strict=True):
+            np.testing.assert_array_equal(np.asarray(y), np.asarray(x))
+
+
+@pytest.mark.parametrize('backend', BACKENDS)
+def test_round_trip_is_bit_identical_per_backend(tmp_path: Path, backend: str) -> None:
+    a = Accelerator(_cfg(backend), MU0, S0, accel_epoch=1, checkpoints=CheckpointDir(tmp_path))
+    _drive(a, _ops()[:-1])                  # ends on a prediction: host Σ_vf ← FΣ_vf pending
+    info = a.checkpoint()
+    assert info is not None
+    assert info.layout == ('packed-lower' if backend == 'host' else 'dense')
+    if backend == 'host':
+        assert _host(a).pending_state()[0] is not None        # the F was saved, not applied
+    b = Accelerator(_cfg(backend), MU0, S0, accel_epoch=2, checkpoints=CheckpointDir(tmp_path))
+    assert b.restored is not None and b.restored.serial == info.serial
+    _assert_same_state(a, b)
+    assert b.last_applied == a.last_applied and b.epoch == a.epoch
+    pa, pb = a.pose(), b.pose()
+    np.testing.assert_array_equal(pb[0], pa[0])
+    np.testing.assert_array_equal(pb[1], pa[1])
+    # writing the checkpoint did not change the run: it goes on like one never checkpointed
+    c = Accelerator(_cfg(backend), MU0, S0, accel_epoch=1)
+    _drive(c, _ops())
+    _drive(a, _ops()[-1:], start=len(_ops()))
+    _drive(b, _ops()[-1:], start=len(_ops()))
+    _assert_same_state(c, a)
+    _assert_same_state(c, b)
+
+
+@pytest.mark.parametrize('backend', BACKENDS)
+@pytest.mark.parametrize('crash_after', [5, 10, 14])
+def test_a_crash_and_restart_ends_equal_to_an_uninterrupted_run(tmp_path: Path, backend: str,
+                                                                crash_after: int) -> None:
+    ops = _ops()
+    whole = Accelerator(_cfg(backend), MU0, S0, accel_epoch=1)
+    _drive(whole, ops)
+    a = Accelerator(_cfg(backend), MU0, S0, accel_epoch=1, checkpoints=CheckpointDir(tmp_path),
+                    checkpoint_every_ops=4)
+    _drive(a, ops[:crash_after])
+    del a                                        # the process dies: its state is lost
+    b = Accelerator(_cfg(backend), MU0, S0, accel_epoch=2, checkpoints=CheckpointDir(tmp_path),
+                    checkpoint_every_ops=4)
+    done = b.last_applied
+    assert done == 4 * (crash_after // 4) and b.restored is not None
+    # the soft-core re-sends what the checkpoint does not hold
+    replies = _drive(b, ops[done:], start=done + 1)
+    assert all(r.ok for r in replies)
+    _assert_same_state(whole, b)
+
+
+@pytest.mark.parametrize(('writer', 'reader'), [('emulate', 'host'), ('host', 'emulate')])
+def test_a_checkpoint_restores_into_the_other_backend(tmp_path: Path, writer: str,
+                                                      reader: str) -> None:
+    a = Accelerator(_cfg(writer), MU0, S0, accel_epoch=1, checkpoints=CheckpointDir(tmp_path))
+    _drive(a, _ops()[:-1])
+    a.checkpoint()
+    b = Accelerator(_cfg(reader), MU0, S0, accel_epoch=2, checkpoints=CheckpointDir(tmp_path))
+    assert b.restored is not None and b.last_applied == a.last_applied
+    assert b.ids.tolist() == a.ids.tolist()
+    np.testing.assert_array_equal(b.mean(), a.mean())         # float32 words both ways
+    S = a.covariance()
+    if writer == 'emulate':    # the host store keeps the lower triangle
+        want = np.tril(S) + np.tril(S, -1).T
+    else:                      # the deferred work applied, rounded once to float32
+        want = S.astype(np.float32).astype(np.float64)
+    np.testing.assert_array_equal(b.covariance(), want)
+    # and it goes on: the next operation agrees with the writer's to float32 accuracy
+    _drive(a, _ops()[-1:], start=len(_ops()))
+    _drive(b, _ops()[-1:], start=len(_ops()))
+    np.testing.assert_allclose(b.covariance(), a.covariance(), rtol=1e-4, atol=1e-9)
+    np.testing.assert_allclose(b.mean(), a.mean(), rtol=1e-5, atol=1e-7)
+
+
+def _host_checkpoint(tmp_path: Path) -> Path:
+    a = Accelerator(_cfg('host'), MU0, S0, accel_epoch=1, checkpoints=CheckpointDir(tmp_path))
+    _drive(a, _ops())
+    info = a.checkpoint()
+    assert info is not None and info.layout == 'packed-lower'
+    return info.path
+
+
+def test_a_corrupt_or_truncated_host_checkpoint_is_refused(tmp_path: Path) -> None:
+    path = _host_checkpoint(tmp_path)
+    raw = path.read_bytes()
+    info, offset = read_header(path)
+    names = [s[0] for s in info.header['sections']]
+    assert names == ['ids', 'mu', 'Sigma_vv', 'Sigma_vf', 'F', 'L_v', 'L_f', 'Sigma_ff',
+                     'reply']
+    # a flipped bit inside the packed triangle
+    ff_at = offset + sum(int(s[3]) for s in info.header['sections'][:7])
+    bad = bytearray(raw)
+    bad[ff_at + 5] ^= 0x10
+    path.write_bytes(bytes(bad))
+    with pytest.raises(CheckpointError, match=r'payload crc32 must be 0x[0-9a-f]{8}, found '
+                                              r'0x[0-9a-f]{8} \(corrupt payload\)'):
+        verify_checkpoint(path)
+    b = Accelerator(_cfg('host'), MU0, S0, checkpoints=(d := CheckpointDir(tmp_path)))
+    assert b.restored is None and b.n_features == 0 and 'corrupt payload' in d.refused[0][1]
+    path.write_bytes(raw[:-50])
+    with pytest.raises(CheckpointError, match=r'must be \d+ bytes long, found \d+ \(truncated'):
+        load_checkpoint(path, b.store, b.ids, _host(b))
+    np.testing.assert_array_equal(b.mean(), MU0.astype(np.float32))        # untouched
+
+
+def _rewrite_header(path: Path, edit: Callable[[dict], None]) -> None:
+    raw = path.read_bytes()
+    (hlen,) = struct.unpack('<I', raw[12:16])
+    h = json.loads(raw[16:16 + hlen])
+    edit(h)
+    head = json.dumps(h).encode()
+    path.write_bytes(MAGIC + struct.pack('<I', len(head)) + head
+                     + struct.pack('<I', zlib.crc32(head)) + raw[16 + hlen + 4:])
+
+
+def test_a_host_checkpoint_with_a_bad_layout_or_shapes_is_refused(tmp_path: Path) -> None:
+    path = _host_checkpoint(tmp_path)
+    raw = path.read_bytes()
+    _rewrite_header(path, lambda h: h.update(layout='tiled'))
+    with pytest.raises(CheckpointError, match=r"layout must be one of \('dense', "
+                                              r"'packed-lower'\), found 'tiled'"):
+        read_header(path)
+    path.write_bytes(raw)
+    _rewrite_header(path, lambda h: h.update(layout='dense'))   # sections do not fit 'dense'
+    with pytest.raises(CheckpointError, match=r'sections must be ids, mu, Sigma, reply of '
+                                              r'\[\d+, \d+, \d+\] \+ reply bytes, found'):
+        read_header(path)
+    path.write_bytes(raw)
+
+    def two_fs(h: dict) -> None:
+        h['sections'][4][2] = [2, 3, 3]
+        h['sections'][4][3] = 144
+        h['payload_bytes'] += 144
+    _rewrite_header(path, two_fs)
+    with pytest.raises(CheckpointError, match=r'must hold 0 or 1 F and 0\.\.8 rows of L_v, '
+                                              r'found 2 and 0'):
+        read_header(path)
+    path.write_bytes(raw)
+    f64 = Accelerator(AcceleratorConfig(capacity=10, precision='float64', backend='host'),
+                      MU0, S0)
+    with pytest.raises(CheckpointError, match=r'dtype must be float64 .* found float32'):
+        load_checkpoint(path, f64.store, f64.ids, _host(f64))
+    small = Accelerator(_cfg('host', capacity=2), MU0, S0)
+    with pytest.raises(CheckpointError, match='n_features must be <= capacity 2, found 3'):
+        load_checkpoint(path, small.store, small.ids, _host(small))
+
+
+def test_host_store_checkpoint_saves_pending_downdates_exactly(tmp_path: Path) -> None:
+    """With fused downdates (fuse > 1) L_v, L_f are pending between operations too."""
+    cfg = _cfg('host', capacity=40)
+    rng = np.random.default_rng(3)
+
+    def store(fuse: int) -> HostStore:
+        return HostStore(40, 'float32', fuse=fuse, mu_v=MU0, Sigma_vv=S0, panel_rows=4)
+
+    def ops(k: int) -> list:
+        out: list = []
+        for i in range(k):
+            xy = rng.normal(size=2) * 3
+            out.append(Augment(i, xy, np.array([[1, 0, -0.5], [0, 1, 0.8]]),
+                               np.array([[0.9, -0.4], [0.4, 0.9]]), R))
+        F = np.array([[1, 0, -0.01], [0, 1, 0.02], [0, 0, 1]])
+        for i in range(2 * k):
+            out.append(Update(i % k, rng.normal(size=2) * 0.01,
+                              np.array([[-0.8, -0.5, 0], [0.2, -0.3, -1]]),
+                              np.array([[0.8, 0.5], [-0.2, 0.3]]), R))
+            if i % 3 == 0:
+                out.append(Predict(MU0 + 0.01 * i, F, np.diag([1e-4, 1e-4, 1e-5])))
+        return out
+
+    seq_ops = ops(13)                        # d = 26 over 7 panels of 4 rows
+    a = store(4)
+    cut = 0
+    for cut, op in enumerate(seq_ops, 1):     # stop where both kinds of work are pending
+        a.apply(op)
+        if cut > 20 and a.pending_state()[0] is not None and a.pending_rank > 0:
+            break
+    F, Lv, _ = a.pending_state()
+    assert F is not None and Lv.shape[0] > 0 and cut < len(seq_ops)
+    ids = np.arange(40, dtype=np.int64)
+    path = tmp_path / 'x.ekfckpt'
+    banked = BankedStore(cfg)
+    info = write_checkpoint(path, banked, ids, SequenceState(1, cut), serial=1, accel_epoch=1)
+    assert info.layout == 'dense'            # without a host store: the banked store
+    info = write_checkpoint(path, banked, ids, SequenceState(1, cut), serial=1, accel_epoch=1,
+                            host=a)
+    assert info.header['sections'][5][2] == list(Lv.shape)
+    dense_a = a.to_dense()
+    b = store(4)
+    load_checkpoint(path, BankedStore(cfg), np.full(40, -1, dtype=np.int64), b)
+    for x, y in zip(a.pending_state(), b.pending_state(), strict=True):
+        np.testing.assert_array_equal(np.asarray(y), np.asarray(x))
+    np.testing.assert_array_equal(b.to_dense(), dense_a)
+    for op in seq_ops[cut:]:
+        a.apply(op)
+        b.apply(op)
+    np.testing.assert_array_equal(b.to_dense(), a.to_dense())
+    np.testing.assert_array_equal(b.mean(), a.mean())
+    # into the banked store: the pending work applied, both triangles
+    emu = BankedStore(cfg)
+    load_checkpoint(path, emu, np.full(40, -1, dtype=np.int64))
+    np.testing.assert_array_equal(emu.sigma_view().astype(np.float64),
+                                  dense_a.astype(np.float32).astype(np.float64))
+
+
+def test_host_triangle_rows_round_trip_over_panel_boundaries() -> None:
+    a = HostStore(20, 'float32', panel_rows=3)
+    d = 2 * 20
+    vals = np.arange(d * (d + 1) // 2, dtype=np.float32)
+    for a0, a1 in [(0, 1), (1, 7), (7, 7), (7, 40)]:
+        a.load_triangle_rows(a0, a1, vals[a0 * (a0 + 1) // 2:a1 * (a1 + 1) // 2])
+    np.testing.assert_array_equal(a.triangle_rows(0, d), vals)
+    i, j = 9, 4                                   # element (9, 4) is word T(9) + 4
+    assert a.ff[a.layout.row_offset[i] + j] == vals[i * (i + 1) // 2 + j]
+    with pytest.raises(StateError, match=r'triangle rows 0\.\.2 must hold 3 values, not 2'):
+        a.load_triangle_rows(0, 2, vals[:2])
+    with pytest.raises(StateError, match=r'triangle rows must satisfy 0 <= a0 <= a1 <= 40, '
+                                         r'not 3\.\.41'):
+        a.triangle_rows(3, 41)

@@ -10,46 +10,66 @@ File format (version 1), all integers little-endian::
 
     magic        12 bytes   'EKFSLAMCKPT' and one zero byte
     header_len   uint32     length H of the header
-    header       H bytes    UTF-8 JSON object (fields below)
+    header       H bytes    UTF-8 JSON object (fields below; may end in spaces)
     header_crc   uint32     zlib.crc32 of the header bytes
-    payload      sections in header order: ids int64 (n,), mu (m,), Sigma (m, m) row-major,
-                 reply (UTF-8 JSON: the last reply and its request)
+    payload      sections in header order (below), then reply (UTF-8 JSON: the last reply
+                 and its request)
 
-Header fields: ``version``, ``dtype`` ('float32'/'float64'), ``capacity`` (of the writer),
-``dim`` (m = 3 + 2n), ``n_features``, ``epoch`` (soft-core epoch or null),
-``last_applied``, ``map_generation``, ``accel_epoch`` (of the writer), ``serial``,
-``created_unix_s``, ``sections`` ([name, dtype, shape, bytes] each), ``payload_bytes`` and
-``payload_crc32`` (zlib.crc32 over the whole payload).
+Header fields: ``version``, ``layout`` ('dense' when absent), ``dtype`` ('float32' /
+'float64', the precision of Σ), ``capacity`` (of the writer), ``dim`` (m = 3 + 2n),
+``n_features``, ``epoch`` (soft-core epoch or null), ``last_applied``, ``map_generation``,
+``accel_epoch`` (of the writer), ``serial``, ``created_unix_s``, ``sections`` ([name,
+dtype, shape, bytes] each), ``payload_bytes`` and ``payload_crc32`` (zlib.crc32 over the
+whole payload).
 
-The store keeps both triangles of Σ (the emulate and reference backends compute both), so
-the whole active block is saved: a restore is bit-identical. Files are named
+Layouts (d = 2n; T(d) = d(d+1)/2):
+
+* ``dense`` (emulate and reference backends, whose banked store keeps both triangles of Σ):
+  ids int64 (n,), mu dtype (m,), Sigma dtype (m, m) row-major. The restore is
+  bit-identical.
+* ``packed-lower`` (host backend): ids int64 (n,), mu float64 (m,), Sigma_vv float64
+  (3, 3), Sigma_vf dtype (3, d) as stored, F float64 (k, 3, 3) with k ∈ {0, 1} (the
+  composed predictions not yet applied to Sigma_vf), L_v float64 (r, 3) and L_f dtype
+  (r, d) with r ≤ 8 (the stacked downdates not yet applied), Sigma_ff dtype (T(d),) the
+  stored lower triangle of Σ_ff, row-major (row i holds columns 0..i). The state is
+  Σ_vf = F·Sigma_vf − L_vᵀL_f and Σ_ff = Sigma_ff − L_fᵀL_f: the deferred work is saved as
+  it is (the pass in flight is waited for), so writing a checkpoint does not change the
+  run's rounding and a restore into the host backend is bit-identical.
+
+Either layout restores into either backend: a dense file into the host store takes the
+lower triangle; a packed file into the banked store gets the deferred work applied in
+float64, rounded once, and both triangles written. Σ is streamed in blocks of ≤ 4 MiB on
+write and on read (no covariance-sized temporary), and written in one pass: the header is
+written first with room for the checksum and rewritten at the end. Files are named
 ``checkpoint-<serial:012d>.ekfckpt`` (serial grows by one per checkpoint, across restarts);
 they are written to ``.<name>.tmp`` in the same directory, flushed and fsync'ed, then
 ``os.replace``'d into place and the directory fsync'ed, so a crash leaves either the old set
 or the new file complete. The newest ``keep`` files are retained, older ones deleted.
 
-Reading verifies magic, version, header checksum, shapes against the header, the file size
-(truncation) and the payload checksum before anything is written to the store; any failure
-raises :class:`~ekf_fpga_slam.errors.CheckpointError` saying what must hold and what was
-found. This module never imports rclpy.
+Reading verifies magic, version, layout, header checksum, shapes against the header, the
+file size (truncation) and the payload checksum before anything is written to the store; any
+failure raises :class:`~ekf_fpga_slam.errors.CheckpointError` saying what must hold and what
+was found. This module never imports rclpy.
 """
 from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import struct
 import time
 import zlib
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import TYPE_CHECKING, Any, BinaryIO
 
 import numpy as np
 import numpy.typing as npt
 
 from ekf_fpga_slam.accelerator.config import R_DIM, S_DIM
+from ekf_fpga_slam.accelerator.host_kernels import MAX_RANK
 from ekf_fpga_slam.accelerator.store import BankedStore
 from ekf_fpga_slam.errors import CheckpointError
 from ekf_fpga_slam.protocol import (
@@ -65,6 +85,9 @@ from ekf_fpga_slam.protocol import (
     Update,
 )
 
+if TYPE_CHECKING:
+    from ekf_fpga_slam.accelerator.host import HostStore
+
 MAGIC = b'EKFSLAMCKPT\x00'
 VERSION = 1
 SUFFIX = '.ekfckpt'
@@ -72,6 +95,14 @@ PREFIX = 'checkpoint-'
 _U32 = struct.Struct('<I')
 _MAX_HEADER = 1 << 20
 _CHUNK_BYTES = 4 << 20
+_CRC_PLACEHOLDER = 0xFFFFFFFF          # the widest crc32: the header's room for the real one
+_I64 = np.dtype(np.int64)
+_F64 = np.dtype(np.float64)
+#: payload layouts: 'dense' (banked store: μ and the whole active Σ) and 'packed-lower'
+#: (host store: μ and Σ_vv in float64, Σ_vf and the deferred work as stored, the lower
+#: triangle of Σ_ff row-packed)
+LAYOUTS = ('dense', 'packed-lower')
+DENSE, PACKED = LAYOUTS
 
 
 @dataclass(frozen=True)
@@ -106,6 +137,7 @@ class CheckpointInfo:
     :ivar dtype: word type
     :ivar accel_epoch: the writer's accelerator epoch
     :ivar header: the whole header
+    :ivar layout: the payload layout, 'dense' or 'packed-lower'
     """
 
     path: Path
@@ -118,6 +150,7 @@ class CheckpointInfo:
     dtype: str
     accel_epoch: int
     header: dict[str, Any] = field(repr=False, compare=False)
+    layout: str = 'dense'
 
 
 # -- the reply as JSON ------------------------------------------------------------------------
@@ -237,6 +270,21 @@ def _row_chunks(dim: int, itemsize: int) -> Iterator[tuple[int, int]]:
         yield r0, min(dim, r0 + rows)
 
 
+def _tri(a: int) -> int:
+    """Words in the first a rows of a lower triangle (diagonal included)."""
+    return a * (a + 1) // 2
+
+
+def _tri_chunks(d: int, itemsize: int) -> Iterator[tuple[int, int]]:
+    """Split the rows of a d × d lower triangle into ranges of at most ~4 MiB (≥ 1 row)."""
+    budget = max(1, _CHUNK_BYTES // max(1, itemsize))
+    a0 = 0
+    while a0 < d:
+        a1 = min(d, max(a0 + 1, (math.isqrt(8 * (_tri(a0) + budget) + 1) - 1) // 2))
+        yield a0, a1
+        a0 = a1
+
+
 def _fsync_dir(directory: Path) -> None:
     try:
         fd = os.open(directory, os.O_RDONLY)
@@ -250,72 +298,140 @@ def _fsync_dir(directory: Path) -> None:
         os.close(fd)
 
 
+@dataclass
+class _Section:
+    """One payload section of a file being written: its header entry and its bytes."""
+
+    name: str
+    dtype: str
+    shape: tuple[int, ...]
+    nbytes: int
+    chunks: Iterable[bytes]
+
+
+def _le(a: npt.ArrayLike, dt: np.dtype[Any]) -> bytes:
+    return np.ascontiguousarray(a, dtype=dt.newbyteorder('<')).tobytes()
+
+
+def _dense_sections(store: BankedStore, ids: npt.NDArray[np.int64]) -> list[_Section]:
+    dim, n = store.dim, store.n_features
+    dt = np.dtype(store.dtype)
+    S = store.Sigma
+
+    def sigma() -> Iterator[bytes]:
+        for r0, r1 in _row_chunks(dim, dt.itemsize):
+            yield _le(S[r0:r1, :dim], dt)
+
+    return [
+        _Section('ids', 'int64', (n,), 8 * n, [_le(ids[:n], _I64)]),
+        _Section('mu', dt.name, (dim,), dt.itemsize * dim, [_le(store.mu[:dim, 0], dt)]),
+        _Section('Sigma', dt.name, (dim, dim), dt.itemsize * dim * dim, sigma()),
+    ]
+
+
+def _packed_sections(host: HostStore, ids: npt.NDArray[np.int64]) -> list[_Section]:
+    n = host.n_features
+    d, dim = S_DIM * n, host.dim
+    dt = np.dtype(host.dtype)
+    F, Lv, Lf = host.pending_state()
+    k, r = (0 if F is None else 1), int(Lv.shape[0])
+
+    def triangle() -> Iterator[bytes]:
+        for a0, a1 in _tri_chunks(d, dt.itemsize):
+            yield _le(host.triangle_rows(a0, a1), dt)
+
+    return [
+        _Section('ids', 'int64', (n,), 8 * n, [_le(ids[:n], _I64)]),
+        _Section('mu', 'float64', (dim,), 8 * dim, [_le(host.mu[:dim], _F64)]),
+        _Section('Sigma_vv', 'float64', (R_DIM, R_DIM), 8 * R_DIM * R_DIM,
+                 [_le(host.Svv, _F64)]),
+        _Section('Sigma_vf', dt.name, (R_DIM, d), dt.itemsize * R_DIM * d,
+                 [_le(host.Svf[:, :d], dt)]),
+        _Section('F', 'float64', (k, R_DIM, R_DIM), 8 * k * R_DIM * R_DIM,
+                 [_le(F, _F64)] if F is not None else []),
+        _Section('L_v', 'float64', (r, R_DIM), 8 * r * R_DIM, [_le(Lv, _F64)]),
+        _Section('L_f', dt.name, (r, d), dt.itemsize * r * d, [_le(Lf, dt)]),
+        _Section('Sigma_ff', dt.name, (_tri(d),), dt.itemsize * _tri(d), triangle()),
+    ]
+
+
 def write_checkpoint(path: Path, store: BankedStore, ids: npt.NDArray[np.int64],
-                     seq: SequenceState, *, serial: int, accel_epoch: int) -> CheckpointInfo:
+                     seq: SequenceState, *, serial: int, accel_epoch: int,
+                     host: HostStore | None = None) -> CheckpointInfo:
     """Write the store and the sequence state atomically to ``path``.
 
-    Σ is streamed in row blocks (no covariance-sized temporary); the checksum is computed
-    on the way.
+    Σ is streamed in blocks of at most 4 MiB (no covariance-sized temporary) in one pass:
+    the checksum is computed on the way and the header, written first with room for it,
+    is rewritten at the end.
 
     :param path: the final file name (its directory must exist)
-    :param store: the store (μ and Σ are read from it, uncounted)
+    :param store: the banked store (μ and Σ are read from it, uncounted; with ``host`` only
+        its capacity is used)
     :param ids: landmark ids (capacity,)
     :param seq: the sequence state
     :param serial: the file's serial number
     :param accel_epoch: the writer's accelerator epoch
+    :param host: the host backend's store: write the 'packed-lower' layout from it (its
+        deferred work is saved as it is, so the checkpoint does not change the run)
     :return: the header written
     :raises CheckpointError: if the file cannot be written
     """
-    dim, n = store.dim, store.n_features
-    dt = np.dtype(store.dtype)
+    if host is None:
+        layout, dim, n, dt = DENSE, store.dim, store.n_features, np.dtype(store.dtype)
+        sections = _dense_sections(store, ids)
+    else:
+        layout, dim, n, dt = PACKED, host.dim, host.n_features, np.dtype(host.dtype)
+        sections = _packed_sections(host, ids)
     reply_bytes = json.dumps({
         'reply': reply_to_json(seq.last_reply) if seq.last_reply is not None else None,
         'request': request_to_json(seq.last_request) if seq.last_request is not None
         else None}).encode('utf-8')
-    sections: list[list[Any]] = [
-        ['ids', 'int64', [n], 8 * n],
-        ['mu', dt.name, [dim], dt.itemsize * dim],
-        ['Sigma', dt.name, [dim, dim], dt.itemsize * dim * dim],
-        ['reply', 'json', [len(reply_bytes)], len(reply_bytes)],
-    ]
-    ids_bytes = np.ascontiguousarray(ids[:n], dtype='<i8').tobytes()
-    mu_bytes = np.ascontiguousarray(store.mu[:dim, 0], dtype=dt.newbyteorder('<')).tobytes()
-    crc = zlib.crc32(ids_bytes)
-    crc = zlib.crc32(mu_bytes, crc)
-    S = store.Sigma
-    for r0, r1 in _row_chunks(dim, dt.itemsize):
-        crc = zlib.crc32(np.ascontiguousarray(S[r0:r1, :dim], dtype=dt.newbyteorder('<'))
-                         .tobytes(), crc)
-    crc = zlib.crc32(reply_bytes, crc)
+    sections.append(_Section('reply', 'json', (len(reply_bytes),), len(reply_bytes),
+                             [reply_bytes]))
     header: dict[str, Any] = {
-        'version': VERSION, 'dtype': dt.name, 'capacity': int(store.config.capacity),
-        'dim': dim, 'n_features': n, 'epoch': seq.epoch, 'last_applied': seq.last_applied,
+        'version': VERSION, 'layout': layout, 'dtype': dt.name,
+        'capacity': int(store.config.capacity), 'dim': dim, 'n_features': n,
+        'epoch': seq.epoch, 'last_applied': seq.last_applied,
         'map_generation': seq.map_generation, 'accel_epoch': int(accel_epoch),
-        'serial': int(serial), 'created_unix_s': time.time(), 'sections': sections,
-        'payload_bytes': int(sum(s[3] for s in sections)), 'payload_crc32': crc,
+        'serial': int(serial), 'created_unix_s': time.time(),
+        'sections': [[s.name, s.dtype, list(s.shape), s.nbytes] for s in sections],
+        'payload_bytes': int(sum(s.nbytes for s in sections)),
+        'payload_crc32': _CRC_PLACEHOLDER,
     }
-    head = json.dumps(header, sort_keys=True).encode('utf-8')
+    room = json.dumps(header, sort_keys=True).encode('utf-8')
     tmp = path.with_name(f'.{path.name}.tmp')
     try:
         with open(tmp, 'wb') as f:
             f.write(MAGIC)
-            f.write(_U32.pack(len(head)))
+            f.write(_U32.pack(len(room)))
+            f.write(room)
+            f.write(_U32.pack(0))
+            crc = 0
+            for s in sections:
+                got = 0
+                for chunk in s.chunks:
+                    crc = zlib.crc32(chunk, crc)
+                    f.write(chunk)
+                    got += len(chunk)
+                if got != s.nbytes:
+                    raise CheckpointError(f'section {s.name} of {str(path)!r} must be '
+                                          f'{s.nbytes} bytes, found {got}')
+            header['payload_crc32'] = crc
+            head = json.dumps(header, sort_keys=True).encode('utf-8')
+            head += b' ' * (len(room) - len(head))       # the crc's digits fit the room
+            f.seek(len(MAGIC) + _U32.size)
             f.write(head)
             f.write(_U32.pack(zlib.crc32(head)))
-            f.write(ids_bytes)
-            f.write(mu_bytes)
-            for r0, r1 in _row_chunks(dim, dt.itemsize):
-                f.write(np.ascontiguousarray(S[r0:r1, :dim], dtype=dt.newbyteorder('<'))
-                        .tobytes())
-            f.write(reply_bytes)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    except OSError as exc:
+    except (OSError, CheckpointError) as exc:
         try:
             tmp.unlink()
         except OSError:
             pass
+        if isinstance(exc, CheckpointError):
+            raise
         raise CheckpointError(f'checkpoint {str(path)!r} must be writable, '
                               f'found {exc}') from exc
     _fsync_dir(path.parent)
@@ -325,7 +441,8 @@ def write_checkpoint(path: Path, store: BankedStore, ids: npt.NDArray[np.int64],
 def _info(path: Path, h: dict[str, Any]) -> CheckpointInfo:
     return CheckpointInfo(path, int(h['serial']), h['epoch'], int(h['last_applied']),
                           int(h['map_generation']), int(h['n_features']), int(h['dim']),
-                          str(h['dtype']), int(h['accel_epoch']), h)
+                          str(h['dtype']), int(h['accel_epoch']), h,
+                          str(h.get('layout', DENSE)))
 
 
 def _read_exact(f: BinaryIO, n: int, path: Path, what: str) -> bytes:
@@ -336,13 +453,28 @@ def _read_exact(f: BinaryIO, n: int, path: Path, what: str) -> bytes:
     return data
 
 
+def _expected_sections(layout: str, n: int, dt: np.dtype[Any],
+                       shapes: dict[str, list[int]]) -> list[tuple[str, str, int]]:
+    """Return (name, dtype, bytes) of every section but the reply, for a layout."""
+    dim, d, it = R_DIM + S_DIM * n, S_DIM * n, dt.itemsize
+    if layout == DENSE:
+        return [('ids', 'int64', 8 * n), ('mu', dt.name, it * dim),
+                ('Sigma', dt.name, it * dim * dim)]
+    k = max(0, (shapes.get('F') or [0])[0])
+    r = max(0, (shapes.get('L_v') or [0])[0])
+    return [('ids', 'int64', 8 * n), ('mu', 'float64', 8 * dim),
+            ('Sigma_vv', 'float64', 8 * R_DIM * R_DIM), ('Sigma_vf', dt.name, it * R_DIM * d),
+            ('F', 'float64', 8 * k * R_DIM * R_DIM), ('L_v', 'float64', 8 * r * R_DIM),
+            ('L_f', dt.name, it * r * d), ('Sigma_ff', dt.name, it * _tri(d))]
+
+
 def read_header(path: Path) -> tuple[CheckpointInfo, int]:
     """Read and check a checkpoint's header (not its payload).
 
     :param path: the file
     :return: the header and the payload's offset in the file
-    :raises CheckpointError: on a wrong magic, version, header checksum, inconsistent
-        shapes or a file size that does not match the header (truncated)
+    :raises CheckpointError: on a wrong magic, version, layout, header checksum,
+        inconsistent shapes or a file size that does not match the header (truncated)
     """
     try:
         size = path.stat().st_size
@@ -368,10 +500,16 @@ def read_header(path: Path) -> tuple[CheckpointInfo, int]:
         if h['version'] != VERSION:
             raise CheckpointError(f'checkpoint {str(path)!r} version must be {VERSION}, '
                                   f'found {h["version"]!r}')
+        layout = h.get('layout', DENSE)
+        if layout not in LAYOUTS:
+            raise CheckpointError(f'checkpoint {str(path)!r} layout must be one of '
+                                  f'{LAYOUTS}, found {layout!r}')
         dim, n = int(h['dim']), int(h['n_features'])
-        names = [s[0] for s in h['sections']]
+        names = [str(s[0]) for s in h['sections']]
+        dtypes = [str(s[1]) for s in h['sections']]
+        shapes = {str(s[0]): [int(x) for x in s[2]] for s in h['sections']}
         sizes = [int(s[3]) for s in h['sections']]
-        itemsize = np.dtype(h['dtype']).itemsize
+        dt = np.dtype(h['dtype'])
     except CheckpointError:
         raise
     except (KeyError, TypeError, ValueError, IndexError, UnicodeDecodeError) as exc:
@@ -380,10 +518,19 @@ def read_header(path: Path) -> tuple[CheckpointInfo, int]:
     if dim != R_DIM + S_DIM * n or n < 0:
         raise CheckpointError(f'checkpoint {str(path)!r} dim must be 3 + 2 n_features = '
                               f'{R_DIM + S_DIM * n}, found {dim}')
-    expect = [8 * n, itemsize * dim, itemsize * dim * dim]
-    if names[:3] != ['ids', 'mu', 'Sigma'] or sizes[:3] != expect or len(names) != 4:
-        raise CheckpointError(f'checkpoint {str(path)!r} sections must be ids, mu, Sigma, '
-                              f'reply of {expect} + reply bytes, found {names} of {sizes}')
+    want = _expected_sections(layout, n, dt, shapes)
+    expect = [w[2] for w in want]
+    if names != [w[0] for w in want] + ['reply'] or sizes[:-1] != expect:
+        raise CheckpointError(f'checkpoint {str(path)!r} sections must be '
+                              f'{", ".join(w[0] for w in want)}, reply of {expect} + reply '
+                              f'bytes, found {names} of {sizes}')
+    if dtypes != [w[1] for w in want] + ['json']:
+        raise CheckpointError(f'checkpoint {str(path)!r} section dtypes must be '
+                              f'{[w[1] for w in want] + ["json"]}, found {dtypes}')
+    if layout == PACKED and not (shapes['F'][0] in (0, 1)
+                                 and 0 <= shapes['L_v'][0] <= MAX_RANK):
+        raise CheckpointError(f'checkpoint {str(path)!r} must hold 0 or 1 F and 0..{MAX_RANK} '
+                              f'rows of L_v, found {shapes["F"][0]} and {shapes["L_v"][0]}')
     offset = len(MAGIC) + 8 + hlen
     if sum(sizes) != int(h['payload_bytes']) or size != offset + sum(sizes):
         raise CheckpointError(f'checkpoint {str(path)!r} must be {offset + sum(sizes)} bytes '
@@ -428,45 +575,145 @@ def verify_checkpoint(path: Path) -> CheckpointInfo:
     return info
 
 
-def load_checkpoint(path: Path, store: BankedStore, ids: npt.NDArray[np.int64]
-                    ) -> tuple[CheckpointInfo, SequenceState]:
-    """Verify a checkpoint, then load it into ``store`` and ``ids``.
+class _Reader:
+    """Reads a verified payload's sections in order, as little-endian arrays."""
 
-    Nothing is written to the store unless the whole file verifies and fits.
+    def __init__(self, f: BinaryIO, path: Path) -> None:
+        self.f, self.path = f, path
+
+    def array(self, what: str, dtype: np.dtype[Any], count: int) -> npt.NDArray[Any]:
+        raw = _read_exact(self.f, dtype.itemsize * count, self.path, what)
+        return np.frombuffer(raw, dtype=dtype.newbyteorder('<'))
+
+
+def _lower_mask(a0: int, a1: int) -> npt.NDArray[np.bool_]:
+    """(a1 − a0, a1) mask of the lower triangle's entries in rows [a0, a1)."""
+    return np.arange(a1)[None, :] <= np.arange(a0, a1)[:, None]
+
+
+def _dense_to_dense(rd: _Reader, store: BankedStore, dim: int) -> None:
+    dt = np.dtype(store.dtype)
+    S = store.Sigma
+    for r0, r1 in _row_chunks(dim, dt.itemsize):
+        S[r0:r1, :dim] = rd.array('Sigma', dt, dim * (r1 - r0)).reshape(r1 - r0, dim)
+
+
+def _dense_to_host(rd: _Reader, host: HostStore, n: int
+                   ) -> tuple[npt.NDArray[np.float64], npt.NDArray[Any]]:
+    """Stream a dense Σ into the host triangle (lower triangle taken); return Σ_vv, Σ_vf."""
+    dt = np.dtype(host.dtype)
+    dim = R_DIM + S_DIM * n
+    Svv = np.zeros((R_DIM, R_DIM))
+    Svf = np.empty((R_DIM, S_DIM * n), dtype=dt)
+    for r0, r1 in _row_chunks(dim, dt.itemsize):
+        blk = rd.array('Sigma', dt, dim * (r1 - r0)).reshape(r1 - r0, dim)
+        for r in range(r0, min(r1, R_DIM)):
+            Svv[r] = blk[r - r0, :R_DIM]
+        g0 = max(r0, R_DIM)
+        if g0 < r1:
+            part = blk[g0 - r0:]
+            a0, a1 = g0 - R_DIM, r1 - R_DIM
+            Svf[:, a0:a1] = part[:, :R_DIM].T
+            host.load_triangle_rows(a0, a1, part[:, R_DIM:R_DIM + a1][_lower_mask(a0, a1)])
+    return np.tril(Svv) + np.tril(Svv, -1).T, Svf
+
+
+def _packed_to_dense(rd: _Reader, store: BankedStore, n: int, Svv: npt.NDArray[Any],
+                     Svf: npt.NDArray[Any], F: npt.NDArray[Any] | None, Lv: npt.NDArray[Any],
+                     Lf: npt.NDArray[Any]) -> None:
+    """Stream a packed triangle into the dense Σ, the deferred work applied (float64)."""
+    dt = np.dtype(store.dtype)
+    d = S_DIM * n
+    S = store.Sigma
+    r = Lv.shape[0]
+    Lf64 = Lf.astype(np.float64)
+    vf = Svf.astype(np.float64)
+    if F is not None:
+        vf = F @ vf
+    if r:
+        vf -= Lv.T @ Lf64
+    S[:R_DIM, :R_DIM] = Svv.astype(dt)
+    S[:R_DIM, R_DIM:R_DIM + d] = vf.astype(dt)
+    S[R_DIM:R_DIM + d, :R_DIM] = vf.T.astype(dt)
+    for a0, a1 in _tri_chunks(d, dt.itemsize):
+        vals = rd.array('Sigma_ff', dt, _tri(a1) - _tri(a0))
+        mask = _lower_mask(a0, a1)
+        if r:
+            vals = (vals.astype(np.float64)
+                    - (Lf64[:, a0:a1].T @ Lf64[:, :a1])[mask]).astype(dt)
+        S[R_DIM + a0:R_DIM + a1, R_DIM:R_DIM + a1][mask] = vals
+        S[R_DIM:R_DIM + a1, R_DIM + a0:R_DIM + a1].T[mask] = vals
+
+
+def load_checkpoint(path: Path, store: BankedStore, ids: npt.NDArray[np.int64],
+                    host: HostStore | None = None) -> tuple[CheckpointInfo, SequenceState]:
+    """Verify a checkpoint, then load it into ``store`` (or ``host``) and ``ids``.
+
+    Either layout loads into either store: a 'dense' file into the host store takes the
+    lower triangle of Σ; a 'packed-lower' file into the banked store gets its deferred
+    work applied in float64 and both triangles written. Nothing is written to the store
+    unless the whole file verifies and fits.
 
     :param path: the file
-    :param store: the destination store (same precision, capacity ≥ the saved map)
+    :param store: the destination banked store (same precision, capacity ≥ the saved map);
+        with ``host`` it receives the mirrors the host backend keeps (μ, Σ_vv, dim)
     :param ids: the landmark id array (capacity,)
+    :param host: the host backend's store, the destination of μ and Σ (None: ``store``)
     :return: the header and the saved sequence state
     :raises CheckpointError: if the file is corrupt or truncated, or of another precision,
         or holds more landmarks than the store's capacity
     """
     info = verify_checkpoint(path)
-    dt = np.dtype(store.dtype)
+    dt = np.dtype(store.dtype if host is None else host.dtype)
     if info.dtype != dt.name:
         raise CheckpointError(f'checkpoint {str(path)!r} dtype must be {dt.name} (the '
                               f'configured precision), found {info.dtype}')
-    if info.n_features > store.config.capacity:
+    capacity = int(store.config.capacity if host is None else host.capacity)
+    if info.n_features > capacity:
         raise CheckpointError(f'checkpoint {str(path)!r} n_features must be <= capacity '
-                              f'{store.config.capacity}, found {info.n_features}')
+                              f'{capacity}, found {info.n_features}')
     _, offset = read_header(path)
-    n, dim = info.n_features, info.dim
-    wire = dt.newbyteorder('<')
+    n, dim, d = info.n_features, info.dim, S_DIM * info.n_features
     try:
         with open(path, 'rb') as f:
             f.seek(offset)
-            ids_new = np.frombuffer(_read_exact(f, 8 * n, path, 'ids'), dtype='<i8')
-            mu_new = np.frombuffer(_read_exact(f, dt.itemsize * dim, path, 'mu'), dtype=wire)
-            S = store.Sigma
-            for r0, r1 in _row_chunks(dim, dt.itemsize):
-                blk = _read_exact(f, dt.itemsize * dim * (r1 - r0), path, 'Sigma')
-                S[r0:r1, :dim] = np.frombuffer(blk, dtype=wire).reshape(r1 - r0, dim)
-            rlen = int(info.header['sections'][3][3])
+            rd = _Reader(f, path)
+            ids_new = rd.array('ids', _I64, n)
+            if info.layout == DENSE:
+                mu_new: npt.NDArray[Any] = rd.array('mu', dt, dim)
+                if host is None:
+                    _dense_to_dense(rd, store, dim)
+                else:
+                    Svv, Svf = _dense_to_host(rd, host, n)
+                    host.load_state(n, mu_new, Svv, Svf, None, np.zeros((0, R_DIM)),
+                                    np.zeros((0, d), dtype=dt))
+            else:
+                mu_new = rd.array('mu', _F64, dim)
+                Svv = rd.array('Sigma_vv', _F64, R_DIM * R_DIM).reshape(R_DIM, R_DIM)
+                Svf = rd.array('Sigma_vf', dt, R_DIM * d).reshape(R_DIM, d)
+                k = int(info.header['sections'][4][2][0])
+                F = rd.array('F', _F64, k * R_DIM * R_DIM).reshape(R_DIM, R_DIM) if k \
+                    else None
+                r = int(info.header['sections'][5][2][0])
+                Lv = rd.array('L_v', _F64, r * R_DIM).reshape(r, R_DIM)
+                Lf = rd.array('L_f', dt, r * d).reshape(r, d)
+                if host is None:
+                    _packed_to_dense(rd, store, n, Svv, Svf, F, Lv, Lf)
+                else:
+                    for a0, a1 in _tri_chunks(d, dt.itemsize):
+                        host.load_triangle_rows(a0, a1, rd.array('Sigma_ff', dt,
+                                                                 _tri(a1) - _tri(a0)))
+                    host.load_state(n, mu_new, Svv, Svf, F, Lv, Lf)
+            rlen = int(info.header['sections'][-1][3])
             raw = json.loads(_read_exact(f, rlen, path, 'reply').decode('utf-8'))
     except OSError as exc:
         raise CheckpointError(f'checkpoint {str(path)!r} must be readable, found {exc}') \
             from exc
-    store.mu[:dim, 0] = mu_new
+    if host is not None:                           # the mirrors the host backend keeps
+        store.Sigma[:R_DIM, :R_DIM] = host.Svv
+        store.mu[:dim, 0] = host.mu[:dim]
+    else:
+        store.mu[:dim, 0] = mu_new
     store.dim = dim
     ids[:] = -1
     ids[:n] = ids_new
@@ -525,19 +772,21 @@ class CheckpointDir:
         return min(i.last_applied for i in self.retained)
 
     def write(self, store: BankedStore, ids: npt.NDArray[np.int64], seq: SequenceState,
-              accel_epoch: int) -> CheckpointInfo:
+              accel_epoch: int, host: HostStore | None = None) -> CheckpointInfo:
         """Write the next checkpoint and delete the ones beyond retention.
 
         :param store: the store
         :param ids: landmark ids
         :param seq: sequence state
         :param accel_epoch: the writer's accelerator epoch
+        :param host: the host backend's store (the state is written from it)
         :return: the new file's header
         :raises CheckpointError: if it cannot be written
         """
         serial = self._next_serial
         path = self.directory / checkpoint_name(serial)
-        info = write_checkpoint(path, store, ids, seq, serial=serial, accel_epoch=accel_epoch)
+        info = write_checkpoint(path, store, ids, seq, serial=serial, accel_epoch=accel_epoch,
+                                host=host)
         self._next_serial = serial + 1
         self.written += 1
         self.retained = [info, *self.retained][:self.keep]
@@ -548,17 +797,18 @@ class CheckpointDir:
                 pass
         return info
 
-    def restore(self, store: BankedStore, ids: npt.NDArray[np.int64]
-                ) -> tuple[CheckpointInfo, SequenceState] | None:
+    def restore(self, store: BankedStore, ids: npt.NDArray[np.int64],
+                host: HostStore | None = None) -> tuple[CheckpointInfo, SequenceState] | None:
         """Load the newest valid checkpoint; record the refused ones in :attr:`refused`.
 
         :param store: the destination store
         :param ids: the id array
+        :param host: the host backend's store (the state is loaded into it)
         :return: header and sequence state, or None when no valid checkpoint exists
         """
         for p in list_checkpoints(self.directory):
             try:
-                out = load_checkpoint(p, store, ids)
+                out = load_checkpoint(p, store, ids, host)
             except CheckpointError as exc:
                 if all(p != q for q, _ in self.refused):
                     self.refused.append((p, str(exc)))

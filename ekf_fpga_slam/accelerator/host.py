@@ -25,7 +25,7 @@ from the same Schedule for every backend.
 from __future__ import annotations
 
 import weakref
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import numpy as np
@@ -333,6 +333,124 @@ class HostStore:
                                  self._Lf[:r, b].astype(np.float64))
             out[ff] = val
         return out if pairs else out.reshape(r_ix.size, c_ix.size)
+
+    # -- checkpoint state: streamed in row ranges, never dense --------------------------------
+    def _triangle_pieces(self, a0: int, a1: int) -> Iterator[tuple[AnyArray, AnyArray, int]]:
+        """Yield (panel rows view, lower mask, offset into the packed rows) covering [a0, a1).
+
+        The packed rows are the canonical lower triangle, row-major: row i holds columns
+        0..i, so rows [a0, a1) hold T(a1) − T(a0) words (T(a) = a(a+1)/2).
+        """
+        if not 0 <= a0 <= a1 <= self.d_cap:
+            raise StateError(f'triangle rows must satisfy 0 <= a0 <= a1 <= {self.d_cap}, '
+                             f'not {a0}..{a1}')
+        h = self.layout.h
+        ro = self.layout.row_offset
+        r0 = a0
+        while r0 < a1:
+            p = r0 // h
+            r1 = min(a1, (p + 1) * h)
+            w = (p + 1) * h
+            start = int(ro[r0])
+            view = self.ff[start:start + (r1 - r0) * w].reshape(r1 - r0, w)
+            rows = np.arange(r0, r1, dtype=np.int64)[:, None]
+            width = min(w, r1)
+            mask = np.arange(width, dtype=np.int64)[None, :] <= rows
+            yield view[:, :width], mask, (r0 * (r0 + 1) - a0 * (a0 + 1)) // 2
+            r0 = r1
+
+    def triangle_rows(self, a0: int, a1: int) -> AnyArray:
+        """Return rows [a0, a1) of the stored lower triangle of Σ_ff, packed row-major.
+
+        Row i holds columns 0..i. The values are as stored: deferred downdates
+        (:meth:`pending_state`) are not applied.
+
+        :param a0: first row
+        :param a1: one past the last row
+        :return: (T(a1) − T(a0),) in the store's dtype, T(a) = a(a+1)/2
+        :raises StateError: if the rows are outside the capacity
+        """
+        self.sync()
+        out = np.empty((a1 * (a1 + 1) - a0 * (a0 + 1)) // 2, dtype=self.dtype)
+        for view, mask, off in self._triangle_pieces(a0, a1):
+            k = int(np.count_nonzero(mask))
+            out[off:off + k] = view[mask]
+        return out
+
+    def load_triangle_rows(self, a0: int, a1: int, values: AnyArray) -> None:
+        """Write rows [a0, a1) of the stored lower triangle of Σ_ff (see :meth:`triangle_rows`).
+
+        :param a0: first row
+        :param a1: one past the last row
+        :param values: the packed rows (T(a1) − T(a0),)
+        :raises StateError: if the rows are outside the capacity or the length is wrong
+        """
+        want = (a1 * (a1 + 1) - a0 * (a0 + 1)) // 2
+        vals = np.asarray(values).reshape(-1)
+        if vals.size != want:
+            raise StateError(f'triangle rows {a0}..{a1} must hold {want} values, '
+                             f'not {vals.size}')
+        self.sync()
+        for view, mask, off in self._triangle_pieces(a0, a1):
+            k = int(np.count_nonzero(mask))
+            view[mask] = vals[off:off + k]
+
+    def pending_state(self) -> tuple[Array | None, Array, AnyArray]:
+        """Return the deferred work, so that a checkpoint can save it exactly.
+
+        The state is ``Σ_vf = F·Σ_vf[store] − L_vᵀ L_f`` and ``Σ_ff = Σ_ff[store] − L_fᵀ L_f``.
+
+        :return: the composed predictions F (3, 3) or None, L_v (r, 3) float64 and
+            L_f (r, d) in the store's dtype, copies
+        """
+        self.sync()
+        r, d = self._rank, S_DIM * self.n_features
+        return (None if self._F is None else self._F.copy(), self._Lv[:r].copy(),
+                self._Lf[:r, :d].copy())
+
+    def load_state(self, n_features: int, mu: AnyArray, Sigma_vv: AnyArray, Sigma_vf: AnyArray,
+                   F: AnyArray | None, Lv: AnyArray, Lf: AnyArray,
+                   ids: AnyArray | None = None) -> None:
+        """Replace everything but the triangle (:meth:`load_triangle_rows` loads that).
+
+        :param n_features: landmarks
+        :param mu: μ (3 + 2n,)
+        :param Sigma_vv: Σ_vv (3, 3)
+        :param Sigma_vf: Σ_vf as stored (3, 2n)
+        :param F: composed pending predictions (3, 3) or None
+        :param Lv: pending downdate factors, robot part (r, 3)
+        :param Lf: pending downdate factors, landmark part (r, 2n)
+        :param ids: external landmark ids (n,) (default: all −1, unknown)
+        :raises StateError: if n exceeds the capacity or a shape does not fit n
+        """
+        if not 0 <= n_features <= self.capacity:
+            raise StateError(f'n_features must be in [0, {self.capacity}], not {n_features!r}')
+        d = S_DIM * n_features
+        r = np.shape(Lv)[0] if np.ndim(Lv) == 2 else -1
+        shapes = {'mu': (np.shape(mu), (R_DIM + d,)), 'Sigma_vv': (np.shape(Sigma_vv),
+                                                                  (R_DIM, R_DIM)),
+                  'Sigma_vf': (np.shape(Sigma_vf), (R_DIM, d)),
+                  'L_v': (np.shape(Lv), (r, R_DIM)), 'L_f': (np.shape(Lf), (r, d))}
+        if F is not None:
+            shapes['F'] = (np.shape(F), (R_DIM, R_DIM))
+        for name, (got, want) in shapes.items():
+            if got != want:
+                raise StateError(f'{name} must have shape {want}, not {got}')
+        if not 0 <= r <= MAX_RANK:
+            raise StateError(f'the pending rank must be in [0, {MAX_RANK}], not {r}')
+        self.sync()
+        self.n_features = n_features
+        self.mu[:R_DIM + d] = mu
+        self.Svv = np.array(Sigma_vv, dtype=np.float64)
+        self.Svf[:, :d] = Sigma_vf
+        self._F = None if F is None else np.array(F, dtype=np.float64)
+        self._Lv[:r] = Lv
+        self._Lf[:r, :d] = Lf
+        self._rank = r
+        self._pending = None
+        self.ids[:] = -1
+        if ids is not None:
+            self.ids[:n_features] = np.asarray(ids, dtype=np.int64).reshape(n_features)
 
     # -- the operations ---------------------------------------------------------------------
     def apply(self, op: Operation) -> int:

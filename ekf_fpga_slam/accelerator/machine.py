@@ -22,6 +22,7 @@ import dataclasses
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import numpy.typing as npt
@@ -62,6 +63,9 @@ from ekf_fpga_slam.protocol import (
     Status,
     Update,
 )
+
+if TYPE_CHECKING:
+    from ekf_fpga_slam.accelerator.host import HostStore
 
 
 @dataclass(frozen=True)
@@ -135,8 +139,7 @@ class Accelerator:
     :param checkpoint_every_ops: checkpoint after every this many sequenced requests
         (0: only when :meth:`checkpoint` is called)
     :param health: numerical health checks (None: the defaults of HealthConfig)
-    :raises ConfigError: if the backend cannot be loaded, or checkpoints are asked of the
-        host backend (its covariance does not live in the banked store)
+    :raises ConfigError: if the backend cannot be loaded
     :raises NumericalError: if Sigma_vv is not positive definite
     """
 
@@ -161,9 +164,6 @@ class Accelerator:
                 or checkpoint_every_ops < 0:
             raise ConfigError(f'checkpoint_every_ops must be an integer >= 0, '
                               f'not {checkpoint_every_ops!r}')
-        if checkpoints is not None and self.backend.name == 'host':
-            raise ConfigError("checkpoints need the 'emulate' or 'reference' backend (the "
-                              "host backend keeps Σ outside the banked store), not 'host'")
         self.checkpoints = checkpoints
         self.checkpoint_every_ops = checkpoint_every_ops
         self._since_checkpoint = 0
@@ -182,8 +182,15 @@ class Accelerator:
         if checkpoints is not None:
             self._restore(checkpoints)
 
+    def _host_store(self) -> HostStore | None:
+        """Return the host backend's store (None for the backends on the banked store)."""
+        if self.backend.name != 'host':
+            return None
+        from ekf_fpga_slam.accelerator.host import HostBackend
+        return self.backend.host if isinstance(self.backend, HostBackend) else None
+
     def _restore(self, checkpoints: CheckpointDir) -> None:
-        out = checkpoints.restore(self.store, self.ids)
+        out = checkpoints.restore(self.store, self.ids, self._host_store())
         if out is None:
             return
         info, seq = out
@@ -556,7 +563,7 @@ class Accelerator:
         if self.checkpoints is None:
             return None
         info = self.checkpoints.write(self.store, self.ids, self.sequence_state(),
-                                      self._accel_epoch)
+                                      self._accel_epoch, self._host_store())
         self._since_checkpoint = 0
         self.last_checkpoint_s = time.monotonic()
         self._checkpoint_seq = self.checkpoints.safe_seq(self._epoch)
