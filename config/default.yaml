@@ -26,6 +26,7 @@
     omega_density_per_omega: 0.0
     # softcore_node: first-estimate Jacobians (FEJ-EKF); false: the textbook EKF
     first_estimate_jacobians: false
+    fej_max_shift: 5.0            # [m] re-linearise an estimate that moved farther than this
     # initial robot pose in map and its standard deviations
     init_x: 0.0
     init_y: 0.0

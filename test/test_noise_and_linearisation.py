@@ -112,9 +112,10 @@ def test_first_estimate_jacobians_change_the_linearisation_only() -> None:
     assert fej.updates == base.updates and fej.augments == base.augments
 
 
-def _one_update_then_predict(fej: bool) -> list[Operation]:
+def _one_update_then_predict(fej: bool, max_shift: float = 1.0) -> list[Operation]:
     """Augment, update (moves the pose), predict; return the Predict and Update ops sent."""
-    cfg = SoftCoreConfig(**BASE, first_estimate_jacobians=fej, init_yaw_std=0.2)
+    cfg = SoftCoreConfig(**BASE, first_estimate_jacobians=fej, init_yaw_std=0.2,
+                         fej_max_shift=max_shift)
     core = SoftCore(cfg, epoch=1)
     acc = Accelerator(AcceleratorConfig(capacity=4, precision='float64'), cfg.mu_v0,
                       cfg.Sigma_vv0)
@@ -158,3 +159,18 @@ def test_fej_uses_the_predicted_pose_and_the_first_estimate() -> None:
     # without an update in between, F is the textbook one
     assert isinstance(pp2, Predict)
     np.testing.assert_allclose(p2.F, pp2.F, atol=1e-15)
+
+
+def test_fej_relinearises_after_a_large_shift() -> None:
+    # with a tiny fej_max_shift the update's correction counts as large: the update is
+    # linearised at the latest estimates and the next F is the textbook one
+    plain, guarded = _one_update_then_predict(False), _one_update_then_predict(True, 1e-6)
+    for a, b in zip(plain, guarded, strict=True):
+        assert type(a) is type(b)
+        if isinstance(a, Predict) and isinstance(b, Predict):
+            np.testing.assert_allclose(b.F, a.F, atol=1e-12)
+        if isinstance(a, Update) and isinstance(b, Update):
+            np.testing.assert_allclose(b.Hv, a.Hv, atol=1e-12)
+            np.testing.assert_allclose(b.Hf, a.Hf, atol=1e-12)
+    with pytest.raises(ConfigError, match=r'fej_max_shift must be > 0, not 0\.0'):
+        SoftCoreConfig(**BASE, fej_max_shift=0.0)

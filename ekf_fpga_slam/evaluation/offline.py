@@ -50,7 +50,7 @@ PARAM_DEFAULTS: dict[str, float | None] = {
     'init_pos_std': 0.001, 'init_yaw_std': 0.001,
     'range_std_per_m': 0.0, 'known_gate_confidence': 0.0,
     'v_density': 0.0, 'omega_density': 0.0, 'v_density_per_v': 0.0,
-    'omega_density_per_omega': 0.0, 'first_estimate_jacobians': 0.0,
+    'omega_density_per_omega': 0.0, 'first_estimate_jacobians': 0.0, 'fej_max_shift': 5.0,
 }
 
 
@@ -111,7 +111,7 @@ def resolve_params(params: Mapping[str, Any] | None) -> dict[str, float]:
         if v is None:
             raise ConfigError(f'parameter {name!r} must be given, it is missing')
         out[name] = float(v)
-    for name in ('range_std', 'bearing_std'):
+    for name in ('range_std', 'bearing_std', 'fej_max_shift'):
         if not out[name] > 0.0:
             raise ConfigError(f'{name} must be > 0, not {out[name]!r}')
     for name in ('v_std', 'omega_std', 'init_pos_std', 'init_yaw_std', 'range_std_per_m',
@@ -236,7 +236,7 @@ def run_reference(source: str | Path | InputBag, params: Mapping[str, Any] | Non
             m = motion_model(ekf.mu[:R_DIM], held[0], held[1], dt,
                              *noise.stds(held[0], held[1], dt))
             F = m.F
-            if fej:
+            if fej and math.hypot(*(ekf.mu[:2] - lin[:2])) <= p['fej_max_shift']:
                 F = F.copy()
                 F[0, 2] = -(m.mu_v[1] - lin[1])
                 F[1, 2] = m.mu_v[0] - lin[0]
@@ -261,26 +261,35 @@ def run_reference(source: str | Path | InputBag, params: Mapping[str, Any] | Non
             predict_to(f.stamp_ns)
             r, b = f.ranges, f.bearings
             ids = f.ids.tolist()
-            # as the soft-core does: update with the mapped landmarks first, then add the
-            # new ones (each id once per frame: a repeated id cannot be told apart)
+            # as the soft-core does: gate the mapped landmarks' detections at the predicted
+            # state, update with those kept, then add the new ones (each id once per frame:
+            # a repeated id cannot be told apart)
             counts = {lid: ids.count(lid) for lid in set(ids)}
             new: list[tuple[int, int]] = []
+            todo: list[tuple[int, int]] = []
             for j, lid in enumerate(ids):
                 if lid < 0 or counts[lid] > 1:
                     n_unknown += 1
-                    continue
-                z = np.array([r[j], b[j]])
-                i = index.get(lid)
-                if i is None:
+                elif lid not in index:
                     new.append((j, lid))
-                    continue
+                else:
+                    todo.append((j, index[lid]))
+            if nis_gate is not None:
+                # the gate sees the frame's predicted state, before any of its updates
+                keep = [innovation_nis(ekf, i, np.array([r[j], b[j]]),
+                                       R_at(float(measurement_model(
+                                           ekf.mu[:R_DIM], ekf.landmark(i), sensor).z[0])),
+                                       sensor) <= nis_gate for j, i in todo]
+                n_rej += keep.count(False)
+                todo = [t for t, ok in zip(todo, keep, strict=True) if ok]
+            for j, i in todo:
+                z = np.array([r[j], b[j]])
                 mm = measurement_model(ekf.mu[:R_DIM], ekf.landmark(i), sensor)
                 R = R_at(float(mm.z[0]))
-                if nis_gate is not None and innovation_nis(ekf, i, z, R, sensor) > nis_gate:
-                    n_rej += 1
-                    continue
                 Hv, Hf = mm.Hv, mm.Hf
                 if fej:
+                    if math.hypot(*(ekf.landmark(i) - first[i])) > p['fej_max_shift']:
+                        first[i] = ekf.landmark(i).copy()   # re-linearise at the mean
                     fe = measurement_model(lin, first[i], sensor)
                     Hv, Hf = fe.Hv, fe.Hf
                 ekf.apply(Update(i, innovation(z, mm.z), Hv, Hf, R))

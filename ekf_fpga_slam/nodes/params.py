@@ -201,6 +201,9 @@ SPECS: tuple[ParamSpec, ...] = (
     ParamSpec('first_estimate_jacobians', False, 'linearise updates at the predicted pose '
               'and the landmarks\' first estimates, and F at the last predicted pose '
               '(FEJ-EKF); false: the textbook EKF', nodes=frozenset({_S})),
+    ParamSpec('fej_max_shift', 5.0, 'first-estimate Jacobians re-linearise a landmark (and '
+              'F after an update) whose estimate moved farther than this [m]', 1e-6, 1e6,
+              nodes=frozenset({_S})),
     ParamSpec('tentative_mode', 'softcore', "where tentative landmarks live: 'softcore' (held "
               "in the soft-core until confirmed) or 'provisional' (augmented at once, deleted "
               "unless confirmed)", choices=('softcore', 'provisional'), nodes=frozenset({_S})),
@@ -398,6 +401,7 @@ class SoftcoreNodeParams:
     v_density_per_v: float = 0.0
     omega_density_per_omega: float = 0.0
     first_estimate_jacobians: bool = False
+    fej_max_shift: float = 5.0
     tentative_mode: str = 'softcore'
     ambiguity_margin: float = 0.0
     tentative_hits: int = 2
@@ -440,6 +444,7 @@ class SoftcoreNodeParams:
             omega_density=self.omega_density, v_density_per_v=self.v_density_per_v,
             omega_density_per_omega=self.omega_density_per_omega,
             first_estimate_jacobians=self.first_estimate_jacobians,
+            fej_max_shift=self.fej_max_shift,
             tentative_mode=self.tentative_mode,
             ambiguity_margin=self.ambiguity_margin, tentative_hits=self.tentative_hits,
             tentative_window=self.tentative_window,

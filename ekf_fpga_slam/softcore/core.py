@@ -114,6 +114,12 @@ class SoftCoreConfig:
         information about the unobservable global pose from its own linearisation; the
         innovations and gates still use the latest estimates. False (the default) is the
         textbook EKF of the interface
+    :ivar fej_max_shift: first-estimate Jacobians hold only while the estimates stay near
+        their linearisation points: a landmark whose mean has moved farther than this from
+        its first estimate is re-linearised there (its first estimate becomes its mean), and
+        a prediction after an update that moved the pose farther than this uses the updated
+        pose (the textbook F), so that a large correction (a loop closure) cannot enter F or
+        H as if it were motion [m], > 0
     :ivar gate_confidence: χ² confidence of the association gate (2 dof), in (0, 1)
     :ivar new_landmark_confidence: an unassociated observation starts a landmark only when it is
         beyond this second, larger χ² threshold from every candidate; in (gate_confidence, 1)
@@ -161,6 +167,7 @@ class SoftCoreConfig:
     v_density_per_v: float = 0.0
     omega_density_per_omega: float = 0.0
     first_estimate_jacobians: bool = False
+    fej_max_shift: float = 5.0
     sensor: SensorPose = field(default_factory=SensorPose)
     init_x: float = 0.0
     init_y: float = 0.0
@@ -217,7 +224,7 @@ class SoftCoreConfig:
             elif math.isnan(v) or (math.isinf(v) and f.name not in ('max_range',
                                                                    'ambiguity_margin')):
                 raise ConfigError(f'{f.name} must be finite, not {v!r}')
-        positive = ('range_std', 'bearing_std', 'max_range')
+        positive = ('range_std', 'bearing_std', 'max_range', 'fej_max_shift')
         non_negative = ('range_std_per_m', 'v_std', 'omega_std', 'v_density', 'omega_density',
                         'v_density_per_v', 'omega_density_per_omega', 'init_pos_std',
                         'init_yaw_std', 'view_margin', 'grid_cell', 'delete_misses',
@@ -881,10 +888,12 @@ class SoftCore:
         dt = (stamp_ns - t0) * 1e-9
         sv, sw = self._odometry_noise.stds(v, w, dt)
         m = motion_model(self._mu_v, v, w, dt, sv, sw)
-        if self.config.first_estimate_jacobians:
+        lin = self._lin
+        if self.config.first_estimate_jacobians and \
+                math.hypot(*(self._mu_v[:2] - lin[:2])) <= self.config.fej_max_shift:
             F = m.F.copy()
-            F[0, 2] = -(m.mu_v[1] - self._lin[1])
-            F[1, 2] = m.mu_v[0] - self._lin[0]
+            F[0, 2] = -(m.mu_v[1] - lin[1])
+            F[1, 2] = m.mu_v[0] - lin[0]
             m = replace(m, F=F)
         if len(self.tentative):  # robot-centric tentative landmarks follow the robot
             self.tentative.propagate(*local_motion(v, w, dt, sv, sw))
@@ -1106,8 +1115,11 @@ class SoftCore:
             R_j = cfg.R_at(mm.z[0])
             Hv, Hf = mm.Hv, mm.Hf
             if cfg.first_estimate_jacobians:
+                first = self.table.first
+                if math.hypot(*(mu_f - first[i])) > cfg.fej_max_shift:
+                    first[i] = mu_f                  # re-linearise at the current mean
                 try:
-                    fe = measurement_model(self._lin, self.table.first[i], cfg.sensor)
+                    fe = measurement_model(self._lin, first[i], cfg.sensor)
                     Hv, Hf = fe.Hv, fe.Hf
                 except ModelError:
                     pass  # the first estimate sits on the sensor: the latest one is used

@@ -74,7 +74,7 @@ class LandmarkTable:
         """Each landmark's first estimate (n, 2), for first-estimate Jacobians.
 
         That is its mean when it was augmented, or when the soft-core learnt of it from the
-        accelerator (resume).
+        accelerator (resume); writable, for re-linearisation.
         """
         return self._first[:self._n]
 
