@@ -47,13 +47,14 @@ FIT_WINDOW_S = 1.0
 ODOM_INFLATION = 2.0
 MEAS_INFLATION = 1.5
 #: The innovation gate for the known ids written to params.yaml. The camera's data hold
-#: gross outliers (wrong barcode readings, occlusions): without a gate the filters of robots
-#: 3 and 5 diverge (ATE 4.0 m and 1.7 m); with the χ²₂ 99.9 % gate they track (0.4 m, 1.0 m).
+#: gross outliers (wrong barcode readings, occlusions): with the textbook filter and constant
+#: range noise, robots 3 and 5 diverged without a gate (ATE 4.0 m and 1.7 m) and tracked
+#: with it (0.35 m, 1.07 m).
 KNOWN_GATE_CONFIDENCE = 0.999
 #: Linearise as the first-estimates Jacobian EKF (``first_estimate_jacobians``) on this data.
-#: The textbook EKF becomes overconfident in the heading once landmarks first seen from an
-#: uncertain pose are re-observed (mean pose NEES 7.3, 9.9 and 44 for robots 3–5, ATE up to
-#: 1.0 m); FEJ keeps it consistent and halves the ATE of robots 1, 3, 4 and 5.
+#: With these params otherwise, the textbook EKF's mean pose NEES is 3.74, 6.76, 5.93, 46.2
+#: and 200 (robots 1–5) and its ATE 0.54, 0.30, 0.29, 1.10, 1.78 m; with FEJ 2.63, 3.11,
+#: 2.98, 5.08, 3.08 and 0.32, 0.36, 0.20, 0.48, 0.46 m (README, "MRCLAM Dataset 6").
 FIRST_ESTIMATE_JACOBIANS = True
 #: Measurement residuals farther than this many MADs from the median are outliers.
 OUTLIER_MADS = 5.0
