@@ -131,6 +131,41 @@ def motion_model(mu_v: Array, v: float, omega: float, dt: float,
     return MotionResult(new, F, G, Q)
 
 
+def first_estimate_F(F: Array, mu_next: Array, lin: Array) -> Array:
+    """Return the motion Jacobian of the first-estimates Jacobian EKF (FEJ-EKF).
+
+    The textbook F = ∂α/∂x_v at the updated pose x̂ has F[0, 2] = −(ŷ' − ŷ), F[1, 2] =
+    x̂' − x̂; FEJ takes the last predicted pose x̂⁻ in place of x̂ (Huang, Mourikis and
+    Roumeliotis, ICRA 2008).
+
+    :param F: the textbook F (3, 3)
+    :param mu_next: the predicted pose x̂' (3,)
+    :param lin: the last predicted pose x̂⁻ (3,)
+    :return: a new F (3, 3)
+    """
+    out = np.array(F, dtype=np.float64)
+    out[0, 2] = -(float(mu_next[1]) - float(lin[1]))
+    out[1, 2] = float(mu_next[0]) - float(lin[0])
+    return out
+
+
+def range_bearing_noise(ranges: npt.ArrayLike, range_std: float, range_std_per_m: float,
+                        bearing_std: float) -> Array:
+    """Return R(r) = diag(range_std² + (range_std_per_m · r)², bearing_std²) for each range.
+
+    :param ranges: ranges r [m], any shape (...)
+    :param range_std: σ of a range at range 0 [m]
+    :param range_std_per_m: growth of that σ per metre of range
+    :param bearing_std: σ of a bearing [rad]
+    :return: R (..., 2, 2)
+    """
+    r = np.asarray(ranges, dtype=np.float64)
+    out = np.zeros((*r.shape, 2, 2))
+    out[..., 0, 0] = range_std ** 2 + (range_std_per_m * r) ** 2
+    out[..., 1, 1] = bearing_std ** 2
+    return out
+
+
 @dataclass(frozen=True)
 class OdometryNoise:
     """The noise of odometry (v, ω) held over one prediction interval of length dt.

@@ -33,9 +33,11 @@ from ekf_fpga_slam.errors import BagError, ConfigError
 from ekf_fpga_slam.models import (
     OdometryNoise,
     SensorPose,
+    first_estimate_F,
     innovation,
     measurement_model,
     motion_model,
+    range_bearing_noise,
 )
 from ekf_fpga_slam.protocol import Predict, Update
 from ekf_fpga_slam.reference import R_DIM, ReferenceEkf
@@ -202,8 +204,7 @@ def run_reference(source: str | Path | InputBag, params: Mapping[str, Any] | Non
                           p['v_density_per_v'], p['omega_density_per_omega'])
 
     def R_at(r: float) -> Array:
-        return np.diag([p['range_std'] ** 2 + (p['range_std_per_m'] * r) ** 2,
-                        p['bearing_std'] ** 2])
+        return range_bearing_noise(r, p['range_std'], p['range_std_per_m'], p['bearing_std'])
     cls = ReferenceEkf if dense else PoseBlockEkf
     ekf = cls(np.array([p['init_x'], p['init_y'], p['init_yaw']]),
               np.diag([p['init_pos_std'] ** 2, p['init_pos_std'] ** 2, p['init_yaw_std'] ** 2]))
@@ -237,9 +238,7 @@ def run_reference(source: str | Path | InputBag, params: Mapping[str, Any] | Non
                              *noise.stds(held[0], held[1], dt))
             F = m.F
             if fej and math.hypot(*(ekf.mu[:2] - lin[:2])) <= p['fej_max_shift']:
-                F = F.copy()
-                F[0, 2] = -(m.mu_v[1] - lin[1])
-                F[1, 2] = m.mu_v[0] - lin[0]
+                F = first_estimate_F(F, m.mu_v, lin)
             ekf.apply(Predict(m.mu_v, F, m.Q))
             lin = m.mu_v.copy()
             n_pred += 1

@@ -41,10 +41,12 @@ from ekf_fpga_slam.models import (
     MotionResult,
     OdometryNoise,
     SensorPose,
+    first_estimate_F,
     innovation,
     inverse_measurement,
     measurement_model,
     motion_model,
+    range_bearing_noise,
 )
 from ekf_fpga_slam.protocol import (
     Augment,
@@ -272,11 +274,8 @@ class SoftCoreConfig:
         :param ranges: ranges r [m], any shape (...)
         :return: R(r) = diag(range_std² + (range_std_per_m · r)², bearing_std²), (..., 2, 2)
         """
-        r = np.asarray(ranges, dtype=np.float64)
-        out = np.zeros((*r.shape, 2, 2))
-        out[..., 0, 0] = self.range_std ** 2 + (self.range_std_per_m * r) ** 2
-        out[..., 1, 1] = self.bearing_std ** 2
-        return out
+        return range_bearing_noise(ranges, self.range_std, self.range_std_per_m,
+                                   self.bearing_std)
 
     @property
     def mu_v0(self) -> Array:
@@ -891,10 +890,7 @@ class SoftCore:
         lin = self._lin
         if self.config.first_estimate_jacobians and \
                 math.hypot(*(self._mu_v[:2] - lin[:2])) <= self.config.fej_max_shift:
-            F = m.F.copy()
-            F[0, 2] = -(m.mu_v[1] - lin[1])
-            F[1, 2] = m.mu_v[0] - lin[0]
-            m = replace(m, F=F)
+            m = replace(m, F=first_estimate_F(m.F, m.mu_v, lin))
         if len(self.tentative):  # robot-centric tentative landmarks follow the robot
             self.tentative.propagate(*local_motion(v, w, dt, sv, sw))
         return m
