@@ -24,6 +24,9 @@
     omega_density: 0.0
     v_density_per_v: 0.0
     omega_density_per_omega: 0.0
+    # softcore_node: landmark random walk [m^2/s] added to every landmark variance per
+    # second (0: static landmarks; a small value keeps long float32 runs positive definite)
+    landmark_noise_density: 0.0
     # softcore_node: first-estimate Jacobians (FEJ-EKF); false: the textbook EKF
     first_estimate_jacobians: false
     fej_max_shift: 5.0            # [m] re-linearise an estimate that moved farther than this

@@ -90,11 +90,14 @@ class Predict:
     :ivar mu_v: predicted pose (3,)
     :ivar F: motion Jacobian ∂α/∂x_v (3, 3)
     :ivar Q: process noise G M Gᵀ (3, 3), symmetric positive semi-definite
+    :ivar Qf: variance added to every landmark coordinate over this interval (the landmark
+        random walk, q·dt) [m²], finite and ≥ 0; 0 leaves Σ_ff as (3)/(4) do
     """
 
     mu_v: Array
     F: Array
     Q: Array
+    Qf: float = 0.0
     code = OpCode.PREDICT
 
     def __post_init__(self) -> None:
@@ -102,6 +105,10 @@ class Predict:
         _set(self, 'mu_v', as_array('mu_v', self.mu_v, (3,)))
         _set(self, 'F', as_array('F', self.F, (3, 3)))
         _set(self, 'Q', as_array('Q', self.Q, (3, 3)))
+        qf = float(as_array('Qf', self.Qf, ()))
+        if qf < 0.0:
+            raise ProtocolError(f'Qf must be >= 0, not {self.Qf!r}')
+        _set(self, 'Qf', qf)
 
 
 @dataclass(frozen=True)

@@ -72,7 +72,7 @@ class ReferenceEkf:
         :raises NumericalError: if S is not positive definite
         """
         if isinstance(op, Predict):
-            self._predict(op.mu_v, op.F, op.Q)
+            self._predict(op.mu_v, op.F, op.Q, op.Qf)
         elif isinstance(op, Update):
             self._update(op.index, op.nu, op.Hv, op.Hf, op.R)
         elif isinstance(op, Augment):
@@ -85,12 +85,13 @@ class ReferenceEkf:
             raise StateError(f'op must be an Operation, not {op!r}')
         return -1
 
-    def _predict(self, mu_v: Array, F: Array, Q: Array) -> None:
+    def _predict(self, mu_v: Array, F: Array, Q: Array, Qf: float = 0.0) -> None:
         n = self.mu.size
         Fx = np.eye(n)
         Fx[:R_DIM, :R_DIM] = F
         Qx = np.zeros((n, n))
         Qx[:R_DIM, :R_DIM] = Q
+        Qx[R_DIM:, R_DIM:] = Qf * np.eye(n - R_DIM)            # landmark random walk
         self.mu[:R_DIM] = mu_v                                 # (2)
         self.Sigma = Fx @ self.Sigma @ Fx.T + Qx               # (3), (4)
 

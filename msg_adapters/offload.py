@@ -12,7 +12,8 @@ A :class:`~ekf_fpga_slam.protocol.Request` carries the fields ``op`` (an
 ``stamp_nanosec``, ``marginals`` (0/1), ``read`` (k indices), followed by the operation's
 own fields (see :data:`OP_FIELDS`). A :class:`~ekf_fpga_slam.protocol.Reply` carries the
 fields of :data:`REPLY_FIELDS` (a decoder takes the ones of :data:`OPTIONAL_REPLY_FIELDS` as
-0 when they are absent).
+0 when they are absent; of a request, those of :data:`OPTIONAL_OP_FIELDS` with their
+defaults).
 
 Decoding validates everything (labels known and not repeated, sizes matching the data and
 the operation's shapes, integers integral and in range, values finite, a known operation)
@@ -65,13 +66,16 @@ REQUEST_FIELDS: tuple[str, ...] = (
 
 #: The operation-specific fields and their element counts (None: integer scalar).
 OP_FIELDS: dict[OpCode, tuple[tuple[str, int | None], ...]] = {
-    OpCode.PREDICT: (('mu_v', 3), ('F', 9), ('Q', 9)),
+    OpCode.PREDICT: (('mu_v', 3), ('F', 9), ('Q', 9), ('Qf', 1)),
     OpCode.UPDATE: (('index', None), ('nu', 2), ('Hv', 6), ('Hf', 4), ('R', 4)),
     OpCode.AUGMENT: (('landmark_id', None), ('mu_f', 2), ('Gv', 6), ('Gz', 4), ('R', 4)),
     OpCode.READ: (),
     OpCode.DELETE: (('index', None),),
     OpCode.RESET: (('mu_v', 3), ('Sigma_vv', 9)),
 }
+
+#: Operation fields a decoder accepts as absent (an older encoder), with their value then.
+OPTIONAL_OP_FIELDS: dict[str, float] = {'Qf': 0.0}
 
 #: Fields of a reply, in order.
 REPLY_FIELDS: tuple[str, ...] = (
@@ -252,7 +256,9 @@ def _op_code(fields: _Fields) -> OpCode:
 
 def _operation(code: OpCode, f: _Fields) -> Operation:
     if code is OpCode.PREDICT:
-        return Predict(f.floats('mu_v', (3,)), f.floats('F', (3, 3)), f.floats('Q', (3, 3)))
+        qf = float(f.floats('Qf', (1,))[0]) if 'Qf' in f.slices else OPTIONAL_OP_FIELDS['Qf']
+        return Predict(f.floats('mu_v', (3,)), f.floats('F', (3, 3)), f.floats('Q', (3, 3)),
+                       qf)
     if code is OpCode.UPDATE:
         return Update(f.int('index'), f.floats('nu', (2,)), f.floats('Hv', (2, 3)),
                       f.floats('Hf', (2, 2)), f.floats('R', (2, 2)))

@@ -24,12 +24,15 @@ from ekf_fpga_slam.reference import R_DIM, S_DIM, ReferenceEkf
 class FastReferenceEkf(ReferenceEkf):
     """ReferenceEkf with block-wise prediction and update (same results to rounding)."""
 
-    def _predict(self, mu_v, F, Q):
+    def _predict(self, mu_v, F, Q, Qf=0.0):
         self.mu[:R_DIM] = mu_v
         S = self.Sigma
         S[:R_DIM, R_DIM:] = F @ S[:R_DIM, R_DIM:]
         S[R_DIM:, :R_DIM] = S[:R_DIM, R_DIM:].T
         S[:R_DIM, :R_DIM] = F @ S[:R_DIM, :R_DIM] @ F.T + Q
+        if Qf:
+            d = np.arange(R_DIM, S.shape[0])
+            S[d, d] += Qf
 
     def _update(self, i, nu, Hv, Hf, R):
         self._check_index(i)

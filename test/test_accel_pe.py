@@ -26,7 +26,7 @@ def _ops(seed: int, n_land: int, steps: int) -> list:
     for t in range(steps):
         m = motion_model(pose, 0.6, 0.25, 0.1, 0.05, 0.03)
         pose = m.mu_v
-        ops.append(Predict(m.mu_v, m.F, m.Q))
+        ops.append(Predict(m.mu_v, m.F, m.Q, 1e-4 * (t % 2)))   # landmark noise every 2nd
         if known < n_land:
             z = measurement_model(pose, lms[known]).z
             inv = inverse_measurement(pose, z)

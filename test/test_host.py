@@ -287,7 +287,8 @@ class Driver:
         cast = b.cast
         m, j = st_.dim, cfg.buffer
         if isinstance(op, Predict):
-            b.predict(st_, predict_schedule(m, j), cast(op.mu_v), cast(op.F), cast(op.Q))
+            b.predict(st_, predict_schedule(m, j, landmark_noise=op.Qf > 0), cast(op.mu_v),
+                      cast(op.F), cast(op.Q), cast(np.array([[op.Qf]])))
         elif isinstance(op, Update):
             sched = update_schedule(m, op.index, j, cfg.schedule)
             H = cast(np.hstack([op.Hv, op.Hf]))
@@ -309,9 +310,10 @@ class Driver:
                                                                      tuple(range(n)), True))]
 
 
+@pytest.mark.parametrize('landmark_noise', [0.0, 1e-5])
 @pytest.mark.parametrize('other', ['emulate', 'reference'])
-def test_host_backend_agrees_with_other_backends(other: str) -> None:
-    sc = Scenario(seed=8, landmarks=30, delete_every=6)
+def test_host_backend_agrees_with_other_backends(other: str, landmark_noise: float) -> None:
+    sc = Scenario(seed=8, landmarks=30, delete_every=6, landmark_noise=landmark_noise)
     drivers = [Driver('host'), Driver(other)]
     for d in drivers:
         d.apply(Reset(sc.ref.mu_v, sc.ref.Sigma[:3, :3]))

@@ -362,7 +362,7 @@ def _predict() -> Predict:
     (lambda p: _edit(_next_request(p, _predict()), 'F', stride=3), 'bad_layout',
      r"'F' stride must equal its size 9, not 3"),
     (lambda p: _edit(_next_request(p, _predict()), 'Q', size=8, stride=8), 'bad_layout',
-     r'sum of layout.dim sizes = 26 elements, not 27'),
+     r'sum of layout.dim sizes = 27 elements, not 28'),
     (lambda p: _next_request(p, Update(60, np.zeros(2), np.zeros((2, 3)), np.eye(2),
                                        np.eye(2))), 'index_out_of_range',
      r"'index' must be < 50, not 60"),

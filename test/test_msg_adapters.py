@@ -42,7 +42,8 @@ small_indices = st.integers(min_value=0, max_value=20_000)
 stamps = st.integers(min_value=0, max_value=(2 ** 31 - 1) * 10 ** 9)
 
 operations = st.one_of(
-    st.builds(Predict, arrays(3), arrays(3, 3), arrays(3, 3)),
+    st.builds(Predict, arrays(3), arrays(3, 3), arrays(3, 3),
+              st.floats(min_value=0.0, max_value=1e300, allow_nan=False)),
     st.builds(Update, small_indices, arrays(2), arrays(2, 3), arrays(2, 2), arrays(2, 2)),
     st.builds(Augment, st.integers(min_value=-1, max_value=2 ** 40), arrays(2), arrays(2, 3),
               arrays(2, 2), arrays(2, 2)),
@@ -62,7 +63,7 @@ def _same_op(a: object, b: object) -> None:
     for name in ('mu_v', 'F', 'Q', 'nu', 'Hv', 'Hf', 'R', 'mu_f', 'Gv', 'Gz', 'Sigma_vv'):
         if hasattr(a, name):
             np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
-    for name in ('index', 'landmark_id'):
+    for name in ('index', 'landmark_id', 'Qf'):
         if hasattr(a, name):
             assert getattr(a, name) == getattr(b, name)
 
@@ -82,6 +83,7 @@ def test_request_round_trip_is_exact(req: Request) -> None:
 
 @pytest.mark.parametrize('op', [
     Predict(np.arange(3.0), np.eye(3), np.eye(3) * 0.1),
+    Predict(np.arange(3.0), np.eye(3), np.eye(3) * 0.1, 2.5e-7),
     Update(4, [0.1, -0.2], np.ones((2, 3)), np.eye(2), np.eye(2) * 0.01),
     Augment(-1, [1.0, 2.0], np.ones((2, 3)), np.eye(2), np.eye(2)),
     Read(), Delete(7), Reset(np.zeros(3), np.eye(3)),
@@ -139,6 +141,9 @@ def _predict_msg() -> Float64MultiArray:
     ('read', [1.0, -2.0], FieldError, r"'read' must hold integers in \[0"),
     ('marginals', [2.0], FieldError, r"'marginals' must be 0 or 1, not 2"),
     ('stamp_nanosec', [1e9], FieldError, r"'stamp_nanosec' must be < 1000000000"),
+    ('Qf', [-1e-6], FieldError, r'request Qf must be >= 0, not -1e-06'),
+    ('Qf', [math.nan], FieldError, r"'Qf' must be finite"),
+    ('Qf', [0.0, 0.0], FieldError, r"'Qf' must have 1 elements"),
 ])
 def test_malformed_request_names_the_field(label: str, values: list[float],
                                            error: type[Exception], match: str) -> None:
@@ -162,10 +167,20 @@ def test_missing_and_unknown_fields_are_named() -> None:
         offload.msg_to_request(msg)
 
 
+def test_predict_without_landmark_noise_field_decodes_as_zero() -> None:
+    msg = offload.request_to_msg(
+        Request(seq=5, epoch=2, op=Predict(np.zeros(3), np.eye(3), np.eye(3), 1e-6)))
+    assert msg.layout.dim[-1].label == 'Qf'
+    msg.layout.dim = msg.layout.dim[:-1]        # an encoder from before the field existed
+    msg.data = msg.data[:-1]
+    op = offload.msg_to_request(msg).op
+    assert isinstance(op, Predict) and op.Qf == 0.0
+
+
 def test_size_mismatch_and_wrong_type_are_refused() -> None:
     msg = _predict_msg()
     msg.data.append(1.0)
-    with pytest.raises(FieldError, match=r'sum of layout.dim sizes = 27 elements, not 28'):
+    with pytest.raises(FieldError, match=r'sum of layout.dim sizes = 28 elements, not 29'):
         offload.msg_to_request(msg)
     with pytest.raises(FieldError, match=r'must be a std_msgs/msg/Float64MultiArray, not str'):
         offload.msg_to_request('hello')

@@ -121,7 +121,7 @@ def test_server_rejects_malformed_and_leaves_state() -> None:
     before = srv.accelerator.covariance()
     msg = _req(3, _predict(), 6)
     data = list(msg.data)
-    data[-1] = float('inf')       # last element of Q
+    data[-2] = float('inf')       # last element of Q (Qf follows it)
     msg.data = array.array('d', data)
     rep = msg_to_reply(srv.handle_msg(msg))
     assert rep.status == Status.REJECTED and rep.seq == 3 and rep.epoch == 7

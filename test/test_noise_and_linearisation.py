@@ -83,12 +83,15 @@ def test_odometry_noise_density() -> None:
         SoftCoreConfig(**BASE, omega_density=-0.5)
 
 
-@pytest.mark.parametrize(('per_m', 'fej', 'density'), [
-    (0.0, False, False), (0.03, False, False), (0.0, True, False), (0.03, True, True)])
-def test_pipeline_equals_the_float64_reference(per_m: float, fej: bool, density: bool) -> None:
+@pytest.mark.parametrize(('per_m', 'fej', 'density', 'q_f'), [
+    (0.0, False, False, 0.0), (0.03, False, False, 0.0), (0.0, True, False, 0.0),
+    (0.03, True, True, 0.0), (0.0, False, False, 1e-3)])
+def test_pipeline_equals_the_float64_reference(per_m: float, fej: bool, density: bool,
+                                               q_f: float) -> None:
     # the soft-core + accelerator and the reference filter use the same models
     w = simulate(SimConfig(landmarks=25, duration=20, seed=2))
-    params = {**w.params(), 'range_std_per_m': per_m, 'first_estimate_jacobians': fej}
+    params = {**w.params(), 'range_std_per_m': per_m, 'first_estimate_jacobians': fej,
+              'landmark_noise_density': q_f}
     if density:
         params.update(v_density=0.02, omega_density=0.01, v_density_per_v=0.05,
                       omega_density_per_omega=0.05)

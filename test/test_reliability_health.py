@@ -12,14 +12,15 @@ from ekf_fpga_slam.accelerator.health import (
     sweep_symmetry,
 )
 from ekf_fpga_slam.accelerator.machine import Accelerator
-from ekf_fpga_slam.errors import ConfigError
+from ekf_fpga_slam.errors import ConfigError, StateError
 from ekf_fpga_slam.protocol import Augment, Predict, Request
 
 R = np.diag([0.01, 0.0004])
 
 
-def _accel(n: int = 4, **health: object) -> Accelerator:
-    a = Accelerator(AcceleratorConfig(capacity=8), np.zeros(3), np.diag([1e-4, 1e-4, 1e-5]),
+def _accel(n: int = 4, backend: str = 'emulate', **health: object) -> Accelerator:
+    a = Accelerator(AcceleratorConfig(capacity=8, backend=backend), np.zeros(3),
+                    np.diag([1e-4, 1e-4, 1e-5]),
                     health=HealthConfig(**health))  # type: ignore[arg-type]
     for k in range(n):
         a.apply(Augment(k, (1.0 + k, 2.0 - k), np.array([[1, 0, -0.5], [0, 1, 0.8]]),
@@ -107,3 +108,64 @@ def test_checks_run_every_k_applied_requests() -> None:
 def test_health_config_is_validated(field: str, value: object, match: str) -> None:
     with pytest.raises(ConfigError, match=match):
         HealthConfig(**{field: value})  # type: ignore[arg-type]
+
+
+def test_host_backend_checks_its_blocks_without_repairing_a_healthy_state() -> None:
+    a = _accel(backend='host')
+    before = a.covariance()
+    rep = a.check_health()
+    assert rep is not None and rep.blocks == 5 and not rep.repaired and rep.min_eigenvalue > 0
+    np.testing.assert_array_equal(a.covariance(), before)
+    st = a.health.stats
+    assert st.checks == 1 and st.sweeps == 0 and st.repairs == 0 and a.health_ok
+
+
+def test_host_backend_floors_a_negative_variance_and_a_broken_robot_block() -> None:
+    a = _accel(backend='host')
+    host = a._host_store()
+    assert host is not None
+    add = np.zeros((4, 2))
+    add[2, 1] = -float(host.marginals([2])[0, 1, 1]) - 1e-3   # landmark 2: variance −1e-3
+    host.add_to_variances(np.array([0.0, 0.0, -2e-5]), add)    # robot yaw variance −1e-5
+    rep = a.check_health()
+    assert rep is not None and rep.floored == 2 and rep.min_eigenvalue < 0
+    floor = a.health.config.variance_floor
+    C = a.covariance()
+    for i in (0, *range(3, 11, 2)):
+        w = 3 if i == 0 else 2
+        assert np.linalg.eigvalsh(C[i:i + w, i:i + w]).min() >= floor * 0.99
+    np.testing.assert_array_equal(a.store.Sigma[:3, :3], host.Svv.astype(a.store.Sigma.dtype))
+    st = a.health.stats
+    assert st.repairs == 1 and not a.health_ok and 'repaired' in st.last_problem
+    rep2 = a.check_health()
+    assert rep2 is not None and not rep2.repaired and st.repairs == 1
+
+
+def test_host_repair_is_exact_with_downdates_pending() -> None:
+    a = Accelerator(AcceleratorConfig(capacity=8, backend='host'), np.zeros(3),
+                    np.diag([1e-4, 1e-4, 1e-5]))
+    from ekf_fpga_slam.accelerator.host import HostBackend, HostStore
+    assert isinstance(a.backend, HostBackend)
+    a.backend.host = HostStore(8, 'float64', fuse=3, mu_v=np.zeros(3),
+                               Sigma_vv=np.diag([1e-4, 1e-4, 1e-5]))
+    host = a.backend.host
+    for k in range(3):
+        host.augment(np.array([1.0 + k, 2.0 - k]), np.array([[1, 0, -0.5], [0, 1, 0.8]]),
+                     np.array([[0.9, -0.4], [0.4, 0.9]]), R, k)
+    host.update(1, np.array([0.01, 0.0]), np.array([[-1.0, 0.0, 0.2], [0.1, -1.0, -1.0]]),
+                np.array([[1.0, 0.0], [-0.1, 1.0]]), R)
+    assert host.pending_rank == 2
+    before = host.to_dense()
+    add = np.array([[0.0, 1e-3], [2e-3, 0.0], [0.0, 0.0]])
+    host.add_to_variances(np.array([1e-4, 0.0, 0.0]), add)
+    expect = before + np.diag(np.concatenate([[1e-4, 0.0, 0.0], add.reshape(-1)]))
+    np.testing.assert_allclose(host.to_dense(), expect, rtol=0, atol=1e-15)
+    with pytest.raises(StateError, match=r'additions must have shapes \(3,\) and \(3, 2\)'):
+        host.add_to_variances(np.zeros(3), np.zeros((2, 2)))
+
+
+def test_host_checks_run_every_k_applied_requests() -> None:
+    a = _accel(n=2, backend='host', every_ops=3)
+    for seq in range(1, 8):
+        a.handle(Request(seq, 1, Predict(np.zeros(3), np.eye(3), np.eye(3) * 1e-6)))
+    assert a.health.stats.checks == 2 and a.health.stats.sweeps == 0

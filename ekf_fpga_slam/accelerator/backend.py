@@ -114,14 +114,16 @@ class Backend(ABC):
     # -- what a backend implements ----------------------------------------------------------
     @abstractmethod
     def predict(self, store: BankedStore, sched: Schedule, mu_v: FloatArray, F: FloatArray,
-                Q: FloatArray) -> None:
-        """Run (2), (3) and (4) on the store.
+                Q: FloatArray, Qf: FloatArray) -> None:
+        """Run (2), (3) and (4) on the store (and the landmark noise, when scheduled).
 
         :param store: the store
         :param sched: the prediction schedule
         :param mu_v: predicted pose (3,)
         :param F: motion Jacobian (3, 3)
         :param Q: process noise (3, 3)
+        :param Qf: variance added to every landmark coordinate, (1, 1) register; used only
+            when the schedule has the 'landmark_noise' step
         """
 
     @abstractmethod
@@ -228,6 +230,19 @@ class Backend(ABC):
         store.dim = sched.new_dim
 
 
+def add_landmark_noise(store: BankedStore, sched: Schedule, Qf: FloatArray) -> None:
+    """Execute a prediction's 'landmark_noise' step, if it has one: Σ_fkfk += Qf (rounded).
+
+    :param store: the store
+    :param sched: the prediction schedule
+    :param Qf: (1, 1) register in the store's precision
+    """
+    if sched.steps and sched.steps[-1].eq == 'landmark_noise':
+        d = np.arange(R_DIM, store.dim)
+        S = store.Sigma
+        S[d, d] = S[d, d] + np.asarray(Qf, dtype=S.dtype).reshape(())
+
+
 def _chip(chip: dict[str, FloatArray], ref: Ref) -> FloatArray:
     arr = chip[ref.space]
     out = arr[np.ix_(ref.rows, ref.cols)]
@@ -252,7 +267,7 @@ class ReferenceBackend(Backend):
         self._Y: FloatArray = np.zeros((S_DIM, 0))
 
     def predict(self, store: BankedStore, sched: Schedule, mu_v: FloatArray, F: FloatArray,
-                Q: FloatArray) -> None:
+                Q: FloatArray, Qf: FloatArray) -> None:
         """See :meth:`Backend.predict`."""
         m, S = store.dim, store.Sigma
         charge(store, sched.steps)
@@ -261,6 +276,7 @@ class ReferenceBackend(Backend):
         S[:R_DIM, :R_DIM] = T[:, :R_DIM] @ F.T + Q
         S[:R_DIM, R_DIM:m] = T[:, R_DIM:]
         S[R_DIM:m, :R_DIM] = T[:, R_DIM:].T
+        add_landmark_noise(store, sched, Qf)
 
     def innovation(self, store: BankedStore, sched: Schedule, H: FloatArray,
                    R: FloatArray) -> FloatArray:

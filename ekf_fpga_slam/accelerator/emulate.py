@@ -20,7 +20,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from ekf_fpga_slam.accelerator.backend import Backend, _nonzero, charge, wrap_word
+from ekf_fpga_slam.accelerator.backend import (
+    Backend,
+    _nonzero,
+    add_landmark_noise,
+    charge,
+    wrap_word,
+)
 from ekf_fpga_slam.accelerator.config import R_DIM, S_DIM, AcceleratorConfig
 from ekf_fpga_slam.accelerator.schedule import Schedule
 from ekf_fpga_slam.accelerator.store import BankedStore, FloatArray
@@ -87,14 +93,17 @@ class EmulateBackend(Backend):
                           self._scratch.size // m))
 
     def predict(self, store: BankedStore, sched: Schedule, mu_v: FloatArray, F: FloatArray,
-                Q: FloatArray) -> None:
+                Q: FloatArray, Qf: FloatArray) -> None:
         """(2), (3) T = FΣ_vv, Σ_vv = Q + TFᵀ, (4) Σ_vf = FΣ_vf (and Σ_fv = Σ_vfᵀ).
+
+        With the 'landmark_noise' step, Σ_fkfk = Σ_fkfk + Qf (one rounded ADD per word).
 
         :param store: the store
         :param sched: the prediction schedule
         :param mu_v: predicted pose (3,), configured precision
         :param F: (3, 3)
         :param Q: (3, 3)
+        :param Qf: (1, 1) register
         """
         m, S = store.dim, store.Sigma
         charge(store, sched.steps)
@@ -103,6 +112,7 @@ class EmulateBackend(Backend):
         S[:R_DIM, :R_DIM] = mmacc(Q, T[:, :R_DIM], F.T, +1)
         S[:R_DIM, R_DIM:m] = T[:, R_DIM:]
         S[R_DIM:m, :R_DIM] = T[:, R_DIM:].T
+        add_landmark_noise(store, sched, Qf)
 
     def innovation(self, store: BankedStore, sched: Schedule, H: FloatArray,
                    R: FloatArray) -> FloatArray:

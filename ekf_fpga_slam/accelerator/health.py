@@ -13,8 +13,11 @@ Repairs (when ``repair`` is set): an asymmetric pair is replaced by its mean in 
 triangles; a variance below the floor is raised to the floor; a diagonal block whose
 smallest eigenvalue is still below the floor gets (floor − λ_min) added to its diagonal
 (adding a positive diagonal never makes Σ less positive definite). A non-finite block
-cannot be repaired: it is counted. Everything is counted in :class:`HealthStats`
-(published on /diagnostics by the node). This module never imports rclpy.
+cannot be repaired: it is counted. The host backend keeps one triangle of Σ (symmetric by
+construction, no sweep): :func:`check_symmetric_blocks` runs the same block tests on its
+marginals and returns the repair as additions to variances, which the backend writes into
+its stored triangle (valid with downdates still deferred). Everything is counted in
+:class:`HealthStats` (published on /diagnostics by the node). This module never imports rclpy.
 """
 from __future__ import annotations
 
@@ -228,6 +231,67 @@ def check_blocks(S: FloatArray, dim: int, config: HealthConfig) -> HealthReport:
     return HealthReport(n + 1, symmetrised, floored, loaded, non_finite, min_eig, max_asym)
 
 
+@dataclass(frozen=True)
+class BlockRepair:
+    """The additions that repair the diagonal blocks of a symmetric store (host backend).
+
+    :ivar robot: added to Σ_vv's diagonal (3,), float64
+    :ivar landmarks: added to each landmark's two variances (n, 2), float64
+    """
+
+    robot: FloatArray
+    landmarks: FloatArray
+
+
+def check_symmetric_blocks(V: FloatArray, blocks: FloatArray,
+                           config: HealthConfig) -> tuple[HealthReport, BlockRepair | None]:
+    """Check the diagonal blocks of a store that keeps one triangle (symmetric by design).
+
+    Same tests and floors as :func:`check_blocks` except symmetry, which such a store cannot
+    lose; the repair is returned as additions to the variances (the caller writes them, so
+    deferred downdates stay valid) instead of being written here.
+
+    :param V: Σ_vv (3, 3), float64
+    :param blocks: the landmarks' Σ_fifi (n, 2, 2), float64
+    :param config: tolerances
+    :return: the report, and the additions (None when nothing needs repair or repair is off)
+    """
+    floor = config.variance_floor
+    V = np.asarray(V, dtype=np.float64)
+    B = np.asarray(blocks, dtype=np.float64).reshape(-1, S_DIM, S_DIM)
+    n = B.shape[0]
+    a, b, d = B[:, 0, 0], B[:, 1, 0], B[:, 1, 1]
+    finite = np.isfinite(a) & np.isfinite(b) & np.isfinite(d)
+    v_finite = bool(np.all(np.isfinite(V)))
+    lam = np.where(finite, _eig2_min(a, b, d), np.inf)
+    v_lam = float(np.linalg.eigvalsh(0.5 * (V + V.T)).min()) if v_finite else math.inf
+    min_eig = min(v_lam, float(lam.min()) if n else math.inf)
+    non_finite = int((~finite).sum()) + (0 if v_finite else 1)
+    # raise variances to the floor, then lift blocks whose eigenvalue is still below it
+    add_f = np.zeros((n, S_DIM))
+    add_f[:, 0] = np.where(finite & (a < floor), floor - np.where(finite, a, 0.0), 0.0)
+    add_f[:, 1] = np.where(finite & (d < floor), floor - np.where(finite, d, 0.0), 0.0)
+    floored = int((add_f > 0).sum())
+    lam2 = np.where(finite, _eig2_min(a + add_f[:, 0], b, d + add_f[:, 1]), np.inf)
+    under = lam2 < floor
+    lift = np.where(under, (floor - np.where(under, lam2, 0.0)) * (1.0 + 1e-3) + floor, 0.0)
+    add_f += lift[:, None]
+    loaded = int(under.sum())
+    add_v = np.zeros(R_DIM)
+    if v_finite:
+        dv = np.diag(V)
+        add_v = np.where(dv < floor, floor - dv, 0.0)
+        floored += int((add_v > 0).sum())
+        lv = float(np.linalg.eigvalsh(0.5 * (V + V.T) + np.diag(add_v)).min())
+        if lv < floor:
+            add_v = add_v + (floor - lv) * (1.0 + 1e-3) + floor
+            loaded += 1
+    rep = HealthReport(n + 1, 0, floored, loaded, non_finite, min_eig, 0.0)
+    if not config.repair or not (floored or loaded):
+        return rep, None
+    return rep, BlockRepair(add_v, add_f)
+
+
 def sweep_symmetry(S: FloatArray, dim: int, config: HealthConfig) -> HealthReport:
     """Check (and repair) the symmetry of the whole active Σ, in row blocks.
 
@@ -307,6 +371,29 @@ class HealthMonitor:
             rep = HealthReport(rep.blocks, rep.symmetrised + sw.symmetrised, rep.floored,
                                rep.loaded, rep.non_finite + sw.non_finite, rep.min_eigenvalue,
                                max(rep.max_asymmetry, sw.max_asymmetry))
+        return self.record(rep)
+
+    def run_symmetric(self, V: FloatArray,
+                      blocks: FloatArray) -> tuple[HealthReport, BlockRepair | None]:
+        """Check the blocks of a one-triangle store now and update the counters.
+
+        :param V: Σ_vv (3, 3)
+        :param blocks: Σ_fifi (n, 2, 2)
+        :return: the report and the additions the caller must write (None: none needed)
+        """
+        rep, fix = check_symmetric_blocks(V, blocks, self.config)
+        self.stats.checks += 1
+        self.stats.blocks_checked += rep.blocks
+        return self.record(rep), fix
+
+    def record(self, rep: HealthReport) -> HealthReport:
+        """Add one check's findings to the counters.
+
+        :param rep: the report of a check (:func:`check_blocks` with the sweep merged in, or
+            :func:`check_symmetric_blocks`)
+        :return: ``rep``
+        """
+        st, cfg = self.stats, self.config
         st.min_eigenvalue = min(st.min_eigenvalue, rep.min_eigenvalue)
         st.max_asymmetry = max(st.max_asymmetry, rep.max_asymmetry)
         st.symmetrised += rep.symmetrised

@@ -33,6 +33,7 @@ import numpy.typing as npt
 
 from ekf_fpga_slam.accelerator.backend import Backend, charge
 from ekf_fpga_slam.accelerator.config import AcceleratorConfig
+from ekf_fpga_slam.accelerator.health import HealthMonitor, HealthReport
 from ekf_fpga_slam.accelerator.host_kernels import (
     MAX_RANK,
     PANEL_ROWS,
@@ -490,13 +491,16 @@ class HostStore:
         self._F = None
         self._pending = None
 
-    def predict(self, mu_v: AnyArray, F: AnyArray, Q: AnyArray) -> None:
+    def predict(self, mu_v: AnyArray, F: AnyArray, Q: AnyArray, Qf: float = 0.0) -> None:
         """Prediction (2)–(4): μ_v, Σ_vv now; Σ_vf ← F Σ_vf deferred (composed), O(1).
 
         :param mu_v: predicted pose (3,)
         :param F: motion Jacobian (3, 3)
         :param Q: process noise (3, 3)
+        :param Qf: added to every landmark variance (the landmark random walk), O(n) now
         """
+        if Qf:
+            self.add_to_variances(np.zeros(R_DIM), np.full((self.n_features, S_DIM), Qf))
         F = np.asarray(F, dtype=np.float64)
         self.mu[:R_DIM] = mu_v
         self.Svv = _sym(F @ self.Svv @ F.T + np.asarray(Q, dtype=np.float64))
@@ -652,6 +656,27 @@ class HostStore:
         self.n_features = n + 1
         return n
 
+    def add_to_variances(self, robot: AnyArray, landmarks: AnyArray) -> None:
+        """Add to the diagonal of Σ (a health repair): Σ_vv += diag(robot), Σ_ff += diag.
+
+        Adding to the stored diagonal is exact with deferred work pending (the pending terms
+        are differences applied later), so nothing is flushed.
+
+        :param robot: (3,) added to Σ_vv's variances
+        :param landmarks: (n, 2) added to each landmark's two variances
+        :raises StateError: on a shape that does not match the state
+        """
+        rv = np.asarray(robot, dtype=np.float64)
+        lf = np.asarray(landmarks, dtype=np.float64)
+        if rv.shape != (R_DIM,) or lf.shape != (self.n_features, S_DIM):
+            raise StateError(f'additions must have shapes (3,) and ({self.n_features}, 2), '
+                             f'not {rv.shape} and {lf.shape}')
+        self.sync()
+        self.Svv = self.Svv + np.diag(rv)
+        d = np.arange(S_DIM * self.n_features, dtype=np.int64)
+        pos = self.layout.row_offset[d] + d
+        self.ff[pos] = (self.ff[pos].astype(np.float64) + lf.reshape(-1)).astype(self.dtype)
+
     def delete(self, i: int) -> None:
         """Remove landmark i; the last landmark moves into its slot, O(m).
 
@@ -714,10 +739,12 @@ class HostBackend(Backend):
         store.dim = m
 
     def predict(self, store: BankedStore, sched: Schedule, mu_v: FloatArray, F: FloatArray,
-                Q: FloatArray) -> None:
+                Q: FloatArray, Qf: FloatArray) -> None:
         """See :meth:`Backend.predict`; Σ_vf ← F Σ_vf is deferred."""
         charge(store, sched.steps)
-        self.host.predict(np.asarray(mu_v, dtype=np.float64), F, Q)
+        qf = float(np.asarray(Qf).reshape(())) if sched.steps[-1].eq == 'landmark_noise' \
+            else 0.0
+        self.host.predict(np.asarray(mu_v, dtype=np.float64), F, Q, qf)
         self._sync_robot(store)
 
     def innovation(self, store: BankedStore, sched: Schedule, H: FloatArray,
@@ -778,6 +805,19 @@ class HostBackend(Backend):
         charge(store, sched.steps)
         self.host.reset(np.asarray(mu_v, dtype=np.float64), Sigma_vv)
         self._sync_mu(store)
+
+    def check_health(self, store: BankedStore, monitor: HealthMonitor) -> HealthReport:
+        """Check Σ_vv and every landmark's 2 × 2 marginal, and write the repairs.
+
+        :param store: the banked store (its copy of Σ_vv is kept current)
+        :param monitor: counts the check
+        :return: the report
+        """
+        rep, fix = monitor.run_symmetric(self.host.Svv, self.host.marginals())
+        if fix is not None:
+            self.host.add_to_variances(fix.robot, fix.landmarks)
+            self._sync_robot(store)
+        return rep
 
     # -- vectorised accessors for the node (O(n) or O(k), never O(n²)) -----------------------
     def landmark_means(self) -> Array:

@@ -34,10 +34,12 @@ class Scenario:
     :param max_range: sensor range [m]
     :param per_frame: at most this many observations per frame
     :param delete_every: delete a random landmark every this many frames (0 = never)
+    :param landmark_noise: ``Predict.Qf`` of every prediction (landmark random walk) [m²]
     """
 
     def __init__(self, seed: int = 0, landmarks: int = 40, extent: float = 10.0,
-                 max_range: float = 6.0, per_frame: int = 4, delete_every: int = 0) -> None:
+                 max_range: float = 6.0, per_frame: int = 4, delete_every: int = 0,
+                 landmark_noise: float = 0.0) -> None:
         """Lay out the field and start the reference filter."""
         self.rng = np.random.default_rng(seed)
         self.field = self.rng.uniform(-extent, extent, size=(landmarks, 2))
@@ -47,6 +49,7 @@ class Scenario:
         self.max_range = max_range
         self.per_frame = per_frame
         self.delete_every = delete_every
+        self.landmark_noise = landmark_noise
         self.frame = 0
 
     def _observe(self, k: int) -> np.ndarray:
@@ -74,7 +77,7 @@ class Scenario:
         self.truth = motion_model(self.truth, v, w, dt).mu_v
         mres = motion_model(self.ref.mu_v, v + self.rng.normal(0, 0.02),
                             w + self.rng.normal(0, 0.01), dt, 0.05, 0.02)
-        ops.append(Predict(mres.mu_v, mres.F, mres.Q))
+        ops.append(Predict(mres.mu_v, mres.F, mres.Q, self.landmark_noise))
         self.ref.apply(ops[-1])
         dist = np.hypot(*(self.field - self.truth[:2]).T)
         seen = np.flatnonzero(dist < self.max_range)

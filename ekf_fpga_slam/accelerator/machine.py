@@ -379,7 +379,9 @@ class Accelerator:
             F = np.asarray(op.F, dtype=np.float64)
             after = F @ Svv @ F.T + op.Q
             self._check_fits('the predicted covariance',
-                             max(float(np.abs(after).max()), _row_norm(F) * v))
+                             max(float(np.abs(after).max()), _row_norm(F) * v, vf + op.Qf))
+            if op.Qf > 0.0:
+                return vf + op.Qf
         elif isinstance(op, Augment):
             Gv = np.asarray(op.Gv, dtype=np.float64)
             Sll = Gv @ Svv @ Gv.T + op.Gz @ op.R @ op.Gz.T
@@ -413,8 +415,8 @@ class Accelerator:
             mu_v, F, Q = self._cast('mu_v', op.mu_v), self._cast('F', op.F), \
                 self._cast('Q', op.Q)
             bound = self._guard(op)
-            sched = predict_schedule(m, self.config.buffer)
-            be.predict(store, sched, mu_v, F, Q)
+            sched = predict_schedule(m, self.config.buffer, landmark_noise=op.Qf > 0.0)
+            be.predict(store, sched, mu_v, F, Q, self._cast('Qf', np.array([[op.Qf]])))
         elif isinstance(op, Update):
             sched = update_schedule(m, op.index, self.config.buffer, self.config.schedule)
             H = self._cast('H', np.hstack([op.Hv, op.Hf]))
@@ -538,10 +540,12 @@ class Accelerator:
         """Check (and repair) the covariance's diagonal blocks now (see health.py).
 
         :param sweep: force or skip the whole-matrix symmetry sweep (None: on schedule)
-        :return: the report, or None for the host backend (Σ is not in the banked store)
+        :return: the report
         """
-        if self.backend.name == 'host':
-            return None
+        from ekf_fpga_slam.accelerator.host import HostBackend
+        if isinstance(self.backend, HostBackend):
+            rep = self.backend.check_health(self.store, self.health)  # one triangle: no sweep
+            return rep
         return self.health.run(self.store.Sigma, self.store.dim, sweep=sweep)
 
     def sequence_state(self) -> SequenceState:

@@ -210,8 +210,12 @@ def execute(schedule: Schedule, store: BankedStore, chip: dict[str, FloatArray],
                     ex.put(op.dst[0], i, k, Sinv[i, k])
         elif op.kind == 'wrap':
             ex.put(op.dst[0], 0, 0, wrap_word(ex.get(op.src[0], 0, 0), dtype))
+        elif op.kind == 'addq':
+            q = ex.get(op.src[1], 0, 0)
+            for e in range(op.src[0].shape[0]):
+                ex.put(op.dst[0], e, 0, ex.get(op.src[0], e, 0) + q)
         else:
-            raise StateError(f'state machine step kind must be copy, inv or wrap, '
+            raise StateError(f'state machine step kind must be copy, inv, wrap or addq, '
                              f'not {op.kind!r}')
     store.dim = schedule.new_dim
     return busy
@@ -228,7 +232,8 @@ def chip_inputs(op: Operation, dtype: np.dtype[Any]) -> dict[str, FloatArray]:
         return np.asarray(x, dtype=np.float64).astype(dtype)
 
     if isinstance(op, Predict):
-        return {'mu_v': c(op.mu_v).reshape(R_DIM, 1), 'F': c(op.F), 'Q': c(op.Q)}
+        return {'mu_v': c(op.mu_v).reshape(R_DIM, 1), 'F': c(op.F), 'Q': c(op.Q),
+                'Qf': c(np.array([[op.Qf]]))}
     if isinstance(op, Update):
         return {'H': c(np.hstack([op.Hv, op.Hf])), 'R': c(op.R),
                 'nu': c(op.nu).reshape(S_DIM, 1)}
@@ -250,7 +255,7 @@ def schedule_for(op: Operation, m: int, config: AcceleratorConfig) -> Schedule:
     :raises StateError: on an index out of range or an unknown operation
     """
     if isinstance(op, Predict):
-        return predict_schedule(m, config.buffer)
+        return predict_schedule(m, config.buffer, landmark_noise=op.Qf > 0.0)
     if isinstance(op, Update):
         return update_schedule(m, op.index, config.buffer, config.schedule)
     if isinstance(op, Augment):

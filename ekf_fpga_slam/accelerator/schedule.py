@@ -39,7 +39,8 @@ CACHE_SIZE = 2048
 READ_CACHE_MAX_FEATURES = 64
 
 #: every key a FLOP/traffic report carries: Table 2's equations plus the other operations
-EQ_KEYS = ('2', '3', '4', '10', '11', '12', '5', '6', 'augment', 'read', 'delete', 'reset')
+EQ_KEYS = ('2', '3', '4', '10', '11', '12', '5', '6', 'augment', 'read', 'delete', 'reset',
+           'landmark_noise')
 CODES = ('00', '10', '11')
 
 
@@ -86,11 +87,14 @@ class MatOp:
 
 @dataclass(frozen=True, eq=False)
 class SmOp:
-    """Work of the state machine: 'copy' src → dst, 'inv' (divider: S⁻¹) or 'wrap' (θ).
+    """Work of the state machine: a copy, the divider, the wrap of θ or a scalar add.
+
+    'copy' src → dst, 'inv' (divider: S⁻¹), 'wrap' (θ) or 'addq' (dst = src[0] + the
+    scalar register src[1], element by element).
 
     :ivar eq: equation key
     :ivar label: human-readable name
-    :ivar kind: 'copy', 'inv' or 'wrap'
+    :ivar kind: 'copy', 'inv', 'wrap' or 'addq'
     :ivar src: sources (read; external ones are counted)
     :ivar dst: destinations (written), same logical shapes as ``src``
     :ivar adds: additions/subtractions
@@ -227,19 +231,21 @@ def inverse_flops(s: int) -> tuple[int, int, int]:
     return s * (s - 1) * s, s * (s - 1) * s + s * (s - 1), s * s
 
 
-def predict_schedule(m: int, j: int, r: int = R_DIM) -> Schedule:
+def predict_schedule(m: int, j: int, r: int = R_DIM, landmark_noise: bool = False) -> Schedule:
     """(2), (3) and (4) for a state of dimension m.
 
     :param m: state dimension
     :param j: PE buffer size
     :param r: robot state size
+    :param landmark_noise: also add the register Qf to every landmark variance (the
+        landmark random walk, key 'landmark_noise': m − r adds by the state machine)
     :return: the schedule (shared: cached by its arguments)
     """
-    return _predict_schedule(int(m), int(j), int(r))
+    return _predict_schedule(int(m), int(j), int(r), bool(landmark_noise))
 
 
 @functools.lru_cache(maxsize=CACHE_SIZE)
-def _predict_schedule(m: int, j: int, r: int) -> Schedule:
+def _predict_schedule(m: int, j: int, r: int, landmark_noise: bool) -> Schedule:
     v = _rng(0, r)
     steps: list[Step] = [SmOp('2', 'mu_v <- alpha', 'copy', (chip('mu_v', r, 1),),
                               (mu(v),))]
@@ -251,7 +257,12 @@ def _predict_schedule(m: int, j: int, r: int) -> Schedule:
         f = _rng(r, m)
         steps.append(matop('4', 'Svf = F Svf', '00', chip('F', r, r), sigma(v, f), None,
                            (sigma(v, f), sigma(f, v).T), j))
-    return Schedule('predict', m, tuple(steps), new_dim=m, key=('predict', m, j, r))
+        if landmark_noise:
+            diag = Ref('sigma', f, f, pairs=True)
+            steps.append(SmOp('landmark_noise', 'diag(Sff) += Qf', 'addq',
+                              (diag, chip('Qf', 1, 1)), (diag,), adds=m - r))
+    return Schedule('predict', m, tuple(steps), new_dim=m,
+                    key=('predict', m, j, r, landmark_noise))
 
 
 def update_schedule(m: int, i: int, j: int, schedule: str = 'paper', r: int = R_DIM,

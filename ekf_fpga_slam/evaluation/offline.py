@@ -53,24 +53,29 @@ PARAM_DEFAULTS: dict[str, float | None] = {
     'range_std_per_m': 0.0, 'known_gate_confidence': 0.0,
     'v_density': 0.0, 'omega_density': 0.0, 'v_density_per_v': 0.0,
     'omega_density_per_omega': 0.0, 'first_estimate_jacobians': 0.0, 'fej_max_shift': 5.0,
+    'landmark_noise_density': 0.0,
 }
 
 
 class PoseBlockEkf(ReferenceEkf):
     """ReferenceEkf whose prediction touches only the pose rows and columns.
 
-    (3), (4) with F_x = diag(F, I) and Q_x = diag(Q, 0) change Σ_vv ← FΣ_vvFᵀ + Q and
-    Σ_vm ← FΣ_vm only; this computes exactly that in O(n) instead of the dense O(n³),
-    so the reference can run on large maps. Everything else is the ReferenceEkf's.
+    (3), (4) with F_x = diag(F, I) and Q_x = diag(Q, Qf·I) change Σ_vv ← FΣ_vvFᵀ + Q,
+    Σ_vm ← FΣ_vm and the landmark variances only; this computes exactly that in O(n)
+    instead of the dense O(n³), so the reference can run on large maps. Everything else is
+    the ReferenceEkf's.
     """
 
-    def _predict(self, mu_v: Array, F: Array, Q: Array) -> None:
+    def _predict(self, mu_v: Array, F: Array, Q: Array, Qf: float = 0.0) -> None:
         self.mu[:R_DIM] = mu_v
         S = self.Sigma
         S[:R_DIM, :R_DIM] = F @ S[:R_DIM, :R_DIM] @ F.T + Q
         if S.shape[0] > R_DIM:
             S[:R_DIM, R_DIM:] = F @ S[:R_DIM, R_DIM:]
             S[R_DIM:, :R_DIM] = S[:R_DIM, R_DIM:].T
+            if Qf:
+                d = np.arange(R_DIM, S.shape[0])
+                S[d, d] += Qf
 
 
 @dataclass
@@ -117,7 +122,8 @@ def resolve_params(params: Mapping[str, Any] | None) -> dict[str, float]:
         if not out[name] > 0.0:
             raise ConfigError(f'{name} must be > 0, not {out[name]!r}')
     for name in ('v_std', 'omega_std', 'init_pos_std', 'init_yaw_std', 'range_std_per_m',
-                 'v_density', 'omega_density', 'v_density_per_v', 'omega_density_per_omega'):
+                 'v_density', 'omega_density', 'v_density_per_v', 'omega_density_per_omega',
+                 'landmark_noise_density'):
         if not out[name] >= 0.0:
             raise ConfigError(f'{name} must be >= 0, not {out[name]!r}')
     return out
@@ -239,7 +245,7 @@ def run_reference(source: str | Path | InputBag, params: Mapping[str, Any] | Non
             F = m.F
             if fej and math.hypot(*(ekf.mu[:2] - lin[:2])) <= p['fej_max_shift']:
                 F = first_estimate_F(F, m.mu_v, lin)
-            ekf.apply(Predict(m.mu_v, F, m.Q))
+            ekf.apply(Predict(m.mu_v, F, m.Q, p['landmark_noise_density'] * dt))
             lin = m.mu_v.copy()
             n_pred += 1
             emit(t)

@@ -135,6 +135,10 @@ SPECS: tuple[ParamSpec, ...] = (
     ParamSpec('omega_density_per_omega', 0.0, 'density of omega per unit of |omega|: adds '
               '(omega_density_per_omega·ω)²/dt to σ_ω² [√s]', 0.0, 100.0,
               nodes=frozenset({_S})),
+    ParamSpec('landmark_noise_density', 0.0, 'landmark random walk: every prediction over '
+              'dt adds landmark_noise_density·dt to each landmark coordinate\'s variance; '
+              'a small value keeps long float32 runs positive definite [m²/s]', 0.0, 1.0,
+              nodes=frozenset({_S})),
     # initial pose
     ParamSpec('init_x', 0.0, 'initial robot x in map [m]', -1e6, 1e6),
     ParamSpec('init_y', 0.0, 'initial robot y in map [m]', -1e6, 1e6),
@@ -400,6 +404,7 @@ class SoftcoreNodeParams:
     omega_density: float = 0.0
     v_density_per_v: float = 0.0
     omega_density_per_omega: float = 0.0
+    landmark_noise_density: float = 0.0
     first_estimate_jacobians: bool = False
     fej_max_shift: float = 5.0
     tentative_mode: str = 'softcore'
@@ -443,6 +448,7 @@ class SoftcoreNodeParams:
             range_std_per_m=self.range_std_per_m, v_density=self.v_density,
             omega_density=self.omega_density, v_density_per_v=self.v_density_per_v,
             omega_density_per_omega=self.omega_density_per_omega,
+            landmark_noise_density=self.landmark_noise_density,
             first_estimate_jacobians=self.first_estimate_jacobians,
             fej_max_shift=self.fej_max_shift,
             tentative_mode=self.tentative_mode,

@@ -101,6 +101,10 @@ class SoftCoreConfig:
     :ivar omega_density: noise density of ω [rad/s·√s], ≥ 0
     :ivar v_density_per_v: noise density of v per unit of |v| [√s], ≥ 0
     :ivar omega_density_per_omega: noise density of ω per unit of |ω| [√s], ≥ 0
+    :ivar landmark_noise_density: landmark random walk [m²/s], ≥ 0: every prediction over dt
+        adds q·dt to each landmark coordinate's variance (``Predict.Qf``). 0 (the default)
+        keeps landmarks static, as the textbook filter; a small q (stabilising noise) keeps
+        a long float32 run's covariance positive definite against accumulated rounding
     :ivar sensor: the sensor's pose in the robot base frame
     :ivar init_x: initial x in ``map`` [m]
     :ivar init_y: initial y [m]
@@ -168,6 +172,7 @@ class SoftCoreConfig:
     omega_density: float = 0.0
     v_density_per_v: float = 0.0
     omega_density_per_omega: float = 0.0
+    landmark_noise_density: float = 0.0
     first_estimate_jacobians: bool = False
     fej_max_shift: float = 5.0
     sensor: SensorPose = field(default_factory=SensorPose)
@@ -228,7 +233,8 @@ class SoftCoreConfig:
                 raise ConfigError(f'{f.name} must be finite, not {v!r}')
         positive = ('range_std', 'bearing_std', 'max_range', 'fej_max_shift')
         non_negative = ('range_std_per_m', 'v_std', 'omega_std', 'v_density', 'omega_density',
-                        'v_density_per_v', 'omega_density_per_omega', 'init_pos_std',
+                        'v_density_per_v', 'omega_density_per_omega',
+                        'landmark_noise_density', 'init_pos_std',
                         'init_yaw_std', 'view_margin', 'grid_cell', 'delete_misses',
                         'ambiguity_margin')
         for name in positive:
@@ -878,8 +884,11 @@ class SoftCore:
                 self.table.append(reply.mu_f[i], lid)
         self._synced = True
 
-    def _motion(self, stamp_ns: int) -> MotionResult | None:
-        """Predict locally from the last prediction time to ``stamp_ns`` with the held (v, ω)."""
+    def _motion(self, stamp_ns: int) -> tuple[MotionResult, Predict] | None:
+        """Predict locally from the last prediction time to ``stamp_ns`` with the held (v, ω).
+
+        :return: the motion model's result and the Predict operation that sends it
+        """
         t0, self._t_pred = self._t_pred, stamp_ns
         if t0 is None or stamp_ns == t0:
             return None
@@ -893,13 +902,13 @@ class SoftCore:
             m = replace(m, F=first_estimate_F(m.F, m.mu_v, lin))
         if len(self.tentative):  # robot-centric tentative landmarks follow the robot
             self.tentative.propagate(*local_motion(v, w, dt, sv, sw))
-        return m
+        return m, Predict(m.mu_v, m.F, m.Q, self.config.landmark_noise_density * dt)
 
     def _odom_task(self, od: _Odom) -> Task:
         self.totals.odometry += 1
-        m = self._motion(od.stamp_ns)
-        if m is not None:
-            reply = yield self._request(Predict(m.mu_v, m.F, m.Q), od.stamp_ns)
+        motion = self._motion(od.stamp_ns)
+        if motion is not None:
+            reply = yield self._request(motion[1], od.stamp_ns)
             if reply.status not in _APPLIED:
                 self.totals.failed_ops += 1
         self._u = (od.v, od.omega)
@@ -961,7 +970,8 @@ class SoftCore:
         self.totals.frames += 1
         k = fr.z.shape[0]
         stamp = fr.stamp_ns
-        m = self._motion(stamp)
+        motion = self._motion(stamp)
+        m = motion[0] if motion is not None else None
         mu_pred = m.mu_v if m is not None else self._mu_v
         Sigma_pred = (m.F @ self._Sigma_vv @ m.F.T + m.Q) if m is not None else self._Sigma_vv
 
@@ -994,8 +1004,8 @@ class SoftCore:
         gate_known = bool(known_obs) and math.isfinite(self._known_gate)
         marginals = (unknown.size > 0 and cand.size > 0) or gate_known
         reply: Reply | None = None
-        if m is not None:
-            reply = yield self._request(Predict(m.mu_v, m.F, m.Q), stamp, read, marginals)
+        if motion is not None:
+            reply = yield self._request(motion[1], stamp, read, marginals)
             if reply.status not in _APPLIED:
                 cnt.failed += 1
                 reply = None

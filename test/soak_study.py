@@ -1,0 +1,120 @@
+"""The soak world in process, for the figures of README "Failure behaviour" (not a test).
+
+Usage (the soak bag is made first with the soak test's ``sim`` arguments)::
+
+    .venv/bin/ekf-fpga-slam sim --out /tmp/soak --landmarks 1000 --duration 1200 --seed 8 \\
+        --rate-hz 5 --odom-hz 20 --in-view 20 --speed 2
+    .venv/bin/python test/soak_study.py /tmp/soak BACKEND PRECISION Q [PER_UPDATE]
+
+BACKEND 'emulate' or 'host', PRECISION 'float32' or 'float64', Q the soft-core's
+``landmark_noise_density`` [m²/s]; PER_UPDATE (optional, m²) instead adds that much to every
+landmark variance after each update, written straight into the store (the variant the
+README's table compares with). Prints the mean pose NEES and the whole Σ's smallest
+eigenvalue every 100 s of bag time, then the health counters.
+"""
+from __future__ import annotations
+
+import math
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+from scipy.stats import chi2
+
+from ekf_fpga_slam.accelerator.health import HealthConfig
+from ekf_fpga_slam.accelerator.host import HostBackend
+from ekf_fpga_slam.accelerator.machine import Accelerator
+from ekf_fpga_slam.bags.bagio import InputBag, params_path, read_input_bag, read_params
+from ekf_fpga_slam.nodes.params import SoftcoreNodeParams
+from ekf_fpga_slam.protocol import Reply, Request, Update
+from ekf_fpga_slam.softcore.core import SoftCore
+
+
+def build(bag: str | Path, backend: str, precision: str,
+          q: float) -> tuple[InputBag, SoftCore, Accelerator]:
+    """Read the soak bag and start a soft-core and an accelerator as the soak test does.
+
+    :param bag: the bag directory
+    :param backend: 'emulate' or 'host'
+    :param precision: 'float32' or 'float64'
+    :param q: landmark_noise_density [m²/s]
+    :return: the bag's data, the soft-core, the accelerator (health checks every 50 ops)
+    """
+    data = read_input_bag(bag)
+    assert data.truth is not None
+    cfg = SoftcoreNodeParams.from_values({**read_params(params_path(bag)), 'capacity': 1000,
+                                          'precision': precision, 'backend': backend,
+                                          'landmark_noise_density': q})
+    core = SoftCore(cfg.softcore_config(), epoch=1)
+    accel = Accelerator(cfg.shared.accelerator_config(), cfg.shared.init_mu_v,
+                        cfg.shared.init_Sigma_vv,
+                        health=HealthConfig(every_ops=50, sweep_every=20))
+    return data, core, accel
+
+
+def events(data: InputBag) -> list[tuple[int, int, int]]:
+    """Return the bag's inputs in stamp order: (stamp, 0 odometry / 1 frame, index)."""
+    return sorted([(int(t), 0, k) for k, t in enumerate(data.odom.stamps)]
+                  + [(int(f.stamp_ns), 1, j) for j, f in enumerate(data.frames)])
+
+
+def feed(core: SoftCore, data: InputBag, kind: int, k: int, stamp: int,
+         handle: Callable[[Request], Reply]) -> None:
+    """Feed one input to the soft-core and run it against ``handle``."""
+    if kind == 0:
+        core.on_odom(stamp, float(data.odom.v[k]), float(data.odom.omega[k]))
+        return
+    f = data.frames[k]
+    core.on_frame(stamp, np.column_stack([f.xy, np.zeros(len(f.xy))]), f.ids)
+    core.run_with(handle)
+
+
+def main(bag: str, backend: str, precision: str, q: float, per_update: float) -> None:
+    data, core, accel = build(bag, backend, precision, q)
+    assert data.truth is not None
+
+    def sigma() -> np.ndarray:
+        if isinstance(accel.backend, HostBackend):
+            return accel.backend.to_dense()
+        return np.asarray(accel.store.sigma_view(), dtype=np.float64)
+
+    def handle(req: Request) -> Reply:
+        rep = accel.handle(req)
+        if per_update > 0 and isinstance(req.op, Update) and backend == 'emulate':
+            d = np.arange(3, accel.store.dim)
+            S = accel.store.Sigma
+            S[d, d] += S.dtype.type(per_update)
+        return rep
+
+    t0 = int(data.odom.stamps[0])
+    truth_t, truth_p = data.truth.stamps, data.truth.poses
+    nees: list[float] = []
+    wall, next_check = time.time(), 100.0
+    for stamp, kind, k in events(data):
+        feed(core, data, kind, k, stamp, handle)
+        if kind == 0:
+            continue
+        i = int(np.clip(np.searchsorted(truth_t, stamp), 0, len(truth_t) - 1))
+        if truth_t[i] == stamp:
+            e = core.mu_v - truth_p[i]
+            e[2] = (e[2] + math.pi) % (2 * math.pi) - math.pi
+            nees.append(float(e @ np.linalg.solve(core.Sigma_vv, e)))
+        t = (stamp - t0) * 1e-9
+        if t >= next_check:
+            next_check += 100.0
+            lam = np.linalg.eigvalsh(sigma())
+            print(f't={t:.0f} s  mean NEES {np.mean(nees):.3f}  λ_min(Σ) {lam[0]:.3g}  '
+                  f'repairs {accel.health.stats.repairs}  wall {time.time() - wall:.0f} s',
+                  flush=True)
+    core.run_with(handle)
+    arr = np.asarray(nees)
+    print(f'end: λ_min(Σ) {np.linalg.eigvalsh(sigma())[0]:.3g}, mean NEES {arr.mean():.3f}, '
+          f'{np.mean(arr <= chi2.ppf(0.95, 3)):.1%} below the χ²₃ 95 % bound, '
+          f'{len(arr)} samples; health {accel.health.stats}')
+
+
+if __name__ == '__main__':
+    main(sys.argv[1], sys.argv[2], sys.argv[3], float(sys.argv[4]),
+         float(sys.argv[5]) if len(sys.argv) > 5 else 0.0)
