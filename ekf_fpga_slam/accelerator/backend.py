@@ -23,7 +23,13 @@ from typing import Any, ClassVar
 import numpy as np
 
 from ekf_fpga_slam.accelerator.config import R_DIM, S_DIM, AcceleratorConfig
-from ekf_fpga_slam.accelerator.schedule import Schedule, SmOp, Step, nonzero_columns
+from ekf_fpga_slam.accelerator.schedule import (
+    Schedule,
+    SmOp,
+    Step,
+    has_landmark_noise,
+    nonzero_columns,
+)
 from ekf_fpga_slam.accelerator.store import BankedStore, FloatArray, IntArray, Ref
 from ekf_fpga_slam.accelerator.timing import step_words
 from ekf_fpga_slam.errors import ConfigError, NumericalError, StateError
@@ -237,7 +243,7 @@ def add_landmark_noise(store: BankedStore, sched: Schedule, Qf: FloatArray) -> N
     :param sched: the prediction schedule
     :param Qf: (1, 1) register in the store's precision
     """
-    if sched.steps and sched.steps[-1].eq == 'landmark_noise':
+    if has_landmark_noise(sched):
         d = np.arange(R_DIM, store.dim)
         S = store.Sigma
         S[d, d] = S[d, d] + np.asarray(Qf, dtype=S.dtype).reshape(())

@@ -40,7 +40,7 @@ from ekf_fpga_slam.accelerator.host_kernels import (
     Downdater,
     PanelLayout,
 )
-from ekf_fpga_slam.accelerator.schedule import Schedule, SmOp
+from ekf_fpga_slam.accelerator.schedule import Schedule, SmOp, has_landmark_noise
 from ekf_fpga_slam.accelerator.store import BankedStore, FloatArray, Ref
 from ekf_fpga_slam.errors import CapacityError, ConfigError, NumericalError, StateError
 from ekf_fpga_slam.models import wrap_angle
@@ -742,8 +742,7 @@ class HostBackend(Backend):
                 Q: FloatArray, Qf: FloatArray) -> None:
         """See :meth:`Backend.predict`; Σ_vf ← F Σ_vf is deferred."""
         charge(store, sched.steps)
-        qf = float(np.asarray(Qf).reshape(())) if sched.steps[-1].eq == 'landmark_noise' \
-            else 0.0
+        qf = float(np.asarray(Qf).reshape(())) if has_landmark_noise(sched) else 0.0
         self.host.predict(np.asarray(mu_v, dtype=np.float64), F, Q, qf)
         self._sync_robot(store)
 

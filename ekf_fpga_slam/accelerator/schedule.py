@@ -265,6 +265,15 @@ def _predict_schedule(m: int, j: int, r: int, landmark_noise: bool) -> Schedule:
                     key=('predict', m, j, r, landmark_noise))
 
 
+def has_landmark_noise(sched: Schedule) -> bool:
+    """Whether a prediction schedule ends with the 'landmark_noise' step.
+
+    :param sched: a schedule
+    :return: True when its backend must add Qf to every landmark variance
+    """
+    return bool(sched.steps) and sched.steps[-1].eq == 'landmark_noise'
+
+
 def update_schedule(m: int, i: int, j: int, schedule: str = 'paper', r: int = R_DIM,
                     s: int = S_DIM) -> Schedule:
     """(11), the inversion of S, (12), (5) and (6) for an observation of feature i.
