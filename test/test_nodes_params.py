@@ -96,6 +96,8 @@ def _node(context, overrides: dict[str, object], cls: str = 'softcore'):
 @pytest.mark.parametrize(('cls', 'overrides', 'error', 'match'), [
     ('softcore', {'range_std': -1.0}, InvalidParameterValueException,
      r'range_std out of range Min: 1e-06, Max: 100.0, value: -1.0'),
+    ('softcore', {'landmark_noise_density': 2.0}, InvalidParameterValueException,
+     r'landmark_noise_density out of range Min: 0.0, Max: 1.0, value: 2.0'),
     ('accelerator', {'pes': 100}, InvalidParameterValueException,
      r'pes out of range. Min: 1, Max: 64, value: 100'),
     ('accelerator', {'backend': 'gpu'}, InvalidParameterValueException,
