@@ -657,7 +657,7 @@ class HostStore:
         return n
 
     def add_to_variances(self, robot: AnyArray, landmarks: AnyArray) -> None:
-        """Add to the diagonal of Σ (a health repair): Σ_vv += diag(robot), Σ_ff += diag.
+        """Add to Σ's diagonal (health repairs, landmark noise): Σ_vv, Σ_ff variances += values.
 
         Adding to the stored diagonal is exact with deferred work pending (the pending terms
         are differences applied later), so nothing is flushed.

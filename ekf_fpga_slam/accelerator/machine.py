@@ -544,8 +544,7 @@ class Accelerator:
         """
         from ekf_fpga_slam.accelerator.host import HostBackend
         if isinstance(self.backend, HostBackend):
-            rep = self.backend.check_health(self.store, self.health)  # one triangle: no sweep
-            return rep
+            return self.backend.check_health(self.store, self.health)  # one triangle: no sweep
         return self.health.run(self.store.Sigma, self.store.dim, sweep=sweep)
 
     def sequence_state(self) -> SequenceState:
