@@ -23,6 +23,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from ekf_fpga_slam.accelerator.config import R_DIM, S_DIM, AcceleratorConfig
+from ekf_fpga_slam.accelerator.health import HealthMonitor, HealthReport
 from ekf_fpga_slam.accelerator.schedule import (
     Schedule,
     SmOp,
@@ -234,6 +235,17 @@ class Backend(ABC):
             if isinstance(op, SmOp):
                 self.copy(store, op, chip)
         store.dim = sched.new_dim
+
+    def check_health(self, store: BankedStore, monitor: HealthMonitor, *,
+                     sweep: bool | None = None) -> HealthReport:
+        """Check (and repair) the covariance's diagonal blocks in the banked store.
+
+        :param store: the store (Σ lives in ``store.Sigma``, both triangles)
+        :param monitor: the checks' configuration and counters
+        :param sweep: force or skip the whole-matrix symmetry sweep (None: on schedule)
+        :return: the report
+        """
+        return monitor.run(store.Sigma, store.dim, sweep=sweep)
 
 
 def add_landmark_noise(store: BankedStore, sched: Schedule, Qf: FloatArray) -> None:

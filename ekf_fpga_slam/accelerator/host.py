@@ -805,11 +805,13 @@ class HostBackend(Backend):
         self.host.reset(np.asarray(mu_v, dtype=np.float64), Sigma_vv)
         self._sync_mu(store)
 
-    def check_health(self, store: BankedStore, monitor: HealthMonitor) -> HealthReport:
+    def check_health(self, store: BankedStore, monitor: HealthMonitor, *,
+                     sweep: bool | None = None) -> HealthReport:
         """Check Σ_vv and every landmark's 2 × 2 marginal, and write the repairs.
 
         :param store: the banked store (its copy of Σ_vv is kept current)
         :param monitor: counts the check
+        :param sweep: ignored: one stored triangle cannot be asymmetric
         :return: the report
         """
         rep, fix = monitor.run_symmetric(self.host.Svv, self.host.marginals())

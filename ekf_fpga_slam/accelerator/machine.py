@@ -536,16 +536,13 @@ class Accelerator:
         return reply
 
     # -- reliability ------------------------------------------------------------------------
-    def check_health(self, *, sweep: bool | None = None) -> HealthReport | None:
+    def check_health(self, *, sweep: bool | None = None) -> HealthReport:
         """Check (and repair) the covariance's diagonal blocks now (see health.py).
 
         :param sweep: force or skip the whole-matrix symmetry sweep (None: on schedule)
         :return: the report
         """
-        from ekf_fpga_slam.accelerator.host import HostBackend
-        if isinstance(self.backend, HostBackend):
-            return self.backend.check_health(self.store, self.health)  # one triangle: no sweep
-        return self.health.run(self.store.Sigma, self.store.dim, sweep=sweep)
+        return self.backend.check_health(self.store, self.health, sweep=sweep)
 
     def sequence_state(self) -> SequenceState:
         """Return the channel state a checkpoint saves.
