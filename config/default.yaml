@@ -15,11 +15,13 @@
     range_std: 0.1
     bearing_std: 0.02
     range_std_per_m: 0.0          # softcore_node; 0: constant range noise
-    # odometry noise per sample, M = diag(v_std^2, omega_std^2), Q = G M G^T
+    # odometry noise: std of each sample's v and omega over one odometry period T (the
+    # median of recent intervals), carried as the densities v_std^2 * T, omega_std^2 * T
+    # on (v, omega); Q is their integral over each predicted interval
     v_std: 0.1
     omega_std: 0.1
-    # softcore_node: odometry noise densities, adding (d^2 + (d_per * u)^2) / dt to the
-    # variances of v and omega for an interval dt (0: the per-sample model alone)
+    # softcore_node: further odometry noise densities, d^2 + (d_per * u)^2 added to the
+    # densities of v and omega (0: the per-sample model alone)
     v_density: 0.0
     omega_density: 0.0
     v_density_per_v: 0.0
@@ -62,7 +64,7 @@
     max_yaw_rate: 100.0           # odom |omega| above this is refused [rad/s]
     gate_confidence: 0.99
     new_landmark_confidence: 0.9999
-    known_gate_confidence: 0.0    # innovation gate for known ids (0: off)
+    known_gate_confidence: 0.999  # innovation gate for known ids (0: off)
     tentative_mode: softcore      # softcore | provisional
     ambiguity_margin: 0.0         # nearest neighbour: required lead over rivals in d^2
     tentative_hits: 2

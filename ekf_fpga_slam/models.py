@@ -8,7 +8,9 @@ at (s_x, s_y, s_ψ) in the robot base frame.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+import statistics
+from collections import deque
+from dataclasses import dataclass, replace
 
 import numpy as np
 import numpy.typing as npt
@@ -73,7 +75,8 @@ class MotionResult:
     :ivar mu_v: predicted pose (3,)
     :ivar F: ∂α/∂x_v (3, 3)
     :ivar G: ∂α/∂u (3, 2), u = (v, ω)
-    :ivar Q: process noise G M Gᵀ (3, 3)
+    :ivar Q: process noise (3, 3): G M Gᵀ from :func:`motion_model`, the integrated
+        densities from :meth:`OdometryNoise.motion`
     """
 
     mu_v: Array
@@ -166,23 +169,80 @@ def range_bearing_noise(ranges: npt.ArrayLike, range_std: float, range_std_per_m
     return out
 
 
+#: Gauss–Legendre nodes per panel of the process-noise integral (:func:`process_noise`).
+PROCESS_NOISE_NODES = 8
+#: The largest turn |ω·dt| of one panel [rad]: the integrand is a trigonometric polynomial
+#: of frequency ≤ 2ω, which 8 nodes integrate to rounding over a turn of 1 rad.
+PROCESS_NOISE_PANEL = 1.0
+_GL_X, _GL_W = np.polynomial.legendre.leggauss(PROCESS_NOISE_NODES)
+
+
+def process_noise(theta: float, v: float, omega: float, dt: float, q_v: float,
+                  q_omega: float) -> Array:
+    """Return the process noise of white noise densities on (v, ω) over one interval.
+
+    The continuous model ẋ = v cos θ, ẏ = v sin θ, θ̇ = ω with (v, ω) disturbed by white
+    noise of densities diag(q_v, q_ω), linearised along the arc of (v, ω) held from heading
+    θ, gives Q(dt) = ∫₀^dt Φ(dt, τ) B(τ) diag(q_v, q_ω) B(τ)ᵀ Φ(dt, τ)ᵀ dτ with
+    B(τ) = [[cos θ_τ, 0], [sin θ_τ, 0], [0, 1]] and Φ(dt, τ) = I + (the displacement from
+    τ to dt) in column θ, the motion Jacobian F of the rest of the interval. Hence
+    Q(0, T) = F(t, T) Q(0, t) F(t, T)ᵀ + Q(t, T) for any split t: the noise of an interval
+    is the same however many predictions it is cut into. Computed by Gauss–Legendre
+    quadrature on panels of turn ≤ :data:`PROCESS_NOISE_PANEL` (exact to rounding; smooth
+    as ω → 0).
+
+    :param theta: heading at the start of the interval [rad]
+    :param v: linear velocity [m/s]
+    :param omega: angular velocity [rad/s]
+    :param dt: interval length [s], ≥ 0
+    :param q_v: noise density of v [m²/s], ≥ 0
+    :param q_omega: noise density of ω [rad²/s], ≥ 0
+    :return: Q (3, 3), symmetric positive semi-definite; 0 for dt = 0
+    :raises ModelError: if an input is not finite, dt < 0 or a density is negative
+    """
+    _check_finite('theta, v, omega, dt, q_v and q_omega', theta, v, omega, dt, q_v, q_omega)
+    if dt < 0.0:
+        raise ModelError(f'dt must be >= 0, not {dt!r}')
+    if q_v < 0.0 or q_omega < 0.0:
+        raise ModelError(f'q_v and q_omega must be >= 0, not {q_v!r}, {q_omega!r}')
+    if dt == 0.0 or (q_v == 0.0 and q_omega == 0.0):
+        return np.zeros((3, 3))
+    panels = max(1, math.ceil(abs(omega * dt) / PROCESS_NOISE_PANEL))
+    h = dt / panels
+    tau = (np.arange(panels)[:, None] * h + 0.5 * h * (_GL_X + 1.0)[None, :]).ravel()
+    w = np.tile(0.5 * h * _GL_W, panels)
+    tau = np.append(tau, dt)
+
+    phi = omega * tau
+    s1 = np.sinc(phi / math.pi)                            # sin φ / φ
+    c1 = 0.5 * phi * np.sinc(phi / (2.0 * math.pi)) ** 2   # (1 − cos φ) / φ
+    ct, st = math.cos(theta), math.sin(theta)
+    px = v * tau * (ct * s1 - st * c1)
+    py = v * tau * (st * s1 + ct * c1)
+    th = theta + phi[:-1]
+    a = np.stack([np.cos(th), np.sin(th), np.zeros_like(th)])
+    b = np.stack([-(py[-1] - py[:-1]), px[-1] - px[:-1], np.ones_like(th)])
+    Q = q_v * (a * w) @ a.T + q_omega * (b * w) @ b.T
+    return np.asarray(0.5 * (Q + Q.T), dtype=np.float64)
+
+
 @dataclass(frozen=True)
 class OdometryNoise:
-    """The noise of odometry (v, ω) held over one prediction interval of length dt.
+    """The noise of odometry (v, ω), carried as white noise densities on (v, ω).
 
-    Two terms per input: white noise of each odometry sample (``v_std``, ``omega_std``, held
-    over the sample's interval: the interface's M = diag(v_std², omega_std²)), and a noise
-    density (σ² per second, constant plus proportional to the commanded speed) whose effect
-    grows with the interval's length only, not with how often odometry is sampled:
+    Each odometry sample's error is white noise of σ ``v_std`` (``omega_std``) held over one
+    odometry period T̄ (:class:`OdometryPeriod`); the filter carries it as the density
+    v_std²·T̄ (the same variance v_std²·T̄² of the distance over one period), plus densities
+    that do not depend on the sampling (constant, and proportional to the speed):
 
-    σ_v² = v_std² + (v_density² + (v_density_per_v · v)²) / dt
-    σ_ω² = omega_std² + (omega_density² + (omega_density_per_omega · ω)²) / dt
+    q_v = v_std²·T̄ + v_density² + (v_density_per_v · v)²
+    q_ω = omega_std²·T̄ + omega_density² + (omega_density_per_omega · ω)²
 
-    so that Q = G diag(σ_v², σ_ω²) Gᵀ (G ∝ dt) grows as dt for the density terms. With the
-    density terms 0 (the default) this is the interface's per-sample model.
+    and Q(dt) is their integral along the arc (:func:`process_noise`). An interval's noise
+    then grows with its length only: it is the same whether frames split it or not.
 
-    :ivar v_std: σ of each sample's v [m/s], ≥ 0
-    :ivar omega_std: σ of each sample's ω [rad/s], ≥ 0
+    :ivar v_std: σ of each sample's v at the odometry period [m/s], ≥ 0
+    :ivar omega_std: σ of each sample's ω at the odometry period [rad/s], ≥ 0
     :ivar v_density: constant density of v [m/s·√s], ≥ 0
     :ivar omega_density: constant density of ω [rad/s·√s], ≥ 0
     :ivar v_density_per_v: density of v per unit of |v| [√s], ≥ 0
@@ -205,20 +265,103 @@ class OdometryNoise:
             if not (math.isfinite(value) and value >= 0.0):
                 raise ModelError(f'{name} must be finite and >= 0, not {value!r}')
 
-    def stds(self, v: float, omega: float, dt: float) -> tuple[float, float]:
-        """Return σ_v and σ_ω for (v, ω) held over dt.
+    def densities(self, v: float, omega: float, period: float) -> tuple[float, float]:
+        """Return the densities (q_v, q_ω) for (v, ω) at odometry period T̄.
 
         :param v: linear velocity [m/s]
         :param omega: angular velocity [rad/s]
-        :param dt: interval [s]; ≤ 0 gives (0, 0) (no motion, no noise)
-        :return: (σ_v, σ_ω)
+        :param period: the odometry period T̄ [s], ≥ 0
+        :return: (q_v [m²/s], q_ω [rad²/s])
+        :raises ModelError: if the period is negative or not finite
         """
-        if not dt > 0.0:
-            return 0.0, 0.0
-        rv = self.v_density ** 2 + (self.v_density_per_v * v) ** 2
-        rw = self.omega_density ** 2 + (self.omega_density_per_omega * omega) ** 2
-        return (math.sqrt(self.v_std ** 2 + rv / dt),
-                math.sqrt(self.omega_std ** 2 + rw / dt))
+        if not (math.isfinite(period) and period >= 0.0):
+            raise ModelError(f'period must be finite and >= 0, not {period!r}')
+        return (self.v_std ** 2 * period + self.v_density ** 2
+                + (self.v_density_per_v * v) ** 2,
+                self.omega_std ** 2 * period + self.omega_density ** 2
+                + (self.omega_density_per_omega * omega) ** 2)
+
+    def motion(self, mu_v: Array, v: float, omega: float, dt: float,
+               period: float) -> MotionResult:
+        """Predict over dt with (v, ω) held: α, its Jacobians and this model's Q.
+
+        :param mu_v: pose (x, y, θ) before the interval
+        :param v: linear velocity [m/s]
+        :param omega: angular velocity [rad/s]
+        :param dt: interval [s], ≥ 0
+        :param period: the odometry period T̄ [s], ≥ 0
+        :return: :func:`motion_model`'s result with Q = :func:`process_noise`
+        :raises ModelError: on a negative dt or period, or an input that is not finite
+        """
+        m = motion_model(mu_v, v, omega, dt)
+        q_v, q_w = self.densities(v, omega, period)
+        return replace(m, Q=process_noise(float(mu_v[2]), v, omega, dt, q_v, q_w))
+
+
+class OdometryPeriod:
+    """A running estimate T̄ of the odometry period, robust to jitter, gaps and repeats.
+
+    T̄ is the median of the last :attr:`window` positive intervals between consecutive
+    odometry stamps (stamps repeated by the source are not intervals). Used by the filters
+    (:meth:`OdometryNoise.motion`) and by noise fitting, so both read ``v_std`` alike.
+
+    :param window: intervals kept, ≥ 1
+    :raises ModelError: if window < 1
+    """
+
+    #: Intervals kept by default.
+    WINDOW = 25
+
+    def __init__(self, window: int = WINDOW) -> None:
+        """Start with no interval seen."""
+        if isinstance(window, bool) or not isinstance(window, int) or window < 1:
+            raise ModelError(f'window must be an integer >= 1, not {window!r}')
+        self.window = window
+        self._last: int | None = None
+        self._intervals: deque[float] = deque(maxlen=window)
+
+    def observe(self, stamp_ns: int) -> None:
+        """Take an odometry stamp.
+
+        :param stamp_ns: the sample's stamp [ns]
+        """
+        if self._last is not None and stamp_ns > self._last:
+            self._intervals.append((stamp_ns - self._last) * 1e-9)
+        self._last = stamp_ns if self._last is None else max(self._last, stamp_ns)
+
+    def period(self, fallback: float) -> float:
+        """Return T̄, or ``fallback`` before any positive interval was seen.
+
+        :param fallback: the value to use before the first interval [s]
+        :return: T̄ [s]
+        """
+        return statistics.median(self._intervals) if self._intervals else fallback
+
+    def reset(self) -> None:
+        """Forget every stamp (as at start-up)."""
+        self._last = None
+        self._intervals.clear()
+
+
+def odometry_periods(stamps_ns: npt.ArrayLike, window: int = OdometryPeriod.WINDOW,
+                     fallback: float = 0.0) -> Array:
+    """Return the T̄ a filter uses over each odometry interval of a series.
+
+    Interval k runs from stamp k to stamp k + 1; its T̄ is :class:`OdometryPeriod`'s
+    estimate after stamps 0..k (the filters update it once the interval is predicted).
+
+    :param stamps_ns: odometry stamps [ns], non-decreasing
+    :param window: intervals kept
+    :param fallback: T̄ before the first positive interval [s]
+    :return: T̄ per interval (n − 1,) [s]
+    """
+    est = OdometryPeriod(window)
+    s = np.asarray(stamps_ns, dtype=np.int64).tolist()
+    out = np.empty(max(len(s) - 1, 0))
+    for k in range(len(s) - 1):
+        est.observe(s[k])
+        out[k] = est.period(fallback if fallback > 0.0 else (s[k + 1] - s[k]) * 1e-9)
+    return out
 
 
 @dataclass(frozen=True)

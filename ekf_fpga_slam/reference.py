@@ -11,11 +11,11 @@ import numpy as np
 from ekf_fpga_slam.errors import NumericalError, StateError
 from ekf_fpga_slam.models import (
     Array,
+    OdometryNoise,
     SensorPose,
     innovation,
     inverse_measurement,
     measurement_model,
-    motion_model,
     wrap_angle,
 )
 from ekf_fpga_slam.protocol import Augment, Delete, Operation, Predict, Read, Reset, Update
@@ -142,16 +142,19 @@ class ReferenceEkf:
         self.ids.pop()
 
     # -- the textbook front end: the soft-core's models and the filter in one place -------
-    def predict(self, v: float, omega: float, dt: float, v_std: float, omega_std: float) -> None:
-        """Predict with the velocity motion model over dt.
+    def predict(self, v: float, omega: float, dt: float, v_std: float, omega_std: float,
+                period: float | None = None) -> None:
+        """Predict with the velocity motion model over dt and the soft-core's process noise.
 
         :param v: linear velocity [m/s]
         :param omega: angular velocity [rad/s]
         :param dt: interval [s]
-        :param v_std: std of v
-        :param omega_std: std of ω
+        :param v_std: σ of each odometry sample's v [m/s] (:class:`OdometryNoise`)
+        :param omega_std: σ of each sample's ω [rad/s]
+        :param period: the odometry period T̄ [s] (None: dt, one whole sample)
         """
-        m = motion_model(self.mu[:R_DIM], v, omega, dt, v_std, omega_std)
+        m = OdometryNoise(v_std, omega_std).motion(self.mu[:R_DIM], v, omega, dt,
+                                                   dt if period is None else period)
         self._predict(m.mu_v, m.F, m.Q)
 
     def update(self, i: int, z: Array, R: Array, sensor: SensorPose = SensorPose()) -> Array:

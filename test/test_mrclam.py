@@ -8,7 +8,6 @@ import pytest
 
 from ekf_fpga_slam.bags import bagio
 from ekf_fpga_slam.bags.mrclam import (
-    KNOWN_GATE_CONFIDENCE,
     fit_range_noise,
     load_run,
     robust_rms,
@@ -75,7 +74,8 @@ def test_convert_robot1_slice(mrclam6: Path, tmp_path: Path) -> None:
     assert abs(p['init_x'] - gt[j, 1]) < 0.02 and abs(p['init_y'] - gt[j, 2]) < 0.02
     sigma_3m = math.hypot(p['range_std'], 3.0 * p['range_std_per_m'])
     assert 0.05 < sigma_3m < 0.5 and 0.005 <= p['bearing_std'] < 0.1
-    assert p['known_gate_confidence'] == KNOWN_GATE_CONFIDENCE
+    # only what the converter fits: no filter switches
+    assert 'known_gate_confidence' not in p and 'first_estimate_jacobians' not in p
     assert p['v_std'] > 0 and p['omega_std'] > 0
 
 

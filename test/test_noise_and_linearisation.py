@@ -17,7 +17,6 @@ from ekf_fpga_slam.models import (
     OdometryNoise,
     inverse_measurement,
     measurement_model,
-    motion_model,
 )
 from ekf_fpga_slam.protocol import Operation, Predict, Reply, Request, Update
 from ekf_fpga_slam.softcore.core import SoftCore, SoftCoreConfig
@@ -65,18 +64,12 @@ def test_gate_uses_the_noise_at_the_predicted_range() -> None:
 
 
 def test_odometry_noise_density() -> None:
-    n = OdometryNoise(v_std=0.1, omega_std=0.2, v_density=0.3, omega_density=0.4,
-                      v_density_per_v=0.5, omega_density_per_omega=0.6)
-    sv, sw = n.stds(2.0, -1.0, 0.25)
-    assert sv == pytest.approx(np.sqrt(0.01 + (0.09 + 1.0) / 0.25))
-    assert sw == pytest.approx(np.sqrt(0.04 + (0.16 + 0.36) / 0.25))
-    assert n.stds(1.0, 1.0, 0.0) == (0.0, 0.0)
-    assert OdometryNoise(0.1, 0.2).stds(3.0, 3.0, 0.5) == (0.1, 0.2)
     # the density terms add variance ∝ dt to Q: two half steps add what one step adds
     d = OdometryNoise(v_density=0.3, omega_density=0.4)
-    one = motion_model(np.zeros(3), 0.0, 0.0, 1.0, *d.stds(0.0, 0.0, 1.0)).Q
-    half = motion_model(np.zeros(3), 0.0, 0.0, 0.5, *d.stds(0.0, 0.0, 0.5)).Q
+    one = d.motion(np.zeros(3), 0.0, 0.0, 1.0, 0.02).Q
+    half = d.motion(np.zeros(3), 0.0, 0.0, 0.5, 0.02).Q
     np.testing.assert_allclose(2.0 * half, one)
+    np.testing.assert_allclose(one[2, 2], 0.4 ** 2)
     with pytest.raises(ModelError, match=r'v_density must be finite and >= 0, not -1\.0'):
         OdometryNoise(v_density=-1.0)
     with pytest.raises(ConfigError, match=r'omega_density must be >= 0, not -0\.5'):
@@ -118,7 +111,7 @@ def test_first_estimate_jacobians_change_the_linearisation_only() -> None:
 def _one_update_then_predict(fej: bool, max_shift: float = 1.0) -> list[Operation]:
     """Augment, update (moves the pose), predict; return the Predict and Update ops sent."""
     cfg = SoftCoreConfig(**BASE, first_estimate_jacobians=fej, init_yaw_std=0.2,
-                         fej_max_shift=max_shift)
+                         fej_max_shift=max_shift, known_gate_confidence=0.0)
     core = SoftCore(cfg, epoch=1)
     acc = Accelerator(AcceleratorConfig(capacity=4, precision='float64'), cfg.mu_v0,
                       cfg.Sigma_vv0)

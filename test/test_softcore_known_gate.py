@@ -1,4 +1,4 @@
-"""The optional innovation gate for known-id observations (`known_gate_confidence`)."""
+"""The innovation gate for known-id observations (`known_gate_confidence`, on by default)."""
 from __future__ import annotations
 
 import numpy as np
@@ -6,7 +6,11 @@ import pytest
 
 from ekf_fpga_slam.accelerator.config import AcceleratorConfig
 from ekf_fpga_slam.accelerator.machine import Accelerator
+from ekf_fpga_slam.bags.bagio import DiagnosticRecord
 from ekf_fpga_slam.errors import ConfigError
+from ekf_fpga_slam.evaluation.evaluate import softcore_summary
+from ekf_fpga_slam.evaluation.offline import resolve_params
+from ekf_fpga_slam.nodes.params import SoftcoreNodeParams
 from ekf_fpga_slam.softcore.core import SoftCore, SoftCoreConfig
 
 
@@ -32,6 +36,7 @@ def test_outlier_is_refused_only_with_the_gate():
     assert gated.last_stats is not None and plain.last_stats is not None
     assert (gated.last_stats.updates, gated.last_stats.rejected) == (1, 1)
     assert (plain.last_stats.updates, plain.last_stats.rejected) == (2, 0)
+    assert (gated.totals.known_gated, plain.totals.known_gated) == (1, 0)
     # the outlier moved the plain filter's landmark, not the gated one's
     for acc, moved in ((gacc, False), (pacc, True)):
         ids, xy, _ = acc.landmarks()
@@ -43,3 +48,20 @@ def test_gate_confidence_must_be_below_one():
     with pytest.raises(ConfigError, match=r'known_gate_confidence must be in \[0, 1\), not 1\.0'):
         SoftCoreConfig(range_std=0.1, bearing_std=0.01, v_std=0.1, omega_std=0.1,
                        known_gate_confidence=1.0)
+
+
+def test_known_ids_are_gated_by_default():
+    cfg = SoftCoreConfig(range_std=0.1, bearing_std=0.01, v_std=0.1, omega_std=0.1)
+    assert cfg.known_gate_confidence == 0.999
+    assert SoftcoreNodeParams.from_values({}).known_gate_confidence == 0.999
+    assert resolve_params({'range_std': 0.1, 'bearing_std': 0.01, 'v_std': 0.1,
+                           'omega_std': 0.1})['known_gate_confidence'] == 0.999
+
+
+def test_evaluate_reports_the_gated_detections():
+    rec = DiagnosticRecord(5, 'softcore_node: health', 0, 'ok',
+                           {'total_frames': '10', 'total_known_gated': '3',
+                            'total_rejected': '4', 'queued': '0'})
+    other = DiagnosticRecord(6, 'accelerator_node: health', 0, 'ok', {'features': '2'})
+    assert softcore_summary([rec, other]) == {'frames': 10, 'rejected': 4, 'known_gated': 3}
+    assert softcore_summary([other]) is None

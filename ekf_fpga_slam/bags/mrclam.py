@@ -9,7 +9,8 @@ The conversion maps barcodes to subjects, drops the other robots (subjects 1–5
 and barcodes not in ``Barcodes.dat`` (spurious), groups measurement rows by stamp into one
 PointCloud2 per frame (ids = subject numbers, or −1 with ``strip_ids``), keeps odometry rows
 in file order, and writes ``params.yaml`` with the initial pose = ground truth interpolated
-at the first odometry stamp and noise values fitted to the data (:func:`fit_noise`).
+at the first odometry stamp and noise values fitted to the data (:func:`fit_noise`), and
+nothing else: the filter's own defaults do the rest.
 """
 from __future__ import annotations
 
@@ -33,29 +34,12 @@ from ekf_fpga_slam.bags.bagio import (
     write_input_bag,
 )
 from ekf_fpga_slam.errors import BagError, ConfigError
-from ekf_fpga_slam.models import wrap_angles
+from ekf_fpga_slam.models import odometry_periods, wrap_angles
 
 #: Subjects 1–5 are the robots.
 ROBOT_SUBJECTS = range(1, 6)
 #: Odometry noise is fitted over windows of this length [s] (about the frame interval).
 FIT_WINDOW_S = 1.0
-#: Inflation of the fitted values. The odometry errors of the data are correlated and
-#: heavy-tailed and the camera has range biases, none of which the white models describe.
-#: One pair of factors for all five robots of Dataset 6, chosen so that the float64
-#: reference filter with first-estimate Jacobians (:data:`FIRST_ESTIMATE_JACOBIANS`) and the
-#: χ²₂ 99.9 % gate is consistent on them (README, "MRCLAM Dataset 6").
-ODOM_INFLATION = 2.0
-MEAS_INFLATION = 1.5
-#: The innovation gate for the known ids written to params.yaml. The camera's data hold
-#: gross outliers (wrong barcode readings, occlusions): with the textbook filter and constant
-#: range noise, robots 3 and 5 diverged without a gate (ATE 4.0 m and 1.7 m) and tracked
-#: with it (0.35 m, 1.07 m).
-KNOWN_GATE_CONFIDENCE = 0.999
-#: Linearise as the first-estimates Jacobian EKF (``first_estimate_jacobians``) on this data.
-#: With these params otherwise, the textbook EKF's mean pose NEES is 3.74, 6.76, 5.93, 46.2
-#: and 200 (robots 1–5) and its ATE 0.54, 0.30, 0.29, 1.10, 1.78 m; with FEJ 2.63, 3.11,
-#: 2.98, 5.08, 3.08 and 0.32, 0.36, 0.20, 0.48, 0.46 m (README, "MRCLAM Dataset 6").
-FIRST_ESTIMATE_JACOBIANS = True
 #: Measurement residuals farther than this many MADs from the median are outliers.
 OUTLIER_MADS = 5.0
 #: Lower bounds on the fitted noise (keep the filter well conditioned).
@@ -139,13 +123,15 @@ def fit_noise(data: InputBag, window_s: float = FIT_WINDOW_S) -> dict[str, float
 
     Measurement noise from the (range, bearing) residuals against the truth (robot pose
     interpolated at the frame stamp, surveyed landmark positions), outliers
-    (:data:`OUTLIER_MADS`) left out, times :data:`MEAS_INFLATION`: the range σ grows with
+    (:data:`OUTLIER_MADS`) left out: the range σ grows with
     the range (:func:`fit_range_noise`: range_std, range_std_per_m), the bearing σ is the
     RMS (bias included).
     Odometry noise: per window of ``window_s``, the travelled distance and heading change
-    from odometry minus the truth's; with white per-sample noise of σ held over intervals
-    dt_k the residual variance is σ² Σ dt_k², so σ = std(residual) / sqrt(mean Σ dt_k²),
-    times :data:`ODOM_INFLATION`.
+    from odometry minus the truth's. The filter carries a sample's σ as the density σ²·T̄
+    over each interval dt_k (:class:`~ekf_fpga_slam.models.OdometryNoise`, T̄_k the
+    :class:`~ekf_fpga_slam.models.OdometryPeriod` it uses there), so the residual variance
+    is σ² Σ T̄_k dt_k and σ = std(residual) / sqrt(mean Σ T̄_k dt_k).
+    Nothing is inflated: the values are the data's.
 
     :param data: inputs with ground truth (truth poses and map, known ids)
     :param window_s: odometry window [s]
@@ -172,8 +158,7 @@ def fit_noise(data: InputBag, window_s: float = FIT_WINDOW_S) -> dict[str, float
     r_res = np.asarray(fr_r) - np.hypot(d[:, 0], d[:, 1])
     b_res = wrap_angles(np.asarray(fr_b) - (np.arctan2(d[:, 1], d[:, 0]) - pose[:, 2]))
     r_std, r_per_m = fit_range_noise(np.asarray(fr_r), r_res)
-    out = {'range_std': MEAS_INFLATION * r_std, 'range_std_per_m': MEAS_INFLATION * r_per_m,
-           'bearing_std': MEAS_INFLATION * robust_rms(b_res)}
+    out = {'range_std': r_std, 'range_std_per_m': r_per_m, 'bearing_std': robust_rms(b_res)}
     # odometry over windows
     o = data.odom
     t = (o.stamps - o.stamps[0]).astype(np.float64) * 1e-9
@@ -184,7 +169,8 @@ def fit_noise(data: InputBag, window_s: float = FIT_WINDOW_S) -> dict[str, float
         keep = win < n_w
         d_odo = np.bincount(win[keep], weights=(o.v * dt)[keep], minlength=n_w)
         th_odo = np.bincount(win[keep], weights=(o.omega * dt)[keep], minlength=n_w)
-        sdt2 = np.bincount(win[keep], weights=(dt * dt)[keep], minlength=n_w)
+        period = np.append(odometry_periods(o.stamps), 0.0)
+        sdt2 = np.bincount(win[keep], weights=(period * dt)[keep], minlength=n_w)
         edges = o.stamps[0] + np.round(np.arange(n_w + 1) * window_s * 1e9).astype(np.int64)
         gt = interpolate_poses(data.truth, edges)[0]
         yaw_u = np.unwrap(gt[:, 2])
@@ -195,9 +181,8 @@ def fit_noise(data: InputBag, window_s: float = FIT_WINDOW_S) -> dict[str, float
         inside = (edges[:-1] >= data.truth.stamps[0]) & (edges[1:] <= data.truth.stamps[-1])
         m = float(np.mean(sdt2[inside])) if np.any(inside) else 0.0
         if m > 0.0:
-            out['v_std'] = ODOM_INFLATION * float(np.std((d_odo - d_true)[inside]) / math.sqrt(m))
-            out['omega_std'] = ODOM_INFLATION * float(np.std((th_odo - th_true)[inside])
-                                                      / math.sqrt(m))
+            out['v_std'] = float(np.std((d_odo - d_true)[inside]) / math.sqrt(m))
+            out['omega_std'] = float(np.std((th_odo - th_true)[inside]) / math.sqrt(m))
     for k, lo in MIN_NOISE.items():
         out[k] = max(out.get(k, lo), lo)
     return out
@@ -281,8 +266,6 @@ def load_run(dataset_dir: str | Path, robot: int, *, strip_ids: bool = False,
     noise = fit_noise(noise_src)
     p0 = interpolate_poses(truth, np.array([t_start], dtype=np.int64))[0][0]
     params = {'sensor_x': 0.0, 'sensor_y': 0.0, 'sensor_yaw': 0.0, **noise,
-              'known_gate_confidence': KNOWN_GATE_CONFIDENCE,
-              'first_estimate_jacobians': FIRST_ESTIMATE_JACOBIANS,
               'init_x': float(p0[0]), 'init_y': float(p0[1]), 'init_yaw': float(p0[2]),
               'init_pos_std': 0.001, 'init_yaw_std': 0.001}
     return MrclamRun(robot, data, params, int(robots.sum()), int(spurious.sum()),

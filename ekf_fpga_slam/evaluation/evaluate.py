@@ -434,6 +434,33 @@ def accelerator_summary(acc: AcceleratorSeries) -> dict[str, Any] | None:
     return out
 
 
+#: The soft-core's /diagnostics counters evaluate reports (``softcore_node``'s ``total_*``).
+SOFTCORE_TOTALS = ('frames', 'updates', 'rejected', 'known_gated', 'new_landmarks',
+                   'deleted', 'failed_ops')
+
+
+def softcore_summary(records: Iterable[DiagnosticRecord]) -> dict[str, int] | None:
+    """Return the soft-core's counters from its last health status.
+
+    :param records: diagnostic statuses
+    :return: each of :data:`SOFTCORE_TOTALS` present (``known_gated``: known-id detections
+        the innovation gate left out), or None without a soft-core status
+    """
+    last: dict[str, str] | None = None
+    for r in records:
+        vals = {_norm_key(k): v for k, v in r.values.items()}
+        if 'total_frames' in vals:
+            last = vals
+    if last is None:
+        return None
+    out: dict[str, int] = {}
+    for k in SOFTCORE_TOTALS:
+        x = _float(last.get(f'total_{k}', ''))
+        if x is not None:
+            out[k] = int(x)
+    return out
+
+
 # -- the whole evaluation --------------------------------------------------------------------
 @dataclass
 class Evaluation:
@@ -474,6 +501,7 @@ def evaluate(est: Estimates, truth: PoseSeries, truth_map: LandmarkMap | None, *
         report['map'] = None
     acc = accelerator_series(est.diagnostics)
     report['accelerator'] = accelerator_summary(acc)
+    report['softcore'] = softcore_summary(est.diagnostics)
     return Evaluation(report, pm, est, truth, truth_map, acc)
 
 
@@ -551,6 +579,9 @@ def format_table(report: dict[str, Any]) -> str:
             ('matched share / spurious share',
              f"{_fmt(m['matched_share'])} / {_fmt(m['spurious_share'])}"),
         ]
+    sc = report.get('softcore')
+    if sc:
+        rows += [(f"soft-core {k.replace('_', ' ')}", _fmt(v)) for k, v in sc.items()]
     a = report.get('accelerator')
     if a:
         rows.append(('accelerator iterations', _fmt(a['iterations'])))

@@ -1,7 +1,9 @@
 """The pure in-process pipeline: the float64 ReferenceEkf driven by a bag's inputs.
 
 The same processing the nodes do, without ROS: odometry (v, ω) is held from its stamp to the
-next; a ``landmarks`` frame first predicts to its stamp with the held (v, ω), then updates
+next (with the soft-core's process noise, :meth:`~ekf_fpga_slam.models.OdometryNoise.motion`
+at the :class:`~ekf_fpga_slam.models.OdometryPeriod` of the samples before the held one);
+a ``landmarks`` frame first predicts to its stamp with the held (v, ω), then updates
 with every detection of a landmark already in the map and augments the map with every new
 id (known ids only: detections with id −1 are counted and skipped). A pose is emitted after
 every prediction and after each frame's updates, so :func:`run_reference` yields the
@@ -32,11 +34,11 @@ from ekf_fpga_slam.bags.bagio import (
 from ekf_fpga_slam.errors import BagError, ConfigError
 from ekf_fpga_slam.models import (
     OdometryNoise,
+    OdometryPeriod,
     SensorPose,
     first_estimate_F,
     innovation,
     measurement_model,
-    motion_model,
     range_bearing_noise,
 )
 from ekf_fpga_slam.protocol import Predict, Update
@@ -50,7 +52,7 @@ PARAM_DEFAULTS: dict[str, float | None] = {
     'range_std': None, 'bearing_std': None, 'v_std': None, 'omega_std': None,
     'init_x': 0.0, 'init_y': 0.0, 'init_yaw': 0.0,
     'init_pos_std': 0.001, 'init_yaw_std': 0.001,
-    'range_std_per_m': 0.0, 'known_gate_confidence': 0.0,
+    'range_std_per_m': 0.0, 'known_gate_confidence': 0.999,
     'v_density': 0.0, 'omega_density': 0.0, 'v_density_per_v': 0.0,
     'omega_density_per_omega': 0.0, 'first_estimate_jacobians': 0.0, 'fej_max_shift': 5.0,
     'landmark_noise_density': 0.0,
@@ -208,6 +210,7 @@ def run_reference(source: str | Path | InputBag, params: Mapping[str, Any] | Non
 
     noise = OdometryNoise(p['v_std'], p['omega_std'], p['v_density'], p['omega_density'],
                           p['v_density_per_v'], p['omega_density_per_omega'])
+    period = OdometryPeriod()
 
     def R_at(r: float) -> Array:
         return range_bearing_noise(r, p['range_std'], p['range_std_per_m'], p['bearing_std'])
@@ -240,8 +243,7 @@ def run_reference(source: str | Path | InputBag, params: Mapping[str, Any] | Non
         nonlocal t_last, n_pred, lin
         if held is not None and t > t_last:
             dt = (t - t_last) * 1e-9
-            m = motion_model(ekf.mu[:R_DIM], held[0], held[1], dt,
-                             *noise.stds(held[0], held[1], dt))
+            m = noise.motion(ekf.mu[:R_DIM], held[0], held[1], dt, period.period(dt))
             F = m.F
             if fej and math.hypot(*(ekf.mu[:2] - lin[:2])) <= p['fej_max_shift']:
                 F = first_estimate_F(F, m.mu_v, lin)
@@ -310,6 +312,7 @@ def run_reference(source: str | Path | InputBag, params: Mapping[str, Any] | Non
             break
         predict_to(t_next)
         held = (ov[k], ow[k])
+        period.observe(t_next)
     final = current_map(ekf)
     est = Estimates(PoseSeries(np.asarray(stamps, dtype=np.int64),
                                np.asarray(poses).reshape(-1, 3),

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -40,6 +40,8 @@ class PipelineRun:
     :ivar host_s: wall time of the run [s]
     :ivar accelerator_s: wall time inside ``Accelerator.handle`` [s]
     :ivar emulated_s: emulated accelerator time summed over every operation [s]
+    :ivar totals: the soft-core's counters at the end (``SoftCore.totals``, e.g.
+        ``known_gated``)
     """
 
     estimates: Estimates
@@ -48,6 +50,7 @@ class PipelineRun:
     host_s: float
     accelerator_s: float
     emulated_s: float
+    totals: dict[str, int] = field(default_factory=dict)
 
 
 def _events(data: InputBag) -> list[tuple[int, int, int]]:
@@ -112,4 +115,4 @@ def run_pipeline(source: str | Path | InputBag, params: Mapping[str, Any] | None
         final_map=LandmarkMap(np.asarray(ids, dtype=np.int64), np.asarray(xy, dtype=float),
                               np.asarray(cov, dtype=float)))
     return PipelineRun(est, ops, len(data.odom.stamps) + len(data.frames), host_s, acc_s,
-                       emu_s)
+                       emu_s, asdict(core.totals))

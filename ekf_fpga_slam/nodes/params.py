@@ -123,17 +123,20 @@ SPECS: tuple[ParamSpec, ...] = (
     ParamSpec('range_std_per_m', 0.0, 'growth of the range noise std with the range r: '
               'variance range_std² + (range_std_per_m·r)² (0: constant) [m/m]', 0.0, 10.0,
               nodes=frozenset({_S})),
-    ParamSpec('v_std', 0.1, 'std of each odometry sample\'s v, M = diag(v_std², omega_std²) '
-              '[m/s]', 0.0, 100.0),
-    ParamSpec('omega_std', 0.1, "std of each odometry sample's omega [rad/s]", 0.0, 100.0),
-    ParamSpec('v_density', 0.0, 'odometry noise density of v: adds v_density²/dt to σ_v² '
-              'for an interval dt [m/s·√s]', 0.0, 100.0, nodes=frozenset({_S})),
-    ParamSpec('omega_density', 0.0, 'noise density of omega: adds omega_density²/dt to '
-              'σ_ω² [rad/s·√s]', 0.0, 100.0, nodes=frozenset({_S})),
+    ParamSpec('v_std', 0.1, 'std of each odometry sample\'s v over one odometry period T̄ '
+              '(the median of recent intervals); carried as the density v_std²·T̄ [m/s]',
+              0.0, 100.0),
+    ParamSpec('omega_std', 0.1, "std of each odometry sample's omega over T̄; carried as the "
+              'density omega_std²·T̄ [rad/s]', 0.0, 100.0),
+    ParamSpec('v_density', 0.0, 'odometry noise density of v: adds v_density² to the '
+              'density of v [m/s·√s]', 0.0, 100.0, nodes=frozenset({_S})),
+    ParamSpec('omega_density', 0.0, 'noise density of omega: adds omega_density² to the '
+              'density of omega [rad/s·√s]', 0.0, 100.0, nodes=frozenset({_S})),
     ParamSpec('v_density_per_v', 0.0, 'density of v per unit of |v|: adds '
-              '(v_density_per_v·v)²/dt to σ_v² [√s]', 0.0, 100.0, nodes=frozenset({_S})),
+              '(v_density_per_v·v)² to the density of v [√s]', 0.0, 100.0,
+              nodes=frozenset({_S})),
     ParamSpec('omega_density_per_omega', 0.0, 'density of omega per unit of |omega|: adds '
-              '(omega_density_per_omega·ω)²/dt to σ_ω² [√s]', 0.0, 100.0,
+              '(omega_density_per_omega·ω)² to the density of omega [√s]', 0.0, 100.0,
               nodes=frozenset({_S})),
     ParamSpec('landmark_noise_density', 0.0, 'landmark random walk: every prediction over '
               'dt adds landmark_noise_density·dt to each landmark coordinate\'s variance; '
@@ -199,8 +202,9 @@ SPECS: tuple[ParamSpec, ...] = (
     ParamSpec('new_landmark_confidence', 0.9999, 'an unassociated detection starts a '
               'landmark only beyond this larger chi-square threshold (> gate_confidence)',
               1e-6, 0.99999999, nodes=frozenset({_S})),
-    ParamSpec('known_gate_confidence', 0.0, 'chi-square confidence (2 dof) of an innovation '
-              'gate for known-id detections; 0: use every one', 0.0, 0.999999,
+    ParamSpec('known_gate_confidence', 0.999, 'chi-square confidence (2 dof) of an innovation '
+              'gate for known-id detections (those outside are not used, counted in '
+              'total_known_gated); 0: use every one', 0.0, 0.999999,
               nodes=frozenset({_S})),
     ParamSpec('first_estimate_jacobians', False, 'linearise updates at the predicted pose '
               'and the landmarks\' first estimates, and F at the last predicted pose '
@@ -398,7 +402,7 @@ class SoftcoreNodeParams:
     max_yaw_rate: float = 100.0
     gate_confidence: float = 0.99
     new_landmark_confidence: float = 0.9999
-    known_gate_confidence: float = 0.0
+    known_gate_confidence: float = 0.999
     range_std_per_m: float = 0.0
     v_density: float = 0.0
     omega_density: float = 0.0

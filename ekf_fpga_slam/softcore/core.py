@@ -17,8 +17,10 @@ Driving it::
 
 Semantics. Odometry k holds (v, ω) from its stamp to the next odometry stamp: every later input
 first predicts over the time elapsed since the last prediction with the held (v, ω)
-(Thrun's velocity model, M = diag(v_std², ω_std²) per predicted interval, Q = G M Gᵀ); dt = 0
-predicts nothing. A frame at t then, in this order: predicts to t, reading back the candidate
+(Thrun's velocity model; the odometry noise carried as densities on (v, ω) and Q their
+integral over the predicted interval, so a sample's noise does not depend on how frames
+split its interval: :class:`~ekf_fpga_slam.models.OdometryNoise`); dt = 0 predicts
+nothing. A frame at t then, in this order: predicts to t, reading back the candidate
 landmarks (``read``, with ``marginals`` when association needs them); associates; updates
 (one Update per pair, each built from the μ_v and μ_fi of the previous reply: the next pair's
 landmark is in the current request's ``read``); augments new landmarks (known unseen ids and
@@ -40,12 +42,12 @@ from ekf_fpga_slam.errors import ConfigError, ModelError, ProtocolError, StampOr
 from ekf_fpga_slam.models import (
     MotionResult,
     OdometryNoise,
+    OdometryPeriod,
     SensorPose,
     first_estimate_F,
     innovation,
     inverse_measurement,
     measurement_model,
-    motion_model,
     range_bearing_noise,
 )
 from ekf_fpga_slam.protocol import (
@@ -73,7 +75,6 @@ from ekf_fpga_slam.softcore.landmarks import (
     LandmarkTable,
     TentativeSet,
     compose_jacobians,
-    local_motion,
     se2_compose,
 )
 
@@ -94,8 +95,10 @@ class SoftCoreConfig:
         predicted range for an update (and for gating), the measured one for a new landmark;
         0 (the default) is the constant R = diag(range_std², bearing_std²)
     :ivar bearing_std: σ of a bearing [rad], > 0
-    :ivar v_std: σ of each odometry sample's v [m/s], ≥ 0
-    :ivar omega_std: σ of each odometry sample's ω [rad/s], ≥ 0
+    :ivar v_std: σ of each odometry sample's v over one odometry period T̄ [m/s], ≥ 0; the
+        filter carries it as the density v_std²·T̄ (T̄ the median of recent odometry
+        intervals, :class:`~ekf_fpga_slam.models.OdometryPeriod`)
+    :ivar omega_std: σ of each odometry sample's ω over T̄ [rad/s], ≥ 0
     :ivar v_density: odometry noise density of v [m/s·√s], ≥ 0 (see
         :class:`~ekf_fpga_slam.models.OdometryNoise`; 0: none)
     :ivar omega_density: noise density of ω [rad/s·√s], ≥ 0
@@ -130,8 +133,9 @@ class SoftCoreConfig:
     :ivar new_landmark_confidence: an unassociated observation starts a landmark only when it is
         beyond this second, larger χ² threshold from every candidate; in (gate_confidence, 1)
     :ivar known_gate_confidence: χ² confidence (2 dof) of an innovation gate for observations
-        with a known id: one farther than that from its landmark is not used (counted as
-        rejected); 0 (the default) uses every known-id observation, as the textbook filter
+        with a known id: one farther than that from its landmark is not used (counted in
+        ``rejected`` and ``known_gated``); 0.999 by default (real detectors give gross
+        outliers); 0 uses every known-id observation, as the textbook filter
     :ivar tentative_hits: sightings a new landmark needs before it is augmented (k), ≥ 1;
         1 augments at the first sighting
     :ivar tentative_window: frames within which those k sightings must fall, ≥ tentative_hits
@@ -183,7 +187,7 @@ class SoftCoreConfig:
     init_yaw_std: float = 0.001
     gate_confidence: float = 0.99
     new_landmark_confidence: float = 0.9999
-    known_gate_confidence: float = 0.0
+    known_gate_confidence: float = 0.999
     tentative_hits: int = 2
     tentative_window: int = 5
     tentative_mode: str = 'softcore'
@@ -387,6 +391,7 @@ class Totals:
     map_resets: int = 0
     deferred_updates: int = 0
     deferred_refused: int = 0
+    known_gated: int = 0
 
 
 @dataclass(frozen=True)
@@ -459,6 +464,7 @@ class SoftCore:
         self._gate = chi2_gate(config.gate_confidence, 2)
         self._new_gate = chi2_gate(config.new_landmark_confidence, 2)
         self._odometry_noise = config.odometry_noise
+        self._period = OdometryPeriod()
         self._known_gate = chi2_gate(config.known_gate_confidence, 2) \
             if config.known_gate_confidence > 0.0 else math.inf
         self._mu_v = config.mu_v0
@@ -859,6 +865,7 @@ class SoftCore:
         yield from self._reset_task()
         self._t_pred = None
         self._u = (0.0, 0.0)
+        self._period.reset()
         self._frame_no = 0
         self._fresh = {}
         self._synced = True
@@ -887,6 +894,11 @@ class SoftCore:
     def _motion(self, stamp_ns: int) -> tuple[MotionResult, Predict] | None:
         """Predict locally from the last prediction time to ``stamp_ns`` with the held (v, ω).
 
+        The process noise is the odometry densities' integral over the interval
+        (:meth:`~ekf_fpga_slam.models.OdometryNoise.motion`) at the odometry period T̄ of the
+        samples before the held one, so one sample's noise enters once however many frames
+        split its interval (before any period is known, T̄ is this interval's length).
+
         :return: the motion model's result and the Predict operation that sends it
         """
         t0, self._t_pred = self._t_pred, stamp_ns
@@ -894,14 +906,15 @@ class SoftCore:
             return None
         v, w = self._u
         dt = (stamp_ns - t0) * 1e-9
-        sv, sw = self._odometry_noise.stds(v, w, dt)
-        m = motion_model(self._mu_v, v, w, dt, sv, sw)
+        period = self._period.period(dt)
+        m = self._odometry_noise.motion(self._mu_v, v, w, dt, period)
         lin = self._lin
         if self.config.first_estimate_jacobians and \
                 math.hypot(*(self._mu_v[:2] - lin[:2])) <= self.config.fej_max_shift:
             m = replace(m, F=first_estimate_F(m.F, m.mu_v, lin))
         if len(self.tentative):  # robot-centric tentative landmarks follow the robot
-            self.tentative.propagate(*local_motion(v, w, dt, sv, sw))
+            local = self._odometry_noise.motion(np.zeros(3), v, w, dt, period)
+            self.tentative.propagate(local.mu_v, local.Q)
         return m, Predict(m.mu_v, m.F, m.Q, self.config.landmark_noise_density * dt)
 
     def _odom_task(self, od: _Odom) -> Task:
@@ -912,6 +925,7 @@ class SoftCore:
             if reply.status not in _APPLIED:
                 self.totals.failed_ops += 1
         self._u = (od.v, od.omega)
+        self._period.observe(od.stamp_ns)
 
     def _sensor_frame(self, mu_v: Array) -> tuple[Array, float]:
         s = self.config.sensor
@@ -1029,6 +1043,7 @@ class SoftCore:
             _, d2 = mahalanobis(fr.z[kj], pred.z, S, pred.valid)
             keep = np.diagonal(d2) <= self._known_gate
             cnt.rejected += int((~keep).sum())
+            self.totals.known_gated += int((~keep).sum())
             known_obs = [o for o, ok in zip(known_obs, keep.tolist(), strict=True) if ok]
         # Association of the unknown-id detections with the candidates.
         pairs: list[tuple[int, int, float]] = [(j, i, 0.0) for j, i in known_obs]
