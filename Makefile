@@ -8,7 +8,7 @@ export RMW_IMPLEMENTATION := rmw_fastrtps_cpp
 export MPLBACKEND := Agg
 PYTEST_ARGS ?=
 
-.PHONY: all venv demo test lint typecheck unit bench paper mrclam clean
+.PHONY: all venv demo test lint typecheck unit bench paper mrclam consistency clean
 
 all: test
 
@@ -46,6 +46,9 @@ paper: $(STAMP)
 DATASETS ?= ../shared/datasets
 mrclam: $(STAMP)
 	$(BIN)/python -m ekf_fpga_slam.evaluation.mrclam_table $(DATASETS)/MRCLAM_Dataset6 --out out/mrclam
+
+consistency: $(STAMP)
+	nice -n 10 $(BIN)/python -m ekf_fpga_slam.evaluation.consistency --dataset $(DATASETS)/MRCLAM_Dataset6
 
 clean:
 	rm -rf out build install log .pytest_cache .mypy_cache .ruff_cache

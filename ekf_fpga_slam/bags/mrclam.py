@@ -188,6 +188,38 @@ def fit_noise(data: InputBag, window_s: float = FIT_WINDOW_S) -> dict[str, float
     return out
 
 
+#: Lags tried by :func:`fit_odometry_lag` [s] (the robots' commanded velocities lead their
+#: motion by 0.16–0.18 s in Dataset 6).
+LAG_GRID_S = np.arange(0.0, 0.5001, 0.01)
+#: Grid step of the truth's yaw rate in :func:`fit_odometry_lag` [s].
+LAG_STEP_S = 0.02
+
+
+def fit_odometry_lag(odom: OdomSeries, truth: PoseSeries) -> float:
+    """Fit the lag of the commanded ω behind which the robot turns.
+
+    The truth's yaw rate on a grid of :data:`LAG_STEP_S` (central differences of the
+    unwrapped, interpolated yaw) against the odometry ω held at (grid − lag): the lag of
+    :data:`LAG_GRID_S` with the least mean squared difference.
+
+    :param odom: the odometry (commanded velocities)
+    :param truth: the true poses
+    :return: the lag [s] (0 when the truth is too short to tell)
+    """
+    step = round(LAG_STEP_S * 1e9)
+    lo = max(int(odom.stamps[0]), int(truth.stamps[0])) + round(LAG_GRID_S[-1] * 1e9)
+    hi = min(int(odom.stamps[-1]), int(truth.stamps[-1]))
+    if hi - lo < 100 * step:
+        return 0.0
+    grid = np.arange(lo, hi, step, dtype=np.int64)
+    yaw = np.unwrap(interpolate_poses(truth, grid)[0][:, 2])
+    rate = np.gradient(yaw, LAG_STEP_S)
+    mse = [float(np.mean((odom.omega[np.searchsorted(odom.stamps, grid - round(lag * 1e9),
+                                                      side='right') - 1] - rate) ** 2))
+           for lag in LAG_GRID_S.tolist()]
+    return float(LAG_GRID_S[int(np.argmin(mse))])
+
+
 def starts_empty() -> IntArray:
     """Return an empty index array.
 
@@ -197,13 +229,15 @@ def starts_empty() -> IntArray:
 
 
 def load_run(dataset_dir: str | Path, robot: int, *, strip_ids: bool = False,
-             duration: float | None = None) -> MrclamRun:
+             duration: float | None = None, lag: bool = False) -> MrclamRun:
     """Load and convert one robot's run (pure: arrays in memory, no bag written).
 
     :param dataset_dir: the ``MRCLAM_DatasetK`` directory
     :param robot: robot number 1–5
     :param strip_ids: write id −1 for every detection (noise is fitted with the ids)
     :param duration: keep only this many seconds after the first odometry row
+    :param lag: stamp each odometry row later by the lag :func:`fit_odometry_lag` finds
+        (when its commanded velocity takes effect)
     :return: the run
     :raises ConfigError: if robot or duration is out of range
     :raises BagError: if a file is missing or malformed
@@ -261,6 +295,11 @@ def load_run(dataset_dir: str | Path, robot: int, *, strip_ids: bool = False,
                                               'camera')
         frames.append(f)
         known.append(DetectionFrame(f.stamp_ns, f.xy, subj[a:b], f.frame_id))
+    if lag:
+        shift = round(fit_odometry_lag(odom, truth) * 1e9)
+        keep_o = odom.stamps + shift <= t_end
+        odom = OdomSeries(odom.stamps[keep_o] + shift, odom.v[keep_o], odom.omega[keep_o])
+        t_start += shift
     data = InputBag(odom, frames, truth, truth_map)
     noise_src = InputBag(odom, known, truth, truth_map)
     noise = fit_noise(noise_src)

@@ -1,0 +1,43 @@
+"""The consistency table's module: candidates, inflation, rendering, a tiny build."""
+from __future__ import annotations
+
+import pytest
+
+from ekf_fpga_slam.errors import ConfigError
+from ekf_fpga_slam.evaluation.consistency import (
+    INFLATION,
+    build,
+    inflate,
+    markdown,
+    run_one,
+    sim_worlds,
+    summary,
+)
+
+
+def test_inflate_scales_the_noise_only() -> None:
+    p = {'v_std': 0.1, 'omega_std': 0.2, 'range_std': 0.05, 'bearing_std': 0.01,
+         'init_x': 3.0}
+    q = inflate(p)
+    assert q['v_std'] == pytest.approx(0.1 * INFLATION[0])
+    assert q['bearing_std'] == pytest.approx(0.01 * INFLATION[1])
+    assert q['init_x'] == 3.0 and 'range_std_per_m' not in q and p['v_std'] == 0.1
+
+
+def test_a_tiny_table() -> None:
+    rows = build(None, [3], [], None, 'default', sim_duration=4.0)
+    # 2 worlds × 3 candidates × 2 noises in float64, and the default in float32
+    assert len(rows) == 2 * (3 * 2 + 1)
+    assert {r['precision'] for r in rows} == {'float64', 'float32'}
+    assert all(r['ate_m'] is not None and r['ate_m'] < 1.0 for r in rows)
+    text = markdown(rows, '# head')
+    assert text.startswith('# head') and text.count('\n| sim seed 3') == len(rows)
+    s = summary(rows)
+    assert '| gate | fitted | — | — | 1.000 |' in s
+
+
+def test_unknown_precision_is_refused() -> None:
+    w = sim_worlds([1], 2.0)[0]
+    with pytest.raises(ConfigError, match=r"precision must be 'float64' or 'float32', "
+                                          r"not 'float16'"):
+        run_one(w, w.params, 'float16')
