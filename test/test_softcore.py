@@ -10,7 +10,7 @@ from reference_handler import ReferenceHandler
 from softcore_world import config_for, drive, make_world
 
 from ekf_fpga_slam.errors import ConfigError, ModelError, ProtocolError, StampOrderError, StateError
-from ekf_fpga_slam.models import SensorPose, measurement_model
+from ekf_fpga_slam.models import OdometryPeriod, SensorPose, measurement_model
 from ekf_fpga_slam.protocol import (
     Augment,
     Delete,
@@ -79,14 +79,17 @@ def textbook(world, config):
     """The same semantics written directly on ReferenceEkf's front end."""
     e = ReferenceEkf(config.mu_v0, config.Sigma_vv0)
     t_pred, u, index = None, (0.0, 0.0), {}
+    period = OdometryPeriod()
     poses = []
     for ev in world.events:
         t = ev[1]
         if t_pred is not None and t > t_pred:
-            e.predict(u[0], u[1], (t - t_pred) * 1e-9, config.v_std, config.omega_std)
+            dt = (t - t_pred) * 1e-9
+            e.predict(u[0], u[1], dt, config.v_std, config.omega_std, period.period(dt))
         t_pred = t
         if ev[0] == 'odom':
             u = (ev[2], ev[3])
+            period.observe(t)
             continue
         z = np.stack([np.hypot(ev[2][:, 0], ev[2][:, 1]), np.arctan2(ev[2][:, 1], ev[2][:, 0])], 1)
         new = []
@@ -106,7 +109,7 @@ def textbook(world, config):
 def test_known_ids_match_reference_ekf_exactly():
     kw = dict(n_landmarks=25, size=(14.0, 8.0), duration=12.0, seed=3, sensor=SENSOR)
     world = make_world(**kw, unknown=False)
-    config = config_for(kw, sensor=SENSOR)
+    config = config_for(kw, sensor=SENSOR, known_gate_confidence=0.0)  # the textbook: no gate
     run = drive(world, config, known_ids=True, drop_clutter=True, fast=False)
     e, _ = textbook(world, config)
     assert run.core.n_features == e.n_features > 5

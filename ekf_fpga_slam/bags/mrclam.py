@@ -118,7 +118,84 @@ def fit_range_noise(ranges: FloatArray, res: FloatArray) -> tuple[float, float]:
     return math.sqrt(float(coef[0])), math.sqrt(float(coef[1]))
 
 
-def fit_noise(data: InputBag, window_s: float = FIT_WINDOW_S) -> dict[str, float]:
+def long_run_factor(stamps: IntArray, landmark: IntArray, res: FloatArray,
+                    window_s: float) -> float:
+    """Return the ratio of the white-equivalent to the marginal variance of residuals.
+
+    Residuals of one landmark's consecutive sightings less than ``window_s`` apart are
+    correlated (the same viewpoint, the same bias); a white model of variance σ² then
+    counts each as new information. With the pooled lag-one correlation ρ of those pairs
+    (outliers, :data:`OUTLIER_MADS`, left out) an AR(1) sequence's long-run variance is
+    σ² (1 + ρ) / (1 − ρ): that ratio, 1 when ρ ≤ 0.
+
+    :param stamps: sighting stamps [ns]
+    :param landmark: landmark index of each sighting
+    :param res: residuals
+    :param window_s: largest gap of a pair [s]
+    :return: the ratio, ≥ 1
+    """
+    med = float(np.median(res))
+    mad = 1.4826 * float(np.median(np.abs(res - med)))
+    ok = np.abs(res - med) <= OUTLIER_MADS * mad if mad > 0.0 else np.ones(res.size, bool)
+    order = np.lexsort((stamps, landmark))
+    st_o, l_o, r_o, ok_o = stamps[order], landmark[order], res[order], ok[order]
+    pair = (l_o[1:] == l_o[:-1]) & (np.diff(st_o) < window_s * 1e9) & ok_o[1:] & ok_o[:-1]
+    if not np.any(pair):
+        return 1.0
+    y = r_o - float(np.mean(r_o[ok_o]))
+    rho = float(np.sum(y[:-1][pair] * y[1:][pair]) / np.sum(y[ok_o] ** 2) * ok_o.sum()
+                / pair.sum())
+    rho = min(max(rho, 0.0), 0.95)
+    return (1.0 + rho) / (1.0 - rho)
+
+
+def sensor_residuals(pose: FloatArray, lm: FloatArray, r: FloatArray, b: FloatArray,
+                     sensor: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Return the range and bearing residuals of detections for a sensor mounting pose.
+
+    :param pose: robot poses (m, 3)
+    :param lm: landmark positions (m, 2)
+    :param r: measured ranges (m,)
+    :param b: measured bearings (m,)
+    :param sensor: (s_x, s_y, s_ψ) in the robot frame
+    :return: (range residuals, wrapped bearing residuals)
+    """
+    ct, st = np.cos(pose[:, 2]), np.sin(pose[:, 2])
+    xs = pose[:, 0] + ct * sensor[0] - st * sensor[1]
+    ys = pose[:, 1] + st * sensor[0] + ct * sensor[1]
+    dx, dy = lm[:, 0] - xs, lm[:, 1] - ys
+    return (r - np.hypot(dx, dy),
+            wrap_angles(b - (np.arctan2(dy, dx) - pose[:, 2] - sensor[2])))
+
+
+def fit_sensor_pose(pose: FloatArray, lm: FloatArray, r: FloatArray, b: FloatArray
+                    ) -> FloatArray:
+    """Fit the sensor's mounting pose to detections against the truth (robust least squares).
+
+    Residuals are scaled by their robust σ (MAD) at the zero pose; detections beyond
+    :data:`OUTLIER_MADS` of it are left out; then (s_x, s_y, s_ψ) minimise the soft-L1 cost.
+
+    :param pose: true robot poses (m, 3)
+    :param lm: true landmark positions (m, 2)
+    :param r: measured ranges (m,)
+    :param b: measured bearings (m,)
+    :return: (s_x, s_y, s_ψ)
+    """
+    from scipy.optimize import least_squares
+    rr, bb = sensor_residuals(pose, lm, r, b, np.zeros(3))
+    sr = 1.4826 * float(np.median(np.abs(rr - np.median(rr)))) or 1.0
+    sb = 1.4826 * float(np.median(np.abs(bb - np.median(bb)))) or 1.0
+    ok = (np.abs(rr - np.median(rr)) <= OUTLIER_MADS * sr) & \
+        (np.abs(bb - np.median(bb)) <= OUTLIER_MADS * sb)
+
+    def f(x: FloatArray) -> FloatArray:
+        a, c = sensor_residuals(pose[ok], lm[ok], r[ok], b[ok], x)
+        return np.concatenate([a / sr, c / sb])
+    return np.asarray(least_squares(f, np.zeros(3), loss='soft_l1').x, dtype=np.float64)
+
+
+def fit_noise(data: InputBag, window_s: float = FIT_WINDOW_S, *,
+              long_run: bool = False, sensor: bool = False) -> dict[str, float]:
     """Fit the filter's noise values to a run against its ground truth.
 
     Measurement noise from the (range, bearing) residuals against the truth (robot pose
@@ -135,6 +212,9 @@ def fit_noise(data: InputBag, window_s: float = FIT_WINDOW_S) -> dict[str, float
 
     :param data: inputs with ground truth (truth poses and map, known ids)
     :param window_s: odometry window [s]
+    :param long_run: scale the measurement variances by their :func:`long_run_factor`
+    :param sensor: fit the sensor's mounting pose too (:func:`fit_sensor_pose`; residuals
+        then from that pose) and return it as sensor_x, sensor_y, sensor_yaw
     :return: range_std, range_std_per_m, bearing_std, v_std, omega_std (each at least
         :data:`MIN_NOISE`)
     :raises BagError: if the data lacks ground truth or measurements of known landmarks
@@ -154,11 +234,21 @@ def fit_noise(data: InputBag, window_s: float = FIT_WINDOW_S) -> dict[str, float
     if not fr_st:
         raise BagError('noise fitting needs detections of known landmarks, not none')
     pose = interpolate_poses(data.truth, np.asarray(fr_st, dtype=np.int64))[0]
-    d = tm.xy[np.asarray(fr_l)] - pose[:, :2]
-    r_res = np.asarray(fr_r) - np.hypot(d[:, 0], d[:, 1])
-    b_res = wrap_angles(np.asarray(fr_b) - (np.arctan2(d[:, 1], d[:, 0]) - pose[:, 2]))
-    r_std, r_per_m = fit_range_noise(np.asarray(fr_r), r_res)
+    lm_xy = tm.xy[np.asarray(fr_l)]
+    r_a, b_a = np.asarray(fr_r), np.asarray(fr_b)
+    mount = fit_sensor_pose(pose, lm_xy, r_a, b_a) if sensor else np.zeros(3)
+    r_res, b_res = sensor_residuals(pose, lm_xy, r_a, b_a, mount)
+    r_std, r_per_m = fit_range_noise(r_a, r_res)
     out = {'range_std': r_std, 'range_std_per_m': r_per_m, 'bearing_std': robust_rms(b_res)}
+    if sensor:
+        out.update(sensor_x=float(mount[0]), sensor_y=float(mount[1]),
+                   sensor_yaw=float(mount[2]))
+    if long_run:
+        st_a, l_a = np.asarray(fr_st, dtype=np.int64), np.asarray(fr_l)
+        fr = long_run_factor(st_a, l_a, r_res, window_s)
+        fb = long_run_factor(st_a, l_a, b_res, window_s)
+        out = {'range_std': r_std * math.sqrt(fr), 'range_std_per_m': r_per_m * math.sqrt(fr),
+               'bearing_std': out['bearing_std'] * math.sqrt(fb)}
     # odometry over windows
     o = data.odom
     t = (o.stamps - o.stamps[0]).astype(np.float64) * 1e-9
@@ -229,7 +319,8 @@ def starts_empty() -> IntArray:
 
 
 def load_run(dataset_dir: str | Path, robot: int, *, strip_ids: bool = False,
-             duration: float | None = None, lag: bool = False) -> MrclamRun:
+             duration: float | None = None, lag: bool = False,
+             long_run: bool = False, sensor: bool = False) -> MrclamRun:
     """Load and convert one robot's run (pure: arrays in memory, no bag written).
 
     :param dataset_dir: the ``MRCLAM_DatasetK`` directory
@@ -238,6 +329,8 @@ def load_run(dataset_dir: str | Path, robot: int, *, strip_ids: bool = False,
     :param duration: keep only this many seconds after the first odometry row
     :param lag: stamp each odometry row later by the lag :func:`fit_odometry_lag` finds
         (when its commanded velocity takes effect)
+    :param long_run: fit white-equivalent measurement noise (:func:`long_run_factor`)
+    :param sensor: fit the sensor's mounting pose (:func:`fit_sensor_pose`)
     :return: the run
     :raises ConfigError: if robot or duration is out of range
     :raises BagError: if a file is missing or malformed
@@ -302,9 +395,9 @@ def load_run(dataset_dir: str | Path, robot: int, *, strip_ids: bool = False,
         t_start += shift
     data = InputBag(odom, frames, truth, truth_map)
     noise_src = InputBag(odom, known, truth, truth_map)
-    noise = fit_noise(noise_src)
+    noise = fit_noise(noise_src, long_run=long_run, sensor=sensor)
     p0 = interpolate_poses(truth, np.array([t_start], dtype=np.int64))[0][0]
-    params = {'sensor_x': 0.0, 'sensor_y': 0.0, 'sensor_yaw': 0.0, **noise,
+    params = {'sensor_x': 0.0, 'sensor_y': 0.0, 'sensor_yaw': 0.0, **noise,  # noise wins
               'init_x': float(p0[0]), 'init_y': float(p0[1]), 'init_yaw': float(p0[2]),
               'init_pos_std': 0.001, 'init_yaw_std': 0.001}
     return MrclamRun(robot, data, params, int(robots.sum()), int(spurious.sum()),
