@@ -25,7 +25,7 @@ def test_inflate_scales_the_noise_only() -> None:
 
 
 def test_a_tiny_table() -> None:
-    rows = build(None, [3], [], None, 'default', sim_duration=4.0)
+    rows = build(None, [3], [], None, 'default', sim_duration=2.0)
     # 2 worlds × 3 candidates × 2 noises in float64, and the default in float32
     assert len(rows) == 2 * (3 * 2 + 1)
     assert {r['precision'] for r in rows} == {'float64', 'float32'}

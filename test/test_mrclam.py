@@ -8,10 +8,14 @@ import pytest
 
 from ekf_fpga_slam.bags import bagio
 from ekf_fpga_slam.bags.mrclam import (
+    fit_odometry_lag,
     fit_range_noise,
+    fit_sensor_pose,
     load_run,
+    long_run_factor,
     robust_rms,
     seconds_to_ns,
+    sensor_residuals,
 )
 from ekf_fpga_slam.cli import main
 from ekf_fpga_slam.errors import BagError, ConfigError
@@ -100,3 +104,43 @@ def test_errors(mrclam6: Path, tmp_path: Path) -> None:
         load_run(mrclam6, 6)
     with pytest.raises(BagError, match='dataset file must exist'):
         load_run(tmp_path, 1)
+
+
+def test_fit_odometry_lag_finds_a_delay() -> None:
+    t = np.arange(0, 120_000, 10) * 1_000_000                  # 10 ms odometry for 120 s
+    w = np.sin(np.arange(t.size) * 0.01 * 1.3) * 0.8
+    delay = 170_000_000
+    # the robot turns at the commanded rate 0.17 s later
+    gt_t = np.arange(0, 120_000, 10) * 1_000_000
+    yaw = np.cumsum(np.interp(gt_t - delay, t, w, left=0.0)) * 0.01
+    truth = bagio.PoseSeries(gt_t, np.column_stack([np.zeros_like(yaw), np.zeros_like(yaw),
+                                                    yaw]))
+    lag = fit_odometry_lag(bagio.OdomSeries(t, np.zeros_like(w), w), truth)
+    assert lag == pytest.approx(0.17, abs=0.015)
+
+
+def test_long_run_factor_of_correlated_residuals() -> None:
+    rng = np.random.default_rng(4)
+    n, rho = 20000, 0.6
+    e = rng.normal(size=n)
+    y = np.empty(n)
+    y[0] = e[0]
+    for k in range(1, n):
+        y[k] = rho * y[k - 1] + math.sqrt(1 - rho ** 2) * e[k]
+    stamps = np.arange(n, dtype=np.int64) * 100_000_000         # 10 Hz, one landmark
+    f = long_run_factor(stamps, np.zeros(n, dtype=np.int64), y, 1.0)
+    assert f == pytest.approx((1 + rho) / (1 - rho), rel=0.1)
+    white = long_run_factor(stamps, np.zeros(n, dtype=np.int64), e, 1.0)
+    assert white == pytest.approx(1.0, abs=0.05)
+
+
+def test_fit_sensor_pose_recovers_the_mounting() -> None:
+    rng = np.random.default_rng(5)
+    m = 3000
+    pose = np.column_stack([rng.uniform(-2, 2, m), rng.uniform(-2, 2, m),
+                            rng.uniform(-np.pi, np.pi, m)])
+    lm = rng.uniform(-6, 6, (m, 2))
+    mount = np.array([-0.03, 0.01, 0.014])
+    r0, b0 = sensor_residuals(pose, lm, np.zeros(m), np.zeros(m), mount)
+    r, b = -r0 + rng.normal(0, 0.05, m), -b0 + rng.normal(0, 0.01, m)
+    np.testing.assert_allclose(fit_sensor_pose(pose, lm, r, b), mount, atol=4e-3)

@@ -51,9 +51,15 @@ CANDIDATES: dict[str, Params] = {
     'gate': {},
     'gate+FEJ': {'first_estimate_jacobians': True},
 }
-#: Candidates only for MRCLAM: the converter stamps odometry later by its fitted lag.
-MRCLAM_CANDIDATES: dict[str, Params] = {'gate+lag': {}, 'gate+lag+FEJ':
-                                        {'first_estimate_jacobians': True}}
+#: Candidates only for MRCLAM, converted with options of ``mrclam.load_run``: ``lag`` stamps
+#: the odometry later by its fitted lag, ``sensor`` fits the camera's mounting pose,
+#: ``long_run`` fits white-equivalent measurement noise. Name → (options, overrides).
+MRCLAM_CANDIDATES: dict[str, tuple[Params, Params]] = {
+    'gate+lag': ({'lag': True}, {}),
+    'gate+lag+FEJ': ({'lag': True}, {'first_estimate_jacobians': True}),
+    'gate+sensor+FEJ': ({'sensor': True}, {'first_estimate_jacobians': True}),
+    'gate+long-run+FEJ': ({'long_run': True}, {'first_estimate_jacobians': True}),
+}
 #: The MRCLAM table as it was tuned (inflated noise, FEJ, the gate; reference f64 ATE [m],
 #: robots 1–5): the ATE target is 1.05 × these.
 TUNED_ATE = {1: 0.318, 2: 0.358, 3: 0.202, 4: 0.479, 5: 0.464}
@@ -131,18 +137,18 @@ def run_one(world: World, params: Params, precision: str) -> dict[str, Any]:
 
 
 def mrclam_worlds(dataset: Path, robots: list[int], duration: float | None,
-                  lag: bool) -> list[World]:
+                  **options: bool) -> list[World]:
     """Convert the MRCLAM robots in memory.
 
     :param dataset: the MRCLAM_Dataset6 directory
     :param robots: robot numbers
     :param duration: seconds of each run (None: all)
-    :param lag: stamp odometry later by the fitted lag
+    :param options: ``mrclam.load_run`` options (lag, sensor, long_run)
     :return: one world per robot
     """
     out = []
     for r in robots:
-        run = load_run(dataset, r, duration=duration, lag=lag)
+        run = load_run(dataset, r, duration=duration, **options)
         out.append(World(f'MRCLAM robot {r}', run.data, dict(run.params), True, 'mrclam'))
     return out
 
@@ -177,11 +183,13 @@ def build(dataset: Path | None, seeds: list[int], robots: list[int], duration: f
     :param sim_duration: length of the synthetic worlds [s]
     :return: the rows
     """
-    groups: list[tuple[list[World], dict[str, Params]]] = [
-        (sim_worlds(seeds, sim_duration), CANDIDATES)]
+    groups: list[tuple[list[World], dict[str, Params]]] = []
     if dataset is not None:
-        groups.insert(0, (mrclam_worlds(dataset, robots, duration, False), CANDIDATES))
-        groups.insert(1, (mrclam_worlds(dataset, robots, duration, True), MRCLAM_CANDIDATES))
+        groups.append((mrclam_worlds(dataset, robots, duration), CANDIDATES))
+    groups.append((sim_worlds(seeds, sim_duration), CANDIDATES))
+    if dataset is not None:
+        for name, (options, over) in MRCLAM_CANDIDATES.items():
+            groups.append((mrclam_worlds(dataset, robots, duration, **options), {name: over}))
     rows = []
     for worlds, cands in groups:
         for world in worlds:
@@ -301,8 +309,12 @@ def main(argv: list[str] | None = None) -> int:
                     help='length of the synthetic worlds [s] (default: the sim default)')
     ap.add_argument('--float32', choices=('all', 'default', 'none'), default='all')
     ap.add_argument('--out', type=Path, default=Path('docs/results/consistency.md'))
+    ap.add_argument('--no-dataset', action='store_true', help='synthetic worlds only')
+    ap.add_argument('--render', type=Path, nargs='+', default=None, metavar='JSON',
+                    help='only render the rows of these JSON files (earlier runs)')
     args = ap.parse_args(args_in)
-    dataset = args.dataset if (args.dataset / 'Barcodes.dat').is_file() else None
+    dataset = args.dataset if (args.dataset / 'Barcodes.dat').is_file() and \
+        not args.no_dataset else None
     json_out = args.out.with_suffix('.json')
     args.out.parent.mkdir(parents=True, exist_ok=True)
     rows: list[dict[str, Any]] = []
@@ -312,8 +324,14 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(row), flush=True)
         json_out.write_text(json.dumps(rows, indent=1))
 
-    build(dataset, args.seeds, args.robots, args.duration, args.float32, log,
-          args.sim_duration)
+    if args.render:
+        for path in args.render:
+            rows.extend(json.loads(path.read_text()))
+        json_out.write_text(json.dumps(rows, indent=1))
+        dataset = args.dataset if any(r['kind'] == 'mrclam' for r in rows) else None
+    else:
+        build(dataset, args.seeds, args.robots, args.duration, args.float32, log,
+              args.sim_duration)
     head = '\n'.join(['# Consistency of the filter candidates', '', provenance(args_in),
                       '- MRCLAM: ' + ('robots ' + ', '.join(map(str, args.robots))
                                       + (f', first {args.duration:g} s' if args.duration
