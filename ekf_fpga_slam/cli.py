@@ -141,6 +141,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser('paper', help="reproduce the paper's tables and figures from the emulator")
     s.add_argument('--out', default='out/paper', metavar='DIR')
+    s.add_argument('--host-package-w', type=_positive_float, default=None, metavar='W',
+                   help="assumed power of this machine's CPUs for the host backend's row of "
+                        'Table 6 (default: see ekf_fpga_slam.accelerator.paper.HOST_PACKAGE_W)')
+    s.add_argument('--no-host', action='store_true',
+                   help="skip measuring the host backend (Table 6's host row)")
 
     s = sub.add_parser('bench', help='the performance benchmark')
     s.add_argument('--out', default='out/bench', metavar='DIR')

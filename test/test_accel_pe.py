@@ -70,7 +70,7 @@ def test_vectorised_equals_literal_bit_for_bit(precision, schedule, pes, buffer,
         wb = cfg.word_bytes
         assert [b.read_bytes for b in rep.bank_bytes] == list(lit_r * wb)
         assert [b.write_bytes for b in rep.bank_bytes] == list(lit_w * wb)
-        # PE busy cycles: the literal PEs' slots equal the closed form of each MatOp
+        # PE busy cycles: the literal PEs' scoreboard equals the timing model's closed form
         for step, cyc, st in zip(sched.steps, busy, rep.steps, strict=True):
             if isinstance(step, MatOp):
                 assert cyc == st.compute_cycles

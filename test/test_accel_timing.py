@@ -62,8 +62,14 @@ def test_reuse_schedule_saves_the_36n_of_12():
 @pytest.mark.parametrize('n', EQ17_N)
 @pytest.mark.parametrize('j', EQ17_J)
 def test_eq17_bytes_of_equation_6(n, j):
+    """The timing model's bytes of (6) against Eq. (17), to 1e-3.
+
+    Seen to fail: ``a_per_block=False`` on the step Σ −= W'B in ``schedule.py`` (A's rows
+    fetched once: the m²s/j term drops, −10 % at j = 8); ``outs`` of B = S⁻¹W'ᵀ written
+    to Σ's banks as well; and at 1e-3 (not at the former 5 %) counting W' read twice for B.
+    """
     got = eq6_bytes(n, replace(BASE, buffer=j))
-    assert abs(got / eq17_bytes(n, j) - 1.0) < 0.05
+    assert abs(got / eq17_bytes(n, j) - 1.0) < 1e-3
 
 
 def test_cycles_compute_and_memory_bounds():
@@ -171,9 +177,11 @@ def test_accel_report_cli_json(capsys):
 
 
 def test_paper_command_writes_tables_and_figures(tmp_path, capsys):
-    assert main(['paper', '--out', str(tmp_path)]) == 0
+    assert main(['paper', '--out', str(tmp_path), '--no-host']) == 0
     md = (tmp_path / 'paper.md').read_text()
     assert '16n² + 60n + 54' in md and 'Eq. (17)' in md
+    assert '## Table 6 / Fig. 5' in md and '| Pentium M 1.6 GHz (paper) | 31.100 | 572 |' in md
+    assert 'host backend' not in md                     # --no-host: nothing measured
     for name in ('fig2_bandwidth_eq6.png', 'fig3_bandwidth_state_size.png',
-                 'fig4_pe_frequency.png'):
+                 'fig4_pe_frequency.png', 'fig5_power.png'):
         assert (tmp_path / name).stat().st_size > 1000

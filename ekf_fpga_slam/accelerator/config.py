@@ -2,8 +2,9 @@
 
 The defaults are the paper's platform (Bonato et al., Sections 4 and 5): 4 PEs with an
 on-chip buffer of 8 words, 4 external SRAM banks, a 70 MHz system clock, single precision,
-MULT and ADD latency 3 and a minimal PE latency of 4 (Table 4), and ≈3 % of the cycles
-lost to the state machine's loop control (Section 5.1).
+MULT and ADD latency 3 and a minimal PE latency of 4 (Table 4), ≈3 % of the cycles
+lost to the state machine's loop control (Section 5.1), the 12,608 bits of on-chip memory
+the design uses (Table 5) and a power model calibrated to the 1.3 W of Section 5.1.
 """
 from __future__ import annotations
 
@@ -76,6 +77,45 @@ class TimingParams:
         return max(self.pe_min_latency, self.mult_latency + self.add_latency)
 
 
+#: on-chip memory bits of the paper's design (Table 5: 9216 in the 4 PEs + 3392 in SM + EMC)
+PAPER_ONCHIP_BITS = 12608
+
+
+@dataclass(frozen=True)
+class PowerParams:
+    """The accelerator's power model: P = static + e_FLOP · FLOP/s + e_byte · external B/s.
+
+    The paper gives one figure, 1.3 W for the whole design at 70 MHz with 4 PEs (Section 5.1,
+    PowerPlay with probabilistic signal activities), so only one field can be calibrated on
+    it; the two energies are physical estimates and ``static_w`` is the rest (see
+    :func:`ekf_fpga_slam.accelerator.power.calibrate_static`).
+
+    :ivar static_w: power drawn whether or not the PEs work [W]: calibrated so that the model
+        gives 1.3 W at the paper's operating point (70 MHz, 4 PEs, 1800 features, busy),
+        0.823 W with the two energies below
+    :ivar flop_j: energy of one useful float32 FLOP on the FPGA [J]: Horowitz (ISSCC 2014,
+        45 nm): add 0.9 pJ, multiply 3.7 pJ, i.e. 2.3 pJ per FLOP of a multiply-add pair;
+        × 3.6 to 90 nm at 1.2 V (C·V²: 2 × (1.2 / 0.9)²); × 14 for an FPGA against an ASIC
+        (Kuon and Rose, 2007, dynamic power): 116 pJ
+    :ivar byte_j: energy of one byte moved to or from the external SRAM banks [J]: the FPGA's
+        data pins switching a 10 pF board load at 3.3 V, half of them toggling per
+        transfer: 8 × 0.5 × 10 pF × (3.3 V)² = 436 pJ (address and control pins not counted;
+        load and voltage are assumptions, the RC250's are not published in the paper)
+    """
+
+    static_w: float = 0.823
+    flop_j: float = 116e-12
+    byte_j: float = 436e-12
+
+    def __post_init__(self) -> None:
+        """Validate every field."""
+        for name in ('static_w', 'flop_j', 'byte_j'):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int | float) \
+                    or not (math.isfinite(float(value)) and float(value) >= 0.0):
+                raise ConfigError(f'{name} must be a finite number >= 0, not {value!r}')
+
+
 @dataclass(frozen=True)
 class AcceleratorConfig:
     """What the emulated accelerator is built from.
@@ -92,6 +132,9 @@ class AcceleratorConfig:
     :ivar rate_hz: the EKF iteration rate the real-time margin is measured against
     :ivar bank_words: capacity of each bank in words; 0 = exactly what ``capacity`` needs
     :ivar timing: latencies and overheads of the cycle model
+    :ivar power: the power model
+    :ivar onchip_bits: on-chip memory for the state machine's registers and the PE buffers
+        [bits] (the paper's Table 5: 12,608 in use)
     """
 
     pes: int = 4
@@ -105,6 +148,8 @@ class AcceleratorConfig:
     rate_hz: float = 14.0
     bank_words: int = 0
     timing: TimingParams = TimingParams()
+    power: PowerParams = PowerParams()
+    onchip_bits: int = PAPER_ONCHIP_BITS
 
     def __post_init__(self) -> None:
         """Validate every field; a ConfigError names the field."""
@@ -126,6 +171,9 @@ class AcceleratorConfig:
                               f'not {self.precision!r}')
         if not isinstance(self.timing, TimingParams):
             raise ConfigError(f'timing must be a TimingParams, not {self.timing!r}')
+        if not isinstance(self.power, PowerParams):
+            raise ConfigError(f'power must be a PowerParams, not {self.power!r}')
+        _check_int('onchip_bits', self.onchip_bits, 1)
 
     @property
     def dtype(self) -> np.dtype[Any]:

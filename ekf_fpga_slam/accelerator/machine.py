@@ -41,7 +41,7 @@ from ekf_fpga_slam.accelerator.schedule import (
     update_schedule,
 )
 from ekf_fpga_slam.accelerator.store import BankedStore, FloatArray, idx
-from ekf_fpga_slam.accelerator.timing import OpReport, time_schedule
+from ekf_fpga_slam.accelerator.timing import OpReport, time_schedule, with_readback
 from ekf_fpga_slam.errors import (
     CapacityError,
     CheckpointError,
@@ -268,18 +268,33 @@ class Accelerator:
         :return: mu_f (k, 2), Sigma_vf (k or 0, 3, 2), Sigma_ff (k or 0, 2, 2), the report
         :raises StateError: if an index is out of range
         """
+        _, _, mu_f, vf, ff, rep = self.read_back(features, marginals)
+        return mu_f, vf, ff, rep
+
+    def read_back(self, features: tuple[int, ...], marginals: bool) -> tuple[
+            Array, Array, Array, Array, Array, OpReport]:
+        """Read what a reply carries, with one read schedule: μ_v, Σ_vv and the features'.
+
+        :param features: feature indices
+        :param marginals: also read Σ_vfi and Σ_fifi
+        :return: mu_v (3,), Sigma_vv (3, 3), mu_f (k, 2), Sigma_vf (k or 0, 3, 2),
+            Sigma_ff (k or 0, 2, 2), the read schedule's report
+        :raises StateError: if an index is out of range
+        """
         k = len(features)
         sched = read_schedule(self.store.dim, features, marginals)
         values = self.backend.read(self.store, sched)
         rep = time_schedule(sched, self.config)
+        mu_v = values[0][:, 0].astype(np.float64)
+        Svv = values[1].astype(np.float64)
         if k == 0:
-            return np.zeros((0, 2)), np.zeros((0, 3, 2)), np.zeros((0, 2, 2)), rep
+            return mu_v, Svv, np.zeros((0, 2)), np.zeros((0, 3, 2)), np.zeros((0, 2, 2)), rep
         mu_f = values[2][:, 0].reshape(k, S_DIM).astype(np.float64)
         if not marginals:
-            return mu_f, np.zeros((0, 3, 2)), np.zeros((0, 2, 2)), rep
+            return mu_v, Svv, mu_f, np.zeros((0, 3, 2)), np.zeros((0, 2, 2)), rep
         vf = values[3].astype(np.float64).reshape(R_DIM, k, S_DIM).transpose(1, 0, 2)
         ff = values[4][:, 0].reshape(k, S_DIM, S_DIM).astype(np.float64)
-        return mu_f, np.ascontiguousarray(vf), ff, rep
+        return mu_v, Svv, mu_f, np.ascontiguousarray(vf), ff, rep
 
     def covariance(self) -> Array:
         """Return a float64 copy of the active Σ (tests and small maps only: O(m²)).
@@ -609,9 +624,17 @@ class Accelerator:
 
     def _reply(self, request: Request, status: Status, error: str,
                result: OpResult | None = None) -> Reply:
-        mu_v, Svv = self.pose()
         read: tuple[int, ...] = request.read if result is not None else ()
-        mu_f, vf, ff, _ = self.landmark_blocks(read, request.marginals)
+        mu_v, Svv, mu_f, vf, ff, readback = self.read_back(read, request.marginals)
+        report = readback
+        if result is not None:          # the reply's read-back is part of the op's work
+            report = with_readback(result.report, readback, self.config.clock_hz)
+            if self.last_report is result.report:
+                self.last_report = report
+            if self.last_predict is result.report:
+                self.last_predict = report
+            if self.last_update is result.report:
+                self.last_update = report
         ours = request.epoch == self._epoch
         return Reply(
             seq=request.seq, epoch=request.epoch, accel_epoch=self._accel_epoch,
@@ -619,8 +642,7 @@ class Accelerator:
             Sigma_vv=Svv, read=read, ids=tuple(int(self.ids[i]) for i in read),
             mu_f=mu_f, Sigma_vf=vf, Sigma_ff=ff,
             new_index=result.new_index if result is not None else -1,
-            cycles=result.report.cycles if result is not None else 0,
-            emulated_s=result.report.time_s if result is not None else 0.0,
+            cycles=report.cycles, emulated_s=report.time_s,
             last_applied=self._last if ours else 0,
             checkpoint_seq=self._checkpoint_seq if ours else 0,
             map_generation=self._generation)

@@ -2,18 +2,31 @@
 
 Everything here is read off the timing model's reports of the schedules the accelerator
 runs (FLOPs per equation, bytes per bank, cycles); the paper's closed forms are printed
-beside them only for comparison. Writes ``paper.md`` and PNG figures (matplotlib, Agg).
+beside them only for comparison. Table 6 and Fig. 5 apply the power model
+(:mod:`ekf_fpga_slam.accelerator.power`) to the same reports; the Pentium M and ARM9 columns
+are the paper's own figures, and the host backend's row is measured here (CPU time of one
+iteration) with an assumed CPU power. Writes ``paper.md`` and PNG figures (matplotlib, Agg).
 """
 from __future__ import annotations
 
 import argparse
 import math
-from dataclasses import replace
+import os
+import time
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
 from ekf_fpga_slam.accelerator.config import R_DIM, AcceleratorConfig, TimingParams
+from ekf_fpga_slam.accelerator.power import (
+    PAPER_FEATURES,
+    PAPER_POWER_W,
+    PAPER_RATE_HZ,
+    TABLE6,
+    Energy,
+    iteration_energy,
+)
 from ekf_fpga_slam.accelerator.schedule import Schedule, update_schedule
 from ekf_fpga_slam.accelerator.timing import (
     OpReport,
@@ -31,6 +44,13 @@ TABLE2: dict[str, tuple[int, int, int]] = {
 TABLE2_N = (1, 10, 100, 1000, 1800)
 EQ17_N = (500, 1000, 1500)
 EQ17_J = (1, 8, 16)
+#: assumed power of one CPU core of this machine [W], for the host backend's row of Table 6:
+#: an AMD EPYC 7003 (Milan, family 25 model 1, as lscpu reports it under KVM; the exact part
+#: is not exposed) taken as a 280 W, 64-core package, shared equally by its cores. An
+#: assumption, not a measurement
+HOST_CORE_W = 280.0 / 64
+#: the host backend's search for its largest map at 14 Hz stops here
+HOST_LIMIT = 16000
 
 
 def flops_at(n: int, config: AcceleratorConfig) -> dict[str, int]:
@@ -89,6 +109,125 @@ def eq17_bytes(n: int, j: int, s: int = 2, word: int = 4) -> float:
     """
     m = R_DIM + s * n
     return (m * m * s / j + m * s + 2 * m * m) * word
+
+
+@dataclass(frozen=True)
+class HostRow:
+    """The host backend's row of Table 6, measured on this machine.
+
+    :ivar max_features: largest n whose median CPU time per iteration fits 1/14 s
+    :ivar cpu_s: median CPU seconds of one iteration per measured n
+    :ivar package_w: the CPU power assumed for this machine's cores [W]
+    :ivar core_w: the power assumed per core [W]
+    :ivar note: why the search stopped early ('' if it did not)
+    """
+
+    max_features: int
+    cpu_s: dict[int, float]
+    package_w: float
+    core_w: float
+    note: str
+
+    @property
+    def mw_per_feature(self) -> float:
+        """Package power over the largest map [mW]."""
+        return 1e3 * self.package_w / self.max_features if self.max_features else math.inf
+
+    def energy_j(self, n: int) -> float:
+        """Energy of one iteration at a measured n: its CPU seconds × the power per core.
+
+        :param n: a measured n
+        :return: joules
+        """
+        return self.cpu_s[n] * self.core_w
+
+
+def measure_host(package_w: float | None = None, limit: int = HOST_LIMIT,
+                 grid: tuple[int, ...] = (500, 1800), repeats: int = 5,
+                 tolerance: float = 0.02) -> HostRow:
+    """Measure the host backend's CPU time per iteration and its largest map at 14 Hz.
+
+    One iteration is the benchmark's; the largest map is found by bisection on the median
+    CPU time of one iteration against 1/14 s. CPU time is the process's (every thread), so
+    a backend that works on two cores is charged for both.
+
+    :param package_w: assumed CPU power [W] (default: HOST_CORE_W × the CPUs of this machine)
+    :param limit: the largest n searched
+    :param grid: n always measured (the table shows their energy per iteration)
+    :param repeats: iterations per measured n
+    :param tolerance: relative bisection tolerance
+    :return: the row
+    """
+    from ekf_fpga_slam.bench import IterationBench, Search
+
+    cores = os.cpu_count() or 1
+    power = HOST_CORE_W * cores if package_w is None else float(package_w)
+    bench = IterationBench('host', max(limit, *grid))
+
+    def cpu_iteration() -> float:
+        t0 = time.process_time()
+        bench.iteration()
+        return time.process_time() - t0
+
+    def measure(n: int, reps: int) -> float:
+        bench.resize(n)
+        cpu_iteration()
+        return float(np.median([cpu_iteration() for _ in range(reps)]))
+
+    search = Search(measure, 1.0 / PAPER_RATE_HZ, limit)
+    for n in grid:
+        search.time_at(n, repeats)
+    best, note = search.max_features(tolerance, repeats)
+    return HostRow(best, dict(sorted(search.times.items())), power, power / cores, note)
+
+
+def _table6(base: AcceleratorConfig, host: HostRow | None) -> tuple[list[str], dict[
+        str, tuple[float, int, float]]]:
+    n_emu = max_features_at_rate(base, PAPER_RATE_HZ)
+    at_paper: Energy = iteration_energy(PAPER_FEATURES, base)
+    at_emu: Energy = iteration_energy(n_emu, base)
+    rows: dict[str, tuple[float, int, float]] = dict(TABLE6)
+    rows['FPGA, emulator + power model at 1800'] = (at_paper.power_w, PAPER_FEATURES,
+                                                    at_paper.mw_per_feature)
+    rows['FPGA, emulator + power model at its own maximum'] = (at_emu.power_w, n_emu,
+                                                               at_emu.mw_per_feature)
+    if host is not None:
+        rows['this machine, host backend (assumed power)'] = (
+            host.package_w, host.max_features, host.mw_per_feature)
+    md = ['| device | device power [W] | max features at 14 Hz | power per feature [mW] |',
+          '|---|---|---|---|']
+    for name, (w, n, mw) in rows.items():
+        src = ' (paper)' if name in TABLE6 else ''
+        md.append(f'| {name}{src} | {w:.3f} | {n} | {mw:.3f} |')
+    pw = at_paper.power_w
+    mw = at_paper.mw_per_feature
+    md += ['', f'At the paper\'s operating point (70 MHz, 4 PEs, {PAPER_FEATURES} features, '
+           f'{PAPER_RATE_HZ:g} Hz) the model gives {pw:.3f} W '
+           f'({100 * (pw / PAPER_POWER_W - 1):+.2f} % against {PAPER_POWER_W} W) and '
+           f'{mw:.3f} mW per feature '
+           f'({100 * (mw / TABLE6["FPGA"][2] - 1):+.1f} % against the table\'s rounded 0.7; '
+           f'{PAPER_POWER_W} W / {PAPER_FEATURES} = {1e3 * PAPER_POWER_W / PAPER_FEATURES:.3f}). '
+           f'One iteration there takes {at_paper.time_s * 1e3:.1f} ms, so it runs back to back: '
+           f'{at_paper.energy_j * 1e3:.1f} mJ per iteration = {at_paper.static_j * 1e3:.1f} '
+           f'static + {at_paper.flop_j * 1e3:.1f} FLOPs + {at_paper.byte_j * 1e3:.1f} external '
+           'bytes. Energy per feature against the processors: '
+           f'{100 * mw / TABLE6["Pentium M 1.6 GHz"][2]:.2f} % of the Pentium M, '
+           f'{100 * mw / TABLE6["ARM920T 200 MHz"][2]:.1f} % of the ARM9 (paper: 1.3 % and '
+           '12.3 %).', '',
+           'The paper gives only the total 1.3 W (PowerPlay, Section 5.1). The energies per '
+           'FLOP and per external byte are physical estimates with their sources in '
+           '`PowerParams`; the static power is what is left of 1.3 W at the operating point '
+           '(`power.calibrate_static`).', '']
+    if host is not None:
+        md += ['Host backend: median CPU time of one iteration (all threads of the process) '
+               + ', '.join(f'n = {n}: {t * 1e3:.2f} ms' for n, t in host.cpu_s.items())
+               + f'. Its power is an assumption: {host.core_w:.2f} W per core '
+               f'(a 280 W, 64-core EPYC 7003 package shared by its cores) × '
+               f'{round(host.package_w / host.core_w)} cores = {host.package_w:.2f} W; '
+               f'energy per iteration at n = 1800: {host.energy_j(1800) * 1e3:.2f} mJ '
+               f'(emulated FPGA: {iteration_energy(1800, base).energy_j * 1e3:.1f} mJ).'
+               + (f' Search note: {host.note}.' if host.note else ''), '']
+    return md, rows
 
 
 def _poly(c: tuple[int, int, int]) -> str:
@@ -254,6 +393,28 @@ def cli_paper(args: argparse.Namespace) -> int:
            f'is {eq17_bytes(1800, 8) * 14 / 1e9:.2f} GB/s, more than 4 banks × 70 MHz × 4 B '
            '= 1.12 GB/s, and even than 4 × 400 MB/s = 1.6 GB/s. The model is not tuned '
            'to reach the paper\'s figure.', '']
+    # -- Table 6 / Fig. 5: power ---------------------------------------------------------------
+    host = None if args.no_host else measure_host(args.host_package_w)
+    t6, rows = _table6(base, host)
+    md += ['## Table 6 / Fig. 5: power and power per feature', '', *t6]
+    names = list(rows)
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 4.5))
+    ypos = np.arange(len(names))
+    ax1.barh(ypos, [rows[k][1] for k in names], color='tab:blue')
+    ax1.set_yticks(ypos, names, fontsize=7)
+    ax1.invert_yaxis()
+    ax1.set_xscale('log')
+    ax1.set_xlabel('max features at 14 Hz')
+    ax2.barh(ypos, [rows[k][2] for k in names], color='tab:orange')
+    ax2.set_yticks(ypos, [f'{rows[k][0]:.2f} W' for k in names], fontsize=7)
+    ax2.invert_yaxis()
+    ax2.set_xscale('log')
+    ax2.set_xlabel('power per feature [mW] (label: device power)')
+    fig.suptitle('Fig. 5 (paper + emulator): maximum features and power')
+    fig.tight_layout()
+    fig.savefig(out / 'fig5_power.png', dpi=120)
+    plt.close(fig)
+
     (out / 'paper.md').write_text('\n'.join(md) + '\n', encoding='utf-8')
     print('\n'.join(md))
     return 0

@@ -6,6 +6,13 @@ the configured precision (no fused multiply-add). It executes the three operatio
 Table 3 on a block of 1 × M of A, M × j of B and 1 × j of C; columns of a block narrower
 than j are filled with dummy data and their results rejected.
 
+Its issue cycles are counted here by a scoreboard, independently of the timing model's
+closed form: the PE issues one MULT per cycle, in order, for each (row k, column) of the
+block, dummy columns included; the product's ADD starts L_mult cycles later and needs the
+accumulator's previous value, which the ADD unit delivers L_add cycles after its own start
+(a value loaded from C, or a row-0 product of code 00, is there when the product is). An
+issue that would read an accumulator too early stalls the stream.
+
 :func:`execute` runs a whole :class:`~ekf_fpga_slam.accelerator.schedule.Schedule` this way:
 blocks dealt round-robin to P PEs, every word read from and written to the
 :class:`~ekf_fpga_slam.accelerator.store.BankedStore` one at a time (so the store counts
@@ -33,7 +40,6 @@ from ekf_fpga_slam.accelerator.schedule import (
     update_schedule,
 )
 from ekf_fpga_slam.accelerator.store import BankedStore, FloatArray, Ref
-from ekf_fpga_slam.accelerator.timing import block_slots
 from ekf_fpga_slam.errors import StateError
 from ekf_fpga_slam.protocol import Augment, Delete, Operation, Predict, Read, Reset, Update
 
@@ -45,14 +51,17 @@ class ProcessingElement:
 
     :param buffer: j, words of the on-chip buffer
     :param dtype: the precision every unit rounds to
-    :param add_latency: ADD pipeline depth (bubbles when j is smaller)
+    :param add_latency: ADD pipeline depth (stalls when j is smaller)
+    :param mult_latency: MULT pipeline depth
     """
 
-    def __init__(self, buffer: int, dtype: np.dtype[Any], add_latency: int = 3) -> None:
+    def __init__(self, buffer: int, dtype: np.dtype[Any], add_latency: int = 3,
+                 mult_latency: int = 3) -> None:
         """Create an idle PE."""
         self.j = int(buffer)
         self.dtype = np.dtype(dtype)
         self.add_latency = int(add_latency)
+        self.mult_latency = int(mult_latency)
         self.buffer: list[Word] = [self.dtype.type(0)] * self.j
         self.blocks = 0
         self.slots = 0
@@ -100,19 +109,26 @@ class ProcessingElement:
         dummy = [zero] * (self.j - w)
         if c is not None:
             self.buffer = [self.dtype.type(x) for x in c] + dummy
+        lm, la = self.mult_latency, self.add_latency
+        ready = [0] * self.j            # cycle (from the block's start) each accumulator holds
+        t = 0                           # its current value; t: next MULT issue cycle
         for k in range(M):
             a = a_row[k]
             row = list(b_block[k]) + dummy
             for col in range(self.j):
+                t = max(t, ready[col] - lm)              # stall until the ADD can read it
                 p = self.mult(a, row[col])
                 self.mults += 1
                 if code == '00' and k == 0:
                     self.buffer[col] = p
+                    ready[col] = t + lm
                 else:
                     self.buffer[col] = self.add(self.buffer[col], p, subtract=code == '11')
                     self.adds += 1
+                    ready[col] = t + lm + la
+                t += 1
         self.blocks += 1
-        self.slots += block_slots(M, code, self.j, self.add_latency)
+        self.slots += t
         return self.buffer[:w]
 
 
@@ -170,7 +186,8 @@ def execute(schedule: Schedule, store: BankedStore, chip: dict[str, FloatArray],
     busy: list[int] = []
     for op in schedule.steps:
         if isinstance(op, MatOp):
-            pes = [ProcessingElement(j, dtype, config.timing.add_latency) for _ in range(P)]
+            pes = [ProcessingElement(j, dtype, config.timing.add_latency,
+                                     config.timing.mult_latency) for _ in range(P)]
             p, M, q = op.p, op.inner, op.q
             nb = math.ceil(q / j)
             out = np.zeros((p, q), dtype=dtype)

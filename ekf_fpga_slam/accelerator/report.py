@@ -1,7 +1,9 @@
 """`ekf-fpga-slam accel-report`: the emulated accelerator's figures for one EKF iteration.
 
-Built from the timing model on the schedule for N features (one prediction + one update);
-no N-sized covariance is allocated.
+Built from the timing model on the schedule for N features (one prediction + one update,
+each with its reply's read-back of μ_v and Σ_vv); no N-sized covariance is allocated. The
+power model turns the same report into energy per iteration and power per feature, and the
+on-chip registers of the schedules are checked against the configured on-chip memory.
 """
 from __future__ import annotations
 
@@ -9,8 +11,14 @@ import argparse
 import json
 
 from ekf_fpga_slam.accelerator.config import R_DIM, AcceleratorConfig
+from ekf_fpga_slam.accelerator.power import report_energy
 from ekf_fpga_slam.accelerator.schedule import EQ_KEYS
-from ekf_fpga_slam.accelerator.timing import iteration_report, max_features_at_rate
+from ekf_fpga_slam.accelerator.timing import (
+    iteration_report,
+    max_features_at_rate,
+    max_features_onchip,
+    onchip_bits_needed,
+)
 
 #: the equations of Table 2, in the paper's row order
 TABLE2_KEYS = ('2', '3', '4', '10', '11', '12', '5', '6')
@@ -24,10 +32,13 @@ def accel_report(features: int, config: AcceleratorConfig, state_size: int = 2) 
     :param config: PEs, buffer, banks, clock, schedule and rate
     :param state_size: feature state size s
     :return: the report (features, state_dim, flops, bank_bytes, bandwidth_bytes_per_s,
-        cycles, time_s, max_features_at_rate, …)
+        cycles, time_s, max_features_at_rate, energy_per_iteration_j, power_w,
+        mw_per_feature, onchip_bits_needed, onchip_bits, max_features_onchip, …)
     :raises ConfigError: if features < 0
     """
     rep = iteration_report(features, config, state_size)
+    energy = report_energy(rep, features, config)
+    onchip = onchip_bits_needed(max(features, 1), config, state_size)
     total_bytes = rep.read_bytes + rep.write_bytes
     flops = {k: rep.flops[k] for k in EQ_KEYS}
     flops['total'] = rep.total_flops
@@ -56,6 +67,11 @@ def accel_report(features: int, config: AcceleratorConfig, state_size: int = 2) 
         'sustained_flops_per_s': rep.total_flops / rep.time_s if rep.time_s else 0.0,
         'real_time_margin_s': budget - rep.time_s,
         'max_features_at_rate': max_features_at_rate(config, config.rate_hz, state_size),
+        **energy.to_dict(),
+        'onchip_bits_needed': onchip,
+        'onchip_bits': config.onchip_bits,
+        'onchip_fits': onchip <= config.onchip_bits,
+        'max_features_onchip': max_features_onchip(config, state_size),
     }
 
 
@@ -74,7 +90,12 @@ def _table(rep: dict[str, object]) -> str:
     lines += [f"bandwidth {float(str(rep['bandwidth_bytes_per_s'])) / 1e6:.1f} MB/s "
               f"at {rep['rate_hz']} Hz",
               f"cycles {rep['cycles']}  time {float(str(rep['time_s'])) * 1e3:.3f} ms",
-              f"max features at {rep['rate_hz']} Hz: {rep['max_features_at_rate']}"]
+              f"max features at {rep['rate_hz']} Hz: {rep['max_features_at_rate']}",
+              f"energy {float(str(rep['energy_per_iteration_j'])) * 1e3:.3f} mJ per iteration, "
+              f"{float(str(rep['power_w'])):.3f} W, "
+              f"{float(str(rep['mw_per_feature'])):.3f} mW per feature",
+              f"on-chip registers {rep['onchip_bits_needed']} of {rep['onchip_bits']} bits; "
+              f"largest map that fits: {rep['max_features_onchip']} features"]
     return '\n'.join(lines)
 
 

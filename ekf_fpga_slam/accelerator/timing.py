@@ -4,9 +4,10 @@ Computed from the schedule alone (dimensions and index arrays, never the data), 
 the functional model. The cycle model of one matrix operation (paper, Sections 4.1 and 5.1):
 
 - each PE issues one MULT and one ADD per cycle (2 FLOP/cycle); a block of 1×M of A and
-  M×j of B occupies its PE for M·max(j, L_add) cycles: the j accumulators of the block
-  interleave to hide the ADD latency, and the PE's control always streams j columns (a
-  narrower block is filled with dummy data, whose results are rejected);
+  M×j of B occupies its PE for about M·max(j, L_add) cycles (exactly: :func:`block_slots`):
+  the j accumulators of the block interleave to hide the ADD latency, and the PE's control
+  always streams j columns (a narrower block is filled with dummy data, whose results are
+  rejected);
 - blocks are dealt round-robin, so the PE array needs ⌈blocks / P⌉ · M · max(j, L_add);
 - each bank moves one word per cycle, so the operation also needs max over banks of the
   words it reads and writes there; the operation takes the larger of the two bounds;
@@ -33,14 +34,16 @@ from typing import Any
 
 import numpy as np
 
-from ekf_fpga_slam.accelerator.config import R_DIM, S_DIM, AcceleratorConfig
+from ekf_fpga_slam.accelerator.config import R_DIM, S_DIM, AcceleratorConfig, PowerParams
 from ekf_fpga_slam.accelerator.schedule import (
     EQ_KEYS,
     MatOp,
     Schedule,
     SmOp,
     Step,
+    augment_schedule,
     predict_schedule,
+    read_schedule,
     update_schedule,
 )
 from ekf_fpga_slam.accelerator.store import (
@@ -140,6 +143,15 @@ class OpReport:
         """Bytes written over all banks."""
         return sum(b.write_bytes for b in self.bank_bytes)
 
+    def energy_j(self, power: PowerParams) -> float:
+        """Energy of the work: static power over its time, FLOPs and external bytes.
+
+        :param power: the power model
+        :return: joules
+        """
+        return (power.static_w * self.time_s + power.flop_j * self.total_flops
+                + power.byte_j * (self.read_bytes + self.write_bytes))
+
     def to_dict(self) -> dict[str, object]:
         """Return the report as JSON-ready values.
 
@@ -190,14 +202,19 @@ class OpReport:
 def block_slots(inner: int, code: str, j: int, add_latency: int) -> int:
     """Cycles one PE is busy with one block (1×M of A, M×j of B).
 
+    A row k of the block waits for row k − 1's sums (L_add after their ADD started) when it
+    accumulates onto them: rows 1 … M−1 for codes 10 and 11 (row 0 adds onto C), rows
+    2 … M−1 for code 00 (row 0's products are written, row 1 adds onto them when they
+    arrive). Such a row takes max(j, L_add) issue cycles, the others j.
+
     :param inner: inner dimension M
     :param code: Table 3 code
     :param j: PE buffer size
     :param add_latency: ADD pipeline depth
-    :return: issue cycles, bubbles included when j < L_add
+    :return: issue cycles, stalls included when j < L_add
     """
-    accumulates = inner > 1 or code != '00'
-    return inner * (max(j, add_latency) if accumulates else j)
+    waiting = max(inner - (2 if code == '00' else 1), 0)
+    return (inner - waiting) * j + waiting * max(j, add_latency)
 
 
 def matop_words(op: MatOp, bank_map: BankMap) -> tuple[IntArray, IntArray]:
@@ -397,11 +414,24 @@ def _time_schedule(schedule: Schedule, config: AcceleratorConfig) -> OpReport:
                     tuple(steps))
 
 
+def with_readback(report: OpReport, readback: OpReport, clock_hz: float) -> OpReport:
+    """Add the reply's read-back (a read schedule's report) to an operation's report.
+
+    :param report: the operation's report
+    :param readback: the report of the read schedule that fills its reply
+    :param clock_hz: clock to convert cycles into time
+    :return: the sum, with the operation's kind
+    """
+    return OpReport.combine(report.kind, [report, readback], clock_hz)
+
+
 def iteration_report(n: int, config: AcceleratorConfig, s: int = S_DIM,
                      r: int = R_DIM) -> OpReport:
     """One EKF iteration (a prediction and an update of the last feature) at n features.
 
-    Timing model only: nothing of size n² is allocated.
+    Each operation's reply reads μ_v and Σ_vv back (the read schedule every reply runs);
+    those words are in the cycles as well as in the bytes. Timing model only: nothing of
+    size n² is allocated.
 
     :param n: number of features
     :param config: the accelerator configuration
@@ -413,11 +443,78 @@ def iteration_report(n: int, config: AcceleratorConfig, s: int = S_DIM,
     if n < 0:
         raise ConfigError(f'features must be >= 0, not {n!r}')
     m = r + s * n
-    reports = [time_schedule(predict_schedule(m, config.buffer, r), config)]
+    readback = time_schedule(read_schedule(m, (), False, r, s), config)
+    reports = [time_schedule(predict_schedule(m, config.buffer, r), config), readback]
     if n > 0:
         reports.append(time_schedule(
             update_schedule(m, n - 1, config.buffer, config.schedule, r, s), config))
+        reports.append(readback)
     return OpReport.combine('iteration', reports, config.clock_hz)
+
+
+def register_words(schedule: Schedule) -> dict[str, int]:
+    """Words of every on-chip register a schedule uses (its largest extent in the steps).
+
+    :param schedule: the steps
+    :return: register name → rows × columns it spans
+    """
+    extent: dict[str, tuple[int, int]] = {}
+    for op in schedule.steps:
+        refs = (op.a, op.b, op.c, *op.outs) if isinstance(op, MatOp) else (*op.src, *op.dst)
+        for ref in refs:
+            if ref is None or ref.external or ref.rows.size == 0 or ref.cols.size == 0:
+                continue
+            rows, cols = int(ref.rows.max()) + 1, int(ref.cols.max()) + 1
+            old = extent.get(ref.space, (0, 0))
+            extent[ref.space] = (max(old[0], rows), max(old[1], cols))
+    return {name: p * q for name, (p, q) in extent.items()}
+
+
+def onchip_bits_needed(n: int, config: AcceleratorConfig, s: int = S_DIM,
+                       r: int = R_DIM) -> int:
+    """On-chip bits the registers of the largest schedule at n features need, PE buffers in.
+
+    The update's Y = HΣ̄ and B = S⁻¹W'ᵀ (s × m words each) dominate; the augmentation's
+    L (s × m) is the other O(m) register. Every register of one schedule is counted as
+    live at once, plus the P PE buffers of j words.
+
+    :param n: features (≥ 1; the update needs one)
+    :param config: the configuration (word size, PEs, buffer)
+    :param s: feature state size
+    :param r: robot state size
+    :return: bits
+    :raises ConfigError: if n < 1
+    """
+    if n < 1:
+        raise ConfigError(f'features must be >= 1, not {n!r}')
+    m = r + s * n
+    j = config.buffer
+    words = max(sum(register_words(sc).values()) for sc in (
+        predict_schedule(m, j, r, True), update_schedule(m, n - 1, j, config.schedule, r, s),
+        augment_schedule(m, j, r, s)))
+    return (words + config.pes * j) * 8 * config.word_bytes
+
+
+def max_features_onchip(config: AcceleratorConfig, s: int = S_DIM, r: int = R_DIM) -> int:
+    """Return the largest n whose registers fit the on-chip memory (``onchip_bits``).
+
+    :param config: the configuration
+    :param s: feature state size
+    :param r: robot state size
+    :return: the largest n (0 if not even one feature fits)
+    """
+    if onchip_bits_needed(1, config, s, r) > config.onchip_bits:
+        return 0
+    lo, hi = 1, 2
+    while onchip_bits_needed(hi, config, s, r) <= config.onchip_bits:
+        lo, hi = hi, hi * 2
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if onchip_bits_needed(mid, config, s, r) <= config.onchip_bits:
+            lo = mid
+        else:
+            hi = mid
+    return lo
 
 
 def max_features_at_rate(config: AcceleratorConfig, rate_hz: float, s: int = S_DIM,

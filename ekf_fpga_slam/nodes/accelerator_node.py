@@ -39,6 +39,7 @@ from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
+from ekf_fpga_slam.accelerator.power import energy
 from ekf_fpga_slam.errors import ConfigError, EkfSlamError
 from ekf_fpga_slam.nodes import params
 from ekf_fpga_slam.nodes.common import ManagedNode, autostart, run_node
@@ -384,6 +385,10 @@ class AcceleratorNode(ManagedNode):
             self._iterations += 1
             values = it.values(self.server.rate_hz)
             values['iteration'] = self._iterations
+            values.update(energy(it.n_features, it.emulated_s, int(sum(it.flops.values())),
+                                 int(it.bank_read.sum() + it.bank_written.sum()),
+                                 self.server.rate_hz,
+                                 self.server.accelerator.config.power).to_dict())
             margin = float(values['realtime_margin_s'])  # type: ignore[arg-type]
             level = diag.OK if margin >= 0.0 else diag.WARN
             text = (f'{it.n_features} landmarks, {it.emulated_s * 1e3:.3f} ms emulated, '
