@@ -74,10 +74,10 @@ def test_pe_slots_executed_word_by_word_equal_timing_model(pes, buffer, banks, s
     model's compute cycles, for each schedule of an iteration at m = 71 (> 64, and not a
     multiple of j or of P·j).
 
-    Seen to fail: (a) restoring the old closed form ``inner · max(j, L_add)`` in
-    ``timing.block_slots`` (fails for j = 1, 2 < L_add); (b) ``nblk // P`` instead of
-    ``ceil(nblk / P)`` in ``timing._time_schedule``; (c) letting ``ProcessingElement.run``
-    stream only the block's w real columns (no dummy columns).
+    Seen to fail: (a) restoring the former closed form ``inner · max(j, L_add)`` in
+    ``timing.block_slots`` (for j = 2 < L_add); (b) ``nblk // P`` instead of
+    ``ceil(nblk / P)`` in ``timing._time_schedule``; (c) ``ProcessingElement.run``
+    streaming only the block's w real columns (no dummy columns).
     """
     cfg = AcceleratorConfig(pes=pes, buffer=buffer, banks=banks, schedule=schedule,
                             capacity=40, precision='float64')
@@ -143,9 +143,9 @@ def test_bit_exact_beyond_64_states_and_after_a_deletion(schedule):
     deleted (the last one moves into its slot) and updates of the moved landmark and of its
     neighbours, then a new landmark in the freed slot. Bytes per bank agree too.
 
-    Seen to fail: (a) a bit flipped in the emulate backend's result (``Sigma[5, 7]`` nudged
-    by one ulp after the deletion) and (b) ``delete_schedule`` moving the deleted feature's
-    own rows instead of the last feature's (``order[k:k + s] = idx(k, k + s)``).
+    Seen to fail: (a) ``EmulateBackend.correct`` subtracting the two rank-1 terms of (6)
+    in reverse order (``reversed(range(S_DIM))``: rounding differs at the first update);
+    (b) ``Backend.delete`` skipping its copies (fails at the deletion).
     """
     cfg = AcceleratorConfig(precision='float32', schedule=schedule, capacity=40)
     rng = np.random.default_rng(11)
@@ -189,7 +189,8 @@ def test_reply_read_back_is_in_the_cycles():
     read-backs (prediction and update).
 
     Seen to fail: ``Accelerator._reply`` reporting ``result.report.cycles`` (the read-back
-    left out, as before); ``timing.iteration_report`` without its two read-backs.
+    left out, as before: 146 against 166); ``timing.iteration_report`` without the update's
+    read-back.
     """
     cfg = AcceleratorConfig(capacity=12)
     acc = Accelerator(cfg, MU0, S0, accel_epoch=1)
@@ -241,9 +242,8 @@ def test_onchip_registers_against_table5():
     (H 2×5, R, S, S⁻¹ 2×2, ν, t 2×1: 26 words) and the 4 PE buffers of 8 words, the
     update needs (4m + 58) · 32 bits, so the paper's 12,608 bits hold m ≤ 84: 40 features.
 
-    Seen to fail: ``register_words`` skipping a MatOp's outputs (B and the first Y vanish);
-    ``onchip_bits_needed`` leaving the augmentation out does not change it (the update's
-    registers are the larger), so that break is not detected by design.
+    Seen to fail: ``register_words`` skipping a MatOp's outputs (B vanishes, Y shrinks to
+    the columns S = R + YHᵀ reads: 58 words instead of 146).
     """
     regs = register_words(update_schedule(73, 12, 8))
     assert regs['Y'] == regs['B'] == 2 * 73
@@ -263,8 +263,8 @@ def test_onchip_registers_against_table5():
 def test_accel_report_energy_and_onchip_keys(capsys):
     """accel-report carries energy per iteration, power per feature and the on-chip check.
 
-    Seen to fail: ``report_energy`` given ``rep.read_bytes`` only (energy of the writes
-    dropped).
+    Seen to fail: ``power.report_energy`` given ``rep.read_bytes`` only (the writes' energy
+    dropped: 133 mJ against 156 mJ).
     """
     assert main(['accel-report', '--features', '1800', '--json']) == 0
     rep = json.loads(capsys.readouterr().out)
@@ -288,9 +288,7 @@ def test_power_model_reproduces_table6_at_the_paper_operating_point():
     (1.3 % and 12.3 %, Section 1) within 5 % too; the default static power is the
     calibration's (so a change of the timing model that moves the figures fails here).
 
-    Seen to fail: ``PowerParams.byte_j`` doubled (1.73 W); static energy charged over the
-    busy time only in ``power.energy`` does not change this point (it is busy), but fails
-    ``test_energy_arithmetic``.
+    Seen to fail: ``PowerParams.byte_j`` doubled (1.73 W against 1.3 W).
     """
     e = iteration_energy(PAPER_FEATURES, BASE)
     fpga_w, fpga_n, fpga_mw = TABLE6['FPGA']
@@ -307,7 +305,7 @@ def test_power_model_reproduces_table6_at_the_paper_operating_point():
 def test_energy_arithmetic():
     """Static power over max(t, 1/u), plus FLOPs and bytes, worked out by hand.
 
-    Seen to fail: charging the static power over the busy time t only.
+    Seen to fail: ``power.energy`` charging the static power over the busy time t only.
     """
     p = PowerParams(static_w=0.5, flop_j=1e-10, byte_j=4e-10)
     fits = energy(100, 0.01, 10 ** 6, 10 ** 6, 20.0, p)        # 10 ms of a 50 ms period
@@ -317,9 +315,45 @@ def test_energy_arithmetic():
     late = energy(100, 0.2, 0, 0, 20.0, p)                      # does not fit: back to back
     assert late.period_s == 0.2 and late.power_w == pytest.approx(0.5)
     assert energy(0, 0.0, 0, 0, 1.0, p).mw_per_feature == 0.0
-    with pytest.raises(ConfigError, match='rate_hz must be > 0, not 0.0'):
+    with pytest.raises(ConfigError, match=r'rate_hz must be > 0, not 0\.0'):
         energy(1, 0.0, 0, 0, 0.0, p)
-    with pytest.raises(ConfigError, match='byte_j must be a finite number >= 0, not -1.0'):
+    with pytest.raises(ConfigError, match=r'byte_j must be a finite number >= 0, not -1\.0'):
         PowerParams(byte_j=-1.0)
-    with pytest.raises(ConfigError, match='dynamic power must be <= 1.3 W'):
+    with pytest.raises(ConfigError, match=r'dynamic power must be <= 1\.3 W'):
         calibrate_static(replace(BASE, power=PowerParams(byte_j=1e-6)))
+
+
+def test_iteration_accounting_carries_the_read_backs_and_their_energy():
+    """The accelerator node's per-iteration figures (the offload server sums the replies'
+    cycles and the last reports' bytes; the node applies ``power.energy`` to them) equal the
+    machine's iteration report, read-backs included, and its energy.
+
+    Seen to fail: ``Accelerator._reply`` adding the read-back to the reply's cycles but not
+    to ``last_report`` (the server's bytes then lack both read-backs: 192 bytes short).
+    """
+    from ekf_fpga_slam.nodes.offload_server import OffloadServer
+
+    cfg = AcceleratorConfig(capacity=8)
+    acc = Accelerator(cfg, MU0, S0, accel_epoch=1)
+    server = OffloadServer(acc, cfg.rate_hz)
+    rng = np.random.default_rng(4)
+    for k in range(6):
+        inv = inverse_measurement(MU0, np.array([2.0 + 0.2 * k, 0.4 * k - 1.0]))
+        assert server.handle(Request(k + 1, 1, Augment(k, inv.landmark, inv.Gv, inv.Gz,
+                                                       R_MEAS), stamp_ns=1)).ok
+    mm = motion_model(MU0, 0.4, 0.1, 0.1, 0.05, 0.02)
+    assert server.handle(Request(7, 1, Predict(mm.mu_v, mm.F, mm.Q), read=(2, 3),
+                                 marginals=True, stamp_ns=2)).ok
+    assert server.handle(Request(8, 1, _update(mm.mu_v, acc, 3, rng), stamp_ns=2)).ok
+    server.close_iteration()
+    it = server.take_finished()[-1]
+    rep = acc.iteration_report()
+    assert rep is not None and it.cycles == rep.cycles
+    total = int(it.bank_read.sum() + it.bank_written.sum())
+    assert total == rep.read_bytes + rep.write_bytes
+    assert it.flops == {k: v for k, v in rep.flops.items()}
+    node = energy(it.n_features, it.emulated_s, int(sum(it.flops.values())), total,
+                  cfg.rate_hz, cfg.power)
+    want = iteration_energy(6, cfg)      # same map size; the reads differ: close, not equal
+    assert node.energy_j == pytest.approx(want.energy_j, rel=1e-3)
+    assert node.mw_per_feature == pytest.approx(1e3 * node.energy_j * cfg.rate_hz / 6)

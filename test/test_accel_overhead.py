@@ -36,7 +36,9 @@ CONFIGS = {
 }
 
 #: figures of the timing model before the fast paths existed (m = 203, i.e. n = 100):
-#: (config, schedule, cycles, FLOPs, read bytes per bank, write bytes per bank)
+#: (config, schedule, cycles, FLOPs, read bytes per bank, write bytes per bank); config b's
+#: update (j = 2 < L_add = 3) since counts the ADD stalls of each block exactly
+#: (``timing.block_slots``, checked by executing the schedule in test_accel_checks.py)
 BEFORE = [
     ('a', 'predict', 541, 3099, (608, 620, 620, 588), (1220, 1220, 1220, 1188)),
     ('a', 'update0', 28490, 174227, (44080, 43256, 65980, 65928),
@@ -47,7 +49,7 @@ BEFORE = [
     ('a', 'delete', 406, 0, (776, 812, 836, 800), (828, 788, 788, 820)),
     ('a', 'read', 14, 0, (56, 44, 52, 40), (0, 0, 0, 0)),
     ('a', 'reset', 6, 0, (0, 0, 0, 0), (24, 12, 12, 0)),
-    ('b', 'update99', 65951, 170573, (169716, 168892), (84048, 83228)),
+    ('b', 'update99', 65668, 170573, (169716, 168892), (84048, 83228)),
     ('b', 'delete', 808, 0, (1616, 1608), (1616, 1608)),
     ('c', 'predict', 2248, 3099, (896, 1024, 1112, 984, 856),
      (1880, 1984, 2072, 1944, 1816)),

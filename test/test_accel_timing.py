@@ -64,9 +64,10 @@ def test_reuse_schedule_saves_the_36n_of_12():
 def test_eq17_bytes_of_equation_6(n, j):
     """The timing model's bytes of (6) against Eq. (17), to 1e-3.
 
-    Seen to fail: ``a_per_block=False`` on the step Σ −= W'B in ``schedule.py`` (A's rows
-    fetched once: the m²s/j term drops, −10 % at j = 8); ``outs`` of B = S⁻¹W'ᵀ written
-    to Σ's banks as well; and at 1e-3 (not at the former 5 %) counting W' read twice for B.
+    Seen to fail: ``a_per_block=False`` on the step Σ −= W'B in ``schedule.py`` (W' rows
+    fetched once, not once per block: the m²s/j term drops, −50 % at j = 1); and, at 1e-3
+    but not at the former 5 %, ``matop_words`` reading W' twice for B = S⁻¹W'ᵀ (+0.14 % at
+    n = 500, j = 8).
     """
     got = eq6_bytes(n, replace(BASE, buffer=j))
     assert abs(got / eq17_bytes(n, j) - 1.0) < 1e-3
