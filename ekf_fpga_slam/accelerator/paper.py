@@ -401,7 +401,7 @@ def cli_paper(args: argparse.Namespace) -> int:
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 4.5))
     ypos = np.arange(len(names))
     ax1.barh(ypos, [rows[k][1] for k in names], color='tab:blue')
-    ax1.set_yticks(ypos, names, fontsize=7)
+    ax1.set_yticks(ypos, [f'{k} (paper)' if k in TABLE6 else k for k in names], fontsize=7)
     ax1.invert_yaxis()
     ax1.set_xscale('log')
     ax1.set_xlabel('max features at 14 Hz')
