@@ -17,6 +17,11 @@ from ekf_fpga_slam.errors import ModelError
 
 Array = npt.NDArray[np.float64]
 
+#: Robot state size r: the pose (x, y, θ).
+R_DIM = 3
+#: Landmark state size s: (l_x, l_y).
+S_DIM = 2
+
 #: Below this |φ| = |ω·dt| the sinc-like terms use their Taylor series.
 SMALL_ANGLE = 1e-4
 
@@ -37,6 +42,35 @@ def wrap_angles(a: Array) -> Array:
     :return: the equivalent angles in [−π, π)
     """
     return np.asarray((np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi, dtype=np.float64)
+
+
+def se2_compose(a: Array, b: Array) -> Array:
+    """Return a ⊕ b for poses (…, 3): b expressed in a's frame, taken to a's parent frame.
+
+    :param a: poses (…, 3)
+    :param b: poses (…, 3) (broadcast against a)
+    :return: the composed poses (…, 3), angle not wrapped
+    """
+    c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[..., 0] = a[..., 0] + c * b[..., 0] - s * b[..., 1]
+    out[..., 1] = a[..., 1] + s * b[..., 0] + c * b[..., 1]
+    out[..., 2] = a[..., 2] + b[..., 2]
+    return out
+
+
+def se2_inverse(a: Array) -> Array:
+    """Return ⊖a for poses (…, 3), so that a ⊕ ⊖a = 0.
+
+    :param a: poses (…, 3)
+    :return: the inverses (…, 3)
+    """
+    c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
+    out = np.empty(a.shape)
+    out[..., 0] = -c * a[..., 0] - s * a[..., 1]
+    out[..., 1] = s * a[..., 0] - c * a[..., 1]
+    out[..., 2] = -a[..., 2]
+    return out
 
 
 def angle_diff(a: float, b: float) -> float:

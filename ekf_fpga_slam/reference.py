@@ -10,6 +10,8 @@ import numpy as np
 
 from ekf_fpga_slam.errors import NumericalError, StateError
 from ekf_fpga_slam.models import (
+    R_DIM,
+    S_DIM,
     Array,
     SensorPose,
     innovation,
@@ -19,9 +21,6 @@ from ekf_fpga_slam.models import (
     wrap_angle,
 )
 from ekf_fpga_slam.protocol import Augment, Delete, Operation, Predict, Read, Reset, Update
-
-R_DIM = 3
-S_DIM = 2
 
 
 class ReferenceEkf:

@@ -45,6 +45,9 @@ _CODES: dict[str, int] = {v: k for k, v in _DTYPES.items()}
 MAP_DTYPE = np.dtype([('x', '<f4'), ('y', '<f4'), ('z', '<f4'), ('id', '<i4'),
                       ('cov_xx', '<f4'), ('cov_xy', '<f4'), ('cov_yy', '<f4')])
 
+#: What a PointCloud2, ROS or deserialised from a bag, has for :func:`cloud_to_array`.
+_CLOUD_ATTRS = ('width', 'height', 'fields', 'point_step', 'row_step', 'is_bigendian', 'data')
+
 #: The detection cloud's fields (x y z id).
 DETECTION_DTYPE = np.dtype([('x', '<f4'), ('y', '<f4'), ('z', '<f4'), ('id', '<i4')])
 
@@ -58,7 +61,8 @@ def cloud_to_array(msg: PointCloud2, names: Collection[str] | None = None,
     points, ``row_step`` ≥ ``width * point_step`` and ``data`` exactly ``row_step * height``
     bytes long.
 
-    :param msg: the cloud
+    :param msg: the cloud (a ROS message, or a bag's deserialised one: any object with the
+        PointCloud2 fields)
     :param names: read only these fields (others are skipped unchecked); None: all fields
     :param max_points: refuse a cloud with more than this many points (``width * height``)
     :return: one record per point with the cloud's named fields
@@ -68,7 +72,7 @@ def cloud_to_array(msg: PointCloud2, names: Collection[str] | None = None,
         ``row_step`` below ``width * point_step`` or ``data`` not ``row_step * height`` bytes
     :raises FieldError: if ``msg`` is not a PointCloud2
     """
-    if not isinstance(msg, PointCloud2):
+    if not all(hasattr(msg, a) for a in _CLOUD_ATTRS):
         raise FieldError(f'cloud must be a sensor_msgs/msg/PointCloud2, not {type(msg).__name__}')
     n_w, n_h = int(msg.width), int(msg.height)
     n = n_w * n_h
@@ -123,6 +127,49 @@ def cloud_to_array(msg: PointCloud2, names: Collection[str] | None = None,
     return out
 
 
+@dataclass(frozen=True)
+class PackedPoints:
+    """A structured array laid out as a little-endian, dense PointCloud2 row.
+
+    :ivar fields: (name, offset, PointField datatype) per field, count 1 each
+    :ivar point_step: bytes per point
+    :ivar width: number of points
+    :ivar data: the points' bytes (width · point_step)
+    """
+
+    fields: tuple[tuple[str, int, int], ...]
+    point_step: int
+    width: int
+    data: npt.NDArray[np.uint8]
+
+
+def pack_points(points: np.ndarray) -> PackedPoints:
+    """Lay out a structured array as PointCloud2 data, with no per-point Python.
+
+    :param points: 1-D structured array of numeric scalar fields
+    :return: the fields, point step and bytes (little-endian, fields packed in order)
+    :raises FieldError: if it is not a 1-D structured array or a field's type has no
+        PointField datatype
+    """
+    if points.dtype.names is None or points.ndim != 1:
+        raise FieldError(f'points must be a 1-D structured array, not {points.dtype!r} '
+                         f'of shape {points.shape}')
+    le = points.dtype.newbyteorder('<')
+    packed = np.dtype({'names': list(le.names or ()), 'formats': [le[n] for n in le.names or ()]})
+    data = np.empty(points.shape[0], dtype=packed)
+    fields: list[tuple[str, int, int]] = []
+    layout: Mapping[str, tuple[Any, ...]] = packed.fields or {}
+    for name in packed.names or ():
+        code = _CODES.get(packed[name].str[1:])
+        if code is None or packed[name].shape:
+            raise FieldError(f'field {name!r} must be a numeric scalar with a PointField '
+                             f'datatype, not {packed[name]!r}')
+        data[name] = points[name]
+        fields.append((name, int(layout[name][1]), code))
+    return PackedPoints(tuple(fields), packed.itemsize, int(points.shape[0]),
+                        np.frombuffer(data.tobytes(), dtype=np.uint8))
+
+
 def array_to_cloud(points: np.ndarray, stamp_ns: int, frame_id: str) -> PointCloud2:
     """Build an unorganised (height 1) PointCloud2 from a structured array.
 
@@ -132,33 +179,18 @@ def array_to_cloud(points: np.ndarray, stamp_ns: int, frame_id: str) -> PointClo
     :return: the cloud (little-endian, dense)
     :raises FieldError: if a field's type has no PointField datatype
     """
-    if points.dtype.names is None or points.ndim != 1:
-        raise FieldError(f'points must be a 1-D structured array, not {points.dtype!r} '
-                         f'of shape {points.shape}')
-    le = points.dtype.newbyteorder('<')
-    packed = np.dtype({'names': list(le.names or ()), 'formats': [le[n] for n in le.names or ()]})
-    data = np.empty(points.shape[0], dtype=packed)
-    fields: list[PointField] = []
-    layout: Mapping[str, tuple[Any, ...]] = packed.fields or {}
-    for name in packed.names or ():
-        code = _CODES.get(packed[name].str[1:])
-        if code is None or packed[name].shape:
-            raise FieldError(f'field {name!r} must be a numeric scalar with a PointField '
-                             f'datatype, not {packed[name]!r}')
-        data[name] = points[name]
-        fields.append(PointField(name=name, offset=int(layout[name][1]), datatype=code,
-                                 count=1))
+    packed = pack_points(points)
     msg = PointCloud2()
     msg.header.stamp = ns_to_stamp(stamp_ns)
     msg.header.frame_id = frame_id
     msg.height = 1
-    msg.width = int(points.shape[0])
-    msg.fields = fields
+    msg.width = packed.width
+    msg.fields = [PointField(name=n, offset=o, datatype=d, count=1) for n, o, d in packed.fields]
     msg.is_bigendian = False
-    msg.point_step = packed.itemsize
-    msg.row_step = packed.itemsize * msg.width
+    msg.point_step = packed.point_step
+    msg.row_step = packed.point_step * packed.width
     msg.is_dense = True
-    msg.data = array.array('B', data.tobytes())
+    msg.data = array.array('B', packed.data.tobytes())
     return msg
 
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -19,7 +20,7 @@ from geometry_msgs.msg import (
 )
 from nav_msgs.msg import Odometry, Path
 
-from ekf_fpga_slam.models import motion_model, wrap_angle
+from ekf_fpga_slam.models import motion_model, se2_compose, se2_inverse, wrap_angle
 from msg_adapters.errors import FieldError, NonFiniteError, RangeError
 from msg_adapters.stamps import ns_to_stamp, stamp_to_ns
 
@@ -39,19 +40,21 @@ def yaw_to_quaternion(yaw: float) -> Quaternion:
     return Quaternion(x=0.0, y=0.0, z=math.sin(0.5 * yaw), w=math.cos(0.5 * yaw))
 
 
-def quaternion_to_yaw(q: Quaternion) -> float:
+def quaternion_to_yaw(q: Any) -> float:
     """Return the yaw of a quaternion (its rotation about z, REP-103).
 
-    :param q: a quaternion (need not be normalised)
+    Exact for any non-zero quaternion, normalised or not: yaw = atan2(2(wz + xy),
+    w² + x² − y² − z²).
+
+    :param q: an object with ``x``, ``y``, ``z``, ``w`` (a ROS or a bag message's quaternion)
     :return: yaw in [−π, π)
     :raises FieldError: if the quaternion is zero or not finite
     """
-    vals = (q.x, q.y, q.z, q.w)
-    if not all(math.isfinite(v) for v in vals) or not any(vals):
-        raise FieldError(f'orientation must be a finite non-zero quaternion, not {vals!r}')
-    siny = 2.0 * (q.w * q.z + q.x * q.y)
-    cosy = 1.0 - 2.0 * (q.y * q.y + q.z * q.z)
-    return wrap_angle(math.atan2(siny, cosy))
+    x, y, z, w = float(q.x), float(q.y), float(q.z), float(q.w)
+    if not all(math.isfinite(v) for v in (x, y, z, w)) or not any((x, y, z, w)):
+        raise FieldError(f'orientation must be a finite non-zero quaternion, not '
+                         f'{(x, y, z, w)!r}')
+    return wrap_angle(math.atan2(2.0 * (w * z + x * y), w * w + x * x - y * y - z * z))
 
 
 def _pose(x: float, y: float, yaw: float) -> Pose:
@@ -130,6 +133,27 @@ def append_path(path: Path, stamp_ns: int, mu_v: Sequence[float] | Array,
     path.header.stamp = ns_to_stamp(stamp_ns)
 
 
+def path_from_poses(stamp_ns: int, frame_id: str, stamps: Sequence[int] | npt.NDArray[np.int64],
+                    poses: Array) -> Path:
+    """Build a Path of planar poses.
+
+    :param stamp_ns: the path's stamp [ns]
+    :param frame_id: frame of the path and of every pose
+    :param stamps: (n,) pose stamps [ns]
+    :param poses: (n, 3) poses (x, y, yaw)
+    :return: the message
+    :raises FieldError: if the lengths differ
+    """
+    if len(stamps) != len(poses):
+        raise FieldError(f'stamps and poses must have one length, not {len(stamps)} and '
+                         f'{len(poses)}')
+    msg = Path()
+    msg.header.stamp = ns_to_stamp(stamp_ns)
+    msg.header.frame_id = frame_id
+    msg.poses = [pose_stamped(int(s), frame_id, q) for s, q in zip(stamps, poses, strict=True)]
+    return msg
+
+
 def odometry_input(msg: Odometry, max_speed: float = math.inf,
                    max_yaw_rate: float = math.inf) -> tuple[int, float, float]:
     """Read the velocity input of an ``odom`` message.
@@ -161,49 +185,35 @@ def odometry_input(msg: Odometry, max_speed: float = math.inf,
 
 
 def odometry_msg(stamp_ns: int, v: float, omega: float, frame_id: str = 'odom',
-                 child_frame_id: str = 'base_link') -> Odometry:
-    """Build an ``odom`` input message (twist only).
+                 child_frame_id: str = 'base_link', *,
+                 pose: Sequence[float] | Array = (0.0, 0.0, 0.0),
+                 pose_cov: Array | None = None) -> Odometry:
+    """Build an ``nav_msgs/msg/Odometry`` (the ``odom`` input, or a ground-truth sample).
 
     :param stamp_ns: stamp [ns]
-    :param v: linear velocity [m/s]
-    :param omega: angular velocity [rad/s]
-    :param frame_id: odometry frame
-    :param child_frame_id: robot base frame
+    :param v: twist.twist.linear.x [m/s]
+    :param omega: twist.twist.angular.z [rad/s]
+    :param frame_id: the pose's frame
+    :param child_frame_id: robot base frame (the twist's frame)
+    :param pose: the base pose (x, y, yaw) in ``frame_id``
+    :param pose_cov: its 3×3 covariance, or None for zeros
     :return: the message
     """
     msg = Odometry()
     msg.header.stamp = ns_to_stamp(stamp_ns)
     msg.header.frame_id = frame_id
     msg.child_frame_id = child_frame_id
+    msg.pose.pose = _pose(pose[0], pose[1], pose[2])
+    if pose_cov is not None:
+        full = np.zeros((6, 6))
+        full[_IDX] = np.asarray(pose_cov, dtype=np.float64).reshape(3, 3)
+        msg.pose.covariance = full.ravel()
     msg.twist.twist.linear.x = float(v)
     msg.twist.twist.angular.z = float(omega)
-    msg.pose.pose.orientation.w = 1.0
     return msg
 
 
 # -- planar transforms -------------------------------------------------------------------
-def compose(a: Sequence[float] | Array, b: Sequence[float] | Array) -> Array:
-    """Return the planar transform a ∘ b (b expressed in a's frame).
-
-    :param a: (x, y, yaw) of frame B in frame A
-    :param b: (x, y, yaw) of frame C in frame B
-    :return: (x, y, yaw) of frame C in frame A
-    """
-    c, s = math.cos(a[2]), math.sin(a[2])
-    return np.array([a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1],
-                     wrap_angle(float(a[2]) + float(b[2]))])
-
-
-def invert(a: Sequence[float] | Array) -> Array:
-    """Return the inverse of a planar transform.
-
-    :param a: (x, y, yaw) of frame B in frame A
-    :return: (x, y, yaw) of frame A in frame B
-    """
-    c, s = math.cos(a[2]), math.sin(a[2])
-    return np.array([-c * a[0] - s * a[1], s * a[0] - c * a[1], wrap_angle(-float(a[2]))])
-
-
 def map_to_odom(map_base: Sequence[float] | Array, odom_base: Sequence[float] | Array) -> Array:
     """Return the map → odom transform T_map_odom = T_map_base ∘ T_odom_base⁻¹.
 
@@ -211,7 +221,10 @@ def map_to_odom(map_base: Sequence[float] | Array, odom_base: Sequence[float] | 
     :param odom_base: the robot base pose in ``odom`` (dead-reckoned odometry)
     :return: (x, y, yaw) of ``odom`` in ``map``
     """
-    return compose(map_base, invert(odom_base))
+    out = se2_compose(np.asarray(map_base, dtype=np.float64),
+                      se2_inverse(np.asarray(odom_base, dtype=np.float64)))
+    out[2] = wrap_angle(float(out[2]))
+    return out
 
 
 def dead_reckon(odom_base: Array, v: float, omega: float, dt: float) -> Array:

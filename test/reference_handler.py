@@ -16,9 +16,9 @@ from __future__ import annotations
 import numpy as np
 
 from ekf_fpga_slam.errors import EkfSlamError, NumericalError, StateError
-from ekf_fpga_slam.models import wrap_angle
+from ekf_fpga_slam.models import R_DIM, S_DIM, wrap_angle
 from ekf_fpga_slam.protocol import Augment, Reply, Request, Status
-from ekf_fpga_slam.reference import R_DIM, S_DIM, ReferenceEkf
+from ekf_fpga_slam.reference import ReferenceEkf
 
 
 class FastReferenceEkf(ReferenceEkf):

@@ -20,8 +20,7 @@ from scipy.optimize import linear_sum_assignment
 
 from ekf_fpga_slam.bags.bagio import LandmarkMap
 from ekf_fpga_slam.evaluation.evaluate import landmark_metrics
-from ekf_fpga_slam.models import SensorPose, motion_model
-from ekf_fpga_slam.reference import R_DIM, S_DIM
+from ekf_fpga_slam.models import R_DIM, S_DIM, SensorPose, motion_model
 from ekf_fpga_slam.softcore.core import SoftCore, SoftCoreConfig
 
 

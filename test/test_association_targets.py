@@ -16,16 +16,16 @@ from hypothesis import strategies as st
 from reference_handler import ReferenceHandler
 
 from ekf_fpga_slam.errors import ConfigError, StateError
-from ekf_fpga_slam.models import SensorPose, measurement_model, motion_model
-from ekf_fpga_slam.softcore.assoc_bench import association_benchmark, association_seconds
-from ekf_fpga_slam.softcore.core import SoftCore, SoftCoreConfig
-from ekf_fpga_slam.softcore.landmarks import (
-    TentativeSet,
-    compose_jacobians,
-    local_motion,
+from ekf_fpga_slam.models import (
+    SensorPose,
+    measurement_model,
+    motion_model,
     se2_compose,
     se2_inverse,
 )
+from ekf_fpga_slam.softcore.assoc_bench import association_benchmark, association_seconds
+from ekf_fpga_slam.softcore.core import SoftCore, SoftCoreConfig
+from ekf_fpga_slam.softcore.landmarks import TentativeSet, compose_jacobians, local_motion
 
 SENSOR = SensorPose(0.2, -0.1, 0.05)
 

@@ -17,6 +17,7 @@ from ekf_fpga_slam.bags.bagio import (
     PoseSeries,
 )
 from ekf_fpga_slam.errors import BagError
+from msg_adapters import geometry
 
 T0 = 1_700_000_000_000_000_000
 
@@ -52,9 +53,19 @@ def test_pointcloud2_rejects_plain_array() -> None:
         bagio.pointcloud2_msg(T0, 'map', np.zeros(3))
 
 
-def test_quaternion_yaw_roundtrip() -> None:
-    for yaw in (-3.1, -1.0, 0.0, 0.5, 3.1):
-        assert bagio.quaternion_yaw(bagio.yaw_quaternion(yaw)) == pytest.approx(yaw)
+def test_ros_messages_are_written_as_they_are(tmp_path: Path) -> None:
+    """msg_adapters' ROS 2 messages go into a bag unchanged and read back equal."""
+    odom = geometry.odometry_msg(T0, 0.5, -0.25, 'map', pose=(1.0, -2.0, 0.75))
+    path = geometry.path_from_poses(T0, 'map', [T0, T0 + 1], np.array([[0, 0, 0], [1, 2, 3.0]]))
+    assert bagio.msgtype_of(odom) == 'nav_msgs/msg/Odometry'
+    bagio.write_bag(tmp_path / 'b', [('odom', T0, odom), ('slam/path', T0, path)])
+    got = list(bagio.read_bag(tmp_path / 'b'))
+    assert [m.msgtype for m in got] == ['nav_msgs/msg/Odometry', 'nav_msgs/msg/Path']
+    assert got[0].msg.twist.twist.angular.z == -0.25
+    assert geometry.quaternion_to_yaw(got[0].msg.pose.pose.orientation) == pytest.approx(0.75)
+    assert got[1].msg.poses[1].pose.position.y == 2.0
+    with pytest.raises(BagError, match='must be a ROS 2 or typestore message, not int'):
+        bagio.msgtype_of(3)
 
 
 def test_input_bag_roundtrip(tmp_path: Path) -> None:
@@ -124,7 +135,7 @@ def test_errors(tmp_path: Path) -> None:
         bagio.read_params(tmp_path / 'x.yaml')
     with pytest.raises(BagError, match='log time must be >= 0'):
         with bagio.BagWriter(tmp_path / 'c') as w:
-            w.write('odom', -1, bagio.odometry_msg(0, 0.0, 0.0))
+            w.write('odom', -1, geometry.odometry_msg(0, 0.0, 0.0))
 
 
 def test_merge_streams_stable() -> None:

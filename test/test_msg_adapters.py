@@ -12,7 +12,7 @@ from hypothesis.extra import numpy as hnp
 from sensor_msgs.msg import PointCloud2, PointField
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
-from ekf_fpga_slam.models import motion_model
+from ekf_fpga_slam.models import motion_model, se2_compose, se2_inverse
 from ekf_fpga_slam.protocol import (
     Augment,
     Delete,
@@ -366,10 +366,10 @@ def test_pose_with_covariance_round_trip(x: float, y: float, yaw: float) -> None
        arrays(3).map(lambda a: np.clip(a, -100, 100)))
 def test_map_to_odom_composes_back(map_base: np.ndarray, odom_base: np.ndarray) -> None:
     t = geometry.map_to_odom(map_base, odom_base)
-    back = geometry.compose(t, odom_base)
+    back = se2_compose(t, odom_base)
     np.testing.assert_allclose(back[:2], map_base[:2], atol=1e-9)
     assert abs(geometry.wrap_angle(back[2] - map_base[2])) < 1e-9
-    np.testing.assert_allclose(geometry.compose(geometry.invert(odom_base), odom_base),
+    np.testing.assert_allclose(se2_compose(se2_inverse(odom_base), odom_base),
                                [0, 0, 0], atol=1e-9)
 
 
@@ -447,3 +447,22 @@ def test_odom_frame_dead_reckons_held_velocities() -> None:
     np.testing.assert_allclose(f.pose_at(2_000_000_000), [1.0, 0, 0])
     np.testing.assert_allclose(f.pose_at(3_000_000_000), [2.0, 0, 0])
     np.testing.assert_allclose(f.pose_at(4_000_000_000), [2.0, 0, 0.5])
+
+
+@given(st.floats(-math.pi, math.pi), st.floats(1e-3, 1e3), st.floats(-0.2, 0.2))
+def test_quaternion_to_yaw_any_scale(yaw: float, scale: float, tilt: float) -> None:
+    """Yaw of a scaled (not normalised) quaternion, including ones with roll."""
+    q = geometry.yaw_to_quaternion(yaw)
+    q.x, q.y, q.z, q.w = 0.0, 0.0, q.z * scale, q.w * scale
+    assert abs(geometry.wrap_angle(geometry.quaternion_to_yaw(q) - yaw)) < 1e-9
+    # a roll about the x axis after the yaw leaves the yaw unchanged
+    c, s = math.cos(tilt / 2), math.sin(tilt / 2)
+    z, w = math.sin(yaw / 2), math.cos(yaw / 2)
+    q.x, q.y, q.z, q.w = w * s * scale, z * s * scale, z * c * scale, w * c * scale
+    assert abs(geometry.wrap_angle(geometry.quaternion_to_yaw(q) - yaw)) < 1e-9
+
+
+def test_quaternion_to_yaw_unnormalised_known_case() -> None:
+    q = geometry.yaw_to_quaternion(0.0)
+    q.x, q.y, q.z, q.w = 0.0, 0.0, 1.0, 1.0
+    assert geometry.quaternion_to_yaw(q) == pytest.approx(math.pi / 2, abs=1e-15)

@@ -14,11 +14,8 @@ from typing import Any
 import numpy as np
 
 from ekf_fpga_slam.errors import ConfigError
-
-#: robot state size r (x, y, θ)
-R_DIM = 3
-#: feature state size s of the functional model (x, y)
-S_DIM = 2
+from ekf_fpga_slam.models import R_DIM as R_DIM  # re-exported: the state layout
+from ekf_fpga_slam.models import S_DIM as S_DIM
 
 PRECISIONS = ('float32', 'float64')
 SCHEDULES = ('paper', 'reuse')

@@ -43,15 +43,13 @@ from ekf_fpga_slam.accelerator.host_kernels import (
 from ekf_fpga_slam.accelerator.schedule import Schedule, SmOp, has_landmark_noise
 from ekf_fpga_slam.accelerator.store import BankedStore, FloatArray, Ref
 from ekf_fpga_slam.errors import CapacityError, ConfigError, NumericalError, StateError
-from ekf_fpga_slam.models import wrap_angle
+from ekf_fpga_slam.models import R_DIM, S_DIM, wrap_angle
 from ekf_fpga_slam.protocol import Augment, Delete, Operation, Predict, Read, Reset, Update
 
 Array = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
 AnyArray = npt.NDArray[Any]
 
-R_DIM = 3
-S_DIM = 2
 
 
 def _sym(a: Array) -> Array:

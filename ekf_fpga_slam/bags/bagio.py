@@ -1,6 +1,9 @@
 """Bag I/O on rosbags: rosbag2 directories with MCAP storage, bare ``.mcap`` files.
 
-No rclpy: messages are the ``ROS2_JAZZY`` typestore's classes, serialised to CDR by rosbags.
+No rclpy: messages are serialised to CDR by rosbags with the ``ROS2_JAZZY`` typestore. Messages
+are built by :mod:`msg_adapters` (the one place that constructs them; rosbags serialises those
+ROS 2 Python messages as they are), except the two whose arrays rosbags needs as numpy
+(``PointCloud2``, ``DiagnosticArray``), built here from the typestore's classes.
 Three layers, each usable alone:
 
 - raw: :func:`read_bag` yields :class:`BagMessage` (topic, type, log time, message) from a
@@ -16,7 +19,6 @@ from __future__ import annotations
 
 import heapq
 import itertools
-import math
 from collections.abc import Collection, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -33,6 +35,15 @@ from rosbags.typesys.store import Typestore
 
 from ekf_fpga_slam.errors import BagError
 from ekf_fpga_slam.models import wrap_angles
+from msg_adapters.clouds import cloud_to_array, pack_points
+from msg_adapters.errors import FieldError
+from msg_adapters.geometry import (
+    odometry_msg,
+    path_from_poses,
+    pose_from_msg,
+    pose_with_covariance,
+    quaternion_to_yaw,
+)
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -57,9 +68,6 @@ DIAGNOSTIC_ARRAY_T = 'diagnostic_msgs/msg/DiagnosticArray'
 PARAMS_FILE = 'params.yaml'
 
 #: PointField datatype → numpy type letter and size.
-_POINTFIELD_NP: dict[int, str] = {1: 'i1', 2: 'u1', 3: 'i2', 4: 'u2', 5: 'i4', 6: 'u4',
-                                  7: 'f4', 8: 'f8'}
-_NP_POINTFIELD: dict[str, int] = {v: k for k, v in _POINTFIELD_NP.items()}
 
 
 @lru_cache(maxsize=1)
@@ -82,6 +90,22 @@ def msg_class(msgtype: str) -> Any:
         return typestore().types[msgtype]
     except KeyError:
         raise BagError(f'message type must be a ROS 2 Jazzy type, not {msgtype!r}') from None
+
+
+def msgtype_of(msg: Any) -> str:
+    """Return a message's type name, for a typestore message or a ROS 2 Python message.
+
+    :param msg: the message
+    :return: e.g. ``'nav_msgs/msg/Odometry'``
+    :raises BagError: if the object is neither
+    """
+    name = getattr(msg, '__msgtype__', None)
+    if name is not None:
+        return str(name)
+    module = type(msg).__module__.split('.')
+    if len(module) >= 2 and module[1] in ('msg', 'srv', 'action'):
+        return f'{module[0]}/{module[1]}/{type(msg).__name__}'
+    raise BagError(f'message must be a ROS 2 or typestore message, not {type(msg).__name__}')
 
 
 # -- raw reading and writing ---------------------------------------------------------------
@@ -209,7 +233,8 @@ def _read_mcap(p: Path, wanted: set[str] | None) -> Iterator[BagMessage]:
 class BagWriter:
     """Stream messages into a new rosbag2 directory with MCAP storage (zstd chunks).
 
-    Use as a context manager; topics are registered on first use from ``msg.__msgtype__``.
+    Use as a context manager; topics are registered on first use from the message's type
+    (:func:`msgtype_of`).
 
     :param path: the bag directory to create (must not exist)
     :param compress: zstd-compress the MCAP chunks
@@ -250,14 +275,14 @@ class BagWriter:
 
         :param topic: topic name
         :param stamp_ns: log time [ns], ≥ 0
-        :param msg: a typestore message object
+        :param msg: a typestore message or a ROS 2 Python message
         :raises BagError: if the bag is not open or the stamp is negative
         """
         if not self._open:
             raise BagError(f'bag {str(self.path)!r} must be open to write to it')
         if stamp_ns < 0:
             raise BagError(f'log time must be >= 0 ns, not {stamp_ns!r}')
-        msgtype = str(msg.__msgtype__)
+        msgtype = msgtype_of(msg)
         key = (topic, msgtype)
         conn = self._conns.get(key)
         if conn is None:
@@ -381,174 +406,43 @@ def header(stamp_ns: int, frame_id: str) -> Any:
     return msg_class('std_msgs/msg/Header')(stamp=ns_to_time(stamp_ns), frame_id=frame_id)
 
 
-def yaw_quaternion(yaw: float) -> Any:
-    """Build the ``geometry_msgs/msg/Quaternion`` of a rotation by yaw about z.
-
-    :param yaw: [rad]
-    :return: the Quaternion
-    """
-    return msg_class('geometry_msgs/msg/Quaternion')(
-        x=0.0, y=0.0, z=math.sin(0.5 * yaw), w=math.cos(0.5 * yaw))
-
-
-def quaternion_yaw(q: Any) -> float:
-    """Return the yaw of a quaternion (REP-103, z up).
-
-    :param q: object with x, y, z, w
-    :return: yaw [rad] in [−π, π]
-    """
-    x, y, z, w = float(q.x), float(q.y), float(q.z), float(q.w)
-    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-
-
-def _pose(x: float, y: float, yaw: float) -> Any:
-    T = typestore().types
-    return T['geometry_msgs/msg/Pose'](
-        position=T['geometry_msgs/msg/Point'](x=float(x), y=float(y), z=0.0),
-        orientation=yaw_quaternion(float(yaw)))
-
-
-def _cov6(cov3: FloatArray | None) -> npt.NDArray[np.float64]:
-    """Embed a (x, y, yaw) covariance in the 6×6 row-major ROS layout."""
-    out = np.zeros(36, dtype=np.float64)
-    if cov3 is not None:
-        c = np.asarray(cov3, dtype=np.float64).reshape(3, 3)
-        idx = np.array([0, 1, 5])
-        out.reshape(6, 6)[np.ix_(idx, idx)] = c
-    return out
-
-
-def _cov3(cov36: Any) -> FloatArray:
-    c = np.asarray(cov36, dtype=np.float64).reshape(6, 6)
-    idx = np.array([0, 1, 5])
-    return np.asarray(c[np.ix_(idx, idx)], dtype=np.float64)
-
-
-def odometry_msg(stamp_ns: int, v: float, omega: float, *, x: float = 0.0, y: float = 0.0,
-                 yaw: float = 0.0, frame_id: str = 'odom', child_frame_id: str = 'base_link',
-                 pose_cov: FloatArray | None = None) -> Any:
-    """Build a ``nav_msgs/msg/Odometry``.
-
-    :param stamp_ns: stamp [ns]
-    :param v: twist.twist.linear.x [m/s]
-    :param omega: twist.twist.angular.z [rad/s]
-    :param x: pose x [m]
-    :param y: pose y [m]
-    :param yaw: pose yaw [rad]
-    :param frame_id: pose frame
-    :param child_frame_id: twist frame
-    :param pose_cov: (3, 3) covariance of (x, y, yaw), or None for zeros
-    :return: the message
-    """
-    T = typestore().types
-    vec = T['geometry_msgs/msg/Vector3']
-    return T[ODOMETRY_T](
-        header=header(stamp_ns, frame_id), child_frame_id=child_frame_id,
-        pose=T['geometry_msgs/msg/PoseWithCovariance'](pose=_pose(x, y, yaw),
-                                                         covariance=_cov6(pose_cov)),
-        twist=T['geometry_msgs/msg/TwistWithCovariance'](
-            twist=T['geometry_msgs/msg/Twist'](linear=vec(x=float(v), y=0.0, z=0.0),
-                                               angular=vec(x=0.0, y=0.0, z=float(omega))),
-            covariance=np.zeros(36, dtype=np.float64)))
-
-
-def pose_cov_msg(stamp_ns: int, pose: FloatArray, cov: FloatArray,
-                 frame_id: str = 'map') -> Any:
-    """Build a ``geometry_msgs/msg/PoseWithCovarianceStamped`` from (x, y, yaw) and its 3×3 Σ.
-
-    :param stamp_ns: stamp [ns]
-    :param pose: (x, y, yaw)
-    :param cov: (3, 3) covariance
-    :param frame_id: frame
-    :return: the message
-    """
-    T = typestore().types
-    return T[POSE_COV_T](header=header(stamp_ns, frame_id),
-                         pose=T['geometry_msgs/msg/PoseWithCovariance'](
-                             pose=_pose(pose[0], pose[1], pose[2]), covariance=_cov6(cov)))
-
-
-def path_msg(stamp_ns: int, stamps: IntArray, poses: FloatArray, frame_id: str = 'map') -> Any:
-    """Build a ``nav_msgs/msg/Path``.
-
-    :param stamp_ns: the path's stamp [ns]
-    :param stamps: (n,) pose stamps [ns]
-    :param poses: (n, 3) poses (x, y, yaw)
-    :param frame_id: frame
-    :return: the message
-    """
-    T = typestore().types
-    ps = [T['geometry_msgs/msg/PoseStamped'](header=header(int(s), frame_id),
-                                             pose=_pose(p[0], p[1], p[2]))
-          for s, p in zip(stamps, poses, strict=True)]
-    return T[PATH_T](header=header(stamp_ns, frame_id), poses=ps)
-
-
 def pointcloud2_msg(stamp_ns: int, frame_id: str, points: np.ndarray[Any, Any]) -> Any:
-    """Build a ``sensor_msgs/msg/PointCloud2`` from a 1-D numpy structured array.
+    """Build a bag's ``sensor_msgs/msg/PointCloud2`` from a 1-D numpy structured array.
 
-    Each field of the array becomes a PointField (count 1) at its offset; the data is the
-    array's bytes (little-endian), with no per-point Python.
+    The layout is :func:`msg_adapters.clouds.pack_points`'; the message is the typestore's
+    (its ``data`` a numpy array, as rosbags serialises it).
 
     :param stamp_ns: stamp [ns]
     :param frame_id: frame
-    :param points: structured array, fields of int8…float64 (native or little-endian)
+    :param points: structured array, fields of int8…float64
     :return: the message
     :raises BagError: if the array is not a 1-D structured array of supported scalars
     """
-    if points.dtype.names is None or points.ndim != 1:
-        raise BagError(f'points must be a 1-D structured array, not dtype {points.dtype!r} '
-                       f'ndim {points.ndim}')
+    try:
+        packed = pack_points(points)
+    except FieldError as exc:
+        raise BagError(str(exc)) from None
     T = typestore().types
-    fields = []
-    le_descr = []
-    for name in points.dtype.names:
-        ftype, offset = points.dtype.fields[name][:2]
-        code = f'{ftype.kind}{ftype.itemsize}'
-        if ftype.shape or code not in _NP_POINTFIELD:
-            raise BagError(f'field {name!r} must be a scalar int8..float64, not {ftype!r}')
-        fields.append(T['sensor_msgs/msg/PointField'](
-            name=name, offset=int(offset), datatype=_NP_POINTFIELD[code], count=1))
-        le_descr.append((name, '<' + code, int(offset)))
-    le = np.dtype({'names': [d[0] for d in le_descr], 'formats': [d[1] for d in le_descr],
-                   'offsets': [d[2] for d in le_descr], 'itemsize': points.dtype.itemsize})
-    data = np.frombuffer(np.ascontiguousarray(points.astype(le)).tobytes(), dtype=np.uint8)
-    n = int(points.shape[0])
+    fields = [T['sensor_msgs/msg/PointField'](name=n, offset=o, datatype=d, count=1)
+              for n, o, d in packed.fields]
     return T[POINTCLOUD2_T](
-        header=header(stamp_ns, frame_id), height=1, width=n, fields=fields,
-        is_bigendian=False, point_step=points.dtype.itemsize,
-        row_step=points.dtype.itemsize * n, data=data.copy(), is_dense=True)
+        header=header(stamp_ns, frame_id), height=1, width=packed.width, fields=fields,
+        is_bigendian=False, point_step=packed.point_step,
+        row_step=packed.point_step * packed.width, data=packed.data.copy(), is_dense=True)
 
 
 def pointcloud2_array(msg: Any) -> np.ndarray[Any, Any]:
-    """Return a PointCloud2's points as a 1-D structured array (one field per PointField).
+    """Return a bag's PointCloud2 points as a 1-D structured array (one field per PointField).
 
     :param msg: the PointCloud2 message
     :return: structured array of width × height points
-    :raises BagError: if a field's datatype is unknown or the data is too short
+    :raises BagError: if the cloud's layout is malformed (see
+        :func:`msg_adapters.clouds.cloud_to_array`)
     """
-    names, formats, offsets = [], [], []
-    order = '>' if msg.is_bigendian else '<'
-    for f in msg.fields:
-        if int(f.datatype) not in _POINTFIELD_NP:
-            raise BagError(f'PointField {f.name!r} datatype must be 1..8, not {f.datatype!r}')
-        names.append(str(f.name))
-        code = order + _POINTFIELD_NP[int(f.datatype)]
-        formats.append(code if int(f.count) <= 1 else (code, int(f.count)))
-        offsets.append(int(f.offset))
-    step = int(msg.point_step)
-    dt = np.dtype({'names': names, 'formats': formats, 'offsets': offsets, 'itemsize': step})
-    n = int(msg.width) * int(msg.height)
-    raw = np.asarray(msg.data, dtype=np.uint8)
-    row = int(msg.row_step)
-    if n == 0:
-        return np.zeros(0, dtype=dt)
-    if int(msg.height) > 1 and row != step * int(msg.width):
-        raw = raw[:row * int(msg.height)].reshape(int(msg.height), row)[:, :step * int(msg.width)]
-        raw = np.ascontiguousarray(raw).reshape(-1)
-    if raw.size < n * step:
-        raise BagError(f'PointCloud2 data must hold {n * step} bytes, not {raw.size}')
-    return np.frombuffer(raw[:n * step].tobytes(), dtype=dt, count=n)
+    try:
+        return cloud_to_array(msg)
+    except FieldError as exc:
+        raise BagError(f'PointCloud2 must be well-formed: {exc}') from None
 
 
 def diagnostic_array_msg(stamp_ns: int,
@@ -816,7 +710,7 @@ def input_messages(data: InputBag, *, with_ids: bool = True, sensor_frame: str =
         for k, (s, p) in enumerate(zip(t.stamps.tolist(), t.poses.tolist(), strict=True)):
             v = float(tv.v[k]) if tv is not None else 0.0
             w = float(tv.omega[k]) if tv is not None else 0.0
-            yield GT_ODOM, s, odometry_msg(s, v, w, x=p[0], y=p[1], yaw=p[2], frame_id='map')
+            yield GT_ODOM, s, odometry_msg(s, v, w, 'map', pose=p)
 
     def truth_map() -> Iterator[tuple[str, int, Any]]:
         if data.truth_map is None:
@@ -878,7 +772,7 @@ def read_input_bag(path: str | Path, *, with_truth: bool = True) -> InputBag:
         elif t == GT_ODOM:
             p = m.msg.pose.pose
             ts_.append(time_to_ns(m.msg.header.stamp))
-            tp.append((float(p.position.x), float(p.position.y), quaternion_yaw(p.orientation)))
+            tp.append((float(p.position.x), float(p.position.y), quaternion_to_yaw(p.orientation)))
         elif t == GT_LANDMARKS:
             tmap = map_from_points(pointcloud2_array(m.msg))
     if not os_:
@@ -939,12 +833,12 @@ def estimate_messages(est: Estimates, maps: Iterable[tuple[int, LandmarkMap]] = 
 
     def poses() -> Iterator[tuple[str, int, Any]]:
         for k, s in enumerate(P.stamps.tolist()):
-            yield SLAM_POSE, s, pose_cov_msg(s, P.poses[k], cov[k])
+            yield SLAM_POSE, s, pose_with_covariance(s, 'map', P.poses[k], cov[k])
             if path_every and (k + 1) % path_every == 0:
-                yield SLAM_PATH, s, path_msg(s, P.stamps[:k + 1], P.poses[:k + 1])
+                yield SLAM_PATH, s, path_from_poses(s, 'map', P.stamps[:k + 1], P.poses[:k + 1])
         if len(P):
             s = int(P.stamps[-1])
-            yield SLAM_PATH, s, path_msg(s, P.stamps, P.poses)
+            yield SLAM_PATH, s, path_from_poses(s, 'map', P.stamps, P.poses)
 
     given = list(maps)
     if not given and est.final_map is not None:
@@ -995,8 +889,8 @@ def read_estimate_bag(path: str | Path) -> Estimates:
         if t == SLAM_POSE:
             p = m.msg.pose.pose
             ps.append(time_to_ns(m.msg.header.stamp))
-            pp.append((float(p.position.x), float(p.position.y), quaternion_yaw(p.orientation)))
-            pc.append(_cov3(m.msg.pose.covariance))
+            pp.append((float(p.position.x), float(p.position.y), quaternion_to_yaw(p.orientation)))
+            pc.append(pose_from_msg(m.msg)[2])
         elif t == SLAM_LANDMARKS:
             final = map_from_points(pointcloud2_array(m.msg))
             mst.append(time_to_ns(m.msg.header.stamp))

@@ -31,6 +31,7 @@ from ekf_fpga_slam.bags.bagio import (
 )
 from ekf_fpga_slam.errors import BagError, ConfigError
 from ekf_fpga_slam.models import (
+    R_DIM,
     OdometryNoise,
     SensorPose,
     first_estimate_F,
@@ -40,7 +41,7 @@ from ekf_fpga_slam.models import (
     range_bearing_noise,
 )
 from ekf_fpga_slam.protocol import Predict, Update
-from ekf_fpga_slam.reference import R_DIM, ReferenceEkf
+from ekf_fpga_slam.reference import ReferenceEkf
 
 Array = np.ndarray[Any, np.dtype[np.float64]]
 

@@ -47,6 +47,7 @@ from ekf_fpga_slam.models import (
     measurement_model,
     motion_model,
     range_bearing_noise,
+    se2_compose,
 )
 from ekf_fpga_slam.protocol import (
     Augment,
@@ -74,7 +75,6 @@ from ekf_fpga_slam.softcore.landmarks import (
     TentativeSet,
     compose_jacobians,
     local_motion,
-    se2_compose,
 )
 
 Array = npt.NDArray[np.float64]

@@ -19,7 +19,7 @@ import numpy as np
 import numpy.typing as npt
 
 from ekf_fpga_slam.errors import StateError
-from ekf_fpga_slam.models import motion_model
+from ekf_fpga_slam.models import motion_model, se2_compose, se2_inverse
 from ekf_fpga_slam.softcore.spatial import GridIndex
 
 Array = npt.NDArray[np.float64]
@@ -160,35 +160,6 @@ class LandmarkTable:
     def clear(self) -> None:
         """Forget every landmark (after a Reset)."""
         self.__init__(self.grid.cell)  # type: ignore[misc]
-
-
-def se2_compose(a: Array, b: Array) -> Array:
-    """Return a ⊕ b for poses (…, 3): b expressed in a's frame, taken to a's parent frame.
-
-    :param a: poses (…, 3)
-    :param b: poses (…, 3) (broadcast against a)
-    :return: the composed poses (…, 3), angle not wrapped
-    """
-    c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
-    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
-    out[..., 0] = a[..., 0] + c * b[..., 0] - s * b[..., 1]
-    out[..., 1] = a[..., 1] + s * b[..., 0] + c * b[..., 1]
-    out[..., 2] = a[..., 2] + b[..., 2]
-    return out
-
-
-def se2_inverse(a: Array) -> Array:
-    """Return ⊖a for poses (…, 3), so that a ⊕ ⊖a = 0.
-
-    :param a: poses (…, 3)
-    :return: the inverses (…, 3)
-    """
-    c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
-    out = np.empty(a.shape)
-    out[..., 0] = -c * a[..., 0] - s * a[..., 1]
-    out[..., 1] = s * a[..., 0] - c * a[..., 1]
-    out[..., 2] = -a[..., 2]
-    return out
 
 
 def compose_jacobians(a: Array, b: Array) -> tuple[Array, Array]:
