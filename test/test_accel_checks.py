@@ -357,3 +357,22 @@ def test_iteration_accounting_carries_the_read_backs_and_their_energy():
     want = iteration_energy(6, cfg)      # same map size; the reads differ: close, not equal
     assert node.energy_j == pytest.approx(want.energy_j, rel=1e-3)
     assert node.mw_per_feature == pytest.approx(1e3 * node.energy_j * cfg.rate_hz / 6)
+
+
+def test_host_row_is_measured_with_the_stated_power():
+    """The host backend's row of Table 6: measured CPU time per iteration, its largest map
+    (here capped by a small search limit) and power per feature from the assumed power.
+
+    Seen to fail: ``HostRow.mw_per_feature`` dividing the power per core instead of the
+    package's (half the value on 2 cores).
+    """
+    from ekf_fpga_slam.accelerator.paper import HOST_CORE_W, measure_host
+
+    row = measure_host(6.0, limit=24, grid=(8,), repeats=1, tolerance=0.5)
+    assert row.max_features == 24 and 'capped at the benchmark capacity 24' in row.note
+    assert row.package_w == 6.0 and set(row.cpu_s) >= {8, 24}
+    assert all(t > 0.0 for t in row.cpu_s.values())
+    assert row.mw_per_feature == pytest.approx(1e3 * 6.0 / 24)
+    assert row.energy_j(8) == pytest.approx(row.cpu_s[8] * row.core_w)
+    default = measure_host(None, limit=4, grid=(2,), repeats=1, tolerance=0.5)
+    assert default.core_w == pytest.approx(HOST_CORE_W)
