@@ -263,8 +263,9 @@ class Reply:
     :ivar Sigma_vf: cross covariances Σ_vfi (k, 3, 2), empty unless marginals were asked
     :ivar Sigma_ff: marginals Σ_fifi (k, 2, 2), empty unless marginals were asked
     :ivar new_index: index of the landmark an Augment added, −1 otherwise
-    :ivar cycles: emulated cycles of this operation
-    :ivar emulated_s: emulated time of this operation [s]
+    :ivar cycles: emulated cycles of this operation and of the reply's read-back (only the
+        read-back's when nothing was applied)
+    :ivar emulated_s: emulated time of those cycles [s]
     :ivar last_applied: highest sequence number applied in this epoch (0 when the
         accelerator follows another soft-core epoch)
     :ivar checkpoint_seq: every operation of this epoch up to this seq is in every
