@@ -221,6 +221,9 @@ def test_reply_read_back_is_in_the_cycles():
         assert words > 0 and int(lit.writes.sum()) == 0
         assert reply.cycles == op_cycles + words
         assert reply.emulated_s == pytest.approx(reply.cycles / cfg.clock_hz)
+    gap = acc.handle(Request(seq + 2, 1, Predict(mm.mu_v, mm.F, mm.Q), read=read))
+    assert not gap.ok                         # refused: only the read-back of the pose
+    assert gap.cycles == time_schedule(read_schedule(m, (), False), cfg).cycles > 0
     it = acc.iteration_report()
     pose_words = 12                                        # μ_v (3) and Σ_vv (9)
     assert it is not None and it.cycles > pose_words
