@@ -49,6 +49,7 @@ from ekf_fpga_slam.models import (
     inverse_measurement,
     measurement_model,
     range_bearing_noise,
+    se2_compose,
 )
 from ekf_fpga_slam.protocol import (
     Augment,
@@ -75,7 +76,6 @@ from ekf_fpga_slam.softcore.landmarks import (
     LandmarkTable,
     TentativeSet,
     compose_jacobians,
-    se2_compose,
 )
 
 Array = npt.NDArray[np.float64]
