@@ -182,8 +182,9 @@ def run_reference(source: str | Path | InputBag, params: Mapping[str, Any] | Non
         equivalent pose-block one
     :param map_every: keep a map snapshot every this many frames (0: none)
     :param nis_gate: reject an update whose innovation νᵀS⁻¹ν exceeds this (None: the
-        params' ``known_gate_confidence`` as the soft-core uses it, and with that 0 the
-        textbook filter, no gate; e.g. 13.8 = χ²₂ 99.9 %)
+        params' ``known_gate_confidence`` as the soft-core uses it, by default 0.999,
+        i.e. 13.8 = χ²₂ 99.9 %; with ``known_gate_confidence: 0`` the textbook filter,
+        no gate)
     :return: the estimate streams, the final filter and counters
     :raises BagError: if params are not given and the bag has no params file
     :raises ConfigError: if a required parameter is missing or nis_gate is not > 0
