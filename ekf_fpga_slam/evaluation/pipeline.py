@@ -103,10 +103,10 @@ def run_pipeline(source: str | Path | InputBag, params: Mapping[str, Any] | None
             emu_s += reply.emulated_s
             ops += 1
             core.on_reply(reply)
-            if reply.ok and isinstance(req.op, Predict | Update):
-                stamps.append(req.stamp_ns)
-                poses.append(core.mu_v.copy())
-                covs.append(core.Sigma_vv.copy())
+        for e in core.take_estimates():
+            stamps.append(e.stamp_ns)
+            poses.append(e.mu_v)
+            covs.append(e.Sigma_vv)
     host_s = time.perf_counter() - t0
     ids, xy, cov = acc.landmarks()
     est = Estimates(

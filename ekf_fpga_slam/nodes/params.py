@@ -209,6 +209,11 @@ SPECS: tuple[ParamSpec, ...] = (
     ParamSpec('first_estimate_jacobians', False, 'linearise updates at the predicted pose '
               'and the landmarks\' first estimates, and F at the last predicted pose '
               '(FEJ-EKF); false: the textbook EKF', nodes=frozenset({_S})),
+    ParamSpec('max_predict_period', 0.1, 'epoch prediction: the odometry between two frames '
+              'is composed in the soft-core and sent as one prediction with the next frame, '
+              'or after this much time without a frame; slam/pose still follows every '
+              'odometry message (0: one prediction per odometry message) [s]', 0.0, 60.0,
+              nodes=frozenset({_S})),
     ParamSpec('fej_max_shift', 5.0, 'first-estimate Jacobians re-linearise a landmark (and '
               'F after an update) whose estimate moved farther than this [m]', 1e-6, 1e6,
               nodes=frozenset({_S})),
@@ -411,6 +416,7 @@ class SoftcoreNodeParams:
     landmark_noise_density: float = 0.0
     first_estimate_jacobians: bool = False
     fej_max_shift: float = 5.0
+    max_predict_period: float = 0.1
     tentative_mode: str = 'softcore'
     ambiguity_margin: float = 0.0
     tentative_hits: int = 2
@@ -454,7 +460,7 @@ class SoftcoreNodeParams:
             omega_density_per_omega=self.omega_density_per_omega,
             landmark_noise_density=self.landmark_noise_density,
             first_estimate_jacobians=self.first_estimate_jacobians,
-            fej_max_shift=self.fej_max_shift,
+            fej_max_shift=self.fej_max_shift, max_predict_period=self.max_predict_period,
             tentative_mode=self.tentative_mode,
             ambiguity_margin=self.ambiguity_margin, tentative_hits=self.tentative_hits,
             tentative_window=self.tentative_window,

@@ -40,7 +40,7 @@ from ekf_fpga_slam.nodes.input_guard import (
 )
 from ekf_fpga_slam.nodes.merge import StampMerger
 from ekf_fpga_slam.protocol import Predict, Status, Update
-from ekf_fpga_slam.softcore.core import SoftCore
+from ekf_fpga_slam.softcore.core import Estimate, SoftCore
 from msg_adapters import diagnostics as diag
 from msg_adapters.clouds import Detections, detections_from_cloud
 from msg_adapters.errors import AdapterError
@@ -354,8 +354,6 @@ class SoftcoreNode(ManagedNode):
                 self.last_error = (f'request {req.seq} ({type(req.op).__name__}) answered '
                                    f'{reply.status.name}: {reply.error}')
                 self.get_logger().warn(self.last_error, throttle_duration_sec=1.0)
-            elif isinstance(req.op, Predict | Update):
-                self._publish_pose(req.stamp_ns)
         self._pump()
 
     def _protocol_error(self, exc: Exception) -> None:
@@ -383,15 +381,16 @@ class SoftcoreNode(ManagedNode):
             self._publish_path()
 
     # -- outputs -------------------------------------------------------------------------
-    def _publish_pose(self, stamp_ns: int) -> None:
-        core, cfg = self.core, self.config
-        assert core is not None and cfg is not None
-        self._sync_timeline()
-        mu_v = core.mu_v
+    def _publish_pose(self, est: Estimate) -> None:
+        cfg = self.config
+        assert cfg is not None
+        stamp_ns, mu_v = est.stamp_ns, est.mu_v
         s = cfg.shared
         self._pubs['pose'].publish(pose_with_covariance(stamp_ns, s.map_frame, mu_v,
-                                                        core.Sigma_vv))
+                                                        est.Sigma_vv))
         self.poses_published += 1
+        append_path(self._path, stamp_ns, mu_v, cfg.path_max_length)
+        self._path_dirty = True
         t = transform_stamped(stamp_ns, s.map_frame, s.odom_frame,
                               map_to_odom(mu_v, self._odom.pose_at(stamp_ns)))
         self._pubs['map_to_odom'].publish(t)
@@ -409,11 +408,9 @@ class SoftcoreNode(ManagedNode):
             self._pending_rejects.popleft()
             self._rejects_done += 1
             new = True
+        for est in core.take_estimates():
+            self._publish_pose(est)
         if n_in != self._last_processed:
-            if self._last_processed >= 0 and n_in > self._last_processed and self.poses_published:
-                assert self.config is not None
-                append_path(self._path, core.stamp_ns, core.mu_v, self.config.path_max_length)
-                self._path_dirty = True
             self._last_processed = n_in
             new = True
         if new or force:

@@ -162,6 +162,11 @@ class SoftCoreConfig:
     :ivar grid_cell: cell of the spatial index [m], ≥ 0; 0 picks max_range / 2 (10 m if unbounded)
     :ivar start: 'reset' (the first request resets the accelerator to the initial pose) or
         'resume' (read the accelerator's state and carry on with its map)
+    :ivar max_predict_period: epoch prediction: the odometry samples between two frames are
+        composed in the soft-core (μ_v, Σ_vv propagated locally, F = F_k⋯F_1,
+        Q = Σ_i F_k⋯F_{i+1} Q_i (F_k⋯F_{i+1})ᵀ) and sent as one Predict with the next frame,
+        or once this much time has been composed without a frame [s], ≥ 0; 0 sends every
+        odometry sample's prediction on its own
     :ivar replay_log_limit: operations kept for re-sending after an accelerator restart
         (the log is trimmed to the accelerator's ``checkpoint_seq``; beyond this many the
         oldest are forgotten and a restart that needs them is a ProtocolError), ≥ 1
@@ -202,6 +207,7 @@ class SoftCoreConfig:
     grid_cell: float = 0.0
     start: str = 'reset'
     replay_log_limit: int = 10_000
+    max_predict_period: float = 0.1
 
     def __post_init__(self) -> None:
         """Validate every field.
@@ -236,7 +242,7 @@ class SoftCoreConfig:
                                                                    'ambiguity_margin')):
                 raise ConfigError(f'{f.name} must be finite, not {v!r}')
         positive = ('range_std', 'bearing_std', 'max_range', 'fej_max_shift')
-        non_negative = ('range_std_per_m', 'v_std', 'omega_std', 'v_density', 'omega_density',
+        non_negative = ('max_predict_period', 'range_std_per_m', 'v_std', 'omega_std', 'v_density', 'omega_density',
                         'v_density_per_v', 'omega_density_per_omega',
                         'landmark_noise_density', 'init_pos_std',
                         'init_yaw_std', 'view_margin', 'grid_cell', 'delete_misses',
@@ -395,6 +401,32 @@ class Totals:
 
 
 @dataclass(frozen=True)
+class Estimate:
+    """The robot pose estimate after one input, at the input's stamp.
+
+    :ivar stamp_ns: the input's stamp [ns]
+    :ivar mu_v: pose (3,)
+    :ivar Sigma_vv: its covariance (3, 3)
+    :ivar frame: True after a frame (its updates applied), False after an odometry sample
+    """
+
+    stamp_ns: int
+    mu_v: Array
+    Sigma_vv: Array
+    frame: bool
+
+
+@dataclass
+class _PendingPredict:
+    """Odometry composed locally and not yet sent: F, Q and Qf of the whole stretch."""
+
+    start_ns: int
+    F: Array
+    Q: Array
+    Qf: float
+
+
+@dataclass(frozen=True)
 class _Odom:
     stamp_ns: int
     v: float
@@ -498,6 +530,8 @@ class SoftCore:
         self._fresh: dict[int, Array] = {}
         self.last_stats: FrameStats | None = None
         self.last_pairs: tuple[AssociationPair, ...] = ()
+        self._pending: _PendingPredict | None = None
+        self._estimates: deque[Estimate] = deque()
 
     # -- inputs ---------------------------------------------------------------------------
     def _check_stamp(self, stamp_ns: object) -> int:
@@ -750,6 +784,7 @@ class SoftCore:
         self.table.clear()
         self.tentative.clear()
         self._fresh = {}
+        self._pending = None
         self._mu_v = reply.mu_v.copy()
         self._lin = self._mu_v
         self._Sigma_vv = reply.Sigma_vv.copy()
@@ -863,6 +898,7 @@ class SoftCore:
 
     def _restart_task(self) -> Task:
         yield from self._reset_task()
+        self._pending = None
         self._t_pred = None
         self._u = (0.0, 0.0)
         self._period.reset()
@@ -891,15 +927,18 @@ class SoftCore:
                 self.table.append(reply.mu_f[i], lid)
         self._synced = True
 
-    def _motion(self, stamp_ns: int) -> tuple[MotionResult, Predict] | None:
+    def _propagate(self, stamp_ns: int) -> MotionResult | None:
         """Predict locally from the last prediction time to ``stamp_ns`` with the held (v, ω).
 
-        The process noise is the odometry densities' integral over the interval
+        μ_v and Σ_vv are propagated here (Σ_vv ← F Σ_vv Fᵀ + Q) and the step is composed into
+        the pending prediction (:meth:`_take_predict` sends it). The process noise is the
+        odometry densities' integral over the interval
         (:meth:`~ekf_fpga_slam.models.OdometryNoise.motion`) at the odometry period T̄ of the
         samples before the held one, so one sample's noise enters once however many frames
         split its interval (before any period is known, T̄ is this interval's length).
 
-        :return: the motion model's result and the Predict operation that sends it
+        :param stamp_ns: predict to this stamp [ns]
+        :return: the motion model's result, or None when no time passed
         """
         t0, self._t_pred = self._t_pred, stamp_ns
         if t0 is None or stamp_ns == t0:
@@ -915,17 +954,66 @@ class SoftCore:
         if len(self.tentative):  # robot-centric tentative landmarks follow the robot
             local = self._odometry_noise.motion(np.zeros(3), v, w, dt, period)
             self.tentative.propagate(local.mu_v, local.Q)
-        return m, Predict(m.mu_v, m.F, m.Q, self.config.landmark_noise_density * dt)
+        qf = self.config.landmark_noise_density * dt
+        p = self._pending
+        if p is None:
+            self._pending = _PendingPredict(t0, m.F.copy(), m.Q.copy(), qf)
+        else:
+            p.F = m.F @ p.F
+            p.Q = m.F @ p.Q @ m.F.T + m.Q
+            p.Qf += qf
+        self._mu_v = m.mu_v
+        self._Sigma_vv = m.F @ self._Sigma_vv @ m.F.T + m.Q
+        self._lin = m.mu_v
+        self._stamp_ns = stamp_ns
+        return m
+
+    def _take_predict(self) -> Predict | None:
+        """Return the pending composed prediction (and forget it), or None."""
+        p, self._pending = self._pending, None
+        if p is None:
+            return None
+        return Predict(self._mu_v.copy(), p.F, 0.5 * (p.Q + p.Q.T), p.Qf)
+
+    def _predict_failed(self, reply: Reply) -> None:
+        """Follow the accelerator's pose after a prediction it did not apply."""
+        if reply.mu_v.shape == (3,) and reply.Sigma_vv.shape == (3, 3) and \
+                bool(np.all(np.isfinite(reply.mu_v))) and \
+                bool(np.all(np.isfinite(reply.Sigma_vv))):
+            self._mu_v = reply.mu_v.copy()
+            self._Sigma_vv = reply.Sigma_vv.copy()
+            self._lin = self._mu_v
+
+    def _estimate(self, stamp_ns: int, frame: bool) -> None:
+        self._estimates.append(Estimate(stamp_ns, self._mu_v.copy(), self._Sigma_vv.copy(),
+                                        frame))
+
+    def take_estimates(self) -> list[Estimate]:
+        """Return the pose estimates of the inputs processed since the last call, in order.
+
+        One per input: after an odometry sample (propagated locally, with no round trip
+        unless the composed prediction is due) and after a frame (its updates applied).
+
+        :return: the estimates
+        """
+        out = list(self._estimates)
+        self._estimates.clear()
+        return out
 
     def _odom_task(self, od: _Odom) -> Task:
         self.totals.odometry += 1
-        motion = self._motion(od.stamp_ns)
-        if motion is not None:
-            reply = yield self._request(motion[1], od.stamp_ns)
+        self._propagate(od.stamp_ns)
+        p = self._pending
+        if p is not None and od.stamp_ns - p.start_ns >= self.config.max_predict_period * 1e9:
+            op = self._take_predict()
+            assert op is not None
+            reply = yield self._request(op, od.stamp_ns)
             if reply.status not in _APPLIED:
                 self.totals.failed_ops += 1
+                self._predict_failed(reply)
         self._u = (od.v, od.omega)
         self._period.observe(od.stamp_ns)
+        self._estimate(od.stamp_ns, False)
 
     def _sensor_frame(self, mu_v: Array) -> tuple[Array, float]:
         s = self.config.sensor
@@ -984,10 +1072,9 @@ class SoftCore:
         self.totals.frames += 1
         k = fr.z.shape[0]
         stamp = fr.stamp_ns
-        motion = self._motion(stamp)
-        m = motion[0] if motion is not None else None
-        mu_pred = m.mu_v if m is not None else self._mu_v
-        Sigma_pred = (m.F @ self._Sigma_vv @ m.F.T + m.Q) if m is not None else self._Sigma_vv
+        self._propagate(stamp)
+        mu_pred, Sigma_pred = self._mu_v.copy(), self._Sigma_vv.copy()
+        predict = self._take_predict()
 
         # Known ids: index via the id map; duplicates within the frame are rejected.
         valid = fr.valid.copy()
@@ -1018,10 +1105,11 @@ class SoftCore:
         gate_known = bool(known_obs) and math.isfinite(self._known_gate)
         marginals = (unknown.size > 0 and cand.size > 0) or gate_known
         reply: Reply | None = None
-        if motion is not None:
-            reply = yield self._request(motion[1], stamp, read, marginals)
+        if predict is not None:
+            reply = yield self._request(predict, stamp, read, marginals)
             if reply.status not in _APPLIED:
                 cnt.failed += 1
+                self._predict_failed(reply)
                 reply = None
         if reply is None and read:
             reply = yield self._request(Read(), stamp, read, marginals)
@@ -1180,6 +1268,7 @@ class SoftCore:
             else:
                 cnt.failed += 1
 
+        self._estimate(stamp, True)
         t = self.totals
         t.updates += cnt.updates
         t.associated += cnt.associated
