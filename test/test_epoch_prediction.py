@@ -58,8 +58,8 @@ def _run(period: float, n_odom: int = 200, frame_every: int = 7, seed: int = 3,
 @pytest.mark.parametrize('fej', [False, True])
 def test_composed_prediction_equals_per_sample(fej: bool) -> None:
     """Composing the odometry between frames changes the result only by rounding."""
-    per_sample, acc0, sent0 = _run(0.0, fej=fej)
-    epoch, acc1, sent1 = _run(0.1, fej=fej)
+    _, acc0, sent0 = _run(0.0, fej=fej)
+    _, acc1, sent1 = _run(0.1, fej=fej)
     np.testing.assert_allclose(acc1.mean(), acc0.mean(), rtol=0, atol=1e-9)
     np.testing.assert_allclose(acc1.covariance(), acc0.covariance(), rtol=1e-8, atol=1e-13)
     n0 = sum(isinstance(r.op, Predict) for r in sent0)
@@ -68,7 +68,7 @@ def test_composed_prediction_equals_per_sample(fej: bool) -> None:
 
 
 def test_one_estimate_per_input() -> None:
-    core, _, sent = _run(0.1, n_odom=60)
+    core, _, _ = _run(0.1, n_odom=60)
     # run_with drained everything: every input gave exactly one estimate, in stamp order
     est = core.take_estimates()
     assert len(est) == 60 + 60 // 7 + 1

@@ -26,7 +26,6 @@ from ekf_fpga_slam.bags.bagio import (
 )
 from ekf_fpga_slam.errors import BagError
 from ekf_fpga_slam.nodes.params import SoftcoreNodeParams
-from ekf_fpga_slam.protocol import Predict, Update
 from ekf_fpga_slam.softcore.core import SoftCore
 
 

@@ -39,7 +39,7 @@ from ekf_fpga_slam.nodes.input_guard import (
     input_reason,
 )
 from ekf_fpga_slam.nodes.merge import StampMerger
-from ekf_fpga_slam.protocol import Predict, Status, Update
+from ekf_fpga_slam.protocol import Status
 from ekf_fpga_slam.softcore.core import Estimate, SoftCore
 from msg_adapters import diagnostics as diag
 from msg_adapters.clouds import Detections, detections_from_cloud

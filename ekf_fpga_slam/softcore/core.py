@@ -242,7 +242,8 @@ class SoftCoreConfig:
                                                                    'ambiguity_margin')):
                 raise ConfigError(f'{f.name} must be finite, not {v!r}')
         positive = ('range_std', 'bearing_std', 'max_range', 'fej_max_shift')
-        non_negative = ('max_predict_period', 'range_std_per_m', 'v_std', 'omega_std', 'v_density', 'omega_density',
+        non_negative = ('max_predict_period', 'range_std_per_m', 'v_std', 'omega_std',
+                        'v_density', 'omega_density',
                         'v_density_per_v', 'omega_density_per_omega',
                         'landmark_noise_density', 'init_pos_std',
                         'init_yaw_std', 'view_margin', 'grid_cell', 'delete_misses',
