@@ -89,8 +89,9 @@ def run_pure(inputs: Inputs, values: dict[str, object] | None = None) -> PureRes
             core.on_frame(ev[1], ev[2].astype(np.float64), ev[3])
         while (req := core.next_request()) is not None:
             core.on_reply(accel.handle(req))
-            if type(req.op).__name__ in ('Predict', 'Update'):
-                poses.append((req.stamp_ns, core.mu_v))
+        poses += [(e.stamp_ns, e.mu_v) for e in core.take_estimates()]
+    core.flush()
+    core.run_with(accel.handle)
     ids, xy, cov = accel.landmarks()
     return PureResult(core.mu_v, core.Sigma_vv, ids, xy, cov, poses)
 

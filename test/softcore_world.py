@@ -147,6 +147,7 @@ def drive(world, config, *, known_ids=False, drop_clutter=False, fast=True, epoc
         core.on_frame(t, xyz, ids)
         core.run_with(h)
         errs.append(float(np.hypot(*(core.mu_v[:2] - world.truth[t][:2]))))
+    core.flush()
     core.run_with(h)
     return Run(core, h, np.asarray(errs))
 

@@ -118,6 +118,7 @@ class SoftcoreNode(ManagedNode):
         self.protocol_errors = 0
         self.resends = 0
         self.poses_published = 0
+        self._last_input_at = time.monotonic()
         self.last_error = ''
         self._sent_at = 0.0
         self._last_processed = -1
@@ -293,6 +294,7 @@ class SoftcoreNode(ManagedNode):
                 self._reject_input(stream, exc)
                 continue
             self._accepted += 1
+            self._last_input_at = time.monotonic()
             if not isinstance(item, Detections):
                 (self._odom_next[-1] if self._odom_next else self._odom).add(
                     stamp, item[0], item[1])
@@ -376,6 +378,10 @@ class SoftcoreNode(ManagedNode):
                 self._sent_at = time.monotonic()
         else:
             self._feed()
+            if core.idle and core.motion_pending and time.monotonic() - self._last_input_at \
+                    > core.config.max_predict_period:
+                core.flush()  # the inputs paused: let the accelerator catch up
+                self._pump()
         if self._path_dirty and (core.idle or time.monotonic() - self._last_path
                                  >= cfg.path_period_s):
             self._publish_path()

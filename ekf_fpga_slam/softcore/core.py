@@ -447,6 +447,11 @@ class _Restart:
     """Queue marker of :meth:`SoftCore.restart` (not an input)."""
 
 
+@dataclass(frozen=True)
+class _Flush:
+    """Queue marker of :meth:`SoftCore.flush` (not an input)."""
+
+
 @dataclass
 class _Count:
     associated: int = 0
@@ -509,8 +514,8 @@ class SoftCore:
         self._u = (0.0, 0.0)
         self._seq = 0
         self._frame_no = 0
-        self._queue: deque[_Odom | _Frame | _Restart] = deque()
-        self._restarts_queued = 0
+        self._queue: deque[_Odom | _Frame | _Restart | _Flush] = deque()
+        self._markers_queued = 0
         self.restarts = 0
         self._task: Task | None = (self._reset_task() if config.start == 'reset'
                                    else self._resume_task())
@@ -611,8 +616,23 @@ class SoftCore:
         counts the restarts done.
         """
         self._queue.append(_Restart())
-        self._restarts_queued += 1
+        self._markers_queued += 1
         self._last_input = None
+
+    def flush(self) -> None:
+        """Send the odometry composed since the last prediction, after the queued inputs.
+
+        Epoch prediction holds the motion since the last frame in the soft-core (its pose
+        estimates include it) until the next frame or ``max_predict_period``; a driver calls
+        this when the inputs pause, so that the accelerator's state catches up.
+        """
+        self._queue.append(_Flush())
+        self._markers_queued += 1
+
+    @property
+    def motion_pending(self) -> bool:
+        """Whether composed odometry awaits its Predict (see :meth:`flush`)."""
+        return self._pending is not None
 
     # -- the driver interface -------------------------------------------------------------
     @property
@@ -623,7 +643,7 @@ class SoftCore:
     @property
     def queued(self) -> int:
         """Inputs queued and not yet fully processed (including the one in progress)."""
-        return len(self._queue) - self._restarts_queued + (
+        return len(self._queue) - self._markers_queued + (
             1 if self._task is not None and self._task_counts else 0)
 
     @property
@@ -823,9 +843,10 @@ class SoftCore:
                 if not self._queue:
                     return
                 item = self._queue.popleft()
-                if isinstance(item, _Restart):
-                    self._restarts_queued -= 1
-                    self._task = self._restart_task()
+                if isinstance(item, _Restart | _Flush):
+                    self._markers_queued -= 1
+                    self._task = (self._restart_task() if isinstance(item, _Restart)
+                                  else self._flush_task())
                     self._task_counts = False
                 else:
                     self._task = self._odom_task(item) if isinstance(item, _Odom) \
@@ -1000,6 +1021,14 @@ class SoftCore:
         out = list(self._estimates)
         self._estimates.clear()
         return out
+
+    def _flush_task(self) -> Task:
+        op = self._take_predict()
+        if op is not None:
+            reply = yield self._request(op, self._stamp_ns)
+            if reply.status not in _APPLIED:
+                self.totals.failed_ops += 1
+                self._predict_failed(reply)
 
     def _odom_task(self, od: _Odom) -> Task:
         self.totals.odometry += 1
