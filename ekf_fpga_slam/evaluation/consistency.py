@@ -171,7 +171,8 @@ def sim_worlds(seeds: list[int], duration: float = SimConfig.duration) -> list[W
 
 def build(dataset: Path | None, seeds: list[int], robots: list[int], duration: float | None,
           float32: str, log: Callable[[dict[str, Any]], None] = lambda row: None,
-          sim_duration: float = SimConfig.duration) -> list[dict[str, Any]]:
+          sim_duration: float = SimConfig.duration,
+          only: list[str] | None = None) -> list[dict[str, Any]]:
     """Run every world × candidate × noise × precision.
 
     :param dataset: the MRCLAM_Dataset6 directory, or None
@@ -181,15 +182,20 @@ def build(dataset: Path | None, seeds: list[int], robots: list[int], duration: f
     :param float32: 'all' candidates, 'default' (``gate`` only) or 'none'
     :param log: called with each row as it is done
     :param sim_duration: length of the synthetic worlds [s]
+    :param only: run only these candidates (None: all); no seeds: no synthetic worlds
     :return: the rows
     """
+    cands = {k: v for k, v in CANDIDATES.items() if only is None or k in only}
     groups: list[tuple[list[World], dict[str, Params]]] = []
-    if dataset is not None:
-        groups.append((mrclam_worlds(dataset, robots, duration), CANDIDATES))
-    groups.append((sim_worlds(seeds, sim_duration), CANDIDATES))
+    if dataset is not None and cands:
+        groups.append((mrclam_worlds(dataset, robots, duration), cands))
+    if seeds and cands:
+        groups.append((sim_worlds(seeds, sim_duration), cands))
     if dataset is not None:
         for name, (options, over) in MRCLAM_CANDIDATES.items():
-            groups.append((mrclam_worlds(dataset, robots, duration, **options), {name: over}))
+            if only is None or name in only:
+                groups.append((mrclam_worlds(dataset, robots, duration, **options),
+                               {name: over}))
     rows = []
     for worlds, cands in groups:
         for world in worlds:
@@ -301,7 +307,9 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=(__doc__ or '').splitlines()[0])
     ap.add_argument('--dataset', type=Path, default=Path('../shared/datasets') / _MRCLAM,
                     help='the MRCLAM_Dataset6 directory (skipped when absent)')
-    ap.add_argument('--seeds', type=int, nargs='+', default=[0, 1, 2])
+    ap.add_argument('--seeds', type=int, nargs='*', default=[0, 1, 2])
+    ap.add_argument('--candidates', nargs='+', default=None, metavar='NAME',
+                    help='only these candidates (default: all)')
     ap.add_argument('--robots', type=int, nargs='+', default=[1, 2, 3, 4, 5])
     ap.add_argument('--duration', type=float, default=None,
                     help='seconds of each MRCLAM run (default: all)')
@@ -331,7 +339,7 @@ def main(argv: list[str] | None = None) -> int:
         dataset = args.dataset if any(r['kind'] == 'mrclam' for r in rows) else None
     else:
         build(dataset, args.seeds, args.robots, args.duration, args.float32, log,
-              args.sim_duration)
+              args.sim_duration, args.candidates)
     head = '\n'.join(['# Consistency of the filter candidates', '', provenance(args_in),
                       '- MRCLAM: ' + ('robots ' + ', '.join(map(str, args.robots))
                                       + (f', first {args.duration:g} s' if args.duration
@@ -339,6 +347,9 @@ def main(argv: list[str] | None = None) -> int:
                                       if dataset is not None else 'dataset absent, skipped'),
                       f'- synthetic: seeds {", ".join(map(str, args.seeds))}, '
                       f'{args.sim_duration:g} s each', '',
+                      *(['On MRCLAM runs cut to their first seconds the ATE target column '
+                         'compares against the whole-run tuned ATE: indicative only.', '']
+                        if args.duration else []),
                       '## Targets', '', summary(rows), '## All runs'])
     args.out.write_text(markdown(rows, head))
     print(args.out.read_text())
