@@ -27,6 +27,7 @@ setup(
         'console_scripts': [
             'softcore_node = ekf_fpga_slam.nodes.softcore_node:main',
             'accelerator_node = ekf_fpga_slam.nodes.accelerator_node:main',
+            'landmark_extractor_node = ekf_fpga_slam.nodes.landmark_extractor_node:main',
             'ekf-fpga-slam = ekf_fpga_slam.cli:main',
         ],
     },

@@ -97,6 +97,25 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument('--bearing-std', type=_positive_float, default=None, metavar='RAD')
     s.add_argument('--v-std', type=float, default=None, metavar='V')
     s.add_argument('--omega-std', type=float, default=None, metavar='W')
+    scan = s.add_argument_group('laser scans (--scan)')
+    scan.add_argument('--scan', action='store_true',
+                      help='write sensor_msgs/LaserScan on scan (poles, walls, clutter) '
+                           'instead of point detections on landmarks')
+    scan.add_argument('--beams', type=_positive_int, default=None, metavar='N',
+                      help='beams per scan over --fov (default 1080 over 3*pi/2)')
+    scan.add_argument('--walls', type=_nonneg_int, default=None, metavar='N',
+                      help='walls along the loop (default 20)')
+    scan.add_argument('--wall-length', type=_positive_float, default=None, metavar='M')
+    scan.add_argument('--min-diameter', type=_positive_float, default=None, metavar='M',
+                      help='smallest pole diameter (default 0.1 m)')
+    scan.add_argument('--max-diameter', type=_positive_float, default=None, metavar='M',
+                      help='largest pole diameter (default 0.4 m)')
+    scan.add_argument('--scan-range-std', type=float, default=None, metavar='M',
+                      help='range noise of each beam (default 0.02 m)')
+    scan.add_argument('--scan-clutter', type=float, default=None, metavar='RATE',
+                      help='mean spurious returns per scan (default 5)')
+    scan.add_argument('--scan-miss-rate', type=float, default=None, metavar='P',
+                      help='probability that a beam returns nothing (default 0.01)')
 
     s = sub.add_parser('convert', help='convert a dataset into a bag')
     conv = s.add_subparsers(dest='format', required=True, metavar='FORMAT')

@@ -43,3 +43,7 @@ class CheckpointError(EkfSlamError, ValueError):
 
 class StampOrderError(StateError):
     """An input's stamp goes back in time (the soft-core rejects it, its state untouched)."""
+
+
+class ScanError(EkfSlamError, ValueError):
+    """A laser scan's arrays disagree with each other or with its angles."""

@@ -354,13 +354,16 @@ def config_from_args(args: argparse.Namespace) -> SimConfig:
 
 
 def cli_sim(args: argparse.Namespace) -> int:
-    """Run ``ekf-fpga-slam sim``.
+    """Run ``ekf-fpga-slam sim`` (with ``--scan``: LaserScan instead of point detections).
 
-    :param args: parsed arguments (out, landmarks, duration, seed, unknown_ids, …)
+    :param args: parsed arguments (out, landmarks, duration, seed, unknown_ids, scan, …)
     :return: exit status 0
     :raises ConfigError: if an option is out of range
     """
     cfg = config_from_args(args)
+    if getattr(args, 'scan', False):
+        from ekf_fpga_slam.bags.scan_sim import cli_sim_scan
+        return cli_sim_scan(args, cfg)
     world = simulate(cfg)
     counts = write_sim_bag(args.out, world)
     print(f'wrote {args.out}: {cfg.landmarks} landmarks, {cfg.duration:g} s, loop '

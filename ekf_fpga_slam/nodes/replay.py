@@ -6,6 +6,13 @@ records ``slam/pose``, ``slam/path``, ``slam/landmarks`` and ``/diagnostics`` in
 directory with MCAP storage. The default is lossless (paced by the soft-core's
 ``softcore/processed`` acknowledgements); ``--rate R`` plays in real time scaled by R with
 ``/clock`` published and ``use_sim_time`` set on the nodes.
+
+A bag with ``scan`` (``sensor_msgs/LaserScan``) and no ``landmarks`` is played through the
+scan front-end in this process: each scan goes through the same conversion
+``landmark_extractor_node`` runs (:func:`~ekf_fpga_slam.nodes.landmark_extractor_node.
+scan_to_landmarks`, configured from the params file's extractor parameters) and the
+resulting ``landmarks`` cloud is published in its place, so lossless pacing and the
+soft-core's input count are unchanged.
 """
 from __future__ import annotations
 
@@ -17,6 +24,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import rclpy
 from rclpy.context import Context
@@ -31,6 +39,8 @@ from ekf_fpga_slam.errors import BagError, ConfigError
 from ekf_fpga_slam.nodes.supervisor import ProcessSupervisor
 
 INPUT_TOPICS = ('odom', 'landmarks')
+#: The scan front-end's input: played as ``landmarks`` when the bag has no ``landmarks``.
+SCAN_TOPIC = 'scan'
 PROCESSED_TOPIC = 'softcore/processed'
 #: topic → message type of what replay records
 RECORDED: dict[str, str] = {
@@ -136,9 +146,11 @@ class _Progress:
 class _ReplayNode:
     """The player and recorder, in this process."""
 
-    def __init__(self, context: Context, recorder: RawRecorder) -> None:
+    def __init__(self, context: Context, recorder: RawRecorder,
+                 scan_front_end: Callable[[bytes], Any] | None = None) -> None:
         self.node = Node('ekf_fpga_slam_replay', context=context)
         self.recorder = recorder
+        self.scan_front_end = scan_front_end
         self.processed = 0
         qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
                          history=HistoryPolicy.KEEP_LAST)
@@ -164,6 +176,9 @@ class _ReplayNode:
         return write
 
     def publish(self, msg: RawMessage) -> None:
+        if msg.topic == SCAN_TOPIC and self.scan_front_end is not None:
+            self.pubs['landmarks'].publish(self.scan_front_end(msg.data))
+            return
         self.pubs[msg.topic].publish(msg.data)
 
     def publish_clock(self, stamp_ns: int) -> None:
@@ -187,7 +202,8 @@ def run_replay(cfg: ReplayConfig) -> ReplayResult:
     :raises RuntimeError: if a node keeps dying or no progress is made within the timeout
     """
     topics = bag_topics(cfg.bag)
-    inputs = {t: topics[t][1] for t in INPUT_TOPICS if t in topics}
+    played = _played_topics(topics)
+    inputs = {t: topics[t][1] for t in played if t in topics}
     if not inputs:
         raise BagError(f'bag {str(cfg.bag)!r} must hold {list(INPUT_TOPICS)}, it has '
                        f'{sorted(topics)}')
@@ -196,6 +212,7 @@ def run_replay(cfg: ReplayConfig) -> ReplayResult:
         params = params_path(cfg.bag)
     if params is not None and not params.is_file():
         raise ConfigError(f'params file must exist, {str(params)!r} does not')
+    front_end = _scan_front_end(params) if SCAN_TOPIC in played else None
     total = sum(inputs.values())
     recorder = RawRecorder(cfg.out)
     env = dict(os.environ)
@@ -209,12 +226,12 @@ def run_replay(cfg: ReplayConfig) -> ReplayResult:
     rclpy.init(context=context)
     recorder.open()
     try:
-        player = _ReplayNode(context, recorder)
+        player = _ReplayNode(context, recorder, front_end)
         executor = SingleThreadedExecutor(context=context)
         executor.add_node(player.node)
         sup.start()
         _wait(executor, player.connected, cfg.timeout_s, sup, 'the nodes to come up')
-        result = _play(cfg, executor, player, sup, total)
+        result = _play(cfg, executor, player, sup, total, played)
         _wait(executor, lambda: player.processed >= total, cfg.timeout_s, sup,
               f'the soft-core to process all {total} inputs')
         # the nodes publish the final map and path on their timers: record for a short while
@@ -242,9 +259,34 @@ def _wait(executor: SingleThreadedExecutor, cond: Callable[[], bool], timeout_s:
         sup.poll()
 
 
+def _played_topics(topics: dict[str, tuple[str, int]]) -> tuple[str, ...]:
+    """Return the topics to play: odom and landmarks, or odom and scan without landmarks."""
+    if 'landmarks' not in topics and SCAN_TOPIC in topics:
+        return ('odom', SCAN_TOPIC)
+    return INPUT_TOPICS
+
+
+def _scan_front_end(params: Path | None) -> Callable[[bytes], Any]:
+    """Build the in-process scan front-end: CDR LaserScan bytes → ``landmarks`` cloud."""
+    from rclpy.serialization import deserialize_message
+    from sensor_msgs.msg import LaserScan
+
+    from ekf_fpga_slam.bags.bagio import read_params
+    from ekf_fpga_slam.frontend.extractor import LIMITS, ExtractorConfig, PoleExtractor
+    from ekf_fpga_slam.nodes.landmark_extractor_node import scan_to_landmarks
+    values = read_params(params) if params is not None else {}
+    extractor = PoleExtractor(ExtractorConfig.from_values(
+        {k: v for k, v in values.items() if k in LIMITS}))
+
+    def convert(data: bytes) -> Any:
+        return scan_to_landmarks(deserialize_message(data, LaserScan), extractor)
+    return convert
+
+
 def _play(cfg: ReplayConfig, executor: SingleThreadedExecutor, player: _ReplayNode,
-          sup: ProcessSupervisor, total: int) -> ReplayResult:
-    result = ReplayResult(played={t: 0 for t in INPUT_TOPICS})
+          sup: ProcessSupervisor, total: int,
+          topics: tuple[str, ...] = INPUT_TOPICS) -> ReplayResult:
+    result = ReplayResult(played={t: 0 for t in topics})
     progress = _Progress(total, not cfg.quiet)
     gate = LosslessGate(cfg.window)
     clock: RealTimeClock | None = None
@@ -252,7 +294,7 @@ def _play(cfg: ReplayConfig, executor: SingleThreadedExecutor, player: _ReplayNo
     t0 = time.monotonic()
     progress_at = t0
     seen = 0
-    for msg in read_raw(cfg.bag, INPUT_TOPICS):
+    for msg in read_raw(cfg.bag, topics):
         if seen == 0:
             first_ns = msg.log_time_ns
             if cfg.rate is not None:

@@ -1,0 +1,1 @@
+"""Landmark front-ends: raw sensor data (laser scans) → point-landmark detections."""

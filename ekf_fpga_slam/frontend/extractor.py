@@ -1,0 +1,288 @@
+"""Pole and trunk landmarks from a planar laser scan (pure numpy, no ROS).
+
+One scan → point detections (centres in the sensor frame), in five vectorised steps:
+
+1. **Usable beams**: finite ranges within ``[range_min, range_max]``. A beam farther than
+   both its neighbours by more than ``jump_distance`` while they agree with each other
+   within ``jump_distance`` is a *hole* (the beam slipped past the object's edge or through
+   a gap) and is left out like a missing return.
+2. **Segments**: consecutive usable beams, split where the range jumps by more than
+   ``jump_distance`` or more than ``max_missing_beams`` beams in a row are missing.
+3. **Rejections**, each counted by reason (:data:`REASONS`): a segment
+   - ``few_beams``: fewer than ``min_beams`` usable beams;
+   - ``scan_edge``: it touches the first or last beam (its extent may be cut);
+   - ``occluded``: the nearest usable beam next to an end (within ``max_missing_beams``)
+     is nearer than that end, so the object may continue behind the occluder;
+   - ``max_range``: the beam next to an end has no return and the end lies within
+     ``jump_distance`` of ``range_max``, so the surface may continue out of range;
+   - ``no_reflector``: ``reflector_intensity`` > 0 and no beam of the segment reaches it;
+   - ``size``: the estimated diameter, ± one beam footprint, misses
+     ``[min_diameter, max_diameter]`` (long straight segments, walls, end here).
+4. **Diameter**: a circle of radius R at centre distance d covers the angular width
+   W = 2 asin(R / d); the segment spans ``last − first + 1`` beams, an unbiased estimate of
+   W / |increment|. Beams sampled evenly across the visible disc see the mean range
+   d − πR/4, so with s = sin(W / 2) and the segment's mean range m:
+   R = m s / (1 − πs/4).
+5. **Centre**: bearing the middle of the segment's angular span, distance m + πR/4 with R
+   clipped to ``[min_diameter, max_diameter] / 2``.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from ekf_fpga_slam.errors import ConfigError, ScanError
+
+FloatArray = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
+
+#: Rejection reasons, in the order they are tested.
+REASONS = ('few_beams', 'scan_edge', 'occluded', 'max_range', 'no_reflector', 'size')
+
+#: field → (low, high, description): the allowed range of each configuration value (the
+#: node's parameter descriptors are built from this table).
+LIMITS: dict[str, tuple[float, float, str]] = {
+    'min_diameter': (0.0, 10.0, 'smallest pole or trunk diameter kept [m]'),
+    'max_diameter': (1e-3, 10.0, 'largest pole or trunk diameter kept (> min_diameter) [m]'),
+    'jump_distance': (1e-3, 100.0, 'a range step larger than this between neighbouring '
+                      'beams splits segments [m]'),
+    'max_missing_beams': (0, 100, 'missing returns (or holes) bridged inside a segment'),
+    'min_beams': (1, 10_000, 'a segment needs at least this many usable beams'),
+    'reflector_intensity': (0.0, 1e9, 'keep only segments with a beam of at least this '
+                            'intensity (0: intensities not used)'),
+}
+
+
+@dataclass(frozen=True)
+class ExtractorConfig:
+    """What the extractor keeps.
+
+    :ivar min_diameter: smallest pole or trunk diameter kept [m]
+    :ivar max_diameter: largest diameter kept [m], > min_diameter
+    :ivar jump_distance: range discontinuity that splits segments [m]
+    :ivar max_missing_beams: missing returns bridged inside one segment
+    :ivar min_beams: usable beams a segment needs
+    :ivar reflector_intensity: a segment needs a beam of at least this intensity (0: off;
+        scans without intensities then yield nothing)
+    """
+
+    min_diameter: float = 0.05
+    max_diameter: float = 0.6
+    jump_distance: float = 0.3
+    max_missing_beams: int = 1
+    min_beams: int = 2
+    reflector_intensity: float = 0.0
+
+    def __post_init__(self) -> None:
+        """Check every value's range and min_diameter < max_diameter.
+
+        :raises ConfigError: naming the first value out of range
+        """
+        for f in fields(self):
+            lo, hi, _ = LIMITS[f.name]
+            v = getattr(self, f.name)
+            if isinstance(f.default, int):
+                if isinstance(v, bool) or not isinstance(v, int | np.integer):
+                    raise ConfigError(f'{f.name} must be an integer, not {v!r}')
+            elif isinstance(v, bool) or not isinstance(v, int | float | np.number):
+                raise ConfigError(f'{f.name} must be a number, not {v!r}')
+            if not (math.isfinite(v) and lo <= v <= hi):
+                raise ConfigError(f'{f.name} must be in [{lo}, {hi}], not {v!r}')
+        if not self.min_diameter < self.max_diameter:
+            raise ConfigError(f'min_diameter must be < max_diameter = {self.max_diameter!r}, '
+                              f'not {self.min_diameter!r}')
+
+    @classmethod
+    def from_values(cls, values: dict[str, Any]) -> ExtractorConfig:
+        """Build from a name → value map (missing names take their defaults).
+
+        :param values: configuration values
+        :return: the config
+        :raises ConfigError: on an unknown name or a bad value
+        """
+        unknown = sorted(set(values) - set(LIMITS))
+        if unknown:
+            raise ConfigError(f'extractor parameters must be among {sorted(LIMITS)}, '
+                              f'not {unknown!r}')
+        return cls(**values)
+
+
+@dataclass(frozen=True)
+class ScanArrays:
+    """One planar scan as arrays.
+
+    :ivar angle_min: bearing of beam 0 [rad]
+    :ivar angle_increment: bearing step between beams [rad], non-zero
+    :ivar ranges: (n,) ranges [m]; NaN, ±inf or values outside [range_min, range_max] are
+        no return
+    :ivar range_min: shortest valid range [m]
+    :ivar range_max: longest valid range [m]
+    :ivar intensities: (n,) or None
+    """
+
+    angle_min: float
+    angle_increment: float
+    ranges: FloatArray
+    range_min: float
+    range_max: float
+    intensities: FloatArray | None = None
+
+    def __post_init__(self) -> None:
+        """Check the arrays and the limits.
+
+        :raises ScanError: on a non-1-D range array, mismatched intensities, a zero or
+            non-finite increment or range limits that are not 0 ≤ range_min < range_max
+        """
+        r = np.asarray(self.ranges, dtype=np.float64)
+        if r.ndim != 1:
+            raise ScanError(f'ranges must be 1-D, not of shape {r.shape}')
+        object.__setattr__(self, 'ranges', r)
+        if self.intensities is not None:
+            i = np.asarray(self.intensities, dtype=np.float64)
+            if i.shape != r.shape:
+                raise ScanError(f'intensities must have shape {r.shape} like ranges, '
+                                f'not {i.shape}')
+            object.__setattr__(self, 'intensities', i)
+        if not (math.isfinite(self.angle_increment) and self.angle_increment != 0.0):
+            raise ScanError(f'angle_increment must be finite and non-zero, '
+                            f'not {self.angle_increment!r}')
+        if not math.isfinite(self.angle_min):
+            raise ScanError(f'angle_min must be finite, not {self.angle_min!r}')
+        if not (math.isfinite(self.range_max) and 0.0 <= self.range_min < self.range_max):
+            raise ScanError(f'range limits must satisfy 0 <= range_min < range_max < inf, '
+                            f'not range_min = {self.range_min!r}, '
+                            f'range_max = {self.range_max!r}')
+
+    @property
+    def angles(self) -> FloatArray:
+        """Bearing of every beam [rad] (n,)."""
+        return np.asarray(self.angle_min + self.angle_increment * np.arange(self.ranges.size),
+                          dtype=np.float64)
+
+
+@dataclass(frozen=True)
+class Extraction:
+    """What one scan yielded.
+
+    :ivar xy: (k, 2) landmark centres in the scan's frame [m]
+    :ivar diameter: (k,) estimated diameters (clipped to the configured range) [m]
+    :ivar first: (k,) index of each landmark's first beam
+    :ivar last: (k,) index of its last beam
+    :ivar segments: segments found
+    :ivar rejected: reason → segments rejected for it (:data:`REASONS`)
+    """
+
+    xy: FloatArray
+    diameter: FloatArray
+    first: IntArray
+    last: IntArray
+    segments: int = 0
+    rejected: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def ranges(self) -> FloatArray:
+        """Centre ranges [m] (k,)."""
+        return np.asarray(np.hypot(self.xy[:, 0], self.xy[:, 1]), dtype=np.float64)
+
+    @property
+    def bearings(self) -> FloatArray:
+        """Centre bearings [rad] (k,)."""
+        return np.asarray(np.arctan2(self.xy[:, 1], self.xy[:, 0]), dtype=np.float64)
+
+
+def _empty(n_seg: int = 0) -> Extraction:
+    return Extraction(np.zeros((0, 2)), np.zeros(0), np.zeros(0, dtype=np.int64),
+                      np.zeros(0, dtype=np.int64), n_seg, {r: 0 for r in REASONS})
+
+
+class PoleExtractor:
+    """Extract pole and trunk centres from scans (see the module docstring).
+
+    :param config: what to keep (default: :class:`ExtractorConfig`'s defaults)
+    """
+
+    def __init__(self, config: ExtractorConfig | None = None) -> None:
+        """Keep the configuration."""
+        self.config = config if config is not None else ExtractorConfig()
+
+    def extract(self, scan: ScanArrays) -> Extraction:
+        """Find the poles in one scan.
+
+        :param scan: the scan
+        :return: the landmark centres and the rejection counts
+        """
+        c = self.config
+        r = scan.ranges
+        n = r.size
+        if n == 0:
+            return _empty()
+        inc = abs(scan.angle_increment)
+        jump = c.jump_distance
+        with np.errstate(invalid='ignore'):
+            valid = np.isfinite(r) & (r >= scan.range_min) & (r <= scan.range_max)
+        rv = np.where(valid, r, np.inf)
+        # holes: one beam farther than both neighbours, which agree with each other
+        hole = np.zeros(n, dtype=bool)
+        if n >= 3:
+            lft, mid, rgt = rv[:-2], rv[1:-1], rv[2:]
+            with np.errstate(invalid='ignore'):
+                hole[1:-1] = (valid[:-2] & valid[2:] & (np.abs(rgt - lft) <= jump)
+                              & (mid - np.maximum(lft, rgt) > jump))
+        usable = valid & ~hole
+        idx = np.flatnonzero(usable)
+        if idx.size == 0:
+            return _empty()
+        rr = r[idx]
+        brk = (np.diff(idx) > 1 + c.max_missing_beams) | (np.abs(np.diff(rr)) > jump)
+        ks = np.concatenate([[0], np.flatnonzero(brk) + 1])          # segment starts in idx
+        ke = np.concatenate([ks[1:] - 1, [idx.size - 1]])             # segment ends in idx
+        first, last = idx[ks], idx[ke]
+        n_seg = int(ks.size)
+        used = ke - ks + 1
+        mean_r = np.add.reduceat(rr, ks) / used
+        reason = np.full(n_seg, -1, dtype=np.int64)
+
+        def reject(code: int, mask: npt.NDArray[np.bool_]) -> None:
+            reason[(reason < 0) & mask] = code
+
+        reject(0, used < c.min_beams)
+        reject(1, (first == 0) | (last == n - 1))
+        # occlusion: the nearest usable beam beyond each end (within the bridging distance)
+        prev_k = np.maximum(ks - 1, 0)
+        next_k = np.minimum(ke + 1, idx.size - 1)
+        reach = 1 + c.max_missing_beams
+        occ_l = (ks > 0) & (first - idx[prev_k] <= reach) & (rr[prev_k] < rr[ks])
+        occ_r = (ke < idx.size - 1) & (idx[next_k] - last <= reach) & (rr[next_k] < rr[ke])
+        reject(2, occ_l | occ_r)
+        # out of range: no return next to an end that lies near range_max
+        nb_l = np.maximum(first - 1, 0)
+        nb_r = np.minimum(last + 1, n - 1)
+        near_max = scan.range_max - jump
+        far_l = ~valid[nb_l] & (r[first] > near_max)
+        far_r = ~valid[nb_r] & (r[last] > near_max)
+        reject(3, far_l | far_r)
+        if c.reflector_intensity > 0.0:
+            if scan.intensities is None:
+                reject(4, np.ones(n_seg, dtype=bool))
+            else:
+                peak = np.maximum.reduceat(scan.intensities[idx], ks)
+                reject(4, ~(peak >= c.reflector_intensity))
+        span = (last - first + 1).astype(np.float64)
+        s = np.sin(np.minimum(0.5 * span * inc, 0.5 * math.pi))
+        radius = mean_r * s / np.maximum(1.0 - 0.25 * math.pi * s, 1e-9)
+        diam = 2.0 * radius
+        foot = mean_r * inc
+        reject(5, (diam - foot > c.max_diameter) | (diam + foot < c.min_diameter))
+        keep = reason < 0
+        counts = np.bincount(reason[~keep], minlength=len(REASONS))
+        rejected = {name: int(counts[k]) for k, name in enumerate(REASONS)}
+        rk = np.clip(radius[keep], 0.5 * c.min_diameter, 0.5 * c.max_diameter)
+        dist = mean_r[keep] + 0.25 * math.pi * rk
+        bearing = scan.angle_min + 0.5 * (first[keep] + last[keep]) * scan.angle_increment
+        xy = np.stack([dist * np.cos(bearing), dist * np.sin(bearing)], axis=1)
+        return Extraction(xy.reshape(-1, 2), 2.0 * rk, first[keep].astype(np.int64),
+                          last[keep].astype(np.int64), n_seg, rejected)
