@@ -17,7 +17,7 @@ from ekf_fpga_slam.errors import EkfSlamError
 _TARGETS: dict[str, str] = {
     'replay': 'ekf_fpga_slam.nodes.replay:cli_replay',
     'sim': 'ekf_fpga_slam.bags.sim:cli_sim',
-    'convert': 'ekf_fpga_slam.bags.mrclam:cli_convert',
+    'convert': 'ekf_fpga_slam.bags.convert:cli_convert',
     'evaluate': 'ekf_fpga_slam.evaluation.evaluate:cli_evaluate',
     'reference': 'ekf_fpga_slam.evaluation.offline:cli_reference',
     'accel-report': 'ekf_fpga_slam.accelerator.report:cli_accel_report',
@@ -126,6 +126,9 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument('--strip-ids', action='store_true', help='write id = -1 for every detection')
     m.add_argument('--duration', type=_positive_float, default=None, metavar='S',
                    help='only the first S seconds after the first odometry row')
+    m = conv.add_parser('carpark', help='the ACFR car park run (laser scans, odometry, GPS)')
+    m.add_argument('dataset_dir', metavar='DATASET_DIR')
+    m.add_argument('--out', required=True, metavar='BAG')
 
     s = sub.add_parser('evaluate', help='accuracy of a recorded run against ground truth')
     s.add_argument('out', metavar='OUT', help='recorded rosbag2 directory (replay --record)')

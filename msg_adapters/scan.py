@@ -91,7 +91,7 @@ def scan_from_msg(msg: Any) -> Scan:
     with np.errstate(invalid='ignore'):
         neg = np.flatnonzero(np.isfinite(ranges) & (ranges < 0.0))
     if neg.size:
-        raise RangeError(f'scan ranges must be >= 0 (or NaN/±inf), not {ranges[neg[0]]!r} at '
+        raise RangeError(f'scan ranges must be >= 0 (or NaN/±inf), not {float(ranges[neg[0]])!r} at '
                          f'indices {neg[:10].tolist()}')
     inten: Array | None = np.asarray(msg.intensities, dtype=np.float64).reshape(-1)
     assert inten is not None

@@ -1,0 +1,254 @@
+"""Convert the ACFR car park run (raw SICK scans, encoder + steering, GPS, beacons) to a bag.
+
+The data set's files and the vehicle geometry are described in its README. The conversion:
+
+- ``scan``: one LaserScan per laser row, beam i at −π/2 + i·π/360 in the laser frame, ranges
+  at or above :data:`NO_RETURN` (the scanner's no-return codes 81.87 and 81.91 m) as +inf,
+  ``range_max`` :data:`RANGE_MAX`, intensities as recorded (non-zero: a reflector);
+- ``odom``: (v, ω) of the rear axle's centre from the rear-left encoder speed v and the
+  steering angle α: v_c = v / (1 − tan α · h / L), ω = v_c tan α / L;
+- ``ground_truth/odom``: the GPS fixes, heading from the direction of travel between fixes
+  (:func:`gps_poses`); ``ground_truth/landmarks``: the 15 surveyed beacons (ids 0–14).
+  ``map`` is the GPS frame made right-handed: x = ``GPSLon``, y = ``GPSLat`` (and the beacons'
+  columns likewise swapped). The original scripts' x = ``GPSLat``, y = ``GPSLon`` is a mirror
+  image (north, east, up): in it the GPS heading turns against the odometry's
+  ω = v tan α / L (correlation −0.82 over the moving fixes; +0.82 swapped);
+- ``params.yaml``: the laser's pose on the rear axle (:data:`LASER_X`, :data:`LASER_Y`),
+  the initial pose from the first GPS fixes, the extractor's ``reflector_intensity`` (the
+  scanner marks reflector hits with a non-zero intensity) and noise values fitted to the
+  data: the extractor's detections labelled with the nearest beacon within
+  :data:`LABEL_GATE` at the GPS pose, then :func:`ekf_fpga_slam.bags.mrclam.fit_noise`
+  (the same fit and inflation as the MRCLAM conversion).
+"""
+from __future__ import annotations
+
+import argparse
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ekf_fpga_slam.bags.bagio import (
+    FloatArray,
+    InputBag,
+    IntArray,
+    LandmarkMap,
+    OdomSeries,
+    PoseSeries,
+    input_messages,
+    merge_streams,
+    params_path,
+    write_bag,
+    write_params,
+)
+from ekf_fpga_slam.bags.scans import StampedScan, extract_frames, label_frames, scan_messages
+from ekf_fpga_slam.errors import BagError, ConfigError
+from ekf_fpga_slam.frontend.extractor import LIMITS, ExtractorConfig, ScanArrays
+from ekf_fpga_slam.models import SensorPose
+
+#: Vehicle geometry (the data set's README): wheelbase, encoder offset from the rear axle's
+#: centre, laser position ahead of and left of the rear axle's centre [m].
+WHEELBASE = 2.83
+ENCODER_H = 0.76
+LASER_X = 3.78
+LASER_Y = 0.50
+#: Ranges at or above this are the scanner's no-return codes [m].
+NO_RETURN = 81.0
+#: The scanner's longest valid range [m] and shortest [m].
+RANGE_MAX = 80.0
+RANGE_MIN = 0.1
+#: Beam geometry: 361 beams over 180°, beam 0 to the right.
+ANGLE_MIN = -0.5 * math.pi
+ANGLE_INCREMENT = math.pi / 360.0
+#: A reflector hit has a non-zero intensity (8192 … 32768 in the data).
+REFLECTOR_INTENSITY = 1.0
+#: Detections within this distance of a beacon (at the GPS pose) fit the noise [m].
+LABEL_GATE = 1.0
+#: The initial heading is the direction from the first fix to the first fix this far away [m].
+HEADING_BASELINE = 1.0
+#: GPS heading: direction of travel over fixes at least this far apart [m].
+GPS_STEP = 0.5
+LASER_FRAME = 'laser'
+
+
+@dataclass
+class CarparkRun:
+    """The converted run.
+
+    :ivar data: odometry, GPS poses as the truth and the beacons (frames empty)
+    :ivar scans: the laser scans
+    :ivar params: node parameters (sensor pose, initial pose, fitted noise, extractor)
+    """
+
+    data: InputBag
+    scans: list[StampedScan]
+    params: dict[str, Any]
+
+    def extractor_config(self) -> ExtractorConfig:
+        """Return the extractor configuration the params file sets.
+
+        :return: the config
+        """
+        return ExtractorConfig.from_values({k: v for k, v in self.params.items()
+                                            if k in LIMITS})
+
+    def filter_params(self) -> dict[str, Any]:
+        """Return the params without the extractor's (what the soft-core reads).
+
+        :return: the params
+        """
+        return {k: v for k, v in self.params.items() if k not in LIMITS}
+
+
+def _ns(t: FloatArray) -> IntArray:
+    return np.round(np.asarray(t, dtype=np.float64) * 1e6).astype(np.int64) * 1000
+
+
+def axle_twist(v: FloatArray, steering: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Speed and yaw rate of the rear axle's centre from the rear-left encoder and steering.
+
+    :param v: encoder speeds [m/s]
+    :param steering: steering angles [rad]
+    :return: (v_c, ω)
+    """
+    t = np.tan(steering)
+    vc = v / (1.0 - t * ENCODER_H / WHEELBASE)
+    return vc, vc * t / WHEELBASE
+
+
+def gps_poses(stamps: IntArray, x: FloatArray, y: FloatArray) -> PoseSeries:
+    """GPS fixes as poses, the heading the direction of travel.
+
+    Each fix's heading is the direction from the last fix at least :data:`GPS_STEP` behind
+    to the first at least that far ahead (the ends use one side); held over stops.
+
+    :param stamps: fix stamps [ns]
+    :param x: x [m]
+    :param y: y [m]
+    :return: the poses
+    :raises BagError: if the vehicle never moves :data:`GPS_STEP`
+    """
+    p = np.stack([x, y], axis=1)
+    s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(p, axis=0).T))])
+    if s[-1] < GPS_STEP:
+        raise BagError(f'GPS track must span >= {GPS_STEP} m, it spans {s[-1]:.3g} m')
+    ahead = np.minimum(np.searchsorted(s, s + GPS_STEP), s.size - 1)
+    behind = np.maximum(np.searchsorted(s, s - GPS_STEP, side='right') - 1, 0)
+    d = p[ahead] - p[behind]
+    yaw = np.arctan2(d[:, 1], d[:, 0])
+    return PoseSeries(np.asarray(stamps, dtype=np.int64), np.column_stack([x, y, yaw]))
+
+
+def _mat(path: Path) -> dict[str, Any]:
+    from scipy.io import loadmat
+    if not path.is_file():
+        raise BagError(f'dataset file must exist, {str(path)!r} does not')
+    out: dict[str, Any] = loadmat(str(path))
+    return out
+
+
+def _row(d: dict[str, Any], key: str, name: str) -> FloatArray:
+    if key not in d:
+        raise BagError(f'{name} must hold {key!r}, it has {sorted(k for k in d if k[0] != "_")}')
+    return np.asarray(d[key], dtype=np.float64)
+
+
+def load_carpark(dataset_dir: str | Path) -> CarparkRun:
+    """Load and convert the run (pure: arrays in memory, no bag written).
+
+    :param dataset_dir: the ACFR_CarPark directory (``data_set.mat``, ``beac_juan3.mat``)
+    :return: the run
+    :raises BagError: if a file or an array is missing or malformed
+    """
+    d = Path(dataset_dir)
+    ds = _mat(d / 'data_set.mat')
+    bc = _mat(d / 'beac_juan3.mat')
+    laser = _row(ds, 'Laser', 'data_set.mat')
+    inten = _row(ds, 'Intensity', 'data_set.mat')
+    t_laser = _row(ds, 'TimeLaser', 'data_set.mat').reshape(-1)
+    if laser.ndim != 2 or laser.shape != inten.shape or laser.shape[0] != t_laser.size:
+        raise BagError(f'Laser, Intensity and TimeLaser must agree in shape, not '
+                       f'{laser.shape}, {inten.shape}, {t_laser.shape}')
+    vel = _row(ds, 'Velocity', 'data_set.mat').reshape(-1)
+    steer = _row(ds, 'Steering', 'data_set.mat').reshape(-1)
+    t_vs = _row(ds, 'Time_VS', 'data_set.mat').reshape(-1)
+    gx = _row(ds, 'GPSLon', 'data_set.mat').reshape(-1)
+    gy = _row(ds, 'GPSLat', 'data_set.mat').reshape(-1)
+    t_gps = _row(ds, 'TimeGPS', 'data_set.mat').reshape(-1)
+    beacons = _row(bc, 'estbeac', 'beac_juan3.mat')
+    if not (vel.size == steer.size == t_vs.size and gx.size == gy.size == t_gps.size):
+        raise BagError('Velocity, Steering, Time_VS (and GPSLat, GPSLon, TimeGPS) must have '
+                       'equal lengths')
+    vc, w = axle_twist(vel, steer)
+    odom = OdomSeries(_ns(t_vs), vc, w)
+    truth = gps_poses(_ns(t_gps), gx, gy)
+    beac = LandmarkMap(np.arange(beacons.shape[0], dtype=np.int64), beacons[:, 1::-1].copy())
+    ranges = np.where(laser >= NO_RETURN, np.inf, laser)
+    scans = [StampedScan(int(s), LASER_FRAME, ScanArrays(ANGLE_MIN, ANGLE_INCREMENT, ranges[k],
+                                                         RANGE_MIN, RANGE_MAX, inten[k]))
+             for k, s in enumerate(_ns(t_laser).tolist())]
+    data = InputBag(odom, [], truth, beac)
+    # initial pose: the first fix, heading towards the first fix HEADING_BASELINE away
+    far = np.flatnonzero(np.hypot(gx - gx[0], gy - gy[0]) >= HEADING_BASELINE)
+    if far.size == 0:
+        raise BagError(f'GPS must move {HEADING_BASELINE} m to give the initial heading')
+    yaw0 = math.atan2(gy[far[0]] - gy[0], gx[far[0]] - gx[0])
+    params: dict[str, Any] = {'sensor_x': LASER_X, 'sensor_y': LASER_Y, 'sensor_yaw': 0.0,
+                              'reflector_intensity': REFLECTOR_INTENSITY,
+                              'init_x': float(gx[0]), 'init_y': float(gy[0]),
+                              'init_yaw': float(yaw0)}
+    run = CarparkRun(data, scans, params)
+    params.update(fit_carpark_noise(run))
+    return run
+
+
+def fit_carpark_noise(run: CarparkRun) -> dict[str, float]:
+    """Fit the measurement and odometry noise to the run (GPS poses and beacons as truth).
+
+    :param run: the run (its params set the sensor pose and the extractor)
+    :return: range_std, range_std_per_m, bearing_std, v_std, omega_std
+    """
+    from ekf_fpga_slam.bags.mrclam import fit_noise
+    assert run.data.truth is not None and run.data.truth_map is not None
+    frames = extract_frames(run.scans, run.extractor_config())
+    sensor = SensorPose(float(run.params['sensor_x']), float(run.params['sensor_y']),
+                        float(run.params['sensor_yaw']))
+    labelled = label_frames(frames, run.data.truth, run.data.truth_map, sensor, LABEL_GATE)
+    # fit_noise measures from the robot's origin: move the detections to the base frame
+    base = [type(f)(f.stamp_ns, f.xy + (sensor.x, sensor.y), f.ids, f.frame_id)
+            for f in labelled]
+    return fit_noise(InputBag(run.data.odom, base, run.data.truth, run.data.truth_map))
+
+
+def convert(dataset_dir: str | Path, out: str | Path) -> CarparkRun:
+    """Convert the run into a rosbag2 directory (MCAP) with ``out/params.yaml``.
+
+    :param dataset_dir: the ACFR_CarPark directory
+    :param out: the bag directory to create
+    :return: the converted run
+    """
+    run = load_carpark(dataset_dir)
+    write_bag(out, merge_streams(input_messages(run.data), scan_messages(run.scans)))
+    write_params(params_path(out), run.params)
+    return run
+
+
+def cli_convert_carpark(args: argparse.Namespace) -> int:
+    """Run ``ekf-fpga-slam convert carpark DATASET_DIR --out BAG``.
+
+    :param args: parsed arguments
+    :return: exit status 0
+    :raises ConfigError: for a format other than carpark
+    """
+    if args.format != 'carpark':
+        raise ConfigError(f"format must be 'carpark', not {args.format!r}")
+    run = convert(args.dataset_dir, args.out)
+    p = run.params
+    print(f'wrote {args.out}: {len(run.scans)} scans, {len(run.data.odom)} odometry rows, '
+          f'{len(run.data.truth or [])} GPS fixes, {len(run.data.truth_map or [])} beacons; '
+          f"noise range {p['range_std']:.3g} m + {p['range_std_per_m']:.3g}·r, "
+          f"bearing {p['bearing_std']:.3g} rad, v {p['v_std']:.3g} m/s, "
+          f"omega {p['omega_std']:.3g} rad/s")
+    return 0
