@@ -91,8 +91,8 @@ def scan_from_msg(msg: Any) -> Scan:
     with np.errstate(invalid='ignore'):
         neg = np.flatnonzero(np.isfinite(ranges) & (ranges < 0.0))
     if neg.size:
-        raise RangeError(f'scan ranges must be >= 0 (or NaN/±inf), not {float(ranges[neg[0]])!r} at '
-                         f'indices {neg[:10].tolist()}')
+        raise RangeError(f'scan ranges must be >= 0 (or NaN/±inf), not '
+                         f'{float(ranges[neg[0]])!r} at indices {neg[:10].tolist()}')
     inten: Array | None = np.asarray(msg.intensities, dtype=np.float64).reshape(-1)
     assert inten is not None
     if inten.size == 0:

@@ -156,7 +156,8 @@ def test_random_long_walls_never_become_poles(x: float, y: float, length: float,
     # up to 57° off facing the sensor (seen end-on, a thin wall is a pole to any scanner)
     angle = math.atan2(y, x) + 0.5 * math.pi + tilt
     h = 0.5 * length * np.array([math.cos(angle), math.sin(angle)])
-    wall = np.array([[[x, y] - h, [x, y] + h]])
+    c = np.array([x, y])
+    wall = np.array([[c - h, c + h]])
     e = PoleExtractor().extract(scan_of([], [], wall, noise=0.01))
     assert e.xy.shape == (0, 2)
 

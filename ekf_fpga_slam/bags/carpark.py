@@ -217,7 +217,7 @@ def fit_carpark_noise(run: CarparkRun) -> dict[str, float]:
                         float(run.params['sensor_yaw']))
     labelled = label_frames(frames, run.data.truth, run.data.truth_map, sensor, LABEL_GATE)
     # fit_noise measures from the robot's origin: move the detections to the base frame
-    base = [type(f)(f.stamp_ns, f.xy + (sensor.x, sensor.y), f.ids, f.frame_id)
+    base = [type(f)(f.stamp_ns, f.xy + np.array([sensor.x, sensor.y]), f.ids, f.frame_id)
             for f in labelled]
     return fit_noise(InputBag(run.data.odom, base, run.data.truth, run.data.truth_map))
 
