@@ -8,7 +8,7 @@ export RMW_IMPLEMENTATION := rmw_fastrtps_cpp
 export MPLBACKEND := Agg
 PYTEST_ARGS ?=
 
-.PHONY: all venv demo test lint typecheck unit bench paper mrclam clean
+.PHONY: all venv demo demo-scan scan-targets test lint typecheck unit bench paper mrclam clean
 
 all: test
 
@@ -25,6 +25,18 @@ venv: $(STAMP)
 
 demo: $(STAMP)
 	$(BIN)/ekf-fpga-slam demo --out out/demo
+
+# The scan world end to end: LaserScan bag -> replay (scan front-end + both nodes) -> report.
+SCAN_WORLD ?= --landmarks 300 --duration 400 --seed 0 --max-range 10 --rate-hz 10 --speed 1.5
+demo-scan: $(STAMP)
+	rm -rf out/demo-scan
+	$(BIN)/ekf-fpga-slam sim --scan --out out/demo-scan/world $(SCAN_WORLD)
+	$(BIN)/ekf-fpga-slam replay out/demo-scan/world --record out/demo-scan/run --backend host
+	$(BIN)/ekf-fpga-slam evaluate out/demo-scan/run --truth out/demo-scan/world --match position --report out/demo-scan/report
+
+# The scan front-end's target figures (in process): the simulated world and the car park.
+scan-targets: $(STAMP)
+	$(BIN)/python -m ekf_fpga_slam.evaluation.scan_targets --out out/scan-targets --carpark $(DATASETS)/ACFR_CarPark
 
 lint: $(STAMP)
 	$(BIN)/ruff check ekf_fpga_slam msg_adapters test launch setup.py

@@ -595,6 +595,34 @@ def profile_iteration(backend: str, n: int, top: int = 12) -> list[str]:
 
 
 # -- the whole run -------------------------------------------------------------------------------
+def scan_extractor_benchmark(scans: int = 200, seed: int = 0) -> dict[str, Any]:
+    """Time the pole extractor on 1080-beam scans of the scan simulator's default world.
+
+    :param scans: scans timed (the first ones of the world)
+    :param seed: world seed
+    :return: median and p99 seconds per scan, beams, scans, detections per scan
+    """
+    from ekf_fpga_slam.bags.scan_sim import ScanSimConfig, simulate_scans
+    from ekf_fpga_slam.bags.sim import SimConfig
+    from ekf_fpga_slam.frontend.extractor import PoleExtractor
+    cfg = ScanSimConfig()
+    duration = scans / SimConfig.rate_hz + 1.0
+    sw = simulate_scans(SimConfig(landmarks=300, duration=duration, seed=seed,
+                                  max_range=10.0), cfg)
+    ex = PoleExtractor()
+    times, found = [], []
+    for s in sw.scans[:scans]:
+        t = time.perf_counter()
+        e = ex.extract(s.scan)
+        times.append(time.perf_counter() - t)
+        found.append(e.xy.shape[0])
+    return {'method': 'PoleExtractor.extract (default configuration) on each scan of a '
+                      'simulated 300-pole world with walls and clutter, one thread',
+            'beams': cfg.beams, 'scans': len(times),
+            'median_s': float(np.median(times)), 'p99_s': float(np.percentile(times, 99)),
+            'detections_per_scan': float(np.mean(found))}
+
+
 def _log(msg: str) -> None:
     print(f'[bench] {msg}', file=sys.stderr, flush=True)
 
@@ -724,6 +752,9 @@ def run(quick: bool = False, log: Callable[[str], None] = _log,
                   'gate, nearest neighbour), ~40 candidates per frame at every map size; '
                   'median seconds', 'seconds_per_frame': {str(n): t for n, t in nn.items()}}
     log('association per frame: ' + ', '.join(f'n={n} {t * 1e3:.2f} ms' for n, t in nn.items()))
+    out['scan_extractor'] = scan_extractor_benchmark(50 if quick else 500)
+    log(f"scan extractor: {out['scan_extractor']['median_s'] * 1e3:.2f} ms per "
+        f"{out['scan_extractor']['beams']}-beam scan (median)")
     if not quick:
         out['emulate_profile_at_1800'] = profile_iteration('emulate', 1800)
     out['targets'] = targets(out)
@@ -756,6 +787,9 @@ def targets(out: dict[str, Any]) -> dict[str, Any]:
         'peak_rss_over_covariance': (mem.get('ratio_to_covariance'), '<= 1.3',
                                      mem.get('ratio_to_covariance', 99) <= 1.3),
     }
+    if 'scan_extractor' in out:
+        se = out['scan_extractor']['median_s']
+        rows['scan_extractor_s_per_1080_beam_scan'] = (se, '<= 0.002', se <= 0.002)
     return {k: {'value': v, 'target': t, 'met': bool(m)} for k, (v, t, m) in rows.items()}
 
 

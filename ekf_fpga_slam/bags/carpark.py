@@ -9,10 +9,10 @@ The data set's files and the vehicle geometry are described in its README. The c
   steering angle α: v_c = v / (1 − tan α · h / L), ω = v_c tan α / L;
 - ``ground_truth/odom``: the GPS fixes, heading from the direction of travel between fixes
   (:func:`gps_poses`); ``ground_truth/landmarks``: the 15 surveyed beacons (ids 0–14).
-  ``map`` is the GPS frame made right-handed: x = ``GPSLon``, y = ``GPSLat`` (and the beacons'
-  columns likewise swapped). The original scripts' x = ``GPSLat``, y = ``GPSLon`` is a mirror
-  image (north, east, up): in it the GPS heading turns against the odometry's
-  ω = v tan α / L (correlation −0.82 over the moving fixes; +0.82 swapped);
+  ``map`` is the beacons' frame, ``estbeac``'s columns as they are: x = ``GPSLon``,
+  y = ``GPSLat`` (the fixes span the beacons' x and y so, and in this frame the GPS heading
+  turns with the odometry's ω = v tan α / L: correlation +0.82 over the moving fixes,
+  −0.82 with x and y the other way round);
 - ``params.yaml``: the laser's pose on the rear axle (:data:`LASER_X`, :data:`LASER_Y`),
   the initial pose from the first GPS fixes, the extractor's ``reflector_intensity`` (the
   scanner marks reflector hits with a non-zero intensity) and noise values fitted to the
@@ -54,6 +54,11 @@ WHEELBASE = 2.83
 ENCODER_H = 0.76
 LASER_X = 3.78
 LASER_Y = 0.50
+#: The GPS antenna's position on the vehicle: taken as the laser's (shared mount). Mapping
+#: the reflector detections to ``map`` through the GPS poses puts them a median 0.99 m from
+#: the nearest beacon with the antenna there, 3.7 m with it at the rear axle.
+GPS_X = LASER_X
+GPS_Y = LASER_Y
 #: Ranges at or above this are the scanner's no-return codes [m].
 NO_RETURN = 81.0
 #: The scanner's longest valid range [m] and shortest [m].
@@ -119,9 +124,9 @@ def axle_twist(v: FloatArray, steering: FloatArray) -> tuple[FloatArray, FloatAr
 
 
 def gps_poses(stamps: IntArray, x: FloatArray, y: FloatArray) -> PoseSeries:
-    """GPS fixes as poses, the heading the direction of travel.
+    """GPS fixes as rear-axle poses, the heading the direction of travel.
 
-    Each fix's heading is the direction from the last fix at least :data:`GPS_STEP` behind
+    The antenna sits at (:data:`GPS_X`, :data:`GPS_Y`) on the vehicle. Each fix's heading is the direction from the last fix at least :data:`GPS_STEP` behind
     to the first at least that far ahead (the ends use one side); held over stops.
 
     :param stamps: fix stamps [ns]
@@ -138,7 +143,10 @@ def gps_poses(stamps: IntArray, x: FloatArray, y: FloatArray) -> PoseSeries:
     behind = np.maximum(np.searchsorted(s, s - GPS_STEP, side='right') - 1, 0)
     d = p[ahead] - p[behind]
     yaw = np.arctan2(d[:, 1], d[:, 0])
-    return PoseSeries(np.asarray(stamps, dtype=np.int64), np.column_stack([x, y, yaw]))
+    c, sn = np.cos(yaw), np.sin(yaw)
+    ax = x - c * GPS_X + sn * GPS_Y
+    ay = y - sn * GPS_X - c * GPS_Y
+    return PoseSeries(np.asarray(stamps, dtype=np.int64), np.column_stack([ax, ay, yaw]))
 
 
 def _mat(path: Path) -> dict[str, Any]:
@@ -184,7 +192,7 @@ def load_carpark(dataset_dir: str | Path) -> CarparkRun:
     vc, w = axle_twist(vel, steer)
     odom = OdomSeries(_ns(t_vs), vc, w)
     truth = gps_poses(_ns(t_gps), gx, gy)
-    beac = LandmarkMap(np.arange(beacons.shape[0], dtype=np.int64), beacons[:, 1::-1].copy())
+    beac = LandmarkMap(np.arange(beacons.shape[0], dtype=np.int64), beacons[:, :2].copy())
     ranges = np.where(laser >= NO_RETURN, np.inf, laser)
     scans = [StampedScan(int(s), LASER_FRAME, ScanArrays(ANGLE_MIN, ANGLE_INCREMENT, ranges[k],
                                                          RANGE_MIN, RANGE_MAX, inten[k]))
@@ -195,9 +203,11 @@ def load_carpark(dataset_dir: str | Path) -> CarparkRun:
     if far.size == 0:
         raise BagError(f'GPS must move {HEADING_BASELINE} m to give the initial heading')
     yaw0 = math.atan2(gy[far[0]] - gy[0], gx[far[0]] - gx[0])
+    c0, s0 = math.cos(yaw0), math.sin(yaw0)
     params: dict[str, Any] = {'sensor_x': LASER_X, 'sensor_y': LASER_Y, 'sensor_yaw': 0.0,
                               'reflector_intensity': REFLECTOR_INTENSITY,
-                              'init_x': float(gx[0]), 'init_y': float(gy[0]),
+                              'init_x': float(gx[0] - c0 * GPS_X + s0 * GPS_Y),
+                              'init_y': float(gy[0] - s0 * GPS_X - c0 * GPS_Y),
                               'init_yaw': float(yaw0)}
     run = CarparkRun(data, scans, params)
     params.update(fit_carpark_noise(run))

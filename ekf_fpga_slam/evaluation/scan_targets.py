@@ -6,8 +6,10 @@ the figures are what the node chain computes.
 
 - **Simulated world** (``sim --scan``): share of the poles mapped (a map landmark within
   :data:`MATCH_GATE` of the pole, greedy one-to-one), share of spurious landmarks, ATE; and
-  the same world fed with ideal point detections (the exact centres of the poles each scan
-  hits, ids stripped) for the ATE ratio.
+  the same world fed with ideal point detections of the poles each scan hits (ids
+  stripped): ``ideal`` as the point simulator makes them, the true centre with range and
+  bearing noise drawn from the filter's R (params.yaml), the reference of the ATE ratio;
+  ``exact``, the true centres without noise, reported beside it.
 - **Car park**: beacons mapped within :data:`BEACON_GATE` of their survey, and the landmarks
   farther than that from every beacon (spurious).
 
@@ -46,6 +48,17 @@ def _strip(frames: list[DetectionFrame]) -> list[DetectionFrame]:
     return [replace(f, ids=np.full(f.ids.size, -1, dtype=np.int64)) for f in frames]
 
 
+def _noisy(frames: list[DetectionFrame], range_std: float, bearing_std: float,
+           seed: int) -> list[DetectionFrame]:
+    rng = np.random.default_rng([seed, 2])
+    out = []
+    for f in frames:
+        r = f.ranges + rng.normal(0.0, range_std, f.ids.size)
+        b = f.bearings + rng.normal(0.0, bearing_std, f.ids.size)
+        out.append(DetectionFrame.from_range_bearing(f.stamp_ns, r, b, f.ids, f.frame_id))
+    return out
+
+
 def _run(data: InputBag, params: dict[str, Any]) -> tuple[Any, float]:
     t = time.perf_counter()
     run = run_pipeline(data, params, backend='host')
@@ -72,7 +85,9 @@ def sim_targets(config: SimConfig = WORLD, scan: ScanSimConfig | None = None) ->
                                      'simulate_s': t1 - t0},
                            'params': params, 'extract_s_per_scan': extract_s}
     assert w.truth is not None
-    for name, fr in (('scan', frames), ('ideal', _strip(sw.ideal_frames))):
+    exact = _strip(sw.ideal_frames)
+    ideal = _noisy(exact, params['range_std'], params['bearing_std'], config.seed)
+    for name, fr in (('scan', frames), ('ideal', ideal), ('exact', exact)):
         run, wall = _run(InputBag(w.odom, fr, w.truth, None), params)
         est = run.estimates
         lm = landmark_metrics(est.final_map, w.truth_map, by_id=False, gate=MATCH_GATE)
@@ -88,6 +103,7 @@ def sim_targets(config: SimConfig = WORLD, scan: ScanSimConfig | None = None) ->
         'ate_over_ideal': _row(s['ate_m'] / i['ate_m'] if i['ate_m'] else None, '<= 1.2',
                                i['ate_m'] > 0 and s['ate_m'] / i['ate_m'] <= 1.2),
     }
+    out['ate_over_exact'] = s['ate_m'] / out['exact']['ate_m'] if out['exact']['ate_m'] else None
     return out
 
 
