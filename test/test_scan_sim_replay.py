@@ -41,8 +41,8 @@ def test_sim_scan_writes_scans_and_pole_truth(scan_bag: Path) -> None:
 def test_scan_sim_config_errors() -> None:
     with pytest.raises(ConfigError, match=r'miss_rate must be in \[0, 1\), not 1.0'):
         ScanSimConfig(miss_rate=1.0)
-    with pytest.raises(ConfigError, match='diameters must satisfy 0 < min_diameter <= '
-                                          'max_diameter, not 0.5, 0.2'):
+    with pytest.raises(ConfigError, match=r'diameters must satisfy 0 < min_diameter <= '
+                                          r'max_diameter, not 0.5, 0.2'):
         ScanSimConfig(min_diameter=0.5, max_diameter=0.2)
 
 

@@ -126,8 +126,9 @@ def axle_twist(v: FloatArray, steering: FloatArray) -> tuple[FloatArray, FloatAr
 def gps_poses(stamps: IntArray, x: FloatArray, y: FloatArray) -> PoseSeries:
     """GPS fixes as rear-axle poses, the heading the direction of travel.
 
-    The antenna sits at (:data:`GPS_X`, :data:`GPS_Y`) on the vehicle. Each fix's heading is the direction from the last fix at least :data:`GPS_STEP` behind
-    to the first at least that far ahead (the ends use one side); held over stops.
+    The antenna sits at (:data:`GPS_X`, :data:`GPS_Y`) on the vehicle. Each fix's heading
+    is the direction from the last fix at least :data:`GPS_STEP` behind to the first at
+    least that far ahead (the ends use one side); held over stops.
 
     :param stamps: fix stamps [ns]
     :param x: x [m]
