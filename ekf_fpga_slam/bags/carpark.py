@@ -71,10 +71,15 @@ ANGLE_INCREMENT = math.pi / 360.0
 REFLECTOR_INTENSITY = 1.0
 #: Detections within this distance of a beacon (at the GPS pose) fit the noise [m].
 LABEL_GATE = 1.0
-#: The initial heading is the direction from the first fix to the first fix this far away [m].
-HEADING_BASELINE = 1.0
-#: GPS heading: direction of travel over fixes at least this far apart [m].
-GPS_STEP = 0.5
+#: The initial pose is the rigid motion that best lays the odometry's dead-reckoned antenna
+#: track over the GPS fixes of the first this many seconds (least squares).
+INIT_FIT_S = 10.0
+#: GPS heading: direction of travel over fixes at least this far apart [m] (the fixes scatter
+#: by decimetres, so shorter baselines give headings off by tenths of a radian).
+GPS_STEP = 2.0
+#: Odometry noise is fitted over windows of this length [s]: over shorter ones the GPS
+#: fixes' scatter, not the odometry, dominates the residuals.
+FIT_WINDOW_S = 5.0
 LASER_FRAME = 'laser'
 
 
@@ -150,6 +155,44 @@ def gps_poses(stamps: IntArray, x: FloatArray, y: FloatArray) -> PoseSeries:
     return PoseSeries(np.asarray(stamps, dtype=np.int64), np.column_stack([ax, ay, yaw]))
 
 
+def initial_pose(odom: OdomSeries, stamps: IntArray, x: FloatArray, y: FloatArray
+                 ) -> tuple[float, float, float]:
+    """Return the rear-axle pose at the first odometry stamp from the first GPS fixes.
+
+    Dead-reckons the antenna's track from the odometry (velocity model, start at the origin
+    facing +x) over the fixes of the first :data:`INIT_FIT_S` seconds and solves for the
+    rotation and translation that best map it onto the fixes (least squares, Kabsch).
+
+    :param odom: the odometry
+    :param stamps: GPS fix stamps [ns]
+    :param x: fix x [m]
+    :param y: fix y [m]
+    :return: (x, y, yaw) of the rear axle's centre
+    :raises BagError: if fewer than 3 fixes fall in the window or the vehicle does not move
+    """
+    t = (odom.stamps - odom.stamps[0]) * 1e-9
+    dt = np.diff(t, append=t[-1])
+    yaw = np.concatenate([[0.0], np.cumsum(odom.omega * dt)[:-1]])
+    px = np.concatenate([[0.0], np.cumsum(odom.v * np.cos(yaw) * dt)[:-1]])
+    py = np.concatenate([[0.0], np.cumsum(odom.v * np.sin(yaw) * dt)[:-1]])
+    tg = (stamps - odom.stamps[0]) * 1e-9
+    k = (tg >= 0.0) & (tg <= INIT_FIT_S)
+    if int(k.sum()) < 3:
+        raise BagError(f'GPS must have >= 3 fixes in the first {INIT_FIT_S} s, not {int(k.sum())}')
+    yq = np.interp(tg[k], t, yaw)
+    ant = np.stack([np.interp(tg[k], t, px) + np.cos(yq) * GPS_X - np.sin(yq) * GPS_Y,
+                    np.interp(tg[k], t, py) + np.sin(yq) * GPS_X + np.cos(yq) * GPS_Y], axis=1)
+    fix = np.stack([x[k], y[k]], axis=1)
+    a, b = ant - ant.mean(axis=0), fix - fix.mean(axis=0)
+    if float(np.sum(a * a)) < 1.0:
+        raise BagError('the vehicle must move in the first fixes to give the initial heading')
+    h = a.T @ b
+    rot = math.atan2(h[0, 1] - h[1, 0], h[0, 0] + h[1, 1])
+    c, s = math.cos(rot), math.sin(rot)
+    tx, ty = fix.mean(axis=0) - np.array([[c, -s], [s, c]]) @ ant.mean(axis=0)
+    return float(tx), float(ty), float(math.atan2(s, c))
+
+
 def _mat(path: Path) -> dict[str, Any]:
     from scipy.io import loadmat
     if not path.is_file():
@@ -199,17 +242,10 @@ def load_carpark(dataset_dir: str | Path) -> CarparkRun:
                                                          RANGE_MIN, RANGE_MAX, inten[k]))
              for k, s in enumerate(_ns(t_laser).tolist())]
     data = InputBag(odom, [], truth, beac)
-    # initial pose: the first fix, heading towards the first fix HEADING_BASELINE away
-    far = np.flatnonzero(np.hypot(gx - gx[0], gy - gy[0]) >= HEADING_BASELINE)
-    if far.size == 0:
-        raise BagError(f'GPS must move {HEADING_BASELINE} m to give the initial heading')
-    yaw0 = math.atan2(gy[far[0]] - gy[0], gx[far[0]] - gx[0])
-    c0, s0 = math.cos(yaw0), math.sin(yaw0)
+    x0, y0, yaw0 = initial_pose(odom, _ns(t_gps), gx, gy)
     params: dict[str, Any] = {'sensor_x': LASER_X, 'sensor_y': LASER_Y, 'sensor_yaw': 0.0,
                               'reflector_intensity': REFLECTOR_INTENSITY,
-                              'init_x': float(gx[0] - c0 * GPS_X + s0 * GPS_Y),
-                              'init_y': float(gy[0] - s0 * GPS_X - c0 * GPS_Y),
-                              'init_yaw': float(yaw0)}
+                              'init_x': x0, 'init_y': y0, 'init_yaw': yaw0}
     run = CarparkRun(data, scans, params)
     params.update(fit_carpark_noise(run))
     return run
@@ -230,7 +266,8 @@ def fit_carpark_noise(run: CarparkRun) -> dict[str, float]:
     # fit_noise measures from the robot's origin: move the detections to the base frame
     base = [type(f)(f.stamp_ns, f.xy + np.array([sensor.x, sensor.y]), f.ids, f.frame_id)
             for f in labelled]
-    return fit_noise(InputBag(run.data.odom, base, run.data.truth, run.data.truth_map))
+    return fit_noise(InputBag(run.data.odom, base, run.data.truth, run.data.truth_map),
+                     FIT_WINDOW_S)
 
 
 def convert(dataset_dir: str | Path, out: str | Path) -> CarparkRun:

@@ -141,7 +141,7 @@ def carpark_targets(dataset_dir: str | Path) -> dict[str, Any]:
     frames = extract_frames(run.scans, run.extractor_config())
     gps = run.data.truth
     assert gps is not None and run.data.truth_map is not None
-    pr, wall = _run(InputBag(run.data.odom, frames, gps, None), run.params)
+    pr, wall = _run(InputBag(run.data.odom, frames, gps, None), run.filter_params())
     est = pr.estimates
     fig = beacon_figures(est.final_map, run.data.truth_map)
     pm = pose_metrics(est.poses, gps)
