@@ -6,7 +6,10 @@ The data set's files and the vehicle geometry are described in its README. The c
   at or above :data:`NO_RETURN` (the scanner's no-return codes 81.87 and 81.91 m) as +inf,
   ``range_max`` :data:`RANGE_MAX`, intensities as recorded (non-zero: a reflector);
 - ``odom``: (v, ω) of the rear axle's centre from the rear-left encoder speed v and the
-  steering angle α: v_c = v / (1 − tan α · h / L), ω = v_c tan α / L;
+  steering angle α: v_c = v / (1 − tan α · h / L), ω = v_c tan α / L, both times the
+  encoder's speed scale fitted to the GPS (:func:`fit_odometry_scale`: 1.07 on this run;
+  uncorrected, the systematic 7 % would be the odometry's largest error and no white noise
+  describes it);
 - ``ground_truth/odom``: the GPS fixes, heading from the direction of travel between fixes
   (:func:`gps_poses`); ``ground_truth/landmarks``: the 15 surveyed beacons (ids 0–14).
   ``map`` is the beacons' frame, ``estbeac``'s columns as they are: x = ``GPSLon``,
@@ -18,7 +21,8 @@ The data set's files and the vehicle geometry are described in its README. The c
   scanner marks reflector hits with a non-zero intensity) and noise values fitted to the
   data: the extractor's detections labelled with the nearest beacon within
   :data:`LABEL_GATE` at the GPS pose, then :func:`ekf_fpga_slam.bags.mrclam.fit_noise`
-  (the same fit and inflation as the MRCLAM conversion).
+  (the same fit and inflation as the MRCLAM conversion) for the measurements, and
+  :func:`fit_odometry_noise` (GPS scatter separated from the odometry's) for v and ω.
 """
 from __future__ import annotations
 
@@ -46,7 +50,7 @@ from ekf_fpga_slam.bags.bagio import (
 from ekf_fpga_slam.bags.scans import StampedScan, extract_frames, label_frames, scan_messages
 from ekf_fpga_slam.errors import BagError, ConfigError
 from ekf_fpga_slam.frontend.extractor import LIMITS, ExtractorConfig, ScanArrays
-from ekf_fpga_slam.models import SensorPose
+from ekf_fpga_slam.models import SensorPose, wrap_angles
 
 #: Vehicle geometry (the data set's README): wheelbase, encoder offset from the rear axle's
 #: centre, laser position ahead of and left of the rear axle's centre [m].
@@ -77,9 +81,12 @@ INIT_FIT_S = 10.0
 #: GPS heading: direction of travel over fixes at least this far apart [m] (the fixes scatter
 #: by decimetres, so shorter baselines give headings off by tenths of a radian).
 GPS_STEP = 2.0
-#: Odometry noise is fitted over windows of this length [s]: over shorter ones the GPS
-#: fixes' scatter, not the odometry, dominates the residuals.
-FIT_WINDOW_S = 5.0
+#: Odometry noise: residuals against the GPS over windows of these lengths [s]; their
+#: variance is regressed on the windows' Σdt² so the GPS scatter (the same for every window
+#: length) goes into the intercept and the odometry's per-sample variance is the slope.
+FIT_WINDOWS_S = (1.0, 2.0, 4.0, 8.0)
+#: The encoder's speed scale is fitted over windows of this length [s].
+SCALE_WINDOW_S = 4.0
 LASER_FRAME = 'laser'
 
 
@@ -90,11 +97,13 @@ class CarparkRun:
     :ivar data: odometry, GPS poses as the truth and the beacons (frames empty)
     :ivar scans: the laser scans
     :ivar params: node parameters (sensor pose, initial pose, fitted noise, extractor)
+    :ivar encoder_scale: the fitted speed scale applied to the odometry
     """
 
     data: InputBag
     scans: list[StampedScan]
     params: dict[str, Any]
+    encoder_scale: float = 1.0
 
     def extractor_config(self) -> ExtractorConfig:
         """Return the extractor configuration the params file sets.
@@ -234,8 +243,9 @@ def load_carpark(dataset_dir: str | Path) -> CarparkRun:
         raise BagError('Velocity, Steering, Time_VS (and GPSLat, GPSLon, TimeGPS) must have '
                        'equal lengths')
     vc, w = axle_twist(vel, steer)
-    odom = OdomSeries(_ns(t_vs), vc, w)
     truth = gps_poses(_ns(t_gps), gx, gy)
+    scale = fit_odometry_scale(OdomSeries(_ns(t_vs), vc, w), truth)
+    odom = OdomSeries(_ns(t_vs), scale * vc, scale * w)
     beac = LandmarkMap(np.arange(beacons.shape[0], dtype=np.int64), beacons[:, :2].copy())
     ranges = np.where(laser >= NO_RETURN, np.inf, laser)
     scans = [StampedScan(int(s), LASER_FRAME, ScanArrays(ANGLE_MIN, ANGLE_INCREMENT, ranges[k],
@@ -246,18 +256,97 @@ def load_carpark(dataset_dir: str | Path) -> CarparkRun:
     params: dict[str, Any] = {'sensor_x': LASER_X, 'sensor_y': LASER_Y, 'sensor_yaw': 0.0,
                               'reflector_intensity': REFLECTOR_INTENSITY,
                               'init_x': x0, 'init_y': y0, 'init_yaw': yaw0}
-    run = CarparkRun(data, scans, params)
+    run = CarparkRun(data, scans, params, scale)
     params.update(fit_carpark_noise(run))
     return run
+
+
+def _windows(odom: OdomSeries, truth: PoseSeries, window_s: float
+             ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, float]:
+    """Return the odometry's and the reference's distance and heading change per window.
+
+    :return: d_odo, d_ref, th_odo, th_ref (windows inside the reference), mean Σdt²
+    """
+    from ekf_fpga_slam.bags.bagio import interpolate_poses
+    t = (odom.stamps - odom.stamps[0]).astype(np.float64) * 1e-9
+    dt = np.diff(t, append=t[-1])
+    win = np.floor(t / window_s).astype(np.int64)
+    n_w = int(win[-1])
+    keep = win < n_w
+    d_odo = np.bincount(win[keep], weights=(odom.v * dt)[keep], minlength=n_w)
+    th_odo = np.bincount(win[keep], weights=(odom.omega * dt)[keep], minlength=n_w)
+    sdt2 = np.bincount(win[keep], weights=(dt * dt)[keep], minlength=n_w)
+    edges = odom.stamps[0] + np.round(np.arange(n_w + 1) * window_s * 1e9).astype(np.int64)
+    gt, valid = interpolate_poses(truth, edges)
+    inside = valid[:-1] & valid[1:]
+    yaw = np.unwrap(gt[:, 2])
+    step = np.diff(gt[:, :2], axis=0)
+    mid = yaw[:-1] + 0.5 * np.diff(yaw)
+    d_ref = step[:, 0] * np.cos(mid) + step[:, 1] * np.sin(mid)
+    th_ref = np.diff(yaw)
+    return (d_odo[inside], d_ref[inside], th_odo[inside], th_ref[inside],
+            float(np.mean(sdt2[inside])) if np.any(inside) else 0.0)
+
+
+def fit_odometry_scale(odom: OdomSeries, truth: PoseSeries,
+                       window_s: float = SCALE_WINDOW_S) -> float:
+    """Fit the encoder's speed scale against the reference (least squares through 0).
+
+    :param odom: the odometry
+    :param truth: the reference poses
+    :param window_s: window length [s]
+    :return: k: the reference's distance per metre of odometry
+    """
+    d_odo, d_ref, _, _, _ = _windows(odom, truth, window_s)
+    nn = float(np.dot(d_odo, d_odo))
+    return float(np.dot(d_odo, d_ref)) / nn if nn > 0.0 else 1.0
+
+
+def fit_odometry_noise(odom: OdomSeries, truth: PoseSeries,
+                       windows_s: tuple[float, ...] = FIT_WINDOWS_S) -> dict[str, float]:
+    """Fit the per-sample odometry noise against a noisy reference (GPS).
+
+    Per window length, the robust variance of the distance and heading-change residuals
+    (:func:`ekf_fpga_slam.bags.mrclam.robust_rms`, about their median);
+    var = a + σ²·mean Σdt² is fitted over the window lengths by non-negative least squares:
+    a is the reference's scatter, σ the odometry's per-sample noise, times
+    :data:`ekf_fpga_slam.bags.mrclam.ODOM_INFLATION`.
+
+    :param odom: the odometry
+    :param truth: the reference poses
+    :param windows_s: window lengths [s]
+    :return: v_std, omega_std (empty when fewer than two window lengths fit in the run)
+    """
+    from scipy.optimize import nnls
+
+    from ekf_fpga_slam.bags.mrclam import ODOM_INFLATION, robust_rms
+    rows, vd, vt = [], [], []
+    for w in windows_s:
+        d_odo, d_ref, th_odo, th_ref, m = _windows(odom, truth, w)
+        if d_odo.size >= 3 and m > 0.0:
+            rd, rt = d_odo - d_ref, wrap_angles(th_odo - th_ref)
+            rows.append(m)
+            vd.append(robust_rms(rd - np.median(rd)) ** 2)
+            vt.append(robust_rms(rt - np.median(rt)) ** 2)
+    out: dict[str, float] = {}
+    if len(rows) >= 2:
+        A = np.column_stack([np.ones(len(rows)), rows])
+        for name, v in (('v_std', vd), ('omega_std', vt)):
+            coef, _ = nnls(A, np.asarray(v))
+            out[name] = ODOM_INFLATION * math.sqrt(float(coef[1]))
+    return out
 
 
 def fit_carpark_noise(run: CarparkRun) -> dict[str, float]:
     """Fit the measurement and odometry noise to the run (GPS poses and beacons as truth).
 
+    Measurement noise: :func:`ekf_fpga_slam.bags.mrclam.fit_noise` on the extractor's
+    detections labelled with the nearest beacon; odometry noise: :func:`fit_odometry_noise`.
+
     :param run: the run (its params set the sensor pose and the extractor)
     :return: range_std, range_std_per_m, bearing_std, v_std, omega_std
     """
-    from ekf_fpga_slam.bags.mrclam import fit_noise
+    from ekf_fpga_slam.bags.mrclam import MIN_NOISE, fit_noise
     assert run.data.truth is not None and run.data.truth_map is not None
     frames = extract_frames(run.scans, run.extractor_config())
     sensor = SensorPose(float(run.params['sensor_x']), float(run.params['sensor_y']),
@@ -266,8 +355,11 @@ def fit_carpark_noise(run: CarparkRun) -> dict[str, float]:
     # fit_noise measures from the robot's origin: move the detections to the base frame
     base = [type(f)(f.stamp_ns, f.xy + np.array([sensor.x, sensor.y]), f.ids, f.frame_id)
             for f in labelled]
-    return fit_noise(InputBag(run.data.odom, base, run.data.truth, run.data.truth_map),
-                     FIT_WINDOW_S)
+    out = fit_noise(InputBag(run.data.odom, base, run.data.truth, run.data.truth_map))
+    out.update(fit_odometry_noise(run.data.odom, run.data.truth))
+    for k in ('v_std', 'omega_std'):
+        out[k] = max(out[k], MIN_NOISE[k])
+    return out
 
 
 def convert(dataset_dir: str | Path, out: str | Path) -> CarparkRun:
@@ -294,7 +386,8 @@ def cli_convert_carpark(args: argparse.Namespace) -> int:
         raise ConfigError(f"format must be 'carpark', not {args.format!r}")
     run = convert(args.dataset_dir, args.out)
     p = run.params
-    print(f'wrote {args.out}: {len(run.scans)} scans, {len(run.data.odom)} odometry rows, '
+    print(f'wrote {args.out}: {len(run.scans)} scans, {len(run.data.odom)} odometry rows '
+          f'(encoder scale {run.encoder_scale:.4f}), '
           f'{len(run.data.truth or [])} GPS fixes, {len(run.data.truth_map or [])} beacons; '
           f"noise range {p['range_std']:.3g} m + {p['range_std_per_m']:.3g}·r, "
           f"bearing {p['bearing_std']:.3g} rad, v {p['v_std']:.3g} m/s, "
