@@ -284,7 +284,8 @@ def _windows(odom: OdomSeries, truth: PoseSeries, window_s: float
     mid = yaw[:-1] + 0.5 * np.diff(yaw)
     d_ref = step[:, 0] * np.cos(mid) + step[:, 1] * np.sin(mid)
     th_ref = np.diff(yaw)
-    return (d_odo[inside], d_ref[inside], th_odo[inside], th_ref[inside],
+    return (np.asarray(d_odo[inside], dtype=np.float64), d_ref[inside],
+            np.asarray(th_odo[inside], dtype=np.float64), th_ref[inside],
             float(np.mean(sdt2[inside])) if np.any(inside) else 0.0)
 
 
