@@ -17,7 +17,10 @@ One scan → point detections (centres in the sensor frame), in five vectorised 
      ``jump_distance`` of ``range_max``, so the surface may continue out of range;
    - ``no_reflector``: ``reflector_intensity`` > 0 and no beam of the segment reaches it;
    - ``size``: the estimated diameter, ± one beam footprint, misses
-     ``[min_diameter, max_diameter]`` (long straight segments, walls, end here).
+     ``[min_diameter, max_diameter]``, or the straight-line distance between the segment's
+     end points exceeds ``max_diameter`` by more than a beam footprint (a disc's points are
+     never farther apart than its diameter; long straight segments, walls, also tilted
+     ones whose angular width is small, end here).
 4. **Diameter**: a circle of radius R at centre distance d covers the angular width
    W = 2 asin(R / d); the segment spans ``last − first + 1`` beams, an unbiased estimate of
    W / |increment|. Beams sampled evenly across the visible disc see the mean range
@@ -276,7 +279,13 @@ class PoleExtractor:
         radius = mean_r * s / np.maximum(1.0 - 0.25 * math.pi * s, 1e-9)
         diam = 2.0 * radius
         foot = mean_r * inc
-        reject(5, (diam - foot > c.max_diameter) | (diam + foot < c.min_diameter))
+        a_f = scan.angle_min + first * scan.angle_increment
+        a_l = scan.angle_min + last * scan.angle_increment
+        r_f, r_l = r[first], r[last]
+        chord = np.sqrt(np.maximum(r_f * r_f + r_l * r_l - 2.0 * r_f * r_l * np.cos(a_l - a_f),
+                                   0.0))
+        reject(5, (diam - foot > c.max_diameter) | (diam + foot < c.min_diameter)
+               | (chord - foot > c.max_diameter))
         keep = reason < 0
         counts = np.bincount(reason[~keep], minlength=len(REASONS))
         rejected = {name: int(counts[k]) for k, name in enumerate(REASONS)}
