@@ -18,9 +18,23 @@ construction, no sweep): :func:`check_symmetric_blocks` runs the same block test
 marginals and returns the repair as additions to variances, which the backend writes into
 its stored triangle (valid with downdates still deferred). Everything is counted in
 :class:`HealthStats` (published on /diagnostics by the node). This module never imports rclpy.
+
+Breakdown. Some findings mean the state is no longer a filter's state, whatever repair
+follows, and are recorded as a *breakdown* (:meth:`HealthMonitor.breakdown`, logged once
+at ERROR on the ``ekf_fpga_slam.accelerator`` logger, ERROR on /diagnostics):
+
+* a diagonal block not positive semi-definite beyond rounding: its smallest eigenvalue below
+  −``breakdown_eigen`` times its largest variance, or a non-finite block;
+* an update whose correction is larger than its innovation allows
+  (:func:`correction_excess`): for a positive definite Σ the robot's correction δ_v of an
+  update with innovation ν satisfies δ_vᵀ Σ_vv⁻¹ δ_v ≤ νᵀ S⁻¹ ν exactly, so a ratio above
+  ``breakdown_ratio`` comes from a covariance that is broken, not from the data;
+* an innovation covariance S = HΣHᵀ + R that is not positive definite with R positive
+  definite (only an indefinite Σ gives that).
 """
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass, fields
 from typing import Any
@@ -33,6 +47,7 @@ from ekf_fpga_slam.errors import ConfigError
 
 FloatArray = npt.NDArray[np.floating[Any]]
 _SWEEP_ELEMENTS = 1 << 20
+LOG = logging.getLogger('ekf_fpga_slam.accelerator')
 
 
 @dataclass(frozen=True)
@@ -44,6 +59,10 @@ class HealthConfig:
     :ivar variance_floor: smallest variance / eigenvalue allowed [m², rad²], > 0
     :ivar asym_tol: relative asymmetry tolerated, > 0
     :ivar repair: repair what can be repaired (else only count)
+    :ivar breakdown_eigen: a diagonal block whose smallest eigenvalue is below −this × its
+        largest variance is a breakdown (rounding leaves ~1e-7 in float32), > 0
+    :ivar breakdown_ratio: an update whose robot correction, in the prior's metric, exceeds
+        this × its innovation's NIS is a breakdown (exactly ≤ 1 for a valid Σ), > 0
     """
 
     every_ops: int = 50
@@ -51,6 +70,8 @@ class HealthConfig:
     variance_floor: float = 1e-12
     asym_tol: float = 0.02
     repair: bool = True
+    breakdown_eigen: float = 1e-3
+    breakdown_ratio: float = 10.0
 
     def __post_init__(self) -> None:
         """Validate.
@@ -85,6 +106,10 @@ class HealthStats:
     :ivar min_eigenvalue: smallest eigenvalue of a diagonal block seen (before repair)
     :ivar max_asymmetry: largest relative asymmetry seen
     :ivar last_problem: what the last repair or failure was
+    :ivar indefinite: diagonal blocks found not positive semi-definite beyond rounding
+    :ivar breakdowns: breakdown findings (see the module's docstring)
+    :ivar breakdown: the first breakdown finding ('' while there is none)
+    :ivar max_correction_ratio: largest correction-to-innovation ratio of an update seen
     """
 
     checks: int = 0
@@ -98,11 +123,15 @@ class HealthStats:
     min_eigenvalue: float = math.inf
     max_asymmetry: float = 0.0
     last_problem: str = ''
+    indefinite: int = 0
+    breakdowns: int = 0
+    breakdown: str = ''
+    max_correction_ratio: float = 0.0
 
     @property
     def problems(self) -> int:
-        """Repairs plus unrepairable findings."""
-        return self.repairs + self.non_finite
+        """Repairs plus unrepairable findings plus breakdowns."""
+        return self.repairs + self.non_finite + self.breakdowns
 
     def values(self) -> dict[str, object]:
         """Return the counters as diagnostic key/values (prefixed ``health_``).
@@ -128,6 +157,7 @@ class HealthReport:
     :ivar non_finite: non-finite blocks
     :ivar min_eigenvalue: smallest block eigenvalue before repair
     :ivar max_asymmetry: largest relative asymmetry before repair
+    :ivar indefinite: blocks not positive semi-definite beyond rounding (before repair)
     """
 
     blocks: int
@@ -137,6 +167,7 @@ class HealthReport:
     non_finite: int
     min_eigenvalue: float
     max_asymmetry: float
+    indefinite: int = 0
 
     @property
     def repaired(self) -> bool:
@@ -150,6 +181,19 @@ def _eig2_min(a: FloatArray, b: FloatArray, d: FloatArray) -> FloatArray:
     half = 0.5 * (a64 + d64)
     r = np.hypot(0.5 * (a64 - d64), b64)
     return np.asarray(half - r, dtype=np.float64)
+
+
+def _indefinite(lam: FloatArray, a: FloatArray, d: FloatArray, tol: float) -> int:
+    """Count blocks whose smallest eigenvalue is below −tol × their largest variance."""
+    scale = np.maximum(np.abs(np.asarray(a, dtype=np.float64)),
+                       np.abs(np.asarray(d, dtype=np.float64)))
+    lam64 = np.asarray(lam, dtype=np.float64)
+    return int(np.count_nonzero(np.isfinite(lam64) & (lam64 < -tol * scale)))
+
+
+def _indefinite_robot(V: FloatArray, lam: float, tol: float) -> int:
+    scale = float(np.abs(np.diag(np.asarray(V, dtype=np.float64))).max())
+    return int(math.isfinite(lam) and lam < -tol * scale)
 
 
 def check_blocks(S: FloatArray, dim: int, config: HealthConfig) -> HealthReport:
@@ -188,6 +232,9 @@ def check_blocks(S: FloatArray, dim: int, config: HealthConfig) -> HealthReport:
     max_asym = max(v_rel, float(rel.max()) if n else 0.0)
     symmetrised = int(bad_sym.sum()) + int(np.triu(v_bad, 1).sum())
     non_finite = int((~finite).sum()) + (0 if v_finite else 1)
+    tol_e = config.breakdown_eigen
+    indefinite = _indefinite(lam, a, d, tol_e) + (
+        _indefinite_robot(V, v_lam, tol_e) if v_finite else 0)
     floored = loaded = 0
     if fix:
         if symmetrised:
@@ -228,7 +275,8 @@ def check_blocks(S: FloatArray, dim: int, config: HealthConfig) -> HealthReport:
         floored = int((a[finite] < floor).sum() + (d[finite] < floor).sum()) + (
             int((np.diag(V) < floor).sum()) if v_finite else 0)
         loaded = int((lam < floor).sum()) + (1 if v_lam < floor else 0)
-    return HealthReport(n + 1, symmetrised, floored, loaded, non_finite, min_eig, max_asym)
+    return HealthReport(n + 1, symmetrised, floored, loaded, non_finite, min_eig, max_asym,
+                        indefinite)
 
 
 @dataclass(frozen=True)
@@ -267,6 +315,9 @@ def check_symmetric_blocks(V: FloatArray, blocks: FloatArray,
     v_lam = float(np.linalg.eigvalsh(0.5 * (V + V.T)).min()) if v_finite else math.inf
     min_eig = min(v_lam, float(lam.min()) if n else math.inf)
     non_finite = int((~finite).sum()) + (0 if v_finite else 1)
+    tol_e = config.breakdown_eigen
+    indefinite = _indefinite(lam, a, d, tol_e) + (
+        _indefinite_robot(V, v_lam, tol_e) if v_finite else 0)
     # raise variances to the floor, then lift blocks whose eigenvalue is still below it
     add_f = np.zeros((n, S_DIM))
     add_f[:, 0] = np.where(finite & (a < floor), floor - np.where(finite, a, 0.0), 0.0)
@@ -286,7 +337,7 @@ def check_symmetric_blocks(V: FloatArray, blocks: FloatArray,
         if lv < floor:
             add_v = add_v + (floor - lv) * (1.0 + 1e-3) + floor
             loaded += 1
-    rep = HealthReport(n + 1, 0, floored, loaded, non_finite, min_eig, 0.0)
+    rep = HealthReport(n + 1, 0, floored, loaded, non_finite, min_eig, 0.0, indefinite)
     if not config.repair or not (floored or loaded):
         return rep, None
     return rep, BlockRepair(add_v, add_f)
@@ -370,7 +421,7 @@ class HealthMonitor:
             st.sweeps += 1
             rep = HealthReport(rep.blocks, rep.symmetrised + sw.symmetrised, rep.floored,
                                rep.loaded, rep.non_finite + sw.non_finite, rep.min_eigenvalue,
-                               max(rep.max_asymmetry, sw.max_asymmetry))
+                               max(rep.max_asymmetry, sw.max_asymmetry), rep.indefinite)
         return self.record(rep)
 
     def run_symmetric(self, V: FloatArray,
@@ -400,6 +451,11 @@ class HealthMonitor:
         st.floored += rep.floored
         st.loaded += rep.loaded
         st.non_finite += rep.non_finite
+        st.indefinite += rep.indefinite
+        if rep.indefinite or rep.non_finite:
+            self.breakdown(f'{rep.indefinite} covariance blocks not positive semi-definite '
+                           f'(smallest eigenvalue {rep.min_eigenvalue:.3g}), '
+                           f'{rep.non_finite} non-finite')
         if rep.repaired or rep.non_finite:
             if rep.repaired and cfg.repair:
                 st.repairs += 1
@@ -408,3 +464,64 @@ class HealthMonitor:
                                f'< {cfg.variance_floor}, {rep.non_finite} non-finite'
                                + (' (repaired)' if cfg.repair else ' (not repaired)'))
         return rep
+
+    def breakdown(self, what: str) -> None:
+        """Record a breakdown finding; the first one is kept and logged at ERROR.
+
+        :param what: what was found (and where: operation, seq)
+        """
+        st = self.stats
+        st.breakdowns += 1
+        if not st.breakdown:
+            st.breakdown = what
+            LOG.error('the filter state has broken down: %s; its map and pose are not '
+                      'estimates any more', what)
+
+    def check_update(self, nis: float, ratio: float, where: str) -> None:
+        """Record an update's correction-to-innovation ratio; a breakdown above the bound.
+
+        :param nis: the innovation's νᵀS⁻¹ν
+        :param ratio: :func:`correction_excess` of the update
+        :param where: which update (for the message)
+        """
+        st = self.stats
+        if math.isfinite(ratio):
+            st.max_correction_ratio = max(st.max_correction_ratio, ratio)
+        if not ratio <= self.config.breakdown_ratio:
+            self.breakdown(f'{where}: the robot correction is {ratio:.3g} × what its '
+                           f'innovation allows (NIS {nis:.3g}; a valid covariance gives '
+                           f'<= 1, the bound is {self.config.breakdown_ratio:g})')
+
+
+def correction_excess(nis: float, delta: FloatArray, Sigma_vv: FloatArray,
+                      slack: FloatArray | None = None) -> float:
+    """Return δ_vᵀ Σ_vv⁻¹ δ_v / NIS: how much larger an update's correction is than allowed.
+
+    With Σ positive definite, δ = ΣHᵀS⁻¹ν and S = HΣHᵀ + R, the correction's Mahalanobis
+    length in the prior is νᵀS⁻¹HΣHᵀS⁻¹ν ≤ νᵀS⁻¹ν, and a marginal's is at most the
+    joint's: the ratio is ≤ 1 (up to rounding) for every update of a healthy state.
+
+    :param nis: νᵀS⁻¹ν of the update (≥ 0)
+    :param delta: the robot's correction μ_v⁺ − μ_v⁻ (3,), heading wrapped
+    :param Sigma_vv: the robot's prior covariance (3, 3)
+    :param slack: per component, what rounding the stored means may add to δ_v (3,); each
+        |δ_k| is reduced by it first (default: nothing)
+    :return: the ratio (inf when Σ_vv is not positive definite or the NIS is 0 with a
+        correction)
+    """
+    P = np.asarray(Sigma_vv, dtype=np.float64)
+    dv = np.asarray(delta, dtype=np.float64).reshape(R_DIM)
+    if not (np.all(np.isfinite(P)) and np.all(np.isfinite(dv)) and math.isfinite(nis)):
+        return math.inf
+    if slack is not None:
+        sl = np.abs(np.asarray(slack, dtype=np.float64).reshape(R_DIM))
+        dv = np.sign(dv) * np.maximum(np.abs(dv) - sl, 0.0)
+    try:
+        C = np.linalg.cholesky(0.5 * (P + P.T))
+    except np.linalg.LinAlgError:
+        return math.inf
+    y = np.linalg.solve(C, dv)
+    m2 = float(y @ y)
+    if m2 == 0.0:
+        return 0.0
+    return m2 / nis if nis > 0.0 else math.inf

@@ -19,6 +19,7 @@ This is what ``accelerator_node`` and the soft-core call; it never imports rclpy
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,7 +31,12 @@ import numpy.typing as npt
 from ekf_fpga_slam.accelerator.backend import invert, make_backend
 from ekf_fpga_slam.accelerator.checkpoint import CheckpointDir, CheckpointInfo, SequenceState
 from ekf_fpga_slam.accelerator.config import R_DIM, S_DIM, AcceleratorConfig
-from ekf_fpga_slam.accelerator.health import HealthConfig, HealthMonitor, HealthReport
+from ekf_fpga_slam.accelerator.health import (
+    HealthConfig,
+    HealthMonitor,
+    HealthReport,
+    correction_excess,
+)
 from ekf_fpga_slam.accelerator.schedule import (
     Schedule,
     augment_schedule,
@@ -397,6 +403,37 @@ class Accelerator:
             self._check_fits('the mean correction', 2.0 * b * float(np.abs(op.nu).max()))
         return None
 
+    def _where(self, op: Update) -> str:
+        return f'update of landmark {op.index} (request {self._last + 1})'
+
+    def _indefinite_S(self, op: Update, S: FloatArray) -> None:
+        """Record a breakdown when S is not positive definite although R is."""
+        try:
+            np.linalg.cholesky(np.asarray(op.R, dtype=np.float64))
+        except np.linalg.LinAlgError:
+            return                                  # bad input, not a broken state
+        self.health.breakdown(f'{self._where(op)}: S = HΣHᵀ + R must be positive definite '
+                              f'with R positive definite, it is '
+                              f'{np.asarray(S, dtype=np.float64).tolist()!r}')
+
+    def _check_correction(self, op: Update, Sinv: FloatArray, nu: FloatArray,
+                          mu_before: Array, Svv_before: Array) -> None:
+        """Check the update's robot correction against its innovation (health.py)."""
+        nu64 = np.asarray(nu, dtype=np.float64)
+        nis = float(nu64 @ np.asarray(Sinv, dtype=np.float64) @ nu64)
+        after = self.store.mu[:R_DIM, 0].astype(np.float64)
+        delta = after - mu_before
+        delta[2] = math.remainder(float(delta[2]), math.tau)
+        eps = float(np.finfo(self.store.dtype).eps)
+        slack = 4.0 * eps * np.maximum(np.abs(after), np.abs(mu_before))
+        ratio = correction_excess(nis, delta, Svv_before, slack)
+        self.health.check_update(nis, ratio, self._where(op))
+
+    @property
+    def broken_down(self) -> bool:
+        """Whether a breakdown was found (see health.py): the state is not an estimate."""
+        return self.health.stats.breakdowns > 0
+
     def apply(self, op: Operation) -> OpResult:
         """Apply one operation fully, or raise and leave the state exactly as it was.
 
@@ -423,9 +460,16 @@ class Accelerator:
             R = self._cast('R', op.R)
             nu = self._cast('nu', op.nu)
             S = be.innovation(store, sched, H, R)
-            Sinv = invert(S, store.dtype)         # raises before anything is written
+            try:
+                Sinv = invert(S, store.dtype)     # raises before anything is written
+            except NumericalError:
+                self._indefinite_S(op, S)
+                raise
             bound = self._guard(op, Sinv)
+            prior = (store.mu[:R_DIM, 0].astype(np.float64),
+                     store.sigma_view()[:R_DIM, :R_DIM].astype(np.float64))
             be.correct(store, sched, H, Sinv, nu)
+            self._check_correction(op, Sinv, nu, *prior)
         elif isinstance(op, Augment):
             _check_psd('R', op.R)
             store.require(m + S_DIM)

@@ -14,7 +14,11 @@ Metrics (pure functions over numpy arrays):
 - map: landmark RMSE over matched landmarks, matched by id (known ids) or by position
   (greedy nearest pairs within a gate, unknown ids), with the matched and spurious shares;
 - accelerator: emulated cycles and time per iteration, bytes per bank and real-time margin
-  from ``/diagnostics`` when present (missing keys are left out, never guessed).
+  from ``/diagnostics`` when present (missing keys are left out, never guessed);
+- breakdown: whether the run's state broke down (:func:`breakdown_findings`): the
+  accelerator said so on ``/diagnostics``, or a published pose or landmark is not finite or
+  carries a covariance that is not positive semi-definite. Its figures are then not those
+  of an estimate, and the report and the table say so first.
 """
 from __future__ import annotations
 
@@ -28,6 +32,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 from scipy.spatial import cKDTree
 from scipy.stats import chi2
 
@@ -434,6 +439,70 @@ def accelerator_summary(acc: AcceleratorSeries) -> dict[str, Any] | None:
     return out
 
 
+# -- breakdown -------------------------------------------------------------------------------
+#: a published covariance whose smallest eigenvalue is below −this × its largest variance is
+#: not positive semi-definite (float32 rounding leaves about 1e-7)
+PSD_TOL = 1e-4
+
+
+def _not_psd(cov: FloatArray) -> npt.NDArray[np.bool_]:
+    """Per matrix of (k, d, d): non-finite, or not positive semi-definite beyond rounding."""
+    c = np.asarray(cov, dtype=np.float64)
+    k = c.shape[0]
+    if k == 0:
+        return np.zeros(0, dtype=bool)
+    finite = np.all(np.isfinite(c.reshape(k, -1)), axis=1)
+    bad = ~finite
+    if np.any(finite):
+        cf = c[finite]
+        w = np.linalg.eigvalsh(0.5 * (cf + np.swapaxes(cf, 1, 2)))
+        scale = np.abs(np.diagonal(cf, axis1=1, axis2=2)).max(axis=1)
+        bad[np.flatnonzero(finite)] = w[:, 0] < -PSD_TOL * scale
+    out: npt.NDArray[np.bool_] = bad
+    return out
+
+
+def breakdown_findings(est: Estimates) -> dict[str, Any]:
+    """Find the signs that a run's state broke down.
+
+    :param est: the recorded estimates (poses, final map, ``/diagnostics``)
+    :return: ``detected`` (bool), ``reasons`` (what was found, in words) and
+        ``first_stamp_ns`` (the first published pose found broken, or the first
+        diagnostic saying so; None when neither)
+    """
+    reasons: list[str] = []
+    first: int | None = None
+    for r in est.diagnostics:
+        vals = {_norm_key(k): v for k, v in r.values.items()}
+        n = _float(vals.get('health_breakdowns', ''))
+        if n is not None and n > 0:
+            reasons.append(f"the accelerator reported a breakdown on /diagnostics ({r.name}): "
+                           f"{vals.get('health_breakdown', '') or r.message}")
+            first = int(r.stamp_ns)
+            break
+    p = est.poses
+    bad_pose = ~np.all(np.isfinite(np.asarray(p.poses, dtype=np.float64).reshape(
+        len(p.stamps), -1)), axis=1)
+    if p.cov is not None:
+        bad_pose |= _not_psd(p.cov)
+    if np.any(bad_pose):
+        k = int(np.flatnonzero(bad_pose)[0])
+        reasons.append(f'{int(bad_pose.sum())} of {bad_pose.size} published poses are not '
+                       'finite or have a covariance that is not positive semi-definite '
+                       f'(the first at stamp {int(p.stamps[k])})')
+        first = int(p.stamps[k]) if first is None else min(first, int(p.stamps[k]))
+    m = est.final_map
+    if m is not None and len(m):
+        bad_lm = ~np.all(np.isfinite(np.asarray(m.xy, dtype=np.float64)), axis=1)
+        if m.cov is not None:
+            bad_lm |= _not_psd(m.cov)
+        if np.any(bad_lm):
+            reasons.append(f'{int(bad_lm.sum())} of {bad_lm.size} landmarks of the final map '
+                           'are not finite or have a covariance that is not positive '
+                           'semi-definite')
+    return {'detected': bool(reasons), 'reasons': reasons, 'first_stamp_ns': first}
+
+
 # -- the whole evaluation --------------------------------------------------------------------
 @dataclass
 class Evaluation:
@@ -467,7 +536,7 @@ def evaluate(est: Estimates, truth: PoseSeries, truth_map: LandmarkMap | None, *
     :return: the evaluation
     """
     pm = pose_metrics(est.poses, truth)
-    report: dict[str, Any] = {'pose': pm.summary()}
+    report: dict[str, Any] = {'breakdown': breakdown_findings(est), 'pose': pm.summary()}
     if truth_map is not None and est.final_map is not None:
         report['map'] = landmark_metrics(est.final_map, truth_map, by_id=by_id, gate=gate)
     else:
@@ -529,7 +598,11 @@ def format_table(report: dict[str, Any]) -> str:
     :return: the table text
     """
     p = report['pose']
+    bd = report.get('breakdown') or {}
     rows = [
+        ('state breakdown', ('DETECTED: ' + '; '.join(bd['reasons']) + ' (the figures below '
+                             'are not those of an estimate)') if bd.get('detected')
+         else 'none detected'),
         ('poses evaluated', _fmt(p['poses'])),
         ('position ATE RMSE', _fmt(p['ate_rmse_m'], ' m')),
         ('heading RMSE', _fmt(p['heading_rmse_rad'], ' rad')),

@@ -16,6 +16,7 @@ import numpy as np
 
 from ekf_fpga_slam.accelerator.machine import Accelerator
 from ekf_fpga_slam.bags.bagio import (
+    DiagnosticRecord,
     Estimates,
     InputBag,
     LandmarkMap,
@@ -34,7 +35,9 @@ from ekf_fpga_slam.softcore.core import SoftCore
 class PipelineRun:
     """What an in-process run produced.
 
-    :ivar estimates: poses after every prediction and update, and the final map
+    :ivar estimates: poses after every prediction and update, the final map, and one
+        ``/diagnostics`` record of the accelerator's health at the end (ERROR when its
+        state broke down)
     :ivar ops: offload operations exchanged
     :ivar inputs: input messages processed
     :ivar host_s: wall time of the run [s]
@@ -106,10 +109,16 @@ def run_pipeline(source: str | Path | InputBag, params: Mapping[str, Any] | None
                 covs.append(core.Sigma_vv.copy())
     host_s = time.perf_counter() - t0
     ids, xy, cov = acc.landmarks()
+    hs = acc.health.stats
+    health = DiagnosticRecord(
+        stamps[-1] if stamps else 0, 'pipeline: health', 2 if acc.broken_down else 0,
+        f'state broken down: {hs.breakdown}' if acc.broken_down else 'ok',
+        {k: str(v) for k, v in hs.values().items()})
     est = Estimates(
         poses=PoseSeries(np.array(stamps, dtype=np.int64), np.array(poses).reshape(-1, 3),
                          np.array(covs).reshape(-1, 3, 3)),
         final_map=LandmarkMap(np.asarray(ids, dtype=np.int64), np.asarray(xy, dtype=float),
-                              np.asarray(cov, dtype=float)))
+                              np.asarray(cov, dtype=float)),
+        diagnostics=[health])
     return PipelineRun(est, ops, len(data.odom.stamps) + len(data.frames), host_s, acc_s,
                        emu_s)

@@ -153,6 +153,7 @@ class AcceleratorNode(ManagedNode):
         self._last_markers = 0.0
         self._last_request = 0.0
         self._iterations = 0
+        self._breakdowns_logged = 0
         self.is_active = False
         autostart(self)
 
@@ -427,6 +428,14 @@ class AcceleratorNode(ManagedNode):
         if hs.non_finite:
             level = diag.ERROR
             problems.append(f'{hs.non_finite} non-finite covariance blocks')
+        if hs.breakdowns:
+            level = diag.ERROR
+            problems.insert(0, f'STATE BROKEN DOWN ({hs.breakdowns} findings), the map and '
+                               f'pose are not estimates: {hs.breakdown}')
+            if hs.breakdowns != self._breakdowns_logged:
+                self._breakdowns_logged = hs.breakdowns
+                self.get_logger().error(f'the filter state has broken down '
+                                        f'({hs.breakdowns} findings; first: {hs.breakdown})')
         text = 'ok' if not problems else '; '.join(problems)
         self._pubs['diag'].publish(diag.array(self._now_ns(), [
             diag.status(f'{self.get_name()}: health', self._hardware_id(), level, text,
