@@ -44,6 +44,7 @@ def _config(text: str) -> dict[str, str]:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    """Run each configuration with run_pipeline and print its figures (one JSON line)."""
     data = read_input_bag(args.bag)
     params = read_params(params_path(args.bag))
     assert data.truth is not None
@@ -101,6 +102,7 @@ class _Side:
 
 
 def cmd_lockstep(args: argparse.Namespace) -> int:
+    """Drive two configurations side by side and print where they separate."""
     data = read_input_bag(args.bag)
     params = read_params(params_path(args.bag))
     if args.duration:
@@ -204,6 +206,7 @@ def machine() -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Parse the arguments and run a sub-command."""
     ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     sub = ap.add_subparsers(dest='cmd', required=True)
     for name in ('run', 'lockstep', 'trace'):
