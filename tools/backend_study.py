@@ -43,13 +43,26 @@ def _config(text: str) -> dict[str, str]:
     return {'backend': backend, 'precision': precision or 'float32'}
 
 
+def _params(pairs: list[str]) -> dict[str, Any]:
+    """Parse ``--param NAME=VALUE`` overrides (numbers as float, else text)."""
+    out: dict[str, Any] = {}
+    for text in pairs:
+        name, _, value = text.partition('=')
+        try:
+            out[name] = float(value)
+        except ValueError:
+            out[name] = value
+    return out
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     """Run each configuration with run_pipeline and print its figures (one JSON line)."""
     data = read_input_bag(args.bag)
     params = read_params(params_path(args.bag))
     assert data.truth is not None
     for text in args.config:
-        over: dict[str, Any] = {**_config(text), 'capacity': args.capacity}
+        over: dict[str, Any] = {**_config(text), 'capacity': args.capacity,
+                                **_params(args.param)}
         if args.duration:
             data_cut = _cut(data, args.duration)
         else:
@@ -107,7 +120,8 @@ def cmd_lockstep(args: argparse.Namespace) -> int:
     params = read_params(params_path(args.bag))
     if args.duration:
         data = _cut(data, args.duration)
-    a, b = (_Side(params, {**_config(c), 'capacity': args.capacity}) for c in args.config)
+    a, b = (_Side(params, {**_config(c), 'capacity': args.capacity, **_params(args.param)})
+            for c in args.config)
     worst = 0.0
     t0 = time.perf_counter()
     for n, (stamp, kind, k) in enumerate(_events(data)):
@@ -142,7 +156,7 @@ def cmd_trace(args: argparse.Namespace) -> int:
     if args.duration:
         data = _cut(data, args.duration)
     assert data.truth is not None
-    over = {**_config(args.config[0]), 'capacity': args.capacity}
+    over = {**_config(args.config[0]), 'capacity': args.capacity, **_params(args.param)}
     side = _Side(params, over)
     core, acc = side.core, side.acc
     stamps: list[int] = []
@@ -216,6 +230,8 @@ def main(argv: list[str] | None = None) -> int:
         p.add_argument('--config', action='append', required=True,
                        help='backend:precision, e.g. emulate:float32 (repeat)')
         p.add_argument('--duration', type=float, default=0.0, help='cut the inputs [s]')
+        p.add_argument('--param', action='append', default=[],
+                       help='node parameter override NAME=VALUE (repeat)')
         if name == 'trace':
             p.add_argument('--every', type=int, default=1000)
             p.add_argument('--save', type=Path, default=None)
