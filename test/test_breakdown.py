@@ -225,3 +225,18 @@ def test_evaluate_flags_a_non_finite_landmark() -> None:
     assert bd['detected'] and bd['reasons'] == [
         '1 of 2 landmarks of the final map are not finite or have a covariance that is not '
         'positive semi-definite']
+
+
+def test_the_pipeline_hands_the_accelerators_health_to_evaluate() -> None:
+    from ekf_fpga_slam.bags.sim import SimConfig, simulate
+    from ekf_fpga_slam.evaluation.pipeline import run_pipeline
+
+    w = simulate(SimConfig(landmarks=12, duration=4.0, seed=3))
+    params = {'range_std': 0.1, 'bearing_std': 0.01, 'v_std': 0.1, 'omega_std': 0.05,
+              'init_x': float(w.truth.poses[0, 0]), 'init_y': float(w.truth.poses[0, 1]),
+              'init_yaw': float(w.truth.poses[0, 2]), 'capacity': 20}
+    run = run_pipeline(w.to_input_bag(), params)
+    rec = run.estimates.diagnostics[-1]
+    assert rec.name == 'pipeline: health' and rec.level == 0 and rec.message == 'ok'
+    assert rec.values['health_breakdowns'] == '0'
+    assert not breakdown_findings(run.estimates)['detected']

@@ -33,7 +33,7 @@ import numpy as np
 from ekf_fpga_slam.accelerator.machine import Accelerator
 from ekf_fpga_slam.bags.bagio import params_path, read_input_bag, read_params
 from ekf_fpga_slam.evaluation.evaluate import evaluate
-from ekf_fpga_slam.evaluation.pipeline import _events, run_pipeline
+from ekf_fpga_slam.evaluation.pipeline import _events, health_record, run_pipeline
 from ekf_fpga_slam.nodes.params import SoftcoreNodeParams
 from ekf_fpga_slam.softcore.core import SoftCore
 
@@ -191,7 +191,8 @@ def cmd_trace(args: argparse.Namespace) -> int:
         poses=PoseSeries(np.array(stamps, dtype=np.int64), np.array(poses).reshape(-1, 3),
                          np.array(covs).reshape(-1, 3, 3)),
         final_map=LandmarkMap(np.asarray(ids, dtype=np.int64), np.asarray(xy, dtype=float),
-                              np.asarray(cov, dtype=float)))
+                              np.asarray(cov, dtype=float)),
+        diagnostics=[health_record(acc, stamps[-1] if stamps else 0)])
     ev = evaluate(est, data.truth, data.truth_map, by_id=True)
     p, m = ev.report['pose'], ev.report['map'] or {}
     print(json.dumps({'bag': str(args.bag), **over, 'duration': args.duration,

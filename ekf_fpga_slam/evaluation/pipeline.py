@@ -53,6 +53,20 @@ class PipelineRun:
     emulated_s: float
 
 
+def health_record(acc: Accelerator, stamp_ns: int) -> DiagnosticRecord:
+    """Return the accelerator's health as a ``/diagnostics`` status (ERROR on a breakdown).
+
+    :param acc: the accelerator of the run
+    :param stamp_ns: the status's stamp
+    :return: the status, with the health counters as its values
+    """
+    hs = acc.health.stats
+    return DiagnosticRecord(
+        stamp_ns, 'pipeline: health', 2 if acc.broken_down else 0,
+        f'state broken down: {hs.breakdown}' if acc.broken_down else 'ok',
+        {k: str(v) for k, v in hs.values().items()})
+
+
 def _events(data: InputBag) -> list[tuple[int, int, int]]:
     ev = [(int(t), 0, k) for k, t in enumerate(data.odom.stamps)]
     ev += [(int(f.stamp_ns), 1, j) for j, f in enumerate(data.frames)]
@@ -109,11 +123,7 @@ def run_pipeline(source: str | Path | InputBag, params: Mapping[str, Any] | None
                 covs.append(core.Sigma_vv.copy())
     host_s = time.perf_counter() - t0
     ids, xy, cov = acc.landmarks()
-    hs = acc.health.stats
-    health = DiagnosticRecord(
-        stamps[-1] if stamps else 0, 'pipeline: health', 2 if acc.broken_down else 0,
-        f'state broken down: {hs.breakdown}' if acc.broken_down else 'ok',
-        {k: str(v) for k, v in hs.values().items()})
+    health = health_record(acc, stamps[-1] if stamps else 0)
     est = Estimates(
         poses=PoseSeries(np.array(stamps, dtype=np.int64), np.array(poses).reshape(-1, 3),
                          np.array(covs).reshape(-1, 3, 3)),
