@@ -216,3 +216,23 @@ def test_sigkill_of_the_accelerator_mid_replay_loses_nothing(ros_domain: int,
     np.testing.assert_allclose(fm.xy, clean.estimates.final_map.xy, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(est.poses.poses[-1], clean.estimates.poses.poses[-1],
                                rtol=1e-5, atol=1e-5)
+
+
+def test_a_breakdown_is_an_error_on_diagnostics(ros_domain: int) -> None:
+    inputs = make_inputs()
+    with ComposedSlam(overrides=dict(PARAMS)) as slam:
+        c = Client(slam)
+        assert slam.spin_until(lambda: c.odom.get_subscription_count() > 0
+                               and c.frames.get_subscription_count() > 0, 10.0)
+        c.publish(inputs.events)
+        sc, an = slam.softcore, slam.accelerator
+        assert sc is not None and an is not None and an.server is not None
+        assert slam.spin_until(lambda: sc.processed == inputs.count, 30.0)
+        assert slam.spin_until(lambda: c.level is not None, 5.0)
+        assert c.level == diagnostics.OK and c.health['health_breakdowns'] == '0'
+        an.server.accelerator.health.breakdown('update of landmark 2 (request 9): test')
+        assert slam.spin_until(lambda: c.health.get('health_breakdowns') == '1', 5.0)
+        assert c.level == diagnostics.ERROR
+        assert c.health['_message'].startswith(
+            'STATE BROKEN DOWN (1 findings), the map and pose are not estimates: update of '
+            'landmark 2 (request 9): test')
