@@ -33,6 +33,14 @@ class ProtocolError(EkfSlamError, ValueError):
     """An offload request or reply is malformed or out of sequence."""
 
 
+class DesyncError(ProtocolError):
+    """The accelerator's answer to the request in flight contradicts the soft-core's state.
+
+    Re-sending cannot help (the accelerator answers the same way): the soft-core stops
+    sending until :meth:`~ekf_fpga_slam.softcore.core.SoftCore.resync` is called.
+    """
+
+
 class BagError(EkfSlamError, ValueError):
     """A bag is missing, unreadable or lacks the topics a command needs."""
 

@@ -9,7 +9,16 @@ import pytest
 from reference_handler import ReferenceHandler
 from softcore_world import config_for, drive, make_world
 
-from ekf_fpga_slam.errors import ConfigError, ModelError, ProtocolError, StampOrderError, StateError
+from ekf_fpga_slam.accelerator.config import AcceleratorConfig
+from ekf_fpga_slam.accelerator.machine import Accelerator
+from ekf_fpga_slam.errors import (
+    ConfigError,
+    DesyncError,
+    ModelError,
+    ProtocolError,
+    StampOrderError,
+    StateError,
+)
 from ekf_fpga_slam.models import SensorPose, measurement_model
 from ekf_fpga_slam.protocol import (
     Augment,
@@ -210,11 +219,44 @@ def test_async_flow_and_reply_validation():
     bad = Reply(2, 11, 0, Status.OK, read=(0,), ids=(0,), mu_f=np.zeros((1, 2)))
     with pytest.raises(ProtocolError, match=r'reply read must be \(\)'):
         core.on_reply(bad)
-    wrong_n = Reply(2, 11, 0, Status.OK, n_features=3)
-    with pytest.raises(ProtocolError, match='reply n_features must be 0 after Predict, not 3'):
-        core.on_reply(wrong_n)
+    assert core.outstanding is req2             # refused once: still in flight
     assert core.on_reply(h(req2))
     assert core.next_request() is None and core.idle and core.processed == 2
+
+
+def test_a_contradiction_repeated_after_a_resend_stops_sending_until_resync():
+    acc = Accelerator(AcceleratorConfig(precision='float64'), np.zeros(3), np.diag([1e-6] * 3))
+    core = SoftCore(cfg(), epoch=11)
+    core.on_frame(0, xyz_of([[2.0, 0.1], [3.0, -0.2]]), np.array([4, 9]))
+    core.run_with(acc.handle)
+    assert core.n_features == 2
+    core.on_odom(100_000_000, 1.0, 0.1)
+    core.on_odom(200_000_000, 1.0, 0.1)
+    req = core.next_request()
+    assert req is not None
+    wrong_n = Reply(req.seq, 11, 0, Status.OK, n_features=3)
+    with pytest.raises(ProtocolError, match='reply n_features must be 2 after Predict, not 3'):
+        core.on_reply(wrong_n)
+    assert core.outstanding is req and not core.desynchronised
+    with pytest.raises(DesyncError, match=rf'request {req.seq} \(epoch 11, Predict\) answered '
+                                          r'OK .* 2 contradicting replies\): reply n_features'):
+        core.on_reply(wrong_n)                  # the resend was answered the same way
+    assert core.outstanding is None and core.next_request() is None
+    assert 'n_features must be 2' in core.desynchronised
+    # re-synchronise from the accelerator: a new epoch reads back its pose and landmarks
+    assert core.resync(epoch=12) == 12 and core.epoch == 12 and not core.desynchronised
+    first = core.next_request()
+    assert first is not None and first.epoch == 12 and first.seq == 1
+    assert isinstance(first.op, Read) and first.read == ()
+    core.on_reply(acc.handle(first))
+    core.run_with(acc.handle)
+    assert core.idle and core.totals.resyncs == 1
+    assert core.processed == 3                  # the abandoned odometry counts as processed
+    assert acc.epoch == 12 and core.n_features == acc.n_features == 2
+    np.testing.assert_array_equal(core.landmark_ids, acc.landmarks()[0])
+    np.testing.assert_array_equal(core.mu_v, acc.pose()[0])
+    with pytest.raises(ConfigError, match='epoch must be an integer >= 0 other than 12'):
+        core.resync(epoch=12)
 
 
 def test_reply_before_request_was_handed_out_is_an_error():

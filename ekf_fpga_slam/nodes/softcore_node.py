@@ -28,7 +28,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Float64MultiArray, UInt64
 
-from ekf_fpga_slam.errors import EkfSlamError, StampOrderError
+from ekf_fpga_slam.errors import DesyncError, EkfSlamError, StampOrderError
 from ekf_fpga_slam.nodes import params
 from ekf_fpga_slam.nodes.accelerator_node import DIAG_QOS, OFFLOAD_QOS
 from ekf_fpga_slam.nodes.common import ManagedNode, autostart, run_node
@@ -64,6 +64,8 @@ PROGRESS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
 POSE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
                       reliability=ReliabilityPolicy.RELIABLE)
 _TICK_S = 0.05
+#: re-synchronisations in a row (no input processed in between) before the node goes to ERROR
+MAX_RESYNCS = 3
 
 
 def tf_broadcaster_class() -> Any:
@@ -116,6 +118,9 @@ class SoftcoreNode(ManagedNode):
         self._accepted = 0
         self.bad_replies = 0
         self.protocol_errors = 0
+        self.resyncs_in_row = 0
+        self._processed_at_resync = -1
+        self.error_reason = ''
         self.resends = 0
         self.poses_published = 0
         self.last_error = ''
@@ -334,6 +339,9 @@ class SoftcoreNode(ManagedNode):
         req = core.outstanding
         try:
             consumed = core.on_reply(reply)
+        except DesyncError as exc:
+            self._desynchronised(exc)
+            return
         except EkfSlamError as exc:
             self._protocol_error(exc)
             consumed = False
@@ -362,6 +370,64 @@ class SoftcoreNode(ManagedNode):
         self.protocol_errors += 1
         self.last_error = f'offload protocol error: {exc}'
         self.get_logger().error(self.last_error, throttle_duration_sec=1.0)
+
+    def _desynchronised(self, exc: DesyncError) -> None:
+        """Resolve a reply that contradicts the request in flight: re-sync, or go to ERROR.
+
+        Re-sending cannot help (the accelerator would answer the same way), so the core has
+        stopped sending. It re-synchronises from the accelerator's state (a new epoch, its
+        pose and landmarks read back); after :data:`MAX_RESYNCS` re-synchronisations with no
+        input processed in between, the node goes to ERROR through the lifecycle.
+        """
+        core = self.core
+        assert core is not None
+        self.protocol_errors += 1
+        self.last_error = f'offload protocol error: {exc}'
+        self.get_logger().error(self.last_error)
+        if core.processed != self._processed_at_resync:
+            self.resyncs_in_row = 0
+        self.resyncs_in_row += 1
+        if self.resyncs_in_row > MAX_RESYNCS:
+            self._fail(f'{MAX_RESYNCS} re-synchronisations with the accelerator in a row '
+                       f'processed no input; last error: {exc}')
+            return
+        old = core.epoch
+        epoch = core.resync()
+        self._processed_at_resync = core.processed
+        self.get_logger().warn(
+            f're-synchronising from the accelerator\'s state ({self.resyncs_in_row} of '
+            f'{MAX_RESYNCS} in a row): epoch {old} -> {epoch}, reading back its pose and '
+            f'landmarks; the input in progress is abandoned, {core.queued} queued inputs '
+            f'follow')
+        self._pump()
+
+    def _fail(self, reason: str) -> None:
+        """Go to ERROR through the lifecycle (ErrorProcessing, then unconfigured), saying why."""
+        self.error_reason = reason
+        self.get_logger().error(f'going to ERROR: {reason}')
+        self._publish_health()
+        self.trigger_deactivate()
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Stop serving; ERROR (to ErrorProcessing) when the node failed (see :meth:`_fail`).
+
+        :param state: the previous state
+        :return: SUCCESS, or ERROR after a failure
+        """
+        out = super().on_deactivate(state)
+        return TransitionCallbackReturn.ERROR if self.error_reason else out
+
+    def on_error(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Release everything after a failure; the node ends unconfigured and says why.
+
+        :param state: the state the failure happened in
+        :return: SUCCESS (to unconfigured: a configure starts afresh)
+        """
+        self.get_logger().error(f'in ERROR (from {state.label}): {self.error_reason}; '
+                                f'configure the node again to start afresh')
+        self.on_cleanup(state)
+        self.is_active = False
+        return TransitionCallbackReturn.SUCCESS
 
     def _on_tick(self) -> None:
         core, cfg = self.core, self.config

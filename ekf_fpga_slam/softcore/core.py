@@ -36,7 +36,14 @@ from dataclasses import dataclass, field, fields, replace
 import numpy as np
 import numpy.typing as npt
 
-from ekf_fpga_slam.errors import ConfigError, ModelError, ProtocolError, StampOrderError, StateError
+from ekf_fpga_slam.errors import (
+    ConfigError,
+    DesyncError,
+    ModelError,
+    ProtocolError,
+    StampOrderError,
+    StateError,
+)
 from ekf_fpga_slam.models import (
     MotionResult,
     OdometryNoise,
@@ -159,8 +166,11 @@ class SoftCoreConfig:
     :ivar start: 'reset' (the first request resets the accelerator to the initial pose) or
         'resume' (read the accelerator's state and carry on with its map)
     :ivar replay_log_limit: operations kept for re-sending after an accelerator restart
-        (the log is trimmed to the accelerator's ``checkpoint_seq``; beyond this many the
-        oldest are forgotten and a restart that needs them is a ProtocolError), ≥ 1
+        while the accelerator reports no checkpoint (``checkpoint_seq`` 0 in this epoch):
+        beyond this many the oldest are forgotten (counted in ``log_forgotten``) and a
+        restart that needs them ends in a re-synchronisation. Once the accelerator
+        checkpoints, the log is trimmed only to its ``checkpoint_seq`` and always reaches
+        back to it, however long the run, ≥ 1
     """
 
     range_std: float
@@ -385,6 +395,8 @@ class Totals:
     replayed_ops: int = 0
     replay_mismatches: int = 0
     map_resets: int = 0
+    resyncs: int = 0
+    log_forgotten: int = 0
     deferred_updates: int = 0
     deferred_refused: int = 0
 
@@ -483,6 +495,9 @@ class SoftCore:
         self._inflight: Request | None = None
         self._log: deque[tuple[Request, Status]] = deque()
         self._log_floor = 0          # seqs <= this were forgotten (limit), never re-sendable
+        self._checkpointed = False   # a reply of this epoch reported a checkpoint
+        self._desync = ''            # why sending stopped until resync() (a DesyncError)
+        self._contradictions = 0     # refused replies to the request in flight
         self._replay: deque[tuple[Request, Status]] = deque()
         self._accel_epoch: int | None = None
         self._generation: int | None = None
@@ -597,6 +612,11 @@ class SoftCore:
         return len(self._log)
 
     @property
+    def desynchronised(self) -> str:
+        """Why the soft-core stopped sending until :meth:`resync` ('' when it did not)."""
+        return self._desync
+
+    @property
     def replaying(self) -> int:
         """Operations still to re-send after an accelerator restart."""
         return len(self._replay)
@@ -614,7 +634,7 @@ class SoftCore:
 
         :return: the request; each is returned once (see :attr:`outstanding` to re-send)
         """
-        if self._inflight is not None:
+        if self._inflight is not None or self._desync:
             return None
         if self._replay:
             req = self._replay[0][0]
@@ -627,6 +647,7 @@ class SoftCore:
             req = self._outstanding
             self._sent = True
         self._inflight = req
+        self._contradictions = 0
         self.totals.requests += 1
         return req
 
@@ -646,9 +667,13 @@ class SoftCore:
 
         :param reply: the accelerator's reply
         :return: True when consumed, False when ignored
-        :raises ProtocolError: if the reply answers a request not sent, contradicts its
-            request (read list, marginals, feature count), a Reset was not applied, or the
-            operations a restarted accelerator needs are no longer in the log
+        :raises ProtocolError: if the reply answers a request not sent, or is the first
+            to contradict the request in flight (DUPLICATE, read list, marginals, feature
+            count): nothing changes and the request stays in flight
+        :raises DesyncError: if a second reply contradicts the request in flight (a resend
+            was answered the same way), a Reset was not applied, or the operations a
+            restarted accelerator needs are no longer in the log: nothing more is sent until
+            :meth:`resync`
         """
         req = self._inflight
         if reply.epoch != self.epoch or (reply.seq <= self._seq and (
@@ -660,19 +685,48 @@ class SoftCore:
             raise ProtocolError(f'reply seq must answer the request sent '
                                 f'({req.seq if req is not None else "none"}), '
                                 f'not {reply.seq}')
+        try:
+            self._precheck(req, reply)
+        except ProtocolError as exc:
+            self._contradictions += 1
+            if self._contradictions < 2:
+                raise   # refused, the request stays in flight: a right answer may follow
+            raise self._desynchronise(req, reply, exc) from exc
+        try:
+            return self._consume(req, reply)
+        except ProtocolError as exc:
+            raise self._desynchronise(req, reply, exc) from exc
+
+    def _precheck(self, req: Request, reply: Reply) -> None:
+        """Check the reply to ``req`` against it before anything changes."""
         replay = bool(self._replay) and req is self._replay[0][0]
         reset = self._generation is not None and reply.map_generation != self._generation
         if reply.status == Status.DUPLICATE:
             raise ProtocolError(f'reply to request {req.seq} must carry its outcome, not '
                                 f'DUPLICATE: {reply.error}')
-        applied = reply.status in _APPLIED
-        if applied and not replay and not reset:
+        if reply.status in _APPLIED and not replay and not reset:
             self._check_reply(req, reply)
+
+    def _desynchronise(self, req: Request, reply: Reply, exc: ProtocolError) -> DesyncError:
+        """Stop sending until :meth:`resync`; return the error that says why."""
+        self._inflight = None
+        self._desync = (f'request {req.seq} (epoch {self.epoch}, {type(req.op).__name__}) '
+                        f'answered {reply.status.name} by accelerator epoch '
+                        f'{reply.accel_epoch} (last_applied {reply.last_applied}, '
+                        f'{self._contradictions} contradicting replies): {exc}')
+        return DesyncError(self._desync)
+
+    def _consume(self, req: Request, reply: Reply) -> bool:
+        replay = bool(self._replay) and req is self._replay[0][0]
+        reset = self._generation is not None and reply.map_generation != self._generation
+        applied = reply.status in _APPLIED
         self.totals.replies += 1
         if self._accel_epoch is not None and reply.accel_epoch != self._accel_epoch:
             self.totals.accel_restarts += 1
         self._accel_epoch = reply.accel_epoch
         self._inflight = None
+        if reply.checkpoint_seq > 0:
+            self._checkpointed = True
         if reply.status == Status.OUT_OF_ORDER:
             self._plan_replay(reply)
             self.last_reply_kind = 'recovery'
@@ -709,8 +763,11 @@ class SoftCore:
 
     def _log_append(self, req: Request, status: Status) -> None:
         self._log.append((req, status))
+        if self._checkpointed:
+            return   # trimmed only by checkpoint_seq: the log always reaches back to it
         while len(self._log) > self.config.replay_log_limit:
             self._log_floor = self._log.popleft()[0].seq
+            self.totals.log_forgotten += 1
 
     def _trim(self, checkpoint_seq: int) -> None:
         log = self._log
@@ -727,6 +784,53 @@ class SoftCore:
                 f'the accelerator restarted with seq {last} applied (error: {reply.error}); '
                 f're-sending needs the log to hold seq {last + 1} on, it holds {have}')
         self._replay = deque(e for e in self._log if e[0].seq > last)
+
+    def resync(self, epoch: int | None = None) -> int:
+        """Re-synchronise from the accelerator's state after a :class:`DesyncError`.
+
+        A new session starts (a new epoch, which the accelerator accepts from seq 1): its
+        first requests read the accelerator's pose and every landmark, and the landmark
+        table is rebuilt from them, as ``start='resume'`` does. The input in progress is
+        abandoned (counted as processed), the log, the replay and the tentative landmarks
+        are dropped; queued inputs are processed afterwards. Counted in ``resyncs``.
+
+        :param epoch: the new session's id (default: from the clock, never the current one)
+        :return: the new epoch
+        :raises ConfigError: if ``epoch`` is not an integer >= 0 or is the current epoch
+        """
+        if epoch is None:
+            epoch = time.time_ns() // 1_000_000 % (2 ** 31)
+            if epoch == self.epoch:
+                epoch = (epoch + 1) % (2 ** 31)
+        if isinstance(epoch, bool) or not isinstance(epoch, int) or epoch < 0 \
+                or epoch == self.epoch:
+            raise ConfigError(f'epoch must be an integer >= 0 other than {self.epoch}, '
+                              f'not {epoch!r}')
+        self.totals.resyncs += 1
+        self.epoch = epoch
+        self._seq = 0
+        self._desync = ''
+        self._contradictions = 0
+        self._inflight = None
+        self._replay.clear()
+        self._log.clear()
+        self._log_floor = 0
+        self._checkpointed = False
+        self._generation = None
+        if self._task is not None:
+            self._task.close()
+            if self._task_counts:
+                self.processed += 1
+        self._task = self._resume_task(self._stamp_ns)
+        self._task_counts = False
+        self._primed = False
+        self._outstanding = None
+        self._sent = False
+        self._synced = False
+        self.tentative.clear()
+        self._fresh = {}
+        self.last_pairs = ()
+        return epoch
 
     def _map_reset(self, reply: Reply) -> None:
         """Follow the accelerator whose map its reset service cleared."""
@@ -865,15 +969,15 @@ class SoftCore:
         self.last_pairs = ()
         self.restarts += 1
 
-    def _resume_task(self) -> Task:
-        reply = yield self._request(Read(), 0)
+    def _resume_task(self, stamp_ns: int = 0) -> Task:
+        reply = yield self._request(Read(), stamp_ns)
         if reply.status not in _APPLIED:
             raise ProtocolError(f'Read must be applied to resume, not answered '
                                 f'{reply.status.name}: {reply.error}')
         n = reply.n_features
         self.table.clear()
         if n:
-            reply = yield self._request(Read(), 0, tuple(range(n)))
+            reply = yield self._request(Read(), stamp_ns, tuple(range(n)))
             if reply.status not in _APPLIED:
                 raise ProtocolError(f'Read must be applied to resume, not answered '
                                     f'{reply.status.name}: {reply.error}')
