@@ -38,11 +38,14 @@ def new_domain_id() -> int:
 
 
 @pytest.fixture
-def ros_domain(monkeypatch: pytest.MonkeyPatch) -> Iterator[int]:
-    """Put this test on a loopback-only DDS domain of its own."""
+def ros_domain(monkeypatch: pytest.MonkeyPatch, tmp_path_factory: pytest.TempPathFactory
+               ) -> Iterator[int]:
+    """Put this test on a loopback-only DDS domain of its own, with a ROS_HOME of its own
+    (the accelerator's default checkpoints go there, never into ~/.ros)."""
     domain = new_domain_id()
     monkeypatch.setenv('ROS_DOMAIN_ID', str(domain))
     monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    monkeypatch.setenv('ROS_HOME', str(tmp_path_factory.mktemp('ros_home')))
     yield domain
 
 

@@ -216,3 +216,91 @@ def test_sigkill_of_the_accelerator_mid_replay_loses_nothing(ros_domain: int,
     np.testing.assert_allclose(fm.xy, clean.estimates.final_map.xy, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(est.poses.poses[-1], clean.estimates.poses.poses[-1],
                                rtol=1e-5, atol=1e-5)
+
+
+def _newest_applied(ck: Path) -> int:
+    from ekf_fpga_slam.accelerator.checkpoint import read_header
+    for p in list_checkpoints(ck) if ck.is_dir() else []:
+        try:
+            return read_header(p)[0].last_applied
+        except Exception:  # being replaced or deleted under us: look again
+            continue
+    return 0
+
+
+def _replay_with_defaults_and_a_kill(bag: Path, out: Path, kill_after_ops: int,
+                                     timeout_s: float) -> tuple[str, int]:
+    """Replay ``bag`` with only its own params; SIGKILL the accelerator once it has
+    checkpointed ``kill_after_ops`` operations; return replay's stdout and the kill count."""
+    proc = subprocess.Popen([sys.executable, '-m', 'ekf_fpga_slam.cli', 'replay', str(bag),
+                             '--record', str(out), '--quiet', '--timeout', '120'],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=os.environ.copy())
+    ck = out / 'checkpoints'
+    kills = 0
+    try:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline and proc.poll() is None and not kills:
+            if _newest_applied(ck) >= kill_after_ops:
+                pid = _accelerator_pid(proc.pid)
+                if pid is not None:
+                    os.kill(pid, signal.SIGKILL)
+                    kills += 1
+            time.sleep(0.1)
+        stdout, stderr = proc.communicate(timeout=timeout_s)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 0, stdout + stderr[-3000:]
+    return stdout, kills
+
+
+def _assert_recovered_exactly_once(bag: Path, out: Path, stdout: str) -> None:
+    topics = bag_topics(bag)
+    n_in = topics['odom'][1] + topics['landmarks'][1]
+    assert f'processed {n_in};' in stdout, stdout
+    assert "restarts {'softcore_node': 0, 'accelerator_node': 1}" in stdout, stdout
+    logs = out.with_name(out.name + '.logs')
+    acc_log = ''.join(p.read_text() for p in logs.glob('accelerator_node*'))
+    assert f'checkpoints in {out.resolve() / "checkpoints"}' in acc_log, acc_log[-2000:]
+    assert 'restored checkpoint' in acc_log, acc_log[-2000:]
+    est = read_estimate_bag(out)
+    sc = [d.values for d in est.diagnostics if d.name == 'softcore_node: health']
+    assert sc and int(sc[-1]['total_accel_restarts']) == 1
+    assert int(sc[-1]['protocol_errors']) == 0 and int(sc[-1]['total_replay_mismatches']) == 0
+    assert int(sc[-1]['total_resyncs']) == 0 and int(sc[-1]['total_log_forgotten']) == 0
+    clean = run_pipeline(bag)
+    fm = est.final_map
+    assert fm is not None and clean.estimates.final_map is not None
+    np.testing.assert_array_equal(fm.ids, clean.estimates.final_map.ids)
+    np.testing.assert_allclose(fm.xy, clean.estimates.final_map.xy, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(est.poses.poses[-1], clean.estimates.poses.poses[-1],
+                               rtol=1e-5, atol=1e-5)
+
+
+def test_sigkill_with_the_shipped_defaults_loses_nothing(ros_domain: int,
+                                                         tmp_path: Path) -> None:
+    # Only the bag's own params (sensor, noise, initial pose): checkpoints are on by default.
+    bag = tmp_path / 'world'
+    assert cli(['sim', '--out', str(bag), '--landmarks', '20', '--duration', '30', '--seed',
+                '7', '--rate-hz', '5', '--odom-hz', '20']) == 0
+    assert 'checkpoint' not in params_path(bag).read_text()
+    out = tmp_path / 'run'
+    stdout, kills = _replay_with_defaults_and_a_kill(bag, out, 400, 120.0)
+    assert kills == 1
+    _assert_recovered_exactly_once(bag, out, stdout)
+
+
+@pytest.mark.slow
+def test_sigkill_after_30000_operations_with_the_shipped_defaults(ros_domain: int,
+                                                                  tmp_path: Path) -> None:
+    # Longer than one replay_log_limit (10,000) of operations before the kill: the log
+    # reaches back to the last checkpoint whatever the run's length.
+    bag = tmp_path / 'world'
+    assert cli(['sim', '--out', str(bag), '--landmarks', '40', '--duration', '900', '--seed',
+                '8', '--rate-hz', '5', '--odom-hz', '20']) == 0
+    out = tmp_path / 'run'
+    stdout, kills = _replay_with_defaults_and_a_kill(bag, out, 30_000, 1800.0)
+    assert kills == 1
+    _assert_recovered_exactly_once(bag, out, stdout)

@@ -8,8 +8,9 @@ Subscribes ``accelerator/request`` and answers on ``accelerator/reply`` (the off
 timing of every iteration and its health on ``/diagnostics`` (channel counters, numerical
 health, checkpoints, capacity: WARN once the store refused a landmark).
 
-Reliability (README "Failure behaviour"): with ``checkpoint_dir`` set, the accelerator
-restores the newest valid checkpoint there on configure and writes one every
+Reliability (README "Failure behaviour"): checkpoints are on by default (``checkpoints``),
+in ``checkpoint_dir`` ('' = :func:`default_checkpoint_dir`, under ``ROS_HOME``); the
+accelerator restores the newest valid checkpoint there on configure and writes one every
 ``checkpoint_every_ops`` requests, every ``checkpoint_period_s`` seconds when requests were
 handled, and on deactivate / shutdown. Services (``std_srvs/srv/Trigger``): ``save_map``
 (the map to ``map_file`` as YAML), ``reset`` (clear the map, back to the initial pose) and
@@ -64,8 +65,12 @@ _IDLE_S = 0.1
 
 #: accelerator_node's reliability parameters (declared here, next to their only user)
 RELIABILITY_SPECS: tuple[params.ParamSpec, ...] = (
+    params.ParamSpec('checkpoints', True, "checkpoint the accelerator's state (a killed "
+                     "accelerator restarts from the newest valid one); false: never",
+                     read_only=True, nodes=frozenset({params.ACCELERATOR})),
     params.ParamSpec('checkpoint_dir', '', "directory of the accelerator's checkpoints "
-                     "('' = no checkpoints); the newest valid one is restored at start",
+                     "('' = $ROS_HOME/ekf_fpga_slam/checkpoints/<node name>, ROS_HOME "
+                     "defaulting to ~/.ros); the newest valid one is restored at start",
                      read_only=True, nodes=frozenset({params.ACCELERATOR})),
     params.ParamSpec('checkpoint_every_ops', 200, 'checkpoint after this many requests '
                      '(0: only by time and at shutdown)', 0, 100_000_000,
@@ -88,6 +93,18 @@ RELIABILITY_SPECS: tuple[params.ParamSpec, ...] = (
                      nodes=frozenset({params.ACCELERATOR})),
 )
 _REL_BY_NAME = {s.name: s for s in RELIABILITY_SPECS}
+
+
+def default_checkpoint_dir(node_name: str) -> Path:
+    """Return where a node keeps its checkpoints when ``checkpoint_dir`` is ''.
+
+    :param node_name: the node's fully qualified name (e.g. ``/accelerator_node``)
+    :return: ``$ROS_HOME/ekf_fpga_slam/checkpoints/<name>`` (ROS_HOME: ``~/.ros`` when unset;
+        a namespaced name's ``/`` become ``.``)
+    """
+    home = os.environ.get('ROS_HOME') or os.path.join(os.path.expanduser('~'), '.ros')
+    return Path(home) / 'ekf_fpga_slam' / 'checkpoints' / \
+        (node_name.strip('/').replace('/', '.') or NAME)
 
 
 def _check_reliability(parameters: Sequence[Any]) -> SetParametersResult:
@@ -170,7 +187,12 @@ class AcceleratorNode(ManagedNode):
             rel = {s.name: s.check(self.get_parameter(s.name).value)
                    for s in RELIABILITY_SPECS}
             shared = cfg.shared
-            ckpt = open_checkpoints(str(rel['checkpoint_dir']), int(rel['checkpoint_keep']))
+            ckpt = None
+            if rel['checkpoints']:
+                ckpt = open_checkpoints(
+                    Path(str(rel['checkpoint_dir'])).expanduser() if rel['checkpoint_dir']
+                    else default_checkpoint_dir(self.get_fully_qualified_name()),
+                    int(rel['checkpoint_keep']))
             health = HealthConfig(every_ops=int(rel['health_every_ops']),
                                   sweep_every=int(rel['health_sweep_every']),
                                   variance_floor=float(rel['health_variance_floor']))
@@ -183,7 +205,11 @@ class AcceleratorNode(ManagedNode):
             return TransitionCallbackReturn.FAILURE
         self.config = cfg
         self.rel = rel
-        if ckpt is not None:
+        if ckpt is None:
+            self.get_logger().warn('checkpoints are off: a restarted accelerator starts '
+                                   'from the initial pose and the soft-core must re-sync')
+        else:
+            self.get_logger().info(f'checkpoints in {ckpt.directory}')
             for path, why in ckpt.refused:
                 self.get_logger().error(f'checkpoint {path.name} refused: {why}')
             r = accel.restored

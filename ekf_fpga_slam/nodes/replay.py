@@ -5,7 +5,10 @@ die), publishes the bag's ``odom`` and ``landmarks`` messages as stored (CDR byt
 records ``slam/pose``, ``slam/path``, ``slam/landmarks`` and ``/diagnostics`` into a rosbag2
 directory with MCAP storage. The default is lossless (paced by the soft-core's
 ``softcore/processed`` acknowledgements); ``--rate R`` plays in real time scaled by R with
-``/clock`` published and ``use_sim_time`` set on the nodes.
+``/clock`` published and ``use_sim_time`` set on the nodes. The accelerator checkpoints into
+``OUT/checkpoints`` (unless the params file names a ``checkpoint_dir`` or turns
+``checkpoints`` off), so a killed accelerator is respawned and restored without losing an
+input.
 """
 from __future__ import annotations
 
@@ -24,13 +27,15 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from ekf_fpga_slam.bags.bagio import bag_topics, params_path
+from ekf_fpga_slam.bags.bagio import bag_topics, params_path, read_params
 from ekf_fpga_slam.bags.playback import LosslessGate, RealTimeClock
 from ekf_fpga_slam.bags.raw import RawMessage, RawRecorder, read_raw
 from ekf_fpga_slam.errors import BagError, ConfigError
 from ekf_fpga_slam.nodes.supervisor import ProcessSupervisor
 
 INPUT_TOPICS = ('odom', 'landmarks')
+#: where replay's accelerator checkpoints, under the output directory
+CHECKPOINTS = 'checkpoints'
 PROCESSED_TOPIC = 'softcore/processed'
 #: topic → message type of what replay records
 RECORDED: dict[str, str] = {
@@ -110,6 +115,9 @@ def _node_argv(module: str, cfg: ReplayConfig, params: Path | None, name: str) -
     argv += ['-p', f'use_sim_time:={"true" if cfg.rate is not None else "false"}']
     if cfg.backend is not None and name == 'accelerator_node':
         argv += ['-p', f'backend:={cfg.backend}']
+    if name == 'accelerator_node' and (
+            params is None or 'checkpoint_dir' not in read_params(params)):
+        argv += ['-p', f'checkpoint_dir:={(cfg.out / CHECKPOINTS).resolve()}']
     argv += list(cfg.extra_args)
     return argv
 

@@ -13,6 +13,7 @@ health on ``/diagnostics``.
 """
 from __future__ import annotations
 
+import math
 import sys
 import time
 from collections import deque
@@ -125,6 +126,7 @@ class SoftcoreNode(ManagedNode):
         self.poses_published = 0
         self.last_error = ''
         self._sent_at = 0.0
+        self._idle_since: float | None = None
         self._last_processed = -1
         self._last_path = 0.0
         self._path_dirty = False
@@ -276,12 +278,28 @@ class SoftcoreNode(ManagedNode):
             self._path.poses = []
             self._path_dirty = True
 
+    def _merge_clock(self, core: SoftCore) -> float:
+        """Return the time the stamp merge's wait limit is measured against.
+
+        A held message is only released early (``input_merge_timeout_s``) once the core has
+        been idle that long: while it works through a backlog, or waits for the accelerator
+        (e.g. a restart), the other topic's next message may be held back by the player's
+        flow control, and releasing early would refuse it as out of order.
+        """
+        now = time.monotonic()
+        if not core.idle:
+            self._idle_since = None
+            return -math.inf
+        if self._idle_since is None:
+            self._idle_since = now
+        return now if now - self._idle_since >= self._merger.timeout_s else -math.inf
+
     def _feed(self) -> None:
         """Hand the inputs that are next in stamp order to the core, then pump."""
         core = self.core
         if core is None:
             return
-        for stream, stamp, (timeline, item) in self._merger.pop_ready(time.monotonic()):
+        for stream, stamp, (timeline, item) in self._merger.pop_ready(self._merge_clock(core)):
             if timeline < self._timeline:
                 self._reject_input(stream, StampOrderError(
                     f'{stream} header.stamp {stamp} ns is from before the last clock jump '
@@ -345,6 +363,7 @@ class SoftcoreNode(ManagedNode):
         except EkfSlamError as exc:
             self._protocol_error(exc)
             consumed = False
+        self._merge_clock(core)     # marks when the core went idle
         kind = core.last_reply_kind
         if consumed and req is not None and kind == 'recovery':
             self.get_logger().warn(
