@@ -81,4 +81,5 @@
     markers_period_s: 1.0
     markers_max: 200
     # both
-    diagnostics_period_s: 1.0
+    diagnostics_period_s: 1.0     # one DiagnosticArray per node per period
+    diagnostics_window_s: 10.0    # levels from this recent window: OK once it is clean

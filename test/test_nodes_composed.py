@@ -13,7 +13,7 @@ from rclpy.node import Node
 from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension, UInt64
 
-from ekf_fpga_slam.nodes.accelerator_node import DIAG_QOS, MAP_QOS, OFFLOAD_QOS
+from ekf_fpga_slam.nodes.accelerator_node import DIAG_QOS, MAP_QOS, OFFLOAD_QOS, TIMING_TOPIC
 from ekf_fpga_slam.nodes.composed import ComposedSlam
 from ekf_fpga_slam.nodes.softcore_node import POSE_QOS, PROGRESS_QOS
 from ekf_fpga_slam.protocol import Request, Update
@@ -48,15 +48,19 @@ class Probe:
         n.create_subscription(UInt64, 'softcore/processed',
                               lambda m: self.progress.append(m.data), PROGRESS_QOS)
         n.create_subscription(Path, 'slam/path', lambda m: self.paths.append(m), PROGRESS_QOS)
+        self.diag_arrays: list[tuple[str, ...]] = []
         n.create_subscription(DiagnosticArray, '/diagnostics', self._diag, DIAG_QOS)
+        n.create_subscription(DiagnosticArray, TIMING_TOPIC, self._timing, DIAG_QOS)
 
     def _diag(self, msg: DiagnosticArray) -> None:
+        self.diag_arrays.append(tuple(st.name for st in msg.status))
         for st in msg.status:
-            values = diagnostics.values(st)
-            if st.name.endswith(': timing'):
-                self.timing.append(values)
-            else:
-                self.health[st.name] = values
+            self.health[st.name] = diagnostics.values(st)
+
+    def _timing(self, msg: DiagnosticArray) -> None:
+        for st in msg.status:
+            assert st.name == 'accelerator_node: timing'
+            self.timing.append(diagnostics.values(st))
 
     def publish(self, inputs) -> None:
         for ev in inputs.events:
@@ -121,6 +125,9 @@ def test_composed_matches_pure_cores(slam: ComposedSlam) -> None:
     assert acc['requests_malformed'] == '0' and int(acc['requests_applied']) > 0
     sc = probe.health['softcore_node: health']
     assert sc['rejected_inputs'] == '0' and sc['tf'] == 'false'
+    # /diagnostics carries one health status per array, nothing per iteration
+    assert probe.diag_arrays and all(len(names) == 1 and names[0].endswith(': health')
+                                     for names in probe.diag_arrays)
     assert slam.spin_until(lambda: bool(probe.paths) and
                            len(probe.paths[-1].poses) > 0, 5.0)
 

@@ -41,7 +41,8 @@ def test_lossless_replay_processes_every_input_once_and_records_mcap(
     # a rosbag2 directory with MCAP storage, readable by rosbags and by the mcap library
     assert (out / 'metadata.yaml').is_file()
     rec = bag_topics(out)
-    for topic in ('slam/pose', 'slam/path', 'slam/landmarks', '/diagnostics'):
+    for topic in ('slam/pose', 'slam/path', 'slam/landmarks', '/diagnostics',
+                  'accelerator/timing'):
         assert rec[topic][1] > 0, f'{topic} not recorded'
     with next(out.glob('*.mcap')).open('rb') as f:
         summary = make_reader(f).get_summary()

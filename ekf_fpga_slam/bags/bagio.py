@@ -46,6 +46,9 @@ SLAM_POSE = 'slam/pose'
 SLAM_PATH = 'slam/path'
 SLAM_LANDMARKS = 'slam/landmarks'
 DIAGNOSTICS = '/diagnostics'
+#: the accelerator's per-iteration timing (DiagnosticArray); older runs have it on
+#: /diagnostics, which is read too
+TIMING = 'accelerator/timing'
 
 ODOMETRY_T = 'nav_msgs/msg/Odometry'
 POINTCLOUD2_T = 'sensor_msgs/msg/PointCloud2'
@@ -978,7 +981,7 @@ def write_estimate_bag(path: str | Path, est: Estimates,
 
 
 def read_estimate_bag(path: str | Path) -> Estimates:
-    """Read ``slam/pose``, ``slam/landmarks`` and ``/diagnostics`` from a recorded run.
+    """Read ``slam/pose``, ``slam/landmarks``, ``/diagnostics`` and ``accelerator/timing``.
 
     Only the last map is kept (and every map's stamp and size), so memory stays bounded.
 
@@ -990,7 +993,7 @@ def read_estimate_bag(path: str | Path) -> Estimates:
     final: LandmarkMap | None = None
     mst, msz = [], []
     diags: list[DiagnosticRecord] = []
-    for m in read_bag(path, [SLAM_POSE, SLAM_LANDMARKS, DIAGNOSTICS]):
+    for m in read_bag(path, [SLAM_POSE, SLAM_LANDMARKS, DIAGNOSTICS, TIMING]):
         t = _norm(m.topic)
         if t == SLAM_POSE:
             p = m.msg.pose.pose
@@ -1001,7 +1004,7 @@ def read_estimate_bag(path: str | Path) -> Estimates:
             final = map_from_points(pointcloud2_array(m.msg))
             mst.append(time_to_ns(m.msg.header.stamp))
             msz.append(len(final))
-        elif t == _norm(DIAGNOSTICS):
+        elif t in (_norm(DIAGNOSTICS), _norm(TIMING)):
             s = time_to_ns(m.msg.header.stamp)
             if s == 0:
                 s = m.log_time_ns

@@ -5,8 +5,10 @@ Subscribes ``accelerator/request`` and answers on ``accelerator/reply`` (the off
 :class:`~ekf_fpga_slam.accelerator.machine.Accelerator`. Publishes the map on
 ``slam/landmarks`` (throttled, and always once more when idle), covariance ellipses on
 ``slam/landmark_markers`` (throttled, capped to the landmarks nearest the robot), the
-timing of every iteration and its health on ``/diagnostics`` (channel counters, numerical
-health, checkpoints, capacity: WARN once the store refused a landmark).
+timing of every iteration on ``accelerator/timing`` (:data:`TIMING_TOPIC`) and its health
+on ``/diagnostics``, one DiagnosticArray every ``diagnostics_period_s`` (channel counters,
+numerical health, checkpoints, capacity; the level from the last ``diagnostics_window_s``:
+WARN while it holds a refused request, a refused landmark or a repair).
 
 Reliability (README "Failure behaviour"): checkpoints are on by default (``checkpoints``),
 in ``checkpoint_dir`` ('' = :func:`default_checkpoint_dir`, under ``ROS_HOME``); the
@@ -43,6 +45,7 @@ from visualization_msgs.msg import MarkerArray
 from ekf_fpga_slam.errors import ConfigError, EkfSlamError
 from ekf_fpga_slam.nodes import params
 from ekf_fpga_slam.nodes.common import ManagedNode, autostart, run_node
+from ekf_fpga_slam.nodes.health_window import RecentCounts
 from ekf_fpga_slam.nodes.offload_server import Iteration, OffloadServer
 from msg_adapters import diagnostics as diag
 from msg_adapters.clouds import map_to_cloud
@@ -61,6 +64,10 @@ DIAG_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
                       reliability=ReliabilityPolicy.RELIABLE)
 
 NAME = 'accelerator_node'
+#: per-iteration timing: a diagnostic_msgs/DiagnosticArray with one
+#: ``accelerator_node: timing`` status per finished iteration (the keys of
+#: :meth:`~ekf_fpga_slam.nodes.offload_server.Iteration.values`)
+TIMING_TOPIC = 'accelerator/timing'
 _IDLE_S = 0.1
 
 #: accelerator_node's reliability parameters (declared here, next to their only user)
@@ -170,6 +177,9 @@ class AcceleratorNode(ManagedNode):
         self._last_markers = 0.0
         self._last_request = 0.0
         self._iterations = 0
+        self._recent = RecentCounts(10.0)
+        self.checkpoint_failures = 0
+        self.last_checkpoint_error = ''
         self.is_active = False
         autostart(self)
 
@@ -227,7 +237,10 @@ class AcceleratorNode(ManagedNode):
                                                        MAP_QOS),
             'diag': self.create_lifecycle_publisher(DiagnosticArray, '/diagnostics',
                                                     DIAG_QOS),
+            'timing': self.create_lifecycle_publisher(DiagnosticArray, TIMING_TOPIC,
+                                                      DIAG_QOS),
         }
+        self._recent = RecentCounts(cfg.diagnostics_window_s)
         self.get_logger().info(
             f'configured: {shared.pes} PEs, buffer {shared.buffer}, {shared.banks} banks, '
             f'{shared.clock_mhz} MHz, {shared.precision}, backend {shared.backend}, '
@@ -319,7 +332,12 @@ class AcceleratorNode(ManagedNode):
         try:
             server.accelerator.maybe_checkpoint(float(self.rel['checkpoint_period_s']))
         except EkfSlamError as exc:
-            self.get_logger().error(f'checkpoint failed: {exc}', throttle_duration_sec=5.0)
+            self._checkpoint_failed(exc)
+
+    def _checkpoint_failed(self, exc: Exception) -> None:
+        self.checkpoint_failures += 1
+        self.last_checkpoint_error = str(exc)
+        self.get_logger().error(f'checkpoint failed: {exc}', throttle_duration_sec=5.0)
 
     # -- services ------------------------------------------------------------------------
     def _srv_save_map(self, request: Trigger.Request, response: Trigger.Response
@@ -415,7 +433,7 @@ class AcceleratorNode(ManagedNode):
             text = (f'{it.n_features} landmarks, {it.emulated_s * 1e3:.3f} ms emulated, '
                     f'margin {margin * 1e3:.3f} ms')
             statuses.append(diag.status(f'{self.get_name()}: timing', hw, level, text, values))
-        self._pubs['diag'].publish(diag.array(self._now_ns(), statuses))
+        self._pubs['timing'].publish(diag.array(self._now_ns(), statuses))
 
     def _publish_health(self) -> None:
         server = self.server
@@ -436,24 +454,35 @@ class AcceleratorNode(ManagedNode):
             'checkpoints_written': ck.written if ck is not None else 0,
             'checkpoints_refused': len(ck.refused) if ck is not None else 0,
             'restored_from': accel.restored.path.name if accel.restored is not None else '',
+            'checkpoint_failures': self.checkpoint_failures,
             **st.values(), **hs.values()}
-        bad = st.malformed + st.rejected + st.out_of_order + st.capacity
+        assert self.config is not None
+        recent = self._recent.update(time.monotonic(), {
+            'refused': st.malformed + st.rejected + st.out_of_order + st.capacity,
+            'capacity': accel.capacity_refused, 'repairs': hs.repairs,
+            'non_finite': hs.non_finite, 'checkpoint_failures': self.checkpoint_failures})
         problems = []
         level = diag.OK
-        if bad:
+        if recent['refused']:
             level = diag.WARN
-            problems.append(f'{bad} requests refused; last: {st.last_error}')
-        if accel.capacity_refused:
+            problems.append(f'{recent["refused"]} requests refused; last: {st.last_error}')
+        if recent['capacity']:
             level = diag.WARN
             problems.append(f'store full: capacity {accel.config.capacity} landmarks, '
-                            f'{accel.capacity_refused} new landmarks refused')
-        if hs.repairs:
+                            f'{recent["capacity"]} new landmarks refused')
+        if recent['repairs']:
             level = diag.WARN
-            problems.append(f'covariance repaired {hs.repairs} times: {hs.last_problem}')
-        if hs.non_finite:
+            problems.append(f'covariance repaired {recent["repairs"]} times: '
+                            f'{hs.last_problem}')
+        if recent['checkpoint_failures']:
+            level = diag.WARN
+            problems.append(f'{recent["checkpoint_failures"]} checkpoints failed: '
+                            f'{self.last_checkpoint_error}')
+        if recent['non_finite']:
             level = diag.ERROR
-            problems.append(f'{hs.non_finite} non-finite covariance blocks')
-        text = 'ok' if not problems else '; '.join(problems)
+            problems.append(f'{recent["non_finite"]} non-finite covariance blocks')
+        text = 'ok' if not problems else (
+            f'in the last {self.config.diagnostics_window_s:g} s: ' + '; '.join(problems))
         self._pubs['diag'].publish(diag.array(self._now_ns(), [
             diag.status(f'{self.get_name()}: health', self._hardware_id(), level, text,
                         values)]))

@@ -245,7 +245,11 @@ SPECS: tuple[ParamSpec, ...] = (
     ParamSpec('markers_max', 200, 'at most this many landmarks drawn (nearest the robot)',
               0, 100_000, nodes=frozenset({_A})),
     ParamSpec('diagnostics_period_s', 1.0, 'period of the health status on /diagnostics [s] '
-              '(timing is published per iteration)', 0.05, 3600.0, nodes=frozenset({_A, _S})),
+              '(one DiagnosticArray per node; the per-iteration timing is on '
+              'accelerator/timing)', 0.05, 3600.0, nodes=frozenset({_A, _S})),
+    ParamSpec('diagnostics_window_s', 10.0, 'the health level reflects the events of this '
+              'recent window: OK again once it holds none [s]', 0.1, 86_400.0,
+              nodes=frozenset({_A, _S})),
 )
 
 SPEC_BY_NAME: dict[str, ParamSpec] = {s.name: s for s in SPECS}
@@ -373,6 +377,7 @@ class SoftcoreNodeParams:
     :ivar path_max_length: poses kept in slam/path (0 all)
     :ivar path_period_s: least time between slam/path messages [s]
     :ivar diagnostics_period_s: health status period [s]
+    :ivar diagnostics_window_s: the health level's window [s]
     :ivar reset_on_time_jump: reset the filter when an input stream's stamps jump back
         (else refuse those inputs)
     :ivar time_jump_threshold_s: a step back larger than this is a clock jump [s]
@@ -387,6 +392,7 @@ class SoftcoreNodeParams:
     path_max_length: int = 0
     path_period_s: float = 0.5
     diagnostics_period_s: float = 1.0
+    diagnostics_window_s: float = 10.0
     input_reliability: str = 'reliable'
     input_depth: int = 1000
     input_merge_timeout_s: float = 0.1
@@ -480,6 +486,7 @@ class AcceleratorNodeParams:
     :ivar markers_period_s: least time between slam/landmark_markers messages [s]
     :ivar markers_max: landmarks drawn at most
     :ivar diagnostics_period_s: health status period [s]
+    :ivar diagnostics_window_s: the health level's window [s]
     """
 
     shared: SharedParams = SharedParams()
@@ -487,6 +494,7 @@ class AcceleratorNodeParams:
     markers_period_s: float = 1.0
     markers_max: int = 200
     diagnostics_period_s: float = 1.0
+    diagnostics_window_s: float = 10.0
 
     def __post_init__(self) -> None:
         """Check every value against its spec.

@@ -2,7 +2,8 @@
 
 Starts ``softcore_node`` and ``accelerator_node`` as separate processes (respawned if they
 die), publishes the bag's ``odom`` and ``landmarks`` messages as stored (CDR bytes) and
-records ``slam/pose``, ``slam/path``, ``slam/landmarks`` and ``/diagnostics`` into a rosbag2
+records ``slam/pose``, ``slam/path``, ``slam/landmarks``, ``/diagnostics`` and
+``accelerator/timing`` into a rosbag2
 directory with MCAP storage. The default is lossless (paced by the soft-core's
 ``softcore/processed`` acknowledgements); ``--rate R`` plays in real time scaled by R with
 ``/clock`` published and ``use_sim_time`` set on the nodes. The accelerator checkpoints into
@@ -43,6 +44,7 @@ RECORDED: dict[str, str] = {
     'slam/path': 'nav_msgs/msg/Path',
     'slam/landmarks': 'sensor_msgs/msg/PointCloud2',
     '/diagnostics': 'diagnostic_msgs/msg/DiagnosticArray',
+    'accelerator/timing': 'diagnostic_msgs/msg/DiagnosticArray',
 }
 NODES = {
     'softcore_node': 'ekf_fpga_slam.nodes.softcore_node',

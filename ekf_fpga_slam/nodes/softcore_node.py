@@ -33,6 +33,7 @@ from ekf_fpga_slam.errors import DesyncError, EkfSlamError, StampOrderError
 from ekf_fpga_slam.nodes import params
 from ekf_fpga_slam.nodes.accelerator_node import DIAG_QOS, OFFLOAD_QOS
 from ekf_fpga_slam.nodes.common import ManagedNode, autostart, run_node
+from ekf_fpga_slam.nodes.health_window import RecentCounts
 from ekf_fpga_slam.nodes.input_guard import (
     INPUT_REASONS,
     RejectCounts,
@@ -122,6 +123,7 @@ class SoftcoreNode(ManagedNode):
         self.resyncs_in_row = 0
         self._processed_at_resync = -1
         self.error_reason = ''
+        self._recent = RecentCounts(cfg.diagnostics_window_s if cfg else 10.0)
         self.resends = 0
         self.poses_published = 0
         self.last_error = ''
@@ -540,12 +542,31 @@ class SoftcoreNode(ManagedNode):
         values.update({f'total_{k}': v for k, v in asdict(core.totals).items()})
         if core.last_stats is not None:
             values.update({f'frame_{k}': v for k, v in asdict(core.last_stats).items()})
-        bad = self.rejected_inputs + self.bad_replies + self.protocol_errors
-        level = diag.OK if bad == 0 else diag.WARN
-        text = 'ok' if bad == 0 else self.last_error
+        level, text = self._health_level(core)
+        values['error'] = self.error_reason
         self._pubs['diag'].publish(diag.array(int(self.get_clock().now().nanoseconds), [
             diag.status(f'{self.get_name()}: health', 'soft-core (host CPU)', level, text,
                         values)]))
+
+    def _health_level(self, core: SoftCore) -> tuple[int, str]:
+        """Return the level and message from the events of the recent window.
+
+        ERROR while the node failed (see :meth:`_fail`); WARN while the window holds a
+        refused input or reply, a protocol error, a re-synchronisation or a forgotten log
+        entry; else OK.
+        """
+        assert self.config is not None
+        recent = self._recent.update(time.monotonic(), {
+            'inputs refused': self.rejected_inputs, 'replies refused': self.bad_replies,
+            'protocol errors': self.protocol_errors, 're-synchronisations': core.totals.resyncs,
+            'log entries forgotten (no accelerator checkpoint)': core.totals.log_forgotten})
+        if self.error_reason:
+            return diag.ERROR, f'ERROR: {self.error_reason}'
+        events = [f'{n} {what}' for what, n in recent.items() if n > 0]
+        if not events:
+            return diag.OK, 'ok'
+        return diag.WARN, (f'in the last {self.config.diagnostics_window_s:g} s: '
+                           f'{", ".join(events)}; last: {self.last_error}')
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -1,0 +1,61 @@
+"""Diagnostic levels from a recent window: OK again once the window is clean."""
+from __future__ import annotations
+
+import time
+
+import pytest
+from node_harness import NodePair
+from node_inputs import PARAMS
+from sensor_msgs.msg import PointCloud2
+
+from ekf_fpga_slam.errors import ConfigError
+from ekf_fpga_slam.nodes.health_window import RecentCounts
+from msg_adapters import diagnostics as diag
+
+
+def test_growth_is_counted_over_the_window_only() -> None:
+    w = RecentCounts(10.0)
+    assert w.update(0.0, {'bad': 0}) == {'bad': 0}
+    assert w.update(1.0, {'bad': 1}) == {'bad': 1}
+    assert w.update(5.0, {'bad': 1}) == {'bad': 1}
+    assert w.update(10.5, {'bad': 1}) == {'bad': 1}    # the event at 1.0 is 9.5 s old
+    assert w.update(11.5, {'bad': 1}) == {'bad': 0}    # window (1.5, 11.5] is clean
+    assert w.update(12.0, {'bad': 3}) == {'bad': 2}
+    assert w.update(30.0, {'bad': 3}) == {'bad': 0}
+
+
+def test_counts_from_start_while_younger_than_the_window() -> None:
+    w = RecentCounts(10.0)
+    assert w.update(100.0, {'bad': 4}) == {'bad': 4}
+    assert w.update(109.0, {'bad': 4}) == {'bad': 4}
+    assert w.update(111.0, {'bad': 4}) == {'bad': 0}
+
+
+def test_window_is_validated() -> None:
+    with pytest.raises(ConfigError, match=r'window_s must be > 0, not 0\.0'):
+        RecentCounts(0.0)
+
+
+def _health(pair: NodePair, node: str) -> tuple[bytes, str, dict[str, str]]:
+    n = pair.sc if node == 'softcore' else pair.acc
+    n._publish_health()
+    st = n._pubs['diag'].msgs[-1].status
+    assert len(st) == 1
+    return st[0].level, st[0].message, diag.values(st[0])
+
+
+@pytest.mark.ros
+def test_one_bad_input_warns_for_the_window_then_ok(ros_domain: int) -> None:
+    pair = NodePair({**PARAMS, 'diagnostics_window_s': 0.5})
+    try:
+        assert _health(pair, 'softcore')[0] == diag.OK
+        pair.sc._on_landmarks(PointCloud2())     # no fields: refused
+        level, text, values = _health(pair, 'softcore')
+        assert level == diag.WARN and values['rejected_inputs'] == '1'
+        assert text.startswith('in the last 0.5 s: 1 inputs refused; last: landmarks refused')
+        time.sleep(0.6)
+        level, text, values = _health(pair, 'softcore')
+        assert (level, text) == (diag.OK, 'ok') and values['rejected_inputs'] == '1'
+        assert _health(pair, 'accelerator')[0] == diag.OK
+    finally:
+        pair.close()
