@@ -548,7 +548,7 @@ class SoftcoreNode(ManagedNode):
             diag.status(f'{self.get_name()}: health', 'soft-core (host CPU)', level, text,
                         values)]))
 
-    def _health_level(self, core: SoftCore) -> tuple[int, str]:
+    def _health_level(self, core: SoftCore) -> tuple[bytes, str]:
         """Return the level and message from the events of the recent window.
 
         ERROR while the node failed (see :meth:`_fail`); WARN while the window holds a
