@@ -421,3 +421,69 @@ def test_host_triangle_rows_round_trip_over_panel_boundaries() -> None:
     with pytest.raises(StateError, match=r'triangle rows must satisfy 0 <= a0 <= a1 <= 40, '
                                          r'not 3\.\.41'):
         a.triangle_rows(3, 41)
+
+
+@pytest.mark.parametrize('backend', ['emulate', 'host'])
+def test_a_background_checkpoint_holds_the_state_at_its_start(tmp_path: Path,
+                                                              backend: str) -> None:
+    cfg = AcceleratorConfig(capacity=10, backend=backend)
+    ops = _ops()
+    a = Accelerator(cfg, MU0, S0, accel_epoch=1, checkpoints=CheckpointDir(tmp_path),
+                    checkpoint_every_ops=5, checkpoint_in_background=True)
+    _drive(a, ops[:5])
+    assert not list_checkpoints(tmp_path)           # handle writes nothing itself
+    assert a.checkpoint_due() and a.background_checkpoint() is None
+    assert a.checkpoints is not None and a.checkpoints.writing
+    at_fork = a.mean(), a.covariance(), a.ids.copy()
+    _drive(a, ops[5:], start=6)                     # the parent goes on meanwhile
+    assert a.handle(Request(len(ops) + 1, 7, Read())).checkpoint_seq == 0
+    info = a.checkpoints.finish_write(wait=True)
+    assert info is not None and info.last_applied == 5 and not a.checkpoints.writing
+    b = Accelerator(cfg, MU0, S0, accel_epoch=2, checkpoints=CheckpointDir(tmp_path))
+    assert b.restored is not None and b.last_applied == 5
+    np.testing.assert_array_equal(b.mean(), at_fork[0])
+    np.testing.assert_array_equal(b.covariance(), at_fork[1])
+    assert b.ids.tolist() == at_fork[2].tolist()
+    # collected through the accelerator, the next replies carry the covered seq
+    c = Accelerator(cfg, MU0, S0, accel_epoch=3, checkpoints=CheckpointDir(tmp_path / 'c'),
+                    checkpoint_every_ops=3, checkpoint_in_background=True)
+    _drive(c, ops[:3])
+    c.background_checkpoint()
+    assert c.checkpoints is not None
+    while c.checkpoints.writing:
+        c.background_checkpoint()
+    assert c.handle(Request(4, 7, Read())).checkpoint_seq == 3
+
+
+def test_a_writer_killed_mid_write_leaves_the_previous_checkpoint_valid(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import os
+    import signal
+    import time
+
+    from ekf_fpga_slam.accelerator import checkpoint as ckmod
+    real = ckmod.write_checkpoint
+    a = Accelerator(CFG, MU0, S0, accel_epoch=1, checkpoints=CheckpointDir(tmp_path),
+                    checkpoint_every_ops=4, checkpoint_in_background=True)
+    ops = _ops()
+    _drive(a, ops[:4])
+    first = a.checkpoint()                          # synchronous: the valid one
+    assert first is not None
+    _drive(a, ops[4:], start=5)
+
+    def slow(path: Path, *args: object, **kw: object) -> object:
+        path.with_name(f'.{path.name}.tmp').write_bytes(b'half')   # mid-write
+        time.sleep(30)
+        return real(path, *args, **kw)  # type: ignore[arg-type]
+    monkeypatch.setattr(ckmod, 'write_checkpoint', slow)   # in the forked writer too
+    ck = a.checkpoints
+    assert ck is not None and a.background_checkpoint() is None and ck.writing
+    assert ck._writer is not None
+    os.kill(ck._writer.pid, signal.SIGKILL)
+    with pytest.raises(CheckpointError, match=r'must be written by its writer process, which '
+                                              r'exited with status -9'):
+        ck.finish_write(wait=True)
+    assert [p.name for p in list_checkpoints(tmp_path)] == [first.path.name]
+    b = Accelerator(CFG, MU0, S0, accel_epoch=2, checkpoints=CheckpointDir(tmp_path))
+    assert b.restored is not None and b.restored.serial == first.serial
+    assert not list(tmp_path.glob('.*.tmp'))        # a leftover temporary is removed

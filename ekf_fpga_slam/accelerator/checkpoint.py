@@ -53,10 +53,12 @@ was found. This module never imports rclpy.
 """
 from __future__ import annotations
 
+import ctypes
 import dataclasses
 import json
 import math
 import os
+import signal
 import struct
 import time
 import zlib
@@ -727,6 +729,29 @@ def load_checkpoint(path: Path, store: BankedStore, ids: npt.NDArray[np.int64],
                                reply, request)
 
 
+_PR_SET_PDEATHSIG = 1
+
+
+def _die_with(parent: int) -> None:
+    """In a forked writer: be killed with the parent, so no orphan renames a file later."""
+    try:
+        ctypes.CDLL('libc.so.6', use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
+    except OSError:
+        pass
+    if os.getppid() != parent:
+        os._exit(1)
+
+
+@dataclasses.dataclass
+class _Writer:
+    """A checkpoint being written by a forked child."""
+
+    pid: int
+    serial: int
+    path: Path
+    fd: int
+
+
 class CheckpointDir:
     """A directory of numbered checkpoints with retention.
 
@@ -756,6 +781,12 @@ class CheckpointDir:
                 self.refused.append((p, str(exc)))
         files = list_checkpoints(self.directory)
         self._next_serial = (max(_serial_of(p) or 0 for p in files) + 1) if files else 1
+        self._writer: _Writer | None = None
+        for tmp in self.directory.glob(f'.{PREFIX}*{SUFFIX}.tmp'):
+            try:
+                tmp.unlink()   # a writer killed mid-write: the files it replaces are intact
+            except OSError:
+                pass
 
     def safe_seq(self, epoch: int | None) -> int:
         """Return the seq up to which every retained checkpoint covers ``epoch``.
@@ -783,11 +814,17 @@ class CheckpointDir:
         :return: the new file's header
         :raises CheckpointError: if it cannot be written
         """
+        self.finish_write(wait=True)
         serial = self._next_serial
         path = self.directory / checkpoint_name(serial)
         info = write_checkpoint(path, store, ids, seq, serial=serial, accel_epoch=accel_epoch,
                                 host=host)
         self._next_serial = serial + 1
+        self._commit(info)
+        return info
+
+    def _commit(self, info: CheckpointInfo) -> None:
+        """Count a written file, retain it and delete the ones beyond retention."""
         self.written += 1
         self.retained = [info, *self.retained][:self.keep]
         for old in list_checkpoints(self.directory)[self.keep:]:
@@ -795,6 +832,92 @@ class CheckpointDir:
                 old.unlink()
             except OSError:
                 pass
+
+    @property
+    def writing(self) -> bool:
+        """Whether a background write (:meth:`start_write`) is in progress."""
+        return self._writer is not None
+
+    def start_write(self, store: BankedStore, ids: npt.NDArray[np.int64], seq: SequenceState,
+                    accel_epoch: int, host: HostStore | None = None) -> bool:
+        """Start writing the next checkpoint in a forked child, and return at once.
+
+        The child sees the state as it is now (the fork's copy-on-write snapshot, as Redis'
+        BGSAVE) and writes it as :meth:`write` does (temporary file, fsync, atomic rename),
+        while this process goes on changing its state. The child is killed with this
+        process; a write cut short leaves the previous checkpoints valid. The new file
+        counts (:attr:`retained`, :meth:`safe_seq`) only once :meth:`finish_write` saw it
+        complete. Nothing in the state may be in flight on other threads (the host
+        backend's pass: call its ``sync`` first): only the calling thread exists in the
+        child.
+
+        :param store: the store
+        :param ids: landmark ids
+        :param seq: sequence state
+        :param accel_epoch: the writer's accelerator epoch
+        :param host: the host backend's store
+        :return: True when a write started, False while another one is in progress
+        :raises CheckpointError: if the child cannot be started
+        """
+        if self._writer is not None:
+            return False
+        serial = self._next_serial
+        path = self.directory / checkpoint_name(serial)
+        parent = os.getpid()
+        r, w = os.pipe()
+        try:
+            pid = os.fork()
+        except OSError as exc:
+            os.close(r)
+            os.close(w)
+            raise CheckpointError(f'a checkpoint writer process must start, found {exc}'
+                                  ) from exc
+        if pid == 0:   # the child: write, report a failure on the pipe, exit at once
+            code = 0
+            try:
+                os.close(r)
+                _die_with(parent)
+                write_checkpoint(path, store, ids, seq, serial=serial,
+                                 accel_epoch=accel_epoch, host=host)
+            except BaseException as exc:   # everything must reach the parent
+                code = 1
+                try:
+                    os.write(w, f'{type(exc).__name__}: {exc}'.encode()[:4000])
+                except OSError:
+                    pass
+            finally:
+                os._exit(code)
+        os.close(w)
+        self._writer = _Writer(pid, serial, path, r)
+        self._next_serial = serial + 1
+        return True
+
+    def finish_write(self, wait: bool = False) -> CheckpointInfo | None:
+        """Collect the background write when it has finished (or wait for it).
+
+        :param wait: block until it finishes
+        :return: the new file's header once it is complete, else None (also when none runs)
+        :raises CheckpointError: if the writer failed (its error is in the message); the
+            previous checkpoints stay valid
+        """
+        wr = self._writer
+        if wr is None:
+            return None
+        pid, status = os.waitpid(wr.pid, 0 if wait else os.WNOHANG)
+        if pid == 0:
+            return None
+        self._writer = None
+        try:
+            why = os.read(wr.fd, 65536).decode('utf-8', errors='replace')
+        finally:
+            os.close(wr.fd)
+        code = os.waitstatus_to_exitcode(status)
+        if code != 0:
+            raise CheckpointError(f'checkpoint {str(wr.path)!r} must be written by its writer '
+                                  f'process, which exited with status {code}: '
+                                  f'{why or "no message"}')
+        info = read_header(wr.path)[0]
+        self._commit(info)
         return info
 
     def restore(self, store: BankedStore, ids: npt.NDArray[np.int64],

@@ -138,6 +138,9 @@ class Accelerator:
         there is restored now (refused files are listed in ``checkpoints.refused``)
     :param checkpoint_every_ops: checkpoint after every this many sequenced requests
         (0: only when :meth:`checkpoint` is called)
+    :param checkpoint_in_background: :meth:`handle` writes no checkpoint itself; the driver
+        calls :meth:`background_checkpoint` after sending each reply, which writes the due
+        ones from a forked child (off the request path)
     :param health: numerical health checks (None: the defaults of HealthConfig)
     :raises ConfigError: if the backend cannot be loaded
     :raises NumericalError: if Sigma_vv is not positive definite
@@ -145,7 +148,8 @@ class Accelerator:
 
     def __init__(self, config: AcceleratorConfig, mu_v: Array, Sigma_vv: Array, *,
                  accel_epoch: int | None = None, checkpoints: CheckpointDir | None = None,
-                 checkpoint_every_ops: int = 0, health: HealthConfig | None = None) -> None:
+                 checkpoint_every_ops: int = 0, health: HealthConfig | None = None,
+                 checkpoint_in_background: bool = False) -> None:
         """Allocate the store, load the initial pose, restore a checkpoint if any."""
         self.config = config
         self.store = BankedStore(config)
@@ -166,6 +170,7 @@ class Accelerator:
                               f'not {checkpoint_every_ops!r}')
         self.checkpoints = checkpoints
         self.checkpoint_every_ops = checkpoint_every_ops
+        self.checkpoint_in_background = bool(checkpoint_in_background)
         self._since_checkpoint = 0
         self._checkpoint_seq = 0
         self.last_checkpoint_s = time.monotonic()
@@ -530,6 +535,7 @@ class Accelerator:
         self._last_request = request
         self._since_checkpoint += 1
         if self.checkpoints is not None and self.checkpoint_every_ops \
+                and not self.checkpoint_in_background \
                 and self._since_checkpoint >= self.checkpoint_every_ops:
             self.checkpoint()
             reply = self._last_reply
@@ -562,14 +568,72 @@ class Accelerator:
         """
         if self.checkpoints is None:
             return None
+        self._collect(wait=True)
         info = self.checkpoints.write(self.store, self.ids, self.sequence_state(),
                                       self._accel_epoch, self._host_store())
         self._since_checkpoint = 0
         self.last_checkpoint_s = time.monotonic()
+        self._covered()
+        return info
+
+    def _covered(self) -> None:
+        """Carry the seq the retained checkpoints cover in the replies from now on."""
+        assert self.checkpoints is not None
         self._checkpoint_seq = self.checkpoints.safe_seq(self._epoch)
         if self._last_reply is not None:
             self._last_reply = dataclasses.replace(self._last_reply,
                                                    checkpoint_seq=self._checkpoint_seq)
+
+    def _collect(self, wait: bool = False) -> CheckpointInfo | None:
+        """Collect a finished background write (see :meth:`background_checkpoint`)."""
+        ck = self.checkpoints
+        if ck is None or not ck.writing:
+            return None
+        info = ck.finish_write(wait=wait)
+        if info is not None:
+            self._covered()
+        return info
+
+    def checkpoint_due(self, period_s: float = 0.0, now_s: float | None = None) -> bool:
+        """Return whether a checkpoint is due.
+
+        Due after ``checkpoint_every_ops`` requests, or ``period_s`` with requests handled,
+        since the last one.
+
+        :param period_s: the period [s] (≤ 0: never by time)
+        :param now_s: the monotonic time (default: now)
+        :return: whether one is due (False without a checkpoint directory)
+        """
+        if self.checkpoints is None or self._since_checkpoint == 0:
+            return False
+        if self.checkpoint_every_ops and self._since_checkpoint >= self.checkpoint_every_ops:
+            return True
+        now = time.monotonic() if now_s is None else now_s
+        return period_s > 0 and now - self.last_checkpoint_s >= period_s
+
+    def background_checkpoint(self, period_s: float = 0.0) -> CheckpointInfo | None:
+        """Collect a finished background write, and start the next one when it is due.
+
+        The write runs in a forked child on a copy-on-write snapshot of the state (see
+        :meth:`CheckpointDir.start_write`), so no request waits for it; the soft-core may
+        forget the operations it covers (``checkpoint_seq``) once it is complete. A due
+        checkpoint waits while the previous one is still being written.
+
+        :param period_s: also due after this long with requests handled [s] (≤ 0: by
+            count only)
+        :return: the header of a write completed since the last call, else None
+        :raises CheckpointError: if the finished writer failed, or no writer can start
+        """
+        info = self._collect()
+        ck = self.checkpoints
+        if ck is None or ck.writing or not self.checkpoint_due(period_s):
+            return info
+        host = self._host_store()
+        if host is not None:
+            host.sync()   # the pass in flight runs on threads the child would not have
+        ck.start_write(self.store, self.ids, self.sequence_state(), self._accel_epoch, host)
+        self._since_checkpoint = 0
+        self.last_checkpoint_s = time.monotonic()
         return info
 
     @property
@@ -589,6 +653,9 @@ class Accelerator:
         if self.checkpoints is None or period_s <= 0 or self._since_checkpoint == 0 \
                 or now - self.last_checkpoint_s < period_s:
             return False
+        if self.checkpoint_in_background:
+            self.background_checkpoint(period_s)
+            return True
         self.checkpoint()
         return True
 

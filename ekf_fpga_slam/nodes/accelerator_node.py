@@ -209,7 +209,7 @@ class AcceleratorNode(ManagedNode):
             accel = Accelerator(shared.accelerator_config(), shared.init_mu_v,
                                 shared.init_Sigma_vv, checkpoints=ckpt,
                                 checkpoint_every_ops=int(rel['checkpoint_every_ops']),
-                                health=health)
+                                health=health, checkpoint_in_background=True)
         except EkfSlamError as exc:
             self.get_logger().error(f'configuration refused: {exc}')
             return TransitionCallbackReturn.FAILURE
@@ -261,8 +261,10 @@ class AcceleratorNode(ManagedNode):
             self.create_timer(self.config.diagnostics_period_s, self._publish_health),
         ]
         period = float(self.rel.get('checkpoint_period_s', 0.0))
-        if period > 0 and self.server is not None and self.server.accelerator.checkpoints:
-            self._timers.append(self.create_timer(min(period, 1.0), self._on_checkpoint_timer))
+        if self.server is not None and self.server.accelerator.checkpoints:
+            # also collects a finished background write while no request comes in
+            self._timers.append(self.create_timer(min(period, 1.0) if period > 0 else 1.0,
+                                                  self._on_checkpoint_timer))
         self._services = [
             self.create_service(Trigger, '~/save_map', self._srv_save_map),
             self.create_service(Trigger, '~/reset', self._srv_reset),
@@ -322,15 +324,24 @@ class AcceleratorNode(ManagedNode):
                                    throttle_duration_sec=1.0)
         if reply is not None:
             self._pubs['reply'].publish(reply)
+        self._checkpoint_step()
         self._publish_iterations(server.take_finished())
         self._publish_map()
 
     def _on_checkpoint_timer(self) -> None:
+        self._checkpoint_step()
+
+    def _checkpoint_step(self) -> None:
+        """Collect a finished background checkpoint and start the next one when due.
+
+        Runs after a reply was sent (and on a timer): the file is written by a forked child,
+        so no reply waits for it.
+        """
         server = self.server
-        if server is None:
+        if server is None or server.accelerator.checkpoints is None:
             return
         try:
-            server.accelerator.maybe_checkpoint(float(self.rel['checkpoint_period_s']))
+            server.accelerator.background_checkpoint(float(self.rel['checkpoint_period_s']))
         except EkfSlamError as exc:
             self._checkpoint_failed(exc)
 
