@@ -15,7 +15,9 @@ Everything is measured in the same run, on this machine, never copied from elsew
   at n = 1000 for comparison;
 * ``end_to_end``: a synthetic 2000-landmark run through the soft-core and the accelerator
   (``method`` says how it was run);
-* ``memory``: peak RSS of an accelerator process holding 12,000 landmarks (host backend).
+* ``memory``: peak RSS of an accelerator process holding 12,000 landmarks (host backend);
+* ``checkpoint_delay``: how much a checkpoint being written delays the replies at 12,000
+  landmarks (host backend, the node's background writer: a forked copy-on-write child).
 
 ``--quick`` runs a reduced version (small n, small arrays) in seconds, for the tests.
 """
@@ -573,6 +575,51 @@ def peak_rss(n: int, backend: str = 'host', timeout_s: float = 900.0) -> dict[st
     return out
 
 
+def checkpoint_delay(n: int, workdir: Path, repeats: int = REPEATS) -> dict[str, Any]:
+    """Measure the reply delay while a background checkpoint is written at n landmarks.
+
+    The accelerator node sends a reply, then starts the due checkpoint
+    (``Accelerator.background_checkpoint``: wait for the pass in flight, fork a writer), and
+    handles the next requests while the child writes. The delay of a reply is therefore the
+    start call plus what the writer costs the iterations that run meanwhile (copy-on-write
+    page copies on the parent's first writes to the covariance, disk and CPU contention):
+    ``reply_delay_s`` = start call + (slowest iteration during the write − the median
+    iteration without a checkpoint).
+
+    :param n: landmarks (host backend, float32)
+    :param workdir: where the checkpoint is written
+    :param repeats: iterations for the median without a checkpoint
+    :return: the figures, with ``method``
+    """
+    from ekf_fpga_slam.accelerator.checkpoint import CheckpointDir
+    bench = IterationBench('host', n)
+    bench.resize(n)
+    acc = bench.accel
+    acc.checkpoints = CheckpointDir(workdir, keep=1)
+    acc.checkpoint_in_background = True
+    base = bench.measure(repeats)
+    t0 = time.perf_counter()
+    acc.background_checkpoint(period_s=1e-9)          # due: requests were handled
+    start_s = time.perf_counter() - t0
+    during: list[float] = []
+    while acc.checkpoints.writing:
+        during.append(bench.iteration())
+        acc.checkpoints.finish_write()
+    write_s = time.perf_counter() - t0
+    slowest = max(during) if during else base
+    size = sum(p.stat().st_size for p in workdir.glob('checkpoint-*'))
+    return {
+        'landmarks': n, 'backend': 'host', 'iteration_s': base, 'start_s': start_s,
+        'iterations_during_write': len(during), 'slowest_iteration_during_write_s': slowest,
+        'median_iteration_during_write_s': float(np.median(during)) if during else base,
+        'reply_delay_s': start_s + max(0.0, slowest - base), 'write_s': write_s,
+        'file_bytes': size, 'target_s': 0.05,
+        'method': 'host backend, float32; one checkpoint by Accelerator.background_checkpoint '
+                  '(fork, copy-on-write) while predict+update iterations go on; reply delay = '
+                  'start call + slowest iteration during the write − median iteration without',
+    }
+
+
 def profile_iteration(backend: str, n: int, top: int = 12) -> list[str]:
     """Profile iterations at n landmarks: where the time goes (cumulative, top entries).
 
@@ -726,6 +773,14 @@ def run(quick: bool = False, log: Callable[[str], None] = _log,
     log('association per frame: ' + ', '.join(f'n={n} {t * 1e3:.2f} ms' for n, t in nn.items()))
     if not quick:
         out['emulate_profile_at_1800'] = profile_iteration('emulate', 1800)
+    import tempfile
+    with tempfile.TemporaryDirectory(prefix='ekf-bench-ckpt-') as tmp:
+        ck_n = 300 if quick else 12000
+        out['checkpoint_delay'] = checkpoint_delay(ck_n, Path(tmp), repeats)
+        gc.collect()
+    c = out['checkpoint_delay']
+    log(f'checkpoint at {ck_n}: reply delay {c["reply_delay_s"] * 1e3:.1f} ms (start '
+        f'{c["start_s"] * 1e3:.1f} ms), written in {c["write_s"]:.1f} s')
     out['targets'] = targets(out)
     if quick:
         out['targets_note'] = 'quick run: small n, the targets apply to the full run only'
@@ -756,6 +811,10 @@ def targets(out: dict[str, Any]) -> dict[str, Any]:
         'peak_rss_over_covariance': (mem.get('ratio_to_covariance'), '<= 1.3',
                                      mem.get('ratio_to_covariance', 99) <= 1.3),
     }
+    ck = out.get('checkpoint_delay')
+    if ck is not None:
+        rows['checkpoint_reply_delay_s'] = (ck['reply_delay_s'], '< 0.05',
+                                            ck['reply_delay_s'] < 0.05)
     return {k: {'value': v, 'target': t, 'met': bool(m)} for k, (v, t, m) in rows.items()}
 
 
@@ -789,6 +848,13 @@ def format_table(out: dict[str, Any]) -> str:
     if 'peak_rss_bytes' in mem:
         lines.append(f"peak RSS at {mem['n']} landmarks: {mem['peak_rss_bytes'] / 1e9:.2f} GB "
                      f"= {mem['ratio_to_covariance']:.2f} × the float32 covariance")
+    ck = out.get('checkpoint_delay')
+    if ck is not None:
+        lines.append(f"checkpoint at {ck['landmarks']} landmarks: reply delay "
+                     f"{ck['reply_delay_s'] * 1e3:.1f} ms (start {ck['start_s'] * 1e3:.1f} ms, "
+                     f"slowest iteration {ck['slowest_iteration_during_write_s'] * 1e3:.1f} ms "
+                     f"vs {ck['iteration_s'] * 1e3:.1f} ms), {ck['file_bytes'] / 2**20:.0f} MiB "
+                     f"written in {ck['write_s']:.1f} s")
     assoc = out.get('association', {}).get('seconds_per_frame', {})
     if assoc:
         lines.append('association per frame: ' + ', '.join(
