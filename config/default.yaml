@@ -49,7 +49,8 @@
     autostart: true           # configure + activate at start-up
     # softcore_node
     request_timeout_s: 2.0
-    path_max_length: 0
+    path_max_length: 10000        # poses kept in slam/path (0: all)
+    max_pending_inputs: 1000      # queued inputs at most; when full the oldest is dropped (counted)
     path_period_s: 0.5
     input_reliability: reliable   # reliable | best_effort
     input_depth: 1000

@@ -59,3 +59,27 @@ def test_one_bad_input_warns_for_the_window_then_ok(ros_domain: int) -> None:
         assert _health(pair, 'accelerator')[0] == diag.OK
     finally:
         pair.close()
+
+
+@pytest.mark.ros
+def test_max_pending_inputs_drops_the_oldest_and_counts_it(ros_domain: int) -> None:
+    from msg_adapters.geometry import odometry_msg
+    pair = NodePair({**PARAMS, 'max_pending_inputs': 3, 'input_merge_timeout_s': 0.001})
+    try:
+        sc = pair.sc
+        assert sc.config is not None and sc.config.path_max_length == 10_000
+        # nothing is delivered to the accelerator: the inputs pile up in the core
+        for k in range(8):
+            sc._on_odom(odometry_msg(k * 100_000_000, 0.5, 0.0))
+            time.sleep(0.002)
+            sc._feed()
+        core = pair.core
+        assert core.queued <= 3 and core.totals.dropped_inputs >= 4
+        pair.drain()
+        pair.settle()
+        assert sc.processed == 8 and core.idle
+        level, text, values = _health(pair, 'softcore')
+        assert level == diag.WARN and 'inputs dropped (max_pending_inputs)' in text
+        assert values['total_dropped_inputs'] == str(core.totals.dropped_inputs)
+    finally:
+        pair.close()

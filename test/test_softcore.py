@@ -414,3 +414,16 @@ def test_update_carries_the_models_innovation_and_jacobians():
     np.testing.assert_allclose(upd.op.R, np.diag([0.05 ** 2, 0.01 ** 2]))
     np.testing.assert_allclose(upd.op.nu, [1.9 - mm.z[0], 0.55 - mm.z[1]], atol=1e-12)
 
+
+
+def test_drop_oldest_bounds_the_queue_and_counts_as_processed():
+    core = SoftCore(cfg(), epoch=5)
+    for k in range(4):
+        core.on_odom(k * 100_000_000, 1.0, 0.0)
+    assert core.queued == 4
+    assert core.drop_oldest() and core.queued == 3
+    assert core.processed == 1 and core.totals.dropped_inputs == 1
+    acc = Accelerator(AcceleratorConfig(precision='float64'), np.zeros(3), np.diag([1e-6] * 3))
+    core.run_with(acc.handle)
+    assert core.idle and core.processed == 4
+    assert not core.drop_oldest()

@@ -110,6 +110,17 @@ class StampMerger(Generic[T]):
             out.append((head.stream, head.stamp_ns, head.item))
         return out
 
+    def pop_oldest(self) -> tuple[str, int, T] | None:
+        """Release the earliest message held, whatever the other streams hold.
+
+        :return: (stream, stamp_ns, item), or None when nothing is held
+        """
+        if not self._heap:
+            return None
+        e = heapq.heappop(self._heap)
+        self._queued[e.stream] -= 1
+        return e.stream, e.stamp_ns, e.item
+
     def flush(self) -> list[tuple[str, int, T]]:
         """Release everything held, in stamp order.
 

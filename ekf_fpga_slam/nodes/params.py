@@ -165,8 +165,12 @@ SPECS: tuple[ParamSpec, ...] = (
     ParamSpec('request_timeout_s', 2.0, 'resend an unanswered offload request after this '
               '[s] (the accelerator answers a resend as a duplicate, never applies it twice)',
               0.01, 3600.0, nodes=frozenset({_S})),
-    ParamSpec('path_max_length', 0, 'poses kept in slam/path (0: all)', 0, 10_000_000,
-              nodes=frozenset({_S})),
+    ParamSpec('path_max_length', 10_000, 'poses kept in slam/path, the oldest dropped beyond '
+              '(0: all, growing without bound)', 0, 10_000_000, nodes=frozenset({_S})),
+    ParamSpec('max_pending_inputs', 1000, 'inputs queued in the soft-core at most: when full, '
+              'the oldest queued input is dropped and counted (dropped_inputs; it counts as '
+              'processed). A lossless replay never fills it: it keeps at most its window of '
+              'inputs unacknowledged (back-pressure)', 1, 10_000_000, nodes=frozenset({_S})),
     ParamSpec('path_period_s', 0.5, 'least time between slam/path messages [s]; the last '
               'path is always published when idle', 0.0, 3600.0, nodes=frozenset({_S})),
     ParamSpec('input_reliability', 'reliable', "QoS of odom and landmarks: 'reliable' "
@@ -375,6 +379,7 @@ class SoftcoreNodeParams:
     :ivar shared: the shared parameters
     :ivar request_timeout_s: resend an unanswered request after this [s]
     :ivar path_max_length: poses kept in slam/path (0 all)
+    :ivar max_pending_inputs: inputs queued at most (drop-oldest beyond)
     :ivar path_period_s: least time between slam/path messages [s]
     :ivar diagnostics_period_s: health status period [s]
     :ivar diagnostics_window_s: the health level's window [s]
@@ -389,7 +394,8 @@ class SoftcoreNodeParams:
 
     shared: SharedParams = SharedParams()
     request_timeout_s: float = 2.0
-    path_max_length: int = 0
+    path_max_length: int = 10_000
+    max_pending_inputs: int = 1000
     path_period_s: float = 0.5
     diagnostics_period_s: float = 1.0
     diagnostics_window_s: float = 10.0

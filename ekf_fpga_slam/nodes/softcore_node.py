@@ -1,7 +1,8 @@
 """softcore_node: the paper's soft-core (motion/measurement models) as a managed ROS 2 node.
 
 Wires :class:`~ekf_fpga_slam.softcore.core.SoftCore` to ROS: ``odom`` and ``landmarks``
-inputs are queued into the core in arrival order (never dropped; a malformed or
+inputs are queued into the core in stamp order (at most ``max_pending_inputs``: beyond, the
+oldest queued one is dropped and counted in ``total_dropped_inputs``; a malformed or
 out-of-order input is counted and skipped), its requests go out one at a time on
 ``accelerator/request`` and the replies come back on ``accelerator/reply``; an unanswered
 request is sent again after ``request_timeout_s`` (the accelerator answers a resend as a
@@ -296,11 +297,31 @@ class SoftcoreNode(ManagedNode):
             self._idle_since = now
         return now if now - self._idle_since >= self._merger.timeout_s else -math.inf
 
+    def _bound_inputs(self, core: SoftCore) -> None:
+        """Keep at most ``max_pending_inputs`` inputs queued (core and stamp merge together).
+
+        Beyond, the oldest is dropped: from the core's queue, else the earliest held by
+        the merge. Counted in ``dropped_inputs``; it counts as processed.
+        """
+        cfg = self.config
+        assert cfg is not None
+        while len(self._merger) + core.queued > cfg.max_pending_inputs:
+            if not core.drop_oldest():
+                if self._merger.pop_oldest() is None:
+                    return
+                core.totals.dropped_inputs += 1
+                self._rejects_done += 1
+            self.get_logger().warn(
+                f'more than max_pending_inputs = {cfg.max_pending_inputs} inputs queued: '
+                f'the oldest was dropped ({core.totals.dropped_inputs} so far)',
+                throttle_duration_sec=1.0)
+
     def _feed(self) -> None:
         """Hand the inputs that are next in stamp order to the core, then pump."""
         core = self.core
         if core is None:
             return
+        self._bound_inputs(core)
         for stream, stamp, (timeline, item) in self._merger.pop_ready(self._merge_clock(core)):
             if timeline < self._timeline:
                 self._reject_input(stream, StampOrderError(
@@ -552,14 +573,15 @@ class SoftcoreNode(ManagedNode):
         """Return the level and message from the events of the recent window.
 
         ERROR while the node failed (see :meth:`_fail`); WARN while the window holds a
-        refused input or reply, a protocol error, a re-synchronisation or a forgotten log
-        entry; else OK.
+        refused input or reply, a protocol error, a re-synchronisation, a forgotten log
+        entry or a dropped input; else OK.
         """
         assert self.config is not None
         recent = self._recent.update(time.monotonic(), {
             'inputs refused': self.rejected_inputs, 'replies refused': self.bad_replies,
             'protocol errors': self.protocol_errors, 're-synchronisations': core.totals.resyncs,
-            'log entries forgotten (no accelerator checkpoint)': core.totals.log_forgotten})
+            'log entries forgotten (no accelerator checkpoint)': core.totals.log_forgotten,
+            'inputs dropped (max_pending_inputs)': core.totals.dropped_inputs})
         if self.error_reason:
             return diag.ERROR, f'ERROR: {self.error_reason}'
         events = [f'{n} {what}' for what, n in recent.items() if n > 0]

@@ -397,6 +397,7 @@ class Totals:
     map_resets: int = 0
     resyncs: int = 0
     log_forgotten: int = 0
+    dropped_inputs: int = 0
     deferred_updates: int = 0
     deferred_refused: int = 0
 
@@ -587,6 +588,22 @@ class SoftCore:
         self._queue.append(_Restart())
         self._restarts_queued += 1
         self._last_input = None
+
+    def drop_oldest(self) -> bool:
+        """Drop the oldest queued input not yet started (a bounded queue, drop-oldest).
+
+        It counts as processed (a player's flow control goes on) and in ``dropped_inputs``;
+        the input in progress and restart markers are never dropped.
+
+        :return: whether an input was dropped
+        """
+        for k, item in enumerate(self._queue):
+            if not isinstance(item, _Restart):
+                del self._queue[k]
+                self.processed += 1
+                self.totals.dropped_inputs += 1
+                return True
+        return False
 
     # -- the driver interface -------------------------------------------------------------
     @property
