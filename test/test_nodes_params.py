@@ -121,10 +121,12 @@ def test_node_tolerates_the_other_nodes_parameters_and_refuses_at_runtime(contex
         assert not node.is_active
         d = node.describe_parameter('range_std')
         assert d.floating_point_range[0].from_value == 1e-6 and d.description
-        assert node.describe_parameter('pes').read_only
+        assert node.describe_parameter('input_depth').read_only
+        # only what it reads: the accelerator's configuration is not the soft-core's
+        assert not node.has_parameter('pes') and not node.has_parameter('rate_hz')
         res = node.set_parameters([Parameter('range_std', value=-2.0)])[0]
         assert not res.successful and 'out of range' in res.reason
-        res = node.set_parameters([Parameter('pes', value=8)])[0]
+        res = node.set_parameters([Parameter('input_depth', value=8)])[0]
         assert not res.successful and 'read-only' in res.reason
         res = node.set_parameters([Parameter('range_std', value=0.3)])[0]
         assert res.successful
@@ -141,6 +143,8 @@ def test_use_sim_time_is_available(context) -> None:
     node = _node(context, {'use_sim_time': True}, 'accelerator')
     try:
         assert node.get_parameter('use_sim_time').value is True
+        assert not node.has_parameter('range_std') and not node.has_parameter('sensor_x')
+        assert node.has_parameter('pes') and node.has_parameter('init_x')
         assert node.is_active
     finally:
         node.destroy_node()

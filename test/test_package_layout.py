@@ -17,7 +17,8 @@ def test_package_xml_is_format_3_ament_python_with_the_runtime_deps():
     assert root.findtext('export/build_type') == 'ament_python'
     deps = {e.text for e in root.findall('exec_depend')}
     for dep in ('rclpy', 'std_msgs', 'geometry_msgs', 'nav_msgs', 'sensor_msgs',
-                'visualization_msgs', 'diagnostic_msgs', 'python3-numpy'):
+                'visualization_msgs', 'diagnostic_msgs', 'python3-numpy', 'rcl_interfaces',
+                'launch_ros', 'ament_index_python', 'lifecycle_msgs', 'std_srvs'):
         assert dep in deps, f'package.xml must exec_depend on {dep}'
 
 

@@ -40,7 +40,7 @@ class Client:
         self.odom = n.create_publisher(Odometry, 'odom', 1000)
         self.frames = n.create_publisher(PointCloud2, 'landmarks', 1000)
         self.srv = {name: n.create_client(Trigger, f'/accelerator_node/{name}')
-                    for name in ('save_map', 'reset', 'pause')}
+                    for name in ('save_map', 'reset', 'pause', 'resume')}
         self.health: dict[str, str] = {}
         self.level: object = None
         n.create_subscription(DiagnosticArray, '/diagnostics', self._diag, DIAG_QOS)
@@ -85,15 +85,20 @@ def test_services_save_map_pause_and_reset(ros_domain: int, tmp_path: Path) -> N
         assert slam.spin_until(lambda: sc.processed == half, 30.0)
         # pause: requests are held unanswered; the soft-core's resends pile up, nothing applied
         res = c.call('pause')
-        assert res.success and res.message.startswith('paused')
+        assert res.success and res.message.startswith('paused: ')
+        res = c.call('pause')                     # a retried call: still paused
+        assert res.success and res.message.startswith('paused already') and acc.server.paused
         applied = acc.server.accelerator.last_applied
         c.publish(inputs.events[half:])
         slam.spin_for(1.0)
         assert acc.server.held > 0 and acc.server.accelerator.last_applied == applied
         assert sc.processed < len(inputs.events)
-        res = c.call('pause')
+        res = c.call('resume')
         assert res.success and res.message.startswith('resumed: ') and 'applied in order' \
             in res.message
+        res = c.call('resume')                    # a retried call: nothing more
+        assert res.success and res.message == 'not paused: nothing to resume'
+        assert not acc.server.paused
         assert slam.spin_until(lambda: sc.processed == len(inputs.events), 30.0)
         # exactly once despite the resends while paused: the pure cores' map
         ids, xy, _ = acc.server.accelerator.landmarks()

@@ -15,8 +15,9 @@ in ``checkpoint_dir`` ('' = :func:`default_checkpoint_dir`, under ``ROS_HOME``);
 accelerator restores the newest valid checkpoint there on configure and writes one every
 ``checkpoint_every_ops`` requests, every ``checkpoint_period_s`` seconds when requests were
 handled, and on deactivate / shutdown. Services (``std_srvs/srv/Trigger``): ``save_map``
-(the map to ``map_file`` as YAML), ``reset`` (clear the map, back to the initial pose) and
-``pause`` (toggle: requests are queued unanswered while paused).
+(the map to ``map_file`` as YAML), ``reset`` (clear the map, back to the initial pose),
+``pause`` and ``resume`` (idempotent: requests are queued unanswered while paused; a
+retried call does the same again).
 """
 from __future__ import annotations
 
@@ -215,6 +216,7 @@ class AcceleratorNode(ManagedNode):
             return TransitionCallbackReturn.FAILURE
         self.config = cfg
         self.rel = rel
+        self._report_kernel(accel)
         if ckpt is None:
             self.get_logger().warn('checkpoints are off: a restarted accelerator starts '
                                    'from the initial pose and the soft-core must re-sync')
@@ -247,6 +249,21 @@ class AcceleratorNode(ManagedNode):
             f'capacity {shared.capacity} landmarks, target {shared.rate_hz} Hz')
         return TransitionCallbackReturn.SUCCESS
 
+    def _report_kernel(self, accel: Any) -> None:
+        """Say which downdate kernel the host backend runs, and why when it is BLAS."""
+        host = accel._host_store()
+        if host is None:
+            return
+        from ekf_fpga_slam.accelerator.host_kernels import kernel_unavailable_reason
+        if host.kernel_name == 'blas':
+            self.get_logger().warn(
+                f'host backend: the compiled downdate kernel is not available '
+                f'({kernel_unavailable_reason() or "not built"}); falling back to BLAS, '
+                f'slower (install a C compiler for the fast kernel)')
+        else:
+            self.get_logger().info(f'host backend: compiled downdate kernel, '
+                                   f'{host.kernel.threads} threads')
+
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
         """Start serving requests and the periodic publishers.
 
@@ -269,6 +286,7 @@ class AcceleratorNode(ManagedNode):
             self.create_service(Trigger, '~/save_map', self._srv_save_map),
             self.create_service(Trigger, '~/reset', self._srv_reset),
             self.create_service(Trigger, '~/pause', self._srv_pause),
+            self.create_service(Trigger, '~/resume', self._srv_resume),
         ]
         super().on_activate(state)
         self.is_active = True
@@ -404,10 +422,23 @@ class AcceleratorNode(ManagedNode):
             response.success, response.message = False, 'not configured'
             return response
         response.success = True
+        if server.paused:
+            response.message = (f'paused already: {server.held} requests queued unanswered '
+                                f'until resume')
+            return response
+        server.pause()
+        response.message = 'paused: requests are queued unanswered until resume'
+        return response
+
+    def _srv_resume(self, request: Trigger.Request, response: Trigger.Response
+                    ) -> Trigger.Response:
+        server = self.server
+        if server is None:
+            response.success, response.message = False, 'not configured'
+            return response
+        response.success = True
         if not server.paused:
-            server.pause()
-            response.message = ('paused: requests are queued unanswered until the next '
-                                'pause call')
+            response.message = 'not paused: nothing to resume'
             return response
         held = server.held
         replies = server.resume()

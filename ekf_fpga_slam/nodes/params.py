@@ -1,10 +1,10 @@
 """The nodes' parameters: one table, ROS descriptors, and typed configs for the cores.
 
-Both nodes read ONE params file (``/**:`` → ``ros__parameters:``). Every parameter shared by
-the two (frames, sensor pose, noise, initial pose, accelerator configuration, ``rate_hz``,
-``autostart``) is declared by both nodes; a node's own parameters are declared only by it,
-and rclpy ignores overrides for parameters a node does not declare, so the file may hold
-both nodes' parameters.
+Both nodes read ONE params file (``/**:`` → ``ros__parameters:``). Each node declares only
+the parameters it reads: both the map frame, the initial pose and ``autostart``; the
+soft-core the odom and base frames, the sensor pose and the noise; the accelerator its
+configuration and ``rate_hz``. rclpy ignores overrides for parameters a node does not
+declare, so the file may hold both nodes' parameters.
 
 Declared values are checked twice: by the ROS descriptor (``FloatingPointRange`` /
 ``IntegerRange``, ``read_only``) and by this module's ``on_set_parameters`` callback, which
@@ -110,22 +110,28 @@ _A = ACCELERATOR
 SPECS: tuple[ParamSpec, ...] = (
     # frames
     ParamSpec('map_frame', 'map', 'the global frame of slam/pose, slam/landmarks', read_only=True),
-    ParamSpec('odom_frame', 'odom', 'the odometry frame (map -> odom transform)', read_only=True),
-    ParamSpec('base_frame', 'base_link', 'the robot base frame', read_only=True),
+    ParamSpec('odom_frame', 'odom', 'the odometry frame (map -> odom transform)', read_only=True,
+              nodes=frozenset({_S})),
+    ParamSpec('base_frame', 'base_link', 'the robot base frame', read_only=True,
+              nodes=frozenset({_S})),
     # sensor mounting pose in the base frame
-    ParamSpec('sensor_x', 0.0, "sensor's forward offset in the base frame [m]", -100.0, 100.0),
-    ParamSpec('sensor_y', 0.0, "sensor's left offset in the base frame [m]", -100.0, 100.0),
-    ParamSpec('sensor_yaw', 0.0, "sensor's yaw in the base frame [rad]", -_PI, _PI),
+    ParamSpec('sensor_x', 0.0, "sensor's forward offset in the base frame [m]", -100.0, 100.0,
+              nodes=frozenset({_S})),
+    ParamSpec('sensor_y', 0.0, "sensor's left offset in the base frame [m]", -100.0, 100.0,
+              nodes=frozenset({_S})),
+    ParamSpec('sensor_yaw', 0.0, "sensor's yaw in the base frame [rad]", -_PI, _PI,
+              nodes=frozenset({_S})),
     # noise
     ParamSpec('range_std', 0.1, 'range noise std: R = diag(range_std², bearing_std²) [m]',
-              1e-6, 100.0),
-    ParamSpec('bearing_std', 0.02, 'bearing noise std [rad]', 1e-6, _PI),
+              1e-6, 100.0, nodes=frozenset({_S})),
+    ParamSpec('bearing_std', 0.02, 'bearing noise std [rad]', 1e-6, _PI, nodes=frozenset({_S})),
     ParamSpec('range_std_per_m', 0.0, 'growth of the range noise std with the range r: '
               'variance range_std² + (range_std_per_m·r)² (0: constant) [m/m]', 0.0, 10.0,
               nodes=frozenset({_S})),
     ParamSpec('v_std', 0.1, 'std of each odometry sample\'s v, M = diag(v_std², omega_std²) '
-              '[m/s]', 0.0, 100.0),
-    ParamSpec('omega_std', 0.1, "std of each odometry sample's omega [rad/s]", 0.0, 100.0),
+              '[m/s]', 0.0, 100.0, nodes=frozenset({_S})),
+    ParamSpec('omega_std', 0.1, "std of each odometry sample's omega [rad/s]", 0.0, 100.0,
+              nodes=frozenset({_S})),
     ParamSpec('v_density', 0.0, 'odometry noise density of v: adds v_density²/dt to σ_v² '
               'for an interval dt [m/s·√s]', 0.0, 100.0, nodes=frozenset({_S})),
     ParamSpec('omega_density', 0.0, 'noise density of omega: adds omega_density²/dt to '
@@ -146,20 +152,22 @@ SPECS: tuple[ParamSpec, ...] = (
     ParamSpec('init_pos_std', 0.001, 'std of the initial x and y [m]', 0.0, 1e3),
     ParamSpec('init_yaw_std', 0.001, 'std of the initial yaw [rad]', 0.0, 2.0 * _PI),
     # accelerator configuration (the paper's platform by default)
-    ParamSpec('pes', 4, 'processing elements', 1, 64, read_only=True),
-    ParamSpec('buffer', 8, "PE on-chip buffer j [words]", 1, 1024, read_only=True),
-    ParamSpec('banks', 4, 'external memory banks', 1, 16, read_only=True),
-    ParamSpec('clock_mhz', 70.0, 'accelerator clock [MHz]', 1.0, 10000.0, read_only=True),
+    ParamSpec('pes', 4, 'processing elements', 1, 64, read_only=True, nodes=frozenset({_A})),
+    ParamSpec('buffer', 8, "PE on-chip buffer j [words]", 1, 1024, read_only=True,
+              nodes=frozenset({_A})),
+    ParamSpec('banks', 4, 'external memory banks', 1, 16, read_only=True, nodes=frozenset({_A})),
+    ParamSpec('clock_mhz', 70.0, 'accelerator clock [MHz]', 1.0, 10000.0, read_only=True,
+              nodes=frozenset({_A})),
     ParamSpec('precision', 'float32', 'accelerator word type',
-              choices=('float32', 'float64'), read_only=True),
+              choices=('float32', 'float64'), read_only=True, nodes=frozenset({_A})),
     ParamSpec('backend', 'emulate', "functional backend: 'emulate' (bit-exact PEs) or "
-              "'host' (BLAS)", choices=('emulate', 'host'), read_only=True),
+              "'host' (BLAS)", choices=('emulate', 'host'), read_only=True, nodes=frozenset({_A})),
     ParamSpec('schedule', 'paper', "update schedule: 'paper' (Table 2) or 'reuse'",
-              choices=('paper', 'reuse'), read_only=True),
+              choices=('paper', 'reuse'), read_only=True, nodes=frozenset({_A})),
     ParamSpec('capacity', 2000, 'max landmarks the external memory holds', 1, 100_000,
-              read_only=True),
+              read_only=True, nodes=frozenset({_A})),
     ParamSpec('rate_hz', 14.0, 'target EKF iteration rate (real-time margin) [Hz]',
-              0.01, 10_000.0),
+              0.01, 10_000.0, nodes=frozenset({_A})),
     ParamSpec('autostart', True, 'configure and activate at start-up', read_only=True),
     # softcore_node only
     ParamSpec('request_timeout_s', 2.0, 'resend an unanswered offload request after this '
