@@ -153,3 +153,24 @@ def test_server_accounts_one_iteration_per_input() -> None:
     assert int(v['flops_eq3']) > 0 and int(v['flops_eq4']) > 0
     assert v['flops_total'] == sum(it.flops.values())
     assert sum(int(v[f'bank{b}_read_bytes']) for b in range(4)) > 0
+
+
+def test_host_time_includes_the_covariance_pass_after_handle() -> None:
+    import time
+    acc = Accelerator(AcceleratorConfig(backend='host', capacity=10), np.zeros(3),
+                      np.eye(3) * 1e-4)
+    srv = OffloadServer(acc, 14.0)
+    srv.handle(Request(1, 1, Reset(np.zeros(3), np.eye(3) * 1e-4), stamp_ns=5))
+    host = acc.backend.host                          # type: ignore[attr-defined]
+    host._inflight = lambda: time.sleep(0.2)         # a pass still running after handle
+    srv.handle(Request(2, 1, Read(), stamp_ns=9))     # the next iteration starts
+    srv.close_iteration()
+    first, second = srv.take_finished()
+    assert first.host_s >= 0.2 > second.host_s
+    assert host._inflight is None
+    merger = StampMerger(('a', 'b'), 1.0)
+    merger.push('a', 7, 'x', 0.0)
+    merger.push('a', 3, 'y', 0.0)
+    assert merger.pop_oldest() == ('a', 3, 'y') and len(merger) == 1
+    assert merger.pop_ready(0.5) == [] and merger.pop_oldest() == ('a', 7, 'x')
+    assert merger.pop_oldest() is None

@@ -227,6 +227,9 @@ class OffloadServer:
         :param request: the request
         :return: the reply
         """
+        it = self._open
+        if it is not None and (it.stamp_ns, it.epoch) != (request.stamp_ns, request.epoch):
+            it.host_s += self._wait_for_pass()     # the last iteration's pass is its own
         t0 = time.perf_counter()
         reply = self.accelerator.handle(request)
         host_s = time.perf_counter() - t0
@@ -277,8 +280,22 @@ class OffloadServer:
         """
         it, self._open = self._open, None
         if it is not None:
+            it.host_s += self._wait_for_pass()
             self.finished.append(it)
         return it
+
+    def _wait_for_pass(self) -> float:
+        """Wait for the host backend's covariance pass still running after ``handle``.
+
+        :return: the seconds waited (0 for the other backends), counted in ``host_time_s``
+        """
+        from ekf_fpga_slam.accelerator.host import HostBackend
+        backend = self.accelerator.backend
+        if not isinstance(backend, HostBackend):
+            return 0.0
+        t0 = time.perf_counter()
+        backend.host.sync()
+        return time.perf_counter() - t0
 
     def take_finished(self) -> list[Iteration]:
         """Return and forget the iterations closed since the last call.
