@@ -609,6 +609,14 @@ class Accelerator:
             self._covered()
         return info
 
+    def finish_background_checkpoint(self) -> CheckpointInfo | None:
+        """Wait for a background write in progress (e.g. before shutting down).
+
+        :return: its header, or None when none was running
+        :raises CheckpointError: if the writer failed
+        """
+        return self._collect(wait=True)
+
     def checkpoint_due(self, period_s: float = 0.0, now_s: float | None = None) -> bool:
         """Return whether a checkpoint is due.
 
@@ -670,7 +678,7 @@ class Accelerator:
             return False
         if self.checkpoint_in_background:
             self.background_checkpoint(period_s)
-            return True
+            return self.checkpoints.writing
         self.checkpoint()
         return True
 

@@ -308,8 +308,14 @@ class AcceleratorNode(ManagedNode):
 
     def _final_checkpoint(self) -> None:
         server = self.server
-        if server is None or server.accelerator.checkpoints is None \
-                or server.accelerator.uncheckpointed_ops == 0:
+        if server is None or server.accelerator.checkpoints is None:
+            return
+        accel = server.accelerator
+        try:
+            accel.finish_background_checkpoint()   # else it dies with this process
+        except EkfSlamError as exc:
+            self._checkpoint_failed(exc)
+        if accel.uncheckpointed_ops == 0:
             return
         try:
             info = server.accelerator.checkpoint()
