@@ -25,7 +25,7 @@ from rclpy.parameter import Parameter
 
 from ekf_fpga_slam.accelerator.machine import Accelerator
 from ekf_fpga_slam.nodes.accelerator_node import AcceleratorNode
-from ekf_fpga_slam.nodes.params import SOFTCORE, SoftcoreNodeParams, specs_for
+from ekf_fpga_slam.nodes.params import SHARED_NAMES, SOFTCORE, SoftcoreNodeParams, specs_for
 from ekf_fpga_slam.nodes.softcore_node import SoftcoreNode
 from ekf_fpga_slam.softcore.core import SoftCore
 from msg_adapters.offload import request_to_msg
@@ -159,7 +159,7 @@ def core_state(core: Any) -> Any:
 
 def pure_run(log: list[tuple], overrides: dict[str, object]) -> tuple[SoftCore, Accelerator]:
     """Feed a spied input log to a pure SoftCore + Accelerator with the nodes' parameters."""
-    names = {sp.name for sp in specs_for(SOFTCORE)}
+    names = {sp.name for sp in specs_for(SOFTCORE)} | SHARED_NAMES
     cfg = SoftcoreNodeParams.from_values({k: v for k, v in overrides.items() if k in names})
     s = cfg.shared
     core = SoftCore(cfg.softcore_config(), epoch=1)

@@ -14,7 +14,7 @@ import numpy as np
 
 from ekf_fpga_slam.accelerator.machine import Accelerator
 from ekf_fpga_slam.models import motion_model
-from ekf_fpga_slam.nodes.params import SOFTCORE, SoftcoreNodeParams, specs_for
+from ekf_fpga_slam.nodes.params import SHARED_NAMES, SOFTCORE, SoftcoreNodeParams, specs_for
 from ekf_fpga_slam.softcore.core import SoftCore
 
 LANDMARKS = np.array([[2.0, 1.5], [3.0, -1.0], [1.0, -2.0], [4.0, 2.5], [5.0, 0.0],
@@ -75,7 +75,7 @@ class PureResult:
 
 def run_pure(inputs: Inputs, values: dict[str, object] | None = None) -> PureResult:
     """Drive SoftCore + Accelerator in-process with the nodes' configuration."""
-    names = {sp.name for sp in specs_for(SOFTCORE)}
+    names = {sp.name for sp in specs_for(SOFTCORE)} | SHARED_NAMES
     cfg = SoftcoreNodeParams.from_values({k: v for k, v in (values or PARAMS).items()
                                           if k in names})
     core = SoftCore(cfg.softcore_config(), epoch=1)

@@ -22,7 +22,7 @@ from ekf_fpga_slam.accelerator.machine import Accelerator
 from ekf_fpga_slam.errors import StampOrderError
 from ekf_fpga_slam.nodes.input_guard import INPUT_REASONS, TimeJumpTracker, input_reason
 from ekf_fpga_slam.nodes.merge import StampMerger
-from ekf_fpga_slam.nodes.params import SOFTCORE, SoftcoreNodeParams, specs_for
+from ekf_fpga_slam.nodes.params import SHARED_NAMES, SOFTCORE, SoftcoreNodeParams, specs_for
 from ekf_fpga_slam.protocol import Predict, Read, Request, Reset, Status, Update
 from ekf_fpga_slam.softcore.core import SoftCore
 from msg_adapters import clouds
@@ -221,7 +221,7 @@ def test_duplicated_odometry_stamp_replaces_the_held_velocity_without_prediction
     pair.sc._on_odom(odometry_msg(2 * _S // 10, 0.0, 0.0))
     pair.settle()
     # The interval 0.1 .. 0.2 s was predicted with the replacing (v, ω).
-    names = {sp.name for sp in specs_for(SOFTCORE)}
+    names = {sp.name for sp in specs_for(SOFTCORE)} | SHARED_NAMES
     cfg = SoftcoreNodeParams.from_values({k: v for k, v in OVERRIDES.items() if k in names})
     core = SoftCore(cfg.softcore_config(), epoch=1)
     s = cfg.shared
@@ -501,7 +501,7 @@ def test_merge_releases_the_old_timeline_first() -> None:
 
 
 def test_core_restart_is_ordered_after_queued_inputs() -> None:
-    names = {sp.name for sp in specs_for(SOFTCORE)}
+    names = {sp.name for sp in specs_for(SOFTCORE)} | SHARED_NAMES
     cfg = SoftcoreNodeParams.from_values({k: v for k, v in PARAMS.items() if k in names})
     s = cfg.shared
     inputs = make_inputs(n_odom=9)

@@ -365,17 +365,18 @@ class SharedParams:
                                  schedule=self.schedule, rate_hz=self.rate_hz)
 
 
-_SHARED = frozenset(f.name for f in fields(SharedParams))
+#: the fields of SharedParams: the configs take them whichever node declares them
+SHARED_NAMES = frozenset(f.name for f in fields(SharedParams))
 
 
 def _split(values: Mapping[str, object], own: Iterable[str]) -> tuple[dict[str, Any],
                                                                       dict[str, Any]]:
     own_set = set(own)
-    unknown = sorted(set(values) - _SHARED - own_set)
+    unknown = sorted(set(values) - SHARED_NAMES - own_set)
     if unknown:
-        raise ConfigError(f'parameters must be among {sorted(_SHARED | own_set)}, '
+        raise ConfigError(f'parameters must be among {sorted(SHARED_NAMES | own_set)}, '
                           f'not {unknown!r}')
-    shared = {k: v for k, v in values.items() if k in _SHARED}
+    shared = {k: v for k, v in values.items() if k in SHARED_NAMES}
     mine = {k: v for k, v in values.items() if k in own_set}
     return shared, mine
 
