@@ -83,3 +83,21 @@ def test_max_pending_inputs_drops_the_oldest_and_counts_it(ros_domain: int) -> N
         assert values['total_dropped_inputs'] == str(core.totals.dropped_inputs)
     finally:
         pair.close()
+
+
+def test_the_blas_fallback_of_the_host_kernel_is_logged() -> None:
+    from types import SimpleNamespace
+
+    from ekf_fpga_slam.nodes.accelerator_node import AcceleratorNode
+    said: list[tuple[str, str]] = []
+    log = SimpleNamespace(warn=lambda m: said.append(('warn', m)),
+                          info=lambda m: said.append(('info', m)))
+    node = SimpleNamespace(get_logger=lambda: log)
+    blas = SimpleNamespace(kernel_name='blas', kernel=SimpleNamespace(threads=2))
+    AcceleratorNode._report_kernel(node, SimpleNamespace(_host_store=lambda: blas))
+    assert said[-1][0] == 'warn' and 'falling back to BLAS' in said[-1][1]
+    c = SimpleNamespace(kernel_name='c', kernel=SimpleNamespace(threads=2))
+    AcceleratorNode._report_kernel(node, SimpleNamespace(_host_store=lambda: c))
+    assert said[-1] == ('info', 'host backend: compiled downdate kernel, 2 threads')
+    AcceleratorNode._report_kernel(node, SimpleNamespace(_host_store=lambda: None))
+    assert len(said) == 2                        # the emulate backend: nothing to say
