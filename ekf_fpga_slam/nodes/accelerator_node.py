@@ -182,6 +182,7 @@ class AcceleratorNode(ManagedNode):
         self._recent = RecentCounts(10.0)
         self.checkpoint_failures = 0
         self.last_checkpoint_error = ''
+        self._breakdowns_logged = 0
         self.is_active = False
         autostart(self)
 
@@ -536,6 +537,15 @@ class AcceleratorNode(ManagedNode):
             problems.append(f'{recent["non_finite"]} non-finite covariance blocks')
         text = 'ok' if not problems else (
             f'in the last {self.config.diagnostics_window_s:g} s: ' + '; '.join(problems))
+        if hs.breakdowns:   # the state is broken for good: an error for the node's life
+            level = diag.ERROR
+            broken = (f'STATE BROKEN DOWN ({hs.breakdowns} findings), the map and pose are '
+                      f'not estimates: {hs.breakdown}')
+            text = broken if not problems else f'{broken}; {text}'
+            if hs.breakdowns != self._breakdowns_logged:
+                self._breakdowns_logged = hs.breakdowns
+                self.get_logger().error(f'the filter state has broken down '
+                                        f'({hs.breakdowns} findings; first: {hs.breakdown})')
         self._pubs['diag'].publish(diag.array(self._now_ns(), [
             diag.status(f'{self.get_name()}: health', self._hardware_id(), level, text,
                         values)]))
