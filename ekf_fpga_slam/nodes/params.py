@@ -1,10 +1,10 @@
 """The nodes' parameters: one table, ROS descriptors, and typed configs for the cores.
 
-Both nodes read ONE params file (``/**:`` → ``ros__parameters:``). Every parameter shared by
-the two (frames, sensor pose, noise, initial pose, accelerator configuration, ``rate_hz``,
-``autostart``) is declared by both nodes; a node's own parameters are declared only by it,
-and rclpy ignores overrides for parameters a node does not declare, so the file may hold
-both nodes' parameters.
+Both nodes read ONE params file (``/**:`` → ``ros__parameters:``). Each node declares only
+the parameters it reads: both the map frame, the initial pose and ``autostart``; the
+soft-core the odom and base frames, the sensor pose and the noise; the accelerator its
+configuration and ``rate_hz``. rclpy ignores overrides for parameters a node does not
+declare, so the file may hold both nodes' parameters.
 
 Declared values are checked twice: by the ROS descriptor (``FloatingPointRange`` /
 ``IntegerRange``, ``read_only``) and by this module's ``on_set_parameters`` callback, which
@@ -110,22 +110,28 @@ _A = ACCELERATOR
 SPECS: tuple[ParamSpec, ...] = (
     # frames
     ParamSpec('map_frame', 'map', 'the global frame of slam/pose, slam/landmarks', read_only=True),
-    ParamSpec('odom_frame', 'odom', 'the odometry frame (map -> odom transform)', read_only=True),
-    ParamSpec('base_frame', 'base_link', 'the robot base frame', read_only=True),
+    ParamSpec('odom_frame', 'odom', 'the odometry frame (map -> odom transform)', read_only=True,
+              nodes=frozenset({_S})),
+    ParamSpec('base_frame', 'base_link', 'the robot base frame', read_only=True,
+              nodes=frozenset({_S})),
     # sensor mounting pose in the base frame
-    ParamSpec('sensor_x', 0.0, "sensor's forward offset in the base frame [m]", -100.0, 100.0),
-    ParamSpec('sensor_y', 0.0, "sensor's left offset in the base frame [m]", -100.0, 100.0),
-    ParamSpec('sensor_yaw', 0.0, "sensor's yaw in the base frame [rad]", -_PI, _PI),
+    ParamSpec('sensor_x', 0.0, "sensor's forward offset in the base frame [m]", -100.0, 100.0,
+              nodes=frozenset({_S})),
+    ParamSpec('sensor_y', 0.0, "sensor's left offset in the base frame [m]", -100.0, 100.0,
+              nodes=frozenset({_S})),
+    ParamSpec('sensor_yaw', 0.0, "sensor's yaw in the base frame [rad]", -_PI, _PI,
+              nodes=frozenset({_S})),
     # noise
     ParamSpec('range_std', 0.1, 'range noise std: R = diag(range_std², bearing_std²) [m]',
-              1e-6, 100.0),
-    ParamSpec('bearing_std', 0.02, 'bearing noise std [rad]', 1e-6, _PI),
+              1e-6, 100.0, nodes=frozenset({_S})),
+    ParamSpec('bearing_std', 0.02, 'bearing noise std [rad]', 1e-6, _PI, nodes=frozenset({_S})),
     ParamSpec('range_std_per_m', 0.0, 'growth of the range noise std with the range r: '
               'variance range_std² + (range_std_per_m·r)² (0: constant) [m/m]', 0.0, 10.0,
               nodes=frozenset({_S})),
     ParamSpec('v_std', 0.1, 'std of each odometry sample\'s v, M = diag(v_std², omega_std²) '
-              '[m/s]', 0.0, 100.0),
-    ParamSpec('omega_std', 0.1, "std of each odometry sample's omega [rad/s]", 0.0, 100.0),
+              '[m/s]', 0.0, 100.0, nodes=frozenset({_S})),
+    ParamSpec('omega_std', 0.1, "std of each odometry sample's omega [rad/s]", 0.0, 100.0,
+              nodes=frozenset({_S})),
     ParamSpec('v_density', 0.0, 'odometry noise density of v: adds v_density²/dt to σ_v² '
               'for an interval dt [m/s·√s]', 0.0, 100.0, nodes=frozenset({_S})),
     ParamSpec('omega_density', 0.0, 'noise density of omega: adds omega_density²/dt to '
@@ -146,27 +152,33 @@ SPECS: tuple[ParamSpec, ...] = (
     ParamSpec('init_pos_std', 0.001, 'std of the initial x and y [m]', 0.0, 1e3),
     ParamSpec('init_yaw_std', 0.001, 'std of the initial yaw [rad]', 0.0, 2.0 * _PI),
     # accelerator configuration (the paper's platform by default)
-    ParamSpec('pes', 4, 'processing elements', 1, 64, read_only=True),
-    ParamSpec('buffer', 8, "PE on-chip buffer j [words]", 1, 1024, read_only=True),
-    ParamSpec('banks', 4, 'external memory banks', 1, 16, read_only=True),
-    ParamSpec('clock_mhz', 70.0, 'accelerator clock [MHz]', 1.0, 10000.0, read_only=True),
+    ParamSpec('pes', 4, 'processing elements', 1, 64, read_only=True, nodes=frozenset({_A})),
+    ParamSpec('buffer', 8, "PE on-chip buffer j [words]", 1, 1024, read_only=True,
+              nodes=frozenset({_A})),
+    ParamSpec('banks', 4, 'external memory banks', 1, 16, read_only=True, nodes=frozenset({_A})),
+    ParamSpec('clock_mhz', 70.0, 'accelerator clock [MHz]', 1.0, 10000.0, read_only=True,
+              nodes=frozenset({_A})),
     ParamSpec('precision', 'float32', 'accelerator word type',
-              choices=('float32', 'float64'), read_only=True),
+              choices=('float32', 'float64'), read_only=True, nodes=frozenset({_A})),
     ParamSpec('backend', 'emulate', "functional backend: 'emulate' (bit-exact PEs) or "
-              "'host' (BLAS)", choices=('emulate', 'host'), read_only=True),
+              "'host' (BLAS)", choices=('emulate', 'host'), read_only=True, nodes=frozenset({_A})),
     ParamSpec('schedule', 'paper', "update schedule: 'paper' (Table 2) or 'reuse'",
-              choices=('paper', 'reuse'), read_only=True),
+              choices=('paper', 'reuse'), read_only=True, nodes=frozenset({_A})),
     ParamSpec('capacity', 2000, 'max landmarks the external memory holds', 1, 100_000,
-              read_only=True),
+              read_only=True, nodes=frozenset({_A})),
     ParamSpec('rate_hz', 14.0, 'target EKF iteration rate (real-time margin) [Hz]',
-              0.01, 10_000.0),
+              0.01, 10_000.0, nodes=frozenset({_A})),
     ParamSpec('autostart', True, 'configure and activate at start-up', read_only=True),
     # softcore_node only
     ParamSpec('request_timeout_s', 2.0, 'resend an unanswered offload request after this '
               '[s] (the accelerator answers a resend as a duplicate, never applies it twice)',
               0.01, 3600.0, nodes=frozenset({_S})),
-    ParamSpec('path_max_length', 0, 'poses kept in slam/path (0: all)', 0, 10_000_000,
-              nodes=frozenset({_S})),
+    ParamSpec('path_max_length', 10_000, 'poses kept in slam/path, the oldest dropped beyond '
+              '(0: all, growing without bound)', 0, 10_000_000, nodes=frozenset({_S})),
+    ParamSpec('max_pending_inputs', 1000, 'inputs queued in the soft-core at most: when full, '
+              'the oldest queued input is dropped and counted (dropped_inputs; it counts as '
+              'processed). A lossless replay never fills it: it keeps at most its window of '
+              'inputs unacknowledged (back-pressure)', 1, 10_000_000, nodes=frozenset({_S})),
     ParamSpec('path_period_s', 0.5, 'least time between slam/path messages [s]; the last '
               'path is always published when idle', 0.0, 3600.0, nodes=frozenset({_S})),
     ParamSpec('input_reliability', 'reliable', "QoS of odom and landmarks: 'reliable' "
@@ -245,7 +257,11 @@ SPECS: tuple[ParamSpec, ...] = (
     ParamSpec('markers_max', 200, 'at most this many landmarks drawn (nearest the robot)',
               0, 100_000, nodes=frozenset({_A})),
     ParamSpec('diagnostics_period_s', 1.0, 'period of the health status on /diagnostics [s] '
-              '(timing is published per iteration)', 0.05, 3600.0, nodes=frozenset({_A, _S})),
+              '(one DiagnosticArray per node; the per-iteration timing is on '
+              'accelerator/timing)', 0.05, 3600.0, nodes=frozenset({_A, _S})),
+    ParamSpec('diagnostics_window_s', 10.0, 'the health level reflects the events of this '
+              'recent window: OK again once it holds none [s]', 0.1, 86_400.0,
+              nodes=frozenset({_A, _S})),
 )
 
 SPEC_BY_NAME: dict[str, ParamSpec] = {s.name: s for s in SPECS}
@@ -349,17 +365,18 @@ class SharedParams:
                                  schedule=self.schedule, rate_hz=self.rate_hz)
 
 
-_SHARED = frozenset(f.name for f in fields(SharedParams))
+#: the fields of SharedParams: the configs take them whichever node declares them
+SHARED_NAMES = frozenset(f.name for f in fields(SharedParams))
 
 
 def _split(values: Mapping[str, object], own: Iterable[str]) -> tuple[dict[str, Any],
                                                                       dict[str, Any]]:
     own_set = set(own)
-    unknown = sorted(set(values) - _SHARED - own_set)
+    unknown = sorted(set(values) - SHARED_NAMES - own_set)
     if unknown:
-        raise ConfigError(f'parameters must be among {sorted(_SHARED | own_set)}, '
+        raise ConfigError(f'parameters must be among {sorted(SHARED_NAMES | own_set)}, '
                           f'not {unknown!r}')
-    shared = {k: v for k, v in values.items() if k in _SHARED}
+    shared = {k: v for k, v in values.items() if k in SHARED_NAMES}
     mine = {k: v for k, v in values.items() if k in own_set}
     return shared, mine
 
@@ -371,8 +388,10 @@ class SoftcoreNodeParams:
     :ivar shared: the shared parameters
     :ivar request_timeout_s: resend an unanswered request after this [s]
     :ivar path_max_length: poses kept in slam/path (0 all)
+    :ivar max_pending_inputs: inputs queued at most (drop-oldest beyond)
     :ivar path_period_s: least time between slam/path messages [s]
     :ivar diagnostics_period_s: health status period [s]
+    :ivar diagnostics_window_s: the health level's window [s]
     :ivar reset_on_time_jump: reset the filter when an input stream's stamps jump back
         (else refuse those inputs)
     :ivar time_jump_threshold_s: a step back larger than this is a clock jump [s]
@@ -384,9 +403,11 @@ class SoftcoreNodeParams:
 
     shared: SharedParams = SharedParams()
     request_timeout_s: float = 2.0
-    path_max_length: int = 0
+    path_max_length: int = 10_000
+    max_pending_inputs: int = 1000
     path_period_s: float = 0.5
     diagnostics_period_s: float = 1.0
+    diagnostics_window_s: float = 10.0
     input_reliability: str = 'reliable'
     input_depth: int = 1000
     input_merge_timeout_s: float = 0.1
@@ -480,6 +501,7 @@ class AcceleratorNodeParams:
     :ivar markers_period_s: least time between slam/landmark_markers messages [s]
     :ivar markers_max: landmarks drawn at most
     :ivar diagnostics_period_s: health status period [s]
+    :ivar diagnostics_window_s: the health level's window [s]
     """
 
     shared: SharedParams = SharedParams()
@@ -487,6 +509,7 @@ class AcceleratorNodeParams:
     markers_period_s: float = 1.0
     markers_max: int = 200
     diagnostics_period_s: float = 1.0
+    diagnostics_window_s: float = 10.0
 
     def __post_init__(self) -> None:
         """Check every value against its spec.
