@@ -17,7 +17,7 @@ from ekf_fpga_slam.errors import EkfSlamError
 _TARGETS: dict[str, str] = {
     'replay': 'ekf_fpga_slam.nodes.replay:cli_replay',
     'sim': 'ekf_fpga_slam.bags.sim:cli_sim',
-    'convert': 'ekf_fpga_slam.bags.mrclam:cli_convert',
+    'convert': 'ekf_fpga_slam.bags.convert:cli_convert',
     'evaluate': 'ekf_fpga_slam.evaluation.evaluate:cli_evaluate',
     'reference': 'ekf_fpga_slam.evaluation.offline:cli_reference',
     'accel-report': 'ekf_fpga_slam.accelerator.report:cli_accel_report',
@@ -97,6 +97,25 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument('--bearing-std', type=_positive_float, default=None, metavar='RAD')
     s.add_argument('--v-std', type=float, default=None, metavar='V')
     s.add_argument('--omega-std', type=float, default=None, metavar='W')
+    scan = s.add_argument_group('laser scans (--scan)')
+    scan.add_argument('--scan', action='store_true',
+                      help='write sensor_msgs/LaserScan on scan (poles, walls, clutter) '
+                           'instead of point detections on landmarks')
+    scan.add_argument('--beams', type=_positive_int, default=None, metavar='N',
+                      help='beams per scan over --fov (default 1080 over 3*pi/2)')
+    scan.add_argument('--walls', type=_nonneg_int, default=None, metavar='N',
+                      help='walls along the loop (default 20)')
+    scan.add_argument('--wall-length', type=_positive_float, default=None, metavar='M')
+    scan.add_argument('--min-diameter', type=_positive_float, default=None, metavar='M',
+                      help='smallest pole diameter (default 0.1 m)')
+    scan.add_argument('--max-diameter', type=_positive_float, default=None, metavar='M',
+                      help='largest pole diameter (default 0.4 m)')
+    scan.add_argument('--scan-range-std', type=float, default=None, metavar='M',
+                      help='range noise of each beam (default 0.02 m)')
+    scan.add_argument('--scan-clutter', type=float, default=None, metavar='RATE',
+                      help='mean spurious returns per scan (default 5)')
+    scan.add_argument('--scan-miss-rate', type=float, default=None, metavar='P',
+                      help='probability that a beam returns nothing (default 0.01)')
 
     s = sub.add_parser('convert', help='convert a dataset into a bag')
     conv = s.add_subparsers(dest='format', required=True, metavar='FORMAT')
@@ -107,6 +126,9 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument('--strip-ids', action='store_true', help='write id = -1 for every detection')
     m.add_argument('--duration', type=_positive_float, default=None, metavar='S',
                    help='only the first S seconds after the first odometry row')
+    m = conv.add_parser('carpark', help='the ACFR car park run (laser scans, odometry, GPS)')
+    m.add_argument('dataset_dir', metavar='DATASET_DIR')
+    m.add_argument('--out', required=True, metavar='BAG')
 
     s = sub.add_parser('evaluate', help='accuracy of a recorded run against ground truth')
     s.add_argument('out', metavar='OUT', help='recorded rosbag2 directory (replay --record)')

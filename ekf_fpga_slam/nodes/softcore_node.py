@@ -1,7 +1,8 @@
 """softcore_node: the paper's soft-core (motion/measurement models) as a managed ROS 2 node.
 
 Wires :class:`~ekf_fpga_slam.softcore.core.SoftCore` to ROS: ``odom`` and ``landmarks``
-inputs are queued into the core in arrival order (never dropped; a malformed or
+inputs are queued into the core in stamp order (at most ``max_pending_inputs``: beyond, the
+oldest queued one is dropped and counted in ``total_dropped_inputs``; a malformed or
 out-of-order input is counted and skipped), its requests go out one at a time on
 ``accelerator/request`` and the replies come back on ``accelerator/reply``; an unanswered
 request is sent again after ``request_timeout_s`` (the accelerator answers a resend as a
@@ -13,6 +14,7 @@ health on ``/diagnostics``.
 """
 from __future__ import annotations
 
+import math
 import sys
 import time
 from collections import deque
@@ -28,10 +30,11 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Float64MultiArray, UInt64
 
-from ekf_fpga_slam.errors import EkfSlamError, StampOrderError
+from ekf_fpga_slam.errors import DesyncError, EkfSlamError, StampOrderError
 from ekf_fpga_slam.nodes import params
 from ekf_fpga_slam.nodes.accelerator_node import DIAG_QOS, OFFLOAD_QOS
 from ekf_fpga_slam.nodes.common import ManagedNode, autostart, run_node
+from ekf_fpga_slam.nodes.health_window import RecentCounts
 from ekf_fpga_slam.nodes.input_guard import (
     INPUT_REASONS,
     RejectCounts,
@@ -64,6 +67,8 @@ PROGRESS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
 POSE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
                       reliability=ReliabilityPolicy.RELIABLE)
 _TICK_S = 0.05
+#: re-synchronisations in a row (no input processed in between) before the node goes to ERROR
+MAX_RESYNCS = 3
 
 
 def tf_broadcaster_class() -> Any:
@@ -116,10 +121,15 @@ class SoftcoreNode(ManagedNode):
         self._accepted = 0
         self.bad_replies = 0
         self.protocol_errors = 0
+        self.resyncs_in_row = 0
+        self._processed_at_resync = -1
+        self.error_reason = ''
+        self._recent = RecentCounts(cfg.diagnostics_window_s if cfg else 10.0)
         self.resends = 0
         self.poses_published = 0
         self.last_error = ''
         self._sent_at = 0.0
+        self._idle_since: float | None = None
         self._last_processed = -1
         self._last_path = 0.0
         self._path_dirty = False
@@ -271,12 +281,48 @@ class SoftcoreNode(ManagedNode):
             self._path.poses = []
             self._path_dirty = True
 
+    def _merge_clock(self, core: SoftCore) -> float:
+        """Return the time the stamp merge's wait limit is measured against.
+
+        A held message is only released early (``input_merge_timeout_s``) once the core has
+        been idle that long: while it works through a backlog, or waits for the accelerator
+        (e.g. a restart), the other topic's next message may be held back by the player's
+        flow control, and releasing early would refuse it as out of order.
+        """
+        now = time.monotonic()
+        if not core.idle:
+            self._idle_since = None
+            return -math.inf
+        if self._idle_since is None:
+            self._idle_since = now
+        return now if now - self._idle_since >= self._merger.timeout_s else -math.inf
+
+    def _bound_inputs(self, core: SoftCore) -> None:
+        """Keep at most ``max_pending_inputs`` inputs queued (core and stamp merge together).
+
+        Beyond, the oldest is dropped: from the core's queue, else the earliest held by
+        the merge. Counted in ``dropped_inputs``; it counts as processed.
+        """
+        cfg = self.config
+        assert cfg is not None
+        while len(self._merger) + core.queued > cfg.max_pending_inputs:
+            if not core.drop_oldest():
+                if self._merger.pop_oldest() is None:
+                    return
+                core.totals.dropped_inputs += 1
+                self._rejects_done += 1
+            self.get_logger().warn(
+                f'more than max_pending_inputs = {cfg.max_pending_inputs} inputs queued: '
+                f'the oldest was dropped ({core.totals.dropped_inputs} so far)',
+                throttle_duration_sec=1.0)
+
     def _feed(self) -> None:
         """Hand the inputs that are next in stamp order to the core, then pump."""
         core = self.core
         if core is None:
             return
-        for stream, stamp, (timeline, item) in self._merger.pop_ready(time.monotonic()):
+        self._bound_inputs(core)
+        for stream, stamp, (timeline, item) in self._merger.pop_ready(self._merge_clock(core)):
             if timeline < self._timeline:
                 self._reject_input(stream, StampOrderError(
                     f'{stream} header.stamp {stamp} ns is from before the last clock jump '
@@ -334,9 +380,13 @@ class SoftcoreNode(ManagedNode):
         req = core.outstanding
         try:
             consumed = core.on_reply(reply)
+        except DesyncError as exc:
+            self._desynchronised(exc)
+            return
         except EkfSlamError as exc:
             self._protocol_error(exc)
             consumed = False
+        self._merge_clock(core)     # marks when the core went idle
         kind = core.last_reply_kind
         if consumed and req is not None and kind == 'recovery':
             self.get_logger().warn(
@@ -362,6 +412,64 @@ class SoftcoreNode(ManagedNode):
         self.protocol_errors += 1
         self.last_error = f'offload protocol error: {exc}'
         self.get_logger().error(self.last_error, throttle_duration_sec=1.0)
+
+    def _desynchronised(self, exc: DesyncError) -> None:
+        """Resolve a reply that contradicts the request in flight: re-sync, or go to ERROR.
+
+        Re-sending cannot help (the accelerator would answer the same way), so the core has
+        stopped sending. It re-synchronises from the accelerator's state (a new epoch, its
+        pose and landmarks read back); after :data:`MAX_RESYNCS` re-synchronisations with no
+        input processed in between, the node goes to ERROR through the lifecycle.
+        """
+        core = self.core
+        assert core is not None
+        self.protocol_errors += 1
+        self.last_error = f'offload protocol error: {exc}'
+        self.get_logger().error(self.last_error)
+        if core.processed != self._processed_at_resync:
+            self.resyncs_in_row = 0
+        self.resyncs_in_row += 1
+        if self.resyncs_in_row > MAX_RESYNCS:
+            self._fail(f'{MAX_RESYNCS} re-synchronisations with the accelerator in a row '
+                       f'processed no input; last error: {exc}')
+            return
+        old = core.epoch
+        epoch = core.resync()
+        self._processed_at_resync = core.processed
+        self.get_logger().warn(
+            f're-synchronising from the accelerator\'s state ({self.resyncs_in_row} of '
+            f'{MAX_RESYNCS} in a row): epoch {old} -> {epoch}, reading back its pose and '
+            f'landmarks; the input in progress is abandoned, {core.queued} queued inputs '
+            f'follow')
+        self._pump()
+
+    def _fail(self, reason: str) -> None:
+        """Go to ERROR through the lifecycle (ErrorProcessing, then unconfigured), saying why."""
+        self.error_reason = reason
+        self.get_logger().error(f'going to ERROR: {reason}')
+        self._publish_health()
+        self.trigger_deactivate()
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Stop serving; ERROR (to ErrorProcessing) when the node failed (see :meth:`_fail`).
+
+        :param state: the previous state
+        :return: SUCCESS, or ERROR after a failure
+        """
+        out = super().on_deactivate(state)
+        return TransitionCallbackReturn.ERROR if self.error_reason else out
+
+    def on_error(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Release everything after a failure; the node ends unconfigured and says why.
+
+        :param state: the state the failure happened in
+        :return: SUCCESS (to unconfigured: a configure starts afresh)
+        """
+        self.get_logger().error(f'in ERROR (from {state.label}): {self.error_reason}; '
+                                f'configure the node again to start afresh')
+        self.on_cleanup(state)
+        self.is_active = False
+        return TransitionCallbackReturn.SUCCESS
 
     def _on_tick(self) -> None:
         core, cfg = self.core, self.config
@@ -455,12 +563,32 @@ class SoftcoreNode(ManagedNode):
         values.update({f'total_{k}': v for k, v in asdict(core.totals).items()})
         if core.last_stats is not None:
             values.update({f'frame_{k}': v for k, v in asdict(core.last_stats).items()})
-        bad = self.rejected_inputs + self.bad_replies + self.protocol_errors
-        level = diag.OK if bad == 0 else diag.WARN
-        text = 'ok' if bad == 0 else self.last_error
+        level, text = self._health_level(core)
+        values['error'] = self.error_reason
         self._pubs['diag'].publish(diag.array(int(self.get_clock().now().nanoseconds), [
             diag.status(f'{self.get_name()}: health', 'soft-core (host CPU)', level, text,
                         values)]))
+
+    def _health_level(self, core: SoftCore) -> tuple[bytes, str]:
+        """Return the level and message from the events of the recent window.
+
+        ERROR while the node failed (see :meth:`_fail`); WARN while the window holds a
+        refused input or reply, a protocol error, a re-synchronisation, a forgotten log
+        entry or a dropped input; else OK.
+        """
+        assert self.config is not None
+        recent = self._recent.update(time.monotonic(), {
+            'inputs refused': self.rejected_inputs, 'replies refused': self.bad_replies,
+            'protocol errors': self.protocol_errors, 're-synchronisations': core.totals.resyncs,
+            'log entries forgotten (no accelerator checkpoint)': core.totals.log_forgotten,
+            'inputs dropped (max_pending_inputs)': core.totals.dropped_inputs})
+        if self.error_reason:
+            return diag.ERROR, f'ERROR: {self.error_reason}'
+        events = [f'{n} {what}' for what, n in recent.items() if n > 0]
+        if not events:
+            return diag.OK, 'ok'
+        return diag.WARN, (f'in the last {self.config.diagnostics_window_s:g} s: '
+                           f'{", ".join(events)}; last: {self.last_error}')
 
 
 def main(argv: Sequence[str] | None = None) -> int:
