@@ -40,7 +40,10 @@ from msg_adapters.stamps import ns_to_stamp
 
 pytestmark = pytest.mark.ros
 
-OVERRIDES = {**PARAMS, 'input_merge_timeout_s': 0.001, 'max_points_per_frame': 20}
+# the inputs below are about input handling, not physically consistent (the robot moves, the
+# detections stay put): the known-id gate (tested on its own) would refuse them
+OVERRIDES = {**PARAMS, 'input_merge_timeout_s': 0.001, 'max_points_per_frame': 20,
+             'known_gate_confidence': 0.0}
 _S = 1_000_000_000
 
 
