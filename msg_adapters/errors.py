@@ -16,7 +16,7 @@ class UnknownOperationError(AdapterError):
 
 # -- refusal reasons -------------------------------------------------------------------------
 # Each subclass below carries the ``reason`` a node counts it under in /diagnostics
-# (``rejected_inputs_<reason>``, ``requests_malformed_<reason>``; README "Failure behaviour").
+# (``rejected_inputs_<reason>``, ``requests_malformed_<reason>``; docs/reliability.md).
 class NonFiniteError(FieldError):
     """A value that must be finite is NaN or ±Inf."""
 

@@ -1,4 +1,4 @@
-"""The soak world in process, for the figures of README "Failure behaviour" (not a test).
+"""The soak world in process, for the figures of docs/results/soak.md (not a test).
 
 Usage (the soak bag is made first with the soak test's ``sim`` arguments)::
 
@@ -9,7 +9,7 @@ Usage (the soak bag is made first with the soak test's ``sim`` arguments)::
 BACKEND 'emulate' or 'host', PRECISION 'float32' or 'float64', Q the soft-core's
 ``landmark_noise_density`` [m²/s]; PER_UPDATE (optional, m²) instead adds that much to every
 landmark variance after each update, written straight into the store (the variant the
-README's table compares with). Prints the mean pose NEES and the whole Σ's smallest
+table of docs/results/soak.md compares with). Prints the mean pose NEES and the whole Σ's smallest
 eigenvalue every 100 s of bag time, then the health counters.
 """
 from __future__ import annotations

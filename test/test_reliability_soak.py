@@ -34,8 +34,8 @@ def _rss_bytes() -> int:
 
 
 #: stabilising noise [m²/s] (``landmark_noise_density``): a landmark random walk of σ
-#: √(q·t), 11 cm over the 20 minutes. Without it float32 fails this soak (README "Failure
-#: behaviour": cond(Σ) 2.6e7 … 7.7e7 is above 1/ε of float32 and the rounding of (6)
+#: √(q·t), 11 cm over the 20 minutes. Without it float32 fails this soak (docs/reliability.md,
+#: "Numerical health"; cond(Σ) 2.6e7 … 7.7e7 is above 1/ε of float32 and the rounding of (6)
 #: accumulates in Σ's small directions until Σ is indefinite, emulate's robot block by
 #: t ≈ 495 s); with it the whole Σ stays positive definite (λ_min ≈ 4.8e-6 throughout).
 LANDMARK_NOISE_DENSITY = 1e-5

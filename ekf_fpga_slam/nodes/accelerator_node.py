@@ -10,7 +10,7 @@ on ``/diagnostics``, one DiagnosticArray every ``diagnostics_period_s`` (channel
 numerical health, checkpoints, capacity; the level from the last ``diagnostics_window_s``:
 WARN while it holds a refused request, a refused landmark or a repair).
 
-Reliability (README "Failure behaviour"): checkpoints are on by default (``checkpoints``),
+Reliability (docs/reliability.md): checkpoints are on by default (``checkpoints``),
 in ``checkpoint_dir`` ('' = :func:`default_checkpoint_dir`, under ``ROS_HOME``); the
 accelerator restores the newest valid checkpoint there on configure and writes one every
 ``checkpoint_every_ops`` requests, every ``checkpoint_period_s`` seconds when requests were

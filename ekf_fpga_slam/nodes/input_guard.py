@@ -1,7 +1,7 @@
 """The soft-core node's input guard, without rclpy: refusal reasons, counters, time jumps.
 
 Every input the node refuses is counted under one *reason* (the keys of
-``rejected_inputs_<reason>`` in ``/diagnostics``, see README "Failure behaviour"):
+``rejected_inputs_<reason>`` in ``/diagnostics``, see docs/reliability.md):
 :func:`input_reason` maps the typed error that refused it to that reason.
 :class:`TimeJumpTracker` watches each input stream's stamps: a stamp before the stream's
 previous one is refused, unless ``reset_on_time_jump`` is set and it goes back by more than
@@ -86,7 +86,7 @@ class TimeJumpTracker:
     """Per-stream stamp order: refuse, or start a new timeline, when a stream's clock jumps back.
 
     A stamp equal to the stream's previous one is a *duplicate* and is admitted (what it
-    means is the soft-core's policy: see README "Failure behaviour").
+    means is the soft-core's policy: see docs/reliability.md).
 
     :param streams: the stream names
     :param reset_on_jump: a stamp more than ``threshold_ns`` before the stream's previous one

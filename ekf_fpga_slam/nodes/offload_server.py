@@ -75,7 +75,7 @@ class Iteration:
         """Return the iteration as diagnostic key/values.
 
         :param rate_hz: the target iteration rate
-        :return: key → value (keys documented in README "ROS 2 interface")
+        :return: key → value (keys documented in docs/interface.md)
         """
         budget = 1.0 / rate_hz
         out: dict[str, object] = {

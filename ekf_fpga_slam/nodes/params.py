@@ -189,7 +189,7 @@ SPECS: tuple[ParamSpec, ...] = (
               0.001, 60.0, nodes=frozenset({_S})),
     ParamSpec('input_depth', 1000, 'history depth of the odom and landmarks subscriptions',
               1, 1_000_000, read_only=True, nodes=frozenset({_S})),
-    # softcore_node: input validation (README "Failure behaviour")
+    # softcore_node: input validation (docs/reliability.md)
     ParamSpec('reset_on_time_jump', False, 'when an input topic\'s stamps jump back (a bag '
               'looping): true resets the filter (accelerator Reset, maps cleared, initial '
               'pose) and carries on from the new stamps; false refuses those inputs',
