@@ -10,6 +10,8 @@ from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 
+from ekf_fpga_slam.errors import ConfigError
+
 
 class ManagedNode(LifecycleNode):
     """The teardown both managed nodes share; subclasses fill in the three hooks.
@@ -87,8 +89,8 @@ def autostart(node: LifecycleNode) -> bool:
 def run_node(factory: Callable[[], Any], name: str, argv: Sequence[str] | None) -> int:
     """Run one node until shutdown (rclpy.init / spin / destroy_node / try_shutdown).
 
-    A parameter refused at start-up, or a failed autostart, ends the process with status 1
-    and the reason on stderr.
+    A parameter refused at start-up, or a failed autostart (of a lifecycle node with an
+    ``autostart`` parameter), ends the process with status 1 and the reason on stderr.
 
     :param factory: builds the node (after rclpy.init)
     :param name: the node's name for messages
@@ -100,14 +102,15 @@ def run_node(factory: Callable[[], Any], name: str, argv: Sequence[str] | None) 
     status = 0
     try:
         node = factory()
-        if node.get_parameter('autostart').value and not node.is_active:
+        if node.has_parameter('autostart') and node.get_parameter('autostart').value \
+                and not node.is_active:
             print(f'{name}: autostart failed (see the log above)', file=sys.stderr)
             status = 1
         else:
             rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except ParameterException as exc:
+    except (ParameterException, ConfigError) as exc:
         print(f'{name}: parameter refused: {exc}', file=sys.stderr)
         status = 1
     finally:

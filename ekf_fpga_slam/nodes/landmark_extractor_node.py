@@ -17,10 +17,7 @@ from dataclasses import fields
 from typing import Any
 
 import numpy as np
-import rclpy
 from rcl_interfaces.msg import SetParametersResult
-from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import LaserScan, PointCloud2
@@ -33,6 +30,7 @@ from ekf_fpga_slam.frontend.extractor import (
     ScanArrays,
 )
 from ekf_fpga_slam.nodes import params
+from ekf_fpga_slam.nodes.common import run_node
 from msg_adapters.clouds import detections_to_cloud
 from msg_adapters.errors import AdapterError, reason_of
 from msg_adapters.scan import scan_from_msg
@@ -133,22 +131,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     :param argv: command line (default ``sys.argv``), ROS arguments included
     :return: exit status (1 when a parameter is refused at start-up)
     """
-    rclpy.init(args=list(argv) if argv is not None else sys.argv)
-    node: LandmarkExtractorNode | None = None
-    status = 0
-    try:
-        node = LandmarkExtractorNode()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except (ParameterException, ConfigError) as exc:
-        print(f'{NAME}: parameter refused: {exc}', file=sys.stderr)
-        status = 1
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return status
+    return run_node(LandmarkExtractorNode, NAME, argv)
 
 
 if __name__ == '__main__':
