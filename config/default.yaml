@@ -51,7 +51,8 @@
     autostart: true           # configure + activate at start-up
     # softcore_node
     request_timeout_s: 2.0
-    path_max_length: 0
+    path_max_length: 10000        # poses kept in slam/path (0: all)
+    max_pending_inputs: 1000      # queued inputs at most; when full the oldest is dropped (counted)
     path_period_s: 0.5
     input_reliability: reliable   # reliable | best_effort
     input_depth: 1000
@@ -83,4 +84,5 @@
     markers_period_s: 1.0
     markers_max: 200
     # both
-    diagnostics_period_s: 1.0
+    diagnostics_period_s: 1.0     # one DiagnosticArray per node per period
+    diagnostics_window_s: 10.0    # levels from this recent window: OK once it is clean

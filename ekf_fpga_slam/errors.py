@@ -33,6 +33,14 @@ class ProtocolError(EkfSlamError, ValueError):
     """An offload request or reply is malformed or out of sequence."""
 
 
+class DesyncError(ProtocolError):
+    """The accelerator's answer to the request in flight contradicts the soft-core's state.
+
+    Re-sending cannot help (the accelerator answers the same way): the soft-core stops
+    sending until :meth:`~ekf_fpga_slam.softcore.core.SoftCore.resync` is called.
+    """
+
+
 class BagError(EkfSlamError, ValueError):
     """A bag is missing, unreadable or lacks the topics a command needs."""
 
@@ -43,3 +51,7 @@ class CheckpointError(EkfSlamError, ValueError):
 
 class StampOrderError(StateError):
     """An input's stamp goes back in time (the soft-core rejects it, its state untouched)."""
+
+
+class ScanError(EkfSlamError, ValueError):
+    """A laser scan's arrays disagree with each other or with its angles."""

@@ -5,15 +5,19 @@ Subscribes ``accelerator/request`` and answers on ``accelerator/reply`` (the off
 :class:`~ekf_fpga_slam.accelerator.machine.Accelerator`. Publishes the map on
 ``slam/landmarks`` (throttled, and always once more when idle), covariance ellipses on
 ``slam/landmark_markers`` (throttled, capped to the landmarks nearest the robot), the
-timing of every iteration and its health on ``/diagnostics`` (channel counters, numerical
-health, checkpoints, capacity: WARN once the store refused a landmark).
+timing of every iteration on ``accelerator/timing`` (:data:`TIMING_TOPIC`) and its health
+on ``/diagnostics``, one DiagnosticArray every ``diagnostics_period_s`` (channel counters,
+numerical health, checkpoints, capacity; the level from the last ``diagnostics_window_s``:
+WARN while it holds a refused request, a refused landmark or a repair).
 
-Reliability (README "Failure behaviour"): with ``checkpoint_dir`` set, the accelerator
-restores the newest valid checkpoint there on configure and writes one every
+Reliability (docs/reliability.md): checkpoints are on by default (``checkpoints``),
+in ``checkpoint_dir`` ('' = :func:`default_checkpoint_dir`, under ``ROS_HOME``); the
+accelerator restores the newest valid checkpoint there on configure and writes one every
 ``checkpoint_every_ops`` requests, every ``checkpoint_period_s`` seconds when requests were
 handled, and on deactivate / shutdown. Services (``std_srvs/srv/Trigger``): ``save_map``
-(the map to ``map_file`` as YAML), ``reset`` (clear the map, back to the initial pose) and
-``pause`` (toggle: requests are queued unanswered while paused).
+(the map to ``map_file`` as YAML), ``reset`` (clear the map, back to the initial pose),
+``pause`` and ``resume`` (idempotent: requests are queued unanswered while paused; a
+retried call does the same again).
 """
 from __future__ import annotations
 
@@ -43,6 +47,7 @@ from ekf_fpga_slam.accelerator.power import energy
 from ekf_fpga_slam.errors import ConfigError, EkfSlamError
 from ekf_fpga_slam.nodes import params
 from ekf_fpga_slam.nodes.common import ManagedNode, autostart, run_node
+from ekf_fpga_slam.nodes.health_window import RecentCounts
 from ekf_fpga_slam.nodes.offload_server import Iteration, OffloadServer
 from msg_adapters import diagnostics as diag
 from msg_adapters.clouds import map_to_cloud
@@ -61,12 +66,20 @@ DIAG_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
                       reliability=ReliabilityPolicy.RELIABLE)
 
 NAME = 'accelerator_node'
+#: per-iteration timing: a diagnostic_msgs/DiagnosticArray with one
+#: ``accelerator_node: timing`` status per finished iteration (the keys of
+#: :meth:`~ekf_fpga_slam.nodes.offload_server.Iteration.values`)
+TIMING_TOPIC = 'accelerator/timing'
 _IDLE_S = 0.1
 
 #: accelerator_node's reliability parameters (declared here, next to their only user)
 RELIABILITY_SPECS: tuple[params.ParamSpec, ...] = (
+    params.ParamSpec('checkpoints', True, "checkpoint the accelerator's state (a killed "
+                     "accelerator restarts from the newest valid one); false: never",
+                     read_only=True, nodes=frozenset({params.ACCELERATOR})),
     params.ParamSpec('checkpoint_dir', '', "directory of the accelerator's checkpoints "
-                     "('' = no checkpoints); the newest valid one is restored at start",
+                     "('' = $ROS_HOME/ekf_fpga_slam/checkpoints/<node name>, ROS_HOME "
+                     "defaulting to ~/.ros); the newest valid one is restored at start",
                      read_only=True, nodes=frozenset({params.ACCELERATOR})),
     params.ParamSpec('checkpoint_every_ops', 200, 'checkpoint after this many requests '
                      '(0: only by time and at shutdown)', 0, 100_000_000,
@@ -89,6 +102,18 @@ RELIABILITY_SPECS: tuple[params.ParamSpec, ...] = (
                      nodes=frozenset({params.ACCELERATOR})),
 )
 _REL_BY_NAME = {s.name: s for s in RELIABILITY_SPECS}
+
+
+def default_checkpoint_dir(node_name: str) -> Path:
+    """Return where a node keeps its checkpoints when ``checkpoint_dir`` is ''.
+
+    :param node_name: the node's fully qualified name (e.g. ``/accelerator_node``)
+    :return: ``$ROS_HOME/ekf_fpga_slam/checkpoints/<name>`` (ROS_HOME: ``~/.ros`` when unset;
+        a namespaced name's ``/`` become ``.``)
+    """
+    home = os.environ.get('ROS_HOME') or os.path.join(os.path.expanduser('~'), '.ros')
+    return Path(home) / 'ekf_fpga_slam' / 'checkpoints' / \
+        (node_name.strip('/').replace('/', '.') or NAME)
 
 
 def _check_reliability(parameters: Sequence[Any]) -> SetParametersResult:
@@ -154,6 +179,10 @@ class AcceleratorNode(ManagedNode):
         self._last_markers = 0.0
         self._last_request = 0.0
         self._iterations = 0
+        self._recent = RecentCounts(10.0)
+        self.checkpoint_failures = 0
+        self.last_checkpoint_error = ''
+        self._breakdowns_logged = 0
         self.is_active = False
         autostart(self)
 
@@ -171,20 +200,30 @@ class AcceleratorNode(ManagedNode):
             rel = {s.name: s.check(self.get_parameter(s.name).value)
                    for s in RELIABILITY_SPECS}
             shared = cfg.shared
-            ckpt = open_checkpoints(str(rel['checkpoint_dir']), int(rel['checkpoint_keep']))
+            ckpt = None
+            if rel['checkpoints']:
+                ckpt = open_checkpoints(
+                    Path(str(rel['checkpoint_dir'])).expanduser() if rel['checkpoint_dir']
+                    else default_checkpoint_dir(self.get_fully_qualified_name()),
+                    int(rel['checkpoint_keep']))
             health = HealthConfig(every_ops=int(rel['health_every_ops']),
                                   sweep_every=int(rel['health_sweep_every']),
                                   variance_floor=float(rel['health_variance_floor']))
             accel = Accelerator(shared.accelerator_config(), shared.init_mu_v,
                                 shared.init_Sigma_vv, checkpoints=ckpt,
                                 checkpoint_every_ops=int(rel['checkpoint_every_ops']),
-                                health=health)
+                                health=health, checkpoint_in_background=True)
         except EkfSlamError as exc:
             self.get_logger().error(f'configuration refused: {exc}')
             return TransitionCallbackReturn.FAILURE
         self.config = cfg
         self.rel = rel
-        if ckpt is not None:
+        self._report_kernel(accel)
+        if ckpt is None:
+            self.get_logger().warn('checkpoints are off: a restarted accelerator starts '
+                                   'from the initial pose and the soft-core must re-sync')
+        else:
+            self.get_logger().info(f'checkpoints in {ckpt.directory}')
             for path, why in ckpt.refused:
                 self.get_logger().error(f'checkpoint {path.name} refused: {why}')
             r = accel.restored
@@ -202,12 +241,30 @@ class AcceleratorNode(ManagedNode):
                                                        MAP_QOS),
             'diag': self.create_lifecycle_publisher(DiagnosticArray, '/diagnostics',
                                                     DIAG_QOS),
+            'timing': self.create_lifecycle_publisher(DiagnosticArray, TIMING_TOPIC,
+                                                      DIAG_QOS),
         }
+        self._recent = RecentCounts(cfg.diagnostics_window_s)
         self.get_logger().info(
             f'configured: {shared.pes} PEs, buffer {shared.buffer}, {shared.banks} banks, '
             f'{shared.clock_mhz} MHz, {shared.precision}, backend {shared.backend}, '
             f'capacity {shared.capacity} landmarks, target {shared.rate_hz} Hz')
         return TransitionCallbackReturn.SUCCESS
+
+    def _report_kernel(self, accel: Any) -> None:
+        """Say which downdate kernel the host backend runs, and why when it is BLAS."""
+        host = accel._host_store()
+        if host is None:
+            return
+        from ekf_fpga_slam.accelerator.host_kernels import kernel_unavailable_reason
+        if host.kernel_name == 'blas':
+            self.get_logger().warn(
+                f'host backend: the compiled downdate kernel is not available '
+                f'({kernel_unavailable_reason() or "not built"}); falling back to BLAS, '
+                f'slower (install a C compiler for the fast kernel)')
+        else:
+            self.get_logger().info(f'host backend: compiled downdate kernel, '
+                                   f'{host.kernel.threads} threads')
 
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
         """Start serving requests and the periodic publishers.
@@ -223,12 +280,15 @@ class AcceleratorNode(ManagedNode):
             self.create_timer(self.config.diagnostics_period_s, self._publish_health),
         ]
         period = float(self.rel.get('checkpoint_period_s', 0.0))
-        if period > 0 and self.server is not None and self.server.accelerator.checkpoints:
-            self._timers.append(self.create_timer(min(period, 1.0), self._on_checkpoint_timer))
+        if self.server is not None and self.server.accelerator.checkpoints:
+            # also collects a finished background write while no request comes in
+            self._timers.append(self.create_timer(min(period, 1.0) if period > 0 else 1.0,
+                                                  self._on_checkpoint_timer))
         self._services = [
             self.create_service(Trigger, '~/save_map', self._srv_save_map),
             self.create_service(Trigger, '~/reset', self._srv_reset),
             self.create_service(Trigger, '~/pause', self._srv_pause),
+            self.create_service(Trigger, '~/resume', self._srv_resume),
         ]
         super().on_activate(state)
         self.is_active = True
@@ -249,8 +309,14 @@ class AcceleratorNode(ManagedNode):
 
     def _final_checkpoint(self) -> None:
         server = self.server
-        if server is None or server.accelerator.checkpoints is None \
-                or server.accelerator.uncheckpointed_ops == 0:
+        if server is None or server.accelerator.checkpoints is None:
+            return
+        accel = server.accelerator
+        try:
+            accel.finish_background_checkpoint()   # else it dies with this process
+        except EkfSlamError as exc:
+            self._checkpoint_failed(exc)
+        if accel.uncheckpointed_ops == 0:
             return
         try:
             info = server.accelerator.checkpoint()
@@ -284,17 +350,31 @@ class AcceleratorNode(ManagedNode):
                                    throttle_duration_sec=1.0)
         if reply is not None:
             self._pubs['reply'].publish(reply)
+        self._checkpoint_step()
         self._publish_iterations(server.take_finished())
         self._publish_map()
 
     def _on_checkpoint_timer(self) -> None:
+        self._checkpoint_step()
+
+    def _checkpoint_step(self) -> None:
+        """Collect a finished background checkpoint and start the next one when due.
+
+        Runs after a reply was sent (and on a timer): the file is written by a forked child,
+        so no reply waits for it.
+        """
         server = self.server
-        if server is None:
+        if server is None or server.accelerator.checkpoints is None:
             return
         try:
-            server.accelerator.maybe_checkpoint(float(self.rel['checkpoint_period_s']))
+            server.accelerator.background_checkpoint(float(self.rel['checkpoint_period_s']))
         except EkfSlamError as exc:
-            self.get_logger().error(f'checkpoint failed: {exc}', throttle_duration_sec=5.0)
+            self._checkpoint_failed(exc)
+
+    def _checkpoint_failed(self, exc: Exception) -> None:
+        self.checkpoint_failures += 1
+        self.last_checkpoint_error = str(exc)
+        self.get_logger().error(f'checkpoint failed: {exc}', throttle_duration_sec=5.0)
 
     # -- services ------------------------------------------------------------------------
     def _srv_save_map(self, request: Trigger.Request, response: Trigger.Response
@@ -350,10 +430,23 @@ class AcceleratorNode(ManagedNode):
             response.success, response.message = False, 'not configured'
             return response
         response.success = True
+        if server.paused:
+            response.message = (f'paused already: {server.held} requests queued unanswered '
+                                f'until resume')
+            return response
+        server.pause()
+        response.message = 'paused: requests are queued unanswered until resume'
+        return response
+
+    def _srv_resume(self, request: Trigger.Request, response: Trigger.Response
+                    ) -> Trigger.Response:
+        server = self.server
+        if server is None:
+            response.success, response.message = False, 'not configured'
+            return response
+        response.success = True
         if not server.paused:
-            server.pause()
-            response.message = ('paused: requests are queued unanswered until the next '
-                                'pause call')
+            response.message = 'not paused: nothing to resume'
             return response
         held = server.held
         replies = server.resume()
@@ -394,7 +487,7 @@ class AcceleratorNode(ManagedNode):
             text = (f'{it.n_features} landmarks, {it.emulated_s * 1e3:.3f} ms emulated, '
                     f'margin {margin * 1e3:.3f} ms')
             statuses.append(diag.status(f'{self.get_name()}: timing', hw, level, text, values))
-        self._pubs['diag'].publish(diag.array(self._now_ns(), statuses))
+        self._pubs['timing'].publish(diag.array(self._now_ns(), statuses))
 
     def _publish_health(self) -> None:
         server = self.server
@@ -415,24 +508,44 @@ class AcceleratorNode(ManagedNode):
             'checkpoints_written': ck.written if ck is not None else 0,
             'checkpoints_refused': len(ck.refused) if ck is not None else 0,
             'restored_from': accel.restored.path.name if accel.restored is not None else '',
+            'checkpoint_failures': self.checkpoint_failures,
             **st.values(), **hs.values()}
-        bad = st.malformed + st.rejected + st.out_of_order + st.capacity
+        assert self.config is not None
+        recent = self._recent.update(time.monotonic(), {
+            'refused': st.malformed + st.rejected + st.out_of_order + st.capacity,
+            'capacity': accel.capacity_refused, 'repairs': hs.repairs,
+            'non_finite': hs.non_finite, 'checkpoint_failures': self.checkpoint_failures})
         problems = []
         level = diag.OK
-        if bad:
+        if recent['refused']:
             level = diag.WARN
-            problems.append(f'{bad} requests refused; last: {st.last_error}')
-        if accel.capacity_refused:
+            problems.append(f'{recent["refused"]} requests refused; last: {st.last_error}')
+        if recent['capacity']:
             level = diag.WARN
             problems.append(f'store full: capacity {accel.config.capacity} landmarks, '
-                            f'{accel.capacity_refused} new landmarks refused')
-        if hs.repairs:
+                            f'{recent["capacity"]} new landmarks refused')
+        if recent['repairs']:
             level = diag.WARN
-            problems.append(f'covariance repaired {hs.repairs} times: {hs.last_problem}')
-        if hs.non_finite:
+            problems.append(f'covariance repaired {recent["repairs"]} times: '
+                            f'{hs.last_problem}')
+        if recent['checkpoint_failures']:
+            level = diag.WARN
+            problems.append(f'{recent["checkpoint_failures"]} checkpoints failed: '
+                            f'{self.last_checkpoint_error}')
+        if recent['non_finite']:
             level = diag.ERROR
-            problems.append(f'{hs.non_finite} non-finite covariance blocks')
-        text = 'ok' if not problems else '; '.join(problems)
+            problems.append(f'{recent["non_finite"]} non-finite covariance blocks')
+        text = 'ok' if not problems else (
+            f'in the last {self.config.diagnostics_window_s:g} s: ' + '; '.join(problems))
+        if hs.breakdowns:   # the state is broken for good: an error for the node's life
+            level = diag.ERROR
+            broken = (f'STATE BROKEN DOWN ({hs.breakdowns} findings), the map and pose are '
+                      f'not estimates: {hs.breakdown}')
+            text = broken if not problems else f'{broken}; {text}'
+            if hs.breakdowns != self._breakdowns_logged:
+                self._breakdowns_logged = hs.breakdowns
+                self.get_logger().error(f'the filter state has broken down '
+                                        f'({hs.breakdowns} findings; first: {hs.breakdown})')
         self._pubs['diag'].publish(diag.array(self._now_ns(), [
             diag.status(f'{self.get_name()}: health', self._hardware_id(), level, text,
                         values)]))
