@@ -35,10 +35,12 @@ NOISE = OdometryNoise(v_std=0.1, omega_std=0.05, v_density=0.02, omega_density=0
 def _direct(theta: float, v: float, w: float, dt: float, qv: float, qw: float) -> np.ndarray:
     """The defining integral by adaptive quadrature, positions in closed form."""
     def pos(t: float) -> np.ndarray:
-        if abs(w) < 1e-12:
-            return np.array([v * t * math.cos(theta), v * t * math.sin(theta)])
-        return np.array([v * (math.sin(theta + w * t) - math.sin(theta)) / w,
-                         v * (math.cos(theta) - math.cos(theta + w * t)) / w])
+        # sin φ/φ and (1 − cos φ)/φ = 2 sin²(φ/2)/φ without cancellation at small φ = ω t
+        phi = w * t
+        s1 = float(np.sinc(phi / math.pi))
+        c1 = 0.5 * phi * float(np.sinc(phi / (2.0 * math.pi))) ** 2
+        return v * t * np.array([math.cos(theta) * s1 - math.sin(theta) * c1,
+                                 math.sin(theta) * s1 + math.cos(theta) * c1])
     end = pos(dt)
 
     def f(t: float) -> np.ndarray:
