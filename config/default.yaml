@@ -32,6 +32,7 @@
     # softcore_node: first-estimate Jacobians (FEJ-EKF); false: the textbook EKF
     first_estimate_jacobians: false
     fej_max_shift: 5.0            # [m] re-linearise an estimate that moved farther than this
+    max_predict_period: 0.1       # [s] odometry composed into one prediction per frame (0: per message)
     # initial robot pose in map and its standard deviations
     init_x: 0.0
     init_y: 0.0

@@ -303,8 +303,9 @@ def test_sigkill_after_30000_operations_with_the_shipped_defaults(ros_domain: in
     # Longer than one replay_log_limit (10,000) of operations before the kill: the log
     # reaches back to the last checkpoint whatever the run's length.
     bag = tmp_path / 'world'
-    # 600 s: ≈ 37,000 operations (2.5 per input), the kill after 30,000 of them
-    assert cli(['sim', '--out', str(bag), '--landmarks', '40', '--duration', '600', '--seed',
+    # 720 s: ≈ 38,000 operations (2.1 per input with epoch prediction: 31,641 for the 600 s
+    # world in process), the kill after 30,000 of them
+    assert cli(['sim', '--out', str(bag), '--landmarks', '40', '--duration', '720', '--seed',
                 '8', '--rate-hz', '5', '--odom-hz', '20']) == 0
     out = tmp_path / 'run'
     stdout, kills = _replay_with_defaults_and_a_kill(bag, out, 30_000, 3600.0)
