@@ -1,4 +1,4 @@
-"""Measure the issue-7 association targets (the figures in the README's association section).
+"""Measure the association design goals (the figures in docs/results/association.md).
 
 Not a test (pytest does not collect it); run from the repository root:
 

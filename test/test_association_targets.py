@@ -2,7 +2,7 @@
 the association cost per frame, and MRCLAM with the ids stripped.
 
 The measured figures (several seeds, the 500-landmark world, MRCLAM robots 1-5, the cost at
-1000 and 12,000 landmarks) are in the README's association section, with their commands.
+1000 and 12,000 landmarks) are in docs/results/association.md, with their commands.
 """
 from __future__ import annotations
 
@@ -172,7 +172,7 @@ def test_association_benchmark_runs_and_checks_its_arguments():
 def test_mrclam_first_two_minutes_with_ids_stripped(mrclam6: Path, tmp_path: Path):
     """Robot 1's first 120 s: with the ids stripped every mapped landmark is a real one and the
     pose is within 25 % of the known-id run. (Over the whole runs the target is not met:
-    the README (data association), MRCLAM.)"""
+    docs/results/association.md, MRCLAM.)"""
     from ekf_fpga_slam.bags.bagio import params_path, read_input_bag, read_params
     from ekf_fpga_slam.bags.mrclam import convert
     from ekf_fpga_slam.evaluation.evaluate import evaluate

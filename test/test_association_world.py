@@ -99,8 +99,8 @@ def test_stats_account_for_every_detection():
 
 @pytest.mark.slow
 def test_target_500_landmarks_unknown_ids_clutter_misses():
-    """The issue-7 target in the default mode: ≥ 95 % mapped, ≤ 2 % spurious (counted as
-    ``evaluate`` counts them), ATE within 25 % of known ids (README, association)."""
+    """The association design goal in the default mode: ≥ 95 % mapped, ≤ 2 % spurious (counted as
+    ``evaluate`` counts them), ATE within 25 % of known ids (docs/results/association.md)."""
     kw = dict(n_landmarks=500, size=(60.0, 40.0), duration=560.0, miss=0.1, clutter=0.6,
               seed=500)
     world = make_world(**kw)

@@ -305,7 +305,8 @@ def _validate(obj: object) -> None:
 
 @dataclass(frozen=True)
 class SharedParams:
-    """What both nodes read: frames, sensor, noise, initial pose, accelerator, rate."""
+    """The parameters shared by the two nodes' configurations (each node declares only the
+    ones it reads: ``specs_for``)."""
 
     map_frame: str = 'map'
     odom_frame: str = 'odom'
