@@ -305,8 +305,10 @@ def _validate(obj: object) -> None:
 
 @dataclass(frozen=True)
 class SharedParams:
-    """The parameters shared by the two nodes' configurations (each node declares only the
-    ones it reads: ``specs_for``)."""
+    """The parameters shared by the two nodes' configurations.
+
+    Each node declares only the ones it reads (:func:`specs_for`).
+    """
 
     map_frame: str = 'map'
     odom_frame: str = 'odom'
