@@ -186,16 +186,6 @@ class Extraction:
     segments: int = 0
     rejected: dict[str, int] = field(default_factory=dict)
 
-    @property
-    def ranges(self) -> FloatArray:
-        """Centre ranges [m] (k,)."""
-        return np.asarray(np.hypot(self.xy[:, 0], self.xy[:, 1]), dtype=np.float64)
-
-    @property
-    def bearings(self) -> FloatArray:
-        """Centre bearings [rad] (k,)."""
-        return np.asarray(np.arctan2(self.xy[:, 1], self.xy[:, 0]), dtype=np.float64)
-
 
 def _empty(n_seg: int = 0) -> Extraction:
     return Extraction(np.zeros((0, 2)), np.zeros(0), np.zeros(0, dtype=np.int64),
