@@ -31,6 +31,7 @@ class OpCode(IntEnum):
     READ = 4
     DELETE = 5
     RESET = 6
+    JOIN = 7
 
 
 class Status(IntEnum):
@@ -209,7 +210,63 @@ class Reset:
         _set(self, 'Sigma_vv', as_array('Sigma_vv', self.Sigma_vv, (3, 3)))
 
 
-Operation = Predict | Update | Augment | Read | Delete | Reset
+@dataclass(frozen=True)
+class Join:
+    """Join the closed local map into the global map (``mapping: local``).
+
+    The global map holds x_b (the robot pose where the local map started) and the global
+    landmarks; the local map (x_r, l_1, …, l_L) is in x_b's frame. The soft-core computes
+    the new means and the Jacobians (models, as for every operation): x_b ⊕ x_r with
+    ∂/∂x_b and ∂/∂x_r, and each x_b ⊕ l_i with ∂/∂x_b and ∂/∂l_i (the rotation of x_b, the
+    same for every i). The accelerator appends the local landmarks to the global map, fuses
+    each pair of ``pairs`` (global index, local index: the same landmark in both maps) and
+    deletes the duplicate, then restarts the local map at the origin with zero covariance.
+
+    :ivar mu_b: x_b ⊕ x_r (3,)
+    :ivar Jb: ∂(x_b ⊕ x_r)/∂x_b (3, 3)
+    :ivar Jr: ∂(x_b ⊕ x_r)/∂x_r (3, 3)
+    :ivar mu_f: x_b ⊕ l_i (L, 2)
+    :ivar Jf: ∂(x_b ⊕ l_i)/∂x_b (L, 2, 3)
+    :ivar Rot: ∂(x_b ⊕ l)/∂l (2, 2)
+    :ivar pairs: (global index, local index) of landmarks in both maps, each index once
+    """
+
+    mu_b: Array
+    Jb: Array
+    Jr: Array
+    mu_f: Array
+    Jf: Array
+    Rot: Array
+    pairs: tuple[tuple[int, int], ...] = ()
+    code = OpCode.JOIN
+
+    def __post_init__(self) -> None:
+        """Validate shapes, values and the pairs."""
+        _set(self, 'mu_b', as_array('mu_b', self.mu_b, (3,)))
+        _set(self, 'Jb', as_array('Jb', self.Jb, (3, 3)))
+        _set(self, 'Jr', as_array('Jr', self.Jr, (3, 3)))
+        n = int(np.shape(self.mu_f)[0]) if np.ndim(self.mu_f) == 2 else -1
+        _set(self, 'mu_f', as_array('mu_f', self.mu_f, (max(n, 0), 2)))
+        _set(self, 'Jf', as_array('Jf', self.Jf, (n, 2, 3)))
+        _set(self, 'Rot', as_array('Rot', self.Rot, (2, 2)))
+        try:
+            pairs = tuple((as_index('pairs', g), as_index('pairs', i)) for g, i in self.pairs)
+        except (TypeError, ValueError) as exc:
+            raise ProtocolError(f'pairs must be (global, local) index pairs, '
+                                f'not {self.pairs!r}') from exc
+        gs, ls = [g for g, _ in pairs], [i for _, i in pairs]
+        if len(set(gs)) != len(gs) or len(set(ls)) != len(ls) or any(i >= n for i in ls):
+            raise ProtocolError(f'pairs must name each index once and local indices < {n}, '
+                                f'not {self.pairs!r}')
+        _set(self, 'pairs', pairs)
+
+    @property
+    def n_local(self) -> int:
+        """Landmarks L of the local map."""
+        return int(self.mu_f.shape[0])
+
+
+Operation = Predict | Update | Augment | Read | Delete | Reset | Join
 
 
 @dataclass(frozen=True)
@@ -236,7 +293,7 @@ class Request:
         _set(self, 'seq', as_index('seq', self.seq, minimum=1))
         _set(self, 'epoch', as_index('epoch', self.epoch))
         _set(self, 'stamp_ns', as_index('stamp_ns', self.stamp_ns))
-        if not isinstance(self.op, Predict | Update | Augment | Read | Delete | Reset):
+        if not isinstance(self.op, Predict | Update | Augment | Read | Delete | Reset | Join):
             raise ProtocolError(f'op must be an Operation, not {self.op!r}')
         _set(self, 'read', tuple(as_index('read', i) for i in self.read))
 

@@ -7,6 +7,7 @@ tricks, no in-place kernels: obviously right first, fast never.
 from __future__ import annotations
 
 import numpy as np
+from scipy.sparse import csr_matrix
 
 from ekf_fpga_slam.errors import NumericalError, StateError
 from ekf_fpga_slam.models import (
@@ -18,6 +19,7 @@ from ekf_fpga_slam.models import (
     innovation,
     inverse_measurement,
     measurement_model,
+    se2_compose,
     wrap_angle,
 )
 from ekf_fpga_slam.protocol import Augment, Delete, Operation, Predict, Read, Reset, Update
@@ -183,3 +185,73 @@ class ReferenceEkf:
         """
         inv = inverse_measurement(self.mu[:R_DIM], z, sensor)
         return self._augment(inv.landmark, inv.Gv, inv.Gz, R, landmark_id)
+
+
+def reference_join(mu_G: Array, Sigma_G: Array, ids_G: list[int], mu_L: Array,
+                   Sigma_L: Array, ids_L: list[int], pairs: list[tuple[int, int]]
+                   ) -> tuple[Array, Array, list[int]]:
+    """Join a closed local map into the global map, textbook (sequential map joining).
+
+    G = (x_b, g_1, …) holds the base pose x_b (the robot pose where the local map started)
+    and the global landmarks; L = (x_r, l_1, …) is the local map in x_b's frame, independent
+    of G. The joined state is (x_b ⊕ x_r, g_1, …, x_b ⊕ l_1, …) with Σ' = J diag(Σ_G, Σ_L) Jᵀ;
+    each matched pair (g, i) is then fused by one batch update with h = g − (x_b ⊕ l_i) = 0
+    and no noise, and the duplicate x_b ⊕ l_i deleted (in descending i, each deletion moving
+    the last landmark into the freed slot, as :meth:`ReferenceEkf.apply` does for Delete).
+
+    :param mu_G: global state (3 + 2n_G,)
+    :param Sigma_G: its covariance
+    :param ids_G: its landmark ids
+    :param mu_L: local state (3 + 2n_L,)
+    :param Sigma_L: its covariance
+    :param ids_L: its landmark ids
+    :param pairs: (global index, local index) of landmarks seen in both maps
+    :return: the joined μ, Σ and ids
+    :raises StateError: if an index of ``pairs`` is out of range or repeated
+    """
+    nG, nL = (mu_G.size - R_DIM) // S_DIM, (mu_L.size - R_DIM) // S_DIM
+    gs, ls = [g for g, _ in pairs], [i for _, i in pairs]
+    if any(not 0 <= g < nG for g in gs) or any(not 0 <= i < nL for i in ls) \
+            or len(set(gs)) != len(gs) or len(set(ls)) != len(ls):
+        raise StateError(f'pairs must be distinct (global < {nG}, local < {nL}), '
+                         f'not {pairs!r}')
+    b = mu_G[:R_DIM]
+    c, s = np.cos(b[2]), np.sin(b[2])
+    Rot = np.array([[c, -s], [s, c]])
+    mG, mL = mu_G.size, mu_L.size
+    m = mG + S_DIM * nL
+    J = np.zeros((m, mG + mL))
+    J[:mG, :mG] = np.eye(mG)
+    r = mu_L[:R_DIM]
+    J[0:2, 2] = [-s * r[0] - c * r[1], c * r[0] - s * r[1]]
+    J[:R_DIM, mG:mG + R_DIM] = np.eye(R_DIM)
+    J[:2, mG:mG + 2] = Rot
+    mu = np.concatenate([se2_compose(b, r), mu_G[R_DIM:], np.zeros(S_DIM * nL)])
+    for i in range(nL):
+        p = mu_L[R_DIM + S_DIM * i:R_DIM + S_DIM * i + S_DIM]
+        k, kl = mG + S_DIM * i, mG + R_DIM + S_DIM * i
+        J[k:k + 2, 0:2] = np.eye(2)
+        J[k:k + 2, 2] = [-s * p[0] - c * p[1], c * p[0] - s * p[1]]
+        J[k:k + 2, kl:kl + 2] = Rot
+        mu[k:k + 2] = b[:2] + Rot @ p
+    Js = csr_matrix(J)                 # J is the identity but for O(n_L) entries
+    Z = np.zeros((mG, mL))
+    Sigma = np.asarray((Js @ np.asarray(Js @ np.block([[Sigma_G, Z], [Z.T, Sigma_L]])).T).T)
+    mu[2] = wrap_angle(float(mu[2]))
+    if pairs:
+        H = np.zeros((S_DIM * len(pairs), m))
+        for q, (g, i) in enumerate(pairs):
+            H[2 * q:2 * q + 2, R_DIM + 2 * g:R_DIM + 2 * g + 2] = np.eye(2)
+            H[2 * q:2 * q + 2, mG + 2 * i:mG + 2 * i + 2] = -np.eye(2)
+        nu = -(H @ mu)
+        S = H @ Sigma @ H.T
+        K = np.linalg.solve(S, H @ Sigma).T
+        mu = mu + K @ nu
+        mu[2] = wrap_angle(float(mu[2]))
+        Sigma = Sigma - K @ S @ K.T
+        Sigma = 0.5 * (Sigma + Sigma.T)
+    ekf = ReferenceEkf(mu[:R_DIM], Sigma[:R_DIM, :R_DIM])
+    ekf.mu, ekf.Sigma, ekf.ids = mu, Sigma, list(ids_G) + list(ids_L)
+    for i in sorted(ls, reverse=True):
+        ekf.apply(Delete(nG + i))
+    return ekf.mu, ekf.Sigma, ekf.ids

@@ -25,13 +25,15 @@ import numpy as np
 from ekf_fpga_slam.accelerator.config import R_DIM, S_DIM, AcceleratorConfig
 from ekf_fpga_slam.accelerator.health import HealthMonitor, HealthReport
 from ekf_fpga_slam.accelerator.schedule import (
+    MatOp,
     Schedule,
     SmOp,
     Step,
+    fuse_columns,
     has_landmark_noise,
     nonzero_columns,
 )
-from ekf_fpga_slam.accelerator.store import BankedStore, FloatArray, IntArray, Ref
+from ekf_fpga_slam.accelerator.store import BankedStore, FloatArray, IntArray, Ref, ref_index
 from ekf_fpga_slam.accelerator.timing import step_words
 from ekf_fpga_slam.errors import ConfigError, NumericalError, StateError
 from ekf_fpga_slam.models import wrap_angle
@@ -236,6 +238,73 @@ class Backend(ABC):
                 self.copy(store, op, chip)
         store.dim = sched.new_dim
 
+    def matmul(self, op: MatOp, A: FloatArray, B: FloatArray, C: FloatArray | None
+               ) -> FloatArray:
+        """Compute one MatOp's result from its operands (the backend's arithmetic).
+
+        :param op: the operation (its code)
+        :param A: (p, M)
+        :param B: (M, q)
+        :param C: (p, q) or None
+        :return: R (p, q)
+        """
+        prod = np.asarray(A, dtype=np.float64) @ np.asarray(B, dtype=np.float64)
+        out = prod if C is None else C + prod if op.code == '10' else C - prod
+        return np.asarray(out, dtype=self.dtype)
+
+    def run(self, store: BankedStore, sched: Schedule, chip: dict[str, FloatArray]) -> None:
+        """Execute a schedule of MatOps and 'copy' steps step by step, vectorised.
+
+        Each MatOp reads its operands, computes with :meth:`matmul`, then writes every
+        destination (as the PE array does: results leave after the operation).
+
+        :param store: the store (counted once for the whole schedule)
+        :param sched: the schedule
+        :param chip: on-chip registers by name (inputs; results are added)
+        :raises StateError: on a state-machine step other than 'copy'
+        """
+        charge(store, sched.steps)
+        for op in sched.steps:
+            if isinstance(op, SmOp):
+                if op.kind != 'copy':
+                    raise StateError(f'run() executes copy steps only, not {op.kind!r}')
+                vals = [_get(store, chip, ref) for ref in op.src]
+                for ref, val in zip(op.dst, vals, strict=False):
+                    _put(store, chip, ref, val)
+                continue
+            out = self.matmul(op, _get(store, chip, op.a), _get(store, chip, op.b),
+                              None if op.c is None else _get(store, chip, op.c))
+            for ref in op.outs:
+                _put(store, chip, ref, out)
+        store.dim = sched.new_dim
+
+    def join(self, store: BankedStore, sched: Schedule, chip: dict[str, FloatArray]) -> None:
+        """Execute a join schedule (:func:`~.schedule.join_schedule`) on the store.
+
+        :param store: the store holding the global map (capacity checked)
+        :param sched: the join schedule
+        :param chip: its registers (:func:`~.schedule.join_registers`)
+        """
+        self.run(store, sched, chip)
+
+    def fuse_nu(self, store: BankedStore, sched: Schedule, H: FloatArray) -> FloatArray:
+        """Compute a fuse schedule's first step ν = 0 − Hμ (not counted here).
+
+        :param store: the store
+        :param sched: the fuse schedule
+        :param H: (2, 4)
+        :return: ν (2,)
+        """
+        op = sched.steps[0]
+        assert isinstance(op, MatOp)
+        chip = {'H': H, 'zero': np.zeros((S_DIM, 1), dtype=self.dtype)}
+        out = self.matmul(op, _get(store, chip, op.a), _get(store, chip, op.b),
+                          None if op.c is None else _get(store, chip, op.c))
+        return np.asarray(out.T if op.transposed else out).reshape(S_DIM)
+
+    def discard(self) -> None:  # noqa: B027  (no prepared state here; host keeps one)
+        """Forget an innovation prepared by :meth:`innovation` that will not be corrected."""
+
     def check_health(self, store: BankedStore, monitor: HealthMonitor, *,
                      sweep: bool | None = None) -> HealthReport:
         """Check (and repair) the covariance's diagonal blocks in the banked store.
@@ -265,6 +334,39 @@ def _chip(chip: dict[str, FloatArray], ref: Ref) -> FloatArray:
     arr = chip[ref.space]
     out = arr[np.ix_(ref.rows, ref.cols)]
     return out.T if ref.t else out
+
+
+def _get(store: BankedStore, chip: dict[str, FloatArray], ref: Ref) -> FloatArray:
+    """Return the logical matrix of ``ref`` (a copy; the store's words are not counted)."""
+    if not ref.external:
+        return np.array(_chip(chip, ref))
+    out = np.array(store._array(ref.space)[ref_index(ref)])
+    if ref.pairs:
+        return out[:, None]
+    return out.T if ref.t else out
+
+
+def _put(store: BankedStore, chip: dict[str, FloatArray], ref: Ref, values: FloatArray) -> None:
+    """Write ``values`` (shape ``ref.shape``) to ``ref`` (not counted; chips grow)."""
+    if ref.external:
+        arr = store._array(ref.space)
+        if ref.pairs:
+            arr[ref.rows, ref.cols] = values[:, 0]
+        else:
+            arr[ref_index(ref)] = values.T if ref.t else values
+        return
+    v = values.T if ref.t else values
+    rows, cols = ref.rows, ref.cols
+    cur = chip.get(ref.space)
+    need = (int(rows.max()) + 1 if rows.size else 0, int(cols.max()) + 1 if cols.size else 0)
+    if cur is None or cur.shape[0] < need[0] or cur.shape[1] < need[1]:
+        grown = np.zeros((max(need[0], 0 if cur is None else cur.shape[0]),
+                          max(need[1], 0 if cur is None else cur.shape[1])),
+                         dtype=store.dtype)
+        if cur is not None:
+            grown[:cur.shape[0], :cur.shape[1]] = cur
+        chip[ref.space] = cur = grown
+    cur[np.ix_(rows, cols)] = v
 
 
 class ReferenceBackend(Backend):
@@ -333,6 +435,8 @@ class ReferenceBackend(Backend):
 
 
 def _nonzero(sched: Schedule) -> IntArray:
+    if sched.kind == 'fuse':
+        return fuse_columns(sched.meta['index'], sched.meta['other'], R_DIM, S_DIM)
     return nonzero_columns(sched.meta['index'], R_DIM, S_DIM)
 
 

@@ -20,6 +20,7 @@ from ekf_fpga_slam.models import S_DIM as S_DIM
 
 PRECISIONS = ('float32', 'float64')
 SCHEDULES = ('paper', 'reuse')
+MAPPINGS = ('global', 'local')
 #: backends the Accelerator knows; 'host' is registered by ekf_fpga_slam.accelerator.host
 BACKENDS = ('emulate', 'reference', 'host')
 
@@ -132,6 +133,10 @@ class AcceleratorConfig:
     :ivar power: the power model
     :ivar onchip_bits: on-chip memory for the state machine's registers and the PE buffers
         [bits] (the paper's Table 5: 12,608 in use)
+    :ivar mapping: 'global' (one map, the paper's) or 'local' (per-frame operations on a
+        local map of at most ``local_capacity`` landmarks, joined into a global map of
+        ``capacity`` landmarks by the Join operation)
+    :ivar local_capacity: the most landmarks of the local map (``mapping: local``)
     """
 
     pes: int = 4
@@ -147,6 +152,8 @@ class AcceleratorConfig:
     timing: TimingParams = TimingParams()
     power: PowerParams = PowerParams()
     onchip_bits: int = PAPER_ONCHIP_BITS
+    mapping: str = 'global'
+    local_capacity: int = 256
 
     def __post_init__(self) -> None:
         """Validate every field; a ConfigError names the field."""
@@ -171,6 +178,9 @@ class AcceleratorConfig:
         if not isinstance(self.power, PowerParams):
             raise ConfigError(f'power must be a PowerParams, not {self.power!r}')
         _check_int('onchip_bits', self.onchip_bits, 1)
+        _check_int('local_capacity', self.local_capacity, 1)
+        if self.mapping not in MAPPINGS:
+            raise ConfigError(f'mapping must be one of {MAPPINGS}, not {self.mapping!r}')
 
     @property
     def dtype(self) -> np.dtype[Any]:

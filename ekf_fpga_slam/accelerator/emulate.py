@@ -28,7 +28,7 @@ from ekf_fpga_slam.accelerator.backend import (
     wrap_word,
 )
 from ekf_fpga_slam.accelerator.config import R_DIM, S_DIM, AcceleratorConfig
-from ekf_fpga_slam.accelerator.schedule import Schedule
+from ekf_fpga_slam.accelerator.schedule import MatOp, Schedule
 from ekf_fpga_slam.accelerator.store import BankedStore, FloatArray
 
 #: words of one row block of (6) and of its scratch (256 KiB in float32: both stay in L2)
@@ -81,6 +81,20 @@ class EmulateBackend(Backend):
         self._scratch: FloatArray = np.zeros(
             min(max(SCRATCH_ELEMENTS, MIN_BLOCK_ROWS * cap), cap * cap), dtype=self.dtype)
         self._Y: FloatArray = np.zeros((S_DIM, 0), dtype=self.dtype)
+
+    def matmul(self, op: MatOp, A: FloatArray, B: FloatArray, C: FloatArray | None
+               ) -> FloatArray:
+        """One MatOp in the PE's order (see :func:`mm00`, :func:`mmacc`), bit-exact.
+
+        :param op: the operation (its code)
+        :param A: (p, M)
+        :param B: (M, q)
+        :param C: (p, q) or None
+        :return: R (p, q)
+        """
+        if C is None:
+            return mm00(A, B)
+        return mmacc(C, A, B, +1 if op.code == '10' else -1)
 
     def block_rows(self, m: int) -> int:
         """Rows of one block of (6) at state dimension m.

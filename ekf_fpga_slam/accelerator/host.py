@@ -654,6 +654,73 @@ class HostStore:
         self.n_features = n + 1
         return n
 
+    def join(self, regs: dict[str, AnyArray]) -> None:
+        """Join a local map (sequential map joining, see :func:`~.schedule.join_schedule`).
+
+        New rows Σ_nG = A_n Σ_bG, Σ_nn = A_n Σ_bb A_nᵀ + Rot Σ_ll Rotᵀ, Σ_bn, then
+        Σ_bg = J_b Σ_bg (a composed prediction) and Σ_bb; O(m·L + L²), no pass.
+
+        :param regs: the join registers (:func:`~.schedule.join_registers`, float64)
+        :raises CapacityError: if the joined map exceeds the capacity
+        """
+        An = np.asarray(regs['An'], dtype=np.float64)
+        L = An.shape[0] // S_DIM
+        n = self.n_features
+        if n + L > self.capacity:
+            raise CapacityError(f'landmarks must be <= capacity {self.capacity}, not {n + L}')
+        self.flush()
+        self.sync()
+        Jb, Jr = (np.asarray(regs[k], dtype=np.float64) for k in ('Jb', 'Jr'))
+        Rot = np.asarray(regs['Rot'], dtype=np.float64)
+        SL = np.asarray(regs['SL'], dtype=np.float64)        # (l_1, …, l_L, x_r) order
+        muN = np.asarray(regs['muN'], dtype=np.float64).reshape(-1)
+        d, dl = S_DIM * n, S_DIM * L
+        vf = self.Svf[:, :d].astype(np.float64)
+        Svv = self.Svv
+        if L:
+            B = np.kron(np.eye(L), Rot)
+            Sll, Slr, Srr = SL[:dl, :dl], SL[:dl, dl:], SL[dl:, dl:]
+            nG = An @ vf                                         # (2L, d)
+            nn = _sym(An @ Svv @ An.T + B @ Sll @ B.T)
+            bn = Jb @ Svv @ An.T + Jr @ Slr.T @ B.T              # (3, 2L)
+            ro = self.layout.row_offset
+            for k in range(dl):
+                row = ro[d + k]
+                self.ff[row:row + d] = nG[k]
+                self.ff[row + d:row + d + k + 1] = nn[k, :k + 1]
+            self.Svf[:, d:d + dl] = bn
+            self.mu[R_DIM + d:R_DIM + d + dl] = muN[R_DIM:]
+            self.ids[n:n + L] = -1
+        else:
+            Srr = SL
+        self.Svf[:, :d] = Jb @ vf
+        self.Svv = _sym(Jb @ Svv @ Jb.T + Jr @ Srr @ Jr.T)
+        self.mu[:R_DIM] = muN[:R_DIM]
+        self.mu[2] = wrap_angle(float(self.mu[2]))
+        self.n_features = n + L
+
+    def fuse_pair(self, g: int, n: int) -> Array:
+        """First half of fusing feature n into g (h = f_g − f_n = 0, R = 0): S; O(m).
+
+        :meth:`correct` with the returned ν finishes it.
+
+        :param g: the kept feature
+        :param n: its duplicate
+        :return: ν (2,) float64 (S is kept for :meth:`correct`)
+        :raises StateError: if an index is out of range
+        """
+        self._check_index(g)
+        self._check_index(n)
+        self._apply_F()
+        d = S_DIM * self.n_features
+        a, c = S_DIM * g, S_DIM * n
+        vf = self._vf_cols(np.arange(d, dtype=np.int64))
+        Pv = vf[:, a:a + S_DIM] - vf[:, c:c + S_DIM]                 # Σ̄Hᵀ, robot rows
+        Pf = self._ff_cols(a, S_DIM) - self._ff_cols(c, S_DIM)        # Σ̄Hᵀ, feature rows
+        S = _sym(Pf[a:a + S_DIM] - Pf[c:c + S_DIM])
+        self._pending = (g, d, Pv, Pf, S)
+        return self.mu[R_DIM + c:R_DIM + c + S_DIM] - self.mu[R_DIM + a:R_DIM + a + S_DIM]
+
     def add_to_variances(self, robot: AnyArray, landmarks: AnyArray) -> None:
         """Add to Σ's diagonal (health repairs, landmark noise): Σ_vv, Σ_ff variances += values.
 
@@ -748,6 +815,9 @@ class HostBackend(Backend):
                    R: FloatArray) -> FloatArray:
         """See :meth:`Backend.innovation`."""
         charge(store, sched.steps[:sched.split])
+        if sched.kind == 'fuse':                 # fuse_nu() prepared S
+            assert self.host._pending is not None
+            return self.host._pending[4].astype(self.dtype)
         H64 = np.asarray(H, dtype=np.float64)
         S = self.host.innovation(int(sched.meta['index']), H64[:, :R_DIM], H64[:, R_DIM:],
                                  np.asarray(R, dtype=np.float64))
@@ -766,6 +836,20 @@ class HostBackend(Backend):
         charge(store, sched.steps)
         self.host.augment(np.asarray(mu_f, dtype=np.float64), Gv, Gz, R, -1)
         self._sync_mu(store)
+
+    def join(self, store: BankedStore, sched: Schedule, chip: dict[str, FloatArray]) -> None:
+        """See :meth:`Backend.join`: :meth:`HostStore.join` in float64 arithmetic."""
+        charge(store, sched.steps)
+        self.host.join(chip)
+        self._sync_mu(store)
+
+    def discard(self) -> None:
+        """See :meth:`Backend.discard`."""
+        self.host._pending = None
+
+    def fuse_nu(self, store: BankedStore, sched: Schedule, H: FloatArray) -> FloatArray:
+        """See :meth:`Backend.fuse_nu` (the host store's S is prepared as well)."""
+        return self.host.fuse_pair(int(sched.meta['index']), int(sched.meta['other']))
 
     def delete(self, store: BankedStore, sched: Schedule) -> None:
         """Move the last landmark into the deleted slot (O(m)), in the host store."""

@@ -28,7 +28,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import numpy.typing as npt
 
-from ekf_fpga_slam.accelerator.backend import invert, make_backend
+from ekf_fpga_slam.accelerator.backend import Backend, charge, invert, make_backend
 from ekf_fpga_slam.accelerator.checkpoint import CheckpointDir, CheckpointInfo, SequenceState
 from ekf_fpga_slam.accelerator.config import R_DIM, S_DIM, AcceleratorConfig
 from ekf_fpga_slam.accelerator.health import (
@@ -39,14 +39,19 @@ from ekf_fpga_slam.accelerator.health import (
 )
 from ekf_fpga_slam.accelerator.schedule import (
     Schedule,
+    SmOp,
     augment_schedule,
     delete_schedule,
+    fuse_schedule,
+    join_registers,
+    join_schedule,
     predict_schedule,
     read_schedule,
     reset_schedule,
+    sigma,
     update_schedule,
 )
-from ekf_fpga_slam.accelerator.store import BankedStore, FloatArray, idx
+from ekf_fpga_slam.accelerator.store import BankedStore, FloatArray, frozen_range, idx
 from ekf_fpga_slam.accelerator.timing import OpReport, time_schedule, with_readback
 from ekf_fpga_slam.errors import (
     CapacityError,
@@ -60,6 +65,7 @@ from ekf_fpga_slam.protocol import (
     Array,
     Augment,
     Delete,
+    Join,
     Operation,
     Predict,
     Read,
@@ -78,7 +84,7 @@ if TYPE_CHECKING:
 class OpResult:
     """The outcome of one applied operation.
 
-    :ivar kind: 'predict', 'update', 'augment', 'read', 'delete' or 'reset'
+    :ivar kind: 'predict', 'update', 'augment', 'read', 'delete', 'reset' or 'join'
     :ivar report: its cycles, time, FLOPs and bank traffic
     :ivar new_index: the new landmark's index for Augment, −1 otherwise
     :ivar n_features: landmarks after the operation
@@ -148,8 +154,16 @@ class Accelerator:
         calls :meth:`background_checkpoint` after sending each reply, which writes the due
         ones from a forked child (off the request path)
     :param health: numerical health checks (None: the defaults of HealthConfig)
-    :raises ConfigError: if the backend cannot be loaded
+    :raises ConfigError: if the backend cannot be loaded, or checkpoints are asked for with
+        ``mapping: local``
     :raises NumericalError: if Sigma_vv is not positive definite
+
+    With ``config.mapping == 'local'`` the per-frame operations (``store``, ``backend``,
+    ``ids``) work on the open local map, of at most ``config.local_capacity`` landmarks,
+    which starts at the robot pose with zero covariance in its own frame; the global map
+    (``global_store``, ``global_backend``, ``global_ids``: the base pose x_b and
+    ``config.capacity`` landmarks) changes only by :class:`~ekf_fpga_slam.protocol.Join`
+    and Reset.
     """
 
     def __init__(self, config: AcceleratorConfig, mu_v: Array, Sigma_vv: Array, *,
@@ -158,9 +172,31 @@ class Accelerator:
                  checkpoint_in_background: bool = False) -> None:
         """Allocate the store, load the initial pose, restore a checkpoint if any."""
         self.config = config
-        self.store = BankedStore(config)
-        self.backend = make_backend(config)
-        self.ids: npt.NDArray[np.int64] = np.full(config.capacity, -1, dtype=np.int64)
+        self.local = config.mapping == 'local'
+        if self.local and checkpoints is not None:
+            raise ConfigError("checkpoints must be off with mapping 'local' (the local and "
+                              "the global map are not checkpointed yet), not "
+                              f'{str(checkpoints.directory)!r}')
+        frame = dataclasses.replace(config, capacity=config.local_capacity) if self.local \
+            else config
+        self.store = BankedStore(frame)
+        self.backend = make_backend(frame)
+        self.ids: npt.NDArray[np.int64] = np.full(frame.capacity, -1, dtype=np.int64)
+        #: the global map (``mapping: local``; None otherwise): its store holds
+        #: ``capacity`` landmarks and, while joining, the local map below them
+        self.global_store: BankedStore | None = None
+        self.global_backend: Backend | None = None
+        self.global_ids: npt.NDArray[np.int64] = np.zeros(0, dtype=np.int64)
+        if self.local:
+            joined = dataclasses.replace(
+                config, capacity=config.capacity + config.local_capacity + 2)
+            self.global_store = BankedStore(joined)
+            self.global_backend = make_backend(joined)
+            self.global_ids = np.full(joined.capacity, -1, dtype=np.int64)
+        #: joins applied, landmarks fused by them, fusions skipped (S not positive definite)
+        self.joins = 0
+        self.fused = 0
+        self.unfused = 0
         self._accel_epoch = time.time_ns() // 1_000_000 & 0x7FFFFFFF if accel_epoch is None \
             else int(accel_epoch)
         self._epoch: int | None = None
@@ -358,7 +394,7 @@ class Accelerator:
             return n + 1
         if isinstance(op, Delete):
             return n - 1
-        if isinstance(op, Reset):
+        if isinstance(op, Reset | Join):
             return 0
         return n
 
@@ -511,8 +547,14 @@ class Accelerator:
             _check_pd('Sigma_vv', op.Sigma_vv)
             mu_v, Svv = self._cast('mu_v', op.mu_v), self._cast('Sigma_vv', op.Sigma_vv)
             sched = reset_schedule()
+            if self.global_store is not None and self.global_backend is not None:
+                self.global_backend.reset(self.global_store, sched, mu_v, Svv)
+                self.global_ids[:] = -1
+                mu_v, Svv = (self.backend.cast(np.zeros(s)) for s in ((R_DIM,), (R_DIM, R_DIM)))
             be.reset(store, sched, mu_v, Svv)
             self.ids[:] = -1
+        elif isinstance(op, Join):
+            return self._join(op)
         elif isinstance(op, Read):
             sched = read_schedule(m, (), False)
             be.read(store, sched)
@@ -529,6 +571,137 @@ class Accelerator:
         elif sched.kind == 'update':
             self.last_update = report
         return OpResult(sched.kind, report, new_index, self.n_features)
+
+    def _join(self, op: Join) -> OpResult:
+        """Join the local map into the global map, then restart the local map empty.
+
+        Validated before anything is written (local size, pair indices, capacity, finite
+        registers); the report combines reading the local map, the join schedule, one
+        fuse schedule per pair and the deletions of the duplicates.
+        """
+        gs, gb = self.global_store, self.global_backend
+        if gs is None or gb is None:
+            raise StateError("join needs mapping 'local', not 'global'")
+        L, nG = self.n_features, gs.n_features
+        if op.n_local != L:
+            raise StateError(f'join must carry the local map of {L} landmarks, '
+                             f'not {op.n_local}')
+        bad = [g for g, _ in op.pairs if g >= nG]
+        if bad:
+            raise StateError(f'join pairs must name global landmarks < {nG}, not {bad[0]!r}')
+        joined = nG + L - len(op.pairs)
+        if joined > self.config.capacity:
+            raise CapacityError(f'global landmarks must be <= capacity '
+                                f'{self.config.capacity}, not {joined}')
+        mG, mL = gs.dim, self.store.dim
+        gs.require(mG + S_DIM * L + R_DIM)
+        cfg, dt = self.config, self.store.dtype
+        read = Schedule('read', mL, (SmOp('join', 'read local map', 'copy', (
+            sigma(frozen_range(0, mL), frozen_range(0, mL)),), ()),), new_dim=mL)
+        regs = join_registers(np.concatenate([op.mu_b, op.mu_f.reshape(-1)]), op.Jb, op.Jr,
+                              op.Jf, op.Rot, self.covariance(), dt)
+        for name, v in regs.items():
+            if not np.all(np.isfinite(v)):
+                raise NumericalError(f'join register {name} must be finite in '
+                                     f'{cfg.precision}, not {v.tolist()!r}')
+        charge(self.store, read.steps)
+        sched = join_schedule(mG, L, cfg.buffer)
+        gb.join(gs, sched, regs)
+        self.global_ids[nG:nG + L] = self.ids[:L]
+        reports = [time_schedule(read, cfg), time_schedule(sched, cfg)]
+        H = self._cast('H', np.hstack([np.eye(S_DIM), -np.eye(S_DIM)]))
+        R0 = self._cast('R', np.zeros((S_DIM, S_DIM)))
+        fused: list[int] = []
+        for g, i in op.pairs:
+            fs = fuse_schedule(gs.dim, g, nG + i, cfg.buffer, cfg.schedule)
+            nu = gb.fuse_nu(gs, fs, H)
+            S = gb.innovation(gs, fs, H, R0)
+            try:
+                Sinv = invert(S, dt)
+            except NumericalError:
+                gb.discard()
+                self.unfused += 1
+                continue
+            gb.correct(gs, fs, H, Sinv, nu)
+            reports.append(time_schedule(fs, cfg))
+            fused.append(i)
+        for i in sorted(fused, reverse=True):
+            ds = delete_schedule(gs.dim, nG + i)
+            last = gs.n_features - 1
+            gb.delete(gs, ds)
+            self.global_ids[nG + i] = self.global_ids[last]
+            self.global_ids[last] = -1
+            reports.append(time_schedule(ds, cfg))
+        zero = self.backend.cast(np.zeros((R_DIM, R_DIM)))
+        rs = reset_schedule()
+        self.backend.reset(self.store, rs, zero[:, 0], zero)
+        self.ids[:] = -1
+        self._vf_bound = None
+        reports.append(time_schedule(rs, cfg))
+        self.joins += 1
+        self.fused += len(fused)
+        report = OpReport.combine('join', reports, cfg.clock_hz)
+        self.last_report = report
+        return OpResult('join', report, -1, 0)
+
+    @property
+    def global_store_features(self) -> int:
+        """Landmarks of the global map (0 with ``mapping: global``)."""
+        return 0 if self.global_store is None else self.global_store.n_features
+
+    def global_pose(self) -> tuple[Array, Array]:
+        """Return the global map's base pose x_b and Σ_bb (``mapping: local``).
+
+        :return: mu (3,), Sigma (3, 3), float64
+        :raises StateError: with ``mapping: global``
+        """
+        gs, gb = self.global_store, self.global_backend
+        if gs is None or gb is None:
+            raise StateError("global_pose needs mapping 'local', not 'global'")
+        values = gb.read(gs, read_schedule(gs.dim, (), False))
+        return values[0][:, 0].astype(np.float64), values[1].astype(np.float64)
+
+    def global_landmarks(self) -> tuple[npt.NDArray[np.int64], Array, Array]:
+        """Return the global map's landmarks and 2 × 2 marginals (``mapping: local``).
+
+        :return: ids (n,), xy (n, 2), cov (n, 2, 2), float64
+        :raises StateError: with ``mapping: global``
+        """
+        gs, gb = self.global_store, self.global_backend
+        if gs is None or gb is None:
+            raise StateError("global_landmarks needs mapping 'local', not 'global'")
+        n = gs.n_features
+        if n == 0:
+            return (np.zeros(0, dtype=np.int64), np.zeros((0, 2)), np.zeros((0, 2, 2)))
+        values = gb.read(gs, read_schedule(gs.dim, idx(0, n), True))
+        return (self.global_ids[:n].copy(),
+                values[2][:, 0].reshape(n, S_DIM).astype(np.float64),
+                values[4][:, 0].reshape(n, S_DIM, S_DIM).astype(np.float64))
+
+    def global_covariance(self) -> Array:
+        """Return a float64 copy of the global map's Σ (tests and small maps only).
+
+        :return: Σ (m, m)
+        :raises StateError: with ``mapping: global``
+        """
+        gs, gb = self.global_store, self.global_backend
+        if gs is None or gb is None:
+            raise StateError("global_covariance needs mapping 'local', not 'global'")
+        to_dense = getattr(gb, 'to_dense', None)
+        if to_dense is not None:
+            dense: Array = to_dense()
+            return dense
+        return gs.sigma_view().astype(np.float64)
+
+    def global_mean(self) -> Array:
+        """Return a float64 copy of the global map's μ.
+
+        :return: μ (m,)
+        :raises StateError: with ``mapping: global``
+        """
+        if self.global_store is None:
+            raise StateError("global_mean needs mapping 'local', not 'global'")
+        return self.global_store.mu[:self.global_store.dim, 0].astype(np.float64)
 
     def handle(self, request: Request) -> Reply:
         """Apply a request in sequence and answer it.

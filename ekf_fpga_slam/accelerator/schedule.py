@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 from ekf_fpga_slam.accelerator.config import R_DIM, S_DIM
 from ekf_fpga_slam.accelerator.store import IntArray, Ref, freeze, frozen_range, idx
@@ -40,7 +41,7 @@ READ_CACHE_MAX_FEATURES = 64
 
 #: every key a FLOP/traffic report carries: Table 2's equations plus the other operations
 EQ_KEYS = ('2', '3', '4', '10', '11', '12', '5', '6', 'augment', 'read', 'delete', 'reset',
-           'landmark_noise')
+           'landmark_noise', 'join', 'fuse')
 CODES = ('00', '10', '11')
 
 
@@ -119,7 +120,7 @@ Step = MatOp | SmOp
 class Schedule:
     """The steps of one protocol operation.
 
-    :ivar kind: 'predict', 'update', 'augment', 'delete', 'read' or 'reset'
+    :ivar kind: 'predict', 'update', 'augment', 'delete', 'read', 'reset', 'join' or 'fuse'
     :ivar dim: state dimension m before the operation
     :ivar steps: the steps, in order
     :ivar split: for an update, the number of steps that produce S; the state machine
@@ -315,35 +316,52 @@ def nonzero_columns(i: int, r: int = R_DIM, s: int = S_DIM) -> IntArray:
 
 @functools.lru_cache(maxsize=CACHE_SIZE)
 def _update_schedule(m: int, i: int, j: int, schedule: str, r: int, s: int) -> Schedule:
-    nz = nonzero_columns(i, r, s)                         # the non-zero columns of H
-    all_m = _rng(0, m)
-    H = chip('H', s, r + s)
-    Y = chip('Y', s, m)
-    outs11 = (Y, gain(m, s).T) if schedule == 'reuse' else (Y,)
-    steps: list[Step] = [
-        matop('11', 'Y = H Sbar', '00', H, sigma(nz, all_m), None, outs11, j),
-        matop('11', 'S = R + Y Ht', '10', Ref('Y', _rng(0, s), nz), H.T, chip('R', s, s),
-              (chip('S', s, s),), j),
-    ]
-    split = len(steps)
-    adds, muls, divs = inverse_flops(s)
-    steps.append(SmOp('11', 'Sinv = S^-1 (divider)', 'inv', (chip('S', s, s),),
-                      (chip('Sinv', s, s),), adds, muls, divs))
-    if schedule == 'paper':
-        steps.append(matop('12', "W' = Sbar Ht", '00', sigma(all_m, nz), H.T, None,
-                           (gain(m, s),), j))
-    Sinv = chip('Sinv', s, s)
-    steps.append(matop('5', 't = Sinv nu', '00', Sinv, chip('nu', s, 1), None,
-                       (chip('t', s, 1),), j))
-    steps.append(matop('5', "mu = mu + W' t", '10', gain(m, s), chip('t', s, 1),
-                       mu(all_m), (mu(all_m),), j))
-    steps.append(SmOp('5', 'wrap theta', 'wrap', (mu(_rng(2, 3)),), (mu(_rng(2, 3)),)))
-    steps.append(matop('6', "B = Sinv W't", '00', Sinv, gain(m, s).T, None,
-                       (chip('B', s, m),), j))
-    steps.append(matop('6', "Sigma = Sigma - W' B", '11', gain(m, s), chip('B', s, m),
-                       sigma(all_m, all_m), (sigma(all_m, all_m),), j))
+    steps, split = _update_steps(m, nonzero_columns(i, r, s), j, schedule, s, [])
     return Schedule('update', m, tuple(steps), split=split, new_dim=m,
                     meta={'index': i}, key=('update', m, i, j, schedule, r, s))
+
+
+def _update_steps(m: int, nz: IntArray, j: int, schedule: str, s: int,
+                  steps: list[Step], eq: dict[str, str] | None = None) -> tuple[list[Step], int]:
+    """Append (11), the divider, (12), (5), (6) for an H whose non-zero columns are nz.
+
+    :param m: state dimension
+    :param nz: the non-zero columns of H (read-only)
+    :param j: PE buffer size
+    :param schedule: 'paper' or 'reuse'
+    :param s: rows of H
+    :param steps: steps before (the returned list extends it)
+    :param eq: equation key of each of '11', '12', '5', '6' (default: themselves)
+    :return: the steps and the split (steps that produce S)
+    """
+    e = {k: k for k in ('11', '12', '5', '6')} if eq is None else eq
+    all_m = _rng(0, m)
+    H = chip('H', s, nz.size)
+    Y = chip('Y', s, m)
+    outs11 = (Y, gain(m, s).T) if schedule == 'reuse' else (Y,)
+    steps.extend([
+        matop(e['11'], 'Y = H Sbar', '00', H, sigma(nz, all_m), None, outs11, j),
+        matop(e['11'], 'S = R + Y Ht', '10', Ref('Y', _rng(0, s), nz), H.T, chip('R', s, s),
+              (chip('S', s, s),), j),
+    ])
+    split = len(steps)
+    adds, muls, divs = inverse_flops(s)
+    steps.append(SmOp(e['11'], 'Sinv = S^-1 (divider)', 'inv', (chip('S', s, s),),
+                      (chip('Sinv', s, s),), adds, muls, divs))
+    if schedule == 'paper':
+        steps.append(matop(e['12'], "W' = Sbar Ht", '00', sigma(all_m, nz), H.T, None,
+                           (gain(m, s),), j))
+    Sinv = chip('Sinv', s, s)
+    steps.append(matop(e['5'], 't = Sinv nu', '00', Sinv, chip('nu', s, 1), None,
+                       (chip('t', s, 1),), j))
+    steps.append(matop(e['5'], "mu = mu + W' t", '10', gain(m, s), chip('t', s, 1),
+                       mu(all_m), (mu(all_m),), j))
+    steps.append(SmOp(e['5'], 'wrap theta', 'wrap', (mu(_rng(2, 3)),), (mu(_rng(2, 3)),)))
+    steps.append(matop(e['6'], "B = Sinv W't", '00', Sinv, gain(m, s).T, None,
+                       (chip('B', s, m),), j))
+    steps.append(matop(e['6'], "Sigma = Sigma - W' B", '11', gain(m, s), chip('B', s, m),
+                       sigma(all_m, all_m), (sigma(all_m, all_m),), j))
+    return steps, split
 
 
 def augment_schedule(m: int, j: int, r: int = R_DIM, s: int = S_DIM) -> Schedule:
@@ -482,3 +500,159 @@ def blocks(op: MatOp, j: int) -> int:
     :return: the block count
     """
     return op.p * math.ceil(op.q / j)
+
+
+def fuse_columns(g: int, n: int, r: int = R_DIM, s: int = S_DIM) -> IntArray:
+    """Return the non-zero columns of H = [I … −I] that fuses feature n into feature g.
+
+    :param g: the kept feature
+    :param n: its duplicate
+    :param r: robot state size
+    :param s: feature state size
+    :return: [k_g … k_g+s−1, k_n … k_n+s−1] (read-only)
+    """
+    return _fuse_cols(r + s * int(g), r + s * int(n), s)
+
+
+@functools.lru_cache(maxsize=CACHE_SIZE)
+def _fuse_cols(kg: int, kn: int, s: int) -> IntArray:
+    return freeze(np.concatenate([idx(kg, kg + s), idx(kn, kn + s)]))
+
+
+def fuse_schedule(m: int, g: int, n: int, j: int, schedule: str = 'paper', r: int = R_DIM,
+                  s: int = S_DIM) -> Schedule:
+    """Fuse feature n into feature g: an update with h = f_g − f_n = 0 and R = 0.
+
+    ν = 0 − Hμ is computed on the PEs (H = [I −I] over the two features' columns), then
+    the update's (11), divider, (12), (5) and (6) run with the sparse H, all counted under
+    the key 'fuse'. Feature n is left in place (a Delete removes it).
+
+    :param m: state dimension
+    :param g: the kept feature's index
+    :param n: the duplicate's index
+    :param j: PE buffer size
+    :param schedule: 'paper' or 'reuse'
+    :param r: robot state size
+    :param s: feature state size
+    :return: the schedule (meta 'index' g, 'other' n)
+    :raises StateError: if an index is out of range or g == n
+    """
+    nf = (m - r) // s
+    for name, i in (('g', g), ('n', n)):
+        if not 0 <= i < nf:
+            raise StateError(f'feature index {name} must be < {nf}, not {i!r}')
+    if g == n:
+        raise StateError(f'fused features must differ, not both {g!r}')
+    return _fuse_schedule(int(m), int(g), int(n), int(j), str(schedule), int(r), int(s))
+
+
+@functools.lru_cache(maxsize=CACHE_SIZE)
+def _fuse_schedule(m: int, g: int, n: int, j: int, schedule: str, r: int,
+                   s: int) -> Schedule:
+    nz = fuse_columns(g, n, r, s)
+    steps: list[Step] = [matop('fuse', 'nu = 0 - H mu', '11', chip('H', s, nz.size), mu(nz),
+                               chip('zero', s, 1), (chip('nu', s, 1),), j)]
+    steps, split = _update_steps(m, nz, j, schedule, s, steps, dict.fromkeys(
+        ('11', '12', '5', '6'), 'fuse'))
+    return Schedule('fuse', m, tuple(steps), split=split, new_dim=m,
+                    meta={'index': g, 'other': n}, key=('fuse', m, g, n, j, schedule, r, s))
+
+
+def join_schedule(m: int, n_local: int, j: int, r: int = R_DIM, s: int = S_DIM) -> Schedule:
+    """Join a closed local map into the global map in this store (sequential map joining).
+
+    The store holds G = (x_b, g_1, …) of dimension m. The local map L = (x_r, l_1, …, l_L)
+    is loaded below it, reordered as (l_1, …, l_L, x_r), independent of G (its registers
+    ``SL``). With A = [J_b; J_n1; …] (∂/∂x_b of x_b ⊕ x_r and of each x_b ⊕ l_i) and
+    B = diag(J_r, Rot, …, Rot) (∂/∂L), the joined state (x_b ⊕ x_r, g, x_b ⊕ l_1, …) has
+
+    Σ'_NG = A Σ_bG,  Σ'_NN = A Σ_bb Aᵀ + B Σ_L Bᵀ,  Σ'_gg unchanged,
+
+    computed in place with Table 3's operations: Z = A_n Σ_b· (new rows against G), T =
+    J_b Σ_bb, Σ_bg = J_b Σ_bg, U = B Σ_L row block by row block, then each new column block
+    [U Z][Rotᵀ; J_njᵀ], the base column [U Z][J_rᵀ; J_bᵀ] and Σ_bb = U_br J_rᵀ + T J_bᵀ.
+    The means x_b ⊕ x_r and x_b ⊕ l_i come from the soft-core (register ``muN``). O(m·L +
+    L²) words and FLOPs; x_r's slot (the last three rows) is dropped.
+
+    :param m: global state dimension before (≥ r)
+    :param n_local: landmarks L of the local map
+    :param j: PE buffer size
+    :param r: robot state size
+    :param s: feature state size
+    :return: the schedule (new_dim = m + s·L)
+    :raises StateError: if m < r or n_local < 0
+    """
+    if m < r or n_local < 0:
+        raise StateError(f'join needs m >= {r} and n_local >= 0, not {m!r}, {n_local!r}')
+    return _join_schedule(int(m), int(n_local), int(j), int(r), int(s))
+
+
+@functools.lru_cache(maxsize=64)
+def _join_schedule(m: int, L: int, j: int, r: int, s: int) -> Schedule:
+    b, gl, G = _rng(0, r), _rng(r, m), _rng(0, m)
+    mt = s * L + r
+    tail, Lr, rr = _rng(m, m + mt), _rng(m, m + s * L), _rng(m + s * L, m + mt)
+    steps: list[Step] = [SmOp('join', 'load local map', 'copy', (chip('SL', mt, mt),),
+                              (sigma(tail, tail),))]
+    if L:
+        steps.append(matop('join', 'Z = An Sb.', '00', chip('An', s * L, r), sigma(b, G),
+                           None, (sigma(Lr, G), sigma(G, Lr).T), j))
+    steps.append(matop('join', 'T = Jb Sbb', '00', chip('Jb', r, r), sigma(b, b), None,
+                       (chip('T', r, r),), j))
+    if m > r:
+        steps.append(matop('join', 'Sbg = Jb Sbg', '00', chip('Jb', r, r), sigma(b, gl),
+                           None, (sigma(b, gl), sigma(gl, b).T), j))
+    for i in range(L):
+        li = _rng(m + s * i, m + s * i + s)
+        steps.append(matop('join', 'U = Rot SL_l.', '00', chip('Rot', s, s),
+                           sigma(li, tail), None, (sigma(li, tail),), j))
+    steps.append(matop('join', 'U = Jr SL_r.', '00', chip('Jr', r, r), sigma(rr, tail),
+                       None, (sigma(b, tail),), j))
+    for i in range(L):
+        li = idx(m + s * i, m + s * i + s)
+        cols = freeze(np.concatenate([li, idx(0, r)]))
+        steps.append(matop('join', 'Snn = [U Z] [Rott; Jnt]', '00', sigma(Lr, cols),
+                           Ref('K', _rng(0, s + r), _rng(s * i, s * i + s)), None,
+                           (sigma(Lr, freeze(li)),), j))
+    if L:
+        cols = freeze(np.concatenate([idx(m + s * L, m + mt), idx(0, r)]))
+        steps.append(matop('join', 'Snb = [U Z] [Jrt; Jbt]', '00', sigma(Lr, cols),
+                           chip('M', 2 * r, r), None, (sigma(Lr, b), sigma(b, Lr).T), j))
+    steps.append(matop('join', 'W = U_br Jrt', '00', sigma(b, rr), chip('Jr', r, r).T, None,
+                       (chip('W', r, r),), j))
+    steps.append(matop('join', 'Sbb = W + T Jbt', '10', chip('T', r, r), chip('Jb', r, r).T,
+                       chip('W', r, r), (sigma(b, b),), j))
+    new = freeze(np.concatenate([idx(0, r), idx(m, m + s * L)]))
+    steps.append(SmOp('join', 'mu_N', 'copy', (chip('muN', r + s * L, 1),), (mu(new),)))
+    return Schedule('join', m, tuple(steps), new_dim=m + s * L, meta={'n_local': L},
+                    key=('join', m, L, j, r, s))
+
+
+def join_registers(mu_N: npt.ArrayLike, Jb: npt.ArrayLike, Jr: npt.ArrayLike,
+                   Jn: npt.ArrayLike, Rot: npt.ArrayLike, Sigma_L: npt.ArrayLike,
+                   dtype: np.dtype[Any]) -> dict[str, npt.NDArray[Any]]:
+    """Return the registers a join schedule reads, in the store's precision.
+
+    :param mu_N: the new means: x_b ⊕ x_r (3) then x_b ⊕ l_i (2 each), (3 + 2L,)
+    :param Jb: ∂(x_b ⊕ x_r)/∂x_b (3, 3)
+    :param Jr: ∂(x_b ⊕ x_r)/∂x_r (3, 3)
+    :param Jn: ∂(x_b ⊕ l_i)/∂x_b (L, 2, 3)
+    :param Rot: ∂(x_b ⊕ l)/∂l (2, 2)
+    :param Sigma_L: the local map's covariance in its own order (x_r, l_1, …) (3 + 2L,)²
+    :param dtype: precision
+    :return: registers by name
+    """
+    Jn_ = np.asarray(Jn, dtype=np.float64).reshape(-1, S_DIM, R_DIM)
+    L = Jn_.shape[0]
+    SL = np.asarray(Sigma_L, dtype=np.float64)
+    order = np.r_[R_DIM:R_DIM + S_DIM * L, 0:R_DIM]        # (l_1, …, l_L, x_r)
+    Rot_ = np.asarray(Rot, dtype=np.float64)
+    Jb_, Jr_ = np.asarray(Jb, dtype=np.float64), np.asarray(Jr, dtype=np.float64)
+    K = np.zeros((S_DIM + R_DIM, S_DIM * L))
+    for i in range(L):
+        K[:S_DIM, S_DIM * i:S_DIM * i + S_DIM] = Rot_.T
+        K[S_DIM:, S_DIM * i:S_DIM * i + S_DIM] = Jn_[i].T
+    regs = {'SL': SL[np.ix_(order, order)], 'An': Jn_.reshape(S_DIM * L, R_DIM), 'Jb': Jb_,
+            'Jr': Jr_, 'Rot': Rot_, 'K': K, 'M': np.vstack([Jr_.T, Jb_.T]),
+            'muN': np.asarray(mu_N, dtype=np.float64).reshape(-1, 1)}
+    return {k: v.astype(dtype) for k, v in regs.items()}

@@ -21,6 +21,8 @@ from typing import Any
 import numpy as np
 from scipy.stats import chi2
 
+from ekf_fpga_slam.accelerator.config import AcceleratorConfig
+from ekf_fpga_slam.accelerator.machine import Accelerator
 from ekf_fpga_slam.bags.bagio import (
     Estimates,
     InputBag,
@@ -32,6 +34,7 @@ from ekf_fpga_slam.bags.bagio import (
     write_estimate_bag,
 )
 from ekf_fpga_slam.errors import BagError, ConfigError
+from ekf_fpga_slam.evaluation.local_maps import AcceleratorEkf, AcceleratorJoiner, LocalMapJoiner
 from ekf_fpga_slam.models import (
     R_DIM,
     OdometryNoise,
@@ -44,6 +47,7 @@ from ekf_fpga_slam.models import (
 )
 from ekf_fpga_slam.protocol import Predict, Update
 from ekf_fpga_slam.reference import ReferenceEkf
+from ekf_fpga_slam.softcore.local_maps import LocalMapper
 
 Array = np.ndarray[Any, np.dtype[np.float64]]
 
@@ -105,6 +109,8 @@ class ReferenceRun:
     skipped_early: int
     rejected: int
     maps: list[tuple[int, LandmarkMap]]
+
+
 
 
 def resolve_params(params: Mapping[str, Any] | None) -> dict[str, float]:
@@ -173,7 +179,9 @@ def innovation_nis(ekf: ReferenceEkf, i: int, z: Array, R: Array, sensor: Sensor
 
 def run_reference(source: str | Path | InputBag, params: Mapping[str, Any] | None = None, *,
                   dense: bool = False, map_every: int = 0,
-                  nis_gate: float | None = None) -> ReferenceRun:
+                  nis_gate: float | None = None,
+                  local_maps: tuple[int, float] | None = None,
+                  accelerator: AcceleratorConfig | None = None) -> ReferenceRun:
     """Drive the float64 reference EKF with a bag's inputs (known ids).
 
     :param source: an input bag (rosbag2 directory / ``.mcap``) or its contents
@@ -185,10 +193,20 @@ def run_reference(source: str | Path | InputBag, params: Mapping[str, Any] | Non
         params' ``known_gate_confidence`` as the soft-core uses it, by default 0.999,
         i.e. 13.8 = χ²₂ 99.9 %; with ``known_gate_confidence: 0`` the textbook filter,
         no gate)
+    :param local_maps: (landmarks, distance [m]): run on local maps closed at either limit
+        and joined into a global map (:class:`~ekf_fpga_slam.evaluation.local_maps.
+        LocalMapJoiner`); None: one global map
+    :param accelerator: with ``local_maps``, run the local and the global map on an
+        :class:`~ekf_fpga_slam.accelerator.machine.Accelerator` of this configuration
+        (``mapping: local``) instead of the float64 reference
     :return: the estimate streams, the final filter and counters
     :raises BagError: if params are not given and the bag has no params file
-    :raises ConfigError: if a required parameter is missing or nis_gate is not > 0
+    :raises ConfigError: if a required parameter is missing or nis_gate is not > 0, or an
+        accelerator is given without local maps or with ``mapping: global``
     """
+    if accelerator is not None and (local_maps is None or accelerator.mapping != 'local'):
+        raise ConfigError(f"accelerator runs need local_maps and mapping 'local', not "
+                          f'{local_maps!r} and {accelerator.mapping!r}')
     if nis_gate is not None and not nis_gate > 0.0:
         raise ConfigError(f'nis_gate must be > 0, not {nis_gate!r}')
     if isinstance(source, InputBag):
@@ -219,6 +237,16 @@ def run_reference(source: str | Path | InputBag, params: Mapping[str, Any] | Non
     cls = ReferenceEkf if dense else PoseBlockEkf
     ekf = cls(np.array([p['init_x'], p['init_y'], p['init_yaw']]),
               np.diag([p['init_pos_std'] ** 2, p['init_pos_std'] ** 2, p['init_yaw_std'] ** 2]))
+    joiner: LocalMapJoiner | AcceleratorJoiner | None = None
+    if local_maps is not None:
+        mapper = LocalMapper(int(local_maps[0]), float(local_maps[1]))
+        if accelerator is not None:
+            acc = Accelerator(accelerator, ekf.mu, ekf.Sigma)
+            joiner = AcceleratorJoiner(acc, mapper)
+            ekf = AcceleratorEkf(acc)
+        else:
+            joiner = LocalMapJoiner(ekf.mu, ekf.Sigma, mapper)
+            ekf = cls(np.zeros(R_DIM), np.zeros((R_DIM, R_DIM)))
     odom = data.odom
     if len(odom) == 0:
         raise BagError('inputs must hold odometry, not none')
@@ -229,6 +257,11 @@ def run_reference(source: str | Path | InputBag, params: Mapping[str, Any] | Non
 
     def emit(t: int) -> None:
         stamps.append(t)
+        if joiner is not None:
+            pose, cov = joiner.pose(ekf)
+            poses.append(pose)
+            covs.append(cov)
+            return
         poses.append(ekf.mu[:R_DIM].copy())
         covs.append(ekf.Sigma[:R_DIM, :R_DIM].copy())
 
@@ -307,15 +340,21 @@ def run_reference(source: str | Path | InputBag, params: Mapping[str, Any] | Non
                 index[lid] = ekf.augment(np.array([r[j], b[j]]), R_at(r[j]), lid, sensor)
                 first[index[lid]] = ekf.landmark(index[lid]).copy()
                 n_aug += 1
+            if joiner is not None and joiner.due(ekf):
+                joiner.join(ekf)
+                index.clear()
+                first.clear()
+                lin = np.zeros(R_DIM)
             emit(f.stamp_ns)
             if map_every and fi % map_every == 0:
-                maps.append((f.stamp_ns, current_map(ekf)))
+                maps.append((f.stamp_ns, current_map(ekf) if joiner is None
+                             else joiner.map(ekf)))
         if t_next is None:
             break
         predict_to(t_next)
         held = (ov[k], ow[k])
         period.observe(t_next)
-    final = current_map(ekf)
+    final = current_map(ekf) if joiner is None else joiner.map(ekf)
     est = Estimates(PoseSeries(np.asarray(stamps, dtype=np.int64),
                                np.asarray(poses).reshape(-1, 3),
                                np.asarray(covs).reshape(-1, 3, 3)),

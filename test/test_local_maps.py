@@ -1,0 +1,285 @@
+"""Local maps: the textbook join, the accelerator's Join on every backend, PE bit-exactness."""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import ekf_fpga_slam.accelerator.host  # noqa: F401  (registers the host backend)
+from ekf_fpga_slam.accelerator.config import AcceleratorConfig
+from ekf_fpga_slam.accelerator.machine import Accelerator
+from ekf_fpga_slam.accelerator.pe import execute
+from ekf_fpga_slam.accelerator.schedule import (
+    MatOp,
+    fuse_schedule,
+    join_registers,
+    join_schedule,
+)
+from ekf_fpga_slam.accelerator.store import BankedStore
+from ekf_fpga_slam.accelerator.timing import time_schedule
+from ekf_fpga_slam.bags.sim import SimConfig, simulate
+from ekf_fpga_slam.errors import CapacityError, ConfigError, ProtocolError, StateError
+from ekf_fpga_slam.evaluation.evaluate import evaluate
+from ekf_fpga_slam.evaluation.offline import run_reference
+from ekf_fpga_slam.models import se2_compose
+from ekf_fpga_slam.protocol import Augment, Join, Predict, Update
+from ekf_fpga_slam.reference import ReferenceEkf, reference_join
+from ekf_fpga_slam.softcore.local_maps import LocalMapper
+
+MU0, S0 = np.array([1.0, 2.0, 0.3]), np.diag([0.01, 0.02, 0.005])
+
+
+def _spd(rng: np.random.Generator, n: int) -> np.ndarray:
+    A = rng.normal(size=(n, n)) * 0.2
+    return A @ A.T + 0.05 * np.eye(n)
+
+
+def _fill(rng: np.random.Generator, targets: list, ids: list[int]) -> ReferenceEkf:
+    """Build a local map from the origin (zero covariance) on every target and a reference."""
+    loc = ReferenceEkf(np.zeros(3), np.zeros((3, 3)))
+    ops: list = [Predict(np.array([0.4, 0.1, 0.2]), np.eye(3) + rng.normal(size=(3, 3)) * 0.05,
+                         _spd(rng, 3) * 0.1)]
+    for lid in ids:
+        ops.append(Augment(lid, rng.normal(size=2) * 3, rng.normal(size=(2, 3)),
+                           np.eye(2) + rng.normal(size=(2, 2)) * 0.1, np.eye(2) * 0.05))
+    if ids:
+        ops.append(Update(0, rng.normal(size=2) * 0.05, rng.normal(size=(2, 3)),
+                          rng.normal(size=(2, 2)), np.eye(2) * 0.1))
+    for op in ops:
+        loc.apply(op)
+        for t in targets:
+            t.apply(op)
+    return loc
+
+
+def _join_op(mu_b: np.ndarray, loc: ReferenceEkf, global_ids: list[int]) -> Join:
+    n = loc.n_features
+    return LocalMapper.join_op(mu_b, loc.mu[:3], loc.mu[3:].reshape(n, 2),
+                               np.asarray(loc.ids), np.asarray(global_ids, dtype=np.int64))
+
+
+def _local(backend: str, precision: str, capacity: int = 20) -> Accelerator:
+    cfg = AcceleratorConfig(backend=backend, precision=precision, mapping='local',
+                            capacity=capacity, local_capacity=10)
+    return Accelerator(cfg, MU0, S0, accel_epoch=0)
+
+
+def test_reference_join_is_the_linearised_composition():
+    """No pairs: Σ' = J diag(Σ_G, Σ_L) Jᵀ with J by central differences of the composition."""
+    rng = np.random.default_rng(1)
+    mG = np.r_[MU0, rng.normal(size=4)]
+    mL = rng.normal(size=3 + 6)
+    SG, SL = _spd(rng, mG.size), _spd(rng, mL.size)
+
+    def f(z: np.ndarray) -> np.ndarray:
+        b, r, lm = z[:3], z[mG.size:mG.size + 3], z[mG.size + 3:].reshape(-1, 2)
+        pts = se2_compose(b, np.c_[lm, np.zeros(len(lm))])[:, :2].reshape(-1)
+        return np.r_[se2_compose(b, r), z[3:mG.size], pts]
+
+    z0 = np.r_[mG, mL]
+    J = np.column_stack([(f(z0 + e) - f(z0 - e)) / 2e-6 for e in np.eye(z0.size) * 1e-6])
+    P = np.block([[SG, np.zeros((SG.shape[0], SL.shape[0]))],
+                  [np.zeros((SL.shape[0], SG.shape[0])), SL]])
+    mu, Sigma, ids = reference_join(mG, SG, [7, 8], mL, SL, [1, 2, 3], [])
+    assert ids == [7, 8, 1, 2, 3]
+    np.testing.assert_allclose(mu, f(z0), atol=1e-12)
+    np.testing.assert_allclose(Sigma, J @ P @ J.T, atol=1e-7)
+
+
+def test_reference_join_fuses_pairs_by_conditioning():
+    """A pair is the Gaussian conditioned on g − n = 0, then the duplicate deleted."""
+    rng = np.random.default_rng(2)
+    mG, mL = np.r_[MU0, rng.normal(size=4)], rng.normal(size=3 + 4)
+    SG, SL = _spd(rng, mG.size), _spd(rng, mL.size)
+    mu0, S_0, _ = reference_join(mG, SG, [7, 8], mL, SL, [8, 9], [])
+    mu, Sigma, ids = reference_join(mG, SG, [7, 8], mL, SL, [8, 9], [(1, 0)])
+    H = np.zeros((2, mu0.size))
+    H[:, 5:7], H[:, 7:9] = np.eye(2), -np.eye(2)
+    K = S_0 @ H.T @ np.linalg.inv(H @ S_0 @ H.T)
+    post_mu, post_S = mu0 - K @ (H @ mu0), S_0 - K @ H @ S_0
+    keep = [0, 1, 2, 3, 4, 5, 6, 9, 10]          # the duplicate (7, 8) removed: 9 moves in
+    assert ids == [7, 8, 9]
+    np.testing.assert_allclose(mu, post_mu[keep], atol=1e-12)
+    np.testing.assert_allclose(Sigma, post_S[np.ix_(keep, keep)], atol=1e-12)
+
+
+@pytest.mark.parametrize('backend,precision,tol', [
+    ('emulate', 'float64', 1e-12), ('reference', 'float64', 1e-12), ('host', 'float64', 1e-12),
+    ('emulate', 'float32', 2e-5), ('host', 'float32', 2e-5)])
+def test_join_on_the_accelerator_equals_the_reference(backend, precision, tol):
+    rng = np.random.default_rng(3)
+    acc = _local(backend, precision)
+    G = (MU0.copy(), S0.copy(), [])
+    for ids in ([0, 1, 2], [2, 3, 1, 4], [5], []):
+        loc = _fill(rng, [acc], ids)
+        loc.mu, loc.Sigma = acc.mean(), acc.covariance()   # the accelerator's own rounding
+        op = _join_op(acc.global_pose()[0], loc, list(acc.global_ids[:acc.global_store_features]))
+        res = acc.apply(op)
+        where = {lid: g for g, lid in enumerate(G[2])}
+        pairs = [(where[lid], i) for i, lid in enumerate(loc.ids) if lid in where]
+        assert list(op.pairs) == pairs
+        G = reference_join(G[0], G[1], G[2], loc.mu, loc.Sigma, loc.ids, pairs)
+        assert res.kind == 'join' and acc.n_features == 0
+        np.testing.assert_array_equal(acc.mean(), np.zeros(3))
+        np.testing.assert_array_equal(acc.covariance(), np.zeros((3, 3)))
+        assert acc.global_ids[:len(G[2])].tolist() == G[2]
+        scale = max(1.0, float(np.abs(G[1]).max()))
+        np.testing.assert_allclose(acc.global_mean(), G[0], atol=tol * 10)
+        np.testing.assert_allclose(acc.global_covariance(), G[1], atol=tol * scale)
+    assert acc.joins == 4 and acc.fused == 2 and acc.unfused == 0
+    ids, xy, cov = acc.global_landmarks()
+    assert ids.tolist() == G[2] and xy.shape == (6, 2) and cov.shape == (6, 2, 2)
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 4), st.integers(0, 4), st.integers(0, 4), st.integers(0, 10_000))
+def test_join_random_small_maps(n_global, n_local, n_shared, seed):
+    """Random global and local maps, random shared ids: emulate float64 = the reference."""
+    rng = np.random.default_rng(seed)
+    acc = _local('emulate', 'float64')
+    first = _fill(rng, [acc], list(range(n_global)))
+    first.mu, first.Sigma = acc.mean(), acc.covariance()
+    acc.apply(_join_op(MU0, first, []))
+    G = reference_join(MU0, S0, [], first.mu, first.Sigma, first.ids, [])
+    shared = list(rng.permutation(n_global)[:min(n_shared, n_global, n_local)])
+    ids = [int(x) for x in shared] + list(range(100, 100 + n_local - len(shared)))
+    loc = _fill(rng, [acc], [int(x) for x in rng.permutation(ids)])
+    loc.mu, loc.Sigma = acc.mean(), acc.covariance()
+    op = _join_op(acc.global_pose()[0], loc, G[2])
+    acc.apply(op)
+    G = reference_join(G[0], G[1], G[2], loc.mu, loc.Sigma, loc.ids, list(op.pairs))
+    assert acc.global_ids[:len(G[2])].tolist() == G[2]
+    np.testing.assert_allclose(acc.global_mean(), G[0], atol=1e-10)
+    np.testing.assert_allclose(acc.global_covariance(), G[1], atol=1e-10)
+
+
+@pytest.mark.parametrize('precision', ['float32', 'float64'])
+@pytest.mark.parametrize('pes,buffer,banks', [(4, 8, 4), (3, 2, 2)])
+def test_join_and_fuse_bit_exact_to_the_pes(precision, pes, buffer, banks):
+    """The vectorised join and fuse equal literal PE execution bit for bit; bytes = timing."""
+    cfg = AcceleratorConfig(pes=pes, buffer=buffer, banks=banks, precision=precision,
+                            capacity=12)
+    rng = np.random.default_rng(4)
+    vec, lit = BankedStore(cfg), BankedStore(cfg)
+    m, L = 3 + 2 * 3, 3
+    S = _spd(rng, m).astype(cfg.dtype)
+    for st_ in (vec, lit):
+        st_.dim = m
+        st_.Sigma[:m, :m] = S
+        st_.mu[:m, 0] = rng.normal(size=m).astype(cfg.dtype) if st_ is vec else vec.mu[:m, 0]
+    loc = ReferenceEkf(np.zeros(3), np.zeros((3, 3)))
+    loc.mu, loc.Sigma = rng.normal(size=3 + 2 * L), _spd(rng, 3 + 2 * L)
+    loc.ids = [0, 11, 12]
+    op = _join_op(vec.mu[:3, 0].astype(np.float64), loc, [10, 0, 5])
+    regs = join_registers(np.r_[op.mu_b, op.mu_f.reshape(-1)], op.Jb, op.Jr, op.Jf, op.Rot,
+                          loc.Sigma, cfg.dtype)
+    sched = join_schedule(m, L, cfg.buffer)
+    be = Accelerator(cfg, MU0, S0).backend
+    be.join(vec, sched, dict(regs))
+    busy = execute(sched, lit, dict(regs), cfg)
+    md = sched.new_dim
+    assert vec.dim == lit.dim == md
+    assert np.array_equal(vec.Sigma[:md, :md], lit.Sigma[:md, :md])
+    assert np.array_equal(vec.mu[:md], lit.mu[:md])
+    rep = time_schedule(sched, cfg)
+    assert np.array_equal(vec.reads, lit.reads) and np.array_equal(vec.writes, lit.writes)
+    assert [b.read_bytes for b in rep.bank_bytes] == list(lit.reads * cfg.word_bytes)
+    assert [b.write_bytes for b in rep.bank_bytes] == list(lit.writes * cfg.word_bytes)
+    for step, cyc, s_ in zip(sched.steps, busy, rep.steps, strict=True):
+        if isinstance(step, MatOp):
+            assert cyc == s_.compute_cycles
+    assert rep.flops['join'] > 0 and rep.cycles > 0
+    # fuse local landmark 0 (id 0) into global landmark 1
+    fs = fuse_schedule(md, 1, 3, cfg.buffer)
+    H = np.hstack([np.eye(2), -np.eye(2)]).astype(cfg.dtype)
+    R0 = np.zeros((2, 2), dtype=cfg.dtype)
+    nu = be.fuse_nu(vec, fs, H)
+    from ekf_fpga_slam.accelerator.backend import invert
+    be.correct(vec, fs, H, invert(be.innovation(vec, fs, H, R0), cfg.dtype), nu)
+    execute(fs, lit, {'H': H, 'R': R0, 'zero': np.zeros((2, 1), dtype=cfg.dtype)}, cfg)
+    assert np.array_equal(vec.Sigma[:md, :md], lit.Sigma[:md, :md])
+    assert np.array_equal(vec.mu[:md], lit.mu[:md])
+    assert np.array_equal(vec.reads, lit.reads) and np.array_equal(vec.writes, lit.writes)
+    assert time_schedule(fs, cfg).flops['fuse'] > 0
+    # the fused pair agrees to rounding: h = f_g − f_n ≈ 0
+    np.testing.assert_allclose(vec.mu[5:7, 0], vec.mu[9:11, 0],
+                               atol=1e-5 if precision == 'float32' else 1e-12)
+
+
+def test_join_cost_is_linear_in_the_global_map():
+    """Without pairs a join's words and FLOPs grow as O(m·L), not O(m²)."""
+    cfg = AcceleratorConfig(capacity=5000)
+    small = time_schedule(join_schedule(3 + 2 * 1000, 20, cfg.buffer), cfg)
+    large = time_schedule(join_schedule(3 + 2 * 4000, 20, cfg.buffer), cfg)
+    assert large.flops['join'] < 4.5 * small.flops['join']
+    assert sum(b.read_bytes for b in large.bank_bytes) < \
+        4.5 * sum(b.read_bytes for b in small.bank_bytes)
+
+
+def test_join_errors_leave_the_state_untouched():
+    acc = _local('emulate', 'float64')
+    loc = _fill(np.random.default_rng(5), [acc], [0, 1])
+    before = acc.covariance(), acc.global_covariance()
+    with pytest.raises(StateError, match='join must carry the local map of 2 landmarks, not 1'):
+        acc.apply(LocalMapper.join_op(MU0, loc.mu[:3], loc.mu[3:5].reshape(1, 2),
+                                      np.array([0]), np.zeros(0, dtype=np.int64)))
+    bad = dataclasses.replace(_join_op(MU0, loc, []), pairs=((0, 1),))
+    with pytest.raises(StateError, match='join pairs must name global landmarks < 0, not 0'):
+        acc.apply(bad)
+    np.testing.assert_array_equal(acc.covariance(), before[0])
+    np.testing.assert_array_equal(acc.global_covariance(), before[1])
+    glob = Accelerator(AcceleratorConfig(capacity=4), MU0, S0)
+    with pytest.raises(StateError, match="join needs mapping 'local', not 'global'"):
+        glob.apply(_join_op(MU0, ReferenceEkf(np.zeros(3), np.zeros((3, 3))), []))
+    with pytest.raises(StateError, match="global_pose needs mapping 'local'"):
+        glob.global_pose()
+
+
+def test_join_refuses_a_full_global_map():
+    acc = _local('emulate', 'float64', capacity=2)
+    loc = _fill(np.random.default_rng(6), [acc], [0, 1, 2])
+    with pytest.raises(CapacityError, match='global landmarks must be <= capacity 2, not 3'):
+        acc.apply(_join_op(MU0, loc, []))
+    assert acc.n_features == 3 and acc.global_store_features == 0
+
+
+def test_join_protocol_and_config_validation():
+    z = np.zeros
+    with pytest.raises(ProtocolError, match='pairs must name each index once'):
+        Join(z(3), np.eye(3), np.eye(3), z((2, 2)), z((2, 2, 3)), np.eye(2), ((0, 0), (1, 0)))
+    with pytest.raises(ProtocolError, match='pairs must name each index once and local '
+                                            'indices < 2'):
+        Join(z(3), np.eye(3), np.eye(3), z((2, 2)), z((2, 2, 3)), np.eye(2), ((0, 2),))
+    with pytest.raises(ProtocolError, match=r'Jf must have shape \(2, 2, 3\)'):
+        Join(z(3), np.eye(3), np.eye(3), z((2, 2)), z((1, 2, 3)), np.eye(2))
+    with pytest.raises(ConfigError, match="mapping must be one of"):
+        AcceleratorConfig(mapping='tiles')
+    with pytest.raises(ConfigError, match='local_map_landmarks or local_map_distance must be'):
+        LocalMapper(0, 0.0)
+    with pytest.raises(ConfigError, match='local_map_distance must be finite and >= 0'):
+        LocalMapper(10, -1.0)
+
+
+def test_local_mode_end_to_end_through_the_accelerator():
+    """A synthetic world: the accelerator's local maps track the float64 local maps."""
+    w = simulate(SimConfig(landmarks=80, duration=20.0, seed=3, speed=2.0))
+    data, params = w.to_input_bag(), w.params()
+    ref = run_reference(data, params, local_maps=(12, 0.0))
+    cfg = AcceleratorConfig(precision='float64', mapping='local', capacity=100,
+                            local_capacity=40)
+    acc = run_reference(data, params, local_maps=(12, 0.0), accelerator=cfg)
+    assert ref.estimates.poses.stamps.size == acc.estimates.poses.stamps.size
+    np.testing.assert_allclose(acc.estimates.poses.poses, ref.estimates.poses.poses, atol=1e-8)
+    np.testing.assert_allclose(acc.estimates.poses.cov, ref.estimates.poses.cov, atol=1e-10)
+    a, r = acc.estimates.final_map, ref.estimates.final_map
+    assert sorted(a.ids.tolist()) == sorted(r.ids.tolist())
+    assert len(set(a.ids.tolist())) == len(a)              # each landmark once
+    rep = evaluate(acc.estimates, data.truth, data.truth_map, by_id=True).report
+    glob = evaluate(run_reference(data, params).estimates, data.truth, data.truth_map,
+                    by_id=True).report
+    assert rep['pose']['ate_rmse_m'] < 2.0 * glob['pose']['ate_rmse_m'] + 0.1
+    with pytest.raises(ConfigError, match="accelerator runs need local_maps and mapping"):
+        run_reference(data, params, accelerator=cfg)
