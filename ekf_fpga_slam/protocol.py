@@ -312,8 +312,9 @@ class Reply:
     :ivar status: outcome
     :ivar error: why the request was not applied ('' when OK)
     :ivar n_features: landmarks in the state after the operation
-    :ivar mu_v: robot pose (3,)
-    :ivar Sigma_vv: robot covariance (3, 3)
+    :ivar mu_v: robot pose (3,); after a Join, the global map's new base pose x_b (the local
+        robot pose is then 0)
+    :ivar Sigma_vv: robot covariance (3, 3); after a Join, the base pose's
     :ivar read: landmark indices whose data follows
     :ivar ids: their external ids (k,)
     :ivar mu_f: their positions (k, 2)

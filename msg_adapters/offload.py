@@ -34,6 +34,7 @@ from ekf_fpga_slam.errors import ProtocolError
 from ekf_fpga_slam.protocol import (
     Augment,
     Delete,
+    Join,
     OpCode,
     Operation,
     Predict,
@@ -64,7 +65,8 @@ MAX_EXACT_INT = 2 ** 53
 REQUEST_FIELDS: tuple[str, ...] = (
     'op', 'seq', 'epoch', 'stamp_sec', 'stamp_nanosec', 'marginals', 'read')
 
-#: The operation-specific fields and their element counts (None: integer scalar).
+#: The operation-specific fields and their element counts (None: integer scalar; 0: as
+#: many as the operation holds, a Join's per-landmark fields and its index pairs).
 OP_FIELDS: dict[OpCode, tuple[tuple[str, int | None], ...]] = {
     OpCode.PREDICT: (('mu_v', 3), ('F', 9), ('Q', 9), ('Qf', 1)),
     OpCode.UPDATE: (('index', None), ('nu', 2), ('Hv', 6), ('Hf', 4), ('R', 4)),
@@ -72,6 +74,8 @@ OP_FIELDS: dict[OpCode, tuple[tuple[str, int | None], ...]] = {
     OpCode.READ: (),
     OpCode.DELETE: (('index', None),),
     OpCode.RESET: (('mu_v', 3), ('Sigma_vv', 9)),
+    OpCode.JOIN: (('mu_b', 3), ('Jb', 9), ('Jr', 9), ('mu_f', 0), ('Jf', 0), ('Rot', 4),
+                  ('pairs', 0)),
 }
 
 #: Operation fields a decoder accepts as absent (an older encoder), with their value then.
@@ -269,6 +273,15 @@ def _operation(code: OpCode, f: _Fields) -> Operation:
         return Delete(f.int('index'))
     if code is OpCode.RESET:
         return Reset(f.floats('mu_v', (3,)), f.floats('Sigma_vv', (3, 3)))
+    if code is OpCode.JOIN:
+        n = f.raw('mu_f').size // 2
+        pairs = f.ints('pairs')
+        if len(pairs) % 2:
+            raise ShapeError(f"request field 'pairs' must hold (global, local) pairs, "
+                             f'not {len(pairs)} values')
+        return Join(f.floats('mu_b', (3,)), f.floats('Jb', (3, 3)), f.floats('Jr', (3, 3)),
+                    f.floats('mu_f', (n, 2)), f.floats('Jf', (n, 2, 3)), f.floats('Rot', (2, 2)),
+                    tuple(zip(pairs[0::2], pairs[1::2], strict=True)))
     return Read()
 
 

@@ -283,3 +283,29 @@ def test_local_mode_end_to_end_through_the_accelerator():
     assert rep['pose']['ate_rmse_m'] < 2.0 * glob['pose']['ate_rmse_m'] + 0.1
     with pytest.raises(ConfigError, match="accelerator runs need local_maps and mapping"):
         run_reference(data, params, accelerator=cfg)
+
+
+def test_join_through_the_channel_and_the_message_adapters():
+    """A Join request survives encoding; its reply carries the new base pose."""
+    from ekf_fpga_slam.protocol import Request
+    from msg_adapters.offload import msg_to_reply, msg_to_request, reply_to_msg, request_to_msg
+
+    acc = _local('emulate', 'float64')
+    loc = _fill(np.random.default_rng(7), [acc], [0, 1])
+    loc.mu, loc.Sigma = acc.mean(), acc.covariance()
+    acc.apply(_join_op(MU0, loc, []))
+    loc = _fill(np.random.default_rng(8), [acc], [1, 5])
+    loc.mu, loc.Sigma = acc.mean(), acc.covariance()
+    op = _join_op(acc.global_pose()[0], loc, [0, 1])
+    assert op.pairs == ((1, 0),)
+    req = msg_to_request(request_to_msg(Request(seq=1, epoch=3, op=op)))
+    assert isinstance(req.op, Join) and req.op.pairs == op.pairs
+    np.testing.assert_array_equal(req.op.Jf, op.Jf)
+    reply = msg_to_reply(reply_to_msg(acc.handle(req)))
+    assert reply.ok and reply.n_features == 0
+    np.testing.assert_allclose(reply.mu_v, acc.global_pose()[0])
+    np.testing.assert_allclose(reply.Sigma_vv, acc.global_pose()[1])
+    assert acc.global_ids[:3].tolist() == [0, 1, 5]
+    empty = Join(np.zeros(3), np.eye(3), np.eye(3), np.zeros((0, 2)), np.zeros((0, 2, 3)),
+                 np.eye(2))
+    assert msg_to_request(request_to_msg(Request(seq=2, epoch=3, op=empty))).op.n_local == 0

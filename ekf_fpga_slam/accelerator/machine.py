@@ -918,6 +918,8 @@ class Accelerator:
                result: OpResult | None = None) -> Reply:
         read: tuple[int, ...] = request.read if result is not None else ()
         mu_v, Svv, mu_f, vf, ff, readback = self.read_back(read, request.marginals)
+        if result is not None and result.kind == 'join':
+            mu_v, Svv = self.global_pose()      # the new base x_b (the local pose is 0)
         report = readback
         if result is not None:          # the reply's read-back is part of the op's work
             report = with_readback(result.report, readback, self.config.clock_hz)
