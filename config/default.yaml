@@ -55,7 +55,10 @@
     path_max_length: 10000        # poses kept in slam/path (0: all)
     max_pending_inputs: 1000      # queued inputs at most; when full the oldest is dropped (counted)
     path_period_s: 0.5
-    input_reliability: reliable   # reliable | best_effort
+    input_reliability: best_effort  # best_effort (any publisher connects) | reliable
+    odom_source: message          # map -> odom against the Odometry pose | twist (integrated)
+    publish_tf: true              # broadcast map -> odom on /tf (when tf2_ros is importable)
+    transform_publish_period: 0.05  # re-broadcast map -> odom this often [s]; 0: only on estimates
     input_depth: 1000
     input_merge_timeout_s: 0.1
     reset_on_time_jump: false     # true: a stamp jump back (bag loop) resets the filter

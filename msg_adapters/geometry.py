@@ -259,37 +259,72 @@ def transform_stamped(stamp_ns: int, parent: str, child: str,
     return msg
 
 
-class OdomFrame:
-    """The ``odom`` frame: the robot base pose dead-reckoned from the odometry inputs.
+#: Where the base pose in ``odom`` comes from (``odom_source``): the Odometry messages'
+#: ``pose`` (what the robot's driver publishes, and its odom → base transform), or the
+#: integral of their ``twist`` (for drivers that leave ``pose`` empty).
+ODOM_SOURCES = ('message', 'twist')
 
-    Odometry samples are queued as they arrive (:meth:`add`); :meth:`pose_at` integrates
-    the queued samples up to a stamp (each (v, ω) held from its stamp to the next), so the
-    map → odom transform can be computed for the stamp of each estimate, in order.
+
+def odometry_pose(msg: Odometry) -> Array:
+    """Read the base pose of an ``odom`` message (``pose.pose``, in ``header.frame_id``).
+
+    :param msg: the odometry message
+    :return: (x, y, yaw)
+    :raises NonFiniteError: if the position is not finite
+    :raises FieldError: if the orientation is not a valid quaternion
+    """
+    p = msg.pose.pose
+    x, y = float(p.position.x), float(p.position.y)
+    if not (math.isfinite(x) and math.isfinite(y)):
+        raise NonFiniteError(f'odom pose.pose.position must be finite, not ({x!r}, {y!r})')
+    return np.array([x, y, quaternion_to_yaw(p.orientation)])
+
+
+class OdomFrame:
+    """The ``odom`` frame: the robot base pose in ``odom`` at any stamp, from the odom inputs.
+
+    Samples are queued as they arrive (:meth:`add`) and consumed in stamp order by
+    :meth:`pose_at`. At a sample's stamp the pose is the sample's: the message's ``pose``
+    (``source='message'``, the driver's odom → base) or the twists integrated so far
+    (``source='twist'``, each (v, ω) held from its stamp to the next). Between samples the pose
+    is the last sample's advanced by its twist held: the motion model's own assumption, so
+    map → odom computed with it composes with odom → base to exactly the estimate.
     """
 
-    def __init__(self) -> None:
-        """Start at the origin of ``odom``, before any sample."""
-        self._pending: list[tuple[int, float, float]] = []
+    def __init__(self, source: str = 'message') -> None:
+        """Start before any sample, at the origin of ``odom``.
+
+        :param source: one of :data:`ODOM_SOURCES`
+        :raises RangeError: if ``source`` is not one of them
+        """
+        if source not in ODOM_SOURCES:
+            raise RangeError(f'odom_source must be one of {ODOM_SOURCES}, not {source!r}')
+        self._source = source
+        self._pending: list[tuple[int, float, float, Array | None]] = []
         self._next = 0
         self._pose = np.zeros(3)
         self._t: int | None = None
         self._u = (0.0, 0.0)
 
-    def add(self, stamp_ns: int, v: float, omega: float) -> None:
+    def add(self, stamp_ns: int, v: float, omega: float, pose: Array | None = None) -> None:
         """Queue an odometry sample.
 
         :param stamp_ns: its stamp [ns]
         :param v: linear velocity [m/s]
         :param omega: angular velocity [rad/s]
+        :param pose: the message's base pose in ``odom`` (used with ``source='message'``)
+        :raises RangeError: if ``source='message'`` and ``pose`` is None
         """
-        self._pending.append((int(stamp_ns), float(v), float(omega)))
+        if self._source == 'message' and pose is None:
+            raise RangeError("odom_source 'message' needs each sample's pose, not None")
+        self._pending.append((int(stamp_ns), float(v), float(omega),
+                              None if pose is None else np.asarray(pose, dtype=np.float64)))
 
-    def _advance(self, stamp_ns: int) -> None:
-        if self._t is not None and stamp_ns > self._t:
-            v, w = self._u
-            self._pose = dead_reckon(self._pose, v, w, (stamp_ns - self._t) * 1e-9)
-        if self._t is None or stamp_ns > self._t:
-            self._t = stamp_ns
+    def _held(self, stamp_ns: int) -> Array:
+        if self._t is None or stamp_ns <= self._t:
+            return self._pose.copy()
+        v, w = self._u
+        return dead_reckon(self._pose, v, w, (stamp_ns - self._t) * 1e-9)
 
     def pose_at(self, stamp_ns: int) -> Array:
         """Return the base pose in ``odom`` at ``stamp_ns`` (stamps must not go back).
@@ -298,12 +333,30 @@ class OdomFrame:
         :return: (x, y, yaw) in ``odom``
         """
         while self._next < len(self._pending) and self._pending[self._next][0] <= stamp_ns:
-            t, v, w = self._pending[self._next]
-            self._advance(t)
+            t, v, w, pose = self._pending[self._next]
+            self._pose = pose.copy() if self._source == 'message' and pose is not None \
+                else self._held(t)
+            self._t = t if self._t is None else max(self._t, t)
             self._u = (v, w)
             self._next += 1
         if self._next > 1024:
             del self._pending[:self._next]
             self._next = 0
-        self._advance(stamp_ns)
-        return self._pose.copy()
+        return self._held(stamp_ns)
+
+
+def odom_poses(stamps: Sequence[int] | npt.NDArray[np.int64], v: Sequence[float] | Array,
+               omega: Sequence[float] | Array) -> Array:
+    """Dead-reckon the odom poses of a twist series (what a driver puts in ``Odometry.pose``).
+
+    :param stamps: sample stamps [ns], non-decreasing
+    :param v: linear velocities [m/s]
+    :param omega: angular velocities [rad/s]
+    :return: (N, 3) poses in ``odom``, starting at the origin
+    """
+    frame = OdomFrame('twist')
+    out = np.zeros((len(stamps), 3))
+    for k, (s, vk, wk) in enumerate(zip(stamps, v, omega, strict=True)):
+        frame.add(int(s), float(vk), float(wk))
+        out[k] = frame.pose_at(int(s))
+    return out

@@ -26,7 +26,7 @@ from ekf_fpga_slam.protocol import (
     Update,
 )
 from msg_adapters import clouds, diagnostics, geometry, markers, offload
-from msg_adapters.errors import FieldError, UnknownOperationError
+from msg_adapters.errors import FieldError, NonFiniteError, RangeError, UnknownOperationError
 from msg_adapters.stamps import ns_to_stamp, stamp_to_ns
 
 finite = st.floats(min_value=-1e12, max_value=1e12, allow_nan=False, allow_infinity=False,
@@ -440,13 +440,43 @@ def test_diagnostics_status_values() -> None:
 
 
 def test_odom_frame_dead_reckons_held_velocities() -> None:
-    f = geometry.OdomFrame()
+    f = geometry.OdomFrame('twist')
     f.add(1_000_000_000, 1.0, 0.0)
     f.add(3_000_000_000, 0.0, 0.5)
     np.testing.assert_allclose(f.pose_at(0), [0, 0, 0])
     np.testing.assert_allclose(f.pose_at(2_000_000_000), [1.0, 0, 0])
     np.testing.assert_allclose(f.pose_at(3_000_000_000), [2.0, 0, 0])
     np.testing.assert_allclose(f.pose_at(4_000_000_000), [2.0, 0, 0.5])
+
+
+def test_odom_frame_takes_the_message_pose_and_holds_its_twist_between() -> None:
+    """At a sample the driver's pose (not the twist's integral); between, its twist held."""
+    f = geometry.OdomFrame('message')
+    f.add(1_000_000_000, 1.0, 0.0, np.array([5.0, 1.0, math.pi / 2]))
+    f.add(3_000_000_000, 0.0, 0.0, np.array([5.0, 9.0, 0.0]))
+    np.testing.assert_allclose(f.pose_at(0), [0, 0, 0])
+    np.testing.assert_allclose(f.pose_at(1_000_000_000), [5.0, 1.0, math.pi / 2])
+    np.testing.assert_allclose(f.pose_at(2_000_000_000), [5.0, 2.0, math.pi / 2], atol=1e-12)
+    np.testing.assert_allclose(f.pose_at(3_000_000_000), [5.0, 9.0, 0.0])
+
+
+def test_odom_frame_errors() -> None:
+    with pytest.raises(RangeError, match=r"odom_source must be one of \('message', 'twist'\), "
+                       r"not 'gps'"):
+        geometry.OdomFrame('gps')
+    with pytest.raises(RangeError, match=r"odom_source 'message' needs each sample's pose"):
+        geometry.OdomFrame('message').add(0, 0.0, 0.0)
+
+
+def test_odometry_pose_reads_the_message_and_odom_poses_integrate() -> None:
+    stamps, v, w = [0, 1_000_000_000, 2_000_000_000], [1.0, 1.0, 0.0], [0.0, 0.5, 0.0]
+    poses = geometry.odom_poses(stamps, v, w)
+    np.testing.assert_allclose(poses[:2], [[0, 0, 0], [1.0, 0, 0]])
+    msg = geometry.odometry_msg(stamps[2], 0.0, 0.0, pose=poses[2])
+    np.testing.assert_allclose(geometry.odometry_pose(msg), poses[2], atol=1e-12)
+    msg.pose.pose.position.x = math.nan
+    with pytest.raises(NonFiniteError, match=r'odom pose.pose.position must be finite'):
+        geometry.odometry_pose(msg)
 
 
 @given(st.floats(-math.pi, math.pi), st.floats(1e-3, 1e3), st.floats(-0.2, 0.2))

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -105,6 +106,7 @@ def test_two_processes_match_pure_cores(ros_domain: int, tmp_path: Path) -> None
         rclpy.try_shutdown(context=context)
         logs = [_stop(p) for p in procs]
     assert all(p.returncode == 0 for p in procs), logs
+    assert not any('Traceback' in log or 'KeyboardInterrupt' in log for log in logs), logs
     assert 'TF: off (tf2_ros not importable)' in logs[1]
 
 
@@ -115,3 +117,25 @@ def test_out_of_range_parameter_refused_at_start(ros_domain: int, tmp_path: Path
     assert proc.returncode == 1
     assert 'softcore_node: parameter refused' in out
     assert 'range_std' in out and 'out of range' in out and '-0.5' in out
+
+
+@pytest.mark.parametrize('module', ['ekf_fpga_slam.nodes.softcore_node',
+                                    'ekf_fpga_slam.nodes.accelerator_node'])
+def test_ctrl_c_under_launch_exits_quietly(ros_domain: int, tmp_path: Path, module: str) -> None:
+    """Ctrl-C under ros2 launch: SIGINT from the terminal's process group, then launch's own
+    a moment later; the node tears down, exits 0, no traceback (the second SIGINT used to
+    interrupt destroy_node with a KeyboardInterrupt traceback)."""
+    params = _params_file(tmp_path, {**PARAMS, 'checkpoint_dir': str(tmp_path / 'ck')})
+    proc = _start(module, params)
+    assert proc.stdout is not None
+    for line in proc.stdout:   # up and active
+        if 'configured' in line:
+            break
+    time.sleep(1.0)
+    proc.send_signal(signal.SIGINT)
+    time.sleep(0.02)
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+    out = _stop(proc)
+    assert proc.returncode == 0, out
+    assert 'Traceback' not in out and 'KeyboardInterrupt' not in out, out

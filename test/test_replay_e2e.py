@@ -6,11 +6,14 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from mcap.reader import make_reader
 
 from ekf_fpga_slam.bags.bagio import bag_topics, read_bag
 from ekf_fpga_slam.cli import main as cli
+from ekf_fpga_slam.models import se2_compose, wrap_angle
+from msg_adapters.geometry import OdomFrame, quaternion_to_yaw
 
 pytestmark = pytest.mark.ros
 
@@ -52,7 +55,8 @@ def test_lossless_replay_processes_every_input_once_and_records_mcap(
     stamps = [m.msg.header.stamp.sec * 10**9 + m.msg.header.stamp.nanosec
               for m in read_bag(out, ['slam/pose'])]
     assert stamps == sorted(stamps)
-    assert len(stamps) >= n_in - 1
+    assert len(stamps) == n_in   # exactly one estimate per input
+    _check_tf_contract(small_bag, out)
     # the soft-core's own count on /diagnostics agrees
     processed = None
     for m in read_bag(out, ['/diagnostics']):
@@ -68,6 +72,40 @@ def test_lossless_replay_processes_every_input_once_and_records_mcap(
     assert data['map']['landmarks_estimated'] == data['map']['landmarks_matched']
     assert sorted(p.name for p in report.glob('*.png')) == ['accelerator.png', 'errors.png',
                                                               'map.png']
+
+
+def _stamp(header: object) -> int:
+    return int(header.stamp.sec) * 10**9 + int(header.stamp.nanosec)  # type: ignore[attr-defined]
+
+
+def _check_tf_contract(inputs: Path, run: Path) -> None:
+    """map -> base composed from the published map -> odom and the input odom pose is
+    slam/pose (to 1e-6 m) at every estimate's stamp.
+
+    The odom pose at a stamp is the last odometry message's pose at or before it, advanced by
+    that message's twist held (the contract docs/interface.md states). Seen to fail with the
+    old dead-reckoned odom frame against a driver pose that differs from the twist's integral.
+    """
+    odom = [(_stamp(m.msg.header), m.msg) for m in read_bag(inputs, ['odom'])]
+    frame = OdomFrame('message')
+    for s, msg in odom:
+        frame.add(s, msg.twist.twist.linear.x, msg.twist.twist.angular.z,
+                  np.array([msg.pose.pose.position.x, msg.pose.pose.position.y,
+                            quaternion_to_yaw(msg.pose.pose.orientation)]))
+    tfs = [m.msg for m in read_bag(run, ['slam/map_to_odom'])]   # one per slam/pose, in order
+    poses = [(_stamp(m.msg.header), m.msg) for m in read_bag(run, ['slam/pose'])]
+    assert len(tfs) == len(poses)
+    worst = 0.0
+    for (s, pose), tf in zip(poses, tfs, strict=True):
+        assert _stamp(tf.header) == s
+        t = tf.transform
+        m_o = np.array([t.translation.x, t.translation.y, quaternion_to_yaw(t.rotation)])
+        composed = se2_compose(m_o, frame.pose_at(s))
+        p = pose.pose.pose
+        worst = max(worst, float(np.hypot(composed[0] - p.position.x,
+                                          composed[1] - p.position.y)))
+        assert abs(wrap_angle(float(composed[2]) - quaternion_to_yaw(p.orientation))) < 1e-6
+    assert worst < 1e-6, f'map -> odom composed with odom -> base is {worst} m off slam/pose'
 
 
 def test_real_time_replay_of_a_bare_mcap_file(small_bag: Path, tmp_path: Path, ros_domain: int):

@@ -234,15 +234,15 @@ class AcceleratorNode(ManagedNode):
                 f'no valid checkpoint in {ckpt.directory}: starting from the initial pose')
         self.server = OffloadServer(accel, shared.rate_hz)
         self._pubs = {
-            'reply': self.create_lifecycle_publisher(Float64MultiArray, 'accelerator/reply',
-                                                     OFFLOAD_QOS),
-            'map': self.create_lifecycle_publisher(PointCloud2, 'slam/landmarks', MAP_QOS),
-            'markers': self.create_lifecycle_publisher(MarkerArray, 'slam/landmark_markers',
-                                                       MAP_QOS),
-            'diag': self.create_lifecycle_publisher(DiagnosticArray, '/diagnostics',
-                                                    DIAG_QOS),
-            'timing': self.create_lifecycle_publisher(DiagnosticArray, TIMING_TOPIC,
-                                                      DIAG_QOS),
+            'reply': self.publisher(Float64MultiArray, 'accelerator/reply',
+                                    OFFLOAD_QOS),
+            'map': self.publisher(PointCloud2, 'slam/landmarks', MAP_QOS),
+            'markers': self.publisher(MarkerArray, 'slam/landmark_markers',
+                                      MAP_QOS),
+            'diag': self.publisher(DiagnosticArray, '/diagnostics',
+                                   DIAG_QOS),
+            'timing': self.publisher(DiagnosticArray, TIMING_TOPIC,
+                                     DIAG_QOS),
         }
         self._recent = RecentCounts(cfg.diagnostics_window_s)
         self.get_logger().info(
@@ -273,8 +273,8 @@ class AcceleratorNode(ManagedNode):
         :return: SUCCESS
         """
         assert self.config is not None
-        self._sub = self.create_subscription(Float64MultiArray, 'accelerator/request',
-                                             self._on_request, OFFLOAD_QOS)
+        self._sub = self.subscribe(Float64MultiArray, 'accelerator/request',
+                                   self._on_request, OFFLOAD_QOS)
         self._timers = [
             self.create_timer(_IDLE_S, self._on_idle_timer),
             self.create_timer(self.config.diagnostics_period_s, self._publish_health),
@@ -559,7 +559,7 @@ class AcceleratorNode(ManagedNode):
             return
         accel = server.accelerator
         ids, xy, cov = accel.landmarks()
-        stamp = self._now_ns()
+        stamp = server.state_stamp_ns or self._now_ns()   # data time: the state's input stamp
         self._pubs['map'].publish(map_to_cloud(stamp, cfg.shared.map_frame, ids, xy, cov))
         self._last_map = now
         server.dirty = False

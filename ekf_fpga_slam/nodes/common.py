@@ -1,14 +1,17 @@
 """Helpers shared by the two lifecycle nodes: the lifecycle teardown, autostart, ``main``."""
 from __future__ import annotations
 
+import signal
 import sys
 from collections.abc import Callable, Sequence
 from typing import Any
 
 import rclpy
+from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
+from rclpy.qos import QoSProfile, qos_policy_name_from_kind
 
 from ekf_fpga_slam.errors import ConfigError
 
@@ -23,6 +26,50 @@ class ManagedNode(LifecycleNode):
 
     _pubs: dict[str, Any]
     is_active: bool
+    #: endpoints matched with incompatible QoS so far (rclpy's total_count_change summed)
+    incompatible_qos = 0
+    _qos_logged: set[tuple[str, str]] | None = None
+
+    def _on_incompatible_qos(self, topic: str, side: str, event: Any) -> None:
+        """Count an incompatible-QoS event; log it once per topic and policy."""
+        self.incompatible_qos += int(getattr(event, 'total_count_change', 1))
+        policy = str(qos_policy_name_from_kind(event.last_policy_kind))
+        logged = self._qos_logged if self._qos_logged is not None else set()
+        self._qos_logged = logged
+        if (topic, policy) in logged:
+            return
+        logged.add((topic, policy))
+        other = 'publisher' if side == 'subscription' else 'subscription'
+        self.get_logger().warn(
+            f'a {other} on {topic!r} has QoS incompatible with this {side} ({policy}): no '
+            f'messages flow between them (logged once per topic and policy)')
+
+    def subscribe(self, msg_type: Any, topic: str, callback: Callable[[Any], None],
+                  qos: QoSProfile) -> Any:
+        """Create a subscription whose incompatible-QoS events are logged once and counted.
+
+        :param msg_type: message class
+        :param topic: topic name
+        :param callback: message callback
+        :param qos: its QoS profile
+        :return: the subscription
+        """
+        events = SubscriptionEventCallbacks(
+            incompatible_qos=lambda e: self._on_incompatible_qos(topic, 'subscription', e))
+        return self.create_subscription(msg_type, topic, callback, qos,
+                                        event_callbacks=events)
+
+    def publisher(self, msg_type: Any, topic: str, qos: QoSProfile) -> Any:
+        """Create a lifecycle publisher whose incompatible-QoS events are logged once and counted.
+
+        :param msg_type: message class
+        :param topic: topic name
+        :param qos: its QoS profile
+        :return: the publisher
+        """
+        events = PublisherEventCallbacks(
+            incompatible_qos=lambda e: self._on_incompatible_qos(topic, 'publisher', e))
+        return self.create_lifecycle_publisher(msg_type, topic, qos, event_callbacks=events)
 
     def _stop(self) -> None:
         """Remove what activation created."""
@@ -114,6 +161,9 @@ def run_node(factory: Callable[[], Any], name: str, argv: Sequence[str] | None) 
         print(f'{name}: parameter refused: {exc}', file=sys.stderr)
         status = 1
     finally:
+        # Under ros2 launch, Ctrl-C reaches a node twice (the terminal's process group, then
+        # launch's own SIGINT): the second must not interrupt the teardown with a traceback.
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()

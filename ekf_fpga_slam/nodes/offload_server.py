@@ -159,6 +159,9 @@ class OffloadServer:
         self.dirty = True
         self._paused = False
         self._held: deque[object] = deque(maxlen=max_held)
+        #: the input stamp of the last applied request (0 before any): the data time of the
+        #: state, which the map and markers carry
+        self.state_stamp_ns = 0
 
     # -- requests ------------------------------------------------------------------------
     def _state_reply(self, seq: int, epoch: int, status: Status, error: str) -> Reply:
@@ -243,6 +246,8 @@ class OffloadServer:
             self.stats.applied += 1
             self._last_ok = reply
             self.dirty = True
+            if request.stamp_ns > 0:
+                self.state_stamp_ns = request.stamp_ns
             self._account(request, reply, host_s)
         elif status == Status.DUPLICATE:
             self.stats.duplicates += 1

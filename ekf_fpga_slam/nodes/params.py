@@ -183,9 +183,22 @@ SPECS: tuple[ParamSpec, ...] = (
               'inputs unacknowledged (back-pressure)', 1, 10_000_000, nodes=frozenset({_S})),
     ParamSpec('path_period_s', 0.5, 'least time between slam/path messages [s]; the last '
               'path is always published when idle', 0.0, 3600.0, nodes=frozenset({_S})),
-    ParamSpec('input_reliability', 'reliable', "QoS of odom and landmarks: 'reliable' "
-              "(lossless replay) or 'best_effort' (sensor drivers)",
-              choices=('reliable', 'best_effort'), read_only=True, nodes=frozenset({_S})),
+    ParamSpec('input_reliability', 'best_effort', "QoS of odom and landmarks: 'best_effort' "
+              "(connects to best-effort sensor drivers and to reliable publishers alike) or "
+              "'reliable' (lossless; replay uses it; a best-effort publisher then never "
+              "connects)", choices=('reliable', 'best_effort'), read_only=True,
+              nodes=frozenset({_S})),
+    # the odom / TF contract
+    ParamSpec('odom_source', 'message', "where the base pose in odom_frame comes from for "
+              "map -> odom: 'message' (the Odometry messages' pose, the driver's odom -> "
+              "base) or 'twist' (their twist integrated, for drivers that leave pose empty)",
+              choices=('message', 'twist'), read_only=True, nodes=frozenset({_S})),
+    ParamSpec('publish_tf', True, 'broadcast map -> odom on /tf (when tf2_ros is '
+              'importable); slam/map_to_odom carries it either way', read_only=True,
+              nodes=frozenset({_S})),
+    ParamSpec('transform_publish_period', 0.05, 're-broadcast the latest map -> odom on '
+              '/tf this often [s], stamped now, so it does not go stale while the robot '
+              'stands still; 0 = only on new estimates', 0.0, 10.0, nodes=frozenset({_S})),
     ParamSpec('input_merge_timeout_s', 0.1, 'odom and landmarks are merged by stamp; a '
               'message waits at most this long [s] for the other topic to catch up',
               0.001, 60.0, nodes=frozenset({_S})),
@@ -410,6 +423,10 @@ class SoftcoreNodeParams:
     :ivar max_point_range: refuse a landmarks cloud with a point farther than this [m]
     :ivar max_speed: refuse odometry with |v| above this [m/s]
     :ivar max_yaw_rate: refuse odometry with |ω| above this [rad/s]
+    :ivar input_reliability: QoS reliability of the odom and landmarks subscriptions
+    :ivar odom_source: the base pose in odom from the messages' pose or their twist
+    :ivar publish_tf: broadcast map -> odom on /tf
+    :ivar transform_publish_period: re-broadcast period of map -> odom [s] (0 never)
     """
 
     shared: SharedParams = SharedParams()
@@ -419,7 +436,10 @@ class SoftcoreNodeParams:
     path_period_s: float = 0.5
     diagnostics_period_s: float = 1.0
     diagnostics_window_s: float = 10.0
-    input_reliability: str = 'reliable'
+    input_reliability: str = 'best_effort'
+    odom_source: str = 'message'
+    publish_tf: bool = True
+    transform_publish_period: float = 0.05
     input_depth: int = 1000
     input_merge_timeout_s: float = 0.1
     reset_on_time_jump: bool = False

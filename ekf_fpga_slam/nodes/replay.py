@@ -52,6 +52,7 @@ PROCESSED_TOPIC = 'softcore/processed'
 RECORDED: dict[str, str] = {
     'slam/pose': 'geometry_msgs/msg/PoseWithCovarianceStamped',
     'slam/path': 'nav_msgs/msg/Path',
+    'slam/map_to_odom': 'geometry_msgs/msg/TransformStamped',
     'slam/landmarks': 'sensor_msgs/msg/PointCloud2',
     '/diagnostics': 'diagnostic_msgs/msg/DiagnosticArray',
     'accelerator/timing': 'diagnostic_msgs/msg/DiagnosticArray',
@@ -125,6 +126,8 @@ def _node_argv(module: str, cfg: ReplayConfig, params: Path | None, name: str) -
     if params is not None:
         argv += ['--params-file', str(params)]
     argv += ['-p', f'use_sim_time:={"true" if cfg.rate is not None else "false"}']
+    if name == 'softcore_node':   # the lossless path: every message delivered
+        argv += ['-p', 'input_reliability:=reliable']
     if cfg.backend is not None and name == 'accelerator_node':
         argv += ['-p', f'backend:={cfg.backend}']
     if name == 'accelerator_node' and (

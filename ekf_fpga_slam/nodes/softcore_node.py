@@ -6,11 +6,18 @@ oldest queued one is dropped and counted in ``total_dropped_inputs``; a malforme
 out-of-order input is counted and skipped), its requests go out one at a time on
 ``accelerator/request`` and the replies come back on ``accelerator/reply``; an unanswered
 request is sent again after ``request_timeout_s`` (the accelerator answers a resend as a
-duplicate and never applies it twice). Publishes ``slam/pose`` after every applied
-prediction and update, ``slam/path`` (throttled), the progress counter
+duplicate and never applies it twice). Publishes one ``slam/pose`` per input (at the input's
+stamp, after the frame's updates), ``slam/path`` (throttled), the progress counter
 ``softcore/processed`` (inputs fully processed, for a player's flow control), the
-map → odom transform (tf2 when importable, and always on ``slam/map_to_odom``) and its
-health on ``/diagnostics``.
+map → odom transform and its health on ``/diagnostics``.
+
+map → odom follows slam_toolbox's contract: map → odom = (map → base at the estimate's
+stamp) ∘ (odom → base at the same stamp)⁻¹, with odom → base from the Odometry messages'
+``pose`` (``odom_source: message``; between two messages, the last one's pose advanced by
+its twist, the motion model's own assumption) or from their twist integrated
+(``odom_source: twist``). It goes out on ``slam/map_to_odom`` once per estimate and, with
+``publish_tf`` and tf2_ros importable, on /tf, re-broadcast every
+``transform_publish_period`` so it never goes stale.
 """
 from __future__ import annotations
 
@@ -20,7 +27,7 @@ import time
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import asdict
-from typing import Any
+from typing import Any, NamedTuple
 
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseWithCovarianceStamped, TransformStamped
@@ -31,6 +38,7 @@ from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Float64MultiArray, UInt64
 
 from ekf_fpga_slam.errors import DesyncError, EkfSlamError, StampOrderError
+from ekf_fpga_slam.models import Array
 from ekf_fpga_slam.nodes import params
 from ekf_fpga_slam.nodes.accelerator_node import DIAG_QOS, OFFLOAD_QOS
 from ekf_fpga_slam.nodes.common import ManagedNode, autostart, run_node
@@ -52,10 +60,12 @@ from msg_adapters.geometry import (
     append_path,
     map_to_odom,
     odometry_input,
+    odometry_pose,
     pose_with_covariance,
     transform_stamped,
 )
 from msg_adapters.offload import msg_to_reply, request_to_msg
+from msg_adapters.stamps import ns_to_stamp, stamp_to_ns
 
 NAME = 'softcore_node'
 
@@ -67,6 +77,19 @@ PROGRESS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
 POSE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
                       reliability=ReliabilityPolicy.RELIABLE)
 _TICK_S = 0.05
+
+
+class OdomSample(NamedTuple):
+    """One odometry input as queued for the stamp merge.
+
+    :ivar v: linear velocity [m/s]
+    :ivar omega: angular velocity [rad/s]
+    :ivar pose: the message's base pose in odom (None with ``odom_source: twist``)
+    """
+
+    v: float
+    omega: float
+    pose: Array | None
 #: re-synchronisations in a row (no input processed in between) before the node goes to ERROR
 MAX_RESYNCS = 3
 
@@ -134,11 +157,18 @@ class SoftcoreNode(ManagedNode):
         self._last_processed = -1
         self._last_path = 0.0
         self._path_dirty = False
-        self._odom = OdomFrame()
+        self._odom = self._odom_frame()
+        self._latest_tf: TransformStamped | None = None
+        self._tf_pending: TransformStamped | None = None
+        self._tf_sent_at = 0.0
+        self._child_frame_warned = False
         self._path = Path()
         timeout = self.config.input_merge_timeout_s if self.config else 0.1
-        self._merger: StampMerger[tuple[int, tuple[float, float] | Detections]] = StampMerger(
+        self._merger: StampMerger[tuple[int, OdomSample | Detections]] = StampMerger(
             ('odom', 'landmarks'), timeout)
+
+    def _odom_frame(self) -> OdomFrame:
+        return OdomFrame(self.config.odom_source if self.config else 'message')
 
     # -- lifecycle -----------------------------------------------------------------------
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -157,21 +187,23 @@ class SoftcoreNode(ManagedNode):
         self._reset_counters()
         self._path.header.frame_id = cfg.shared.map_frame
         self._pubs = {
-            'request': self.create_lifecycle_publisher(Float64MultiArray, 'accelerator/request',
-                                                       OFFLOAD_QOS),
-            'pose': self.create_lifecycle_publisher(PoseWithCovarianceStamped, 'slam/pose',
-                                                    POSE_QOS),
-            'path': self.create_lifecycle_publisher(Path, 'slam/path', PROGRESS_QOS),
-            'processed': self.create_lifecycle_publisher(UInt64, 'softcore/processed',
-                                                         PROGRESS_QOS),
-            'map_to_odom': self.create_lifecycle_publisher(TransformStamped,
-                                                           'slam/map_to_odom', POSE_QOS),
-            'diag': self.create_lifecycle_publisher(DiagnosticArray, '/diagnostics', DIAG_QOS),
+            'request': self.publisher(Float64MultiArray, 'accelerator/request',
+                                      OFFLOAD_QOS),
+            'pose': self.publisher(PoseWithCovarianceStamped, 'slam/pose',
+                                   POSE_QOS),
+            'path': self.publisher(Path, 'slam/path', PROGRESS_QOS),
+            'processed': self.publisher(UInt64, 'softcore/processed',
+                                        PROGRESS_QOS),
+            'map_to_odom': self.publisher(TransformStamped,
+                                          'slam/map_to_odom', POSE_QOS),
+            'diag': self.publisher(DiagnosticArray, '/diagnostics', DIAG_QOS),
         }
-        broadcaster = tf_broadcaster_class()
+        broadcaster = tf_broadcaster_class() if cfg.publish_tf else None
         self._tf = broadcaster(self) if broadcaster is not None else None
         self.get_logger().info(
             'TF: ' + ('on (tf2_ros): broadcasting map -> odom' if self._tf is not None else
+                      'off (publish_tf false): map -> odom only on slam/map_to_odom'
+                      if not cfg.publish_tf else
                       'off (tf2_ros not importable): map -> odom only on slam/map_to_odom'))
         self.get_logger().info(f'configured: epoch {core.epoch}, start={cfg.start}, '
                                f'R = diag({cfg.shared.range_std}^2, {cfg.shared.bearing_std}^2)')
@@ -190,15 +222,18 @@ class SoftcoreNode(ManagedNode):
         inputs = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=cfg.input_depth,
                             reliability=reliability)
         self._subs = [
-            self.create_subscription(Odometry, 'odom', self._on_odom, inputs),
-            self.create_subscription(PointCloud2, 'landmarks', self._on_landmarks, inputs),
-            self.create_subscription(Float64MultiArray, 'accelerator/reply', self._on_reply,
-                                     OFFLOAD_QOS),
+            self.subscribe(Odometry, 'odom', self._on_odom, inputs),
+            self.subscribe(PointCloud2, 'landmarks', self._on_landmarks, inputs),
+            self.subscribe(Float64MultiArray, 'accelerator/reply', self._on_reply,
+                           OFFLOAD_QOS),
         ]
         self._timers = [
             self.create_timer(_TICK_S, self._on_tick),
             self.create_timer(cfg.diagnostics_period_s, self._publish_health),
         ]
+        if self._tf is not None and cfg.transform_publish_period > 0:
+            self._timers.append(self.create_timer(cfg.transform_publish_period,
+                                                  self._republish_tf))
         super().on_activate(state)
         self.is_active = True
         self._publish_progress(force=True)
@@ -239,12 +274,15 @@ class SoftcoreNode(ManagedNode):
             return
         try:
             stamp, v, w = odometry_input(msg, cfg.max_speed, cfg.max_yaw_rate)
+            pose = odometry_pose(msg) if cfg.odom_source == 'message' else None
             timeline, duplicate = self._stamp_order.admit('odom', stamp)
         except Exception as exc:  # typed (AdapterError, EkfSlamError) or, last resort, any
             self._reject_input('odom', exc)
             return
         self.duplicate_stamps += duplicate
-        self._merger.push('odom', stamp, (timeline, (v, w)), time.monotonic(), timeline)
+        self._check_child_frame(msg.child_frame_id, cfg.shared.base_frame)
+        self._merger.push('odom', stamp, (timeline, OdomSample(v, w, pose)), time.monotonic(),
+                          timeline)
         self._feed()
 
     def _on_landmarks(self, msg: PointCloud2) -> None:
@@ -267,7 +305,7 @@ class SoftcoreNode(ManagedNode):
         assert core is not None
         core.restart()
         self._timeline = timeline
-        self._odom_next.append(OdomFrame())
+        self._odom_next.append(self._odom_frame())
         self.time_jump_resets += 1
         self.get_logger().warn(f'{stream} stamp jumped back to {stamp} ns (reset_on_time_jump):'
                                f' restarting the filter from the initial pose, timeline '
@@ -335,7 +373,7 @@ class SoftcoreNode(ManagedNode):
                 if isinstance(item, Detections):
                     core.on_frame(stamp, item.xyz, item.ids)
                 else:
-                    core.on_odom(stamp, item[0], item[1])
+                    core.on_odom(stamp, item.v, item.omega)
             except Exception as exc:  # typed (EkfSlamError) or, last resort, any
                 self._reject_input(stream, exc)
                 continue
@@ -343,7 +381,7 @@ class SoftcoreNode(ManagedNode):
             self._last_input_at = time.monotonic()
             if not isinstance(item, Detections):
                 (self._odom_next[-1] if self._odom_next else self._odom).add(
-                    stamp, item[0], item[1])
+                    stamp, item.v, item.omega, item.pose)
         self._pump()
 
     # -- the offload round trip ----------------------------------------------------------
@@ -490,6 +528,9 @@ class SoftcoreNode(ManagedNode):
                     > core.config.max_predict_period:
                 core.flush()  # the inputs paused: let the accelerator catch up
                 self._pump()
+            if core.idle and not len(self._merger) \
+                    and time.monotonic() - self._last_input_at >= _TICK_S:
+                self._flush_tf()
         if self._path_dirty and (core.idle or time.monotonic() - self._last_path
                                  >= cfg.path_period_s):
             self._publish_path()
@@ -508,8 +549,46 @@ class SoftcoreNode(ManagedNode):
         t = transform_stamped(stamp_ns, s.map_frame, s.odom_frame,
                               map_to_odom(mu_v, self._odom.pose_at(stamp_ns)))
         self._pubs['map_to_odom'].publish(t)
+        if self._tf_pending is not None and \
+                stamp_to_ns(self._tf_pending.header.stamp) < stamp_ns:
+            self._send_tf(self._tf_pending)
+        self._tf_pending = t   # an input at the same stamp may follow: TF keeps its last
+
+    def _send_tf(self, t: TransformStamped) -> None:
+        """Broadcast one map -> odom on /tf (once per stamp: tf2 drops a repeated stamp)."""
+        self._latest_tf = t
         if self._tf is not None:
             self._tf.sendTransform(t)
+            self._tf_sent_at = time.monotonic()
+
+    def _flush_tf(self) -> None:
+        """Broadcast the held map -> odom once no input at its stamp can follow (idle)."""
+        if self._tf_pending is not None:
+            self._send_tf(self._tf_pending)
+            self._tf_pending = None
+
+    def _republish_tf(self) -> None:
+        """Re-broadcast the latest map -> odom, stamped now, once it is a period old."""
+        cfg, t = self.config, self._latest_tf
+        if cfg is None or t is None or self._tf is None or cfg.transform_publish_period <= 0 \
+                or time.monotonic() - self._tf_sent_at < cfg.transform_publish_period:
+            return
+        now = int(self.get_clock().now().nanoseconds)
+        if now <= stamp_to_ns(t.header.stamp):
+            return  # (sim time not yet past the estimate: the estimate's own is the latest)
+        again = TransformStamped()
+        again.header.frame_id, again.child_frame_id = t.header.frame_id, t.child_frame_id
+        again.header.stamp = ns_to_stamp(now)
+        again.transform = t.transform
+        self._send_tf(again)
+
+    def _check_child_frame(self, child: str, base_frame: str) -> None:
+        """Warn once when the odometry's child frame is not ``base_frame``."""
+        if child and child != base_frame and not self._child_frame_warned:
+            self._child_frame_warned = True
+            self.get_logger().warn(
+                f'odom child_frame_id must be base_frame = {base_frame!r}, not {child!r}: '
+                f'map -> odom is computed for {base_frame!r} (set base_frame)')
 
     def _publish_progress(self, force: bool = False) -> None:
         core = self.core
@@ -562,6 +641,7 @@ class SoftcoreNode(ManagedNode):
             'bad_replies': self.bad_replies,
             'protocol_errors': self.protocol_errors, 'n_features': core.n_features,
             'poses_published': self.poses_published, 'tf': self._tf is not None,
+            'incompatible_qos': self.incompatible_qos,
         }
         values.update({f'total_{k}': v for k, v in asdict(core.totals).items()})
         if core.last_stats is not None:
