@@ -412,7 +412,8 @@ def end_to_end_inprocess(landmarks: int, duration: float, backend: str = 'host',
     :return: the end_to_end record
     """
     from ekf_fpga_slam.bags.sim import SimConfig, simulate
-    from ekf_fpga_slam.softcore.core import SoftCore, SoftCoreConfig
+    from ekf_fpga_slam.softcore.config import SoftCoreConfig
+    from ekf_fpga_slam.softcore.core import SoftCore
 
     world = simulate(SimConfig(landmarks=landmarks, duration=duration, seed=seed,
                                speed=speed))

@@ -21,7 +21,8 @@ from scipy.optimize import linear_sum_assignment
 from ekf_fpga_slam.bags.bagio import LandmarkMap
 from ekf_fpga_slam.evaluation.evaluate import landmark_metrics
 from ekf_fpga_slam.models import R_DIM, S_DIM, SensorPose, motion_model
-from ekf_fpga_slam.softcore.core import SoftCore, SoftCoreConfig
+from ekf_fpga_slam.softcore.config import SoftCoreConfig
+from ekf_fpga_slam.softcore.core import SoftCore
 
 
 @dataclass

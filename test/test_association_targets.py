@@ -24,7 +24,8 @@ from ekf_fpga_slam.models import (
     se2_inverse,
 )
 from ekf_fpga_slam.softcore.assoc_bench import association_benchmark, association_seconds
-from ekf_fpga_slam.softcore.core import SoftCore, SoftCoreConfig
+from ekf_fpga_slam.softcore.config import SoftCoreConfig
+from ekf_fpga_slam.softcore.core import SoftCore
 from ekf_fpga_slam.softcore.landmarks import TentativeSet, compose_jacobians, local_motion
 
 SENSOR = SensorPose(0.2, -0.1, 0.05)

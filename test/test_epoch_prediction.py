@@ -16,7 +16,8 @@ from ekf_fpga_slam.accelerator.machine import Accelerator
 from ekf_fpga_slam.errors import ConfigError
 from ekf_fpga_slam.models import measurement_model
 from ekf_fpga_slam.protocol import Predict, Request
-from ekf_fpga_slam.softcore.core import SoftCore, SoftCoreConfig
+from ekf_fpga_slam.softcore.config import SoftCoreConfig
+from ekf_fpga_slam.softcore.core import SoftCore
 
 _MS = 1_000_000
 LANDMARKS = np.array([[3.0, 1.0], [2.0, -2.0], [-1.0, 2.5], [4.0, 3.0]])

@@ -13,7 +13,8 @@ from ekf_fpga_slam.accelerator.timing import time_schedule
 from ekf_fpga_slam.errors import ConfigError, ProtocolError
 from ekf_fpga_slam.protocol import Augment, Predict, Request
 from ekf_fpga_slam.reference import ReferenceEkf
-from ekf_fpga_slam.softcore.core import SoftCore, SoftCoreConfig
+from ekf_fpga_slam.softcore.config import SoftCoreConfig
+from ekf_fpga_slam.softcore.core import SoftCore
 
 R = np.diag([0.01, 0.0004])
 GV = np.array([[1.0, 0.0, -0.5], [0.0, 1.0, 0.8]])

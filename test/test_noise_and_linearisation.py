@@ -19,7 +19,8 @@ from ekf_fpga_slam.models import (
     measurement_model,
 )
 from ekf_fpga_slam.protocol import Operation, Predict, Reply, Request, Update
-from ekf_fpga_slam.softcore.core import SoftCore, SoftCoreConfig
+from ekf_fpga_slam.softcore.config import SoftCoreConfig
+from ekf_fpga_slam.softcore.core import SoftCore
 
 BASE = dict(range_std=0.05, bearing_std=0.01, v_std=0.05, omega_std=0.02)
 

@@ -26,7 +26,8 @@ from ekf_fpga_slam.models import (
     odometry_periods,
     process_noise,
 )
-from ekf_fpga_slam.softcore.core import SoftCore, SoftCoreConfig
+from ekf_fpga_slam.softcore.config import SoftCoreConfig
+from ekf_fpga_slam.softcore.core import SoftCore
 
 NOISE = OdometryNoise(v_std=0.1, omega_std=0.05, v_density=0.02, omega_density=0.01,
                       v_density_per_v=0.05, omega_density_per_omega=0.04)

@@ -23,7 +23,8 @@ from ekf_fpga_slam.accelerator.config import AcceleratorConfig
 from ekf_fpga_slam.accelerator.machine import Accelerator
 from ekf_fpga_slam.errors import ProtocolError
 from ekf_fpga_slam.protocol import Augment, Reply, Request, Status
-from ekf_fpga_slam.softcore.core import SoftCore, SoftCoreConfig
+from ekf_fpga_slam.softcore.config import SoftCoreConfig
+from ekf_fpga_slam.softcore.core import SoftCore
 
 WORLD = dict(n_landmarks=25, size=(14.0, 8.0), duration=12.0, max_range=5.0, fov=math.pi,
              seed=4)

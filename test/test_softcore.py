@@ -31,7 +31,8 @@ from ekf_fpga_slam.protocol import (
     Update,
 )
 from ekf_fpga_slam.reference import ReferenceEkf
-from ekf_fpga_slam.softcore.core import SoftCore, SoftCoreConfig
+from ekf_fpga_slam.softcore.config import SoftCoreConfig
+from ekf_fpga_slam.softcore.core import SoftCore
 
 NOISE = dict(range_std=0.05, bearing_std=0.01, v_std=0.05, omega_std=0.02)
 SENSOR = SensorPose(0.2, -0.1, 0.05)

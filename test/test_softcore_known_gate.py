@@ -11,7 +11,8 @@ from ekf_fpga_slam.errors import ConfigError
 from ekf_fpga_slam.evaluation.evaluate import softcore_summary
 from ekf_fpga_slam.evaluation.offline import resolve_params
 from ekf_fpga_slam.nodes.params import SoftcoreNodeParams
-from ekf_fpga_slam.softcore.core import SoftCore, SoftCoreConfig
+from ekf_fpga_slam.softcore.config import SoftCoreConfig
+from ekf_fpga_slam.softcore.core import SoftCore
 
 
 def _run(gate: float) -> tuple[SoftCore, Accelerator]:

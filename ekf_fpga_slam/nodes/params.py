@@ -35,7 +35,7 @@ if TYPE_CHECKING:
     from rclpy.parameter import Parameter
 
     from ekf_fpga_slam.accelerator.config import AcceleratorConfig
-    from ekf_fpga_slam.softcore.core import SoftCoreConfig
+    from ekf_fpga_slam.softcore.config import SoftCoreConfig
 
 Value = bool | int | float | str
 
@@ -469,7 +469,7 @@ class SoftcoreNodeParams:
         :raises ConfigError: if the soft-core refuses a combination (e.g. tentative_window
             < tentative_hits)
         """
-        from ekf_fpga_slam.softcore.core import SoftCoreConfig
+        from ekf_fpga_slam.softcore.config import SoftCoreConfig
         s = self.shared
         return SoftCoreConfig(
             range_std=s.range_std, bearing_std=s.bearing_std, v_std=s.v_std,

@@ -43,7 +43,8 @@ from ekf_fpga_slam.nodes.input_guard import (
 )
 from ekf_fpga_slam.nodes.merge import StampMerger
 from ekf_fpga_slam.protocol import Status
-from ekf_fpga_slam.softcore.core import Estimate, SoftCore
+from ekf_fpga_slam.softcore.core import SoftCore
+from ekf_fpga_slam.softcore.records import Estimate
 from msg_adapters import diagnostics as diag
 from msg_adapters.clouds import Detections, detections_from_cloud
 from msg_adapters.errors import AdapterError

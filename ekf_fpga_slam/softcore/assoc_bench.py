@@ -1,8 +1,9 @@
 """The soft-core's data-association cost per frame against the map size (issue 7).
 
 One frame's association is what the soft-core does between the accelerator's read-back and
-its first update: the candidate query on the spatial index (:meth:`SoftCore._candidates`,
-the grid of :mod:`ekf_fpga_slam.softcore.spatial`), the gather of the candidates' marginal
+its first update: the candidate query on the spatial index
+(:func:`~ekf_fpga_slam.softcore.frame.candidates`, the grid of
+:mod:`ekf_fpga_slam.softcore.spatial`), the gather of the candidates' marginal
 blocks, the vectorised γ, S and χ² gate, and nearest neighbour or JCBB
 (:func:`ekf_fpga_slam.softcore.association.associate`). The accelerator's work is not timed.
 
@@ -25,7 +26,9 @@ import numpy.typing as npt
 
 from ekf_fpga_slam.errors import ConfigError
 from ekf_fpga_slam.softcore.association import associate, predict_measurements
-from ekf_fpga_slam.softcore.core import SoftCore, SoftCoreConfig, _Frame
+from ekf_fpga_slam.softcore.config import SoftCoreConfig
+from ekf_fpga_slam.softcore.core import SoftCore
+from ekf_fpga_slam.softcore.frame import Frame, candidates
 
 Array = npt.NDArray[np.float64]
 
@@ -77,9 +80,9 @@ def association_seconds(n_landmarks: int, *, in_view: float = 30.0, frames: int 
                              & (rng.uniform(size=n_landmarks) > 0.1))
         z = pred.z[vis] + rng.normal(0.0, [cfg.range_std, cfg.bearing_std], (vis.size, 2))
         z = np.vstack([z, [rng.uniform(0.5, cfg.max_range), rng.uniform(-1.5, 1.5)]])
-        frame = _Frame(0, z, np.full(z.shape[0], -1, dtype=np.int64), z[:, 0] > 1e-6)
+        frame = Frame(0, z, np.full(z.shape[0], -1, dtype=np.int64), z[:, 0] > 1e-6)
         t0 = time.perf_counter()
-        cand = core._candidates(mu_v, Sigma_vv, frame)
+        cand = candidates(cfg, core.table, mu_v, Sigma_vv, frame)
         if cand.size:
             associate(z, mu_v, Sigma_vv, core.table.means[cand], Svf_all[cand], Sff_all[cand],
                       R, cfg.sensor, gate_confidence=cfg.gate_confidence,
