@@ -229,7 +229,7 @@ def study_row(world: str, data: Any, params: dict[str, Any], engine: str,
     run = run_reference(data, params, local_maps=closing, accelerator=cfg)
     rep = evaluate(run.estimates, data.truth, data.truth_map, by_id=True).report
     p = rep['pose']
-    joins = 0 if closing is None else (run.ekf.acc.joins if cfg is not None else None)
+    joins = run.ekf.acc.joins if isinstance(run.ekf, AcceleratorEkf) else None
     return {'world': world, 'engine': engine if closing else 'reference (global)',
             'closing': closing, 'ate_m': p['ate_rmse_m'],
             'landmark_rmse_m': rep['map']['landmark_rmse_m'] if rep.get('map') else None,
@@ -297,8 +297,8 @@ def frame_and_join_cost(n_global: int, n_local: int, fused: int, updates: int = 
         host_store.n_features = n_global
         host_store.mu[R_DIM:R_DIM + S_DIM * n_global] = pts.reshape(-1)
         host_store.Svf[:, :S_DIM * n_global] = vf
-        d = np.arange(S_DIM * n_global)
-        host_store.ff[host_store.layout.row_offset[d] + d] = 1.0
+        diag = np.arange(S_DIM * n_global)
+        host_store.ff[host_store.layout.row_offset[diag] + diag] = 1.0
         acc.global_ids[:n_global] = np.arange(n_global)
         acc.global_store.dim = mG
         for i in range(n_local):
