@@ -28,6 +28,7 @@ from ekf_fpga_slam.bags.bagio import (
 from ekf_fpga_slam.errors import BagError
 from ekf_fpga_slam.nodes.params import SoftcoreNodeParams
 from ekf_fpga_slam.softcore.core import SoftCore
+from ekf_fpga_slam.softcore.local_maps import published_map
 
 
 @dataclass(frozen=True)
@@ -124,7 +125,7 @@ def run_pipeline(source: str | Path | InputBag, params: Mapping[str, Any] | None
             poses.append(e.mu_v)
             covs.append(e.Sigma_vv)
     host_s = time.perf_counter() - t0
-    ids, xy, cov = acc.landmarks()
+    ids, xy, cov = published_map(acc)
     health = health_record(acc, stamps[-1] if stamps else 0)
     est = Estimates(
         poses=PoseSeries(np.array(stamps, dtype=np.int64), np.array(poses).reshape(-1, 3),

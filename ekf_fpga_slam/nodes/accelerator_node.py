@@ -49,6 +49,7 @@ from ekf_fpga_slam.nodes import params
 from ekf_fpga_slam.nodes.common import ManagedNode, autostart, run_node
 from ekf_fpga_slam.nodes.health_window import RecentCounts
 from ekf_fpga_slam.nodes.offload_server import Iteration, OffloadServer
+from ekf_fpga_slam.softcore.local_maps import published_map
 from msg_adapters import diagnostics as diag
 from msg_adapters.clouds import map_to_cloud
 from msg_adapters.markers import landmark_markers, select_nearest
@@ -384,7 +385,7 @@ class AcceleratorNode(ManagedNode):
             response.success, response.message = False, 'not configured'
             return response
         accel = server.accelerator
-        ids, xy, cov = accel.landmarks()
+        ids, xy, cov = published_map(accel)
         mu_v, Svv = accel.pose()
         doc = map_document(ids, xy, cov, mu_v, Svv, self._now_ns(), cfg.shared.map_frame)
         path = Path(str(self.get_parameter('map_file').value)).expanduser()
@@ -558,7 +559,7 @@ class AcceleratorNode(ManagedNode):
         if not force and (not server.dirty or now - self._last_map < cfg.map_period_s):
             return
         accel = server.accelerator
-        ids, xy, cov = accel.landmarks()
+        ids, xy, cov = published_map(accel)
         stamp = server.state_stamp_ns or self._now_ns()   # data time: the state's input stamp
         self._pubs['map'].publish(map_to_cloud(stamp, cfg.shared.map_frame, ids, xy, cov))
         self._last_map = now

@@ -36,6 +36,7 @@ if TYPE_CHECKING:
 
     from ekf_fpga_slam.accelerator.config import AcceleratorConfig
     from ekf_fpga_slam.softcore.config import SoftCoreConfig
+    from ekf_fpga_slam.softcore.local_maps import LocalMapper
 
 Value = bool | int | float | str
 
@@ -170,6 +171,13 @@ SPECS: tuple[ParamSpec, ...] = (
               read_only=True, nodes=frozenset({_A})),
     ParamSpec('rate_hz', 14.0, 'target EKF iteration rate (real-time margin) [Hz]',
               0.01, 10_000.0, nodes=frozenset({_A})),
+    ParamSpec('mapping', 'global', "'global': one map (the paper's); 'local': bounded local "
+              'maps joined into the global map (per-frame work bounded by the local map)',
+              choices=('global', 'local'), read_only=True),
+    ParamSpec('local_map_landmarks', 30, "mapping 'local': close a local map holding this many "
+              'landmarks (0: never by count)', 0, 100_000, read_only=True),
+    ParamSpec('local_map_distance', 0.0, "mapping 'local': close a local map when the robot is "
+              'this far from its origin [m] (0: never by distance)', 0.0, 1e6, read_only=True),
     ParamSpec('autostart', True, 'configure and activate at start-up', read_only=True),
     # softcore_node only
     ParamSpec('request_timeout_s', 2.0, 'resend an unanswered offload request after this '
@@ -347,6 +355,9 @@ class SharedParams:
     schedule: str = 'paper'
     capacity: int = 2000
     rate_hz: float = 14.0
+    mapping: str = 'global'
+    local_map_landmarks: int = 30
+    local_map_distance: float = 0.0
     autostart: bool = True
 
     def __post_init__(self) -> None:
@@ -386,7 +397,29 @@ class SharedParams:
         return AcceleratorConfig(pes=self.pes, buffer=self.buffer, banks=self.banks,
                                  clock_mhz=self.clock_mhz, precision=self.precision,
                                  backend=self.backend, capacity=self.capacity,
-                                 schedule=self.schedule, rate_hz=self.rate_hz)
+                                 schedule=self.schedule, rate_hz=self.rate_hz,
+                                 mapping=self.mapping, local_capacity=self.local_capacity)
+
+    @property
+    def local_capacity(self) -> int:
+        """Landmarks the accelerator's local map holds (``mapping: local``).
+
+        The closing count and a frame's worth more; ``capacity`` when local maps close by
+        distance only.
+        """
+        n = self.local_map_landmarks
+        return min(n + 64, self.capacity) if n > 0 else self.capacity
+
+    def local_mapper(self) -> LocalMapper | None:
+        """Return the local maps' closing rule (None with ``mapping: global``).
+
+        :return: the rule
+        :raises ConfigError: if both limits are 0 with ``mapping: local``
+        """
+        from ekf_fpga_slam.softcore.local_maps import LocalMapper
+        if self.mapping != 'local':
+            return None
+        return LocalMapper(self.local_map_landmarks, self.local_map_distance)
 
 
 #: the fields of SharedParams: the configs take them whichever node declares them
@@ -510,7 +543,8 @@ class SoftcoreNodeParams:
             delete_misses=self.delete_misses, delete_known=self.delete_known,
             max_range=self.max_range if self.max_range > 0.0 else math.inf, fov=self.fov,
             view_margin=self.view_margin, use_jcbb=self.use_jcbb,
-            jcbb_max_nodes=self.jcbb_max_nodes, grid_cell=self.grid_cell, start=self.start)
+            jcbb_max_nodes=self.jcbb_max_nodes, grid_cell=self.grid_cell, start=self.start,
+            local_maps=s.local_mapper())
 
     @classmethod
     def from_values(cls, values: Mapping[str, object]) -> SoftcoreNodeParams:

@@ -15,7 +15,16 @@ from collections.abc import Generator
 from typing import Literal
 
 from ekf_fpga_slam.errors import ConfigError, DesyncError, ProtocolError
-from ekf_fpga_slam.protocol import Augment, Delete, Operation, Reply, Request, Reset, Status
+from ekf_fpga_slam.protocol import (
+    Augment,
+    Delete,
+    Join,
+    Operation,
+    Reply,
+    Request,
+    Reset,
+    Status,
+)
 from ekf_fpga_slam.softcore.records import Totals
 
 APPLIED = (Status.OK,)
@@ -186,7 +195,7 @@ class OffloadChannel:
                                 f'not {reply.Sigma_vf.shape[0]}')
         if n is None:
             return
-        expect = {Augment: n + 1, Delete: n - 1, Reset: 0}.get(type(req.op), n)
+        expect = {Augment: n + 1, Delete: n - 1, Reset: 0, Join: 0}.get(type(req.op), n)
         if reply.n_features != expect:
             raise ProtocolError(f'reply n_features must be {expect} after {type(req.op).__name__}'
                                 f', not {reply.n_features}')

@@ -9,6 +9,7 @@ import numpy.typing as npt
 
 from ekf_fpga_slam.errors import ConfigError
 from ekf_fpga_slam.models import OdometryNoise, SensorPose, range_bearing_noise
+from ekf_fpga_slam.softcore.local_maps import LocalMapper
 
 Array = npt.NDArray[np.float64]
 
@@ -97,6 +98,9 @@ class SoftCoreConfig:
         Q = Σ_i F_k⋯F_{i+1} Q_i (F_k⋯F_{i+1})ᵀ) and sent as one Predict with the next frame,
         or once this much time has been composed without a frame [s], ≥ 0; 0 sends every
         odometry sample's prediction on its own
+    :ivar local_maps: ``mapping: local``: the closing rule of the local maps
+        (:mod:`~ekf_fpga_slam.softcore.local_maps`; the accelerator must run with
+        ``mapping: local``); None: one global map
     :ivar replay_log_limit: operations kept for re-sending after an accelerator restart
         while the accelerator reports no checkpoint (``checkpoint_seq`` 0 in this epoch):
         beyond this many the oldest are forgotten (counted in ``log_forgotten``) and a
@@ -141,6 +145,7 @@ class SoftCoreConfig:
     start: str = 'reset'
     replay_log_limit: int = 10_000
     max_predict_period: float = 0.1
+    local_maps: LocalMapper | None = None
 
     def __post_init__(self) -> None:
         """Validate every field.
@@ -169,6 +174,12 @@ class SoftCoreConfig:
             elif f.name == 'start':
                 if v not in ('reset', 'resume'):
                     raise ConfigError(f"start must be 'reset' or 'resume', not {v!r}")
+            elif f.name == 'local_maps':
+                if v is not None and not isinstance(v, LocalMapper):
+                    raise ConfigError(f'local_maps must be a LocalMapper or None, not {v!r}')
+                if v is not None and self.start != 'reset':
+                    raise ConfigError(f"start must be 'reset' with local maps (the global "
+                                      f"map is not read back on resume), not {self.start!r}")
             elif isinstance(v, bool) or not isinstance(v, int | float):
                 raise ConfigError(f'{f.name} must be a number, not {v!r}')
             elif math.isnan(v) or (math.isinf(v) and f.name not in ('max_range',

@@ -59,6 +59,7 @@ from ekf_fpga_slam.softcore.channel import APPLIED, OffloadChannel, Task
 from ekf_fpga_slam.softcore.config import SoftCoreConfig
 from ekf_fpga_slam.softcore.frame import Frame, FrameCount, Sightings, deferred_updates, frame_task
 from ekf_fpga_slam.softcore.landmarks import LandmarkTable, TentativeSet
+from ekf_fpga_slam.softcore.local_maps import LocalMapState
 from ekf_fpga_slam.softcore.records import AssociationPair, Estimate, FrameStats, Totals
 
 Array = npt.NDArray[np.float64]
@@ -148,6 +149,9 @@ class SoftCore:
         self.last_pairs: tuple[AssociationPair, ...] = ()
         self._pending: _PendingPredict | None = None
         self._estimates: deque[Estimate] = deque()
+        #: the global map's record with local maps (``config.local_maps``), else None
+        self.local = None if config.local_maps is None else \
+            LocalMapState(config.local_maps, config.mu_v0, config.Sigma_vv0)
 
     # -- inputs ---------------------------------------------------------------------------
     def _check_stamp(self, stamp_ns: object) -> int:
@@ -512,6 +516,8 @@ class SoftCore:
                                 f'{reply.error}')
         self.table.clear()
         self.tentative.clear()
+        if self.local is not None:
+            self.local.reset(self.config.mu_v0, self.config.Sigma_vv0)
 
     def _restart_task(self) -> Task:
         yield from self._reset_task()
@@ -602,8 +608,9 @@ class SoftCore:
             self._lin = self._mu_v
 
     def _estimate(self, stamp_ns: int, frame: bool) -> None:
-        self._estimates.append(Estimate(stamp_ns, self._mu_v.copy(), self._Sigma_vv.copy(),
-                                        frame))
+        mu, S = (self._mu_v, self._Sigma_vv) if self.local is None else \
+            self.local.pose(self._mu_v, self._Sigma_vv)
+        self._estimates.append(Estimate(stamp_ns, mu.copy(), S.copy(), frame))
 
     def take_estimates(self) -> list[Estimate]:
         """Return the pose estimates of the inputs processed since the last call, in order.

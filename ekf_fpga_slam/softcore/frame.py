@@ -43,6 +43,7 @@ from ekf_fpga_slam.softcore.association import (
 from ekf_fpga_slam.softcore.channel import APPLIED, Task
 from ekf_fpga_slam.softcore.config import TWO_PI, SoftCoreConfig
 from ekf_fpga_slam.softcore.landmarks import LandmarkTable, compose_jacobians
+from ekf_fpga_slam.softcore.local_maps import join_task
 from ekf_fpga_slam.softcore.records import AssociationPair, FrameStats
 
 if TYPE_CHECKING:
@@ -226,6 +227,8 @@ def frame_task(core: SoftCore, fr: Frame) -> Task:
     yield from _updates(core, fr, m.pairs, cnt)
     yield from _augments(core, fr, new_known, promote, cnt)
     yield from _deletions(core, to_delete, stamp, cnt)
+    if core.local is not None:
+        yield from join_task(core, stamp)
 
     core._estimate(stamp, True)
     _add_totals(core, cnt)

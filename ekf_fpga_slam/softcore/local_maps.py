@@ -18,14 +18,20 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import numpy.typing as npt
 
-from ekf_fpga_slam.errors import ConfigError
+from ekf_fpga_slam.errors import ConfigError, ProtocolError
 from ekf_fpga_slam.models import R_DIM, S_DIM, Array, se2_compose
-from ekf_fpga_slam.protocol import Join
+from ekf_fpga_slam.protocol import Join, Read
+from ekf_fpga_slam.softcore.channel import APPLIED, Task
 from ekf_fpga_slam.softcore.landmarks import compose_jacobians
+
+if TYPE_CHECKING:
+    from ekf_fpga_slam.accelerator.machine import Accelerator
+    from ekf_fpga_slam.softcore.core import SoftCore
 
 IntArray = npt.NDArray[np.int64]
 
@@ -134,3 +140,116 @@ class LocalMapper:
                 np.concatenate([np.asarray(gxy).reshape(-1, 2),
                                 se2_compose(mu_b, pts)[:, :S_DIM]]),
                 np.concatenate([np.asarray(gcov).reshape(-1, 2, 2), cov]))
+
+
+class LocalMapState:
+    """The soft-core's record of the global map: its base pose and landmark ids.
+
+    The soft-core's own landmark table, pose and covariance are the open local map's; this
+    holds what the Join replies give of the global map (x_b, Σ_bb) and the global ids in
+    the accelerator's order (the local ids appended at each join, each duplicate deleted
+    as the accelerator deletes it: the last landmark moves into its slot).
+
+    :param mapper: the closing rule
+    :param mu_b: the first base pose (the initial pose) (3,)
+    :param Sigma_b: its covariance (3, 3)
+    """
+
+    def __init__(self, mapper: LocalMapper, mu_b: Array, Sigma_b: Array) -> None:
+        """Start with an empty global map."""
+        self.mapper = mapper
+        self.reset(mu_b, Sigma_b)
+
+    def reset(self, mu_b: Array, Sigma_b: Array) -> None:
+        """Forget the global map (after a Reset).
+
+        :param mu_b: the base pose (3,)
+        :param Sigma_b: its covariance (3, 3)
+        """
+        self.mu_b = np.array(mu_b, dtype=np.float64).reshape(R_DIM)
+        self.Sigma_b = np.array(Sigma_b, dtype=np.float64).reshape(R_DIM, R_DIM)
+        self.global_ids: list[int] = []
+        self.joins = 0
+
+    def pose(self, mu_r: Array, Sigma_r: Array) -> tuple[Array, Array]:
+        """Return the global pose of the local pose (see :meth:`LocalMapper.pose`).
+
+        :param mu_r: local robot pose (3,)
+        :param Sigma_r: its covariance (3, 3)
+        :return: pose (3,), covariance (3, 3)
+        """
+        return self.mapper.pose(self.mu_b, self.Sigma_b, mu_r, Sigma_r)
+
+    def joined(self, op: Join, local_ids: list[int], mu_b: Array, Sigma_b: Array) -> None:
+        """Record an applied Join: the new base and the global ids after it.
+
+        :param op: the Join applied
+        :param local_ids: the local map's ids in its order
+        :param mu_b: the new base pose (from the reply)
+        :param Sigma_b: its covariance
+        """
+        n_g = len(self.global_ids)
+        ids = self.global_ids + list(local_ids)
+        for i in sorted((i for _, i in op.pairs), reverse=True):
+            ids[n_g + i] = ids[-1]
+            ids.pop()
+        self.global_ids = ids
+        self.mu_b, self.Sigma_b = np.array(mu_b, dtype=np.float64), \
+            np.array(Sigma_b, dtype=np.float64)
+        self.joins += 1
+
+
+def published_map(acc: Accelerator) -> tuple[IntArray, Array, Array]:
+    """Return the map ``slam/landmarks`` carries: with local maps, global plus local.
+
+    :param acc: the accelerator
+    :return: ids (n,), xy (n, 2), cov (n, 2, 2)
+    """
+    if not acc.local:
+        return acc.landmarks()
+    mu_b, Sigma_b = acc.global_pose()
+    return LocalMapper.joined_map(acc.global_landmarks(), mu_b, Sigma_b, acc.landmarks())
+
+
+def join_task(core: SoftCore, stamp_ns: int) -> Task:
+    """Close and join the open local map when it is due (the end of a frame's task).
+
+    Sends the composed prediction, reads the local landmarks, sends the Join (pairs by
+    known id), then follows the reply: the new base pose, the global ids, an empty landmark
+    table and the robot at the local origin with zero covariance. A Join the accelerator
+    refuses is counted in ``failed_ops`` and the local map stays open (tried again after the
+    next frame).
+
+    :param core: the soft-core (with local maps)
+    :param stamp_ns: the frame's stamp
+    :return: the task
+    :raises ProtocolError: if the read of the local map is refused
+    """
+    state = core.local
+    assert state is not None
+    if not state.mapper.due(len(core.table), core._mu_v):
+        return
+    pending = core._take_predict()
+    if pending is not None:
+        reply = yield core._channel.request(pending, stamp_ns)
+        if reply.status not in APPLIED:
+            core.totals.failed_ops += 1
+            core._predict_failed(reply)
+    n = len(core.table)
+    reply = yield core._channel.request(Read(), stamp_ns, tuple(range(n)))
+    if reply.status not in APPLIED:
+        raise ProtocolError(f'Read must be applied to join, not answered '
+                            f'{reply.status.name}: {reply.error}')
+    ids = [int(x) for x in core.table.ids]
+    op = LocalMapper.join_op(state.mu_b, reply.mu_v, reply.mu_f, np.asarray(ids),
+                             np.asarray(state.global_ids, dtype=np.int64))
+    reply = yield core._channel.request(op, stamp_ns)
+    if reply.status not in APPLIED:
+        core.totals.failed_ops += 1
+        return
+    state.joined(op, ids, reply.mu_v, reply.Sigma_vv)
+    core.table.clear()
+    core._fresh = {}
+    core._mu_v = np.zeros(R_DIM)
+    core._Sigma_vv = np.zeros((R_DIM, R_DIM))
+    core._lin = core._mu_v
