@@ -309,3 +309,53 @@ def test_join_through_the_channel_and_the_message_adapters():
     empty = Join(np.zeros(3), np.eye(3), np.eye(3), np.zeros((0, 2)), np.zeros((0, 2, 3)),
                  np.eye(2))
     assert msg_to_request(request_to_msg(Request(seq=2, epoch=3, op=empty))).op.n_local == 0
+
+
+@pytest.mark.parametrize('backend', ['emulate', 'host'])
+def test_softcore_local_mode_end_to_end(backend):
+    """SoftCore + Accelerator in process, mapping: local: the float64 local maps' estimate."""
+    from ekf_fpga_slam.evaluation.pipeline import run_pipeline
+
+    w = simulate(SimConfig(landmarks=80, duration=20.0, seed=3, speed=2.0))
+    data, params = w.to_input_bag(), w.params()
+    run = run_pipeline(data, params, capacity=100, mapping='local', local_map_landmarks=12,
+                       backend=backend)
+    ref = run_reference(data, params, local_maps=(12, 0.0))
+    got = evaluate(run.estimates, data.truth, data.truth_map, by_id=True).report
+    want = evaluate(ref.estimates, data.truth, data.truth_map, by_id=True).report
+    assert got['pose']['ate_rmse_m'] == pytest.approx(want['pose']['ate_rmse_m'], rel=1e-3)
+    assert got['pose']['nees_share_in_95'] == pytest.approx(
+        want['pose']['nees_share_in_95'], abs=0.01)
+    m = run.estimates.final_map
+    assert len(set(m.ids.tolist())) == len(m) == len(ref.estimates.final_map)
+    assert got['map']['landmark_rmse_m'] == pytest.approx(want['map']['landmark_rmse_m'],
+                                                          rel=1e-3)
+    assert run.totals['failed_ops'] == 0
+
+
+def test_softcore_local_mode_config():
+    from ekf_fpga_slam.nodes.params import SoftcoreNodeParams
+    from ekf_fpga_slam.softcore.config import SoftCoreConfig
+
+    base = {'range_std': 0.1, 'bearing_std': 0.01, 'v_std': 0.1, 'omega_std': 0.05}
+    cfg = SoftcoreNodeParams.from_values({**base, 'mapping': 'local',
+                                          'local_map_distance': 20.0})
+    sc = cfg.softcore_config()
+    assert sc.local_maps == LocalMapper(30, 20.0)
+    acc = cfg.shared.accelerator_config()
+    assert acc.mapping == 'local' and acc.local_capacity == 94
+    assert SoftcoreNodeParams.from_values(base).softcore_config().local_maps is None
+    with pytest.raises(ConfigError, match="mapping must be one of"):
+        SoftcoreNodeParams.from_values({**base, 'mapping': 'tiles'})
+    with pytest.raises(ConfigError, match='local_map_landmarks or local_map_distance'):
+        SoftcoreNodeParams.from_values({**base, 'mapping': 'local', 'local_map_landmarks': 0})
+    with pytest.raises(ConfigError, match="start must be 'reset' with local maps"):
+        SoftCoreConfig(**base, local_maps=LocalMapper(10, 0.0), start='resume')
+
+
+def test_local_mode_refuses_checkpoints(tmp_path):
+    from ekf_fpga_slam.accelerator.machine import open_checkpoints
+
+    cfg = AcceleratorConfig(mapping='local', capacity=10, local_capacity=5)
+    with pytest.raises(ConfigError, match="checkpoints must be off with mapping 'local'"):
+        Accelerator(cfg, MU0, S0, checkpoints=open_checkpoints(tmp_path))
