@@ -353,9 +353,81 @@ def test_softcore_local_mode_config():
         SoftCoreConfig(**base, local_maps=LocalMapper(10, 0.0), start='resume')
 
 
-def test_local_mode_refuses_checkpoints(tmp_path):
-    from ekf_fpga_slam.accelerator.machine import open_checkpoints
+def _recorded_run(backend: str) -> tuple[Accelerator, list]:
+    """Drive a local-mode accelerator through frames and joins; return it and its ops."""
+    from ekf_fpga_slam.protocol import Request
 
-    cfg = AcceleratorConfig(mapping='local', capacity=10, local_capacity=5)
-    with pytest.raises(ConfigError, match="checkpoints must be off with mapping 'local'"):
-        Accelerator(cfg, MU0, S0, checkpoints=open_checkpoints(tmp_path))
+    rng = np.random.default_rng(9)
+    acc = _local(backend, 'float32')
+    ops: list = []
+
+    def send(op: object) -> None:
+        ops.append(op)
+        assert acc.handle(Request(len(ops), 7, op)).ok
+
+    for ids in ([0, 1, 2], [2, 3], [3, 4, 0]):
+        send(Predict(np.array([0.4, 0.1, 0.2]), np.eye(3), np.eye(3) * 1e-3))
+        for lid in ids:
+            send(Augment(lid, rng.normal(size=2) * 3, rng.normal(size=(2, 3)),
+                         np.eye(2), np.eye(2) * 0.05))
+        send(Update(0, rng.normal(size=2) * 0.05, rng.normal(size=(2, 3)),
+                    rng.normal(size=(2, 2)), np.eye(2) * 0.1))
+        n = acc.n_features
+        mu = acc.mean()
+        send(LocalMapper.join_op(acc.global_pose()[0], mu[:3], mu[3:].reshape(n, 2),
+                                 acc.ids[:n], acc.global_ids[:acc.global_store_features]))
+    send(Predict(np.array([0.2, 0.0, 0.1]), np.eye(3), np.eye(3) * 1e-3))
+    return acc, ops
+
+
+def _same_local_state(a: Accelerator, b: Accelerator) -> None:
+    np.testing.assert_array_equal(a.mean(), b.mean())
+    np.testing.assert_array_equal(a.covariance(), b.covariance())
+    np.testing.assert_array_equal(a.global_mean(), b.global_mean())
+    np.testing.assert_array_equal(a.global_covariance(), b.global_covariance())
+    assert a.global_ids.tolist() == b.global_ids.tolist()
+
+
+@pytest.mark.parametrize('backend', ['emulate', 'host'])
+@pytest.mark.parametrize('crash_after', [6, 13, 19])
+def test_local_mode_crash_and_restart_ends_equal_to_an_uninterrupted_run(tmp_path, backend,
+                                                                         crash_after):
+    """Both maps are checkpointed; a restart replays the lost operations (joins included)."""
+    from ekf_fpga_slam.accelerator.checkpoint import CheckpointDir
+    from ekf_fpga_slam.protocol import Request
+
+    whole, ops = _recorded_run(backend)
+    cfg = whole.config
+    a = Accelerator(cfg, MU0, S0, accel_epoch=1, checkpoints=CheckpointDir(tmp_path),
+                    checkpoint_every_ops=4)
+    for k, op in enumerate(ops[:crash_after]):
+        assert a.handle(Request(k + 1, 7, op)).ok
+    del a
+    b = Accelerator(cfg, MU0, S0, accel_epoch=2, checkpoints=CheckpointDir(tmp_path),
+                    checkpoint_every_ops=4)
+    done = b.last_applied
+    assert done == 4 * (crash_after // 4) and b.restored is not None
+    for k, op in enumerate(ops[done:], start=done):
+        assert b.handle(Request(k + 1, 7, op)).ok
+    _same_local_state(whole, b)
+    assert (tmp_path / 'global').is_dir()
+
+
+def test_local_mode_restore_needs_both_maps(tmp_path):
+    """A local checkpoint without its global one is passed over for an older pair."""
+    from ekf_fpga_slam.accelerator.checkpoint import CheckpointDir, list_checkpoints
+    from ekf_fpga_slam.protocol import Request
+
+    _, ops = _recorded_run('emulate')
+    cfg = _local('emulate', 'float32').config
+    a = Accelerator(cfg, MU0, S0, accel_epoch=1, checkpoints=CheckpointDir(tmp_path))
+    for k, op in enumerate(ops[:8]):
+        a.handle(Request(k + 1, 7, op))
+    older = a.checkpoint()
+    for k, op in enumerate(ops[8:12], start=8):
+        a.handle(Request(k + 1, 7, op))
+    a.checkpoint()
+    list_checkpoints(tmp_path / 'global')[0].unlink()      # the newest global file is lost
+    b = Accelerator(cfg, MU0, S0, accel_epoch=2, checkpoints=CheckpointDir(tmp_path))
+    assert older is not None and b.restored is not None
+    assert b.restored.serial == older.serial and b.last_applied == 8

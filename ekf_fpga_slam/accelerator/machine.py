@@ -29,7 +29,14 @@ import numpy as np
 import numpy.typing as npt
 
 from ekf_fpga_slam.accelerator.backend import Backend, charge, invert, make_backend
-from ekf_fpga_slam.accelerator.checkpoint import CheckpointDir, CheckpointInfo, SequenceState
+from ekf_fpga_slam.accelerator.checkpoint import (
+    CheckpointDir,
+    CheckpointInfo,
+    SequenceState,
+    list_checkpoints,
+    load_checkpoint,
+    read_header,
+)
 from ekf_fpga_slam.accelerator.config import R_DIM, S_DIM, AcceleratorConfig
 from ekf_fpga_slam.accelerator.health import (
     HealthConfig,
@@ -154,8 +161,7 @@ class Accelerator:
         calls :meth:`background_checkpoint` after sending each reply, which writes the due
         ones from a forked child (off the request path)
     :param health: numerical health checks (None: the defaults of HealthConfig)
-    :raises ConfigError: if the backend cannot be loaded, or checkpoints are asked for with
-        ``mapping: local``
+    :raises ConfigError: if the backend cannot be loaded
     :raises NumericalError: if Sigma_vv is not positive definite
 
     With ``config.mapping == 'local'`` the per-frame operations (``store``, ``backend``,
@@ -173,10 +179,11 @@ class Accelerator:
         """Allocate the store, load the initial pose, restore a checkpoint if any."""
         self.config = config
         self.local = config.mapping == 'local'
-        if self.local and checkpoints is not None:
-            raise ConfigError("checkpoints must be off with mapping 'local' (the local and "
-                              "the global map are not checkpointed yet), not "
-                              f'{str(checkpoints.directory)!r}')
+        #: with ``mapping: local``, the global map's checkpoints (``global/`` below the
+        #: local map's); a restore takes the newest local file with a global file of the
+        #: same sequence state
+        self.global_checkpoints = None if checkpoints is None or not self.local else \
+            CheckpointDir(checkpoints.directory / 'global', checkpoints.keep)
         frame = dataclasses.replace(config, capacity=config.local_capacity) if self.local \
             else config
         self.store = BankedStore(frame)
@@ -236,8 +243,40 @@ class Accelerator:
         from ekf_fpga_slam.accelerator.host import HostBackend
         return self.backend.host if isinstance(self.backend, HostBackend) else None
 
+    def _global_host_store(self) -> HostStore | None:
+        """Return the global map's host store (None unless local maps on the host)."""
+        from ekf_fpga_slam.accelerator.host import HostBackend
+        gb = self.global_backend
+        return gb.host if isinstance(gb, HostBackend) else None
+
+    def _restore_pair(self, checkpoints: CheckpointDir) -> tuple[CheckpointInfo,
+                                                                  SequenceState] | None:
+        """Restore the newest local checkpoint that has a global one of its sequence state."""
+        gck, gs = self.global_checkpoints, self.global_store
+        assert gck is not None and gs is not None
+        globals_: dict[tuple[int | None, int, int], Path] = {}
+        for p in list_checkpoints(gck.directory):
+            try:
+                h = read_header(p)[0]
+            except CheckpointError:
+                continue
+            globals_.setdefault((h.epoch, h.last_applied, h.map_generation), p)
+        for p in list_checkpoints(checkpoints.directory):
+            try:
+                h = read_header(p)[0]
+                gp = globals_.get((h.epoch, h.last_applied, h.map_generation))
+                if gp is None:
+                    continue
+                load_checkpoint(gp, gs, self.global_ids, self._global_host_store())
+                return load_checkpoint(p, self.store, self.ids, self._host_store())
+            except CheckpointError as exc:
+                checkpoints.refused.append((p, str(exc)))
+        self.apply(Reset(*self._init))       # nothing (or half of a pair) was loaded
+        return None
+
     def _restore(self, checkpoints: CheckpointDir) -> None:
-        out = checkpoints.restore(self.store, self.ids, self._host_store())
+        out = self._restore_pair(checkpoints) if self.global_checkpoints is not None else \
+            checkpoints.restore(self.store, self.ids, self._host_store())
         if out is None:
             return
         info, seq = out
@@ -246,7 +285,15 @@ class Accelerator:
             seq.map_generation
         self._last_reply = seq.last_reply
         self._last_request = seq.last_request
-        self._checkpoint_seq = checkpoints.safe_seq(self._epoch)
+        self._checkpoint_seq = self._safe_seq()
+
+    def _safe_seq(self) -> int:
+        """Return the seq every retained checkpoint (both maps' with local maps) covers."""
+        assert self.checkpoints is not None
+        seq = self.checkpoints.safe_seq(self._epoch)
+        if self.global_checkpoints is not None:
+            seq = min(seq, self.global_checkpoints.safe_seq(self._epoch))
+        return seq
 
     # -- state ------------------------------------------------------------------------------
     @property
@@ -801,6 +848,10 @@ class Accelerator:
         if self.checkpoints is None:
             return None
         self._collect(wait=True)
+        if self.global_checkpoints is not None and self.global_store is not None:
+            self.global_checkpoints.write(self.global_store, self.global_ids,
+                                          self.sequence_state(), self._accel_epoch,
+                                          self._global_host_store())
         info = self.checkpoints.write(self.store, self.ids, self.sequence_state(),
                                       self._accel_epoch, self._host_store())
         self._since_checkpoint = 0
@@ -811,14 +862,16 @@ class Accelerator:
     def _covered(self) -> None:
         """Carry the seq the retained checkpoints cover in the replies from now on."""
         assert self.checkpoints is not None
-        self._checkpoint_seq = self.checkpoints.safe_seq(self._epoch)
+        self._checkpoint_seq = self._safe_seq()
         if self._last_reply is not None:
             self._last_reply = dataclasses.replace(self._last_reply,
                                                    checkpoint_seq=self._checkpoint_seq)
 
     def _collect(self, wait: bool = False) -> CheckpointInfo | None:
         """Collect a finished background write (see :meth:`background_checkpoint`)."""
-        ck = self.checkpoints
+        ck, gck = self.checkpoints, self.global_checkpoints
+        if gck is not None and gck.writing:
+            gck.finish_write(wait=wait)
         if ck is None or not ck.writing:
             return None
         info = ck.finish_write(wait=wait)
@@ -865,12 +918,19 @@ class Accelerator:
         :raises CheckpointError: if the finished writer failed, or no writer can start
         """
         info = self._collect()
-        ck = self.checkpoints
-        if ck is None or ck.writing or not self.checkpoint_due(period_s):
+        ck, gck = self.checkpoints, self.global_checkpoints
+        if ck is None or ck.writing or (gck is not None and gck.writing) \
+                or not self.checkpoint_due(period_s):
             return info
         host = self._host_store()
         if host is not None:
             host.sync()   # the pass in flight runs on threads the child would not have
+        if gck is not None and self.global_store is not None:   # the same instant's state
+            ghost = self._global_host_store()
+            if ghost is not None:
+                ghost.sync()
+            gck.start_write(self.global_store, self.global_ids, self.sequence_state(),
+                            self._accel_epoch, ghost)
         ck.start_write(self.store, self.ids, self.sequence_state(), self._accel_epoch, host)
         self._since_checkpoint = 0
         self.last_checkpoint_s = time.monotonic()
