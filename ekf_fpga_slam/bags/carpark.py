@@ -7,22 +7,22 @@ The data set's files and the vehicle geometry are described in its README. The c
   ``range_max`` :data:`RANGE_MAX`, intensities as recorded (non-zero: a reflector);
 - ``odom``: (v, ω) of the rear axle's centre from the rear-left encoder speed v and the
   steering angle α: v_c = v / (1 − tan α · h / L), ω = v_c tan α / L, both times the
-  encoder's speed scale fitted to the GPS (:func:`fit_odometry_scale`: 1.07 on this run;
-  uncorrected, the systematic 7 % would be the odometry's largest error and no white noise
-  describes it);
-- ``ground_truth/odom``: the GPS fixes, heading from the direction of travel between fixes
-  (:func:`gps_poses`); ``ground_truth/landmarks``: the 15 surveyed beacons (ids 0–14).
-  ``map`` is the beacons' frame, ``estbeac``'s columns as they are: x = ``GPSLon``,
-  y = ``GPSLat`` (the fixes span the beacons' x and y so, and in this frame the GPS heading
-  turns with the odometry's ω = v tan α / L: correlation +0.82 over the moving fixes,
-  −0.82 with x and y the other way round);
-- ``params.yaml``: the laser's pose on the rear axle (:data:`LASER_X`, :data:`LASER_Y`),
-  the initial pose from the first GPS fixes, the extractor's ``reflector_intensity`` (the
-  scanner marks reflector hits with a non-zero intensity) and noise values fitted to the
-  data: the extractor's detections labelled with the nearest beacon within
-  :data:`LABEL_GATE` at the GPS pose, then :func:`ekf_fpga_slam.bags.mrclam.fit_noise`
-  (the same fit as the MRCLAM conversion, nothing inflated) for the measurements, and
-  :func:`fit_odometry_noise` (GPS scatter separated from the odometry's) for v and ω.
+  encoder's speed scale fitted to the GPS (:func:`fit_odometry`: 1.001 on this run);
+- ``ground_truth/odom``: the GPS fixes as rear-axle poses, the heading from the antenna's
+  direction of travel corrected for its swing in turns (:func:`gps_poses`);
+  ``ground_truth/landmarks``: the 15 surveyed beacons (ids 0–14). ``map`` is the beacons'
+  frame, ``estbeac``'s columns as they are: x = ``GPSLon``, y = ``GPSLat`` (the fixes span
+  the beacons' x and y so, and in this frame the GPS heading turns with the odometry's
+  ω = v tan α / L: correlation +0.82 over the moving fixes, −0.82 with x and y the other way
+  round);
+- ``params.yaml``: the laser's pose on the rear axle (:data:`LASER_X`, :data:`LASER_Y`), the
+  initial pose (:func:`initial_pose`), the extractor's ``reflector_intensity`` (the scanner
+  marks reflector hits with a non-zero intensity) and noise values fitted to the data: the
+  extractor's detections labelled with the nearest beacon within :data:`LABEL_GATE` at the
+  GPS pose, then :func:`ekf_fpga_slam.bags.mrclam.fit_noise` (the same fit as the MRCLAM
+  conversion, nothing inflated) for the measurements, and :func:`fit_odometry` (the
+  likelihood of the GPS fixes under an odometry + GPS filter, maximised over the speed
+  scale, the odometry's noise and the GPS's) for v and ω.
 """
 from __future__ import annotations
 
@@ -47,10 +47,11 @@ from ekf_fpga_slam.bags.bagio import (
     write_bag,
     write_params,
 )
+from ekf_fpga_slam.bags.mrclam import MIN_NOISE
 from ekf_fpga_slam.bags.scans import StampedScan, extract_frames, label_frames, scan_messages
 from ekf_fpga_slam.errors import BagError, ConfigError
 from ekf_fpga_slam.frontend.extractor import LIMITS, ExtractorConfig, ScanArrays
-from ekf_fpga_slam.models import SensorPose, odometry_periods, wrap_angles
+from ekf_fpga_slam.models import SensorPose, wrap_angles
 
 #: Vehicle geometry (the data set's README): wheelbase, encoder offset from the rear axle's
 #: centre, laser position ahead of and left of the rear axle's centre [m].
@@ -81,12 +82,13 @@ INIT_FIT_S = 10.0
 #: GPS heading: direction of travel over fixes at least this far apart [m] (the fixes scatter
 #: by decimetres, so shorter baselines give headings off by tenths of a radian).
 GPS_STEP = 2.0
-#: Odometry noise: residuals against the GPS over windows of these lengths [s]; their
-#: variance is regressed on the windows' Σdt² so the GPS scatter (the same for every window
-#: length) goes into the intercept and the odometry's per-sample variance is the slope.
-FIT_WINDOWS_S = (1.0, 2.0, 4.0, 8.0)
-#: The encoder's speed scale is fitted over windows of this length [s].
-SCALE_WINDOW_S = 4.0
+#: Odometry noise fit: GPS fixes at least this far apart [s] (one a second; the receiver's
+#: errors of fixes closer together are correlated).
+FIT_FIX_SPACING_S = 1.0
+#: Odometry noise fit: least GPS noise [m] (the likelihood alone would let it go to 0).
+FIT_MIN_GPS_STD = 0.01
+#: The encoder's speed scale is searched within these bounds.
+SCALE_BOUNDS = (0.8, 1.25)
 LASER_FRAME = 'laser'
 
 
@@ -137,16 +139,22 @@ def axle_twist(v: FloatArray, steering: FloatArray) -> tuple[FloatArray, FloatAr
     return vc, vc * t / WHEELBASE
 
 
-def gps_poses(stamps: IntArray, x: FloatArray, y: FloatArray) -> PoseSeries:
-    """GPS fixes as rear-axle poses, the heading the direction of travel.
+def gps_poses(stamps: IntArray, x: FloatArray, y: FloatArray,
+              odom: OdomSeries | None = None) -> PoseSeries:
+    """GPS fixes as rear-axle poses, the heading from the antenna's direction of travel.
 
-    The antenna sits at (:data:`GPS_X`, :data:`GPS_Y`) on the vehicle. Each fix's heading
-    is the direction from the last fix at least :data:`GPS_STEP` behind to the first at
-    least that far ahead (the ends use one side); held over stops.
+    The antenna sits at (a, b) = (:data:`GPS_X`, :data:`GPS_Y`) on the vehicle. Each fix's
+    direction of travel φ is the direction from the last fix at least :data:`GPS_STEP`
+    behind to the first at least that far ahead (the ends use one side); held over stops.
+    The rear axle's centre moves along the heading θ, but an antenna ahead of it swings out
+    in a turn: its velocity is v·(cos θ, sin θ) + ω·R(θ)·(−b, a), so
+    θ = φ − atan2(ω·a, v − ω·b) with the odometry's (v, ω) at the fix (0.36 rad at the car
+    park's start: 2 m/s, 0.2 rad/s, a = 3.78 m). Without ``odom``, θ = φ.
 
     :param stamps: fix stamps [ns]
     :param x: x [m]
     :param y: y [m]
+    :param odom: the odometry, for the turn correction (None: none)
     :return: the poses
     :raises BagError: if the vehicle never moves :data:`GPS_STEP`
     """
@@ -158,6 +166,12 @@ def gps_poses(stamps: IntArray, x: FloatArray, y: FloatArray) -> PoseSeries:
     behind = np.maximum(np.searchsorted(s, s - GPS_STEP, side='right') - 1, 0)
     d = p[ahead] - p[behind]
     yaw = np.arctan2(d[:, 1], d[:, 0])
+    if odom is not None:
+        # the chord's direction belongs to its midpoint in time: (v, ω) there
+        t_mid = 0.5 * (stamps[ahead] + stamps[behind]).astype(np.float64)
+        v = np.interp(t_mid, odom.stamps.astype(np.float64), odom.v)
+        w = np.interp(t_mid, odom.stamps.astype(np.float64), odom.omega)
+        yaw = wrap_angles(yaw - np.arctan2(w * GPS_X, v - w * GPS_Y))
     c, sn = np.cos(yaw), np.sin(yaw)
     ax = x - c * GPS_X + sn * GPS_Y
     ay = y - sn * GPS_X - c * GPS_Y
@@ -243,112 +257,207 @@ def load_carpark(dataset_dir: str | Path) -> CarparkRun:
         raise BagError('Velocity, Steering, Time_VS (and GPSLat, GPSLon, TimeGPS) must have '
                        'equal lengths')
     vc, w = axle_twist(vel, steer)
-    truth = gps_poses(_ns(t_gps), gx, gy)
-    scale = fit_odometry_scale(OdomSeries(_ns(t_vs), vc, w), truth)
-    odom = OdomSeries(_ns(t_vs), scale * vc, scale * w)
+    raw = OdomSeries(_ns(t_vs), vc, w)
+    truth = gps_poses(_ns(t_gps), gx, gy, raw)   # (the turn correction is scale-free: ω/v)
+    cal = fit_odometry(raw, _ns(t_gps), gx, gy)
+    scale = cal.scale
+    odom = _scaled(raw, scale)
     beac = LandmarkMap(np.arange(beacons.shape[0], dtype=np.int64), beacons[:, :2].copy())
     ranges = np.where(laser >= NO_RETURN, np.inf, laser)
     scans = [StampedScan(int(s), LASER_FRAME, ScanArrays(ANGLE_MIN, ANGLE_INCREMENT, ranges[k],
                                                          RANGE_MIN, RANGE_MAX, inten[k]))
              for k, s in enumerate(_ns(t_laser).tolist())]
     data = InputBag(odom, [], truth, beac)
-    x0, y0, yaw0 = initial_pose(odom, _ns(t_gps), gx, gy)
+    x0, y0, yaw0 = cal.start
     params: dict[str, Any] = {'sensor_x': LASER_X, 'sensor_y': LASER_Y, 'sensor_yaw': 0.0,
                               'reflector_intensity': REFLECTOR_INTENSITY,
                               'init_x': x0, 'init_y': y0, 'init_yaw': yaw0}
     run = CarparkRun(data, scans, params, scale)
     params.update(fit_carpark_noise(run))
+    params.update(v_std=max(cal.v_std, MIN_NOISE['v_std']),
+                  omega_std=max(cal.omega_std, MIN_NOISE['omega_std']))
     return run
 
 
-def _windows(odom: OdomSeries, truth: PoseSeries, window_s: float
-             ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, float]:
-    """Return the odometry's and the reference's distance and heading change per window.
+@dataclass(frozen=True)
+class _Legs:
+    """The odometry between consecutive GPS fixes, each leg in the frame of its start.
 
-    :return: d_odo, d_ref, th_odo, th_ref (windows inside the reference), mean Σ T̄·dt
-        (the odometry variance of a window is σ² Σ T̄·dt, see ``models.OdometryNoise``)
+    :ivar delta: (k, 3) the leg's motion (x, y, yaw) in the start pose's frame
+    :ivar A: (k, 3, 3) the leg's covariance per unit v density, in that frame
+    :ivar B: (k, 3, 3) the same per unit ω density
     """
-    from ekf_fpga_slam.bags.bagio import interpolate_poses
-    t = (odom.stamps - odom.stamps[0]).astype(np.float64) * 1e-9
-    dt = np.diff(t, append=t[-1])
-    win = np.floor(t / window_s).astype(np.int64)
-    n_w = int(win[-1])
-    keep = win < n_w
-    d_odo = np.bincount(win[keep], weights=(odom.v * dt)[keep], minlength=n_w)
-    th_odo = np.bincount(win[keep], weights=(odom.omega * dt)[keep], minlength=n_w)
-    period = np.append(odometry_periods(odom.stamps), 0.0)    # the filters' T̄ per interval
-    sdt2 = np.bincount(win[keep], weights=(period * dt)[keep], minlength=n_w)
-    edges = odom.stamps[0] + np.round(np.arange(n_w + 1) * window_s * 1e9).astype(np.int64)
-    gt, valid = interpolate_poses(truth, edges)
-    inside = valid[:-1] & valid[1:]
-    yaw = np.unwrap(gt[:, 2])
-    step = np.diff(gt[:, :2], axis=0)
-    mid = yaw[:-1] + 0.5 * np.diff(yaw)
-    d_ref = step[:, 0] * np.cos(mid) + step[:, 1] * np.sin(mid)
-    th_ref = np.diff(yaw)
-    return (np.asarray(d_odo[inside], dtype=np.float64), d_ref[inside],
-            np.asarray(th_odo[inside], dtype=np.float64), th_ref[inside],
-            float(np.mean(sdt2[inside])) if np.any(inside) else 0.0)
+
+    delta: FloatArray
+    A: FloatArray
+    B: FloatArray
 
 
-def fit_odometry_scale(odom: OdomSeries, truth: PoseSeries,
-                       window_s: float = SCALE_WINDOW_S) -> float:
-    """Fit the encoder's speed scale against the reference (least squares through 0).
+def _legs(odom: OdomSeries, fix_stamps: IntArray) -> _Legs:
+    """Compose the odometry (each (v, ω) held to the next sample) into legs between fixes.
 
-    :param odom: the odometry
-    :param truth: the reference poses
-    :param window_s: window length [s]
-    :return: k: the reference's distance per metre of odometry
+    Dead reckoning between two fixes does not depend on where the leg starts, so its motion
+    and its covariance (linear in the two densities) are computed once, in the leg's frame.
     """
-    d_odo, d_ref, _, _, _ = _windows(odom, truth, window_s)
-    nn = float(np.dot(d_odo, d_odo))
-    return float(np.dot(d_odo, d_ref)) / nn if nn > 0.0 else 1.0
+    ts, vs, ws = odom.stamps.tolist(), odom.v.tolist(), odom.omega.tolist()
+    k, u, t_last = 0, (0.0, 0.0), ts[0]
+    n = fix_stamps.size
+    delta, A, B = np.zeros((n, 3)), np.zeros((n, 3, 3)), np.zeros((n, 3, 3))
+    eye = np.eye(3)
+    for j, s in enumerate(fix_stamps.tolist()):
+        x = y = th = 0.0
+        Pa, Pb = np.zeros((3, 3)), np.zeros((3, 3))
+        while True:
+            t = min(ts[k], s) if k < len(ts) else s
+            dt = (t - t_last) * 1e-9
+            if dt > 0.0:
+                c, sn = math.cos(th), math.sin(th)
+                F = eye.copy()
+                F[0, 2], F[1, 2] = -u[0] * sn * dt, u[0] * c * dt
+                ga, gb = np.array([c, sn, 0.0]), np.array([0.0, 0.0, 1.0])
+                Pa = F @ Pa @ F.T + dt * np.outer(ga, ga)
+                Pb = F @ Pb @ F.T + dt * np.outer(gb, gb)
+                x, y, th = x + u[0] * c * dt, y + u[0] * sn * dt, th + u[1] * dt
+                t_last = t
+            if k < len(ts) and ts[k] <= s:
+                u = (vs[k], ws[k])
+                k += 1
+                continue
+            break
+        delta[j], A[j], B[j] = (x, y, th), Pa, Pb
+    return _Legs(delta, A, B)
 
 
-def fit_odometry_noise(odom: OdomSeries, truth: PoseSeries,
-                       windows_s: tuple[float, ...] = FIT_WINDOWS_S) -> dict[str, float]:
-    """Fit the per-sample odometry noise against a noisy reference (GPS).
+def gps_innovation_cost(log_sigmas: FloatArray, legs: _Legs, fixes: FloatArray,
+                        start: tuple[float, float, float], period_s: float) -> float:
+    """Return −2 log-likelihood of the GPS fixes under an odometry + GPS EKF (prediction error).
 
-    Per window length, the robust variance of the distance and heading-change residuals
-    (:func:`ekf_fpga_slam.bags.mrclam.robust_rms`, about their median);
-    var = a + σ²·mean Σ T̄·dt is fitted over the window lengths by non-negative least squares:
-    a is the reference's scatter, σ the odometry's per-sample noise (not inflated).
+    State: the rear axle's pose. Prediction: the odometry's (v, ω) held over each interval,
+    with the densities σ_v²·T̄ and σ_ω²·T̄ (T̄ the median odometry period, as the filter
+    carries them, ``models.OdometryNoise``); update: a fix of the antenna at
+    (:data:`GPS_X`, :data:`GPS_Y`) with isotropic noise σ_gps.
 
-    :param odom: the odometry
-    :param truth: the reference poses
-    :param windows_s: window lengths [s]
-    :return: v_std, omega_std (empty when fewer than two window lengths fit in the run)
+    :param log_sigmas: log σ_v [m/s], log σ_ω [rad/s], log σ_gps [m]
+    :param legs: the odometry composed between the fixes (:func:`_legs`)
+    :param fixes: (k, 2) antenna positions [m]
+    :param start: the pose at the first odometry stamp (covariance 1 m², 0.1 rad²)
+    :param period_s: T̄ [s]
+    :return: Σ (log det S + νᵀ S⁻¹ ν) over the fixes
     """
-    from scipy.optimize import nnls
+    sv, sw, sg = (math.exp(float(z)) for z in log_sigmas)
+    qv, qw, rg = sv * sv * period_s, sw * sw * period_s, sg * sg
+    mu = np.array(start, dtype=np.float64)
+    P = np.diag([1.0, 1.0, 0.1])
+    cost = 0.0
+    for d, a, b, z in zip(legs.delta, legs.A, legs.B, fixes, strict=True):
+        c, sn = math.cos(mu[2]), math.sin(mu[2])
+        R = np.array([[c, -sn, 0.0], [sn, c, 0.0], [0.0, 0.0, 1.0]])
+        J = np.array([[1.0, 0.0, -sn * d[0] - c * d[1]], [0.0, 1.0, c * d[0] - sn * d[1]],
+                      [0.0, 0.0, 1.0]])
+        mu = mu + R @ d
+        P = J @ P @ J.T + R @ (qv * a + qw * b) @ R.T
+        c, sn = math.cos(mu[2]), math.sin(mu[2])
+        H = np.array([[1.0, 0.0, -sn * GPS_X - c * GPS_Y], [0.0, 1.0, c * GPS_X - sn * GPS_Y]])
+        nu = z - np.array([mu[0] + c * GPS_X - sn * GPS_Y, mu[1] + sn * GPS_X + c * GPS_Y])
+        S = H @ P @ H.T + rg * np.eye(2)
+        Si = np.linalg.inv(S)
+        cost += math.log(float(np.linalg.det(S))) + float(nu @ Si @ nu)
+        K = P @ H.T @ Si
+        mu = mu + K @ nu
+        P = (np.eye(3) - K @ H) @ P
+    return cost
 
-    from ekf_fpga_slam.bags.mrclam import robust_rms
-    rows, vd, vt = [], [], []
-    for w in windows_s:
-        d_odo, d_ref, th_odo, th_ref, m = _windows(odom, truth, w)
-        if d_odo.size >= 3 and m > 0.0:
-            rd, rt = d_odo - d_ref, wrap_angles(th_odo - th_ref)
-            rows.append(m)
-            vd.append(robust_rms(rd - np.median(rd)) ** 2)
-            vt.append(robust_rms(rt - np.median(rt)) ** 2)
-    out: dict[str, float] = {}
-    if len(rows) >= 2:
-        A = np.column_stack([np.ones(len(rows)), rows])
-        for name, v in (('v_std', vd), ('omega_std', vt)):
-            coef, _ = nnls(A, np.asarray(v))
-            out[name] = math.sqrt(float(coef[1]))
-    return out
+
+@dataclass(frozen=True)
+class OdometryFit:
+    """The odometry's calibration against the GPS (:func:`fit_odometry`).
+
+    :ivar scale: the encoder's speed scale (applied to v and ω)
+    :ivar v_std: per-sample σ of v [m/s]
+    :ivar omega_std: per-sample σ of ω [rad/s]
+    :ivar gps_std: the GPS fixes' σ [m]
+    :ivar start: the rear axle's pose at the first odometry stamp (:func:`initial_pose`)
+    """
+
+    scale: float
+    v_std: float
+    omega_std: float
+    gps_std: float
+    start: tuple[float, float, float]
+
+
+def _scaled(odom: OdomSeries, k: float) -> OdomSeries:
+    return OdomSeries(odom.stamps, k * odom.v, k * odom.omega)
+
+
+def fit_odometry(raw: OdomSeries, fix_stamps: IntArray, x: FloatArray, y: FloatArray,
+                 spacing_s: float = FIT_FIX_SPACING_S) -> OdometryFit:
+    """Calibrate the odometry to the GPS by maximum likelihood (prediction error).
+
+    The encoder's speed scale k, σ_v, σ_ω and the GPS's σ_gps maximise the likelihood of
+    the GPS fixes' innovations (:func:`gps_innovation_cost`): k by a bounded scalar search
+    over :data:`SCALE_BOUNDS`, the three σ by Nelder–Mead over their logs for each k (σ_gps
+    at least :data:`FIT_MIN_GPS_STD`), the start pose by :func:`initial_pose` from the
+    scaled odometry. The fixes are taken ``spacing_s`` apart: the receiver's errors of
+    neighbouring fixes are correlated, which a white-noise model would read as precision.
+
+    :param raw: the odometry before scaling
+    :param fix_stamps: GPS fix stamps [ns]
+    :param x: fix x [m]
+    :param y: fix y [m]
+    :param spacing_s: least time between the fixes used [s]
+    :return: the fit
+    :raises BagError: if fewer than 3 fixes fall inside the odometry's span
+    """
+    from scipy.optimize import minimize, minimize_scalar
+    keep, last = [], None
+    for j, s in enumerate(fix_stamps.tolist()):
+        if raw.stamps[0] <= s <= raw.stamps[-1] and (
+                last is None or (s - last) * 1e-9 >= spacing_s - 1e-9):
+            keep.append(j)
+            last = s
+    if len(keep) < 3:
+        raise BagError(f'the odometry fit needs >= 3 GPS fixes inside the odometry, not '
+                       f'{len(keep)}')
+    stamps, fixes = fix_stamps[keep], np.column_stack([x[keep], y[keep]])
+    period = float(np.median(np.diff(raw.stamps))) * 1e-9
+    floor = math.log(FIT_MIN_GPS_STD)
+    best: dict[float, tuple[float, FloatArray, tuple[float, float, float]]] = {}
+
+    def profile(k: float) -> float:
+        odom = _scaled(raw, k)
+        start = initial_pose(odom, fix_stamps, x, y)
+        legs = _legs(odom, stamps)
+
+        def cost(z: FloatArray) -> float:
+            return gps_innovation_cost(np.array([z[0], z[1], max(float(z[2]), floor)]),
+                                       legs, fixes, start, period)
+        res = minimize(cost, np.log([0.3, 0.1, 0.3]), method='Nelder-Mead',
+                       options={'xatol': 0.02, 'fatol': 0.1, 'maxiter': 300})
+        best[k] = (float(res.fun), np.asarray(res.x), start)
+        return float(res.fun)
+
+    lo, hi = SCALE_BOUNDS
+    out = minimize_scalar(profile, bounds=(lo, hi), method='bounded',
+                          options={'xatol': 2e-3})
+    k = float(out.x)
+    if k not in best:
+        profile(k)
+    _, z, start = best[k]
+    sv, sw, sg = np.exp(z)
+    return OdometryFit(k, float(sv), float(sw), max(float(sg), FIT_MIN_GPS_STD), start)
 
 
 def fit_carpark_noise(run: CarparkRun) -> dict[str, float]:
-    """Fit the measurement and odometry noise to the run (GPS poses and beacons as truth).
+    """Fit the measurement noise to the run (GPS poses and beacons as truth).
 
-    Measurement noise: :func:`ekf_fpga_slam.bags.mrclam.fit_noise` on the extractor's
-    detections labelled with the nearest beacon; odometry noise: :func:`fit_odometry_noise`.
+    :func:`ekf_fpga_slam.bags.mrclam.fit_noise` on the extractor's detections labelled with
+    the nearest beacon (the odometry's noise comes from :func:`fit_odometry`).
 
     :param run: the run (its params set the sensor pose and the extractor)
-    :return: range_std, range_std_per_m, bearing_std, v_std, omega_std
+    :return: range_std, range_std_per_m, bearing_std
     """
-    from ekf_fpga_slam.bags.mrclam import MIN_NOISE, fit_noise
+    from ekf_fpga_slam.bags.mrclam import fit_noise
     assert run.data.truth is not None and run.data.truth_map is not None
     frames = extract_frames(run.scans, run.extractor_config())
     sensor = SensorPose(float(run.params['sensor_x']), float(run.params['sensor_y']),
@@ -358,10 +467,7 @@ def fit_carpark_noise(run: CarparkRun) -> dict[str, float]:
     base = [type(f)(f.stamp_ns, f.xy + np.array([sensor.x, sensor.y]), f.ids, f.frame_id)
             for f in labelled]
     out = fit_noise(InputBag(run.data.odom, base, run.data.truth, run.data.truth_map))
-    out.update(fit_odometry_noise(run.data.odom, run.data.truth))
-    for k in ('v_std', 'omega_std'):
-        out[k] = max(out[k], MIN_NOISE[k])
-    return out
+    return {k: v for k, v in out.items() if k not in ('v_std', 'omega_std')}
 
 
 def convert(dataset_dir: str | Path, out: str | Path) -> CarparkRun:
