@@ -21,8 +21,8 @@ _TARGETS: dict[str, str] = {
     'evaluate': 'ekf_fpga_slam.evaluation.evaluate:cli_evaluate',
     'reference': 'ekf_fpga_slam.evaluation.offline:cli_reference',
     'accel-report': 'ekf_fpga_slam.accelerator.report:cli_accel_report',
-    'paper': 'ekf_fpga_slam.accelerator.paper:cli_paper',
-    'bench': 'ekf_fpga_slam.bench:cli_bench',
+    'paper': 'ekf_fpga_slam.paper:cli_paper',
+    'bench': 'ekf_fpga_slam.bench.cli:cli_bench',
     'demo': 'ekf_fpga_slam.demo:cli_demo',
 }
 
@@ -165,7 +165,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument('--out', default='out/paper', metavar='DIR')
     s.add_argument('--host-package-w', type=_positive_float, default=None, metavar='W',
                    help="assumed power of this machine's CPUs for the host backend's row of "
-                        'Table 6 (default: see ekf_fpga_slam.accelerator.paper.HOST_PACKAGE_W)')
+                        'Table 6 (default: see ekf_fpga_slam.paper.HOST_CORE_W)')
     s.add_argument('--no-host', action='store_true',
                    help="skip measuring the host backend (Table 6's host row)")
 

@@ -92,7 +92,7 @@ def mrclam(dataset: str, robots: list[int]) -> None:
 
 
 def cost() -> None:
-    from ekf_fpga_slam.softcore.assoc_bench import association_benchmark
+    from ekf_fpga_slam.bench.association import association_benchmark
     for jc in (False, True):
         got = association_benchmark((1000, 12000), frames=200, use_jcbb=jc)
         print('jcbb' if jc else 'nn  ', {n: f'{s * 1e3:.3f} ms' for n, s in got.items()})

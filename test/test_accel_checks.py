@@ -369,7 +369,7 @@ def test_host_row_is_measured_with_the_stated_power():
     Seen to fail: ``HostRow.mw_per_feature`` dividing the power per core instead of the
     package's (half the value on 2 cores).
     """
-    from ekf_fpga_slam.accelerator.paper import HOST_CORE_W, measure_host
+    from ekf_fpga_slam.paper import HOST_CORE_W, measure_host
 
     row = measure_host(6.0, limit=24, grid=(8,), repeats=1, tolerance=0.5)
     assert row.max_features == 24 and 'capped at the benchmark capacity 24' in row.note

@@ -235,7 +235,7 @@ def test_ops_cover_every_kind():
 
 
 def test_overhead_measurements_run_and_validate(capsys):
-    from ekf_fpga_slam.accelerator import overhead
+    from ekf_fpga_slam.bench import overhead
     from ekf_fpga_slam.errors import ConfigError
     small = overhead.small_map_overhead(n=3, ops=6, batches=2)
     it = overhead.iteration_time(n=12, reps=2)

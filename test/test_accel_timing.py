@@ -8,16 +8,6 @@ import numpy as np
 import pytest
 
 from ekf_fpga_slam.accelerator.config import AcceleratorConfig, TimingParams
-from ekf_fpga_slam.accelerator.paper import (
-    EQ17_J,
-    EQ17_N,
-    TABLE2,
-    TABLE2_N,
-    eq6_bytes,
-    eq17_bytes,
-    fitted_coefficients,
-    flops_at,
-)
 from ekf_fpga_slam.accelerator.schedule import MatOp, predict_schedule, update_schedule
 from ekf_fpga_slam.accelerator.store import BankedStore, BankMap, Ref, idx
 from ekf_fpga_slam.accelerator.timing import (
@@ -27,6 +17,16 @@ from ekf_fpga_slam.accelerator.timing import (
 )
 from ekf_fpga_slam.cli import main
 from ekf_fpga_slam.errors import CapacityError, ConfigError, StateError
+from ekf_fpga_slam.paper import (
+    EQ17_J,
+    EQ17_N,
+    TABLE2,
+    TABLE2_N,
+    eq6_bytes,
+    eq17_bytes,
+    fitted_coefficients,
+    flops_at,
+)
 
 BASE = AcceleratorConfig(capacity=0)
 #: equations whose constant the schedule reproduces (see paper.md for (12) and the total)

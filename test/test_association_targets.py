@@ -15,6 +15,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from reference_handler import ReferenceHandler
 
+from ekf_fpga_slam.bench.association import association_benchmark, association_seconds
 from ekf_fpga_slam.errors import ConfigError, StateError
 from ekf_fpga_slam.models import (
     SensorPose,
@@ -23,7 +24,6 @@ from ekf_fpga_slam.models import (
     se2_compose,
     se2_inverse,
 )
-from ekf_fpga_slam.softcore.assoc_bench import association_benchmark, association_seconds
 from ekf_fpga_slam.softcore.core import SoftCore, SoftCoreConfig
 from ekf_fpga_slam.softcore.landmarks import TentativeSet, compose_jacobians, local_motion
 

@@ -8,18 +8,23 @@ from typing import Any
 
 import pytest
 
-from ekf_fpga_slam import bench
+from ekf_fpga_slam.bench.bandwidth import bound_features, triangle_bytes
+from ekf_fpga_slam.bench.cli import QUICK_GRID
+from ekf_fpga_slam.bench.common import RATE_HZ
+from ekf_fpga_slam.bench.dense_numpy import dense_numpy_iteration
+from ekf_fpga_slam.bench.iteration import Search
+from ekf_fpga_slam.bench.report import format_table
 from ekf_fpga_slam.cli import main
 
 
 def test_triangle_bytes_and_bound() -> None:
     m = 3 + 2 * 12000
-    assert bench.triangle_bytes(12000) == pytest.approx(4 * m * (m + 1))
+    assert triangle_bytes(12000) == pytest.approx(4 * m * (m + 1))
     for gb_s in (1.0, 10.0, 48.7, 200.0):
-        n = bench.bound_features(gb_s)
-        budget = gb_s * 1e9 / bench.RATE_HZ
-        assert bench.triangle_bytes(n) <= budget < bench.triangle_bytes(n + 1)
-    assert bench.bound_features(1e-9) == 0
+        n = bound_features(gb_s)
+        budget = gb_s * 1e9 / RATE_HZ
+        assert triangle_bytes(n) <= budget < triangle_bytes(n + 1)
+    assert bound_features(1e-9) == 0
 
 
 @pytest.mark.parametrize('true_max', [0, 7, 1234, 5000, 12000, 20000])
@@ -30,7 +35,7 @@ def test_search_bisects_measured_times(true_max: int) -> None:
         calls.append(n)
         return 0.05 if n <= true_max else 0.09        # a step at true_max
 
-    s = bench.Search(measure, 1 / 14, limit=16000)
+    s = Search(measure, 1 / 14, limit=16000)
     for n in (500, 1000, 1800):
         s.time_at(n)
     best, note = s.max_features(tolerance=0.0)
@@ -45,7 +50,7 @@ def test_search_bisects_measured_times(true_max: int) -> None:
 
 
 def test_search_tolerance_stops_early() -> None:
-    s = bench.Search(lambda n, r: n / 1e6, 1 / 14, limit=1 << 20)
+    s = Search(lambda n, r: n / 1e6, 1 / 14, limit=1 << 20)
     s.time_at(1000)
     best, _ = s.max_features(tolerance=0.05)
     exact = int(1e6 / 14)
@@ -53,7 +58,7 @@ def test_search_tolerance_stops_early() -> None:
 
 
 def test_dense_numpy_iteration_runs() -> None:
-    assert bench.dense_numpy_iteration(20, repeats=2) > 0.0
+    assert dense_numpy_iteration(20, repeats=2) > 0.0
 
 
 @pytest.fixture(scope='module')
@@ -69,10 +74,10 @@ def test_quick_json_has_the_interface_fields(quick: tuple[dict[str, Any], str]) 
     mach = res['machine']
     assert mach['cpu_model'] and mach['cores'] >= 1 and mach['numpy']
     assert res['bandwidth_gb_s'] > 0.1
-    assert res['bound_features_at_14hz'] == bench.bound_features(res['bandwidth_gb_s'])
+    assert res['bound_features_at_14hz'] == bound_features(res['bandwidth_gb_s'])
     for name in ('emulate', 'host'):
         rec = res['backends'][name]
-        assert set(rec['iteration_s']) == {str(n) for n in bench.QUICK_GRID}
+        assert set(rec['iteration_s']) == {str(n) for n in QUICK_GRID}
         assert all(math.isfinite(t) and t > 0 for t in rec['iteration_s'].values())
         assert isinstance(rec['max_features_at_14hz'], int)
         assert rec['max_features_at_14hz'] >= 0
@@ -92,5 +97,5 @@ def test_quick_json_has_the_interface_fields(quick: tuple[dict[str, Any], str]) 
 
 def test_quick_table_prints(quick: tuple[dict[str, Any], str]) -> None:
     res, _ = quick
-    text = bench.format_table(res)
+    text = format_table(res)
     assert 'bandwidth' in text and 'host' in text and 'emulate' in text

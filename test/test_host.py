@@ -18,7 +18,6 @@ from ekf_fpga_slam.accelerator.host_kernels import (
     PanelLayout,
     compile_kernel,
 )
-from ekf_fpga_slam.accelerator.host_scenario import R_NOISE, Scenario
 from ekf_fpga_slam.accelerator.schedule import (
     augment_schedule,
     delete_schedule,
@@ -28,6 +27,7 @@ from ekf_fpga_slam.accelerator.schedule import (
     update_schedule,
 )
 from ekf_fpga_slam.accelerator.store import BankedStore
+from ekf_fpga_slam.bench.scenario import R_NOISE, Scenario
 from ekf_fpga_slam.errors import CapacityError, ConfigError, NumericalError, StateError
 from ekf_fpga_slam.protocol import Augment, Delete, Operation, Predict, Reset, Update
 

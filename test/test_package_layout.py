@@ -1,6 +1,7 @@
 """The ament_python layout: package.xml, setup.cfg, and what `colcon build` installs."""
 from __future__ import annotations
 
+import ast
 import configparser
 import xml.etree.ElementTree as ET
 from pathlib import Path
@@ -48,3 +49,25 @@ def test_colcon_build_gives_the_ros_layout(colcon_install: Path):
     site = next((pkg / 'lib').glob('python3*/site-packages'))
     assert (site / 'ekf_fpga_slam' / 'cli.py').is_file()
     assert (site / 'msg_adapters' / '__init__.py').is_file()
+
+
+def _imported_modules(path: Path) -> set[str]:
+    tree = ast.parse(path.read_text(), str(path))
+    names: set[str] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            names.update(a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.module:
+            names.add(node.module)
+    return names
+
+
+def test_library_packages_do_not_import_the_benchmarks():
+    """Only bench/ itself and the command modules (cli.py, paper.py) may import bench/."""
+    pkg = REPO / 'ekf_fpga_slam'
+    commands = {pkg / 'cli.py', pkg / 'paper.py'}
+    offenders = [str(p.relative_to(REPO)) for p in sorted(pkg.rglob('*.py'))
+                 if (pkg / 'bench') not in p.parents and p not in commands
+                 and any(m == 'ekf_fpga_slam.bench' or m.startswith('ekf_fpga_slam.bench.')
+                         for m in _imported_modules(p))]
+    assert offenders == []

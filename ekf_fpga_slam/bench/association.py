@@ -12,8 +12,8 @@ frame puts the robot at a random pose inside the square and observes every candi
 range and field of view (with noise, a few missed and a few clutter points). Association that
 is O(1) or O(log n) per frame gives the same time at 1000 and 12,000 landmarks.
 
-``ekf_fpga_slam.bench`` can report :func:`association_benchmark` as ``association`` →
-{n: seconds per frame}.
+``ekf-fpga-slam bench`` (:mod:`ekf_fpga_slam.bench.cli`) reports :func:`association_benchmark` as
+``association`` → {n: seconds per frame}.
 """
 from __future__ import annotations
 

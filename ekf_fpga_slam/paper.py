@@ -158,7 +158,7 @@ def measure_host(package_w: float | None = None, limit: int = HOST_LIMIT,
     :param tolerance: relative bisection tolerance
     :return: the row
     """
-    from ekf_fpga_slam.bench import IterationBench, Search
+    from ekf_fpga_slam.bench.iteration import IterationBench, Search
 
     cores = os.cpu_count() or 1
     power = HOST_CORE_W * cores if package_w is None else float(package_w)

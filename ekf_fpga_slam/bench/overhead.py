@@ -11,7 +11,7 @@ shared machine) and as wall time:
   paper scale (default 1,800 landmarks), on a store filled directly with a positive definite
   Σ (augmenting 1,800 landmarks one by one would only slow the set-up). Best of ``reps``.
 
-Run ``python -m ekf_fpga_slam.accelerator.overhead [--features N] [--backend NAME]``; it
+Run ``python -m ekf_fpga_slam.bench.overhead [--features N] [--backend NAME]``; it
 prints both as JSON. Speed targets belong to ``make bench``, not to unit tests.
 """
 from __future__ import annotations

@@ -1,0 +1,1 @@
+"""The benchmarks (``ekf-fpga-slam bench``, ``make bench``): one module per measurement."""
