@@ -39,7 +39,7 @@ scan-targets: $(STAMP)
 	$(BIN)/python -m ekf_fpga_slam.evaluation.scan_targets --out out/scan-targets --carpark $(DATASETS)/ACFR_CarPark
 
 lint: $(STAMP)
-	$(BIN)/ruff check ekf_fpga_slam msg_adapters test launch setup.py
+	$(BIN)/ruff check ekf_fpga_slam msg_adapters test tools launch setup.py
 
 typecheck: $(STAMP)
 	$(BIN)/mypy

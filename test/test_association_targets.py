@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from reference_handler import ReferenceHandler
 
 from ekf_fpga_slam.bench.association import association_benchmark, association_seconds
 from ekf_fpga_slam.errors import ConfigError, StateError
+from ekf_fpga_slam.evaluation.reference_handler import ReferenceHandler
 from ekf_fpga_slam.models import (
     SensorPose,
     measurement_model,

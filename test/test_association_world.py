@@ -8,9 +8,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from reference_handler import ReferenceHandler
-from softcore_world import ate, config_for, drive, make_world, map_quality
 
+from ekf_fpga_slam.evaluation.reference_handler import ReferenceHandler
+from ekf_fpga_slam.evaluation.softcore_world import ate, config_for, drive, make_world, map_quality
 from ekf_fpga_slam.softcore.core import SoftCore
 
 SMALL = dict(n_landmarks=60, size=(24.0, 16.0), duration=80.0, miss=0.1, clutter=0.5,

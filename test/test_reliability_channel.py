@@ -16,12 +16,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from softcore_world import config_for, make_world
 
 from ekf_fpga_slam.accelerator.checkpoint import CheckpointDir
 from ekf_fpga_slam.accelerator.config import AcceleratorConfig
 from ekf_fpga_slam.accelerator.machine import Accelerator
 from ekf_fpga_slam.errors import ProtocolError
+from ekf_fpga_slam.evaluation.softcore_world import config_for, make_world
 from ekf_fpga_slam.protocol import Augment, Reply, Request, Status
 from ekf_fpga_slam.softcore.core import SoftCore, SoftCoreConfig
 

@@ -19,11 +19,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 from scipy.stats import chi2
-from soak_study import build, events, feed
 
 from ekf_fpga_slam.bags.bagio import PoseSeries
 from ekf_fpga_slam.cli import main as cli
 from ekf_fpga_slam.evaluation.evaluate import pose_metrics
+from ekf_fpga_slam.evaluation.pipeline import input_events
+from ekf_fpga_slam.evaluation.soak import build, feed
 
 pytestmark = pytest.mark.slow
 
@@ -54,7 +55,7 @@ def test_soak_float32_health_nees_and_memory(tmp_path: Path) -> None:
     covs = np.zeros((nf, 3, 3))
     rss: list[int] = []
     every = max(1, nf // 64)
-    for stamp, kind, k in events(data):
+    for stamp, kind, k in input_events(data):
         feed(core, data, kind, k, stamp, accel.handle)
         if kind == 0:
             continue

@@ -6,8 +6,6 @@ import math
 
 import numpy as np
 import pytest
-from reference_handler import ReferenceHandler
-from softcore_world import config_for, drive, make_world
 
 from ekf_fpga_slam.accelerator.config import AcceleratorConfig
 from ekf_fpga_slam.accelerator.machine import Accelerator
@@ -19,6 +17,8 @@ from ekf_fpga_slam.errors import (
     StampOrderError,
     StateError,
 )
+from ekf_fpga_slam.evaluation.reference_handler import ReferenceHandler
+from ekf_fpga_slam.evaluation.softcore_world import config_for, drive, make_world
 from ekf_fpga_slam.models import OdometryPeriod, SensorPose, measurement_model
 from ekf_fpga_slam.protocol import (
     Augment,

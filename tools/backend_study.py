@@ -33,7 +33,7 @@ import numpy as np
 from ekf_fpga_slam.accelerator.machine import Accelerator
 from ekf_fpga_slam.bags.bagio import params_path, read_input_bag, read_params
 from ekf_fpga_slam.evaluation.evaluate import evaluate
-from ekf_fpga_slam.evaluation.pipeline import _events, health_record, run_pipeline
+from ekf_fpga_slam.evaluation.pipeline import health_record, input_events, run_pipeline
 from ekf_fpga_slam.nodes.params import SoftcoreNodeParams
 from ekf_fpga_slam.softcore.core import SoftCore
 
@@ -124,7 +124,7 @@ def cmd_lockstep(args: argparse.Namespace) -> int:
             for c in args.config)
     worst = 0.0
     t0 = time.perf_counter()
-    for n, (stamp, kind, k) in enumerate(_events(data)):
+    for n, (stamp, kind, k) in enumerate(input_events(data)):
         a.feed(data, kind, k, stamp)
         b.feed(data, kind, k, stamp)
         dp = float(np.hypot(*(a.core.mu_v[:2] - b.core.mu_v[:2])))
@@ -164,7 +164,7 @@ def cmd_trace(args: argparse.Namespace) -> int:
     covs: list[np.ndarray] = []
     t0 = time.perf_counter()
     t_start = int(data.odom.stamps[0])
-    for n, (stamp, kind, k) in enumerate(_events(data)):
+    for n, (stamp, kind, k) in enumerate(input_events(data)):
         if kind == 0:
             core.on_odom(stamp, float(data.odom.v[k]), float(data.odom.omega[k]))
         else:

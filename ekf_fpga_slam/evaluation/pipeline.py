@@ -69,7 +69,12 @@ def health_record(acc: Accelerator, stamp_ns: int) -> DiagnosticRecord:
         {k: str(v) for k, v in hs.values().items()})
 
 
-def _events(data: InputBag) -> list[tuple[int, int, int]]:
+def input_events(data: InputBag) -> list[tuple[int, int, int]]:
+    """Return a bag's inputs in stamp order: (stamp, 0 odometry / 1 frame, index).
+
+    :param data: the bag's inputs
+    :return: the events, odometry first at equal stamps
+    """
     ev = [(int(t), 0, k) for k, t in enumerate(data.odom.stamps)]
     ev += [(int(f.stamp_ns), 1, j) for j, f in enumerate(data.frames)]
     ev.sort()
@@ -105,7 +110,7 @@ def run_pipeline(source: str | Path | InputBag, params: Mapping[str, Any] | None
     ops = 0
     acc_s = emu_s = 0.0
     t0 = time.perf_counter()
-    for stamp, kind, k in _events(data):
+    for stamp, kind, k in input_events(data):
         if kind == 0:
             core.on_odom(stamp, float(data.odom.v[k]), float(data.odom.omega[k]))
         else:

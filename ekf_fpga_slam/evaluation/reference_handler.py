@@ -1,4 +1,4 @@
-"""Test helper: answer offload Requests from the float64 ReferenceEkf (an ideal accelerator).
+"""Answer offload Requests from the float64 ReferenceEkf: an ideal accelerator, in process.
 
 ``ReferenceHandler(mu_v, Sigma_vv)(request) -> Reply`` applies the operation to a
 :class:`~ekf_fpga_slam.reference.ReferenceEkf` and builds the Reply the way the accelerator
@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 from ekf_fpga_slam.errors import EkfSlamError, NumericalError, StateError
-from ekf_fpga_slam.models import R_DIM, S_DIM, wrap_angle
+from ekf_fpga_slam.models import R_DIM, S_DIM, Array, wrap_angle
 from ekf_fpga_slam.protocol import Augment, Reply, Request, Status
 from ekf_fpga_slam.reference import ReferenceEkf
 
@@ -24,7 +24,7 @@ from ekf_fpga_slam.reference import ReferenceEkf
 class FastReferenceEkf(ReferenceEkf):
     """ReferenceEkf with block-wise prediction and update (same results to rounding)."""
 
-    def _predict(self, mu_v, F, Q, Qf=0.0):
+    def _predict(self, mu_v: Array, F: Array, Q: Array, Qf: float = 0.0) -> None:
         self.mu[:R_DIM] = mu_v
         S = self.Sigma
         S[:R_DIM, R_DIM:] = F @ S[:R_DIM, R_DIM:]
@@ -34,7 +34,7 @@ class FastReferenceEkf(ReferenceEkf):
             d = np.arange(R_DIM, S.shape[0])
             S[d, d] += Qf
 
-    def _update(self, i, nu, Hv, Hf, R):
+    def _update(self, i: int, nu: Array, Hv: Array, Hf: Array, R: Array) -> None:
         self._check_index(i)
         k = R_DIM + S_DIM * i
         cols = np.r_[0:R_DIM, k:k + S_DIM]
@@ -60,13 +60,15 @@ class ReferenceHandler:
     :param fast: use FastReferenceEkf
     """
 
-    def __init__(self, mu_v, Sigma_vv, fast=False):
+    def __init__(self, mu_v: Array, Sigma_vv: Array, fast: bool = False) -> None:
+        """Start the filter at the initial pose."""
         self.ekf = (FastReferenceEkf if fast else ReferenceEkf)(mu_v, Sigma_vv)
         self.last_seq: dict[int, int] = {}
         self.requests: list[Request] = []
         self.fail_next: Status | None = None
 
-    def _reply(self, req, status, error='', new_index=-1):
+    def _reply(self, req: Request, status: Status, error: str = '', new_index: int = -1
+               ) -> Reply:
         e = self.ekf
         n = e.n_features
         ok = status == Status.OK
@@ -85,6 +87,11 @@ class ReferenceHandler:
                      last_applied=self.last_seq.get(req.epoch, 0))
 
     def __call__(self, req: Request) -> Reply:
+        """Apply one request, as the accelerator must.
+
+        :param req: the request
+        :return: its reply
+        """
         self.requests.append(req)
         last = self.last_seq.get(req.epoch, 0)
         if req.seq <= last:

@@ -1,4 +1,4 @@
-"""Test helper: synthetic worlds for the soft-core, generated from ekf_fpga_slam.models.
+"""Synthetic worlds for the soft-core, generated from ekf_fpga_slam.models (tests, studies).
 
 A robot drives a lawn-mower pattern of arcs through a field of point landmarks (some placed
 in pairs closer than 3σ of the sensor). Odometry reports the true (v, ω) plus white noise per
@@ -12,30 +12,68 @@ scores the final map against the true landmarks.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
-from reference_handler import ReferenceHandler
 from scipy.optimize import linear_sum_assignment
 
 from ekf_fpga_slam.bags.bagio import LandmarkMap
 from ekf_fpga_slam.evaluation.evaluate import landmark_metrics
-from ekf_fpga_slam.models import R_DIM, S_DIM, SensorPose, motion_model
+from ekf_fpga_slam.evaluation.reference_handler import ReferenceHandler
+from ekf_fpga_slam.models import R_DIM, S_DIM, Array, SensorPose, motion_model
 from ekf_fpga_slam.softcore.core import SoftCore, SoftCoreConfig
+
+IntArray = np.ndarray[Any, np.dtype[np.int64]]
 
 
 @dataclass
 class World:
-    landmarks: np.ndarray                       # (N, 2) true positions
-    events: list = field(default_factory=list)  # ('odom', t, v, w) | ('frame', t, xyz, ids, true)
-    truth: dict = field(default_factory=dict)   # frame stamp -> true pose (3,)
-    sightings: np.ndarray | None = None         # (N,) true detections per landmark
+    """A synthetic world: the true landmarks and the inputs in stamp order.
+
+    :ivar landmarks: (N, 2) true positions
+    :ivar events: ('odom', t, v, w) | ('frame', t, xyz, ids, true ids)
+    :ivar truth: frame stamp → true pose (3,)
+    :ivar sightings: (N,) true detections per landmark
+    """
+
+    landmarks: Array
+    events: list[tuple[Any, ...]] = field(default_factory=list)
+    truth: dict[int, Array] = field(default_factory=dict)
+    sightings: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
 
 
-def make_world(*, n_landmarks=60, size=(30.0, 20.0), duration=60.0, speed=1.0, odom_hz=20.0,
-               frame_every=4, max_range=6.0, fov=math.pi, range_std=0.05, bearing_std=0.01,
-               v_std=0.05, omega_std=0.02, miss=0.0, clutter=0.0, close_pairs=0,
-               close_dist=0.1, unknown=True, seed=0, sensor=SensorPose()):
+def make_world(*, n_landmarks: int = 60, size: tuple[float, float] = (30.0, 20.0),
+               duration: float = 60.0, speed: float = 1.0, odom_hz: float = 20.0,
+               frame_every: int = 4, max_range: float = 6.0, fov: float = math.pi,
+               range_std: float = 0.05, bearing_std: float = 0.01, v_std: float = 0.05,
+               omega_std: float = 0.02, miss: float = 0.0, clutter: float = 0.0,
+               close_pairs: int = 0, close_dist: float = 0.1, unknown: bool = True,
+               seed: int = 0, sensor: SensorPose = SensorPose()) -> World:
+    """Lay out a field and drive a lawn-mower pattern of lanes through it.
+
+    :param n_landmarks: landmarks placed uniformly on the field
+    :param size: the field's width and height [m]
+    :param duration: simulated seconds
+    :param speed: forward speed [m/s]
+    :param odom_hz: odometry rate [Hz]
+    :param frame_every: one frame every this many odometry samples
+    :param max_range: sensor range [m]
+    :param fov: sensor field of view [rad]
+    :param range_std: range noise [m]
+    :param bearing_std: bearing noise [rad]
+    :param v_std: odometry speed noise [m/s]
+    :param omega_std: odometry turn-rate noise [rad/s]
+    :param miss: probability that a landmark in view is not detected
+    :param clutter: mean false detections per frame (Poisson)
+    :param close_pairs: landmarks that get a twin ``close_dist`` away
+    :param close_dist: distance of the twins [m]
+    :param unknown: detections carry id −1 (else their true ids)
+    :param seed: random seed
+    :param sensor: the sensor's pose on the robot
+    :return: the world
+    """
     rng = np.random.default_rng(seed)
     w, h = size
     lm = rng.uniform([0.0, 0.0], [w, h], size=(n_landmarks, 2))
@@ -81,8 +119,9 @@ def make_world(*, n_landmarks=60, size=(30.0, 20.0), duration=60.0, speed=1.0, o
     return world
 
 
-def _detect(rng, pose, lm, max_range, fov, range_std, bearing_std, miss, clutter, unknown,
-            sensor, sightings):
+def _detect(rng: np.random.Generator, pose: Array, lm: Array, max_range: float, fov: float,
+            range_std: float, bearing_std: float, miss: float, clutter: float, unknown: bool,
+            sensor: SensorPose, sightings: IntArray) -> tuple[Array, IntArray, IntArray]:
     c, s = math.cos(pose[2]), math.sin(pose[2])
     sx = pose[0] + c * sensor.x - s * sensor.y
     sy = pose[1] + s * sensor.x + c * sensor.y
@@ -107,7 +146,13 @@ def _detect(rng, pose, lm, max_range, fov, range_std, bearing_std, miss, clutter
     return xyz, ids, true_ids
 
 
-def config_for(world_kw, **over):
+def config_for(world_kw: Mapping[str, Any], **over: Any) -> SoftCoreConfig:
+    """Return the soft-core configuration that matches a world's noise and sensor.
+
+    :param world_kw: the keyword arguments the world was made with
+    :param over: configuration fields to override
+    :return: the configuration (initial pose on the first lane)
+    """
     kw = dict(range_std=world_kw.get('range_std', 0.05),
               bearing_std=world_kw.get('bearing_std', 0.01),
               v_std=world_kw.get('v_std', 0.05), omega_std=world_kw.get('omega_std', 0.02),
@@ -117,20 +162,42 @@ def config_for(world_kw, **over):
     return SoftCoreConfig(**kw)
 
 
-def first_lane(world_kw):
+def first_lane(world_kw: Mapping[str, Any]) -> float:
+    """Return the y of the first lane, where the robot starts.
+
+    :param world_kw: the keyword arguments the world was made with
+    :return: y [m]
+    """
     max_range = world_kw.get('max_range', 6.0)
-    return max(2.0, 0.8 * max_range) / 2
+    return max(2.0, 0.8 * float(max_range)) / 2
 
 
 @dataclass
 class Run:
+    """A world driven through a soft-core.
+
+    :ivar core: the soft-core at the end
+    :ivar handler: the ideal accelerator it ran against
+    :ivar errors: (frames,) position error after each frame
+    """
+
     core: SoftCore
     handler: ReferenceHandler
-    errors: np.ndarray        # (frames,) position error after each frame
+    errors: Array
 
 
-def drive(world, config, *, known_ids=False, drop_clutter=False, fast=True, epoch=1):
-    """Run the world through a SoftCore over a ReferenceHandler."""
+def drive(world: World, config: SoftCoreConfig, *, known_ids: bool = False,
+          drop_clutter: bool = False, fast: bool = True, epoch: int = 1) -> Run:
+    """Run the world through a SoftCore over a ReferenceHandler.
+
+    :param world: the world
+    :param config: the soft-core configuration
+    :param known_ids: give the detections their true ids
+    :param drop_clutter: leave out the false detections
+    :param fast: use the block-wise reference filter
+    :param epoch: the soft-core epoch
+    :return: the run
+    """
     core = SoftCore(config, epoch=epoch)
     h = ReferenceHandler(config.mu_v0, config.Sigma_vv0, fast=fast)
     errs = []
@@ -152,12 +219,19 @@ def drive(world, config, *, known_ids=False, drop_clutter=False, fast=True, epoc
     return Run(core, h, np.asarray(errs))
 
 
-def ate(run):
+def ate(run: Run) -> float:
+    """Return the position RMSE over the frames of a run.
+
+    :param run: the run
+    :return: metres
+    """
     return float(np.sqrt(np.mean(run.errors ** 2)))
 
 
 @dataclass
 class MapQuality:
+    """The final map against the true landmarks (see :func:`map_quality`)."""
+
     true_total: int
     true_observed: int        # true landmarks seen often enough to be mappable
     estimates: int
@@ -169,12 +243,13 @@ class MapQuality:
     gate: float = 1.0
 
     @property
-    def spurious_share(self):
+    def spurious_share(self) -> float:
         """The share of estimates `evaluate` reports as spurious (unmatched within the gate)."""
         return self.unmatched / self.estimates if self.estimates else 0.0
 
 
-def map_quality(run, world, *, min_sightings=3, sigma=3.0, gate=1.0):
+def map_quality(run: Run, world: World, *, min_sightings: int = 3, sigma: float = 3.0,
+                gate: float = 1.0) -> MapQuality:
     """Score the accelerator's final map (the handler's EKF) against the true landmarks.
 
     Estimates and true landmarks are matched one-to-one (Hungarian, Mahalanobis distance under
@@ -183,11 +258,18 @@ def map_quality(run, world, *, min_sightings=3, sigma=3.0, gate=1.0):
     spurious otherwise. ``unmatched`` counts spurious estimates the way ``evaluate`` does
     (``landmark_metrics(by_id=False, gate=gate)``: greedy nearest pairs within ``gate`` metres,
     every estimate left over, duplicates included).
+
+    :param run: the run
+    :param world: its world
+    :param min_sightings: true landmarks seen fewer times are not expected in the map
+    :param sigma: Mahalanobis gate of a match
+    :param gate: ``evaluate``'s position gate [m]
+    :return: the counts
     """
     e = run.handler.ekf
     n = e.n_features
     truth = world.landmarks
-    obs = world.sightings >= min_sightings
+    obs = np.asarray(world.sightings >= min_sightings, dtype=bool)
     if n == 0:
         return MapQuality(truth.shape[0], int(obs.sum()), 0, 0, 0, 0)
     est = e.mu[R_DIM:].reshape(n, S_DIM)

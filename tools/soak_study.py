@@ -1,10 +1,10 @@
-"""The soak world in process, for the figures of docs/results/soak.md (not a test).
+r"""The soak world in process, for the figures of docs/results/soak.md (a study script).
 
 Usage (the soak bag is made first with the soak test's ``sim`` arguments)::
 
-    .venv/bin/ekf-fpga-slam sim --out /tmp/soak --landmarks 1000 --duration 1200 --seed 8 \\
+    .venv/bin/ekf-fpga-slam sim --out /tmp/soak --landmarks 1000 --duration 1200 --seed 8 \
         --rate-hz 5 --odom-hz 20 --in-view 20 --speed 2
-    .venv/bin/python test/soak_study.py /tmp/soak BACKEND PRECISION Q [PER_UPDATE]
+    .venv/bin/python tools/soak_study.py /tmp/soak BACKEND PRECISION Q [PER_UPDATE]
 
 BACKEND 'emulate' or 'host', PRECISION 'float32' or 'float64', Q the soft-core's
 ``landmark_noise_density`` [m²/s]; PER_UPDATE (optional, m²) instead adds that much to every
@@ -17,61 +17,25 @@ from __future__ import annotations
 import math
 import sys
 import time
-from collections.abc import Callable
-from pathlib import Path
 
 import numpy as np
 from scipy.stats import chi2
 
-from ekf_fpga_slam.accelerator.health import HealthConfig
 from ekf_fpga_slam.accelerator.host import HostBackend
-from ekf_fpga_slam.accelerator.machine import Accelerator
-from ekf_fpga_slam.bags.bagio import InputBag, params_path, read_input_bag, read_params
-from ekf_fpga_slam.nodes.params import SoftcoreNodeParams
+from ekf_fpga_slam.evaluation.pipeline import input_events
+from ekf_fpga_slam.evaluation.soak import build, feed
 from ekf_fpga_slam.protocol import Reply, Request, Update
-from ekf_fpga_slam.softcore.core import SoftCore
-
-
-def build(bag: str | Path, backend: str, precision: str,
-          q: float) -> tuple[InputBag, SoftCore, Accelerator]:
-    """Read the soak bag and start a soft-core and an accelerator as the soak test does.
-
-    :param bag: the bag directory
-    :param backend: 'emulate' or 'host'
-    :param precision: 'float32' or 'float64'
-    :param q: landmark_noise_density [m²/s]
-    :return: the bag's data, the soft-core, the accelerator (health checks every 50 ops)
-    """
-    data = read_input_bag(bag)
-    assert data.truth is not None
-    cfg = SoftcoreNodeParams.from_values({**read_params(params_path(bag)), 'capacity': 1000,
-                                          'precision': precision, 'backend': backend,
-                                          'landmark_noise_density': q})
-    core = SoftCore(cfg.softcore_config(), epoch=1)
-    accel = Accelerator(cfg.shared.accelerator_config(), cfg.shared.init_mu_v,
-                        cfg.shared.init_Sigma_vv,
-                        health=HealthConfig(every_ops=50, sweep_every=20))
-    return data, core, accel
-
-
-def events(data: InputBag) -> list[tuple[int, int, int]]:
-    """Return the bag's inputs in stamp order: (stamp, 0 odometry / 1 frame, index)."""
-    return sorted([(int(t), 0, k) for k, t in enumerate(data.odom.stamps)]
-                  + [(int(f.stamp_ns), 1, j) for j, f in enumerate(data.frames)])
-
-
-def feed(core: SoftCore, data: InputBag, kind: int, k: int, stamp: int,
-         handle: Callable[[Request], Reply]) -> None:
-    """Feed one input to the soft-core and run it against ``handle``."""
-    if kind == 0:
-        core.on_odom(stamp, float(data.odom.v[k]), float(data.odom.omega[k]))
-        return
-    f = data.frames[k]
-    core.on_frame(stamp, np.column_stack([f.xy, np.zeros(len(f.xy))]), f.ids)
-    core.run_with(handle)
 
 
 def main(bag: str, backend: str, precision: str, q: float, per_update: float) -> None:
+    """Run the soak world and print its NEES, λ_min(Σ) and health (see the module docstring).
+
+    :param bag: the soak bag
+    :param backend: 'emulate' or 'host'
+    :param precision: 'float32' or 'float64'
+    :param q: landmark_noise_density [m²/s]
+    :param per_update: variance added to every landmark after each update [m²] (0: none)
+    """
     data, core, accel = build(bag, backend, precision, q)
     assert data.truth is not None
 
@@ -92,7 +56,7 @@ def main(bag: str, backend: str, precision: str, q: float, per_update: float) ->
     truth_t, truth_p = data.truth.stamps, data.truth.poses
     nees: list[float] = []
     wall, next_check = time.time(), 100.0
-    for stamp, kind, k in events(data):
+    for stamp, kind, k in input_events(data):
         feed(core, data, kind, k, stamp, handle)
         if kind == 0:
             continue

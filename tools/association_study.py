@@ -1,11 +1,11 @@
 """Measure the association design goals (the figures in docs/results/association.md).
 
-Not a test (pytest does not collect it); run from the repository root:
+A study script; run from the repository root:
 
-    .venv/bin/python test/association_study.py seeds [N]    # small worlds, N seeds (30)
-    .venv/bin/python test/association_study.py big [SEED]   # the 500-landmark world (~10 min)
-    .venv/bin/python test/association_study.py mrclam DATASET_DIR [ROBOTS]  # e.g. 1,2,3,4,5
-    .venv/bin/python test/association_study.py cost         # association s/frame, 1k and 12k
+    .venv/bin/python tools/association_study.py seeds [N]    # small worlds, N seeds (30)
+    .venv/bin/python tools/association_study.py big [SEED]   # the 500-landmark world (~10 min)
+    .venv/bin/python tools/association_study.py mrclam DATASET_DIR [ROBOTS]  # e.g. 1,2,3,4,5
+    .venv/bin/python tools/association_study.py cost         # association s/frame, 1k and 12k
 
 ``seeds`` compares, per seed, known ids (clutter dropped) with unknown ids in the default
 tentative mode ('softcore') and in 'provisional' mode, and prints the mean ATE, the ratio of
@@ -18,25 +18,26 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+from ekf_fpga_slam.evaluation.softcore_world import ate, config_for, drive, make_world, map_quality
 
-from softcore_world import ate, config_for, drive, make_world, map_quality
-
-SMALL = dict(n_landmarks=60, size=(24.0, 16.0), duration=80.0, miss=0.1, clutter=0.5,
-             close_pairs=4, close_dist=0.1)
-BIG = dict(n_landmarks=500, size=(60.0, 40.0), duration=560.0, miss=0.1, clutter=0.6)
+SMALL: dict[str, Any] = dict(n_landmarks=60, size=(24.0, 16.0), duration=80.0, miss=0.1,
+                             clutter=0.5, close_pairs=4, close_dist=0.1)
+BIG: dict[str, Any] = dict(n_landmarks=500, size=(60.0, 40.0), duration=560.0, miss=0.1,
+                           clutter=0.6)
 
 
 def seeds(n: int) -> None:
+    """Known ids against unknown ids (both tentative modes) on n small worlds."""
     modes = {'known': ({}, dict(known_ids=True, drop_clutter=True)),
              'softcore': ({}, {}),
              'provisional': (dict(tentative_mode='provisional'), {})}
     res: dict[str, list[float]] = {m: [] for m in modes}
     for seed in range(1, n + 1):
-        kw = dict(SMALL, seed=seed)
+        kw: dict[str, Any] = dict(SMALL, seed=seed)
         world = make_world(**kw)
         row = []
         for m, (over, how) in modes.items():
@@ -57,7 +58,8 @@ def seeds(n: int) -> None:
 
 
 def big(seed: int) -> None:
-    kw = dict(BIG, seed=seed)
+    """Known against unknown ids on the 500-landmark world."""
+    kw: dict[str, Any] = dict(BIG, seed=seed)
     world = make_world(**kw)
     for name, how in (('known', dict(known_ids=True, drop_clutter=True)), ('softcore', {})):
         t = time.perf_counter()
@@ -69,6 +71,7 @@ def big(seed: int) -> None:
 
 
 def mrclam(dataset: str, robots: list[int]) -> None:
+    """MRCLAM robots with their ids and with the ids stripped, through the pipeline."""
     from ekf_fpga_slam.bags.bagio import params_path, read_input_bag, read_params
     from ekf_fpga_slam.bags.mrclam import convert
     from ekf_fpga_slam.evaluation.evaluate import evaluate
@@ -92,6 +95,7 @@ def mrclam(dataset: str, robots: list[int]) -> None:
 
 
 def cost() -> None:
+    """Association seconds per frame at 1,000 and 12,000 landmarks, NN and JCBB."""
     from ekf_fpga_slam.bench.association import association_benchmark
     for jc in (False, True):
         got = association_benchmark((1000, 12000), frames=200, use_jcbb=jc)
