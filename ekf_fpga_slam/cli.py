@@ -18,7 +18,7 @@ _TARGETS: dict[str, str] = {
     'replay': 'ekf_fpga_slam.nodes.replay:cli_replay',
     'sim': 'ekf_fpga_slam.bags.sim:cli_sim',
     'convert': 'ekf_fpga_slam.bags.convert:cli_convert',
-    'evaluate': 'ekf_fpga_slam.evaluation.evaluate:cli_evaluate',
+    'evaluate': 'ekf_fpga_slam.evaluation.report:cli_evaluate',
     'reference': 'ekf_fpga_slam.evaluation.offline:cli_reference',
     'accel-report': 'ekf_fpga_slam.accelerator.report:cli_accel_report',
     'paper': 'ekf_fpga_slam.paper:cli_paper',

@@ -7,7 +7,6 @@ writes ``OUT/report.json``, ``OUT/summary.txt`` and the PNG figures; prints the 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import random
 import shutil
@@ -42,8 +41,8 @@ def cli_demo(args: argparse.Namespace) -> int:
     :param args: parsed arguments (``out``)
     :return: exit status
     """
-    from ekf_fpga_slam.evaluation.evaluate import evaluate_bags, format_table
-    from ekf_fpga_slam.evaluation.figures import write_figures
+    from ekf_fpga_slam.evaluation.evaluate import evaluate_bags
+    from ekf_fpga_slam.evaluation.report import write_report
     from ekf_fpga_slam.nodes.replay import ReplayConfig, run_replay
 
     bag = find_demo_bag()
@@ -67,10 +66,7 @@ def cli_demo(args: argparse.Namespace) -> int:
         'wall_s': res.wall_s, 'real_time_factor': res.real_time_factor,
         'restarts': res.restarts,
     }
-    ev.report['figures'] = [str(p) for p in write_figures(out, ev)]
-    table = format_table(ev.report)
-    (out / 'report.json').write_text(json.dumps(ev.report, indent=2))
-    (out / 'summary.txt').write_text(table + '\n')
+    table = write_report(out, ev)
     print()
     print(table)
     print(f'\nreport: {out / "report.json"}, figures: '

@@ -22,8 +22,6 @@ Metrics (pure functions over numpy arrays):
 """
 from __future__ import annotations
 
-import argparse
-import json
 import math
 import re
 from collections.abc import Iterable, Sequence
@@ -669,26 +667,3 @@ def format_table(report: dict[str, Any]) -> str:
         rows.append(('accelerator', 'no /diagnostics figures'))
     w = max(len(r[0]) for r in rows)
     return '\n'.join(f'{k:<{w}}  {v}' for k, v in rows)
-
-
-def cli_evaluate(args: argparse.Namespace) -> int:
-    """Run ``ekf-fpga-slam evaluate OUT --truth BAG [--json] [--report DIR]``.
-
-    :param args: parsed arguments (out, truth, json, report; optional match, gate)
-    :return: exit status 0
-    :raises BagError: if a bag is missing or lacks the topics
-    """
-    ev = evaluate_bags(args.out, args.truth, match=getattr(args, 'match', None) or 'auto',
-                       gate=getattr(args, 'gate', None) or 1.0)
-    if getattr(args, 'report', None):
-        d = Path(args.report)
-        d.mkdir(parents=True, exist_ok=True)
-        from ekf_fpga_slam.evaluation.figures import write_figures
-        ev.report['figures'] = [str(p) for p in write_figures(d, ev)]
-        (d / 'report.json').write_text(json.dumps(ev.report, indent=2))
-        (d / 'summary.txt').write_text(format_table(ev.report) + '\n')
-    if args.json:
-        print(json.dumps(ev.report, indent=2))
-    else:
-        print(format_table(ev.report))
-    return 0
