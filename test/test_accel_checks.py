@@ -334,7 +334,7 @@ def test_iteration_accounting_carries_the_read_backs_and_their_energy():
     Seen to fail: ``Accelerator._reply`` adding the read-back to the reply's cycles but not
     to ``last_report`` (the server's bytes then lack both read-backs: 192 bytes short).
     """
-    from ekf_fpga_slam.nodes.offload_server import OffloadServer
+    from ekf_fpga_slam.accelerator.server import OffloadServer
 
     cfg = AcceleratorConfig(capacity=8)
     acc = Accelerator(cfg, MU0, S0, accel_epoch=1)

@@ -11,10 +11,10 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
 from ekf_fpga_slam.accelerator.config import AcceleratorConfig
 from ekf_fpga_slam.accelerator.machine import Accelerator
+from ekf_fpga_slam.accelerator.server import OffloadServer
 from ekf_fpga_slam.errors import ConfigError
 from ekf_fpga_slam.models import inverse_measurement, motion_model
 from ekf_fpga_slam.nodes.merge import StampMerger
-from ekf_fpga_slam.nodes.offload_server import OffloadServer
 from ekf_fpga_slam.protocol import Augment, Predict, Read, Request, Reset, Status
 from msg_adapters.offload import msg_to_reply, request_to_msg
 

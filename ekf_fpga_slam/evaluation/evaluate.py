@@ -56,7 +56,7 @@ NEES_BOUND_95 = float(chi2.ppf(0.95, 3))
 
 #: ``/diagnostics`` KeyValue names evaluate reads (normalised: lower case, ``_`` for
 #: spaces and dashes), first match wins; the first names are what accelerator_node publishes
-#: (``nodes/offload_server.py``). Bytes per bank: the sum of every key naming a bank number
+#: (``accelerator/server.py``). Bytes per bank: the sum of every key naming a bank number
 #: and bytes, e.g. ``bank0_read_bytes`` + ``bank0_written_bytes``, ``bytes_bank_1``.
 DIAG_KEYS: dict[str, tuple[str, ...]] = {
     'cycles': ('emulated_cycles', 'cycles', 'cycles_per_iteration', 'iteration_cycles'),

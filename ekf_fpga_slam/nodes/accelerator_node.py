@@ -44,11 +44,11 @@ from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
 from ekf_fpga_slam.accelerator.power import energy
+from ekf_fpga_slam.accelerator.server import Iteration, OffloadServer
 from ekf_fpga_slam.errors import ConfigError, EkfSlamError
 from ekf_fpga_slam.nodes import params
 from ekf_fpga_slam.nodes.common import ManagedNode, autostart, run_node
 from ekf_fpga_slam.nodes.health_window import RecentCounts
-from ekf_fpga_slam.nodes.offload_server import Iteration, OffloadServer
 from msg_adapters import diagnostics as diag
 from msg_adapters.clouds import map_to_cloud
 from msg_adapters.markers import landmark_markers, select_nearest
@@ -68,7 +68,7 @@ DIAG_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
 NAME = 'accelerator_node'
 #: per-iteration timing: a diagnostic_msgs/DiagnosticArray with one
 #: ``accelerator_node: timing`` status per finished iteration (the keys of
-#: :meth:`~ekf_fpga_slam.nodes.offload_server.Iteration.values`)
+#: :meth:`~ekf_fpga_slam.accelerator.server.Iteration.values`)
 TIMING_TOPIC = 'accelerator/timing'
 _IDLE_S = 0.1
 
