@@ -36,11 +36,13 @@ Layouts (d = 2n; T(d) = d(d+1)/2):
   it is (the pass in flight is waited for), so writing a checkpoint does not change the
   run's rounding and a restore into the host backend is bit-identical.
 
-Either layout restores into either backend: a dense file into the host store takes the
-lower triangle; a packed file into the banked store gets the deferred work applied in
-float64, rounded once, and both triangles written. Σ is streamed in blocks of ≤ 4 MiB on
-write and on read (no covariance-sized temporary), and written in one pass: the header is
-written first with room for the checksum and rewritten at the end. Files are named
+Either layout restores into either backend (the sections each store writes and the four
+converters are in :mod:`~ekf_fpga_slam.accelerator.checkpoint_layouts`): a dense file into
+the host store takes the lower triangle; a packed file into the banked store gets the
+deferred work applied in float64, rounded once, and both triangles written. Σ is streamed in
+blocks of ≤ 4 MiB on write and on read (no covariance-sized temporary), and written in one
+pass: the header is written first with room for the checksum and rewritten at the end. Files
+are named
 ``checkpoint-<serial:012d>.ekfckpt`` (serial grows by one per checkpoint, across restarts);
 they are written to ``.<name>.tmp`` in the same directory, flushed and fsync'ed, then
 ``os.replace``'d into place and the directory fsync'ed, so a crash leaves either the old set
@@ -56,20 +58,34 @@ from __future__ import annotations
 import ctypes
 import dataclasses
 import json
-import math
 import os
 import signal
 import struct
 import time
 import zlib
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, BinaryIO
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
 
+from ekf_fpga_slam.accelerator.checkpoint_layouts import (
+    CHUNK_BYTES,
+    F64,
+    I64,
+    Reader,
+    Section,
+    dense_sections,
+    dense_to_dense,
+    dense_to_host,
+    packed_sections,
+    packed_to_dense,
+    packed_to_host,
+    read_exact,
+    tri,
+)
 from ekf_fpga_slam.accelerator.config import R_DIM, S_DIM
 from ekf_fpga_slam.accelerator.host_kernels import MAX_RANK
 from ekf_fpga_slam.accelerator.store import BankedStore
@@ -96,10 +112,7 @@ SUFFIX = '.ekfckpt'
 PREFIX = 'checkpoint-'
 _U32 = struct.Struct('<I')
 _MAX_HEADER = 1 << 20
-_CHUNK_BYTES = 4 << 20
 _CRC_PLACEHOLDER = 0xFFFFFFFF          # the widest crc32: the header's room for the real one
-_I64 = np.dtype(np.int64)
-_F64 = np.dtype(np.float64)
 #: payload layouts: 'dense' (banked store: μ and the whole active Σ) and 'packed-lower'
 #: (host store: μ and Σ_vv in float64, Σ_vf and the deferred work as stored, the lower
 #: triangle of Σ_ff row-packed)
@@ -266,27 +279,6 @@ def list_checkpoints(directory: Path) -> list[Path]:
     return [p for _, p in sorted(found, key=lambda sp: sp[0], reverse=True)]
 
 
-def _row_chunks(dim: int, itemsize: int) -> Iterator[tuple[int, int]]:
-    rows = max(1, _CHUNK_BYTES // max(1, dim * itemsize))
-    for r0 in range(0, dim, rows):
-        yield r0, min(dim, r0 + rows)
-
-
-def _tri(a: int) -> int:
-    """Words in the first a rows of a lower triangle (diagonal included)."""
-    return a * (a + 1) // 2
-
-
-def _tri_chunks(d: int, itemsize: int) -> Iterator[tuple[int, int]]:
-    """Split the rows of a d × d lower triangle into ranges of at most ~4 MiB (≥ 1 row)."""
-    budget = max(1, _CHUNK_BYTES // max(1, itemsize))
-    a0 = 0
-    while a0 < d:
-        a1 = min(d, max(a0 + 1, (math.isqrt(8 * (_tri(a0) + budget) + 1) - 1) // 2))
-        yield a0, a1
-        a0 = a1
-
-
 def _fsync_dir(directory: Path) -> None:
     try:
         fd = os.open(directory, os.O_RDONLY)
@@ -298,63 +290,6 @@ def _fsync_dir(directory: Path) -> None:
         pass
     finally:
         os.close(fd)
-
-
-@dataclass
-class _Section:
-    """One payload section of a file being written: its header entry and its bytes."""
-
-    name: str
-    dtype: str
-    shape: tuple[int, ...]
-    nbytes: int
-    chunks: Iterable[bytes]
-
-
-def _le(a: npt.ArrayLike, dt: np.dtype[Any]) -> bytes:
-    return np.ascontiguousarray(a, dtype=dt.newbyteorder('<')).tobytes()
-
-
-def _dense_sections(store: BankedStore, ids: npt.NDArray[np.int64]) -> list[_Section]:
-    dim, n = store.dim, store.n_features
-    dt = np.dtype(store.dtype)
-    S = store.Sigma
-
-    def sigma() -> Iterator[bytes]:
-        for r0, r1 in _row_chunks(dim, dt.itemsize):
-            yield _le(S[r0:r1, :dim], dt)
-
-    return [
-        _Section('ids', 'int64', (n,), 8 * n, [_le(ids[:n], _I64)]),
-        _Section('mu', dt.name, (dim,), dt.itemsize * dim, [_le(store.mu[:dim, 0], dt)]),
-        _Section('Sigma', dt.name, (dim, dim), dt.itemsize * dim * dim, sigma()),
-    ]
-
-
-def _packed_sections(host: HostStore, ids: npt.NDArray[np.int64]) -> list[_Section]:
-    n = host.n_features
-    d, dim = S_DIM * n, host.dim
-    dt = np.dtype(host.dtype)
-    F, Lv, Lf = host.pending_state()
-    k, r = (0 if F is None else 1), int(Lv.shape[0])
-
-    def triangle() -> Iterator[bytes]:
-        for a0, a1 in _tri_chunks(d, dt.itemsize):
-            yield _le(host.triangle_rows(a0, a1), dt)
-
-    return [
-        _Section('ids', 'int64', (n,), 8 * n, [_le(ids[:n], _I64)]),
-        _Section('mu', 'float64', (dim,), 8 * dim, [_le(host.mu[:dim], _F64)]),
-        _Section('Sigma_vv', 'float64', (R_DIM, R_DIM), 8 * R_DIM * R_DIM,
-                 [_le(host.Svv, _F64)]),
-        _Section('Sigma_vf', dt.name, (R_DIM, d), dt.itemsize * R_DIM * d,
-                 [_le(host.Svf[:, :d], dt)]),
-        _Section('F', 'float64', (k, R_DIM, R_DIM), 8 * k * R_DIM * R_DIM,
-                 [_le(F, _F64)] if F is not None else []),
-        _Section('L_v', 'float64', (r, R_DIM), 8 * r * R_DIM, [_le(Lv, _F64)]),
-        _Section('L_f', dt.name, (r, d), dt.itemsize * r * d, [_le(Lf, dt)]),
-        _Section('Sigma_ff', dt.name, (_tri(d),), dt.itemsize * _tri(d), triangle()),
-    ]
 
 
 def write_checkpoint(path: Path, store: BankedStore, ids: npt.NDArray[np.int64],
@@ -380,15 +315,15 @@ def write_checkpoint(path: Path, store: BankedStore, ids: npt.NDArray[np.int64],
     """
     if host is None:
         layout, dim, n, dt = DENSE, store.dim, store.n_features, np.dtype(store.dtype)
-        sections = _dense_sections(store, ids)
+        sections = dense_sections(store, ids)
     else:
         layout, dim, n, dt = PACKED, host.dim, host.n_features, np.dtype(host.dtype)
-        sections = _packed_sections(host, ids)
+        sections = packed_sections(host, ids)
     reply_bytes = json.dumps({
         'reply': reply_to_json(seq.last_reply) if seq.last_reply is not None else None,
         'request': request_to_json(seq.last_request) if seq.last_request is not None
         else None}).encode('utf-8')
-    sections.append(_Section('reply', 'json', (len(reply_bytes),), len(reply_bytes),
+    sections.append(Section('reply', 'json', (len(reply_bytes),), len(reply_bytes),
                              [reply_bytes]))
     header: dict[str, Any] = {
         'version': VERSION, 'layout': layout, 'dtype': dt.name,
@@ -447,14 +382,6 @@ def _info(path: Path, h: dict[str, Any]) -> CheckpointInfo:
                           str(h.get('layout', DENSE)))
 
 
-def _read_exact(f: BinaryIO, n: int, path: Path, what: str) -> bytes:
-    data = f.read(n)
-    if len(data) != n:
-        raise CheckpointError(f'checkpoint {str(path)!r} must hold {n} bytes of {what}, '
-                              f'found {len(data)} (truncated)')
-    return data
-
-
 def _expected_sections(layout: str, n: int, dt: np.dtype[Any],
                        shapes: dict[str, list[int]]) -> list[tuple[str, str, int]]:
     """Return (name, dtype, bytes) of every section but the reply, for a layout."""
@@ -467,7 +394,7 @@ def _expected_sections(layout: str, n: int, dt: np.dtype[Any],
     return [('ids', 'int64', 8 * n), ('mu', 'float64', 8 * dim),
             ('Sigma_vv', 'float64', 8 * R_DIM * R_DIM), ('Sigma_vf', dt.name, it * R_DIM * d),
             ('F', 'float64', 8 * k * R_DIM * R_DIM), ('L_v', 'float64', 8 * r * R_DIM),
-            ('L_f', dt.name, it * r * d), ('Sigma_ff', dt.name, it * _tri(d))]
+            ('L_f', dt.name, it * r * d), ('Sigma_ff', dt.name, it * tri(d))]
 
 
 def read_header(path: Path) -> tuple[CheckpointInfo, int]:
@@ -485,12 +412,12 @@ def read_header(path: Path) -> tuple[CheckpointInfo, int]:
             if magic != MAGIC:
                 raise CheckpointError(f'checkpoint {str(path)!r} must start with {MAGIC!r}, '
                                       f'found {magic!r}')
-            (hlen,) = _U32.unpack(_read_exact(f, 4, path, 'header length'))
+            (hlen,) = _U32.unpack(read_exact(f, 4, path, 'header length'))
             if hlen > _MAX_HEADER:
                 raise CheckpointError(f'checkpoint {str(path)!r} header length must be <= '
                                       f'{_MAX_HEADER}, found {hlen}')
-            head = _read_exact(f, hlen, path, 'header')
-            (hcrc,) = _U32.unpack(_read_exact(f, 4, path, 'header checksum'))
+            head = read_exact(f, hlen, path, 'header')
+            (hcrc,) = _U32.unpack(read_exact(f, 4, path, 'header checksum'))
     except OSError as exc:
         raise CheckpointError(f'checkpoint {str(path)!r} must be readable, found {exc}') \
             from exc
@@ -545,7 +472,7 @@ def _payload_chunks(path: Path, offset: int, info: CheckpointInfo) -> Iterator[b
         f.seek(offset)
         left = int(info.header['payload_bytes'])
         while left:
-            data = f.read(min(left, _CHUNK_BYTES))
+            data = f.read(min(left, CHUNK_BYTES))
             if not data:
                 raise CheckpointError(f'checkpoint {str(path)!r} payload must hold '
                                       f'{info.header["payload_bytes"]} bytes, found '
@@ -575,76 +502,6 @@ def verify_checkpoint(path: Path) -> CheckpointInfo:
         raise CheckpointError(f'checkpoint {str(path)!r} payload crc32 must be {want:#010x}, '
                               f'found {crc:#010x} (corrupt payload)')
     return info
-
-
-class _Reader:
-    """Reads a verified payload's sections in order, as little-endian arrays."""
-
-    def __init__(self, f: BinaryIO, path: Path) -> None:
-        self.f, self.path = f, path
-
-    def array(self, what: str, dtype: np.dtype[Any], count: int) -> npt.NDArray[Any]:
-        raw = _read_exact(self.f, dtype.itemsize * count, self.path, what)
-        return np.frombuffer(raw, dtype=dtype.newbyteorder('<'))
-
-
-def _lower_mask(a0: int, a1: int) -> npt.NDArray[np.bool_]:
-    """(a1 − a0, a1) mask of the lower triangle's entries in rows [a0, a1)."""
-    return np.arange(a1)[None, :] <= np.arange(a0, a1)[:, None]
-
-
-def _dense_to_dense(rd: _Reader, store: BankedStore, dim: int) -> None:
-    dt = np.dtype(store.dtype)
-    S = store.Sigma
-    for r0, r1 in _row_chunks(dim, dt.itemsize):
-        S[r0:r1, :dim] = rd.array('Sigma', dt, dim * (r1 - r0)).reshape(r1 - r0, dim)
-
-
-def _dense_to_host(rd: _Reader, host: HostStore, n: int
-                   ) -> tuple[npt.NDArray[np.float64], npt.NDArray[Any]]:
-    """Stream a dense Σ into the host triangle (lower triangle taken); return Σ_vv, Σ_vf."""
-    dt = np.dtype(host.dtype)
-    dim = R_DIM + S_DIM * n
-    Svv = np.zeros((R_DIM, R_DIM))
-    Svf = np.empty((R_DIM, S_DIM * n), dtype=dt)
-    for r0, r1 in _row_chunks(dim, dt.itemsize):
-        blk = rd.array('Sigma', dt, dim * (r1 - r0)).reshape(r1 - r0, dim)
-        for r in range(r0, min(r1, R_DIM)):
-            Svv[r] = blk[r - r0, :R_DIM]
-        g0 = max(r0, R_DIM)
-        if g0 < r1:
-            part = blk[g0 - r0:]
-            a0, a1 = g0 - R_DIM, r1 - R_DIM
-            Svf[:, a0:a1] = part[:, :R_DIM].T
-            host.load_triangle_rows(a0, a1, part[:, R_DIM:R_DIM + a1][_lower_mask(a0, a1)])
-    return np.tril(Svv) + np.tril(Svv, -1).T, Svf
-
-
-def _packed_to_dense(rd: _Reader, store: BankedStore, n: int, Svv: npt.NDArray[Any],
-                     Svf: npt.NDArray[Any], F: npt.NDArray[Any] | None, Lv: npt.NDArray[Any],
-                     Lf: npt.NDArray[Any]) -> None:
-    """Stream a packed triangle into the dense Σ, the deferred work applied (float64)."""
-    dt = np.dtype(store.dtype)
-    d = S_DIM * n
-    S = store.Sigma
-    r = Lv.shape[0]
-    Lf64 = Lf.astype(np.float64)
-    vf = Svf.astype(np.float64)
-    if F is not None:
-        vf = F @ vf
-    if r:
-        vf -= Lv.T @ Lf64
-    S[:R_DIM, :R_DIM] = Svv.astype(dt)
-    S[:R_DIM, R_DIM:R_DIM + d] = vf.astype(dt)
-    S[R_DIM:R_DIM + d, :R_DIM] = vf.T.astype(dt)
-    for a0, a1 in _tri_chunks(d, dt.itemsize):
-        vals = rd.array('Sigma_ff', dt, _tri(a1) - _tri(a0))
-        mask = _lower_mask(a0, a1)
-        if r:
-            vals = (vals.astype(np.float64)
-                    - (Lf64[:, a0:a1].T @ Lf64[:, :a1])[mask]).astype(dt)
-        S[R_DIM + a0:R_DIM + a1, R_DIM:R_DIM + a1][mask] = vals
-        S[R_DIM:R_DIM + a1, R_DIM + a0:R_DIM + a1].T[mask] = vals
 
 
 def load_checkpoint(path: Path, store: BankedStore, ids: npt.NDArray[np.int64],
@@ -679,35 +536,33 @@ def load_checkpoint(path: Path, store: BankedStore, ids: npt.NDArray[np.int64],
     try:
         with open(path, 'rb') as f:
             f.seek(offset)
-            rd = _Reader(f, path)
-            ids_new = rd.array('ids', _I64, n)
+            rd = Reader(f, path)
+            ids_new = rd.array('ids', I64, n)
             if info.layout == DENSE:
                 mu_new: npt.NDArray[Any] = rd.array('mu', dt, dim)
                 if host is None:
-                    _dense_to_dense(rd, store, dim)
+                    dense_to_dense(rd, store, dim)
                 else:
-                    Svv, Svf = _dense_to_host(rd, host, n)
+                    Svv, Svf = dense_to_host(rd, host, n)
                     host.load_state(n, mu_new, Svv, Svf, None, np.zeros((0, R_DIM)),
                                     np.zeros((0, d), dtype=dt))
             else:
-                mu_new = rd.array('mu', _F64, dim)
-                Svv = rd.array('Sigma_vv', _F64, R_DIM * R_DIM).reshape(R_DIM, R_DIM)
+                mu_new = rd.array('mu', F64, dim)
+                Svv = rd.array('Sigma_vv', F64, R_DIM * R_DIM).reshape(R_DIM, R_DIM)
                 Svf = rd.array('Sigma_vf', dt, R_DIM * d).reshape(R_DIM, d)
                 k = int(info.header['sections'][4][2][0])
-                F = rd.array('F', _F64, k * R_DIM * R_DIM).reshape(R_DIM, R_DIM) if k \
+                F = rd.array('F', F64, k * R_DIM * R_DIM).reshape(R_DIM, R_DIM) if k \
                     else None
                 r = int(info.header['sections'][5][2][0])
-                Lv = rd.array('L_v', _F64, r * R_DIM).reshape(r, R_DIM)
+                Lv = rd.array('L_v', F64, r * R_DIM).reshape(r, R_DIM)
                 Lf = rd.array('L_f', dt, r * d).reshape(r, d)
                 if host is None:
-                    _packed_to_dense(rd, store, n, Svv, Svf, F, Lv, Lf)
+                    packed_to_dense(rd, store, n, Svv, Svf, F, Lv, Lf)
                 else:
-                    for a0, a1 in _tri_chunks(d, dt.itemsize):
-                        host.load_triangle_rows(a0, a1, rd.array('Sigma_ff', dt,
-                                                                 _tri(a1) - _tri(a0)))
+                    packed_to_host(rd, host, n)
                     host.load_state(n, mu_new, Svv, Svf, F, Lv, Lf)
             rlen = int(info.header['sections'][-1][3])
-            raw = json.loads(_read_exact(f, rlen, path, 'reply').decode('utf-8'))
+            raw = json.loads(read_exact(f, rlen, path, 'reply').decode('utf-8'))
     except OSError as exc:
         raise CheckpointError(f'checkpoint {str(path)!r} must be readable, found {exc}') \
             from exc
