@@ -63,7 +63,10 @@ def _imported_modules(path: Path) -> set[str]:
 
 
 def test_library_packages_do_not_import_the_benchmarks():
-    """Only bench/ itself and the command modules (cli.py, paper.py) may import bench/."""
+    """Only bench/ itself and the command modules (cli.py, paper.py) may import bench/.
+
+    Seen to fail on the tree before bench/ was a package (accelerator/paper.py imported it).
+    """
     pkg = REPO / 'ekf_fpga_slam'
     commands = {pkg / 'cli.py', pkg / 'paper.py'}
     offenders = [str(p.relative_to(REPO)) for p in sorted(pkg.rglob('*.py'))
