@@ -23,7 +23,8 @@ from ekf_fpga_slam.bags.bagio import LandmarkMap
 from ekf_fpga_slam.evaluation.evaluate import landmark_metrics
 from ekf_fpga_slam.evaluation.reference_handler import ReferenceHandler
 from ekf_fpga_slam.models import R_DIM, S_DIM, Array, SensorPose, motion_model
-from ekf_fpga_slam.softcore.core import SoftCore, SoftCoreConfig
+from ekf_fpga_slam.softcore.config import SoftCoreConfig
+from ekf_fpga_slam.softcore.core import SoftCore
 
 IntArray = np.ndarray[Any, np.dtype[np.int64]]
 
