@@ -334,7 +334,7 @@ def test_iteration_accounting_carries_the_read_backs_and_their_energy():
     Seen to fail: ``Accelerator._reply`` adding the read-back to the reply's cycles but not
     to ``last_report`` (the server's bytes then lack both read-backs: 192 bytes short).
     """
-    from ekf_fpga_slam.nodes.offload_server import OffloadServer
+    from ekf_fpga_slam.accelerator.server import OffloadServer
 
     cfg = AcceleratorConfig(capacity=8)
     acc = Accelerator(cfg, MU0, S0, accel_epoch=1)
@@ -369,7 +369,7 @@ def test_host_row_is_measured_with_the_stated_power():
     Seen to fail: ``HostRow.mw_per_feature`` dividing the power per core instead of the
     package's (half the value on 2 cores).
     """
-    from ekf_fpga_slam.accelerator.paper import HOST_CORE_W, measure_host
+    from ekf_fpga_slam.paper import HOST_CORE_W, measure_host
 
     row = measure_host(6.0, limit=24, grid=(8,), repeats=1, tolerance=0.5)
     assert row.max_features == 24 and 'capped at the benchmark capacity 24' in row.note
