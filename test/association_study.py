@@ -69,8 +69,9 @@ def big(seed: int) -> None:
 
 
 def mrclam(dataset: str, robots: list[int]) -> None:
-    from ekf_fpga_slam.bags.bagio import params_path, read_input_bag, read_params
     from ekf_fpga_slam.bags.mrclam import convert
+    from ekf_fpga_slam.bags.storage import params_path, read_params
+    from ekf_fpga_slam.bags.streams import read_input_bag
     from ekf_fpga_slam.evaluation.evaluate import evaluate
     from ekf_fpga_slam.evaluation.pipeline import run_pipeline
 

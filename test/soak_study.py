@@ -26,7 +26,8 @@ from scipy.stats import chi2
 from ekf_fpga_slam.accelerator.health import HealthConfig
 from ekf_fpga_slam.accelerator.host import HostBackend
 from ekf_fpga_slam.accelerator.machine import Accelerator
-from ekf_fpga_slam.bags.bagio import InputBag, params_path, read_input_bag, read_params
+from ekf_fpga_slam.bags.storage import params_path, read_params
+from ekf_fpga_slam.bags.streams import InputBag, read_input_bag
 from ekf_fpga_slam.nodes.params import SoftcoreNodeParams
 from ekf_fpga_slam.protocol import Reply, Request, Update
 from ekf_fpga_slam.softcore.core import SoftCore

@@ -18,7 +18,7 @@ import numpy as np
 from reference_handler import ReferenceHandler
 from scipy.optimize import linear_sum_assignment
 
-from ekf_fpga_slam.bags.bagio import LandmarkMap
+from ekf_fpga_slam.bags.streams import LandmarkMap
 from ekf_fpga_slam.evaluation.evaluate import landmark_metrics
 from ekf_fpga_slam.models import R_DIM, S_DIM, SensorPose, motion_model
 from ekf_fpga_slam.softcore.config import SoftCoreConfig

@@ -174,8 +174,9 @@ def test_mrclam_first_two_minutes_with_ids_stripped(mrclam6: Path, tmp_path: Pat
     """Robot 1's first 120 s: with the ids stripped every mapped landmark is a real one and the
     pose is within 25 % of the known-id run. (Over the whole runs the target is not met:
     docs/results/association.md, MRCLAM.)"""
-    from ekf_fpga_slam.bags.bagio import params_path, read_input_bag, read_params
     from ekf_fpga_slam.bags.mrclam import convert
+    from ekf_fpga_slam.bags.storage import params_path, read_params
+    from ekf_fpga_slam.bags.streams import read_input_bag
     from ekf_fpga_slam.evaluation.evaluate import evaluate
     from ekf_fpga_slam.evaluation.pipeline import run_pipeline
 

@@ -11,7 +11,12 @@ from hypothesis import strategies as st
 from ekf_fpga_slam.accelerator.config import AcceleratorConfig
 from ekf_fpga_slam.accelerator.health import HealthConfig, correction_excess
 from ekf_fpga_slam.accelerator.machine import Accelerator
-from ekf_fpga_slam.bags.bagio import DiagnosticRecord, Estimates, LandmarkMap, PoseSeries
+from ekf_fpga_slam.bags.streams import (
+    DiagnosticRecord,
+    Estimates,
+    LandmarkMap,
+    PoseSeries,
+)
 from ekf_fpga_slam.errors import ConfigError
 from ekf_fpga_slam.evaluation.evaluate import breakdown_findings, evaluate, format_table
 from ekf_fpga_slam.models import inverse_measurement, measurement_model

@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 from conftest import DATASETS
 
-from ekf_fpga_slam.bags.bagio import bag_topics, read_input_bag, read_params
 from ekf_fpga_slam.bags.carpark import (
     ENCODER_H,
     LASER_X,
@@ -18,6 +17,8 @@ from ekf_fpga_slam.bags.carpark import (
     load_carpark,
 )
 from ekf_fpga_slam.bags.scans import read_scans
+from ekf_fpga_slam.bags.storage import bag_topics, read_params
+from ekf_fpga_slam.bags.streams import read_input_bag
 from ekf_fpga_slam.cli import main as cli
 from ekf_fpga_slam.errors import BagError
 

@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ekf_fpga_slam.bags import bagio
-from ekf_fpga_slam.bags.bagio import (
+from ekf_fpga_slam.bags import streams
+from ekf_fpga_slam.bags.streams import (
     DetectionFrame,
     DiagnosticRecord,
     Estimates,
@@ -147,7 +147,7 @@ def _truth_bag(path: Path) -> InputBag:
                     [DetectionFrame.from_range_bearing(int(st[1]), np.array([2.0]),
                                                        np.array([0.5]), np.array([1]))],
                     truth, LandmarkMap(np.array([1, 2]), np.array([[3.0, 1.0], [6.0, -1.0]])))
-    bagio.write_input_bag(path, data)
+    streams.write_input_bag(path, data)
     return data
 
 
@@ -165,7 +165,7 @@ def test_evaluate_recorded_bag_exact(tmp_path: Path) -> None:
                                                   {'emulated_cycles': '500',
                                                    'emulated_time_s': '7e-6',
                                                    'features': '2'})])
-    bagio.write_estimate_bag(tmp_path / 'run', est)
+    streams.write_estimate_bag(tmp_path / 'run', est)
     e = ev.evaluate_bags(tmp_path / 'run', tmp_path / 'truth')
     p = e.report['pose']
     assert p['ate_rmse_m'] == pytest.approx(math.sqrt((5 * 0.09 + 5 * 0.16) / 10))

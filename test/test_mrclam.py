@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ekf_fpga_slam.bags import bagio
+from ekf_fpga_slam.bags import storage, streams
 from ekf_fpga_slam.bags.mrclam import (
     fit_odometry_lag,
     fit_range_noise,
@@ -38,7 +38,7 @@ def test_convert_robot1_slice(mrclam6: Path, tmp_path: Path) -> None:
     out = tmp_path / 'r1'
     assert main(['convert', 'mrclam', str(mrclam6), '--robot', '1', '--out', str(out),
                  '--duration', '60']) == 0
-    data = bagio.read_input_bag(out)
+    data = streams.read_input_bag(out)
     # the raw rows of the same window
     od = _rows(mrclam6 / 'Robot1_Odometry.dat', 3)
     t0 = seconds_to_ns(od[:1, 0])[0]
@@ -72,7 +72,7 @@ def test_convert_robot1_slice(mrclam6: Path, tmp_path: Path) -> None:
     assert data.truth is not None and data.truth_map is not None
     assert data.truth.stamps[0] <= t0 <= data.truth.stamps[-1]
     assert sorted(data.truth_map.ids.tolist()) == list(range(6, 21))
-    p = bagio.read_params(out / 'params.yaml')
+    p = storage.read_params(out / 'params.yaml')
     gt = _rows(mrclam6 / 'Robot1_Groundtruth.dat', 4)
     j = np.searchsorted(seconds_to_ns(gt[:, 0]), t0)
     assert abs(p['init_x'] - gt[j, 1]) < 0.02 and abs(p['init_y'] - gt[j, 2]) < 0.02
@@ -113,9 +113,9 @@ def test_fit_odometry_lag_finds_a_delay() -> None:
     # the robot turns at the commanded rate 0.17 s later
     gt_t = np.arange(0, 120_000, 10) * 1_000_000
     yaw = np.cumsum(np.interp(gt_t - delay, t, w, left=0.0)) * 0.01
-    truth = bagio.PoseSeries(gt_t, np.column_stack([np.zeros_like(yaw), np.zeros_like(yaw),
+    truth = streams.PoseSeries(gt_t, np.column_stack([np.zeros_like(yaw), np.zeros_like(yaw),
                                                     yaw]))
-    lag = fit_odometry_lag(bagio.OdomSeries(t, np.zeros_like(w), w), truth)
+    lag = fit_odometry_lag(streams.OdomSeries(t, np.zeros_like(w), w), truth)
     assert lag == pytest.approx(0.17, abs=0.015)
 
 

@@ -7,7 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from ekf_fpga_slam.bags.bagio import params_path, read_input_bag, read_params
+from ekf_fpga_slam.bags.storage import params_path, read_params
+from ekf_fpga_slam.bags.streams import read_input_bag
 from ekf_fpga_slam.cli import main as cli
 from ekf_fpga_slam.evaluation.evaluate import evaluate, evaluate_bags
 from ekf_fpga_slam.evaluation.offline import run_reference

@@ -42,7 +42,7 @@ def test_real_time_clock_scales_bag_time():
 
 
 def _uint64(value: int) -> bytes:
-    from ekf_fpga_slam.bags.bagio import typestore
+    from ekf_fpga_slam.bags.storage import typestore
     ts = typestore()
     msg = ts.types['std_msgs/msg/UInt64'](data=value)
     return bytes(ts.serialize_cdr(msg, 'std_msgs/msg/UInt64'))

@@ -16,7 +16,7 @@ from scipy.integrate import quad_vec
 
 from ekf_fpga_slam.accelerator.config import AcceleratorConfig
 from ekf_fpga_slam.accelerator.machine import Accelerator
-from ekf_fpga_slam.bags.bagio import DetectionFrame, InputBag, OdomSeries
+from ekf_fpga_slam.bags.streams import DetectionFrame, InputBag, OdomSeries
 from ekf_fpga_slam.errors import ModelError
 from ekf_fpga_slam.evaluation.offline import run_reference
 from ekf_fpga_slam.models import (

@@ -19,7 +19,8 @@ from sensor_msgs.msg import PointCloud2
 from std_srvs.srv import Trigger
 
 from ekf_fpga_slam.accelerator.checkpoint import list_checkpoints
-from ekf_fpga_slam.bags.bagio import bag_topics, params_path, read_estimate_bag, read_params
+from ekf_fpga_slam.bags.storage import bag_topics, params_path, read_params
+from ekf_fpga_slam.bags.streams import read_estimate_bag
 from ekf_fpga_slam.cli import main as cli
 from ekf_fpga_slam.evaluation.pipeline import run_pipeline
 from ekf_fpga_slam.nodes.accelerator_node import DIAG_QOS

@@ -21,7 +21,7 @@ import pytest
 from scipy.stats import chi2
 from soak_study import build, events, feed
 
-from ekf_fpga_slam.bags.bagio import PoseSeries
+from ekf_fpga_slam.bags.streams import PoseSeries
 from ekf_fpga_slam.cli import main as cli
 from ekf_fpga_slam.evaluation.evaluate import pose_metrics
 

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
-from ekf_fpga_slam.bags.bagio import bag_topics, read_bag
+from ekf_fpga_slam.bags.storage import bag_topics, read_bag
 from ekf_fpga_slam.cli import main as cli
 
 pytestmark = pytest.mark.ros

@@ -8,9 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ekf_fpga_slam.bags.bagio import bag_topics, read_bag, read_params
 from ekf_fpga_slam.bags.scan_sim import ScanSimConfig
 from ekf_fpga_slam.bags.scans import read_scans
+from ekf_fpga_slam.bags.storage import bag_topics, read_bag, read_params
 from ekf_fpga_slam.cli import main as cli
 from ekf_fpga_slam.errors import ConfigError
 

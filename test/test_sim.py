@@ -5,7 +5,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ekf_fpga_slam.bags import bagio
+from ekf_fpga_slam.bags import storage, streams
 from ekf_fpga_slam.bags.sim import SimConfig, simulate, write_sim_bag
 from ekf_fpga_slam.cli import main
 from ekf_fpga_slam.errors import ConfigError
@@ -76,18 +76,18 @@ def test_cli_sim_bag_readback(tmp_path: Path) -> None:
     out = tmp_path / 'sim'
     assert main(['sim', '--out', str(out), '--landmarks', '25', '--duration', '8',
                  '--seed', '3', '--unknown-ids', '--clutter', '0.5']) == 0
-    topics = bagio.bag_topics(out)
+    topics = storage.bag_topics(out)
     assert topics == {'ground_truth/landmarks': ('sensor_msgs/msg/PointCloud2', 1),
                       'ground_truth/odom': ('nav_msgs/msg/Odometry', 401),
                       'odom': ('nav_msgs/msg/Odometry', 401),
                       'landmarks': ('sensor_msgs/msg/PointCloud2', 112)}
-    msg = next(m for m in bagio.read_bag(out, ['landmarks'])).msg
+    msg = next(m for m in storage.read_bag(out, ['landmarks'])).msg
     assert [(f.name, f.datatype) for f in msg.fields] == [('x', 7), ('y', 7), ('z', 7),
                                                           ('id', 5)]
     assert msg.header.frame_id == 'sensor'
-    data = bagio.read_input_bag(out)
+    data = streams.read_input_bag(out)
     assert all(np.all(f.ids == -1) for f in data.frames)
-    params = bagio.read_params(out / 'params.yaml')
+    params = storage.read_params(out / 'params.yaml')
     assert set(params) == {'sensor_x', 'sensor_y', 'sensor_yaw', 'range_std', 'bearing_std',
                            'v_std', 'omega_std', 'init_x', 'init_y', 'init_yaw',
                            'init_pos_std', 'init_yaw_std'}

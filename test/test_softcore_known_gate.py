@@ -6,7 +6,7 @@ import pytest
 
 from ekf_fpga_slam.accelerator.config import AcceleratorConfig
 from ekf_fpga_slam.accelerator.machine import Accelerator
-from ekf_fpga_slam.bags.bagio import DiagnosticRecord
+from ekf_fpga_slam.bags.streams import DiagnosticRecord
 from ekf_fpga_slam.errors import ConfigError
 from ekf_fpga_slam.evaluation.evaluate import softcore_summary
 from ekf_fpga_slam.evaluation.offline import resolve_params

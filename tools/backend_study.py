@@ -31,7 +31,8 @@ from typing import Any
 import numpy as np
 
 from ekf_fpga_slam.accelerator.machine import Accelerator
-from ekf_fpga_slam.bags.bagio import params_path, read_input_bag, read_params
+from ekf_fpga_slam.bags.storage import params_path, read_params
+from ekf_fpga_slam.bags.streams import read_input_bag
 from ekf_fpga_slam.evaluation.evaluate import evaluate
 from ekf_fpga_slam.evaluation.pipeline import _events, health_record, run_pipeline
 from ekf_fpga_slam.nodes.params import SoftcoreNodeParams
@@ -148,7 +149,8 @@ def cmd_lockstep(args: argparse.Namespace) -> int:
 
 def cmd_trace(args: argparse.Namespace) -> int:
     """One configuration, the loop of run_pipeline, with its error to the truth every N inputs."""
-    from ekf_fpga_slam.bags.bagio import Estimates, LandmarkMap, PoseSeries, interpolate_poses
+    from ekf_fpga_slam.bags.streams import Estimates, LandmarkMap, PoseSeries
+    from ekf_fpga_slam.evaluation.interpolate import interpolate_poses
     from ekf_fpga_slam.protocol import Predict, Update
 
     data = read_input_bag(args.bag)

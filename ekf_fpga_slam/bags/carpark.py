@@ -34,7 +34,14 @@ from typing import Any
 
 import numpy as np
 
-from ekf_fpga_slam.bags.bagio import (
+from ekf_fpga_slam.bags.scans import StampedScan, extract_frames, label_frames, scan_messages
+from ekf_fpga_slam.bags.storage import (
+    merge_streams,
+    params_path,
+    write_bag,
+    write_params,
+)
+from ekf_fpga_slam.bags.streams import (
     FloatArray,
     InputBag,
     IntArray,
@@ -42,12 +49,7 @@ from ekf_fpga_slam.bags.bagio import (
     OdomSeries,
     PoseSeries,
     input_messages,
-    merge_streams,
-    params_path,
-    write_bag,
-    write_params,
 )
-from ekf_fpga_slam.bags.scans import StampedScan, extract_frames, label_frames, scan_messages
 from ekf_fpga_slam.errors import BagError, ConfigError
 from ekf_fpga_slam.frontend.extractor import LIMITS, ExtractorConfig, ScanArrays
 from ekf_fpga_slam.models import SensorPose, odometry_periods, wrap_angles
@@ -268,7 +270,7 @@ def _windows(odom: OdomSeries, truth: PoseSeries, window_s: float
     :return: d_odo, d_ref, th_odo, th_ref (windows inside the reference), mean Σ T̄·dt
         (the odometry variance of a window is σ² Σ T̄·dt, see ``models.OdometryNoise``)
     """
-    from ekf_fpga_slam.bags.bagio import interpolate_poses
+    from ekf_fpga_slam.evaluation.interpolate import interpolate_poses
     t = (odom.stamps - odom.stamps[0]).astype(np.float64) * 1e-9
     dt = np.diff(t, append=t[-1])
     win = np.floor(t / window_s).astype(np.int64)

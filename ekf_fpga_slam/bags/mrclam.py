@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import nnls
 
-from ekf_fpga_slam.bags.bagio import (
+from ekf_fpga_slam.bags.streams import (
     DetectionFrame,
     FloatArray,
     InputBag,
@@ -30,10 +30,10 @@ from ekf_fpga_slam.bags.bagio import (
     LandmarkMap,
     OdomSeries,
     PoseSeries,
-    interpolate_poses,
     write_input_bag,
 )
 from ekf_fpga_slam.errors import BagError, ConfigError
+from ekf_fpga_slam.evaluation.interpolate import interpolate_poses
 from ekf_fpga_slam.models import odometry_periods, wrap_angles
 
 #: Subjects 1–5 are the robots.

@@ -14,7 +14,7 @@ from types import TracebackType
 from rosbags.interfaces import Connection
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 
-from ekf_fpga_slam.bags.bagio import typestore
+from ekf_fpga_slam.bags.storage import typestore
 from ekf_fpga_slam.errors import BagError
 
 

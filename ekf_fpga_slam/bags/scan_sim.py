@@ -25,16 +25,6 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ekf_fpga_slam.bags.bagio import (
-    DetectionFrame,
-    FloatArray,
-    InputBag,
-    input_messages,
-    merge_streams,
-    params_path,
-    write_bag,
-    write_params,
-)
 from ekf_fpga_slam.bags.scans import (
     StampedScan,
     detection_residuals,
@@ -43,6 +33,18 @@ from ekf_fpga_slam.bags.scans import (
     scan_messages,
 )
 from ekf_fpga_slam.bags.sim import SimConfig, SimWorld, _loop, simulate
+from ekf_fpga_slam.bags.storage import (
+    merge_streams,
+    params_path,
+    write_bag,
+    write_params,
+)
+from ekf_fpga_slam.bags.streams import (
+    DetectionFrame,
+    FloatArray,
+    InputBag,
+    input_messages,
+)
 from ekf_fpga_slam.errors import ConfigError
 from ekf_fpga_slam.frontend.extractor import ScanArrays
 from ekf_fpga_slam.models import SensorPose

@@ -1,7 +1,7 @@
 """LaserScan streams in bags: write, read, run the pole extractor offline, fit its noise.
 
-Bag messages are the ``ROS2_JAZZY`` typestore's (rosbags serialises float32[] from numpy
-arrays); :func:`msg_adapters.scan.scan_from_msg` reads them back with the node's checks.
+Scans are written as :func:`msg_adapters.scan.scan_to_msg` builds them and read back by
+:func:`msg_adapters.scan.scan_from_msg`, with the node's checks.
 """
 from __future__ import annotations
 
@@ -13,25 +13,22 @@ from typing import Any
 
 import numpy as np
 
-from ekf_fpga_slam.bags.bagio import (
+from ekf_fpga_slam.bags.storage import read_bag
+from ekf_fpga_slam.bags.streams import (
     DetectionFrame,
     FloatArray,
     LandmarkMap,
     PoseSeries,
-    header,
-    interpolate_poses,
-    read_bag,
-    typestore,
 )
 from ekf_fpga_slam.errors import BagError
+from ekf_fpga_slam.evaluation.interpolate import interpolate_poses
 from ekf_fpga_slam.frontend.extractor import ExtractorConfig, PoleExtractor, ScanArrays
 from ekf_fpga_slam.models import SensorPose, wrap_angles
 from msg_adapters.errors import AdapterError
-from msg_adapters.scan import scan_from_msg
+from msg_adapters.scan import scan_from_msg, scan_to_msg
 
-#: The scan topic and its type (interfaces: the front-end's input).
+#: The scan topic (interfaces: the front-end's input).
 SCAN = 'scan'
-LASERSCAN_T = 'sensor_msgs/msg/LaserScan'
 
 
 @dataclass(frozen=True)
@@ -48,28 +45,6 @@ class StampedScan:
     scan: ScanArrays
 
 
-def laserscan_msg(stamp_ns: int, frame_id: str, scan: ScanArrays, *,
-                  scan_time: float = 0.0) -> Any:
-    """Build a bag's ``sensor_msgs/msg/LaserScan`` (``angle_max`` from the beam count).
-
-    :param stamp_ns: header stamp [ns]
-    :param frame_id: the laser's frame
-    :param scan: the arrays (intensities None → empty field)
-    :param scan_time: time between scans [s]
-    :return: the typestore message
-    """
-    n = scan.ranges.size
-    inten = (np.zeros(0, dtype=np.float32) if scan.intensities is None
-             else scan.intensities.astype(np.float32))
-    return typestore().types[LASERSCAN_T](
-        header=header(stamp_ns, frame_id), angle_min=float(scan.angle_min),
-        angle_max=float(scan.angle_min + (n - 1) * scan.angle_increment),
-        angle_increment=float(scan.angle_increment), time_increment=0.0,
-        scan_time=float(scan_time), range_min=float(scan.range_min),
-        range_max=float(scan.range_max), ranges=scan.ranges.astype(np.float32),
-        intensities=inten)
-
-
 def scan_messages(scans: Sequence[StampedScan]) -> Iterator[tuple[str, int, Any]]:
     """Yield (``scan``, stamp, message) for a bag writer.
 
@@ -77,7 +52,10 @@ def scan_messages(scans: Sequence[StampedScan]) -> Iterator[tuple[str, int, Any]
     :return: the stream
     """
     for s in scans:
-        yield SCAN, s.stamp_ns, laserscan_msg(s.stamp_ns, s.frame_id, s.scan)
+        a = s.scan
+        yield SCAN, s.stamp_ns, scan_to_msg(s.stamp_ns, s.frame_id, a.angle_min,
+                                            a.angle_increment, a.ranges, a.range_min,
+                                            a.range_max, a.intensities)
 
 
 def read_scans(path: str | Path) -> list[StampedScan]:

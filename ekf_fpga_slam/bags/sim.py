@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ekf_fpga_slam.bags.bagio import (
+from ekf_fpga_slam.bags.streams import (
     DetectionFrame,
     FloatArray,
     InputBag,

@@ -31,9 +31,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from ekf_fpga_slam.bags.bagio import InputBag
 from ekf_fpga_slam.bags.mrclam import load_run
 from ekf_fpga_slam.bags.sim import SimConfig, simulate
+from ekf_fpga_slam.bags.streams import InputBag
 from ekf_fpga_slam.errors import ConfigError
 from ekf_fpga_slam.evaluation.evaluate import evaluate
 from ekf_fpga_slam.evaluation.offline import run_reference

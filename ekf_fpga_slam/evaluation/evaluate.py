@@ -36,7 +36,8 @@ import numpy.typing as npt
 from scipy.spatial import cKDTree
 from scipy.stats import chi2
 
-from ekf_fpga_slam.bags.bagio import (
+from ekf_fpga_slam.bags.storage import read_bag
+from ekf_fpga_slam.bags.streams import (
     LANDMARKS,
     DiagnosticRecord,
     Estimates,
@@ -44,13 +45,12 @@ from ekf_fpga_slam.bags.bagio import (
     IntArray,
     LandmarkMap,
     PoseSeries,
-    interpolate_poses,
     pointcloud2_array,
-    read_bag,
     read_estimate_bag,
     read_input_bag,
 )
 from ekf_fpga_slam.errors import BagError, ConfigError
+from ekf_fpga_slam.evaluation.interpolate import interpolate_poses
 from ekf_fpga_slam.models import wrap_angles
 
 #: The χ²₃ 95 % bound on a single pose's NEES.

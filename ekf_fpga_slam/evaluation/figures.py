@@ -10,7 +10,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.collections import EllipseCollection
 
-from ekf_fpga_slam.bags.bagio import FloatArray
+from ekf_fpga_slam.bags.streams import FloatArray
 from ekf_fpga_slam.evaluation.evaluate import NEES_BOUND_95, Evaluation
 
 

@@ -18,8 +18,9 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from ekf_fpga_slam.bags.bagio import params_path, read_input_bag, read_params
 from ekf_fpga_slam.bags.mrclam import convert
+from ekf_fpga_slam.bags.storage import params_path, read_params
+from ekf_fpga_slam.bags.streams import read_input_bag
 from ekf_fpga_slam.evaluation.evaluate import evaluate, evaluate_bags
 from ekf_fpga_slam.evaluation.offline import run_reference
 from ekf_fpga_slam.evaluation.pipeline import run_pipeline

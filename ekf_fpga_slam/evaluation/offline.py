@@ -7,7 +7,7 @@ a ``landmarks`` frame first predicts to its stamp with the held (v, ω), then up
 with every detection of a landmark already in the map and augments the map with every new
 id (known ids only: detections with id −1 are counted and skipped). A pose is emitted after
 every prediction and after each frame's updates, so :func:`run_reference` yields the
-streams ``evaluate`` consumes (:class:`~ekf_fpga_slam.bags.bagio.Estimates`).
+streams ``evaluate`` consumes (:class:`~ekf_fpga_slam.bags.streams.Estimates`).
 """
 from __future__ import annotations
 
@@ -21,14 +21,13 @@ from typing import Any
 import numpy as np
 from scipy.stats import chi2
 
-from ekf_fpga_slam.bags.bagio import (
+from ekf_fpga_slam.bags.storage import params_path, read_params
+from ekf_fpga_slam.bags.streams import (
     Estimates,
     InputBag,
     LandmarkMap,
     PoseSeries,
-    params_path,
     read_input_bag,
-    read_params,
     write_estimate_bag,
 )
 from ekf_fpga_slam.errors import BagError, ConfigError

@@ -15,15 +15,14 @@ from typing import Any
 import numpy as np
 
 from ekf_fpga_slam.accelerator.machine import Accelerator
-from ekf_fpga_slam.bags.bagio import (
+from ekf_fpga_slam.bags.storage import params_path, read_params
+from ekf_fpga_slam.bags.streams import (
     DiagnosticRecord,
     Estimates,
     InputBag,
     LandmarkMap,
     PoseSeries,
-    params_path,
     read_input_bag,
-    read_params,
 )
 from ekf_fpga_slam.errors import BagError
 from ekf_fpga_slam.nodes.params import SoftcoreNodeParams

@@ -28,10 +28,10 @@ from typing import Any
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ekf_fpga_slam.bags.bagio import DetectionFrame, InputBag, LandmarkMap
 from ekf_fpga_slam.bags.scan_sim import ScanSimConfig, simulate_scans
 from ekf_fpga_slam.bags.scans import extract_frames
 from ekf_fpga_slam.bags.sim import SimConfig
+from ekf_fpga_slam.bags.streams import DetectionFrame, InputBag, LandmarkMap
 from ekf_fpga_slam.evaluation.evaluate import ate_rmse, landmark_metrics, pose_metrics
 from ekf_fpga_slam.evaluation.pipeline import run_pipeline
 

@@ -36,9 +36,9 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from ekf_fpga_slam.bags.bagio import bag_topics, params_path, read_params
 from ekf_fpga_slam.bags.playback import LosslessGate, RealTimeClock
 from ekf_fpga_slam.bags.raw import RawMessage, RawRecorder, read_raw
+from ekf_fpga_slam.bags.storage import bag_topics, params_path, read_params
 from ekf_fpga_slam.errors import BagError, ConfigError
 from ekf_fpga_slam.nodes.supervisor import ProcessSupervisor
 
@@ -281,7 +281,7 @@ def _scan_front_end(params: Path | None) -> Callable[[bytes], Any]:
     from rclpy.serialization import deserialize_message
     from sensor_msgs.msg import LaserScan
 
-    from ekf_fpga_slam.bags.bagio import read_params
+    from ekf_fpga_slam.bags.storage import read_params
     from ekf_fpga_slam.frontend.extractor import LIMITS, ExtractorConfig, PoleExtractor
     from ekf_fpga_slam.nodes.landmark_extractor_node import scan_to_landmarks
     values = read_params(params) if params is not None else {}
