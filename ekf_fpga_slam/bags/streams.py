@@ -32,6 +32,7 @@ from msg_adapters import diagnostics
 from msg_adapters.clouds import array_to_cloud, cloud_to_array
 from msg_adapters.errors import FieldError
 from msg_adapters.geometry import (
+    odom_poses,
     odometry_msg,
     path_from_poses,
     pose_from_msg,
@@ -278,9 +279,10 @@ def input_messages(data: InputBag, *, with_ids: bool = True, sensor_frame: str =
     odom = data.odom
 
     def odoms() -> Iterator[tuple[str, int, Any]]:
-        for s, v, w in zip(odom.stamps.tolist(), odom.v.tolist(), odom.omega.tolist(),
-                           strict=True):
-            yield ODOM, s, odometry_msg(s, v, w)
+        poses = odom_poses(odom.stamps, odom.v, odom.omega)   # what a driver publishes
+        for s, v, w, p in zip(odom.stamps.tolist(), odom.v.tolist(), odom.omega.tolist(),
+                              poses, strict=True):
+            yield ODOM, s, odometry_msg(s, v, w, pose=p)
 
     def frames() -> Iterator[tuple[str, int, Any]]:
         for f in data.frames:
