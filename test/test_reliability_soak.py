@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from ekf_fpga_slam.bags.bagio import PoseSeries
+from ekf_fpga_slam.bags.streams import PoseSeries
 from ekf_fpga_slam.cli import main as cli
 from ekf_fpga_slam.evaluation.evaluate import pose_metrics
 from ekf_fpga_slam.evaluation.pipeline import input_events

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from ekf_fpga_slam.bags.bagio import LandmarkMap
+from ekf_fpga_slam.bags.streams import LandmarkMap
 from ekf_fpga_slam.evaluation.evaluate import landmark_metrics
 from ekf_fpga_slam.evaluation.reference_handler import ReferenceHandler
 from ekf_fpga_slam.models import R_DIM, S_DIM, Array, SensorPose, motion_model
