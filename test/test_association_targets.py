@@ -13,9 +13,10 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from reference_handler import ReferenceHandler
 
+from ekf_fpga_slam.bench.association import association_benchmark, association_seconds
 from ekf_fpga_slam.errors import ConfigError, StateError
+from ekf_fpga_slam.evaluation.reference_handler import ReferenceHandler
 from ekf_fpga_slam.models import (
     SensorPose,
     measurement_model,
@@ -23,7 +24,6 @@ from ekf_fpga_slam.models import (
     se2_compose,
     se2_inverse,
 )
-from ekf_fpga_slam.softcore.assoc_bench import association_benchmark, association_seconds
 from ekf_fpga_slam.softcore.config import SoftCoreConfig
 from ekf_fpga_slam.softcore.core import SoftCore
 from ekf_fpga_slam.softcore.landmarks import TentativeSet, compose_jacobians, local_motion
@@ -174,8 +174,9 @@ def test_mrclam_first_two_minutes_with_ids_stripped(mrclam6: Path, tmp_path: Pat
     """Robot 1's first 120 s: with the ids stripped every mapped landmark is a real one and the
     pose is within 25 % of the known-id run. (Over the whole runs the target is not met:
     docs/results/association.md, MRCLAM.)"""
-    from ekf_fpga_slam.bags.bagio import params_path, read_input_bag, read_params
     from ekf_fpga_slam.bags.mrclam import convert
+    from ekf_fpga_slam.bags.storage import params_path, read_params
+    from ekf_fpga_slam.bags.streams import read_input_bag
     from ekf_fpga_slam.evaluation.evaluate import evaluate
     from ekf_fpga_slam.evaluation.pipeline import run_pipeline
 

@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from ekf_fpga_slam.accelerator.machine import Accelerator
-from ekf_fpga_slam.bags.bagio import LandmarkMap
+from ekf_fpga_slam.bags.streams import LandmarkMap
 from ekf_fpga_slam.models import R_DIM, S_DIM, Array, SensorPose, inverse_measurement
 from ekf_fpga_slam.protocol import Augment, Operation
 from ekf_fpga_slam.reference import ReferenceEkf, reference_join
