@@ -50,7 +50,7 @@
     capacity: 2000            # landmarks the external memory holds
     rate_hz: 14.0             # target iteration rate for the real-time margin
     mapping: global           # global (one map) | local (bounded local maps, joined)
-    local_map_landmarks: 30   # mapping local: close a local map at this many landmarks (0: never)
+    local_map_landmarks: 60   # mapping local: close a local map at this many landmarks (0: never)
     local_map_distance: 0.0   # mapping local: ... or this far from its origin [m] (0: never)
     autostart: true           # configure + activate at start-up
     # softcore_node

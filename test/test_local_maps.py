@@ -341,9 +341,9 @@ def test_softcore_local_mode_config():
     cfg = SoftcoreNodeParams.from_values({**base, 'mapping': 'local',
                                           'local_map_distance': 20.0})
     sc = cfg.softcore_config()
-    assert sc.local_maps == LocalMapper(30, 20.0)
+    assert sc.local_maps == LocalMapper(60, 20.0)
     acc = cfg.shared.accelerator_config()
-    assert acc.mapping == 'local' and acc.local_capacity == 94
+    assert acc.mapping == 'local' and acc.local_capacity == 124
     assert SoftcoreNodeParams.from_values(base).softcore_config().local_maps is None
     with pytest.raises(ConfigError, match="mapping must be one of"):
         SoftcoreNodeParams.from_values({**base, 'mapping': 'tiles'})

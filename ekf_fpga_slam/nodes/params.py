@@ -174,7 +174,7 @@ SPECS: tuple[ParamSpec, ...] = (
     ParamSpec('mapping', 'global', "'global': one map (the paper's); 'local': bounded local "
               'maps joined into the global map (per-frame work bounded by the local map)',
               choices=('global', 'local'), read_only=True),
-    ParamSpec('local_map_landmarks', 30, "mapping 'local': close a local map holding this many "
+    ParamSpec('local_map_landmarks', 60, "mapping 'local': close a local map holding this many "
               'landmarks (0: never by count)', 0, 100_000, read_only=True),
     ParamSpec('local_map_distance', 0.0, "mapping 'local': close a local map when the robot is "
               'this far from its origin [m] (0: never by distance)', 0.0, 1e6, read_only=True),
@@ -356,7 +356,7 @@ class SharedParams:
     capacity: int = 2000
     rate_hz: float = 14.0
     mapping: str = 'global'
-    local_map_landmarks: int = 30
+    local_map_landmarks: int = 60
     local_map_distance: float = 0.0
     autostart: bool = True
 
