@@ -8,7 +8,7 @@ export RMW_IMPLEMENTATION := rmw_fastrtps_cpp
 export MPLBACKEND := Agg
 PYTEST_ARGS ?=
 
-.PHONY: all venv demo demo-scan scan-targets test lint typecheck unit bench paper mrclam consistency clean
+.PHONY: all venv docs demo demo-scan scan-targets test lint typecheck unit bench paper mrclam consistency clean
 
 all: test
 
@@ -37,6 +37,10 @@ demo-scan: $(STAMP)
 # The scan front-end's target figures (in process): the simulated world and the car park.
 scan-targets: $(STAMP)
 	$(BIN)/python -m ekf_fpga_slam.evaluation.scan_targets --out out/scan-targets --carpark $(DATASETS)/ACFR_CarPark
+
+# The parameters table of docs/interface.md, generated from ekf_fpga_slam/parameters.py.
+docs: $(STAMP)
+	$(BIN)/python -m ekf_fpga_slam.parameters docs/interface.md
 
 lint: $(STAMP)
 	$(BIN)/ruff check ekf_fpga_slam msg_adapters test launch setup.py

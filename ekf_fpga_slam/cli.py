@@ -12,6 +12,7 @@ import sys
 from collections.abc import Callable, Sequence
 
 from ekf_fpga_slam.errors import EkfSlamError
+from ekf_fpga_slam.parameters import P
 
 #: subcommand → "module:function"; the function takes the parsed namespace, returns a status.
 _TARGETS: dict[str, str] = {
@@ -63,7 +64,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument('--params', metavar='FILE', help='ROS 2 params YAML handed to both nodes')
     s.add_argument('--rate', type=_positive_float, default=None, metavar='R',
                    help='playback rate (1 = real time); default: lossless, as fast as possible')
-    s.add_argument('--backend', choices=('emulate', 'host'), default=None,
+    s.add_argument('--backend', choices=P.backend.choices, default=None,
                    help='accelerator backend (overrides the params file)')
     s.add_argument('--domain-id', type=_nonneg_int, default=None,
                    help='ROS_DOMAIN_ID for the nodes (default: the environment)')
@@ -151,14 +152,15 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser('accel-report', help="the emulated accelerator's figures at N features")
     s.add_argument('--features', type=_nonneg_int, required=True, metavar='N')
-    s.add_argument('--pes', type=_positive_int, default=4, metavar='P')
-    s.add_argument('--buffer', type=_positive_int, default=8, metavar='J')
-    s.add_argument('--clock-mhz', type=_positive_float, default=70.0, metavar='F')
+    s.add_argument('--pes', type=_positive_int, default=P.pes.default, metavar='P')
+    s.add_argument('--buffer', type=_positive_int, default=P.buffer.default, metavar='J')
+    s.add_argument('--clock-mhz', type=_positive_float, default=P.clock_mhz.default,
+                   metavar='F')
     s.add_argument('--state-size', type=_positive_int, default=2, metavar='S')
-    s.add_argument('--rate-hz', type=_positive_float, default=14.0, metavar='U')
-    s.add_argument('--banks', type=_positive_int, default=4)
-    s.add_argument('--schedule', choices=('paper', 'reuse'), default='paper',
-                   help="'paper': Table 2's schedule; 'reuse': reuse HΣ̄ of (11) in (12)")
+    s.add_argument('--rate-hz', type=_positive_float, default=P.rate_hz.default, metavar='U')
+    s.add_argument('--banks', type=_positive_int, default=P.banks.default)
+    s.add_argument('--schedule', choices=P.schedule.choices, default=P.schedule.default,
+                   help=P.schedule.description)
     s.add_argument('--json', action='store_true')
 
     s = sub.add_parser('paper', help="reproduce the paper's tables and figures from the emulator")

@@ -25,8 +25,15 @@ from rclpy.parameter import Parameter
 
 from ekf_fpga_slam.accelerator.machine import Accelerator
 from ekf_fpga_slam.nodes.accelerator_node import AcceleratorNode
-from ekf_fpga_slam.nodes.params import SHARED_NAMES, SOFTCORE, SoftcoreNodeParams, specs_for
 from ekf_fpga_slam.nodes.softcore_node import SoftcoreNode
+from ekf_fpga_slam.parameters import (
+    SPEC_BY_NAME,
+    P,
+    Values,
+    accelerator_config,
+    initial_pose,
+    softcore_config,
+)
 from ekf_fpga_slam.softcore.core import SoftCore
 from msg_adapters.offload import request_to_msg
 
@@ -103,7 +110,7 @@ class NodePair:
         """Release whatever the input merge still holds (its timeout) and drain."""
         self.drain()
         assert self.sc.config is not None
-        time.sleep(self.sc.config.input_merge_timeout_s * 1.5)
+        time.sleep(self.sc.config[P.input_merge_timeout_s] * 1.5)
         self.sc._feed()
         self.drain()
 
@@ -159,11 +166,9 @@ def core_state(core: Any) -> Any:
 
 def pure_run(log: list[tuple], overrides: dict[str, object]) -> tuple[SoftCore, Accelerator]:
     """Feed a spied input log to a pure SoftCore + Accelerator with the nodes' parameters."""
-    names = {sp.name for sp in specs_for(SOFTCORE)} | SHARED_NAMES
-    cfg = SoftcoreNodeParams.from_values({k: v for k, v in overrides.items() if k in names})
-    s = cfg.shared
-    core = SoftCore(cfg.softcore_config(), epoch=1)
-    accel = Accelerator(s.accelerator_config(), s.init_mu_v, s.init_Sigma_vv)
+    cfg = Values({k: v for k, v in overrides.items() if k in SPEC_BY_NAME})
+    core = SoftCore(softcore_config(cfg), epoch=1)
+    accel = Accelerator(accelerator_config(cfg), *initial_pose(cfg))
     for kind, *args in log:
         if kind == 'odom':
             core.on_odom(*args)

@@ -14,7 +14,13 @@ import numpy as np
 
 from ekf_fpga_slam.accelerator.machine import Accelerator
 from ekf_fpga_slam.models import motion_model
-from ekf_fpga_slam.nodes.params import SHARED_NAMES, SOFTCORE, SoftcoreNodeParams, specs_for
+from ekf_fpga_slam.parameters import (
+    SPEC_BY_NAME,
+    Values,
+    accelerator_config,
+    initial_pose,
+    softcore_config,
+)
 from ekf_fpga_slam.softcore.core import SoftCore
 
 LANDMARKS = np.array([[2.0, 1.5], [3.0, -1.0], [1.0, -2.0], [4.0, 2.5], [5.0, 0.0],
@@ -75,12 +81,9 @@ class PureResult:
 
 def run_pure(inputs: Inputs, values: dict[str, object] | None = None) -> PureResult:
     """Drive SoftCore + Accelerator in-process with the nodes' configuration."""
-    names = {sp.name for sp in specs_for(SOFTCORE)} | SHARED_NAMES
-    cfg = SoftcoreNodeParams.from_values({k: v for k, v in (values or PARAMS).items()
-                                          if k in names})
-    core = SoftCore(cfg.softcore_config(), epoch=1)
-    s = cfg.shared
-    accel = Accelerator(s.accelerator_config(), s.init_mu_v, s.init_Sigma_vv)
+    cfg = Values({k: v for k, v in (values or PARAMS).items() if k in SPEC_BY_NAME})
+    core = SoftCore(softcore_config(cfg), epoch=1)
+    accel = Accelerator(accelerator_config(cfg), *initial_pose(cfg))
     poses: list[tuple[int, np.ndarray]] = []
     for ev in inputs.events:
         if ev[0] == 'odom':

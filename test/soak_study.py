@@ -27,7 +27,7 @@ from ekf_fpga_slam.accelerator.health import HealthConfig
 from ekf_fpga_slam.accelerator.host import HostBackend
 from ekf_fpga_slam.accelerator.machine import Accelerator
 from ekf_fpga_slam.bags.bagio import InputBag, params_path, read_input_bag, read_params
-from ekf_fpga_slam.nodes.params import SoftcoreNodeParams
+from ekf_fpga_slam.parameters import Values, accelerator_config, initial_pose, softcore_config
 from ekf_fpga_slam.protocol import Reply, Request, Update
 from ekf_fpga_slam.softcore.core import SoftCore
 
@@ -44,12 +44,11 @@ def build(bag: str | Path, backend: str, precision: str,
     """
     data = read_input_bag(bag)
     assert data.truth is not None
-    cfg = SoftcoreNodeParams.from_values({**read_params(params_path(bag)), 'capacity': 1000,
-                                          'precision': precision, 'backend': backend,
-                                          'landmark_noise_density': q})
-    core = SoftCore(cfg.softcore_config(), epoch=1)
-    accel = Accelerator(cfg.shared.accelerator_config(), cfg.shared.init_mu_v,
-                        cfg.shared.init_Sigma_vv,
+    cfg = Values({**read_params(params_path(bag)), 'capacity': 1000,
+                  'precision': precision, 'backend': backend,
+                  'landmark_noise_density': q})
+    core = SoftCore(softcore_config(cfg), epoch=1)
+    accel = Accelerator(accelerator_config(cfg), *initial_pose(cfg),
                         health=HealthConfig(every_ops=50, sweep_every=20))
     return data, core, accel
 

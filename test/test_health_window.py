@@ -10,6 +10,7 @@ from sensor_msgs.msg import PointCloud2
 
 from ekf_fpga_slam.errors import ConfigError
 from ekf_fpga_slam.nodes.health_window import RecentCounts
+from ekf_fpga_slam.parameters import P
 from msg_adapters import diagnostics as diag
 
 
@@ -67,7 +68,7 @@ def test_max_pending_inputs_drops_the_oldest_and_counts_it(ros_domain: int) -> N
     pair = NodePair({**PARAMS, 'max_pending_inputs': 3, 'input_merge_timeout_s': 0.001})
     try:
         sc = pair.sc
-        assert sc.config is not None and sc.config.path_max_length == 10_000
+        assert sc.config is not None and sc.config[P.path_max_length] == 10_000
         # nothing is delivered to the accelerator: the inputs pile up in the core
         for k in range(8):
             sc._on_odom(odometry_msg(k * 100_000_000, 0.5, 0.0))

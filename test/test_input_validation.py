@@ -22,7 +22,13 @@ from ekf_fpga_slam.accelerator.machine import Accelerator
 from ekf_fpga_slam.errors import StampOrderError
 from ekf_fpga_slam.nodes.input_guard import INPUT_REASONS, TimeJumpTracker, input_reason
 from ekf_fpga_slam.nodes.merge import StampMerger
-from ekf_fpga_slam.nodes.params import SHARED_NAMES, SOFTCORE, SoftcoreNodeParams, specs_for
+from ekf_fpga_slam.parameters import (
+    SPEC_BY_NAME,
+    Values,
+    accelerator_config,
+    initial_pose,
+    softcore_config,
+)
 from ekf_fpga_slam.protocol import Predict, Read, Request, Reset, Status, Update
 from ekf_fpga_slam.softcore.core import SoftCore
 from msg_adapters import clouds
@@ -224,11 +230,9 @@ def test_duplicated_odometry_stamp_replaces_the_held_velocity_without_prediction
     pair.sc._on_odom(odometry_msg(2 * _S // 10, 0.0, 0.0))
     pair.settle()
     # The interval 0.1 .. 0.2 s was predicted with the replacing (v, ω).
-    names = {sp.name for sp in specs_for(SOFTCORE)} | SHARED_NAMES
-    cfg = SoftcoreNodeParams.from_values({k: v for k, v in OVERRIDES.items() if k in names})
-    core = SoftCore(cfg.softcore_config(), epoch=1)
-    s = cfg.shared
-    accel = Accelerator(s.accelerator_config(), s.init_mu_v, s.init_Sigma_vv)
+    cfg = Values({k: v for k, v in OVERRIDES.items() if k in SPEC_BY_NAME})
+    core = SoftCore(softcore_config(cfg), epoch=1)
+    accel = Accelerator(accelerator_config(cfg), *initial_pose(cfg))
     for t, v, w in ((0, 0.5, 0.0), (_S // 10, 2.0, 0.3), (2 * _S // 10, 0.0, 0.0)):
         core.on_odom(t, v, w)
         core.run_with(accel.handle)
@@ -504,14 +508,12 @@ def test_merge_releases_the_old_timeline_first() -> None:
 
 
 def test_core_restart_is_ordered_after_queued_inputs() -> None:
-    names = {sp.name for sp in specs_for(SOFTCORE)} | SHARED_NAMES
-    cfg = SoftcoreNodeParams.from_values({k: v for k, v in PARAMS.items() if k in names})
-    s = cfg.shared
+    cfg = Values({k: v for k, v in PARAMS.items() if k in SPEC_BY_NAME})
     inputs = make_inputs(n_odom=9)
 
     def run(twice: bool) -> tuple:
-        core = SoftCore(cfg.softcore_config(), epoch=1)
-        accel = Accelerator(s.accelerator_config(), s.init_mu_v, s.init_Sigma_vv)
+        core = SoftCore(softcore_config(cfg), epoch=1)
+        accel = Accelerator(accelerator_config(cfg), *initial_pose(cfg))
         for rnd in range(2 if twice else 1):
             if rnd:
                 core.restart()

@@ -1,7 +1,7 @@
-"""Node parameters: specs, params files, descriptors; refusals with clear messages."""
+"""Node parameters: params files, descriptors; refusals with clear messages (the table's
+own checks are in test_params.py)."""
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import pytest
@@ -9,8 +9,8 @@ import yaml
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.parameter import Parameter
 
-from ekf_fpga_slam.errors import ConfigError
-from ekf_fpga_slam.nodes import params
+from ekf_fpga_slam import parameters as pt
+from ekf_fpga_slam.parameters import P, Values
 
 CONFIG = Path(__file__).resolve().parent.parent / 'config'
 
@@ -22,55 +22,38 @@ def _file_values(name: str) -> dict[str, object]:
 
 def test_default_yaml_holds_every_parameter_at_its_default() -> None:
     values = _file_values('default.yaml')
-    assert set(values) == set(params.SPEC_BY_NAME)
+    assert set(values) <= set(pt.SPEC_BY_NAME)
+    # every parameter of the two SLAM nodes except the accelerator's reliability settings
+    # (docs/reliability.md), which the file leaves at their defaults
+    reliability = {'map_file', 'checkpoints', 'checkpoint_dir', 'checkpoint_every_ops',
+                   'checkpoint_period_s', 'checkpoint_keep', 'health_every_ops',
+                   'health_sweep_every', 'health_variance_floor'}
+    assert set(values) == (pt.names_for(pt.SOFTCORE) | pt.names_for(pt.ACCELERATOR)) \
+        - reliability
     for name, value in values.items():
-        assert params.SPEC_BY_NAME[name].check(value) == params.SPEC_BY_NAME[name].default, name
+        assert pt.SPEC_BY_NAME[name].check(value) == pt.SPEC_BY_NAME[name].default, name
 
 
 def test_rc250_is_the_papers_platform() -> None:
-    values = _file_values('rc250.yaml')
-    acc = params.AcceleratorNodeParams.from_values(values).shared
-    assert (acc.pes, acc.buffer, acc.banks, acc.clock_mhz, acc.precision, acc.rate_hz) == \
-        (4, 8, 4, 70.0, 'float32', 14.0)
-    cfg = acc.accelerator_config()
+    acc = Values(pt.only(_file_values('rc250.yaml'), pt.ACCELERATOR), pt.ACCELERATOR)
+    assert (acc[P.pes], acc[P.buffer], acc[P.banks], acc[P.clock_mhz], acc[P.precision],
+            acc[P.rate_hz]) == (4, 8, 4, 70.0, 'float32', 14.0)
+    cfg = pt.accelerator_config(acc)
     assert cfg.clock_hz == 70e6 and cfg.word_bytes == 4
 
 
 def test_both_nodes_accept_one_file() -> None:
     values = _file_values('default.yaml')
-    for role, cls in ((params.SOFTCORE, params.SoftcoreNodeParams),
-                      (params.ACCELERATOR, params.AcceleratorNodeParams)):
-        mine = {k: v for k, v in values.items() if k in {s.name for s in params.specs_for(role)}}
-        cls.from_values(mine)  # type: ignore[attr-defined]
+    pt.softcore_config(Values(pt.only(values, pt.SOFTCORE), pt.SOFTCORE))
+    pt.accelerator_config(Values(pt.only(values, pt.ACCELERATOR), pt.ACCELERATOR))
 
 
 def test_interface_defaults() -> None:
-    s = params.SharedParams()
-    assert (s.sensor_x, s.sensor_y, s.sensor_yaw, s.init_x, s.init_y, s.init_yaw) == (0.0,) * 6
-    assert s.init_pos_std == 0.001 and s.init_yaw_std == 0.001
-    assert (s.map_frame, s.odom_frame, s.base_frame) == ('map', 'odom', 'base_link')
-    sc = params.SoftcoreNodeParams().softcore_config()
-    assert sc.max_range == math.inf  # max_range 0 means unbounded
-
-
-@pytest.mark.parametrize(('values', 'match'), [
-    ({'range_std': -1.0}, r'range_std must be in \[1e-06, 100.0\], not -1.0'),
-    ({'pes': 0}, r'pes must be in \[1, 64\], not 0'),
-    ({'precision': 'float16'}, r"precision must be one of \['float32', 'float64'\], not "
-                               r"'float16'"),
-    ({'pes': 2.5}, r'pes must be an integer, not 2.5'),
-    ({'autostart': 1}, r'autostart must be a bool, not 1'),
-    ({'tentative_hits': 4, 'tentative_window': 2}, r'tentative_window must be >= '
-                                                   r'tentative_hits = 4, not 2'),
-    ({'map_period_s': 1.0}, r"parameters must be among .* not \['map_period_s'\]"),
-])
-def test_typed_config_refuses(values: dict[str, object], match: str) -> None:
-    with pytest.raises(ConfigError, match=match):
-        params.SoftcoreNodeParams.from_values(values)
-
-
-def test_int_accepted_for_float() -> None:
-    assert params.SoftcoreNodeParams.from_values({'sensor_x': 1}).shared.sensor_x == 1.0
+    s = Values()
+    assert (s[P.sensor_x], s[P.sensor_y], s[P.sensor_yaw], s[P.init_x], s[P.init_y],
+            s[P.init_yaw]) == (0.0,) * 6
+    assert s[P.init_pos_std] == 0.001 and s[P.init_yaw_std] == 0.001
+    assert (s[P.map_frame], s[P.odom_frame], s[P.base_frame]) == ('map', 'odom', 'base_link')
 
 
 # -- the ROS side --------------------------------------------------------------------------
@@ -132,8 +115,8 @@ def test_node_tolerates_the_other_nodes_parameters_and_refuses_at_runtime(contex
         assert res.successful
         # autostart false: configure by hand, the new value is read then.
         node.trigger_configure()
-        assert node.config is not None and node.config.shared.range_std == 0.3
-        assert node.config.shared.sensor_x == 1.0
+        assert node.config is not None and node.config[P.range_std] == 0.3
+        assert node.config[P.sensor_x] == 1.0
     finally:
         node.destroy_node()
 

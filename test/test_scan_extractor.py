@@ -178,7 +178,8 @@ def test_config_errors(kw: dict[str, object], match: str) -> None:
 
 
 def test_from_values_refuses_unknown_names() -> None:
-    with pytest.raises(ConfigError, match=r"extractor parameters must be among .*, not \['x'\]"):
+    with pytest.raises(ConfigError,
+                       match=r"names must be among extractor's parameters .*, not \['x'\]"):
         ExtractorConfig.from_values({'x': 1})
 
 

@@ -34,7 +34,7 @@ from ekf_fpga_slam.accelerator.machine import Accelerator
 from ekf_fpga_slam.bags.bagio import params_path, read_input_bag, read_params
 from ekf_fpga_slam.evaluation.evaluate import evaluate
 from ekf_fpga_slam.evaluation.pipeline import _events, health_record, run_pipeline
-from ekf_fpga_slam.nodes.params import SoftcoreNodeParams
+from ekf_fpga_slam.parameters import Values, accelerator_config, initial_pose, softcore_config
 from ekf_fpga_slam.softcore.core import SoftCore
 
 
@@ -95,10 +95,9 @@ class _Side:
     """One soft-core + accelerator pair, fed one input at a time."""
 
     def __init__(self, params: dict[str, Any], over: dict[str, Any]) -> None:
-        cfg = SoftcoreNodeParams.from_values({**params, **over})
-        self.core = SoftCore(cfg.softcore_config())
-        self.acc = Accelerator(cfg.shared.accelerator_config(), cfg.shared.init_mu_v,
-                               cfg.shared.init_Sigma_vv)
+        cfg = Values({**params, **over})
+        self.core = SoftCore(softcore_config(cfg))
+        self.acc = Accelerator(accelerator_config(cfg), *initial_pose(cfg))
         self.ops: list[str] = []
 
     def feed(self, data: Any, kind: int, k: int, stamp: int) -> None:

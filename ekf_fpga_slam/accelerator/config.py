@@ -17,9 +17,10 @@ import numpy as np
 from ekf_fpga_slam.errors import ConfigError
 from ekf_fpga_slam.models import R_DIM as R_DIM  # re-exported: the state layout
 from ekf_fpga_slam.models import S_DIM as S_DIM
+from ekf_fpga_slam.parameters import P
 
-PRECISIONS = ('float32', 'float64')
-SCHEDULES = ('paper', 'reuse')
+PRECISIONS = P.precision.choices
+SCHEDULES = P.schedule.choices
 #: backends the Accelerator knows; 'host' is registered by ekf_fpga_slam.accelerator.host
 BACKENDS = ('emulate', 'reference', 'host')
 
@@ -134,15 +135,15 @@ class AcceleratorConfig:
         [bits] (the paper's Table 5: 12,608 in use)
     """
 
-    pes: int = 4
-    buffer: int = 8
-    banks: int = 4
-    clock_mhz: float = 70.0
-    precision: str = 'float32'
-    backend: str = 'emulate'
-    capacity: int = 2000
-    schedule: str = 'paper'
-    rate_hz: float = 14.0
+    pes: int = P.pes.default
+    buffer: int = P.buffer.default
+    banks: int = P.banks.default
+    clock_mhz: float = P.clock_mhz.default
+    precision: str = P.precision.default
+    backend: str = P.backend.default
+    capacity: int = P.capacity.default
+    schedule: str = P.schedule.default
+    rate_hz: float = P.rate_hz.default
     bank_words: int = 0
     timing: TimingParams = TimingParams()
     power: PowerParams = PowerParams()

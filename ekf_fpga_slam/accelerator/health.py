@@ -44,6 +44,7 @@ import numpy.typing as npt
 
 from ekf_fpga_slam.accelerator.config import R_DIM, S_DIM
 from ekf_fpga_slam.errors import ConfigError
+from ekf_fpga_slam.parameters import P
 
 FloatArray = npt.NDArray[np.floating[Any]]
 _SWEEP_ELEMENTS = 1 << 20
@@ -65,9 +66,9 @@ class HealthConfig:
         this × its innovation's NIS is a breakdown (exactly ≤ 1 for a valid Σ), > 0
     """
 
-    every_ops: int = 50
-    sweep_every: int = 20
-    variance_floor: float = 1e-12
+    every_ops: int = P.health_every_ops.default
+    sweep_every: int = P.health_sweep_every.default
+    variance_floor: float = P.health_variance_floor.default
     asym_tol: float = 0.02
     repair: bool = True
     breakdown_eigen: float = 1e-3

@@ -49,8 +49,9 @@ from ekf_fpga_slam.bags.bagio import (
 )
 from ekf_fpga_slam.bags.scans import StampedScan, extract_frames, label_frames, scan_messages
 from ekf_fpga_slam.errors import BagError, ConfigError
-from ekf_fpga_slam.frontend.extractor import LIMITS, ExtractorConfig, ScanArrays
+from ekf_fpga_slam.frontend.extractor import ExtractorConfig, ScanArrays
 from ekf_fpga_slam.models import SensorPose, odometry_periods, wrap_angles
+from ekf_fpga_slam.parameters import EXTRACTOR, names_for, only
 
 #: Vehicle geometry (the data set's README): wheelbase, encoder offset from the rear axle's
 #: centre, laser position ahead of and left of the rear axle's centre [m].
@@ -110,15 +111,15 @@ class CarparkRun:
 
         :return: the config
         """
-        return ExtractorConfig.from_values({k: v for k, v in self.params.items()
-                                            if k in LIMITS})
+        return ExtractorConfig.from_values(only(self.params, EXTRACTOR))
 
     def filter_params(self) -> dict[str, Any]:
         """Return the params without the extractor's (what the soft-core reads).
 
         :return: the params
         """
-        return {k: v for k, v in self.params.items() if k not in LIMITS}
+        mine = names_for(EXTRACTOR)
+        return {k: v for k, v in self.params.items() if k not in mine}
 
 
 def _ns(t: FloatArray) -> IntArray:

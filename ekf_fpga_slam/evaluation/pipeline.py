@@ -26,7 +26,7 @@ from ekf_fpga_slam.bags.bagio import (
     read_params,
 )
 from ekf_fpga_slam.errors import BagError
-from ekf_fpga_slam.nodes.params import SoftcoreNodeParams
+from ekf_fpga_slam.parameters import Values, accelerator_config, initial_pose, softcore_config
 from ekf_fpga_slam.softcore.core import SoftCore
 
 
@@ -95,10 +95,9 @@ def run_pipeline(source: str | Path | InputBag, params: Mapping[str, Any] | None
         data = read_input_bag(source)
         if params is None:
             params = read_params(params_path(source))
-    cfg = SoftcoreNodeParams.from_values({**params, **overrides})
-    core = SoftCore(cfg.softcore_config())
-    acc = Accelerator(cfg.shared.accelerator_config(), cfg.shared.init_mu_v,
-                      cfg.shared.init_Sigma_vv)
+    cfg = Values({**params, **overrides})
+    core = SoftCore(softcore_config(cfg))
+    acc = Accelerator(accelerator_config(cfg), *initial_pose(cfg))
     stamps: list[int] = []
     poses: list[np.ndarray] = []
     covs: list[np.ndarray] = []

@@ -39,26 +39,13 @@ import numpy as np
 import numpy.typing as npt
 
 from ekf_fpga_slam.errors import ConfigError, ScanError
+from ekf_fpga_slam.parameters import EXTRACTOR, SPEC_BY_NAME, P, Values, extractor_config
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
 
 #: Rejection reasons, in the order they are tested.
 REASONS = ('few_beams', 'scan_edge', 'occluded', 'max_range', 'no_reflector', 'size')
-
-#: field → (low, high, description): the allowed range of each configuration value (the
-#: node's parameter descriptors are built from this table).
-LIMITS: dict[str, tuple[float, float, str]] = {
-    'min_diameter': (0.0, 10.0, 'smallest pole or trunk diameter kept [m]'),
-    'max_diameter': (1e-3, 10.0, 'largest pole or trunk diameter kept (> min_diameter) [m]'),
-    'jump_distance': (1e-3, 100.0, 'a range step larger than this between neighbouring '
-                      'beams splits segments [m]'),
-    'max_missing_beams': (0, 100, 'missing returns (or holes) bridged inside a segment'),
-    'min_beams': (1, 10_000, 'a segment needs at least this many usable beams'),
-    'reflector_intensity': (0.0, 1e9, 'keep only segments with a beam of at least this '
-                            'intensity (0: intensities not used)'),
-}
-
 
 @dataclass(frozen=True)
 class ExtractorConfig:
@@ -73,28 +60,20 @@ class ExtractorConfig:
         scans without intensities then yield nothing)
     """
 
-    min_diameter: float = 0.05
-    max_diameter: float = 0.6
-    jump_distance: float = 0.3
-    max_missing_beams: int = 1
-    min_beams: int = 2
-    reflector_intensity: float = 0.0
+    min_diameter: float = P.min_diameter.default
+    max_diameter: float = P.max_diameter.default
+    jump_distance: float = P.jump_distance.default
+    max_missing_beams: int = P.max_missing_beams.default
+    min_beams: int = P.min_beams.default
+    reflector_intensity: float = P.reflector_intensity.default
 
     def __post_init__(self) -> None:
-        """Check every value's range and min_diameter < max_diameter.
+        """Check every value against its parameter row and min_diameter < max_diameter.
 
         :raises ConfigError: naming the first value out of range
         """
         for f in fields(self):
-            lo, hi, _ = LIMITS[f.name]
-            v = getattr(self, f.name)
-            if isinstance(f.default, int):
-                if isinstance(v, bool) or not isinstance(v, int | np.integer):
-                    raise ConfigError(f'{f.name} must be an integer, not {v!r}')
-            elif isinstance(v, bool) or not isinstance(v, int | float | np.number):
-                raise ConfigError(f'{f.name} must be a number, not {v!r}')
-            if not (math.isfinite(v) and lo <= v <= hi):
-                raise ConfigError(f'{f.name} must be in [{lo}, {hi}], not {v!r}')
+            object.__setattr__(self, f.name, SPEC_BY_NAME[f.name].check(getattr(self, f.name)))
         if not self.min_diameter < self.max_diameter:
             raise ConfigError(f'min_diameter must be < max_diameter = {self.max_diameter!r}, '
                               f'not {self.min_diameter!r}')
@@ -107,11 +86,7 @@ class ExtractorConfig:
         :return: the config
         :raises ConfigError: on an unknown name or a bad value
         """
-        unknown = sorted(set(values) - set(LIMITS))
-        if unknown:
-            raise ConfigError(f'extractor parameters must be among {sorted(LIMITS)}, '
-                              f'not {unknown!r}')
-        return cls(**values)
+        return extractor_config(Values(values, EXTRACTOR))
 
 
 @dataclass(frozen=True)

@@ -30,7 +30,6 @@ from typing import Any
 
 import yaml
 from diagnostic_msgs.msg import DiagnosticArray
-from rcl_interfaces.msg import SetParametersResult
 from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
 from rclpy.qos import (
     DurabilityPolicy,
@@ -44,11 +43,19 @@ from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
 from ekf_fpga_slam.accelerator.power import energy
-from ekf_fpga_slam.errors import ConfigError, EkfSlamError
+from ekf_fpga_slam.errors import EkfSlamError
 from ekf_fpga_slam.nodes import params
 from ekf_fpga_slam.nodes.common import ManagedNode, autostart, run_node
 from ekf_fpga_slam.nodes.health_window import RecentCounts
 from ekf_fpga_slam.nodes.offload_server import Iteration, OffloadServer
+from ekf_fpga_slam.parameters import (
+    ACCELERATOR,
+    P,
+    Values,
+    accelerator_config,
+    health_config,
+    initial_pose,
+)
 from msg_adapters import diagnostics as diag
 from msg_adapters.clouds import map_to_cloud
 from msg_adapters.markers import landmark_markers, select_nearest
@@ -72,38 +79,6 @@ NAME = 'accelerator_node'
 TIMING_TOPIC = 'accelerator/timing'
 _IDLE_S = 0.1
 
-#: accelerator_node's reliability parameters (declared here, next to their only user)
-RELIABILITY_SPECS: tuple[params.ParamSpec, ...] = (
-    params.ParamSpec('checkpoints', True, "checkpoint the accelerator's state (a killed "
-                     "accelerator restarts from the newest valid one); false: never",
-                     read_only=True, nodes=frozenset({params.ACCELERATOR})),
-    params.ParamSpec('checkpoint_dir', '', "directory of the accelerator's checkpoints "
-                     "('' = $ROS_HOME/ekf_fpga_slam/checkpoints/<node name>, ROS_HOME "
-                     "defaulting to ~/.ros); the newest valid one is restored at start",
-                     read_only=True, nodes=frozenset({params.ACCELERATOR})),
-    params.ParamSpec('checkpoint_every_ops', 200, 'checkpoint after this many requests '
-                     '(0: only by time and at shutdown)', 0, 100_000_000,
-                     nodes=frozenset({params.ACCELERATOR})),
-    params.ParamSpec('checkpoint_period_s', 5.0, 'checkpoint at least this often while '
-                     'requests arrive [s] (0: never by time)', 0.0, 86_400.0,
-                     nodes=frozenset({params.ACCELERATOR})),
-    params.ParamSpec('checkpoint_keep', 3, 'checkpoint files retained (the newest)', 1, 1000,
-                     read_only=True, nodes=frozenset({params.ACCELERATOR})),
-    params.ParamSpec('map_file', 'map.yaml', 'where the save_map service writes the map',
-                     nodes=frozenset({params.ACCELERATOR})),
-    params.ParamSpec('health_every_ops', 50, 'check the covariance diagonal blocks every '
-                     'this many requests (0: never)', 0, 100_000_000, read_only=True,
-                     nodes=frozenset({params.ACCELERATOR})),
-    params.ParamSpec('health_sweep_every', 20, 'sweep the whole covariance for symmetry '
-                     'every this many checks (0: never)', 0, 100_000_000, read_only=True,
-                     nodes=frozenset({params.ACCELERATOR})),
-    params.ParamSpec('health_variance_floor', 1e-12, 'smallest variance / block eigenvalue '
-                     'kept by the health repair [m^2, rad^2]', 1e-30, 1.0, read_only=True,
-                     nodes=frozenset({params.ACCELERATOR})),
-)
-_REL_BY_NAME = {s.name: s for s in RELIABILITY_SPECS}
-
-
 def default_checkpoint_dir(node_name: str) -> Path:
     """Return where a node keeps its checkpoints when ``checkpoint_dir`` is ''.
 
@@ -114,18 +89,6 @@ def default_checkpoint_dir(node_name: str) -> Path:
     home = os.environ.get('ROS_HOME') or os.path.join(os.path.expanduser('~'), '.ros')
     return Path(home) / 'ekf_fpga_slam' / 'checkpoints' / \
         (node_name.strip('/').replace('/', '.') or NAME)
-
-
-def _check_reliability(parameters: Sequence[Any]) -> SetParametersResult:
-    for p in parameters:
-        spec = _REL_BY_NAME.get(p.name)
-        if spec is None:
-            continue
-        try:
-            spec.check(p.value)
-        except ConfigError as exc:
-            return SetParametersResult(successful=False, reason=str(exc))
-    return SetParametersResult(successful=True)
 
 
 def map_document(ids: Any, xy: Any, cov: Any, mu_v: Any, Sigma_vv: Any, stamp_ns: int,
@@ -164,13 +127,9 @@ class AcceleratorNode(ManagedNode):
     def __init__(self, node_name: str = NAME, **kwargs: Any) -> None:
         """Declare the parameters; configure and activate when ``autostart``."""
         super().__init__(node_name, **kwargs)
-        params.declare(self, params.ACCELERATOR)
-        self.add_on_set_parameters_callback(_check_reliability)
-        for spec in RELIABILITY_SPECS:
-            self.declare_parameter(spec.name, spec.default, params.descriptor(spec))
-        self.rel: dict[str, Any] = {}
+        params.declare(self, ACCELERATOR)
         self._services: list[Any] = []
-        self.config: params.AcceleratorNodeParams | None = None
+        self.config: Values | None = None
         self.server: OffloadServer | None = None
         self._pubs: dict[str, Any] = {}
         self._sub: Any = None
@@ -193,31 +152,23 @@ class AcceleratorNode(ManagedNode):
         :param state: the previous state
         :return: SUCCESS, or FAILURE when the configuration is refused
         """
-        from ekf_fpga_slam.accelerator.health import HealthConfig
         from ekf_fpga_slam.accelerator.machine import Accelerator, open_checkpoints
         try:
-            cfg = params.AcceleratorNodeParams.from_values(params.read(self, params.ACCELERATOR))
-            rel = {s.name: s.check(self.get_parameter(s.name).value)
-                   for s in RELIABILITY_SPECS}
-            shared = cfg.shared
+            cfg = params.read(self, ACCELERATOR)
             ckpt = None
-            if rel['checkpoints']:
+            if cfg[P.checkpoints]:
                 ckpt = open_checkpoints(
-                    Path(str(rel['checkpoint_dir'])).expanduser() if rel['checkpoint_dir']
+                    Path(cfg[P.checkpoint_dir]).expanduser() if cfg[P.checkpoint_dir]
                     else default_checkpoint_dir(self.get_fully_qualified_name()),
-                    int(rel['checkpoint_keep']))
-            health = HealthConfig(every_ops=int(rel['health_every_ops']),
-                                  sweep_every=int(rel['health_sweep_every']),
-                                  variance_floor=float(rel['health_variance_floor']))
-            accel = Accelerator(shared.accelerator_config(), shared.init_mu_v,
-                                shared.init_Sigma_vv, checkpoints=ckpt,
-                                checkpoint_every_ops=int(rel['checkpoint_every_ops']),
-                                health=health, checkpoint_in_background=True)
+                    cfg[P.checkpoint_keep])
+            mu_v, Sigma_vv = initial_pose(cfg)
+            accel = Accelerator(accelerator_config(cfg), mu_v, Sigma_vv, checkpoints=ckpt,
+                                checkpoint_every_ops=cfg[P.checkpoint_every_ops],
+                                health=health_config(cfg), checkpoint_in_background=True)
         except EkfSlamError as exc:
             self.get_logger().error(f'configuration refused: {exc}')
             return TransitionCallbackReturn.FAILURE
         self.config = cfg
-        self.rel = rel
         self._report_kernel(accel)
         if ckpt is None:
             self.get_logger().warn('checkpoints are off: a restarted accelerator starts '
@@ -232,7 +183,7 @@ class AcceleratorNode(ManagedNode):
                 f'epoch {r.epoch}, last applied seq {r.last_applied}; accel_epoch now '
                 f'{accel.accel_epoch}' if r is not None else
                 f'no valid checkpoint in {ckpt.directory}: starting from the initial pose')
-        self.server = OffloadServer(accel, shared.rate_hz)
+        self.server = OffloadServer(accel, cfg[P.rate_hz])
         self._pubs = {
             'reply': self.create_lifecycle_publisher(Float64MultiArray, 'accelerator/reply',
                                                      OFFLOAD_QOS),
@@ -244,11 +195,11 @@ class AcceleratorNode(ManagedNode):
             'timing': self.create_lifecycle_publisher(DiagnosticArray, TIMING_TOPIC,
                                                       DIAG_QOS),
         }
-        self._recent = RecentCounts(cfg.diagnostics_window_s)
+        self._recent = RecentCounts(cfg[P.diagnostics_window_s])
         self.get_logger().info(
-            f'configured: {shared.pes} PEs, buffer {shared.buffer}, {shared.banks} banks, '
-            f'{shared.clock_mhz} MHz, {shared.precision}, backend {shared.backend}, '
-            f'capacity {shared.capacity} landmarks, target {shared.rate_hz} Hz')
+            f'configured: {cfg[P.pes]} PEs, buffer {cfg[P.buffer]}, {cfg[P.banks]} banks, '
+            f'{cfg[P.clock_mhz]} MHz, {cfg[P.precision]}, backend {cfg[P.backend]}, '
+            f'capacity {cfg[P.capacity]} landmarks, target {cfg[P.rate_hz]} Hz')
         return TransitionCallbackReturn.SUCCESS
 
     def _report_kernel(self, accel: Any) -> None:
@@ -277,9 +228,9 @@ class AcceleratorNode(ManagedNode):
                                              self._on_request, OFFLOAD_QOS)
         self._timers = [
             self.create_timer(_IDLE_S, self._on_idle_timer),
-            self.create_timer(self.config.diagnostics_period_s, self._publish_health),
+            self.create_timer(self.config[P.diagnostics_period_s], self._publish_health),
         ]
-        period = float(self.rel.get('checkpoint_period_s', 0.0))
+        period = self.config[P.checkpoint_period_s]
         if self.server is not None and self.server.accelerator.checkpoints:
             # also collects a finished background write while no request comes in
             self._timers.append(self.create_timer(min(period, 1.0) if period > 0 else 1.0,
@@ -363,11 +314,11 @@ class AcceleratorNode(ManagedNode):
         Runs after a reply was sent (and on a timer): the file is written by a forked child,
         so no reply waits for it.
         """
-        server = self.server
-        if server is None or server.accelerator.checkpoints is None:
+        server, cfg = self.server, self.config
+        if server is None or cfg is None or server.accelerator.checkpoints is None:
             return
         try:
-            server.accelerator.background_checkpoint(float(self.rel['checkpoint_period_s']))
+            server.accelerator.background_checkpoint(cfg[P.checkpoint_period_s])
         except EkfSlamError as exc:
             self._checkpoint_failed(exc)
 
@@ -386,8 +337,8 @@ class AcceleratorNode(ManagedNode):
         accel = server.accelerator
         ids, xy, cov = accel.landmarks()
         mu_v, Svv = accel.pose()
-        doc = map_document(ids, xy, cov, mu_v, Svv, self._now_ns(), cfg.shared.map_frame)
-        path = Path(str(self.get_parameter('map_file').value)).expanduser()
+        doc = map_document(ids, xy, cov, mu_v, Svv, self._now_ns(), cfg[P.map_frame])
+        path = Path(P.map_file.check(self.get_parameter(P.map_file.name).value)).expanduser()
         tmp = path.with_name(f'.{path.name}.tmp')
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
@@ -536,7 +487,7 @@ class AcceleratorNode(ManagedNode):
             level = diag.ERROR
             problems.append(f'{recent["non_finite"]} non-finite covariance blocks')
         text = 'ok' if not problems else (
-            f'in the last {self.config.diagnostics_window_s:g} s: ' + '; '.join(problems))
+            f'in the last {self.config[P.diagnostics_window_s]:g} s: ' + '; '.join(problems))
         if hs.breakdowns:   # the state is broken for good: an error for the node's life
             level = diag.ERROR
             broken = (f'STATE BROKEN DOWN ({hs.breakdowns} findings), the map and pose are '
@@ -555,25 +506,25 @@ class AcceleratorNode(ManagedNode):
         if server is None or cfg is None:
             return
         now = time.monotonic()
-        if not force and (not server.dirty or now - self._last_map < cfg.map_period_s):
+        if not force and (not server.dirty or now - self._last_map < cfg[P.map_period_s]):
             return
         accel = server.accelerator
         ids, xy, cov = accel.landmarks()
         stamp = self._now_ns()
-        self._pubs['map'].publish(map_to_cloud(stamp, cfg.shared.map_frame, ids, xy, cov))
+        self._pubs['map'].publish(map_to_cloud(stamp, cfg[P.map_frame], ids, xy, cov))
         self._last_map = now
         server.dirty = False
-        if now - self._last_markers >= cfg.markers_period_s or force:
+        if now - self._last_markers >= cfg[P.markers_period_s] or force:
             mu_v, _ = accel.pose()
-            sel = select_nearest(xy, mu_v[:2], cfg.markers_max)
-            self._pubs['markers'].publish(landmark_markers(stamp, cfg.shared.map_frame, ids, xy,
+            sel = select_nearest(xy, mu_v[:2], cfg[P.markers_max])
+            self._pubs['markers'].publish(landmark_markers(stamp, cfg[P.map_frame], ids, xy,
                                                            cov, indices=sel))
             self._last_markers = now
 
     def _hardware_id(self) -> str:
-        s = self.config.shared if self.config else params.SharedParams()
-        return (f'emulated FPGA EKF: {s.pes} PEs x {s.buffer} words, {s.banks} banks, '
-                f'{s.clock_mhz} MHz, {s.precision}, {s.backend}')
+        s = self.config or Values(node=ACCELERATOR)
+        return (f'emulated FPGA EKF: {s[P.pes]} PEs x {s[P.buffer]} words, {s[P.banks]} banks, '
+                f'{s[P.clock_mhz]} MHz, {s[P.precision]}, {s[P.backend]}')
 
     def _now_ns(self) -> int:
         return int(self.get_clock().now().nanoseconds)

@@ -11,6 +11,7 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 
 from ekf_fpga_slam.errors import ConfigError
+from ekf_fpga_slam.parameters import P
 
 
 class ManagedNode(LifecycleNode):
@@ -23,6 +24,8 @@ class ManagedNode(LifecycleNode):
 
     _pubs: dict[str, Any]
     is_active: bool
+    #: set by :func:`autostart`: ``autostart`` was true and configure or activate failed
+    autostart_failed = False
 
     def _stop(self) -> None:
         """Remove what activation created."""
@@ -68,20 +71,23 @@ class ManagedNode(LifecycleNode):
         return self.on_cleanup(state)
 
 
-def autostart(node: LifecycleNode) -> bool:
+def autostart(node: ManagedNode) -> bool:
     """Configure and activate ``node`` when its ``autostart`` parameter is true.
 
-    :param node: the lifecycle node (declares ``autostart``)
-    :return: True when the node ended up active
+    :param node: the managed node (declares ``autostart``)
+    :return: True when the node ended up active (False also sets ``node.autostart_failed``
+        when configure or activate failed)
     """
-    if not node.get_parameter('autostart').value:
+    if not P.autostart.check(node.get_parameter(P.autostart.name).value):
         node.get_logger().info('autostart is false: waiting for lifecycle transitions')
         return False
     if node.trigger_configure() != TransitionCallbackReturn.SUCCESS:
         node.get_logger().error('autostart: configure failed')
+        node.autostart_failed = True
         return False
     if node.trigger_activate() != TransitionCallbackReturn.SUCCESS:
         node.get_logger().error('autostart: activate failed')
+        node.autostart_failed = True
         return False
     return True
 
@@ -102,8 +108,7 @@ def run_node(factory: Callable[[], Any], name: str, argv: Sequence[str] | None) 
     status = 0
     try:
         node = factory()
-        if node.has_parameter('autostart') and node.get_parameter('autostart').value \
-                and not node.is_active:
+        if getattr(node, 'autostart_failed', False):
             print(f'{name}: autostart failed (see the log above)', file=sys.stderr)
             status = 1
         else:

@@ -57,7 +57,7 @@ class ComposedSlam:
             self.accelerator = AcceleratorNode(**kw)
             self.softcore = SoftcoreNode(**kw)
             for node in (self.accelerator, self.softcore):
-                if node.get_parameter('autostart').value and not node.is_active:
+                if node.autostart_failed:
                     raise ConfigError(f'{node.get_name()} must come up active; its '
                                       f'configuration was refused (see its log)')
                 self.executor.add_node(node)

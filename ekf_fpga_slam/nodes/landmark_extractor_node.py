@@ -13,7 +13,6 @@ from __future__ import annotations
 import sys
 from collections import Counter
 from collections.abc import Sequence
-from dataclasses import fields
 from typing import Any
 
 import numpy as np
@@ -23,20 +22,15 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import LaserScan, PointCloud2
 
 from ekf_fpga_slam.errors import ConfigError
-from ekf_fpga_slam.frontend.extractor import (
-    LIMITS,
-    ExtractorConfig,
-    PoleExtractor,
-    ScanArrays,
-)
+from ekf_fpga_slam.frontend.extractor import ExtractorConfig, PoleExtractor, ScanArrays
 from ekf_fpga_slam.nodes import params
 from ekf_fpga_slam.nodes.common import run_node
+from ekf_fpga_slam.parameters import EXTRACTOR, P, extractor_config, names_for
 from msg_adapters.clouds import detections_to_cloud
 from msg_adapters.errors import AdapterError, reason_of
 from msg_adapters.scan import scan_from_msg
 
 NAME = 'landmark_extractor_node'
-EXTRACTOR = 'extractor'
 
 #: scan: best effort (accepts reliable and best-effort publishers), a short history.
 SCAN_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=50,
@@ -44,14 +38,6 @@ SCAN_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=50,
 #: landmarks: reliable and deep (a reliable soft-core subscription gets every frame).
 LANDMARKS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
                            reliability=ReliabilityPolicy.RELIABLE)
-
-#: The node's parameters: the extractor's configuration, ranges from its LIMITS table.
-EXTRACTOR_SPECS: tuple[params.ParamSpec, ...] = tuple(
-    params.ParamSpec(f.name, f.default, LIMITS[f.name][2], LIMITS[f.name][0],  # type: ignore[arg-type]
-                     LIMITS[f.name][1], nodes=frozenset({EXTRACTOR}))
-    for f in fields(ExtractorConfig))
-_BY_NAME = {s.name: s for s in EXTRACTOR_SPECS}
-
 
 def scan_to_landmarks(msg: Any, extractor: PoleExtractor) -> PointCloud2:
     """Read a LaserScan, extract its poles and build the ``landmarks`` cloud.
@@ -80,32 +66,27 @@ class LandmarkExtractorNode(Node):
         """Declare the parameters, build the extractor, subscribe and advertise."""
         super().__init__(node_name, **kwargs)
         self.add_on_set_parameters_callback(self._check)
-        for spec in EXTRACTOR_SPECS:
-            self.declare_parameter(spec.name, spec.default, params.descriptor(spec))
+        params.declare(self, EXTRACTOR)
         self.extractor = PoleExtractor(self._config({}))
         self.scans = 0
         self.published = 0
         self.rejected: Counter[str] = Counter()
         self._pub = self.create_publisher(PointCloud2, 'landmarks', LANDMARKS_QOS)
         self._sub = self.create_subscription(LaserScan, 'scan', self._on_scan, SCAN_QOS)
-        self.get_logger().info(f'extracting poles of {self.extractor.config.min_diameter} to '
-                               f'{self.extractor.config.max_diameter} m from scan')
+        cfg = params.read(self, EXTRACTOR)
+        self.get_logger().info(f'extracting poles of {cfg[P.min_diameter]} to '
+                               f'{cfg[P.max_diameter]} m from scan')
 
     def _config(self, changes: dict[str, Any]) -> ExtractorConfig:
-        values = {s.name: s.check(changes.get(s.name, self.get_parameter(s.name).value))
-                  for s in EXTRACTOR_SPECS}
-        return ExtractorConfig.from_values(values)
+        return extractor_config(params.read(self, EXTRACTOR, changes))
 
     def _check(self, parameters: Sequence[Any]) -> SetParametersResult:
-        changes = {p.name: p.value for p in parameters if p.name in _BY_NAME}
-        if not changes:
-            return SetParametersResult(successful=True)
+        mine = names_for(EXTRACTOR)
+        changes = {p.name: p.value for p in parameters if p.name in mine}
+        if not changes or not all(self.has_parameter(name) for name in mine):
+            return SetParametersResult(successful=True)  # being declared: check_parameters
         try:
-            if all(self.has_parameter(s.name) for s in EXTRACTOR_SPECS):
-                self.extractor = PoleExtractor(self._config(changes))
-            else:
-                for name, value in changes.items():
-                    _BY_NAME[name].check(value)
+            self.extractor = PoleExtractor(self._config(changes))
         except ConfigError as exc:
             return SetParametersResult(successful=False, reason=str(exc))
         return SetParametersResult(successful=True)

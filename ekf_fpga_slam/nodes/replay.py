@@ -282,11 +282,11 @@ def _scan_front_end(params: Path | None) -> Callable[[bytes], Any]:
     from sensor_msgs.msg import LaserScan
 
     from ekf_fpga_slam.bags.bagio import read_params
-    from ekf_fpga_slam.frontend.extractor import LIMITS, ExtractorConfig, PoleExtractor
+    from ekf_fpga_slam.frontend.extractor import PoleExtractor
     from ekf_fpga_slam.nodes.landmark_extractor_node import scan_to_landmarks
+    from ekf_fpga_slam.parameters import EXTRACTOR, Values, extractor_config, only
     values = read_params(params) if params is not None else {}
-    extractor = PoleExtractor(ExtractorConfig.from_values(
-        {k: v for k, v in values.items() if k in LIMITS}))
+    extractor = PoleExtractor(extractor_config(Values(only(values, EXTRACTOR), EXTRACTOR)))
 
     def convert(data: bytes) -> Any:
         return scan_to_landmarks(deserialize_message(data, LaserScan), extractor)

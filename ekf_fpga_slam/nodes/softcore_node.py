@@ -42,6 +42,7 @@ from ekf_fpga_slam.nodes.input_guard import (
     input_reason,
 )
 from ekf_fpga_slam.nodes.merge import StampMerger
+from ekf_fpga_slam.parameters import SOFTCORE, P, Values, softcore_config
 from ekf_fpga_slam.protocol import Status
 from ekf_fpga_slam.softcore.core import Estimate, SoftCore
 from msg_adapters import diagnostics as diag
@@ -93,8 +94,8 @@ class SoftcoreNode(ManagedNode):
     def __init__(self, node_name: str = NAME, **kwargs: Any) -> None:
         """Declare the parameters; configure and activate when ``autostart``."""
         super().__init__(node_name, **kwargs)
-        params.declare(self, params.SOFTCORE)
-        self.config: params.SoftcoreNodeParams | None = None
+        params.declare(self, SOFTCORE)
+        self.config: Values | None = None
         self.core: SoftCore | None = None
         self._pubs: dict[str, Any] = {}
         self._subs: list[Any] = []
@@ -112,10 +113,10 @@ class SoftcoreNode(ManagedNode):
         self._timeline = 0
         self._odom_next: list[OdomFrame] = []
         self._odom_restarts = 0
-        cfg = self.config
+        cfg = self.config or Values(node=SOFTCORE)
         self._stamp_order = TimeJumpTracker(
-            ('odom', 'landmarks'), cfg.reset_on_time_jump if cfg else False,
-            round(cfg.time_jump_threshold_s * 1e9) if cfg else 0)
+            ('odom', 'landmarks'), cfg[P.reset_on_time_jump] if self.config else False,
+            round(cfg[P.time_jump_threshold_s] * 1e9) if self.config else 0)
         self._pending_rejects: deque[int] = deque()
         self._rejects_done = 0
         self._accepted = 0
@@ -124,7 +125,7 @@ class SoftcoreNode(ManagedNode):
         self.resyncs_in_row = 0
         self._processed_at_resync = -1
         self.error_reason = ''
-        self._recent = RecentCounts(cfg.diagnostics_window_s if cfg else 10.0)
+        self._recent = RecentCounts(cfg[P.diagnostics_window_s])
         self.resends = 0
         self.poses_published = 0
         self._last_input_at = time.monotonic()
@@ -136,9 +137,8 @@ class SoftcoreNode(ManagedNode):
         self._path_dirty = False
         self._odom = OdomFrame()
         self._path = Path()
-        timeout = self.config.input_merge_timeout_s if self.config else 0.1
         self._merger: StampMerger[tuple[int, tuple[float, float] | Detections]] = StampMerger(
-            ('odom', 'landmarks'), timeout)
+            ('odom', 'landmarks'), cfg[P.input_merge_timeout_s])
 
     # -- lifecycle -----------------------------------------------------------------------
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -148,14 +148,14 @@ class SoftcoreNode(ManagedNode):
         :return: SUCCESS, or FAILURE when the configuration is refused
         """
         try:
-            cfg = params.SoftcoreNodeParams.from_values(params.read(self, params.SOFTCORE))
-            core = SoftCore(cfg.softcore_config())
+            cfg = params.read(self, SOFTCORE)
+            core = SoftCore(softcore_config(cfg))
         except EkfSlamError as exc:
             self.get_logger().error(f'configuration refused: {exc}')
             return TransitionCallbackReturn.FAILURE
         self.config, self.core = cfg, core
         self._reset_counters()
-        self._path.header.frame_id = cfg.shared.map_frame
+        self._path.header.frame_id = cfg[P.map_frame]
         self._pubs = {
             'request': self.create_lifecycle_publisher(Float64MultiArray, 'accelerator/request',
                                                        OFFLOAD_QOS),
@@ -173,8 +173,8 @@ class SoftcoreNode(ManagedNode):
         self.get_logger().info(
             'TF: ' + ('on (tf2_ros): broadcasting map -> odom' if self._tf is not None else
                       'off (tf2_ros not importable): map -> odom only on slam/map_to_odom'))
-        self.get_logger().info(f'configured: epoch {core.epoch}, start={cfg.start}, '
-                               f'R = diag({cfg.shared.range_std}^2, {cfg.shared.bearing_std}^2)')
+        self.get_logger().info(f'configured: epoch {core.epoch}, start={cfg[P.start]}, '
+                               f'R = diag({cfg[P.range_std]}^2, {cfg[P.bearing_std]}^2)')
         return TransitionCallbackReturn.SUCCESS
 
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -185,9 +185,9 @@ class SoftcoreNode(ManagedNode):
         """
         cfg = self.config
         assert cfg is not None
-        reliability = (ReliabilityPolicy.RELIABLE if cfg.input_reliability == 'reliable'
+        reliability = (ReliabilityPolicy.RELIABLE if cfg[P.input_reliability] == 'reliable'
                        else ReliabilityPolicy.BEST_EFFORT)
-        inputs = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=cfg.input_depth,
+        inputs = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=cfg[P.input_depth],
                             reliability=reliability)
         self._subs = [
             self.create_subscription(Odometry, 'odom', self._on_odom, inputs),
@@ -197,7 +197,7 @@ class SoftcoreNode(ManagedNode):
         ]
         self._timers = [
             self.create_timer(_TICK_S, self._on_tick),
-            self.create_timer(cfg.diagnostics_period_s, self._publish_health),
+            self.create_timer(cfg[P.diagnostics_period_s], self._publish_health),
         ]
         super().on_activate(state)
         self.is_active = True
@@ -238,7 +238,7 @@ class SoftcoreNode(ManagedNode):
         if self.core is None or cfg is None:
             return
         try:
-            stamp, v, w = odometry_input(msg, cfg.max_speed, cfg.max_yaw_rate)
+            stamp, v, w = odometry_input(msg, cfg[P.max_speed], cfg[P.max_yaw_rate])
             timeline, duplicate = self._stamp_order.admit('odom', stamp)
         except Exception as exc:  # typed (AdapterError, EkfSlamError) or, last resort, any
             self._reject_input('odom', exc)
@@ -252,7 +252,8 @@ class SoftcoreNode(ManagedNode):
         if self.core is None or cfg is None:
             return
         try:
-            det = detections_from_cloud(msg, cfg.max_points_per_frame, cfg.max_point_range)
+            det = detections_from_cloud(msg, cfg[P.max_points_per_frame],
+                                        cfg[P.max_point_range])
             timeline, duplicate = self._stamp_order.admit('landmarks', det.stamp_ns)
         except Exception as exc:  # typed (AdapterError, EkfSlamError) or, last resort, any
             self._reject_input('landmarks', exc)
@@ -306,14 +307,14 @@ class SoftcoreNode(ManagedNode):
         """
         cfg = self.config
         assert cfg is not None
-        while len(self._merger) + core.queued > cfg.max_pending_inputs:
+        while len(self._merger) + core.queued > cfg[P.max_pending_inputs]:
             if not core.drop_oldest():
                 if self._merger.pop_oldest() is None:
                     return
                 core.totals.dropped_inputs += 1
                 self._rejects_done += 1
             self.get_logger().warn(
-                f'more than max_pending_inputs = {cfg.max_pending_inputs} inputs queued: '
+                f'more than max_pending_inputs = {cfg[P.max_pending_inputs]} inputs queued: '
                 f'the oldest was dropped ({core.totals.dropped_inputs} so far)',
                 throttle_duration_sec=1.0)
 
@@ -476,11 +477,11 @@ class SoftcoreNode(ManagedNode):
         if core is None or cfg is None:
             return
         out = core.outstanding
-        if out is not None and time.monotonic() - self._sent_at > cfg.request_timeout_s:
+        if out is not None and time.monotonic() - self._sent_at > cfg[P.request_timeout_s]:
             if self._link_ready():
                 self.resends += 1
                 self.get_logger().warn(f'no reply to request {out.seq} after '
-                                       f'{cfg.request_timeout_s} s: sending it again',
+                                       f'{cfg[P.request_timeout_s]} s: sending it again',
                                        throttle_duration_sec=1.0)
                 self._pubs['request'].publish(request_to_msg(out))
                 self._sent_at = time.monotonic()
@@ -491,7 +492,7 @@ class SoftcoreNode(ManagedNode):
                 core.flush()  # the inputs paused: let the accelerator catch up
                 self._pump()
         if self._path_dirty and (core.idle or time.monotonic() - self._last_path
-                                 >= cfg.path_period_s):
+                                 >= cfg[P.path_period_s]):
             self._publish_path()
 
     # -- outputs -------------------------------------------------------------------------
@@ -499,13 +500,13 @@ class SoftcoreNode(ManagedNode):
         cfg = self.config
         assert cfg is not None
         stamp_ns, mu_v = est.stamp_ns, est.mu_v
-        s = cfg.shared
-        self._pubs['pose'].publish(pose_with_covariance(stamp_ns, s.map_frame, mu_v,
+        s = cfg
+        self._pubs['pose'].publish(pose_with_covariance(stamp_ns, s[P.map_frame], mu_v,
                                                         est.Sigma_vv))
         self.poses_published += 1
-        append_path(self._path, stamp_ns, mu_v, cfg.path_max_length)
+        append_path(self._path, stamp_ns, mu_v, cfg[P.path_max_length])
         self._path_dirty = True
-        t = transform_stamped(stamp_ns, s.map_frame, s.odom_frame,
+        t = transform_stamped(stamp_ns, s[P.map_frame], s[P.odom_frame],
                               map_to_odom(mu_v, self._odom.pose_at(stamp_ns)))
         self._pubs['map_to_odom'].publish(t)
         if self._tf is not None:
@@ -590,7 +591,7 @@ class SoftcoreNode(ManagedNode):
         events = [f'{n} {what}' for what, n in recent.items() if n > 0]
         if not events:
             return diag.OK, 'ok'
-        return diag.WARN, (f'in the last {self.config.diagnostics_window_s:g} s: '
+        return diag.WARN, (f'in the last {self.config[P.diagnostics_window_s]:g} s: '
                            f'{", ".join(events)}; last: {self.last_error}')
 
 
