@@ -141,14 +141,16 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument('--gate', type=_positive_float, default=1.0, metavar='M',
                    help='position matching gate (default 1 m)')
 
-    s = sub.add_parser('reference', help='run the float64 reference EKF on a bag (no ROS)')
+    s = sub.add_parser('reference', help='run the soft-core over the float64 reference EKF on '
+                                         'a bag (no ROS)')
     s.add_argument('bag', metavar='BAG', help='input bag (rosbag2 directory or .mcap)')
     s.add_argument('--out', required=True, metavar='OUT', help='output rosbag2 directory')
     s.add_argument('--params', metavar='FILE', help='params YAML (default: BAG/params.yaml)')
     s.add_argument('--map-every', type=_nonneg_int, default=0, metavar='K',
                    help='write slam/landmarks every K frames (default: only the last)')
     s.add_argument('--nis-gate', type=_positive_float, default=None, metavar='X',
-                   help='reject updates with innovation NIS above X (e.g. 13.8; default none)')
+                   help='gate known-id detections with innovation NIS above X (e.g. 13.8; '
+                        'default: the params file\'s known_gate_confidence)')
 
     s = sub.add_parser('accel-report', help="the emulated accelerator's figures at N features")
     s.add_argument('--features', type=_nonneg_int, required=True, metavar='N')

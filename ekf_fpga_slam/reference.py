@@ -1,14 +1,21 @@
 """A plain float64 textbook EKF-SLAM: the yardstick the accelerator is tested against.
 
-Dense matrices, the paper's equations written as they stand: prediction (2)–(4), update
-(9)–(12), (5), (6), and state augmentation with the full cross-covariance. No sparsity
-tricks, no in-place kernels: obviously right first, fast never.
+:class:`ReferenceEkf`: dense matrices, the paper's equations written as they stand:
+prediction (2)–(4), update (9)–(12), (5), (6), and state augmentation with the full
+cross-covariance. No sparsity tricks, no in-place kernels: obviously right first, fast never.
+:class:`BlockReferenceEkf` computes the same equations on the blocks they touch, so that
+maps of a few thousand landmarks run in seconds.
+
+:class:`ReferenceAccelerator` answers the soft-core's offload requests from either filter,
+as an ideal float64 accelerator: the soft-core (:class:`~ekf_fpga_slam.softcore.core.
+SoftCore`) is the one driver of the reference, for the evaluation
+(:func:`~ekf_fpga_slam.evaluation.offline.run_reference`), the tests and the studies.
 """
 from __future__ import annotations
 
 import numpy as np
 
-from ekf_fpga_slam.errors import NumericalError, StateError
+from ekf_fpga_slam.errors import EkfSlamError, NumericalError, StateError
 from ekf_fpga_slam.models import (
     R_DIM,
     S_DIM,
@@ -20,7 +27,18 @@ from ekf_fpga_slam.models import (
     measurement_model,
     wrap_angle,
 )
-from ekf_fpga_slam.protocol import Augment, Delete, Operation, Predict, Read, Reset, Update
+from ekf_fpga_slam.protocol import (
+    Augment,
+    Delete,
+    Operation,
+    Predict,
+    Read,
+    Reply,
+    Request,
+    Reset,
+    Status,
+    Update,
+)
 
 
 class ReferenceEkf:
@@ -183,3 +201,117 @@ class ReferenceEkf:
         """
         inv = inverse_measurement(self.mu[:R_DIM], z, sensor)
         return self._augment(inv.landmark, inv.Gv, inv.Gz, R, landmark_id)
+
+
+class BlockReferenceEkf(ReferenceEkf):
+    """ReferenceEkf with the prediction and the update computed on the blocks they touch.
+
+    (3), (4) with F_x = diag(F, I) and Q_x = diag(Q, Qf·I) change Σ_vv ← FΣ_vvFᵀ + Q,
+    Σ_vm ← FΣ_vm and the landmark variances only: O(n) instead of the dense O(n³). The update
+    (11), (12), (6) needs only ΣHᵀ, the columns of the pose and of landmark i: O(n²). The
+    same equations as :class:`ReferenceEkf`, to rounding.
+    """
+
+    def _predict(self, mu_v: Array, F: Array, Q: Array, Qf: float = 0.0) -> None:
+        self.mu[:R_DIM] = mu_v
+        S = self.Sigma
+        S[:R_DIM, :R_DIM] = F @ S[:R_DIM, :R_DIM] @ F.T + Q
+        if S.shape[0] > R_DIM:
+            S[:R_DIM, R_DIM:] = F @ S[:R_DIM, R_DIM:]
+            S[R_DIM:, :R_DIM] = S[:R_DIM, R_DIM:].T
+            if Qf:
+                d = np.arange(R_DIM, S.shape[0])
+                S[d, d] += Qf
+
+    def _update(self, i: int, nu: Array, Hv: Array, Hf: Array, R: Array) -> None:
+        self._check_index(i)
+        k = R_DIM + S_DIM * i
+        cols = np.r_[0:R_DIM, k:k + S_DIM]
+        Hs = np.hstack([Hv, Hf])
+        PHt = self.Sigma[:, cols] @ Hs.T                        # Σ Hᵀ (n, 2)
+        S = Hs @ PHt[cols] + R                                  # (11)
+        try:
+            L = np.linalg.cholesky(S)
+        except np.linalg.LinAlgError as exc:
+            raise NumericalError(f'S must be positive definite, not {S.tolist()!r}') from exc
+        W = PHt @ np.linalg.inv(S)                              # (12)
+        self.mu += W @ nu                                       # (5)
+        self.mu[2] = wrap_angle(float(self.mu[2]))
+        WL = W @ L
+        self.Sigma -= WL @ WL.T                                 # (6)
+
+
+class ReferenceAccelerator:
+    """An ideal float64 accelerator: offload requests answered from a reference filter.
+
+    ``handle(request) -> Reply`` applies the operation and builds the Reply the way the
+    accelerator must: μ_v, Σ_vv, and for ``request.read`` the ids, μ_fi and (``marginals``)
+    Σ_vfi, Σ_fifi taken from Σ; ``new_index`` for Augment. Sequence numbers are checked per
+    epoch: a repeat is answered DUPLICATE without applying, a gap OUT_OF_ORDER; a failing
+    operation is REJECTED with the error text and leaves the state untouched.
+
+    :param mu_v: initial pose (3,)
+    :param Sigma_vv: initial pose covariance (3, 3)
+    :param dense: the literal dense :class:`ReferenceEkf` (else :class:`BlockReferenceEkf`)
+    :ivar ekf: the filter
+    :ivar requests: every request handled, in order
+    :ivar fail_next: answer the next in-order request with this status (a test's injected
+        failure), without applying it
+    """
+
+    def __init__(self, mu_v: Array, Sigma_vv: Array, dense: bool = True) -> None:
+        """Start the filter at the initial pose with an empty map."""
+        self.ekf: ReferenceEkf = (ReferenceEkf if dense else BlockReferenceEkf)(mu_v, Sigma_vv)
+        self.last_seq: dict[int, int] = {}
+        self.requests: list[Request] = []
+        self.fail_next: Status | None = None
+
+    def _reply(self, req: Request, status: Status, error: str = '',
+               new_index: int = -1) -> Reply:
+        e = self.ekf
+        ok = status == Status.OK
+        read = tuple(req.read) if ok else ()
+        idx = np.asarray(read, dtype=np.int64)
+        cols = R_DIM + S_DIM * idx
+        mu_f = np.stack([e.mu[cols], e.mu[cols + 1]], axis=1) if idx.size else np.zeros((0, 2))
+        Svf = np.zeros((0, 3, 2))
+        Sff = np.zeros((0, 2, 2))
+        if ok and req.marginals and idx.size:
+            both = np.stack([cols, cols + 1], axis=1)                  # (k, 2)
+            Svf = e.Sigma[:R_DIM][:, both].transpose(1, 0, 2)          # (k, 3, 2)
+            Sff = e.Sigma[both[:, :, None], both[:, None, :]]          # (k, 2, 2)
+        return Reply(req.seq, req.epoch, 0, status, error, e.n_features, e.mu_v,
+                     e.Sigma[:R_DIM, :R_DIM], read, tuple(int(e.ids[i]) for i in read), mu_f,
+                     Svf, Sff, new_index, last_applied=self.last_seq.get(req.epoch, 0))
+
+    def handle(self, req: Request) -> Reply:
+        """Apply one request and answer it.
+
+        :param req: the request
+        :return: the reply
+        """
+        self.requests.append(req)
+        last = self.last_seq.get(req.epoch, 0)
+        if req.seq <= last:
+            return self._reply(req, Status.DUPLICATE, f'seq {req.seq} already applied')
+        if req.seq != last + 1:
+            return self._reply(req, Status.OUT_OF_ORDER, f'seq must be {last + 1}')
+        self.last_seq[req.epoch] = req.seq
+        if self.fail_next is not None:
+            status, self.fail_next = self.fail_next, None
+            return self._reply(req, status, 'injected failure')
+        n_after = self.ekf.n_features + (1 if isinstance(req.op, Augment) else 0)
+        bad = [i for i in req.read if i >= n_after]
+        if bad:
+            return self._reply(req, Status.REJECTED,
+                               f'read indices must be < {n_after}, not {bad!r}')
+        e = self.ekf
+        mu, Sigma, ids = e.mu.copy(), e.Sigma.copy(), list(e.ids)
+        try:
+            new_index = e.apply(req.op)
+        except EkfSlamError as exc:
+            e.mu, e.Sigma, e.ids = mu, Sigma, ids
+            return self._reply(req, Status.REJECTED, str(exc))
+        return self._reply(req, Status.OK, '', new_index)
+
+    __call__ = handle

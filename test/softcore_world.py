@@ -6,7 +6,7 @@ sample, held over the sample's interval; frames detect the landmarks in range an
 view with range-bearing noise, miss some, and add clutter (false detections) at a rate per
 frame. Ids are the true ones or −1 (unknown); clutter is always −1.
 
-:func:`drive` feeds a world through a SoftCore and a ReferenceHandler; :func:`map_quality`
+:func:`drive` feeds a world through a SoftCore and a ReferenceAccelerator; :func:`map_quality`
 scores the final map against the true landmarks.
 """
 from __future__ import annotations
@@ -15,12 +15,12 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from reference_handler import ReferenceHandler
 from scipy.optimize import linear_sum_assignment
 
 from ekf_fpga_slam.bags.bagio import LandmarkMap
 from ekf_fpga_slam.evaluation.evaluate import landmark_metrics
 from ekf_fpga_slam.models import R_DIM, S_DIM, SensorPose, motion_model
+from ekf_fpga_slam.reference import ReferenceAccelerator
 from ekf_fpga_slam.softcore.core import SoftCore, SoftCoreConfig
 
 
@@ -125,14 +125,14 @@ def first_lane(world_kw):
 @dataclass
 class Run:
     core: SoftCore
-    handler: ReferenceHandler
+    handler: ReferenceAccelerator
     errors: np.ndarray        # (frames,) position error after each frame
 
 
 def drive(world, config, *, known_ids=False, drop_clutter=False, fast=True, epoch=1):
-    """Run the world through a SoftCore over a ReferenceHandler."""
+    """Run the world through a SoftCore over a ReferenceAccelerator."""
     core = SoftCore(config, epoch=epoch)
-    h = ReferenceHandler(config.mu_v0, config.Sigma_vv0, fast=fast)
+    h = ReferenceAccelerator(config.mu_v0, config.Sigma_vv0, dense=not fast)
     errs = []
     for ev in world.events:
         if ev[0] == 'odom':

@@ -13,7 +13,6 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from reference_handler import ReferenceHandler
 
 from ekf_fpga_slam.errors import ConfigError, StateError
 from ekf_fpga_slam.models import (
@@ -23,6 +22,7 @@ from ekf_fpga_slam.models import (
     se2_compose,
     se2_inverse,
 )
+from ekf_fpga_slam.reference import ReferenceAccelerator
 from ekf_fpga_slam.softcore.assoc_bench import association_benchmark, association_seconds
 from ekf_fpga_slam.softcore.core import SoftCore, SoftCoreConfig
 from ekf_fpga_slam.softcore.landmarks import TentativeSet, compose_jacobians, local_motion
@@ -126,7 +126,7 @@ def one_landmark_run(mode, hits, *, defer=True):
     core = SoftCore(c, epoch=1)
     if not defer:  # the ablation: confirmation without the earlier sightings
         core._deferred_updates = lambda *a: iter(())  # type: ignore[method-assign]
-    h = ReferenceHandler(c.mu_v0, c.Sigma_vv0)
+    h = ReferenceAccelerator(c.mu_v0, c.Sigma_vv0)
     lm, pose = np.array([3.0, 1.0]), np.zeros(3)
     rng = np.random.default_rng(0)
     core.on_odom(0, 0.5, 0.2)

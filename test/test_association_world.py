@@ -8,9 +8,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from reference_handler import ReferenceHandler
 from softcore_world import ate, config_for, drive, make_world, map_quality
 
+from ekf_fpga_slam.reference import ReferenceAccelerator
 from ekf_fpga_slam.softcore.core import SoftCore
 
 SMALL = dict(n_landmarks=60, size=(24.0, 16.0), duration=80.0, miss=0.1, clutter=0.5,
@@ -76,7 +76,7 @@ def test_stats_account_for_every_detection():
     world = make_world(**kw)
     config = config_for(kw)
     core = SoftCore(config, epoch=1)
-    h = ReferenceHandler(config.mu_v0, config.Sigma_vv0, fast=True)
+    h = ReferenceAccelerator(config.mu_v0, config.Sigma_vv0, dense=False)
     for ev in world.events:
         if ev[0] == 'odom':
             core.on_odom(*ev[1:])

@@ -38,9 +38,10 @@ def test_negative_growth_is_refused() -> None:
     with pytest.raises(ConfigError, match=r'range_std_per_m must be >= 0, not -0\.1'):
         SoftCoreConfig(**BASE, range_std_per_m=-0.1)
     w = simulate(SimConfig(landmarks=5, duration=2, seed=1))
-    with pytest.raises(ConfigError, match=r'range_std_per_m must be >= 0, not -0\.1'):
+    with pytest.raises(ConfigError, match=r'range_std_per_m must be in \[0.0, 10.0\], not -0\.1'):
         run_reference(w.to_input_bag(), {**w.params(), 'range_std_per_m': -0.1})
-    with pytest.raises(ConfigError, match=r'known_gate_confidence must be in \[0, 1\), not 1\.0'):
+    with pytest.raises(ConfigError, match=r'known_gate_confidence must be in \[0.0, 0.999999\], '
+                                          r'not 1\.0'):
         run_reference(w.to_input_bag(), {**w.params(), 'known_gate_confidence': 1.0})
 
 

@@ -10,9 +10,9 @@ from ekf_fpga_slam.bags.sim import SimConfig, simulate, write_sim_bag
 from ekf_fpga_slam.cli import main
 from ekf_fpga_slam.errors import ConfigError
 from ekf_fpga_slam.evaluation.evaluate import evaluate, nees_mean_band
-from ekf_fpga_slam.evaluation.offline import PoseBlockEkf, run_reference
+from ekf_fpga_slam.evaluation.offline import run_reference
 from ekf_fpga_slam.models import motion_model, wrap_angles
-from ekf_fpga_slam.reference import ReferenceEkf
+from ekf_fpga_slam.reference import BlockReferenceEkf, ReferenceEkf
 
 
 def test_world_is_consistent_with_its_models() -> None:
@@ -96,11 +96,11 @@ def test_cli_sim_bag_readback(tmp_path: Path) -> None:
                                data.truth.poses[0], atol=1e-9)
 
 
-def test_pose_block_predict_equals_dense() -> None:
+def test_block_reference_equals_dense() -> None:
     w = simulate(SimConfig(landmarks=15, duration=5, seed=5))
     a = run_reference(w.to_input_bag(), w.params())
     b = run_reference(w.to_input_bag(), w.params(), dense=True)
-    assert isinstance(a.ekf, PoseBlockEkf) and type(b.ekf) is ReferenceEkf
+    assert isinstance(a.ekf, BlockReferenceEkf) and type(b.ekf) is ReferenceEkf
     np.testing.assert_allclose(a.ekf.Sigma, b.ekf.Sigma, atol=1e-12)
     np.testing.assert_allclose(a.ekf.mu, b.ekf.mu, atol=1e-12)
 
@@ -113,7 +113,8 @@ def test_reference_on_sim_bag_is_consistent(tmp_path: Path) -> None:
         bag = tmp_path / f's{seed}'
         write_sim_bag(bag, w)
         run = run_reference(bag)                         # params from bag/params.yaml
-        assert run.augments == int(w.seen.sum()) and run.skipped_unknown == 0
+        assert run.augments == int(w.seen.sum())
+        assert run.totals['rejected'] == run.totals['known_gated']  # none refused otherwise
         ev = evaluate(run.estimates, w.truth, w.truth_map)
         p = ev.report['pose']
         assert p['ate_rmse_m'] < 0.15

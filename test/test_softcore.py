@@ -6,7 +6,6 @@ import math
 
 import numpy as np
 import pytest
-from reference_handler import ReferenceHandler
 from softcore_world import config_for, drive, make_world
 
 from ekf_fpga_slam.accelerator.config import AcceleratorConfig
@@ -30,7 +29,7 @@ from ekf_fpga_slam.protocol import (
     Status,
     Update,
 )
-from ekf_fpga_slam.reference import ReferenceEkf
+from ekf_fpga_slam.reference import ReferenceAccelerator, ReferenceEkf
 from ekf_fpga_slam.softcore.core import SoftCore, SoftCoreConfig
 
 NOISE = dict(range_std=0.05, bearing_std=0.01, v_std=0.05, omega_std=0.02)
@@ -153,7 +152,7 @@ def test_one_round_trip_per_update_no_reads_with_known_ids():
 
 # -- timing semantics -------------------------------------------------------------------------
 def test_odometry_is_held_until_the_next_input_and_dt_zero_predicts_nothing():
-    h = ReferenceHandler(np.zeros(3), np.diag([1e-6, 1e-6, 1e-6]))
+    h = ReferenceAccelerator(np.zeros(3), np.diag([1e-6, 1e-6, 1e-6]))
     c = cfg(init_pos_std=0.001)
     core = SoftCore(c, epoch=7)
     core.on_odom(1_000_000_000, 1.0, 0.0)
@@ -199,7 +198,7 @@ def test_backwards_stamp_is_rejected_and_state_untouched():
 
 # -- the asynchronous driver interface --------------------------------------------------------
 def test_async_flow_and_reply_validation():
-    h = ReferenceHandler(np.zeros(3), np.diag([1e-6, 1e-6, 1e-6]))
+    h = ReferenceAccelerator(np.zeros(3), np.diag([1e-6, 1e-6, 1e-6]))
     core = SoftCore(cfg(), epoch=11)
     core.on_odom(0, 1.0, 0.1)
     core.on_odom(100_000_000, 1.0, 0.1)
@@ -269,12 +268,12 @@ def test_reply_before_request_was_handed_out_is_an_error():
 
 
 def test_failed_reset_raises_and_failed_update_is_counted():
-    h = ReferenceHandler(np.zeros(3), np.diag([1e-6] * 3))
+    h = ReferenceAccelerator(np.zeros(3), np.diag([1e-6] * 3))
     core = SoftCore(cfg(), epoch=3)
     h.fail_next = Status.REJECTED
     with pytest.raises(ProtocolError, match='Reset must be applied, not answered REJECTED'):
         core.run_with(h)
-    h = ReferenceHandler(np.zeros(3), np.diag([1e-6] * 3))
+    h = ReferenceAccelerator(np.zeros(3), np.diag([1e-6] * 3))
     core = SoftCore(cfg(), epoch=4)
     core.on_frame(0, xyz_of([[2.0, 0.1], [3.0, -0.2]]), np.array([4, 9]))
     core.on_frame(1, xyz_of([[2.0, 0.1], [3.0, -0.2]]), np.array([4, 9]))
@@ -316,7 +315,7 @@ def still_frames(core, h, zs, ids, t0=0, n=1):
 
 
 def test_mixed_frame_known_and_unknown_ids():
-    h = ReferenceHandler(np.zeros(3), np.diag([1e-6] * 3))
+    h = ReferenceAccelerator(np.zeros(3), np.diag([1e-6] * 3))
     core = SoftCore(cfg(tentative_hits=2), epoch=5)
     zs = [[2.0, 0.3], [3.0, -0.4], [4.0, 1.0]]
     still_frames(core, h, zs, [7, -1, -1], n=1)
@@ -336,7 +335,7 @@ def test_mixed_frame_known_and_unknown_ids():
 
 
 def test_landmark_behind_the_robot_is_not_duplicated():
-    h = ReferenceHandler(np.zeros(3), np.diag([1e-6] * 3))
+    h = ReferenceAccelerator(np.zeros(3), np.diag([1e-6] * 3))
     core = SoftCore(cfg(tentative_hits=1), epoch=6)
     for k in range(10):
         b = math.pi - 0.004 if k % 2 else -math.pi + 0.004
@@ -346,14 +345,16 @@ def test_landmark_behind_the_robot_is_not_duplicated():
 
 
 def test_duplicate_known_ids_in_a_frame_are_rejected():
-    h = ReferenceHandler(np.zeros(3), np.diag([1e-6] * 3))
+    # every detection of a repeated id is refused (association.repeated_ids): not the first
+    h = ReferenceAccelerator(np.zeros(3), np.diag([1e-6] * 3))
     core = SoftCore(cfg(), epoch=8)
-    still_frames(core, h, [[2.0, 0.1], [2.1, 0.1]], [3, 3])
-    assert core.n_features == 1 and core.last_stats.rejected == 1
+    still_frames(core, h, [[2.0, 0.1], [2.1, 0.1], [3.0, -0.2]], [3, 3, 4])
+    assert core.n_features == 1 and list(core.landmark_ids) == [4]
+    assert core.last_stats.rejected == 2
 
 
 def test_deletion_compacts_like_the_store():
-    h = ReferenceHandler(np.zeros(3), np.diag([1e-6] * 3))
+    h = ReferenceAccelerator(np.zeros(3), np.diag([1e-6] * 3))
     core = SoftCore(cfg(tentative_hits=1, delete_misses=3, max_range=10.0, fov=math.pi),
                     epoch=9)
     zs = [[2.0, 0.5], [3.0, -0.5], [4.0, 0.0], [5.0, 1.0]]
@@ -376,7 +377,7 @@ def test_deletion_compacts_like_the_store():
 
 
 def test_deletion_of_known_ids_when_asked_and_reaugment():
-    h = ReferenceHandler(np.zeros(3), np.diag([1e-6] * 3))
+    h = ReferenceAccelerator(np.zeros(3), np.diag([1e-6] * 3))
     core = SoftCore(cfg(delete_misses=2, delete_known=True, max_range=10.0), epoch=10)
     still_frames(core, h, [[2.0, 0.5], [3.0, -0.5]], [1, 2])
     still_frames(core, h, [[3.0, -0.5]], [2], t0=1, n=2)
@@ -401,7 +402,7 @@ def test_unknown_ids_are_associated_with_the_right_landmarks():
 
 def test_update_carries_the_models_innovation_and_jacobians():
     # The soft-core's Update carries ν and the Jacobians of models.measurement_model.
-    h = ReferenceHandler(np.zeros(3), np.diag([1e-6] * 3))
+    h = ReferenceAccelerator(np.zeros(3), np.diag([1e-6] * 3))
     core = SoftCore(cfg(sensor=SENSOR), epoch=12)
     still_frames(core, h, [[2.0, 0.5]], [5])
     core.on_odom(10, 0.5, 0.1)

@@ -9,7 +9,6 @@ from ekf_fpga_slam.accelerator.machine import Accelerator
 from ekf_fpga_slam.bags.bagio import DiagnosticRecord
 from ekf_fpga_slam.errors import ConfigError
 from ekf_fpga_slam.evaluation.evaluate import softcore_summary
-from ekf_fpga_slam.evaluation.offline import resolve_params
 from ekf_fpga_slam.parameters import Values, softcore_config
 from ekf_fpga_slam.softcore.core import SoftCore, SoftCoreConfig
 
@@ -54,8 +53,6 @@ def test_known_ids_are_gated_by_default():
     cfg = SoftCoreConfig(range_std=0.1, bearing_std=0.01, v_std=0.1, omega_std=0.1)
     assert cfg.known_gate_confidence == 0.999
     assert softcore_config(Values()).known_gate_confidence == 0.999
-    assert resolve_params({'range_std': 0.1, 'bearing_std': 0.01, 'v_std': 0.1,
-                           'omega_std': 0.1})['known_gate_confidence'] == 0.999
 
 
 def test_evaluate_reports_the_gated_detections():

@@ -5,10 +5,9 @@ fitted by the converter) and synthetic worlds of several seeds (``ekf-fpga-slam 
 N``, known and unknown ids, the noise they were generated with) — and every candidate
 (:data:`CANDIDATES`), with the fitted noise and with it inflated (:data:`INFLATION`), in
 float64 and float32: position ATE, landmark RMSE, mean pose NEES with its 95 % band, and the
-share of pose NEES inside the χ²₃ 95 % bound. float64 runs are the reference filter
-(``offline.run_reference``) for known ids and the in-process pipeline on the float64 host
-backend for unknown ids; float32 runs are the in-process pipeline on the default (emulate,
-float32) accelerator. Everything runs in process (no DDS).
+share of pose NEES inside the χ²₃ 95 % bound. float64 runs are the soft-core over the
+reference filter (``offline.run_reference``); float32 runs are the in-process pipeline on the
+default (emulate, float32) accelerator. Everything runs in process (no DDS).
 
 Writes ``OUT`` (markdown, with the commit, the command and the machine) and ``OUT`` with
 ``.json``. Usage::
@@ -122,11 +121,8 @@ def run_one(world: World, params: Params, precision: str) -> dict[str, Any]:
     :raises ConfigError: for another precision
     """
     t = time.perf_counter()
-    if precision == 'float64' and world.known_ids:
+    if precision == 'float64':
         est = run_reference(world.data, params).estimates
-    elif precision == 'float64':
-        import ekf_fpga_slam.accelerator.host  # noqa: F401  (registers the host backend)
-        est = run_pipeline(world.data, params, precision='float64', backend='host').estimates
     elif precision == 'float32':
         est = run_pipeline(world.data, params).estimates
     else:

@@ -7,7 +7,7 @@ against host) on long runs.
 from __future__ import annotations
 
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -26,7 +26,14 @@ from ekf_fpga_slam.bags.bagio import (
     read_params,
 )
 from ekf_fpga_slam.errors import BagError
-from ekf_fpga_slam.parameters import Values, accelerator_config, initial_pose, softcore_config
+from ekf_fpga_slam.parameters import (
+    SPEC_BY_NAME,
+    Values,
+    accelerator_config,
+    initial_pose,
+    softcore_config,
+)
+from ekf_fpga_slam.protocol import Reply, Request
 from ekf_fpga_slam.softcore.core import SoftCore
 
 
@@ -76,6 +83,97 @@ def _events(data: InputBag) -> list[tuple[int, int, int]]:
     return ev
 
 
+@dataclass(frozen=True)
+class Drive:
+    """What :func:`drive` produced.
+
+    :ivar poses: the soft-core's pose estimates, one per input
+    :ivar ops: requests answered
+    :ivar handle_s: wall time inside ``handle`` [s]
+    :ivar emulated_s: the replies' emulated accelerator time summed [s]
+    """
+
+    poses: PoseSeries
+    ops: int
+    handle_s: float
+    emulated_s: float
+
+
+def drive(core: SoftCore, handle: Callable[[Request], Reply], data: InputBag,
+          after_frame: Callable[[int, int], None] | None = None) -> Drive:
+    """Feed a bag's inputs to a soft-core in stamp order, each request answered by ``handle``.
+
+    The one in-process driver: the pipeline (an :class:`Accelerator`), the float64 reference
+    (:class:`~ekf_fpga_slam.reference.ReferenceAccelerator`), the tests and the studies all
+    run the soft-core through it. An odometry sample and a frame with the same stamp: the
+    odometry first. At the end the odometry composed since the last frame is sent
+    (``SoftCore.flush``), so the accelerator's state is the last estimate's.
+
+    :param core: the soft-core (configured; inputs are queued after whatever it holds)
+    :param handle: answers one request (``Accelerator.handle``, ``ReferenceAccelerator.handle``)
+    :param data: the inputs
+    :param after_frame: called with (frame number from 1, stamp) once each frame is applied
+    :return: the pose estimates and counters
+    """
+    stamps: list[int] = []
+    poses: list[np.ndarray] = []
+    covs: list[np.ndarray] = []
+    count = [0, 0.0, 0.0]       # requests, time in handle, emulated time
+
+    def pump() -> None:
+        while (req := core.next_request()) is not None:
+            t = time.perf_counter()
+            reply = handle(req)
+            count[1] += time.perf_counter() - t
+            count[2] += reply.emulated_s
+            count[0] += 1
+            core.on_reply(reply)
+        for e in core.take_estimates():
+            stamps.append(e.stamp_ns)
+            poses.append(e.mu_v)
+            covs.append(e.Sigma_vv)
+    frames = 0
+    for stamp, kind, k in _events(data):
+        if kind == 0:
+            core.on_odom(stamp, float(data.odom.v[k]), float(data.odom.omega[k]))
+        else:
+            f = data.frames[k]
+            core.on_frame(stamp, np.column_stack([f.xy, np.zeros(len(f.xy))]), f.ids)
+        pump()
+        if kind == 1 and after_frame is not None:
+            frames += 1
+            after_frame(frames, stamp)
+    core.flush()  # the odometry composed since the last frame (the inputs end here)
+    pump()
+    return Drive(PoseSeries(np.array(stamps, dtype=np.int64), np.array(poses).reshape(-1, 3),
+                            np.array(covs).reshape(-1, 3, 3)), int(count[0]), count[1], count[2])
+
+
+def load_inputs(source: str | Path | InputBag, params: Mapping[str, Any] | None,
+                with_truth: bool = True) -> tuple[InputBag, dict[str, Any]]:
+    """Return a run's inputs and its node parameters.
+
+    :param source: an input bag (rosbag2 directory / ``.mcap``) or its contents
+    :param params: node parameters (None: the bag's params file); names that are not node
+        parameters are left out
+    :param with_truth: also read the bag's ground truth
+    :return: the inputs, the parameters
+    :raises BagError: if params are not given and the bag has no params file
+    """
+    if isinstance(source, InputBag):
+        data = source
+        if params is None:
+            raise BagError('params must be given with in-memory inputs, not None')
+    else:
+        data = read_input_bag(source, with_truth=with_truth)
+        if params is None:
+            pf = params_path(source)
+            if not pf.is_file():
+                raise BagError(f'params must be given or be in {str(pf)!r}, which is missing')
+            params = read_params(pf)
+    return data, {k: v for k, v in params.items() if k in SPEC_BY_NAME}
+
+
 def run_pipeline(source: str | Path | InputBag, params: Mapping[str, Any] | None = None,
                  **overrides: Any) -> PipelineRun:
     """Run SoftCore and Accelerator over a bag's inputs, in stamp order.
@@ -87,49 +185,20 @@ def run_pipeline(source: str | Path | InputBag, params: Mapping[str, Any] | None
     :raises BagError: if params are needed and there is none
     :raises ConfigError: on a bad parameter
     """
-    if isinstance(source, InputBag):
-        data = source
-        if params is None:
-            raise BagError('params must be given with in-memory inputs, not None')
-    else:
-        data = read_input_bag(source)
-        if params is None:
-            params = read_params(params_path(source))
-    cfg = Values({**params, **overrides})
+    data, given = load_inputs(source, params)
+    cfg = Values({**given, **overrides})
     core = SoftCore(softcore_config(cfg))
     acc = Accelerator(accelerator_config(cfg), *initial_pose(cfg))
-    stamps: list[int] = []
-    poses: list[np.ndarray] = []
-    covs: list[np.ndarray] = []
-    ops = 0
-    acc_s = emu_s = 0.0
     t0 = time.perf_counter()
-    for stamp, kind, k in _events(data):
-        if kind == 0:
-            core.on_odom(stamp, float(data.odom.v[k]), float(data.odom.omega[k]))
-        else:
-            f = data.frames[k]
-            xyz = np.column_stack([f.xy, np.zeros(len(f.xy))])
-            core.on_frame(stamp, xyz, f.ids)
-        while (req := core.next_request()) is not None:
-            a = time.perf_counter()
-            reply = acc.handle(req)
-            acc_s += time.perf_counter() - a
-            emu_s += reply.emulated_s
-            ops += 1
-            core.on_reply(reply)
-        for e in core.take_estimates():
-            stamps.append(e.stamp_ns)
-            poses.append(e.mu_v)
-            covs.append(e.Sigma_vv)
+    run = drive(core, acc.handle, data)
     host_s = time.perf_counter() - t0
     ids, xy, cov = acc.landmarks()
-    health = health_record(acc, stamps[-1] if stamps else 0)
+    stamps = run.poses.stamps
+    health = health_record(acc, int(stamps[-1]) if len(stamps) else 0)
     est = Estimates(
-        poses=PoseSeries(np.array(stamps, dtype=np.int64), np.array(poses).reshape(-1, 3),
-                         np.array(covs).reshape(-1, 3, 3)),
+        poses=run.poses,
         final_map=LandmarkMap(np.asarray(ids, dtype=np.int64), np.asarray(xy, dtype=float),
                               np.asarray(cov, dtype=float)),
         diagnostics=[health])
-    return PipelineRun(est, ops, len(data.odom.stamps) + len(data.frames), host_s, acc_s,
-                       emu_s, asdict(core.totals))
+    return PipelineRun(est, run.ops, len(data.odom.stamps) + len(data.frames), host_s,
+                       run.handle_s, run.emulated_s, asdict(core.totals))

@@ -37,6 +37,26 @@ IntArray = npt.NDArray[np.int64]
 BoolArray = npt.NDArray[np.bool_]
 
 
+def repeated_ids(ids: npt.ArrayLike) -> BoolArray:
+    """Return which detections of one frame carry a known id that another one carries too.
+
+    The one rule for a repeated id within a frame, used wherever a frame is processed
+    (:class:`~ekf_fpga_slam.softcore.core.SoftCore`, and through it the float64 reference
+    run, the tests and the studies): **every** detection of that id is refused (counted as
+    rejected). A landmark gives at most one detection per frame, so two detections with one
+    id mean at least one of them is wrong (a reflection, a misread marker, one object split
+    in two) and nothing in the frame says which. Keeping the first would trust the
+    detector's output order, and a wrong update cannot be taken back out of an EKF; refusing
+    them all costs at most that landmark's one observation in that frame.
+
+    :param ids: the frame's ids (k,), −1 unknown
+    :return: (k,) True where a known id occurs more than once
+    """
+    v = np.asarray(ids, dtype=np.int64).reshape(-1)
+    _, inverse, counts = np.unique(v, return_inverse=True, return_counts=True)
+    return np.asarray((v >= 0) & (counts[inverse] > 1), dtype=np.bool_)
+
+
 @lru_cache(maxsize=256)
 def chi2_gate(confidence: float, dof: int = 2) -> float:
     """Return the χ² threshold d² for ``confidence`` at ``dof`` degrees of freedom.
