@@ -207,9 +207,22 @@ class P:
                                'replay never fills it', _S, '', 1, 10_000_000)
     path_period_s = Param(0.5, 'least time between slam/path messages; the last path is '
                           'always published when idle', _S, 's', 0.0, 3600.0)
-    input_reliability = Param('reliable', "QoS of odom and landmarks: 'reliable' (lossless "
-                              "replay) or 'best_effort' (sensor drivers)", _S,
+    input_reliability = Param('best_effort', "QoS of odom and landmarks: 'best_effort' "
+                              '(connects to best-effort sensor drivers and to reliable '
+                              "publishers alike) or 'reliable' (lossless; replay uses it; a "
+                              'best-effort publisher then never connects)', _S,
                               choices=('reliable', 'best_effort'), read_only=True)
+    # -- softcore_node: the odom / TF contract
+    odom_source = Param('message', "where the base pose in odom_frame comes from for map -> "
+                        "odom: 'message' (the Odometry messages' pose, the driver's odom -> "
+                        "base) or 'twist' (their twist integrated, for drivers that leave "
+                        'pose empty)', _S, choices=('message', 'twist'), read_only=True)
+    publish_tf = Param(True, 'broadcast map -> odom on /tf (when tf2_ros is importable); '
+                       'slam/map_to_odom carries it either way', _S, read_only=True)
+    transform_publish_period = Param(0.05, 're-broadcast the latest map -> odom on /tf this '
+                                     'often, stamped now, so it does not go stale while the '
+                                     'robot stands still (0: only on new estimates)', _S, 's',
+                                     0.0, 10.0)
     input_merge_timeout_s = Param(0.1, 'odom and landmarks are merged by stamp; a message '
                                   'waits at most this long for the other topic to catch up',
                                   _S, 's', 0.001, 60.0)
