@@ -31,10 +31,8 @@ CORE_CONFIGS = {PKG / 'accelerator' / 'config.py': 'AcceleratorConfig',
                 PKG / 'accelerator' / 'health.py': 'HealthConfig',
                 PKG / 'frontend' / 'extractor.py': 'ExtractorConfig'}
 #: a core field whose name is not the row's
-#: declared but read by no code: base_frame is part of the TF contract of the interface
-#: document (map_frame, odom_frame, base_frame as slam_toolbox names them), kept declared so a
-#: params file written for that contract is checked; nothing uses it yet
-UNREAD = {SOFTCORE: {'base_frame'}}
+#: declared but read by no code (none now; a row belongs here only with its reason)
+UNREAD: dict[str, set[str]] = {}
 FIELD_ROWS = {('HealthConfig', 'every_ops'): 'health_every_ops',
               ('HealthConfig', 'sweep_every'): 'health_sweep_every',
               ('HealthConfig', 'variance_floor'): 'health_variance_floor'}
