@@ -10,7 +10,8 @@ from ekf_fpga_slam.bags.bagio import DiagnosticRecord
 from ekf_fpga_slam.errors import ConfigError
 from ekf_fpga_slam.evaluation.evaluate import softcore_summary
 from ekf_fpga_slam.parameters import Values, softcore_config
-from ekf_fpga_slam.softcore.core import SoftCore, SoftCoreConfig
+from ekf_fpga_slam.softcore.config import SoftCoreConfig
+from ekf_fpga_slam.softcore.core import SoftCore
 
 
 def _run(gate: float) -> tuple[SoftCore, Accelerator]:
