@@ -35,7 +35,7 @@ if TYPE_CHECKING:
     from ekf_fpga_slam.accelerator.health import HealthConfig
     from ekf_fpga_slam.frontend.extractor import ExtractorConfig
     from ekf_fpga_slam.models import Array
-    from ekf_fpga_slam.softcore.core import SoftCoreConfig
+    from ekf_fpga_slam.softcore.config import SoftCoreConfig
 
 Value = bool | int | float | str
 T = TypeVar('T', bool, int, float, str)
@@ -446,7 +446,7 @@ def softcore_config(v: Values) -> SoftCoreConfig:
         tentative_hits)
     """
     from ekf_fpga_slam.models import SensorPose
-    from ekf_fpga_slam.softcore.core import SoftCoreConfig
+    from ekf_fpga_slam.softcore.config import SoftCoreConfig
     max_range = v[P.max_range]
     return SoftCoreConfig(
         range_std=v[P.range_std], bearing_std=v[P.bearing_std],

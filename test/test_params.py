@@ -27,9 +27,18 @@ NODE_MODULES = {SOFTCORE: PKG / 'nodes' / 'softcore_node.py',
 #: modules whose functions a node calls to read parameters for it
 HELPERS = (PKG / 'parameters.py', PKG / 'nodes' / 'common.py')
 #: the core configurations whose fields take their defaults from the table
-CORE_CONFIGS = {PKG / 'accelerator' / 'config.py': 'AcceleratorConfig',
+CORE_CONFIGS = {PKG / 'softcore' / 'config.py': 'SoftCoreConfig',
+                PKG / 'accelerator' / 'config.py': 'AcceleratorConfig',
                 PKG / 'accelerator' / 'health.py': 'HealthConfig',
                 PKG / 'frontend' / 'extractor.py': 'ExtractorConfig'}
+#: core fields named as a row that do not take its default, and why
+NOT_FROM_THE_TABLE = {
+    # no default: whoever builds the soft-core states the noise (the nodes take the rows')
+    ('SoftCoreConfig', 'range_std'), ('SoftCoreConfig', 'bearing_std'),
+    ('SoftCoreConfig', 'v_std'), ('SoftCoreConfig', 'omega_std'),
+    # the row's 0 (unbounded) is inf here (parameters.softcore_config converts)
+    ('SoftCoreConfig', 'max_range'),
+}
 #: a core field whose name is not the row's
 #: declared but read by no code (none now; a row belongs here only with its reason)
 UNREAD: dict[str, set[str]] = {}
@@ -117,7 +126,7 @@ def test_core_configs_take_their_defaults_from_the_table(path: Path) -> None:
         if not (isinstance(stmt, ast.AnnAssign) and isinstance(stmt.target, ast.Name)):
             continue
         row = FIELD_ROWS.get((cls_name, stmt.target.id), stmt.target.id)
-        if row not in pt.SPEC_BY_NAME:
+        if row not in pt.SPEC_BY_NAME or (cls_name, stmt.target.id) in NOT_FROM_THE_TABLE:
             continue
         assert stmt.value is not None and ast.unparse(stmt.value) == f'P.{row}.default', \
             f'{cls_name}.{stmt.target.id} must default to P.{row}.default'
@@ -129,7 +138,11 @@ def test_core_defaults_equal_the_table() -> None:
     from ekf_fpga_slam.accelerator.config import AcceleratorConfig
     from ekf_fpga_slam.accelerator.health import HealthConfig
     from ekf_fpga_slam.frontend.extractor import ExtractorConfig
+    from ekf_fpga_slam.softcore.config import SoftCoreConfig
     v = Values()
+    noise = {n: v[pt.SPEC_BY_NAME[n]] for n in ('range_std', 'bearing_std', 'v_std',
+                                                   'omega_std')}
+    assert pt.softcore_config(v) == SoftCoreConfig(**noise)  # type: ignore[arg-type]
     assert pt.accelerator_config(v) == AcceleratorConfig()
     assert pt.health_config(v) == HealthConfig()
     assert pt.extractor_config(v) == ExtractorConfig()

@@ -20,7 +20,8 @@ from ekf_fpga_slam.evaluation.pipeline import run_pipeline
 from ekf_fpga_slam.protocol import Augment, Predict, Request, Status
 from ekf_fpga_slam.reference import BlockReferenceEkf, ReferenceAccelerator, ReferenceEkf
 from ekf_fpga_slam.softcore.association import repeated_ids
-from ekf_fpga_slam.softcore.core import SoftCore, SoftCoreConfig
+from ekf_fpga_slam.softcore.config import SoftCoreConfig
+from ekf_fpga_slam.softcore.core import SoftCore
 
 _S = 1_000_000_000
 PARAMS = {'range_std': 0.05, 'bearing_std': 0.01, 'v_std': 0.05, 'omega_std': 0.02}

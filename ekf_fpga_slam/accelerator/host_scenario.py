@@ -17,7 +17,8 @@ import numpy as np
 from ekf_fpga_slam.models import SensorPose, measurement_model, motion_model
 from ekf_fpga_slam.protocol import Operation, Reply, Request, Status
 from ekf_fpga_slam.reference import ReferenceAccelerator
-from ekf_fpga_slam.softcore.core import SoftCore, SoftCoreConfig
+from ekf_fpga_slam.softcore.config import SoftCoreConfig
+from ekf_fpga_slam.softcore.core import SoftCore
 
 R_NOISE = np.diag([0.05 ** 2, (2.0 * math.pi / 180.0) ** 2])
 

@@ -9,6 +9,7 @@ import numpy.typing as npt
 
 from ekf_fpga_slam.errors import ConfigError
 from ekf_fpga_slam.models import OdometryNoise, SensorPose, range_bearing_noise
+from ekf_fpga_slam.parameters import P
 
 Array = npt.NDArray[np.float64]
 
@@ -109,38 +110,39 @@ class SoftCoreConfig:
     bearing_std: float
     v_std: float
     omega_std: float
-    range_std_per_m: float = 0.0
-    v_density: float = 0.0
-    omega_density: float = 0.0
-    v_density_per_v: float = 0.0
-    omega_density_per_omega: float = 0.0
-    landmark_noise_density: float = 0.0
-    first_estimate_jacobians: bool = False
-    fej_max_shift: float = 5.0
-    sensor: SensorPose = field(default_factory=SensorPose)
-    init_x: float = 0.0
-    init_y: float = 0.0
-    init_yaw: float = 0.0
-    init_pos_std: float = 0.001
-    init_yaw_std: float = 0.001
-    gate_confidence: float = 0.99
-    new_landmark_confidence: float = 0.9999
-    known_gate_confidence: float = 0.999
-    tentative_hits: int = 2
-    tentative_window: int = 5
-    tentative_mode: str = 'softcore'
-    delete_misses: int = 10
-    delete_known: bool = False
-    max_range: float = math.inf
-    fov: float = TWO_PI
-    view_margin: float = 0.5
-    ambiguity_margin: float = 0.0
-    use_jcbb: bool = False
-    jcbb_max_nodes: int = 10000
-    grid_cell: float = 0.0
-    start: str = 'reset'
+    range_std_per_m: float = P.range_std_per_m.default
+    v_density: float = P.v_density.default
+    omega_density: float = P.omega_density.default
+    v_density_per_v: float = P.v_density_per_v.default
+    omega_density_per_omega: float = P.omega_density_per_omega.default
+    landmark_noise_density: float = P.landmark_noise_density.default
+    first_estimate_jacobians: bool = P.first_estimate_jacobians.default
+    fej_max_shift: float = P.fej_max_shift.default
+    sensor: SensorPose = field(default_factory=lambda: SensorPose(
+        P.sensor_x.default, P.sensor_y.default, P.sensor_yaw.default))
+    init_x: float = P.init_x.default
+    init_y: float = P.init_y.default
+    init_yaw: float = P.init_yaw.default
+    init_pos_std: float = P.init_pos_std.default
+    init_yaw_std: float = P.init_yaw_std.default
+    gate_confidence: float = P.gate_confidence.default
+    new_landmark_confidence: float = P.new_landmark_confidence.default
+    known_gate_confidence: float = P.known_gate_confidence.default
+    tentative_hits: int = P.tentative_hits.default
+    tentative_window: int = P.tentative_window.default
+    tentative_mode: str = P.tentative_mode.default
+    delete_misses: int = P.delete_misses.default
+    delete_known: bool = P.delete_known.default
+    max_range: float = math.inf     # the parameter max_range: 0 (unbounded) becomes inf
+    fov: float = P.fov.default
+    view_margin: float = P.view_margin.default
+    ambiguity_margin: float = P.ambiguity_margin.default
+    use_jcbb: bool = P.use_jcbb.default
+    jcbb_max_nodes: int = P.jcbb_max_nodes.default
+    grid_cell: float = P.grid_cell.default
+    start: str = P.start.default
     replay_log_limit: int = 10_000
-    max_predict_period: float = 0.1
+    max_predict_period: float = P.max_predict_period.default
 
     def __post_init__(self) -> None:
         """Validate every field.

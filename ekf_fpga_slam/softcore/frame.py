@@ -39,6 +39,7 @@ from ekf_fpga_slam.softcore.association import (
     mahalanobis,
     nearest_neighbour,
     predict_measurements,
+    repeated_ids,
 )
 from ekf_fpga_slam.softcore.channel import APPLIED, Task
 from ekf_fpga_slam.softcore.config import TWO_PI, SoftCoreConfig
@@ -244,16 +245,13 @@ def _known_ids(core: SoftCore, fr: Frame, cnt: FrameCount
     """
     valid = fr.valid
     cnt.rejected += int((~valid).sum())
+    repeated = valid & repeated_ids(fr.ids)     # every detection of a repeated id: refused
+    cnt.rejected += int(repeated.sum())
     known_obs: list[tuple[int, int]] = []       # (obs, index) to update
     new_known: list[tuple[int, int]] = []       # (obs, id) to augment
     claimed: set[int] = set()
-    seen_ids: set[int] = set()
-    for j in np.flatnonzero(valid & (fr.ids >= 0)).tolist():
+    for j in np.flatnonzero(valid & ~repeated & (fr.ids >= 0)).tolist():
         lid = int(fr.ids[j])
-        if lid in seen_ids:
-            cnt.rejected += 1   # a repeated id within the frame: the first is kept
-            continue
-        seen_ids.add(lid)
         idx = core.table.index_of(lid)
         if idx is None:
             new_known.append((j, lid))
