@@ -165,7 +165,7 @@ def test_random_long_walls_never_become_poles(x: float, y: float, length: float,
 # -- configuration and input errors --------------------------------------------------------
 @pytest.mark.parametrize(('kw', 'match'), [
     ({'min_diameter': -0.1}, r'min_diameter must be in \[0.0, 10.0\], not -0.1'),
-    ({'max_diameter': math.nan}, r'max_diameter must be in .*, not nan'),
+    ({'max_diameter': math.nan}, r'max_diameter must be finite, not nan'),
     ({'min_diameter': 0.5, 'max_diameter': 0.4},
      r'min_diameter must be < max_diameter = 0.4, not 0.5'),
     ({'min_beams': 0}, r'min_beams must be in \[1, 10000\], not 0'),

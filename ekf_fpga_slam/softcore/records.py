@@ -20,7 +20,8 @@ class FrameStats:
     :ivar associated: unknown-id detections associated with a mapped landmark
     :ivar updates: Update requests applied
     :ivar rejected: detections discarded: ambiguous (inside the new-landmark threshold but not
-        assigned), duplicated known ids, or invalid (range ≈ 0)
+        assigned), every detection of a known id repeated within the frame, or invalid
+        (range ≈ 0)
     :ivar new_landmarks: landmarks augmented into the accelerator's state
     :ivar tentative_created: tentative landmarks started
     :ivar tentative_expired: tentative landmarks dropped unconfirmed
