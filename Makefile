@@ -43,7 +43,7 @@ docs: $(STAMP)
 	$(BIN)/python -m ekf_fpga_slam.parameters docs/interface.md
 
 lint: $(STAMP)
-	$(BIN)/ruff check ekf_fpga_slam msg_adapters test launch setup.py
+	$(BIN)/ruff check ekf_fpga_slam msg_adapters test tools launch setup.py
 
 typecheck: $(STAMP)
 	$(BIN)/mypy

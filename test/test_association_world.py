@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from softcore_world import ate, config_for, drive, make_world, map_quality
 
+from ekf_fpga_slam.evaluation.softcore_world import ate, config_for, drive, make_world, map_quality
 from ekf_fpga_slam.reference import ReferenceAccelerator
 from ekf_fpga_slam.softcore.core import SoftCore
 

@@ -76,7 +76,12 @@ def health_record(acc: Accelerator, stamp_ns: int) -> DiagnosticRecord:
         {k: str(v) for k, v in hs.values().items()})
 
 
-def _events(data: InputBag) -> list[tuple[int, int, int]]:
+def input_events(data: InputBag) -> list[tuple[int, int, int]]:
+    """Return a bag's inputs in stamp order: (stamp, 0 odometry / 1 frame, index).
+
+    :param data: the bag's inputs
+    :return: the events, odometry first at equal stamps
+    """
     ev = [(int(t), 0, k) for k, t in enumerate(data.odom.stamps)]
     ev += [(int(f.stamp_ns), 1, j) for j, f in enumerate(data.frames)]
     ev.sort()
@@ -133,7 +138,7 @@ def drive(core: SoftCore, handle: Callable[[Request], Reply], data: InputBag,
             poses.append(e.mu_v)
             covs.append(e.Sigma_vv)
     frames = 0
-    for stamp, kind, k in _events(data):
+    for stamp, kind, k in input_events(data):
         if kind == 0:
             core.on_odom(stamp, float(data.odom.v[k]), float(data.odom.omega[k]))
         else:
