@@ -13,8 +13,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ekf_fpga_slam.bench.scenario import Scenario
 from ekf_fpga_slam.bags.bagio import DetectionFrame, InputBag, OdomSeries
+from ekf_fpga_slam.bench.scenario import Scenario
 from ekf_fpga_slam.evaluation.offline import run_reference
 from ekf_fpga_slam.evaluation.pipeline import run_pipeline
 from ekf_fpga_slam.protocol import Augment, Predict, Request, Status
