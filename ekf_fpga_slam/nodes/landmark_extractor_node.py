@@ -25,7 +25,7 @@ from ekf_fpga_slam.errors import ConfigError
 from ekf_fpga_slam.frontend.extractor import ExtractorConfig, PoleExtractor, ScanArrays
 from ekf_fpga_slam.nodes import params
 from ekf_fpga_slam.nodes.common import run_node
-from ekf_fpga_slam.parameters import EXTRACTOR, P, extractor_config, names_for
+from ekf_fpga_slam.parameters import EXTRACTOR, extractor_config, names_for
 from msg_adapters.clouds import detections_to_cloud
 from msg_adapters.errors import AdapterError, reason_of
 from msg_adapters.scan import scan_from_msg
@@ -73,9 +73,8 @@ class LandmarkExtractorNode(Node):
         self.rejected: Counter[str] = Counter()
         self._pub = self.create_publisher(PointCloud2, 'landmarks', LANDMARKS_QOS)
         self._sub = self.create_subscription(LaserScan, 'scan', self._on_scan, SCAN_QOS)
-        cfg = params.read(self, EXTRACTOR)
-        self.get_logger().info(f'extracting poles of {cfg[P.min_diameter]} to '
-                               f'{cfg[P.max_diameter]} m from scan')
+        self.get_logger().info(f'extracting poles of {self.extractor.config.min_diameter} to '
+                               f'{self.extractor.config.max_diameter} m from scan')
 
     def _config(self, changes: dict[str, Any]) -> ExtractorConfig:
         return extractor_config(params.read(self, EXTRACTOR, changes))
