@@ -534,7 +534,7 @@ def _num(x: float) -> str:
     for k, text in ((1, 'π'), (2, '2π'), (-1, '−π')):
         if x != 0.0 and abs(x - k * _PI) < 1e-12:
             return text
-    if isinstance(x, int) or (float(x).is_integer() and abs(x) < 1e5):
+    if float(x).is_integer() and abs(x) < 1e5:
         return str(int(x)).replace('-', '−')
     return f'{x:g}'.replace('e+0', 'e').replace('e-0', 'e−').replace('e+', 'e') \
         .replace('e-', 'e−').replace('-', '−')
