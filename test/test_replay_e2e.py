@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from ekf_fpga_slam.bags.bagio import bag_topics, read_bag
+from ekf_fpga_slam.bags.storage import bag_topics, read_bag
 from ekf_fpga_slam.cli import main as cli
 from ekf_fpga_slam.models import se2_compose, wrap_angle
 from msg_adapters.geometry import OdomFrame, quaternion_to_yaw

@@ -31,7 +31,8 @@ from typing import Any
 import numpy as np
 
 from ekf_fpga_slam.accelerator.machine import Accelerator
-from ekf_fpga_slam.bags.bagio import params_path, read_input_bag, read_params
+from ekf_fpga_slam.bags.storage import params_path, read_params
+from ekf_fpga_slam.bags.streams import read_input_bag
 from ekf_fpga_slam.evaluation.evaluate import evaluate
 from ekf_fpga_slam.evaluation.pipeline import health_record, input_events, run_pipeline
 from ekf_fpga_slam.parameters import Values, accelerator_config, initial_pose, softcore_config
@@ -147,7 +148,8 @@ def cmd_lockstep(args: argparse.Namespace) -> int:
 
 def cmd_trace(args: argparse.Namespace) -> int:
     """One configuration, the loop of run_pipeline, with its error to the truth every N inputs."""
-    from ekf_fpga_slam.bags.bagio import Estimates, LandmarkMap, PoseSeries, interpolate_poses
+    from ekf_fpga_slam.bags.streams import Estimates, LandmarkMap, PoseSeries
+    from ekf_fpga_slam.evaluation.interpolate import interpolate_poses
     from ekf_fpga_slam.protocol import Predict, Update
 
     data = read_input_bag(args.bag)

@@ -34,7 +34,15 @@ from typing import Any
 
 import numpy as np
 
-from ekf_fpga_slam.bags.bagio import (
+from ekf_fpga_slam.bags.mrclam import MIN_NOISE
+from ekf_fpga_slam.bags.scans import StampedScan, extract_frames, label_frames, scan_messages
+from ekf_fpga_slam.bags.storage import (
+    merge_streams,
+    params_path,
+    write_bag,
+    write_params,
+)
+from ekf_fpga_slam.bags.streams import (
     FloatArray,
     InputBag,
     IntArray,
@@ -42,13 +50,7 @@ from ekf_fpga_slam.bags.bagio import (
     OdomSeries,
     PoseSeries,
     input_messages,
-    merge_streams,
-    params_path,
-    write_bag,
-    write_params,
 )
-from ekf_fpga_slam.bags.mrclam import MIN_NOISE
-from ekf_fpga_slam.bags.scans import StampedScan, extract_frames, label_frames, scan_messages
 from ekf_fpga_slam.errors import BagError, ConfigError
 from ekf_fpga_slam.frontend.extractor import ExtractorConfig, ScanArrays
 from ekf_fpga_slam.models import SensorPose, wrap_angles

@@ -7,7 +7,7 @@ from the node parameters as softcore_node is, through the one in-process driver
 of the emulated float32 accelerator). The same association, gating, landmark management and
 duplicate-id rule as the nodes, so the difference between a node run and this one is the
 accelerator's arithmetic alone. It yields the streams ``evaluate`` consumes
-(:class:`~ekf_fpga_slam.bags.bagio.Estimates`).
+(:class:`~ekf_fpga_slam.bags.streams.Estimates`).
 """
 from __future__ import annotations
 
@@ -20,11 +20,11 @@ from typing import Any
 import numpy as np
 from scipy.stats import chi2
 
-from ekf_fpga_slam.bags.bagio import (
+from ekf_fpga_slam.bags.storage import read_params
+from ekf_fpga_slam.bags.streams import (
     Estimates,
     InputBag,
     LandmarkMap,
-    read_params,
     write_estimate_bag,
 )
 from ekf_fpga_slam.errors import ConfigError
