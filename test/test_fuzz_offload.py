@@ -26,6 +26,7 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
 from ekf_fpga_slam.accelerator.machine import Accelerator
 from ekf_fpga_slam.models import inverse_measurement, motion_model
+from ekf_fpga_slam.parameters import accelerator_config, initial_pose
 from ekf_fpga_slam.protocol import (
     Augment,
     Delete,
@@ -226,8 +227,7 @@ def test_fuzz_accelerator_requests(pair: NodePair) -> None:
     # Still works: a fresh epoch's valid sequence gives what a new accelerator gives.
     cfg = pair.acc.config
     assert cfg is not None
-    fresh = Accelerator(cfg.shared.accelerator_config(), cfg.shared.init_mu_v,
-                        cfg.shared.init_Sigma_vv)
+    fresh = Accelerator(accelerator_config(cfg), *initial_pose(cfg))
     seqs = [Reset(np.zeros(3), np.eye(3) * 1e-4), *_valid_ops(0)[:2], *_valid_ops(1)[:2],
             *_valid_ops(1)[:1]]
     for i, op in enumerate(seqs, 1):
