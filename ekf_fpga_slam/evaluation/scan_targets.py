@@ -28,12 +28,13 @@ from typing import Any
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ekf_fpga_slam.bags.scan_sim import ScanSimConfig, simulate_scans
-from ekf_fpga_slam.bags.scans import extract_frames
+from ekf_fpga_slam.bags.scan_sim import FIT_GATE, ScanSimConfig, simulate_scans
+from ekf_fpga_slam.bags.scans import extract_frames, label_frames
 from ekf_fpga_slam.bags.sim import SimConfig
-from ekf_fpga_slam.bags.streams import DetectionFrame, InputBag, LandmarkMap
+from ekf_fpga_slam.bags.streams import DetectionFrame, InputBag, IntArray, LandmarkMap
 from ekf_fpga_slam.evaluation.evaluate import ate_rmse, landmark_metrics, pose_metrics
 from ekf_fpga_slam.evaluation.pipeline import run_pipeline
+from ekf_fpga_slam.models import SensorPose
 
 #: A pole counts as mapped with a landmark within this distance [m].
 MATCH_GATE = 1.0
@@ -46,6 +47,11 @@ WORLD = SimConfig(landmarks=300, duration=400.0, seed=0, unknown_ids=True, max_r
 
 def _strip(frames: list[DetectionFrame]) -> list[DetectionFrame]:
     return [replace(f, ids=np.full(f.ids.size, -1, dtype=np.int64)) for f in frames]
+
+
+def _only(frame: DetectionFrame, ids: IntArray) -> DetectionFrame:
+    keep = np.isin(frame.ids, ids)
+    return replace(frame, xy=frame.xy[keep], ids=frame.ids[keep])
 
 
 def _noisy(frames: list[DetectionFrame], range_std: float, bearing_std: float,
@@ -87,7 +93,14 @@ def sim_targets(config: SimConfig = WORLD, scan: ScanSimConfig | None = None) ->
     assert w.truth is not None
     exact = _strip(sw.ideal_frames)
     ideal = _noisy(exact, params['range_std'], params['bearing_std'], config.seed)
-    for name, fr in (('scan', frames), ('ideal', ideal), ('exact', exact)):
+    # the same, restricted per scan to the poles the extractor found (within FIT_GATE)
+    sensor = SensorPose(w.config.sensor_x, w.config.sensor_y, w.config.sensor_yaw)
+    found = label_frames(frames, w.truth, w.truth_map, sensor, FIT_GATE)
+    detected = _strip([_only(f, g.ids[g.ids >= 0]) for f, g in
+                       zip(sw.ideal_frames, found, strict=True)])
+    ideal_detected = _noisy(detected, params['range_std'], params['bearing_std'], config.seed)
+    for name, fr in (('scan', frames), ('ideal', ideal), ('ideal_detected', ideal_detected),
+                     ('exact', exact)):
         run, wall = _run(InputBag(w.odom, fr, w.truth, None), params)
         est = run.estimates
         lm = landmark_metrics(est.final_map, w.truth_map, by_id=False, gate=MATCH_GATE)
@@ -104,6 +117,8 @@ def sim_targets(config: SimConfig = WORLD, scan: ScanSimConfig | None = None) ->
                                i['ate_m'] > 0 and s['ate_m'] / i['ate_m'] <= 1.2),
     }
     out['ate_over_exact'] = s['ate_m'] / out['exact']['ate_m'] if out['exact']['ate_m'] else None
+    d = out['ideal_detected']
+    out['ate_over_ideal_detected'] = s['ate_m'] / d['ate_m'] if d['ate_m'] else None
     return out
 
 
