@@ -5,7 +5,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from ekf_fpga_slam.bags.scan_sim import cast
@@ -137,12 +137,13 @@ def test_empty_and_all_missing_scans() -> None:
 @settings(max_examples=60, deadline=None)
 @given(r=st.floats(1.5, 12.0), bearing=st.floats(-2.0, 2.0), d=st.floats(0.08, 0.55),
        seed=st.integers(0, 2**31 - 1))
+@example(r=12.0, bearing=0.5, d=0.09375, seed=0)   # 1.79 increments wide: one beam hits it
 def test_random_pole_found_within_bounds(r: float, bearing: float, d: float,
                                          seed: int) -> None:
     p = (r * math.cos(bearing), r * math.sin(bearing))
     e = PoleExtractor().extract(scan_of([p], [d], noise=0.01, seed=seed))
-    if 2.0 * math.asin(0.5 * d / r) < 1.5 * INC:      # fewer than ~2 beams: may be dropped
-        return
+    if 2.0 * math.asin(0.5 * d / r) < 2.0 * INC:
+        return  # 2 beams (min_beams) are only sure to hit a pole at least 2 increments wide
     assert e.xy.shape == (1, 2)
     assert nearest_error(e.xy, p) <= 0.5 * r * INC + 0.06
     assert abs(e.diameter[0] - min(max(d, 0.05), 0.6)) <= r * INC + 0.06
