@@ -251,7 +251,7 @@ def test_errors_are_typed_and_leave_the_state_alone() -> None:
         h.gather([9], [0])
     for bad, msg in ((dict(capacity=-1), 'capacity must be an integer >= 0, not -1'),
                      (dict(capacity=3, dtype='float16'), "dtype must be 'float32'"),
-                     (dict(capacity=3, fuse=0), r'fuse must be an integer in \[1, 4\], not 0')):
+                     (dict(capacity=3, fuse=0), r'fuse must be an integer in \[1, 8\], not 0')):
         with pytest.raises(ConfigError, match=msg):
             HostStore(**bad)  # type: ignore[arg-type]
     del sc

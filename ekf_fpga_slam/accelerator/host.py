@@ -12,8 +12,10 @@ O(n²) work is ONE in-place pass over the covariance's lower triangle per update
   one flat preallocated array; μ (float64). Nothing moves when a landmark is added.
 * Lazy work: predictions are not applied to Σ_vf; their Jacobians compose
   (Σ_vf ← F_k…F_1 Σ_vf) and are applied when an update, augment or read needs Σ_vf.
-  Downdates can be deferred too (``fuse`` > 1): the factors ℓ of several observations
-  stack into L (r × m, r ≤ 8) and one pass applies Σ ← Σ − LᵀL. Every read accounts for
+  Downdates are deferred too (``fuse`` > 1): the factors ℓ of several observations
+  stack into L (r × m, r ≤ MAX_RANK = 16) and one pass applies Σ ← Σ − LᵀL, when L is
+  full or at :meth:`HostStore.flush` (the offload server flushes once per input, so a
+  frame of up to ``fuse`` detections costs one pass). Every read accounts for
   what is pending, so the state is always exactly
   ``Σ_vf = F_acc·Σ_vf[store] − L_vᵀ L_f`` and ``Σ_ff = Σ_ff[store] − L_fᵀ L_f``.
 * No temporaries of the covariance's size anywhere; every accessor (means, 2 × 2
@@ -50,6 +52,9 @@ Array = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
 AnyArray = npt.NDArray[Any]
 
+#: observations per covariance pass by default: the most one pass of the kernel applies
+FRAME_FUSE = MAX_RANK // S_DIM
+
 
 
 def _sym(a: Array) -> Array:
@@ -63,8 +68,8 @@ class HostStore:
     :param dtype: 'float32' (default, the paper's precision) or 'float64'
     :param kernel: 'auto', 'c' or 'blas' (see :class:`~.host_kernels.Downdater`)
     :param threads: kernel threads (default: the CPUs this process may use)
-    :param fuse: observations whose downdates one pass applies (1 = a pass per update,
-        at most MAX_RANK // 2)
+    :param fuse: observations whose downdates one pass applies at most (1 = a pass per
+        update, at most FRAME_FUSE = MAX_RANK // 2); fewer when :meth:`flush` comes first
     :param mu_v: initial pose (3,)
     :param Sigma_vv: initial pose covariance (3, 3)
     :param panel_rows: rows per panel of the packed triangle
@@ -80,8 +85,8 @@ class HostStore:
             raise ConfigError(f'capacity must be an integer >= 0, not {capacity!r}')
         if dtype not in ('float32', 'float64'):
             raise ConfigError(f"dtype must be 'float32' or 'float64', not {dtype!r}")
-        if isinstance(fuse, bool) or not isinstance(fuse, int) or not 1 <= fuse <= MAX_RANK // 2:
-            raise ConfigError(f'fuse must be an integer in [1, {MAX_RANK // 2}], not {fuse!r}')
+        if isinstance(fuse, bool) or not isinstance(fuse, int) or not 1 <= fuse <= FRAME_FUSE:
+            raise ConfigError(f'fuse must be an integer in [1, {FRAME_FUSE}], not {fuse!r}')
         self.capacity = capacity
         self.dtype = np.dtype(dtype)
         self.fuse = fuse
@@ -714,13 +719,15 @@ class HostBackend(Backend):
     :param config: the accelerator configuration (precision, capacity)
     :param kernel: 'auto', 'c' or 'blas'
     :param threads: kernel threads
-    :param fuse: observations per pass (see :class:`HostStore`)
+    :param fuse: observations per pass at most (see :class:`HostStore`); the offload
+        server flushes at the end of each input, so by default a frame of up to FRAME_FUSE
+        detections costs one pass
     """
 
     name = 'host'
 
     def __init__(self, config: AcceleratorConfig, kernel: str = 'auto',
-                 threads: int | None = None, fuse: int = 1) -> None:
+                 threads: int | None = None, fuse: int = FRAME_FUSE) -> None:
         """Allocate the host store for ``config.capacity`` landmarks."""
         super().__init__(config)
         self.host = HostStore(int(config.capacity), config.precision, kernel=kernel,

@@ -43,8 +43,8 @@ AnyArray = npt.NDArray[Any]
 
 #: rows per panel of the packed triangle
 PANEL_ROWS = 64
-#: the largest rank one pass of the compiled kernel applies (4 fused observations)
-MAX_RANK = 8
+#: the largest rank one pass of the compiled kernel applies (8 fused observations)
+MAX_RANK = 16
 KERNELS = ('auto', 'c', 'blas')
 #: chunks per thread of one pass, for passes over at least DYNAMIC_MIN_DIM rows
 CHUNKS_PER_THREAD = 4
@@ -53,7 +53,7 @@ DYNAMIC_MIN_DIM = 4096
 _C_SOURCE = r'''
 #include <stddef.h>
 /* Σ_ff −= Lᵀ L on the panel-packed lower triangle, panels [p0, p1), rows and columns < n.
-   L is r × ldl row-major. Generated for float and double, r = 1..8 unrolled. */
+   L is r × ldl row-major. Generated for float and double, r = 1..16 unrolled. */
 #define ROWS(T, R)                                                                          \
 static void rows_##T##_##R(T *restrict row, long wn, const T *restrict L, long ldl, long i) { \
     T a[R];                                                                                 \
@@ -66,9 +66,11 @@ static void rows_##T##_##R(T *restrict row, long wn, const T *restrict L, long l
 }
 #define KERNEL(T)                                                                           \
 ROWS(T, 1) ROWS(T, 2) ROWS(T, 3) ROWS(T, 4) ROWS(T, 5) ROWS(T, 6) ROWS(T, 7) ROWS(T, 8)     \
+ROWS(T, 9) ROWS(T, 10) ROWS(T, 11) ROWS(T, 12) ROWS(T, 13) ROWS(T, 14) ROWS(T, 15)          \
+ROWS(T, 16)                                                                                 \
 int downdate_##T(T *restrict S, long h, long n, const T *restrict L, long ldl, long r,      \
                  long p0, long p1) {                                                        \
-    if (r < 1 || r > 8) return -1;                                                          \
+    if (r < 1 || r > 16) return -1;                                                          \
     for (long p = p0; p < p1; ++p) {                                                        \
         long w = (p + 1) * h, wn = w < n ? w : n;                                           \
         T *restrict P = S + (size_t)h * h * (size_t)p * (size_t)(p + 1) / 2;                \
@@ -84,7 +86,15 @@ int downdate_##T(T *restrict S, long h, long n, const T *restrict L, long ldl, l
             case 5: rows_##T##_5(row, wn, L, ldl, i); break;                                \
             case 6: rows_##T##_6(row, wn, L, ldl, i); break;                                \
             case 7: rows_##T##_7(row, wn, L, ldl, i); break;                                \
-            default: rows_##T##_8(row, wn, L, ldl, i); break;                               \
+            case 8: rows_##T##_8(row, wn, L, ldl, i); break;                                \
+            case 9: rows_##T##_9(row, wn, L, ldl, i); break;                                \
+            case 10: rows_##T##_10(row, wn, L, ldl, i); break;                              \
+            case 11: rows_##T##_11(row, wn, L, ldl, i); break;                              \
+            case 12: rows_##T##_12(row, wn, L, ldl, i); break;                              \
+            case 13: rows_##T##_13(row, wn, L, ldl, i); break;                              \
+            case 14: rows_##T##_14(row, wn, L, ldl, i); break;                              \
+            case 15: rows_##T##_15(row, wn, L, ldl, i); break;                              \
+            default: rows_##T##_16(row, wn, L, ldl, i); break;                              \
             }                                                                               \
         }                                                                                   \
     }                                                                                       \

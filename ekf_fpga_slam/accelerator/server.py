@@ -265,7 +265,7 @@ class OffloadServer:
     def _account(self, request: Request, reply: Reply, host_s: float) -> None:
         it = self._open
         if it is None or (it.stamp_ns, it.epoch) != (request.stamp_ns, request.epoch):
-            self.close_iteration()
+            self._close(wait=False)                # handle() ended that input before this
             it = self._open = Iteration(request.stamp_ns, request.epoch)
         it.ops[type(request.op).__name__.lower()] += 1
         it.cycles += reply.cycles
@@ -283,23 +283,32 @@ class OffloadServer:
 
         :return: the closed iteration, or None if none was open
         """
+        return self._close(wait=True)
+
+    def _close(self, wait: bool) -> Iteration | None:
         it, self._open = self._open, None
         if it is not None:
-            it.host_s += self._wait_for_pass()
+            if wait:
+                it.host_s += self._wait_for_pass()
             self.finished.append(it)
         return it
 
     def _wait_for_pass(self) -> float:
-        """Wait for the host backend's covariance pass still running after ``handle``.
+        """End the input for the host backend: apply its stacked downdates, wait for the pass.
 
-        :return: the seconds waited (0 for the other backends), counted in ``host_time_s``
+        The host backend defers the downdates of an input's updates and applies them in one
+        pass (up to ``fuse`` updates per pass); the input ends when a request of another
+        stamp comes or the iteration is closed, so an input costs one pass, not one per
+        update.
+
+        :return: the seconds taken (0 for the other backends), counted in ``host_time_s``
         """
         from ekf_fpga_slam.accelerator.host import HostBackend
         backend = self.accelerator.backend
         if not isinstance(backend, HostBackend):
             return 0.0
         t0 = time.perf_counter()
-        backend.host.sync()
+        backend.flush()
         return time.perf_counter() - t0
 
     def take_finished(self) -> list[Iteration]:

@@ -7,6 +7,8 @@ section of the record (``bench.json``) comes from the module of the same name:
 * ``bandwidth_gb_s``, ``bound_features_at_14hz`` (:mod:`.bandwidth`);
 * ``backends`` (:mod:`.iteration`) for ``emulate`` and ``host`` at n ∈ {500, 1000, 1800,
   5000, 12000};
+* ``frames`` (:mod:`.frames`): the largest map at 14 Hz frames of 1, 4, 8 and 16
+  detections, per backend;
 * ``dense_numpy`` (:mod:`.dense_numpy`) at n = 1000;
 * ``end_to_end`` (:mod:`.end_to_end`): a synthetic 2000-landmark run;
 * ``association`` (:mod:`.association`): the soft-core's association per frame;
@@ -34,6 +36,7 @@ from ekf_fpga_slam.bench.checkpoint_delay import checkpoint_delay
 from ekf_fpga_slam.bench.common import RATE_HZ, REPEATS, progress
 from ekf_fpga_slam.bench.dense_numpy import dense_numpy_iteration
 from ekf_fpga_slam.bench.end_to_end import end_to_end_inprocess, end_to_end_replay, lap_duration
+from ekf_fpga_slam.bench.frames import frames_benchmark
 from ekf_fpga_slam.bench.iteration import run_backend
 from ekf_fpga_slam.bench.iteration_profile import profile_iteration
 from ekf_fpga_slam.bench.machine import machine_info
@@ -94,6 +97,10 @@ def run(quick: bool = False, log: Callable[[str], None] = progress,
         h['effective_gb_s_at_max_grid'] = triangle_bytes(int(n_big)) / t / 1e9
         h['fraction_of_bandwidth_at_max_grid'] = h['effective_gb_s_at_max_grid'] / bw['gb_s']
     out['backends'] = backends
+    out['frames'] = frames_benchmark(
+        {name: rec['max_features_at_14hz'] for name, rec in backends.items()},
+        {'host': host_limit, 'emulate': emu_limit}, repeats=repeats,
+        tolerance=0.05 if quick else 0.01)
     dense_n = 100 if quick else 1000
     dense_s = dense_numpy_iteration(dense_n, repeats)
     ref = min(grid, key=lambda n: abs(n - dense_n))

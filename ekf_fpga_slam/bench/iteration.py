@@ -35,24 +35,30 @@ class IterationBench:
     The map: landmarks uniformly on a square of density 1 per 4 m² around the robot, each
     added with an Augment from a range-bearing observation. One iteration is what the node
     does per frame: a Predict request (its reply carries the association candidates' means
-    and marginals), the spatial query that finds those candidates, and one Update request.
-    The host backend's covariance pass may overlap the next request (whose first read of
-    the triangle waits for it), so the median over consecutive iterations is the sustained
-    rate, every pass included.
+    and marginals), the spatial query that finds those candidates, and ``updates`` Update
+    requests (distinct candidates), all with the frame's stamp, through the offload server
+    as the accelerator node runs them (the host backend applies a frame's downdates in one
+    pass when the next stamp comes). That pass may overlap the next request, so the median
+    over consecutive iterations is the sustained rate, every pass included.
 
     :param backend: 'emulate' or 'host'
     :param capacity: landmarks the store is built for
     :param seed: random seed
+    :param updates: Update requests per iteration (detections per frame)
     """
 
-    def __init__(self, backend: str, capacity: int, seed: int = 0) -> None:
+    def __init__(self, backend: str, capacity: int, seed: int = 0, updates: int = 1) -> None:
         """Build the accelerator with an empty map."""
+        from ekf_fpga_slam.accelerator.server import OffloadServer
         from ekf_fpga_slam.softcore.spatial import GridIndex
 
         self.backend = backend
+        self.updates = updates
         self.config = AcceleratorConfig(backend=backend, capacity=capacity, rate_hz=RATE_HZ)
         self.accel = Accelerator(self.config, np.zeros(3), np.diag([1e-4, 1e-4, 1e-5]),
                                  accel_epoch=1)
+        self.server = OffloadServer(self.accel, RATE_HZ)
+        self.frame = 0
         self.rng = np.random.default_rng(seed)
         self.grid = GridIndex(4.0)
         self.positions: list[np.ndarray] = []
@@ -60,9 +66,12 @@ class IterationBench:
         self.radius = 8.0
         self.sensor = SensorPose()
 
-    def _request(self, op: Any, read: tuple[int, ...] = (), marginals: bool = False) -> Any:
+    def _request(self, op: Any, read: tuple[int, ...] = (), marginals: bool = False,
+                 stamp_ns: int = 0) -> Any:
         self.seq += 1
-        reply = self.accel.handle(Request(self.seq, 1, op, read=read, marginals=marginals))
+        reply = self.server.handle(Request(self.seq, 1, op, read=read, marginals=marginals,
+                                           stamp_ns=stamp_ns))
+        self.server.take_finished()
         if not reply.ok:
             raise ConfigError(f'benchmark request must be applied, not {reply.status.name}: '
                               f'{reply.error}')
@@ -100,16 +109,21 @@ class IterationBench:
         :return: seconds
         """
         t0 = time.perf_counter()
+        self.frame += 1
+        stamp = int(self.frame * 1e9 / RATE_HZ)
         mu_v, _ = self.accel.pose()
-        cand = self.grid.query_disc(mu_v[:2], self.radius)[:32]
+        cand = self.grid.query_disc(mu_v[:2], self.radius)[:max(32, self.updates)]
         mres = motion_model(mu_v, 0.0, 0.0, 1.0 / RATE_HZ, 0.05, 0.02)   # stand still
         reply = self._request(Predict(mres.mu_v, mres.F, mres.Q),
-                              read=tuple(int(i) for i in cand), marginals=True)
-        i = int(cand[0]) if cand.size else int(self.rng.integers(self.n))
-        mu_f = reply.mu_f[0] if cand.size else self.positions[i]
-        meas = measurement_model(reply.mu_v, mu_f, self.sensor)
-        nu = self.rng.normal(0.0, 0.2, 2) * np.sqrt(np.diag(R_MEAS))
-        self._request(Update(i, nu, meas.Hv, meas.Hf, R_MEAS))
+                              read=tuple(int(i) for i in cand), marginals=True,
+                              stamp_ns=stamp)
+        pose = reply.mu_v
+        for k in range(self.updates):
+            i = int(cand[k]) if k < cand.size else int(self.rng.integers(self.n))
+            mu_f = reply.mu_f[k] if k < cand.size else self.positions[i]
+            meas = measurement_model(pose, mu_f, self.sensor)
+            nu = self.rng.normal(0.0, 0.2, 2) * np.sqrt(np.diag(R_MEAS))
+            pose = self._request(Update(i, nu, meas.Hv, meas.Hf, R_MEAS), stamp_ns=stamp).mu_v
         return time.perf_counter() - t0
 
     def measure(self, repeats: int = REPEATS) -> float:

@@ -30,6 +30,9 @@ def targets(out: dict[str, Any]) -> dict[str, Any]:
         'peak_rss_over_covariance': (mem.get('ratio_to_covariance'), '<= 1.3',
                                      mem.get('ratio_to_covariance', 99) <= 1.3),
     }
+    fr = out.get('frames', {}).get('host', {})
+    if '8' in fr:
+        rows['host_max_features_at_14hz_frames_of_8'] = (fr['8'], '>= 12000', fr['8'] >= 12000)
     if 'scan_extractor' in out:
         se = out['scan_extractor']['median_s']
         rows['scan_extractor_s_per_1080_beam_scan'] = (se, '<= 0.002', se <= 0.002)
@@ -59,6 +62,11 @@ def format_table(out: dict[str, Any]) -> str:
         lines.append(f'{name:<9}{cells}{rec["max_features_at_14hz"]:>10}'
                      f'{rec["achieved_over_bound_features"] or 0:>8.2f}'
                      f'{rec["over_paper_fpga_1800"]:>7.2f}')
+    fr = out.get('frames', {})
+    for name in ('host', 'emulate'):
+        if name in fr:
+            lines.append(f'{name}: max features at {RATE_HZ:g} Hz frames of k detections: '
+                         + ', '.join(f'k={k} {n}' for k, n in fr[name].items()))
     d = out['dense_numpy']
     lines.append(f"dense numpy EKF at n={d['landmarks']}: {d['iteration_s'] * 1e3:.1f} ms "
                  f"(host {d['host_speedup'] or 0:.0f}× faster)")
