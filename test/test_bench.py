@@ -12,6 +12,7 @@ from ekf_fpga_slam.bench.bandwidth import bound_features, triangle_bytes
 from ekf_fpga_slam.bench.cli import QUICK_GRID
 from ekf_fpga_slam.bench.common import RATE_HZ
 from ekf_fpga_slam.bench.dense_numpy import dense_numpy_iteration
+from ekf_fpga_slam.bench.frames import FRAME_SIZES
 from ekf_fpga_slam.bench.iteration import Search
 from ekf_fpga_slam.bench.report import format_table
 from ekf_fpga_slam.cli import main
@@ -84,6 +85,13 @@ def test_quick_json_has_the_interface_fields(quick: tuple[dict[str, Any], str]) 
         assert rec['over_paper_fpga_1800'] == pytest.approx(rec['max_features_at_14hz'] / 1800)
         assert rec['achieved_over_bound_features'] is not None
     assert res['backends']['host']['kernel'] in ('c', 'blas')
+    for name in ('emulate', 'host'):
+        fr = res['frames'][name]
+        assert set(fr) == {str(k) for k in FRAME_SIZES}
+        assert all(isinstance(n, int) and n >= 0 for n in fr.values())
+        # more detections per frame never fit a larger map (5 % bisection tolerance, noise)
+        assert fr['16'] <= 1.3 * fr['1'] + 10
+    assert 'host_max_features_at_14hz_frames_of_8' in res['targets']
     e = res['end_to_end']
     assert e['method'].startswith('in-process') or 'replay' in e['method']
     assert e['landmarks'] > 0 and e['real_time_factor'] > 0
@@ -99,3 +107,4 @@ def test_quick_table_prints(quick: tuple[dict[str, Any], str]) -> None:
     res, _ = quick
     text = format_table(res)
     assert 'bandwidth' in text and 'host' in text and 'emulate' in text
+    assert 'frames of k detections' in text

@@ -50,10 +50,17 @@ KERNELS = ('auto', 'c', 'blas')
 CHUNKS_PER_THREAD = 4
 DYNAMIC_MIN_DIM = 4096
 
-_C_SOURCE = r'''
+def _c_source(max_rank: int) -> str:
+    """Return the C kernel's source, unrolled for r = 1..max_rank (float and double)."""
+    def cases(fn: str, args: str) -> str:
+        return ''.join(f'    case {r}: {fn}_{r}({args}); break;\n' for r in range(1, max_rank))\
+            + f'    default: {fn}_{max_rank}({args}); break;\n'
+
+    head = r'''
 #include <stddef.h>
 /* Σ_ff −= Lᵀ L on the panel-packed lower triangle, panels [p0, p1), rows and columns < n.
-   L is r × ldl row-major. Generated for float and double, r = 1..16 unrolled. */
+   L is r × ldl row-major. Rows go four at a time (one load of L[k, j] serves four rows,
+   so L streams from the cache a quarter as often), the panel's last rows one at a time. */
 #define ROWS(T, R)                                                                          \
 static void rows_##T##_##R(T *restrict row, long wn, const T *restrict L, long ldl, long i) { \
     T a[R];                                                                                 \
@@ -63,46 +70,55 @@ static void rows_##T##_##R(T *restrict row, long wn, const T *restrict L, long l
         for (int k = 0; k < R; ++k) acc += a[k] * L[k * ldl + j];                           \
         row[j] -= acc;                                                                      \
     }                                                                                       \
-}
-#define KERNEL(T)                                                                           \
-ROWS(T, 1) ROWS(T, 2) ROWS(T, 3) ROWS(T, 4) ROWS(T, 5) ROWS(T, 6) ROWS(T, 7) ROWS(T, 8)     \
-ROWS(T, 9) ROWS(T, 10) ROWS(T, 11) ROWS(T, 12) ROWS(T, 13) ROWS(T, 14) ROWS(T, 15)          \
-ROWS(T, 16)                                                                                 \
-int downdate_##T(T *restrict S, long h, long n, const T *restrict L, long ldl, long r,      \
-                 long p0, long p1) {                                                        \
-    if (r < 1 || r > 16) return -1;                                                          \
-    for (long p = p0; p < p1; ++p) {                                                        \
-        long w = (p + 1) * h, wn = w < n ? w : n;                                           \
-        T *restrict P = S + (size_t)h * h * (size_t)p * (size_t)(p + 1) / 2;                \
-        for (long ii = 0; ii < h; ++ii) {                                                   \
-            long i = p * h + ii;                                                            \
-            if (i >= n) break;                                                              \
-            T *restrict row = P + (size_t)ii * w;                                           \
-            switch (r) {                                                                    \
-            case 1: rows_##T##_1(row, wn, L, ldl, i); break;                                \
-            case 2: rows_##T##_2(row, wn, L, ldl, i); break;                                \
-            case 3: rows_##T##_3(row, wn, L, ldl, i); break;                                \
-            case 4: rows_##T##_4(row, wn, L, ldl, i); break;                                \
-            case 5: rows_##T##_5(row, wn, L, ldl, i); break;                                \
-            case 6: rows_##T##_6(row, wn, L, ldl, i); break;                                \
-            case 7: rows_##T##_7(row, wn, L, ldl, i); break;                                \
-            case 8: rows_##T##_8(row, wn, L, ldl, i); break;                                \
-            case 9: rows_##T##_9(row, wn, L, ldl, i); break;                                \
-            case 10: rows_##T##_10(row, wn, L, ldl, i); break;                              \
-            case 11: rows_##T##_11(row, wn, L, ldl, i); break;                              \
-            case 12: rows_##T##_12(row, wn, L, ldl, i); break;                              \
-            case 13: rows_##T##_13(row, wn, L, ldl, i); break;                              \
-            case 14: rows_##T##_14(row, wn, L, ldl, i); break;                              \
-            case 15: rows_##T##_15(row, wn, L, ldl, i); break;                              \
-            default: rows_##T##_16(row, wn, L, ldl, i); break;                              \
-            }                                                                               \
-        }                                                                                   \
+}                                                                                           \
+static void rows4_##T##_##R(T *restrict r0, T *restrict r1, T *restrict r2, T *restrict r3, \
+                            long wn, const T *restrict L, long ldl, long i) {               \
+    T a0[R], a1[R], a2[R], a3[R];                                                           \
+    for (int k = 0; k < R; ++k) {                                                           \
+        const T *c = L + k * ldl + i;                                                       \
+        a0[k] = c[0]; a1[k] = c[1]; a2[k] = c[2]; a3[k] = c[3];                             \
     }                                                                                       \
-    return 0;                                                                               \
+    for (long j = 0; j < wn; ++j) {                                                         \
+        T c0 = 0, c1 = 0, c2 = 0, c3 = 0;                                                   \
+        for (int k = 0; k < R; ++k) {                                                       \
+            T l = L[k * ldl + j];                                                           \
+            c0 += a0[k] * l; c1 += a1[k] * l; c2 += a2[k] * l; c3 += a3[k] * l;             \
+        }                                                                                   \
+        r0[j] -= c0; r1[j] -= c1; r2[j] -= c2; r3[j] -= c3;                                 \
+    }                                                                                       \
 }
-KERNEL(float)
-KERNEL(double)
 '''
+    out = [head]
+    for T in ('float', 'double'):
+        out.append(''.join(f'ROWS({T}, {r})\n' for r in range(1, max_rank + 1)))
+        out.append(f'''
+int downdate_{T}({T} *restrict S, long h, long n, const {T} *restrict L, long ldl, long r,
+                 long p0, long p1) {{
+    if (r < 1 || r > {max_rank}) return -1;
+    for (long p = p0; p < p1; ++p) {{
+        long w = (p + 1) * h, wn = w < n ? w : n;
+        {T} *restrict P = S + (size_t)h * h * (size_t)p * (size_t)(p + 1) / 2;
+        long ii = 0;
+        for (; ii + 3 < h && p * h + ii + 3 < n; ii += 4) {{
+            long i = p * h + ii;
+            {T} *row = P + (size_t)ii * w;
+            switch (r) {{
+{cases('rows4_' + T, 'row, row + w, row + 2 * w, row + 3 * w, wn, L, ldl, i')}            }}
+        }}
+        for (; ii < h && p * h + ii < n; ++ii) {{
+            long i = p * h + ii;
+            {T} *row = P + (size_t)ii * w;
+            switch (r) {{
+{cases('rows_' + T, 'row, wn, L, ldl, i')}            }}
+        }}
+    }}
+    return 0;
+}}
+''')
+    return ''.join(out)
+
+
+_C_SOURCE = _c_source(MAX_RANK)
 
 
 class PanelLayout:
