@@ -12,7 +12,8 @@ import numpy as np
 
 from ekf_fpga_slam.accelerator.health import HealthConfig
 from ekf_fpga_slam.accelerator.machine import Accelerator
-from ekf_fpga_slam.bags.bagio import InputBag, params_path, read_input_bag, read_params
+from ekf_fpga_slam.bags.storage import params_path, read_params
+from ekf_fpga_slam.bags.streams import InputBag, read_input_bag
 from ekf_fpga_slam.errors import BagError
 from ekf_fpga_slam.nodes.params import SoftcoreNodeParams
 from ekf_fpga_slam.protocol import Reply, Request
