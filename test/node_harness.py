@@ -158,12 +158,19 @@ def core_state(core: Any) -> Any:
 
 
 def pure_run(log: list[tuple], overrides: dict[str, object]) -> tuple[SoftCore, Accelerator]:
-    """Feed a spied input log to a pure SoftCore + Accelerator with the nodes' parameters."""
+    """Feed a spied input log to a pure SoftCore + Accelerator with the nodes' parameters.
+
+    The requests go through an OffloadServer, as in the accelerator node: it ends each input
+    (the host backend's one covariance pass per input), so the rounding is the node's.
+    """
+    from ekf_fpga_slam.accelerator.server import OffloadServer
+
     names = {sp.name for sp in specs_for(SOFTCORE)} | SHARED_NAMES
     cfg = SoftcoreNodeParams.from_values({k: v for k, v in overrides.items() if k in names})
     s = cfg.shared
     core = SoftCore(cfg.softcore_config(), epoch=1)
     accel = Accelerator(s.accelerator_config(), s.init_mu_v, s.init_Sigma_vv)
+    server = OffloadServer(accel, s.accelerator_config().rate_hz)
     for kind, *args in log:
         if kind == 'odom':
             core.on_odom(*args)
@@ -171,7 +178,7 @@ def pure_run(log: list[tuple], overrides: dict[str, object]) -> tuple[SoftCore, 
             core.on_frame(*args)
         else:
             core.restart()
-        core.run_with(accel.handle)
+        core.run_with(server.handle)
     return core, accel
 
 

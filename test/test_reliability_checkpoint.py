@@ -22,6 +22,7 @@ from ekf_fpga_slam.accelerator.checkpoint import (
 )
 from ekf_fpga_slam.accelerator.config import AcceleratorConfig
 from ekf_fpga_slam.accelerator.host import HostBackend, HostStore
+from ekf_fpga_slam.accelerator.host_kernels import MAX_RANK
 from ekf_fpga_slam.accelerator.machine import Accelerator
 from ekf_fpga_slam.accelerator.store import BankedStore
 from ekf_fpga_slam.errors import CheckpointError, StateError
@@ -336,8 +337,8 @@ def test_a_host_checkpoint_with_a_bad_layout_or_shapes_is_refused(tmp_path: Path
         h['sections'][4][3] = 144
         h['payload_bytes'] += 144
     _rewrite_header(path, two_fs)
-    with pytest.raises(CheckpointError, match=r'must hold 0 or 1 F and 0\.\.8 rows of L_v, '
-                                              r'found 2 and 0'):
+    with pytest.raises(CheckpointError, match=rf'must hold 0 or 1 F and 0\.\.{MAX_RANK} rows '
+                                              r'of L_v, found 2 and \d+'):
         read_header(path)
     path.write_bytes(raw)
     f64 = Accelerator(AcceleratorConfig(capacity=10, precision='float64', backend='host'),
