@@ -95,6 +95,7 @@ def test_quick_json_has_the_interface_fields(quick: tuple[dict[str, Any], str]) 
     e = res['end_to_end']
     assert e['method'].startswith('in-process') or 'replay' in e['method']
     assert e['landmarks'] > 0 and e['real_time_factor'] > 0
+    assert e['replay_real_time_factor'] is None          # quick: no node replay
     assert 0 < e['update_latency_p50_s'] <= e['update_latency_p99_s']
     assert res['dense_numpy']['iteration_s'] > 0
     mem = res['memory']

@@ -118,9 +118,11 @@ def run(quick: bool = False, log: Callable[[str], None] = progress,
     inproc = end_to_end_inprocess(e2e_n, e2e_d, 'host', speed=speed)
     e2e: dict[str, Any] = dict(inproc)
     e2e['real_time_factor_source'] = 'in_process'
+    e2e['replay_real_time_factor'] = None           # the node replay's, when it runs
     if replay_dir is not None:
         rep = end_to_end_replay(e2e_n, REPLAY_DURATION_S, replay_dir, 'host')
         e2e['replay'] = rep
+        e2e['replay_real_time_factor'] = rep.get('real_time_factor')
         if 'real_time_factor' in rep:
             e2e['real_time_factor'] = rep['real_time_factor']
             e2e['real_time_factor_in_process'] = inproc['real_time_factor']
