@@ -94,3 +94,21 @@ def test_server_makes_one_pass_per_input() -> None:
     made = np.diff(passes)
     assert made.tolist() == [1 if n else 0 for n in by_stamp.values()]
     assert host.pending_rank == 0
+
+
+def test_a_refused_request_of_a_new_input_leaves_the_pending_pass_alone() -> None:
+    sc = Scenario(seed=6, landmarks=20, per_frame=4)
+    acc = Accelerator(AcceleratorConfig(backend='host', capacity=20), sc.ref.mu_v,
+                      sc.ref.Sigma[:3, :3], accel_epoch=1)
+    assert isinstance(acc.backend, HostBackend)
+    server = OffloadServer(acc, 14.0)
+    reqs = _requests(sc, 12)
+    for r in reqs:
+        assert server.handle(r).ok
+    host = acc.backend.host
+    assert host.pending_rank > 0
+    before = (acc.covariance().tobytes(), acc.mean().tobytes(), host.pending_rank, host.passes)
+    stale = Request(reqs[-1].seq + 5, 1, reqs[-1].op, stamp_ns=reqs[-1].stamp_ns + 1)
+    assert not server.handle(stale).ok                            # out of order: refused
+    assert (acc.covariance().tobytes(), acc.mean().tobytes(), host.pending_rank,
+            host.passes) == before

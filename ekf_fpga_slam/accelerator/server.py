@@ -231,8 +231,8 @@ class OffloadServer:
         :return: the reply
         """
         it = self._open
-        if it is not None and (it.stamp_ns, it.epoch) != (request.stamp_ns, request.epoch):
-            it.host_s += self._wait_for_pass()     # the last iteration's pass is its own
+        new_input = it is not None and (it.stamp_ns, it.epoch) != (request.stamp_ns,
+                                                                    request.epoch)
         t0 = time.perf_counter()
         reply = self.accelerator.handle(request)
         host_s = time.perf_counter() - t0
@@ -243,6 +243,10 @@ class OffloadServer:
             self.stats.resent_replies += 1
             return reply
         if status == Status.OK:
+            if it is not None and new_input:
+                # the last input has ended: its pass is its own. Only an applied request
+                # ends it, so a refused one leaves the state bit for bit as it was.
+                it.host_s += self._wait_for_pass()
             self.stats.applied += 1
             self._last_ok = reply
             self.dirty = True
@@ -298,8 +302,8 @@ class OffloadServer:
 
         The host backend defers the downdates of an input's updates and applies them in one
         pass (up to ``fuse`` updates per pass); the input ends when a request of another
-        stamp comes or the iteration is closed, so an input costs one pass, not one per
-        update.
+        stamp is applied or the iteration is closed, so an input costs one pass, not one
+        per update.
 
         :return: the seconds taken (0 for the other backends), counted in ``host_time_s``
         """
