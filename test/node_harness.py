@@ -165,10 +165,18 @@ def core_state(core: Any) -> Any:
 
 
 def pure_run(log: list[tuple], overrides: dict[str, object]) -> tuple[SoftCore, Accelerator]:
-    """Feed a spied input log to a pure SoftCore + Accelerator with the nodes' parameters."""
+    """Feed a spied input log to a pure SoftCore + Accelerator with the nodes' parameters.
+
+    The requests go through an OffloadServer, as in the accelerator node: it ends each input
+    (the host backend's one covariance pass per input), so the rounding is the node's.
+    """
+    from ekf_fpga_slam.accelerator.server import OffloadServer
+
     cfg = Values({k: v for k, v in overrides.items() if k in SPEC_BY_NAME})
     core = SoftCore(softcore_config(cfg), epoch=1)
-    accel = Accelerator(accelerator_config(cfg), *initial_pose(cfg))
+    acfg = accelerator_config(cfg)
+    accel = Accelerator(acfg, *initial_pose(cfg))
+    server = OffloadServer(accel, acfg.rate_hz)
     for kind, *args in log:
         if kind == 'odom':
             core.on_odom(*args)
@@ -176,7 +184,7 @@ def pure_run(log: list[tuple], overrides: dict[str, object]) -> tuple[SoftCore, 
             core.on_frame(*args)
         else:
             core.restart()
-        core.run_with(accel.handle)
+        core.run_with(server.handle)
     return core, accel
 
 

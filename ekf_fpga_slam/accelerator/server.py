@@ -231,8 +231,8 @@ class OffloadServer:
         :return: the reply
         """
         it = self._open
-        if it is not None and (it.stamp_ns, it.epoch) != (request.stamp_ns, request.epoch):
-            it.host_s += self._wait_for_pass()     # the last iteration's pass is its own
+        new_input = it is not None and (it.stamp_ns, it.epoch) != (request.stamp_ns,
+                                                                    request.epoch)
         t0 = time.perf_counter()
         reply = self.accelerator.handle(request)
         host_s = time.perf_counter() - t0
@@ -243,6 +243,10 @@ class OffloadServer:
             self.stats.resent_replies += 1
             return reply
         if status == Status.OK:
+            if it is not None and new_input:
+                # the last input has ended: its pass is its own. Only an applied request
+                # ends it, so a refused one leaves the state bit for bit as it was.
+                it.host_s += self._wait_for_pass()
             self.stats.applied += 1
             self._last_ok = reply
             self.dirty = True
@@ -265,7 +269,7 @@ class OffloadServer:
     def _account(self, request: Request, reply: Reply, host_s: float) -> None:
         it = self._open
         if it is None or (it.stamp_ns, it.epoch) != (request.stamp_ns, request.epoch):
-            self.close_iteration()
+            self._close(wait=False)                # handle() ended that input before this
             it = self._open = Iteration(request.stamp_ns, request.epoch)
         it.ops[type(request.op).__name__.lower()] += 1
         it.cycles += reply.cycles
@@ -283,23 +287,32 @@ class OffloadServer:
 
         :return: the closed iteration, or None if none was open
         """
+        return self._close(wait=True)
+
+    def _close(self, wait: bool) -> Iteration | None:
         it, self._open = self._open, None
         if it is not None:
-            it.host_s += self._wait_for_pass()
+            if wait:
+                it.host_s += self._wait_for_pass()
             self.finished.append(it)
         return it
 
     def _wait_for_pass(self) -> float:
-        """Wait for the host backend's covariance pass still running after ``handle``.
+        """End the input for the host backend: apply its stacked downdates, wait for the pass.
 
-        :return: the seconds waited (0 for the other backends), counted in ``host_time_s``
+        The host backend defers the downdates of an input's updates and applies them in one
+        pass (up to ``fuse`` updates per pass); the input ends when a request of another
+        stamp is applied or the iteration is closed, so an input costs one pass, not one
+        per update.
+
+        :return: the seconds taken (0 for the other backends), counted in ``host_time_s``
         """
         from ekf_fpga_slam.accelerator.host import HostBackend
         backend = self.accelerator.backend
         if not isinstance(backend, HostBackend):
             return 0.0
         t0 = time.perf_counter()
-        backend.host.sync()
+        backend.flush()
         return time.perf_counter() - t0
 
     def take_finished(self) -> list[Iteration]:
