@@ -25,8 +25,15 @@ from rclpy.parameter import Parameter
 
 from ekf_fpga_slam.accelerator.machine import Accelerator
 from ekf_fpga_slam.nodes.accelerator_node import AcceleratorNode
-from ekf_fpga_slam.nodes.params import SHARED_NAMES, SOFTCORE, SoftcoreNodeParams, specs_for
 from ekf_fpga_slam.nodes.softcore_node import SoftcoreNode
+from ekf_fpga_slam.parameters import (
+    SPEC_BY_NAME,
+    P,
+    Values,
+    accelerator_config,
+    initial_pose,
+    softcore_config,
+)
 from ekf_fpga_slam.softcore.core import SoftCore
 from msg_adapters.offload import request_to_msg
 
@@ -103,7 +110,7 @@ class NodePair:
         """Release whatever the input merge still holds (its timeout) and drain."""
         self.drain()
         assert self.sc.config is not None
-        time.sleep(self.sc.config.input_merge_timeout_s * 1.5)
+        time.sleep(self.sc.config[P.input_merge_timeout_s] * 1.5)
         self.sc._feed()
         self.drain()
 
@@ -158,12 +165,18 @@ def core_state(core: Any) -> Any:
 
 
 def pure_run(log: list[tuple], overrides: dict[str, object]) -> tuple[SoftCore, Accelerator]:
-    """Feed a spied input log to a pure SoftCore + Accelerator with the nodes' parameters."""
-    names = {sp.name for sp in specs_for(SOFTCORE)} | SHARED_NAMES
-    cfg = SoftcoreNodeParams.from_values({k: v for k, v in overrides.items() if k in names})
-    s = cfg.shared
-    core = SoftCore(cfg.softcore_config(), epoch=1)
-    accel = Accelerator(s.accelerator_config(), s.init_mu_v, s.init_Sigma_vv)
+    """Feed a spied input log to a pure SoftCore + Accelerator with the nodes' parameters.
+
+    The requests go through an OffloadServer, as in the accelerator node: it ends each input
+    (the host backend's one covariance pass per input), so the rounding is the node's.
+    """
+    from ekf_fpga_slam.accelerator.server import OffloadServer
+
+    cfg = Values({k: v for k, v in overrides.items() if k in SPEC_BY_NAME})
+    core = SoftCore(softcore_config(cfg), epoch=1)
+    acfg = accelerator_config(cfg)
+    accel = Accelerator(acfg, *initial_pose(cfg))
+    server = OffloadServer(accel, acfg.rate_hz)
     for kind, *args in log:
         if kind == 'odom':
             core.on_odom(*args)
@@ -171,7 +184,7 @@ def pure_run(log: list[tuple], overrides: dict[str, object]) -> tuple[SoftCore, 
             core.on_frame(*args)
         else:
             core.restart()
-        core.run_with(accel.handle)
+        core.run_with(server.handle)
     return core, accel
 
 

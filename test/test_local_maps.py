@@ -23,7 +23,6 @@ from ekf_fpga_slam.accelerator.timing import time_schedule
 from ekf_fpga_slam.bags.sim import SimConfig, simulate
 from ekf_fpga_slam.errors import CapacityError, ConfigError, ProtocolError, StateError
 from ekf_fpga_slam.evaluation.evaluate import evaluate
-from ekf_fpga_slam.evaluation.offline import run_reference
 from ekf_fpga_slam.models import se2_compose
 from ekf_fpga_slam.protocol import Augment, Join, Predict, Update
 from ekf_fpga_slam.reference import ReferenceEkf, reference_join
@@ -263,26 +262,29 @@ def test_join_protocol_and_config_validation():
         LocalMapper(10, -1.0)
 
 
-def test_local_mode_end_to_end_through_the_accelerator():
-    """A synthetic world: the accelerator's local maps track the float64 local maps."""
+def test_local_mode_end_to_end_backends_agree_in_float64():
+    """A synthetic world, mapping: local through SoftCore: the emulated PEs and the host
+    backend give the same local maps in float64, each landmark once, and an ATE within
+    reach of one global map's."""
+    from ekf_fpga_slam.evaluation.pipeline import run_pipeline
+
     w = simulate(SimConfig(landmarks=80, duration=20.0, seed=3, speed=2.0))
     data, params = w.to_input_bag(), w.params()
-    ref = run_reference(data, params, local_maps=(12, 0.0))
-    cfg = AcceleratorConfig(precision='float64', mapping='local', capacity=100,
-                            local_capacity=40)
-    acc = run_reference(data, params, local_maps=(12, 0.0), accelerator=cfg)
-    assert ref.estimates.poses.stamps.size == acc.estimates.poses.stamps.size
-    np.testing.assert_allclose(acc.estimates.poses.poses, ref.estimates.poses.poses, atol=1e-8)
-    np.testing.assert_allclose(acc.estimates.poses.cov, ref.estimates.poses.cov, atol=1e-10)
-    a, r = acc.estimates.final_map, ref.estimates.final_map
+    local = {'capacity': 100, 'mapping': 'local', 'local_map_landmarks': 12,
+             'precision': 'float64'}
+    emu = run_pipeline(data, params, backend='emulate', **local)
+    host = run_pipeline(data, params, backend='host', **local)
+    assert emu.estimates.poses.stamps.size == host.estimates.poses.stamps.size
+    np.testing.assert_allclose(emu.estimates.poses.poses, host.estimates.poses.poses,
+                               atol=1e-8)
+    np.testing.assert_allclose(emu.estimates.poses.cov, host.estimates.poses.cov, atol=1e-10)
+    a, r = emu.estimates.final_map, host.estimates.final_map
     assert sorted(a.ids.tolist()) == sorted(r.ids.tolist())
     assert len(set(a.ids.tolist())) == len(a)              # each landmark once
-    rep = evaluate(acc.estimates, data.truth, data.truth_map, by_id=True).report
-    glob = evaluate(run_reference(data, params).estimates, data.truth, data.truth_map,
-                    by_id=True).report
+    rep = evaluate(emu.estimates, data.truth, data.truth_map, by_id=True).report
+    glob = evaluate(run_pipeline(data, params, capacity=100, precision='float64').estimates,
+                    data.truth, data.truth_map, by_id=True).report
     assert rep['pose']['ate_rmse_m'] < 2.0 * glob['pose']['ate_rmse_m'] + 0.1
-    with pytest.raises(ConfigError, match="accelerator runs need local_maps and mapping"):
-        run_reference(data, params, accelerator=cfg)
 
 
 def test_join_through_the_channel_and_the_message_adapters():
@@ -313,14 +315,15 @@ def test_join_through_the_channel_and_the_message_adapters():
 
 @pytest.mark.parametrize('backend', ['emulate', 'host'])
 def test_softcore_local_mode_end_to_end(backend):
-    """SoftCore + Accelerator in process, mapping: local: the float64 local maps' estimate."""
+    """SoftCore + Accelerator in process, mapping: local, float32: the float64 run's estimate."""
     from ekf_fpga_slam.evaluation.pipeline import run_pipeline
 
     w = simulate(SimConfig(landmarks=80, duration=20.0, seed=3, speed=2.0))
     data, params = w.to_input_bag(), w.params()
     run = run_pipeline(data, params, capacity=100, mapping='local', local_map_landmarks=12,
                        backend=backend)
-    ref = run_reference(data, params, local_maps=(12, 0.0))
+    ref = run_pipeline(data, params, capacity=100, mapping='local', local_map_landmarks=12,
+                       backend='host', precision='float64')
     got = evaluate(run.estimates, data.truth, data.truth_map, by_id=True).report
     want = evaluate(ref.estimates, data.truth, data.truth_map, by_id=True).report
     assert got['pose']['ate_rmse_m'] == pytest.approx(want['pose']['ate_rmse_m'], rel=1e-3)
@@ -334,21 +337,19 @@ def test_softcore_local_mode_end_to_end(backend):
 
 
 def test_softcore_local_mode_config():
-    from ekf_fpga_slam.nodes.params import SoftcoreNodeParams
+    from ekf_fpga_slam.parameters import Values, accelerator_config, softcore_config
     from ekf_fpga_slam.softcore.config import SoftCoreConfig
 
     base = {'range_std': 0.1, 'bearing_std': 0.01, 'v_std': 0.1, 'omega_std': 0.05}
-    cfg = SoftcoreNodeParams.from_values({**base, 'mapping': 'local',
-                                          'local_map_distance': 20.0})
-    sc = cfg.softcore_config()
-    assert sc.local_maps == LocalMapper(60, 20.0)
-    acc = cfg.shared.accelerator_config()
+    cfg = Values({**base, 'mapping': 'local', 'local_map_distance': 20.0})
+    assert softcore_config(cfg).local_maps == LocalMapper(60, 20.0)
+    acc = accelerator_config(cfg)
     assert acc.mapping == 'local' and acc.local_capacity == 124
-    assert SoftcoreNodeParams.from_values(base).softcore_config().local_maps is None
+    assert softcore_config(Values(base)).local_maps is None
     with pytest.raises(ConfigError, match="mapping must be one of"):
-        SoftcoreNodeParams.from_values({**base, 'mapping': 'tiles'})
+        Values({**base, 'mapping': 'tiles'})
     with pytest.raises(ConfigError, match='local_map_landmarks or local_map_distance'):
-        SoftcoreNodeParams.from_values({**base, 'mapping': 'local', 'local_map_landmarks': 0})
+        softcore_config(Values({**base, 'mapping': 'local', 'local_map_landmarks': 0}))
     with pytest.raises(ConfigError, match="start must be 'reset' with local maps"):
         SoftCoreConfig(**base, local_maps=LocalMapper(10, 0.0), start='resume')
 

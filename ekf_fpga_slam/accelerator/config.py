@@ -17,10 +17,11 @@ import numpy as np
 from ekf_fpga_slam.errors import ConfigError
 from ekf_fpga_slam.models import R_DIM as R_DIM  # re-exported: the state layout
 from ekf_fpga_slam.models import S_DIM as S_DIM
+from ekf_fpga_slam.parameters import LOCAL_CAPACITY_MARGIN, P
 
-PRECISIONS = ('float32', 'float64')
-SCHEDULES = ('paper', 'reuse')
-MAPPINGS = ('global', 'local')
+PRECISIONS = P.precision.choices
+SCHEDULES = P.schedule.choices
+MAPPINGS = P.mapping.choices
 #: backends the Accelerator knows; 'host' is registered by ekf_fpga_slam.accelerator.host
 BACKENDS = ('emulate', 'reference', 'host')
 
@@ -139,21 +140,21 @@ class AcceleratorConfig:
     :ivar local_capacity: the most landmarks of the local map (``mapping: local``)
     """
 
-    pes: int = 4
-    buffer: int = 8
-    banks: int = 4
-    clock_mhz: float = 70.0
-    precision: str = 'float32'
-    backend: str = 'emulate'
-    capacity: int = 2000
-    schedule: str = 'paper'
-    rate_hz: float = 14.0
+    pes: int = P.pes.default
+    buffer: int = P.buffer.default
+    banks: int = P.banks.default
+    clock_mhz: float = P.clock_mhz.default
+    precision: str = P.precision.default
+    backend: str = P.backend.default
+    capacity: int = P.capacity.default
+    schedule: str = P.schedule.default
+    rate_hz: float = P.rate_hz.default
     bank_words: int = 0
     timing: TimingParams = TimingParams()
     power: PowerParams = PowerParams()
     onchip_bits: int = PAPER_ONCHIP_BITS
-    mapping: str = 'global'
-    local_capacity: int = 256
+    mapping: str = P.mapping.default
+    local_capacity: int = P.local_map_landmarks.default + LOCAL_CAPACITY_MARGIN
 
     def __post_init__(self) -> None:
         """Validate every field; a ConfigError names the field."""

@@ -1,19 +1,9 @@
-"""Local maps in process: sequential map joining around the reference EKF or the accelerator.
+"""Local maps in process: the study against one global map, and the cost of frames and joins.
 
-The filter runs on a local map that starts at the robot pose with zero uncertainty in its
-own frame; :class:`~ekf_fpga_slam.softcore.local_maps.LocalMapper` decides when it is
-closed and gives the global pose and map. Two engines join it into the global map
-G = (x_b, g_1, …) (known ids, a landmark of both maps fused):
-
-- :class:`LocalMapJoiner`: float64, :func:`~ekf_fpga_slam.reference.reference_join` (the
-  yardstick);
-- :class:`AcceleratorJoiner`: the :class:`~ekf_fpga_slam.accelerator.machine.Accelerator`
-  with ``mapping: local``, driven through :class:`AcceleratorEkf` (the reference runner's
-  view of the accelerator's local map) and the :class:`~ekf_fpga_slam.protocol.Join`
-  operation.
-
-:func:`~ekf_fpga_slam.evaluation.offline.run_reference` takes either (``local_maps``,
-``accelerator``); :func:`main` is the study behind docs/results/local_maps.md.
+Every run goes through the product's one driver, :func:`~ekf_fpga_slam.evaluation.pipeline.
+run_pipeline` (SoftCore and the Accelerator, ``mapping: local`` or ``global``); the float64
+rows use the host backend in float64. :func:`main` is the study behind
+docs/results/local_maps.md.
 """
 from __future__ import annotations
 
@@ -29,173 +19,9 @@ from typing import Any
 import numpy as np
 
 from ekf_fpga_slam.accelerator.machine import Accelerator
-from ekf_fpga_slam.bags.streams import LandmarkMap
-from ekf_fpga_slam.models import R_DIM, S_DIM, Array, SensorPose, inverse_measurement
-from ekf_fpga_slam.protocol import Augment, Operation
-from ekf_fpga_slam.reference import ReferenceEkf, reference_join
+from ekf_fpga_slam.models import R_DIM, S_DIM
+from ekf_fpga_slam.protocol import Augment
 from ekf_fpga_slam.softcore.local_maps import LocalMapper
-
-
-def _marginals(mu: Array, Sigma: Array, ids: list[int]) -> tuple[Any, Array, Array]:
-    n = (mu.size - R_DIM) // S_DIM
-    d = R_DIM + S_DIM * np.arange(n)
-    cov = np.stack([Sigma[d, d], Sigma[d, d + 1], Sigma[d + 1, d], Sigma[d + 1, d + 1]],
-                   axis=1).reshape(n, 2, 2)
-    return np.asarray(ids, dtype=np.int64), mu[R_DIM:].reshape(n, 2), cov
-
-
-class LocalMapJoiner:
-    """The global map of sequential map joining in float64 (the reference).
-
-    :param mu_v: initial pose (3,): the first local map's base
-    :param Sigma_vv: initial pose covariance (3, 3)
-    :param mapper: the closing rule
-    """
-
-    def __init__(self, mu_v: Array, Sigma_vv: Array, mapper: LocalMapper) -> None:
-        """Start with an empty global map whose base is the initial pose."""
-        self.mu = np.array(mu_v, dtype=np.float64).reshape(R_DIM)
-        self.Sigma = np.array(Sigma_vv, dtype=np.float64).reshape(R_DIM, R_DIM)
-        self.ids: list[int] = []
-        self.mapper = mapper
-        self.joins = 0
-
-    def due(self, local: ReferenceEkf) -> bool:
-        """Whether the open local map must be closed now.
-
-        :param local: the open local map
-        :return: True when a closing limit is reached
-        """
-        return self.mapper.due(local.n_features, local.mu[:R_DIM])
-
-    def join(self, local: ReferenceEkf) -> None:
-        """Join the local map into the global one (known ids) and restart it empty.
-
-        :param local: the open local map (reset to the origin with zero covariance)
-        """
-        where = {lid: g for g, lid in enumerate(self.ids) if lid >= 0}
-        pairs = [(where[lid], i) for i, lid in enumerate(local.ids) if lid in where]
-        self.mu, self.Sigma, self.ids = reference_join(
-            self.mu, self.Sigma, self.ids, local.mu, local.Sigma, local.ids, pairs)
-        self.joins += 1
-        local.__init__(np.zeros(R_DIM), np.zeros((R_DIM, R_DIM)))  # type: ignore[misc]
-
-    def pose(self, local: ReferenceEkf) -> tuple[Array, Array]:
-        """Return the global pose x_b ⊕ x_r and its covariance.
-
-        :param local: the open local map
-        :return: pose (3,), covariance (3, 3)
-        """
-        return self.mapper.pose(self.mu[:R_DIM], self.Sigma[:R_DIM, :R_DIM],
-                                local.mu[:R_DIM], local.Sigma[:R_DIM, :R_DIM])
-
-    def map(self, local: ReferenceEkf) -> LandmarkMap:
-        """Return G plus the open local map's landmarks not in G, in the global frame.
-
-        :param local: the open local map
-        :return: ids, positions and 2 × 2 marginals
-        """
-        out = self.mapper.joined_map(_marginals(self.mu, self.Sigma, self.ids),
-                                    self.mu[:R_DIM], self.Sigma[:R_DIM, :R_DIM],
-                                    _marginals(local.mu, local.Sigma, local.ids))
-        return LandmarkMap(*out)
-
-
-class AcceleratorEkf(ReferenceEkf):
-    """The accelerator's open local map seen as a ReferenceEkf (reads are copies).
-
-    ``mu``, ``Sigma`` and ``ids`` read the accelerator; :meth:`apply` sends it the
-    operation. Dense reads are O(m_L²) in the local map's size only.
-
-    :param acc: an accelerator with ``mapping: local``
-    """
-
-    def __init__(self, acc: Accelerator) -> None:
-        self.acc = acc
-
-    @property
-    def mu(self) -> Array:  # type: ignore[override]
-        """μ of the local map (a copy)."""
-        return self.acc.mean()
-
-    @property
-    def Sigma(self) -> Array:  # type: ignore[override]
-        """Σ of the local map (a copy)."""
-        return self.acc.covariance()
-
-    @property
-    def ids(self) -> list[int]:  # type: ignore[override]
-        """The local landmarks' ids."""
-        return [int(x) for x in self.acc.ids[:self.acc.n_features]]
-
-    @property
-    def n_features(self) -> int:
-        """Landmarks of the local map."""
-        return self.acc.n_features
-
-    def apply(self, op: Operation) -> int:
-        """Apply an operation on the accelerator.
-
-        :param op: the operation
-        :return: the new index of an Augment, −1 otherwise
-        """
-        return self.acc.apply(op).new_index
-
-    def augment(self, z: Array, R: Array, landmark_id: int = -1,
-                sensor: SensorPose = SensorPose()) -> int:
-        """Add a landmark from a measurement (see :meth:`ReferenceEkf.augment`).
-
-        :param z: (range, bearing)
-        :param R: measurement noise (2, 2)
-        :param landmark_id: external id
-        :param sensor: sensor mounting pose
-        :return: its index
-        """
-        inv = inverse_measurement(self.mu[:R_DIM], z, sensor)
-        return self.apply(Augment(landmark_id, inv.landmark, inv.Gv, inv.Gz, R))
-
-
-class AcceleratorJoiner:
-    """The global map on the accelerator: Join operations, reads for the outputs.
-
-    :param acc: an accelerator with ``mapping: local``
-    :param mapper: the closing rule
-    """
-
-    def __init__(self, acc: Accelerator, mapper: LocalMapper) -> None:
-        """Keep the accelerator and the rule."""
-        self.acc = acc
-        self.mapper = mapper
-        self.join_cycles: list[int] = []
-        self.join_dims: list[int] = []
-
-    def due(self, local: ReferenceEkf) -> bool:
-        """See :meth:`LocalMapJoiner.due`."""
-        return self.mapper.due(self.acc.n_features, self.acc.mean()[:R_DIM])
-
-    def join(self, local: ReferenceEkf) -> None:
-        """Send the Join of the open local map (known ids)."""
-        mu = self.acc.mean()
-        n = self.acc.n_features
-        mu_b, _ = self.acc.global_pose()
-        op = self.mapper.join_op(mu_b, mu[:R_DIM], mu[R_DIM:].reshape(n, S_DIM),
-                                 self.acc.ids[:n],
-                                 self.acc.global_ids[:self.acc.global_store_features])
-        self.join_dims.append(R_DIM + S_DIM * self.acc.global_store_features)
-        self.join_cycles.append(self.acc.apply(op).report.cycles)
-
-    def pose(self, local: ReferenceEkf) -> tuple[Array, Array]:
-        """See :meth:`LocalMapJoiner.pose`."""
-        mu_b, Sb = self.acc.global_pose()
-        mu_r, Sr = self.acc.pose()
-        return self.mapper.pose(mu_b, Sb, mu_r, Sr)
-
-    def map(self, local: ReferenceEkf) -> LandmarkMap:
-        """See :meth:`LocalMapJoiner.map`."""
-        mu_b, Sb = self.acc.global_pose()
-        return LandmarkMap(*self.mapper.joined_map(self.acc.global_landmarks(), mu_b, Sb,
-                                                  self.acc.landmarks()))
-
 
 #: closing rules of the study: (local_map_landmarks, local_map_distance [m])
 CLOSINGS: tuple[tuple[int, float], ...] = ((15, 0.0), (30, 0.0), (60, 0.0), (0, 15.0),
@@ -209,32 +35,27 @@ def study_row(world: str, data: Any, params: dict[str, Any], engine: str,
     :param world: the world's label
     :param data: its inputs with truth (InputBag)
     :param params: its params
-    :param engine: 'reference' (float64), 'emulate' or 'host' (float32 accelerator)
+    :param engine: 'reference' (host backend in float64), 'emulate' or 'host' (float32)
     :param closing: (landmarks, distance) of local maps, None: one global map
-    :return: the row (ATE, landmark RMSE, NEES share, joins, wall time)
+    :return: the row (ATE, landmark RMSE, NEES share, wall time)
     """
-    from ekf_fpga_slam.accelerator.config import AcceleratorConfig
     from ekf_fpga_slam.evaluation.evaluate import evaluate
-    from ekf_fpga_slam.evaluation.offline import run_reference
+    from ekf_fpga_slam.evaluation.pipeline import run_pipeline
 
     t = time.perf_counter()
-    cfg = None
-    if engine != 'reference':
-        if engine == 'host':
-            import ekf_fpga_slam.accelerator.host  # noqa: F401  (registers the backend)
-        n_true = len(data.truth_map) if data.truth_map is not None else 2000
-        cap = (closing[0] + 64) if closing and closing[0] else 1024
-        cfg = AcceleratorConfig(backend=engine, mapping='local', capacity=n_true + 64,
-                                local_capacity=cap)
-    run = run_reference(data, params, local_maps=closing, accelerator=cfg)
+    n_true = len(data.truth_map) if data.truth_map is not None else 2000
+    backend = {'reference': ('host', 'float64')}.get(engine, (engine, 'float32'))
+    extra: dict[str, Any] = {'mapping': 'global'}
+    if closing is not None:
+        extra = {'mapping': 'local', 'local_map_landmarks': closing[0],
+                 'local_map_distance': closing[1]}
+    run = run_pipeline(data, params, backend=backend[0], precision=backend[1],
+                       capacity=n_true + 64, **extra)
     rep = evaluate(run.estimates, data.truth, data.truth_map, by_id=True).report
     p = rep['pose']
-    joins = run.ekf.acc.joins if isinstance(run.ekf, AcceleratorEkf) else None
-    return {'world': world, 'engine': engine if closing else 'reference (global)',
-            'closing': closing, 'ate_m': p['ate_rmse_m'],
+    return {'world': world, 'engine': engine, 'closing': closing, 'ate_m': p['ate_rmse_m'],
             'landmark_rmse_m': rep['map']['landmark_rmse_m'] if rep.get('map') else None,
-            'nees_share': p['nees_share_in_95'], 'joins': joins,
-            's': round(time.perf_counter() - t, 1)}
+            'nees_share': p['nees_share_in_95'], 's': round(time.perf_counter() - t, 1)}
 
 
 def frame_and_join_cost(n_global: int, n_local: int, fused: int, updates: int = 10,
@@ -369,7 +190,7 @@ def main(argv: list[str] | None = None) -> int:
             data, params = w.to_input_bag(), w.params()
             name = f'{a.landmarks} landmarks, {dur:g} s, seed {seed}'
             todo: list[tuple[str, tuple[int, float] | None]] = \
-                [('reference', None)] if a.with_global else []
+                [(e, None) for e in a.engines] if a.with_global else []
             todo += [(e, c) for e in a.engines for c in closings]
             for engine, closing in todo:
                 row = study_row(name, data, params, engine, closing)

@@ -15,7 +15,7 @@ from ekf_fpga_slam.accelerator.machine import Accelerator
 from ekf_fpga_slam.bags.storage import params_path, read_params
 from ekf_fpga_slam.bags.streams import InputBag, read_input_bag
 from ekf_fpga_slam.errors import BagError
-from ekf_fpga_slam.nodes.params import SoftcoreNodeParams
+from ekf_fpga_slam.parameters import Values, accelerator_config, initial_pose, softcore_config
 from ekf_fpga_slam.protocol import Reply, Request
 from ekf_fpga_slam.softcore.core import SoftCore
 
@@ -33,12 +33,10 @@ def build(bag: str | Path, backend: str, precision: str,
     data = read_input_bag(bag)
     if data.truth is None:
         raise BagError(f"soak bag must have 'ground_truth/odom', {str(bag)!r} has none")
-    cfg = SoftcoreNodeParams.from_values({**read_params(params_path(bag)), 'capacity': 1000,
-                                          'precision': precision, 'backend': backend,
-                                          'landmark_noise_density': q})
-    core = SoftCore(cfg.softcore_config(), epoch=1)
-    accel = Accelerator(cfg.shared.accelerator_config(), cfg.shared.init_mu_v,
-                        cfg.shared.init_Sigma_vv,
+    cfg = Values({**read_params(params_path(bag)), 'capacity': 1000, 'precision': precision,
+                  'backend': backend, 'landmark_noise_density': q})
+    core = SoftCore(softcore_config(cfg), epoch=1)
+    accel = Accelerator(accelerator_config(cfg), *initial_pose(cfg),
                         health=HealthConfig(every_ops=50, sweep_every=20))
     return data, core, accel
 

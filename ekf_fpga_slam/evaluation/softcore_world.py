@@ -6,7 +6,7 @@ sample, held over the sample's interval; frames detect the landmarks in range an
 view with range-bearing noise, miss some, and add clutter (false detections) at a rate per
 frame. Ids are the true ones or −1 (unknown); clutter is always −1.
 
-:func:`drive` feeds a world through a SoftCore and a ReferenceHandler; :func:`map_quality`
+:func:`drive` feeds a world through a SoftCore and a ReferenceAccelerator; :func:`map_quality`
 scores the final map against the true landmarks.
 """
 from __future__ import annotations
@@ -21,8 +21,8 @@ from scipy.optimize import linear_sum_assignment
 
 from ekf_fpga_slam.bags.streams import LandmarkMap
 from ekf_fpga_slam.evaluation.evaluate import landmark_metrics
-from ekf_fpga_slam.evaluation.reference_handler import ReferenceHandler
 from ekf_fpga_slam.models import R_DIM, S_DIM, Array, SensorPose, motion_model
+from ekf_fpga_slam.reference import ReferenceAccelerator
 from ekf_fpga_slam.softcore.config import SoftCoreConfig
 from ekf_fpga_slam.softcore.core import SoftCore
 
@@ -183,13 +183,13 @@ class Run:
     """
 
     core: SoftCore
-    handler: ReferenceHandler
+    handler: ReferenceAccelerator
     errors: Array
 
 
 def drive(world: World, config: SoftCoreConfig, *, known_ids: bool = False,
           drop_clutter: bool = False, fast: bool = True, epoch: int = 1) -> Run:
-    """Run the world through a SoftCore over a ReferenceHandler.
+    """Run the world through a SoftCore over a ReferenceAccelerator.
 
     :param world: the world
     :param config: the soft-core configuration
@@ -200,7 +200,7 @@ def drive(world: World, config: SoftCoreConfig, *, known_ids: bool = False,
     :return: the run
     """
     core = SoftCore(config, epoch=epoch)
-    h = ReferenceHandler(config.mu_v0, config.Sigma_vv0, fast=fast)
+    h = ReferenceAccelerator(config.mu_v0, config.Sigma_vv0, dense=not fast)
     errs = []
     for ev in world.events:
         if ev[0] == 'odom':
