@@ -41,6 +41,7 @@ scan-targets: $(STAMP)
 # The parameters table of docs/interface.md, generated from ekf_fpga_slam/parameters.py.
 docs: $(STAMP)
 	$(BIN)/python -m ekf_fpga_slam.parameters docs/interface.md
+	$(BIN)/python -m ekf_fpga_slam.parameters config/default.yaml
 
 lint: $(STAMP)
 	$(BIN)/ruff check ekf_fpga_slam msg_adapters test tools launch setup.py

@@ -1,95 +1,185 @@
-# ekf_fpga_slam parameters, read by BOTH softcore_node and accelerator_node.
-# Each node declares the shared parameters and its own; it ignores the other node's.
-# Units SI, angles in radians, REP-103 axes. Write floats with a decimal point.
+# ekf_fpga_slam parameters at their defaults, one file for softcore_node,
+# accelerator_node and landmark_extractor_node (each declares its own rows and
+# ignores the others).
+# Generated from ekf_fpga_slam/parameters.py by `make docs`: edit the table, not
+# this file. Units SI, angles in radians, REP-103 axes.
 /**:
   ros__parameters:
-    # frames
+    # softcore, accelerator: the global frame of slam/pose and slam/landmarks
     map_frame: map
+    # softcore: the odometry frame (map -> odom transform)
     odom_frame: odom
+    # softcore: the robot base frame
     base_frame: base_link
-    # the sensor's pose in the robot base frame
+    # softcore: the sensor's forward offset in the base frame [m]
     sensor_x: 0.0
+    # softcore: the sensor's left offset in the base frame [m]
     sensor_y: 0.0
+    # softcore: the sensor's yaw in the base frame [rad]
     sensor_yaw: 0.0
-    # measurement noise R = diag(range_std^2 + (range_std_per_m * r)^2, bearing_std^2)
+    # softcore: range noise std at range 0: R = diag(range_std², bearing_std²) [m]
     range_std: 0.1
+    # softcore: bearing noise std [rad]
     bearing_std: 0.02
-    range_std_per_m: 0.0          # softcore_node; 0: constant range noise
-    # odometry noise: std of each sample's v and omega over one odometry period T (the
-    # median of recent intervals), carried as the densities v_std^2 * T, omega_std^2 * T
-    # on (v, omega); Q is their integral over each predicted interval
+    # softcore: growth of the range noise std with the range r: variance range_std² + (range_std_per_m·r)², r predicted for updates and gating, measured for a new landmark (0: constant) [m/m]
+    range_std_per_m: 0.0
+    # softcore: std of each odometry sample's v over one odometry period T̄ (the median of the last positive odometry intervals), carried as the white-noise density v_std²·T̄ on v; Q is the densities' integral over each predicted interval, so frames splitting an interval do not change its noise [m/s]
     v_std: 0.1
+    # softcore: the same for ω: std of each sample's omega over T̄, density omega_std²·T̄ [rad/s]
     omega_std: 0.1
-    # softcore_node: further odometry noise densities, d^2 + (d_per * u)^2 added to the
-    # densities of v and omega (0: the per-sample model alone)
+    # softcore: further odometry noise density of v: adds v_density² to the density of v [m/s·√s]
     v_density: 0.0
+    # softcore: further noise density of ω: adds omega_density² to the density of ω [rad/s·√s]
     omega_density: 0.0
+    # softcore: density of v per unit of |v|: adds (v_density_per_v·v)² to the density of v [√s]
     v_density_per_v: 0.0
+    # softcore: density of ω per unit of |ω|: adds (omega_density_per_omega·ω)² to the density of ω [√s]
     omega_density_per_omega: 0.0
-    # softcore_node: landmark random walk [m^2/s] added to every landmark variance per
-    # second (0: static landmarks; a small value keeps long float32 runs positive definite)
+    # softcore: landmark random walk: each prediction over dt adds landmark_noise_density·dt to every landmark coordinate's variance (0: static landmarks, the textbook filter; a small value keeps long float32 runs positive definite) [m²/s]
     landmark_noise_density: 0.0
-    # softcore_node: first-estimate Jacobians (FEJ-EKF); false: the textbook EKF
-    first_estimate_jacobians: false
-    fej_max_shift: 5.0            # [m] re-linearise an estimate that moved farther than this
-    max_predict_period: 0.1       # [s] odometry composed into one prediction per frame (0: per message)
-    # initial robot pose in map and its standard deviations
+    # softcore, accelerator: initial robot x in map [m]
     init_x: 0.0
+    # softcore, accelerator: initial robot y in map [m]
     init_y: 0.0
+    # softcore, accelerator: initial robot yaw in map [rad]
     init_yaw: 0.0
+    # softcore, accelerator: std of the initial x and y [m]
     init_pos_std: 0.001
+    # softcore, accelerator: std of the initial yaw [rad]
     init_yaw_std: 0.001
-    # the emulated accelerator (the paper's platform)
+    # softcore, accelerator: configure and activate at start-up
+    autostart: true
+    # accelerator: processing elements
     pes: 4
+    # accelerator: PE on-chip buffer j [words]
     buffer: 8
+    # accelerator: external memory banks
     banks: 4
+    # accelerator: accelerator clock [MHz]
     clock_mhz: 70.0
-    precision: float32        # float32 | float64
-    backend: emulate          # emulate (bit-exact PEs) | host (BLAS)
-    schedule: paper           # paper (Table 2) | reuse
-    capacity: 2000            # landmarks the external memory holds
-    rate_hz: 14.0             # target iteration rate for the real-time margin
-    mapping: global           # global (one map) | local (bounded local maps, joined)
-    local_map_landmarks: 60   # mapping local: close a local map at this many landmarks (0: never)
-    local_map_distance: 0.0   # mapping local: ... or this far from its origin [m] (0: never)
-    autostart: true           # configure + activate at start-up
-    # softcore_node
+    # accelerator: accelerator word type
+    precision: float32
+    # accelerator: functional backend: 'emulate' (bit-exact PEs) or 'host' (BLAS)
+    backend: emulate
+    # accelerator: update schedule: 'paper' (Table 2) or 'reuse' (reuse HΣ̄ of (11) in (12))
+    schedule: paper
+    # accelerator: landmarks the external memory holds at most
+    capacity: 2000
+    # accelerator: target EKF iteration rate (the real-time margin) [Hz]
+    rate_hz: 14.0
+    # softcore, accelerator: 'global': one map (the paper's); 'local': bounded local maps joined into the global map (per-frame work bounded by the local map)
+    mapping: global
+    # softcore, accelerator: mapping 'local': close a local map holding this many landmarks (0: never by count)
+    local_map_landmarks: 60
+    # softcore: mapping 'local': close a local map when the robot is this far from its origin (0: never by distance) [m]
+    local_map_distance: 0.0
+    # softcore: resend an unanswered offload request after this (the accelerator answers a resend as a duplicate, never applies it twice) [s]
     request_timeout_s: 2.0
-    path_max_length: 10000        # poses kept in slam/path (0: all)
-    max_pending_inputs: 1000      # queued inputs at most; when full the oldest is dropped (counted)
+    # softcore: poses kept in slam/path, the oldest dropped beyond (0: all, growing without bound)
+    path_max_length: 10000
+    # softcore: inputs queued in the soft-core at most: when full, the oldest queued input is dropped and counted (total_dropped_inputs; it counts as processed). A lossless replay never fills it
+    max_pending_inputs: 1000
+    # softcore: least time between slam/path messages; the last path is always published when idle [s]
     path_period_s: 0.5
-    input_reliability: best_effort  # best_effort (any publisher connects) | reliable
-    odom_source: message          # map -> odom against the Odometry pose | twist (integrated)
-    publish_tf: true              # broadcast map -> odom on /tf (when tf2_ros is importable)
-    transform_publish_period: 0.05  # re-broadcast map -> odom this often [s]; 0: only on estimates
-    input_depth: 1000
+    # softcore: QoS of odom and landmarks: 'best_effort' (connects to best-effort sensor drivers and to reliable publishers alike) or 'reliable' (lossless; replay uses it; a best-effort publisher then never connects)
+    input_reliability: best_effort
+    # softcore: where the base pose in odom_frame comes from for map -> odom: 'message' (the Odometry messages' pose, the driver's odom -> base) or 'twist' (their twist integrated, for drivers that leave pose empty)
+    odom_source: message
+    # softcore: broadcast map -> odom on /tf (when tf2_ros is importable); slam/map_to_odom carries it either way
+    publish_tf: true
+    # softcore: re-broadcast the latest map -> odom on /tf this often, stamped now, so it does not go stale while the robot stands still (0: only on new estimates) [s]
+    transform_publish_period: 0.05
+    # softcore: odom and landmarks are merged by stamp; a message waits at most this long for the other topic to catch up [s]
     input_merge_timeout_s: 0.1
-    reset_on_time_jump: false     # true: a stamp jump back (bag loop) resets the filter
-    time_jump_threshold_s: 1.0    # a step back > this is a jump; smaller ones are refused
-    max_points_per_frame: 10000   # larger landmarks clouds are refused
-    max_point_range: 10000.0      # a cloud with a point farther from the sensor is refused [m]
-    max_speed: 100.0              # odom |v| above this is refused [m/s]
-    max_yaw_rate: 100.0           # odom |omega| above this is refused [rad/s]
+    # softcore: history depth of the odom and landmarks subscriptions
+    input_depth: 1000
+    # softcore: when an input topic's stamps jump back (a bag looping): true resets the filter (accelerator Reset, maps cleared, initial pose) and carries on from the new stamps; false refuses those inputs
+    reset_on_time_jump: false
+    # softcore: a stamp going back by more than this on one input topic is a clock jump (see reset_on_time_jump); a smaller step back is always refused as out of order [s]
+    time_jump_threshold_s: 1.0
+    # softcore: a landmarks cloud with more points (width · height) is refused
+    max_points_per_frame: 10000
+    # softcore: a landmarks cloud with a point farther than this from the sensor (hypot(x, y, z)) is refused [m]
+    max_point_range: 10000.0
+    # softcore: an odom message with |twist.linear.x| above this is refused [m/s]
+    max_speed: 100.0
+    # softcore: an odom message with |twist.angular.z| above this is refused [rad/s]
+    max_yaw_rate: 100.0
+    # softcore: chi-square confidence of the association gate (2 dof)
     gate_confidence: 0.99
+    # softcore: an unassociated detection starts a landmark only beyond this larger chi-square threshold (> gate_confidence)
     new_landmark_confidence: 0.9999
-    known_gate_confidence: 0.999  # innovation gate for known ids (0: off)
-    tentative_mode: softcore      # softcore | provisional
-    ambiguity_margin: 0.0         # nearest neighbour: required lead over rivals in d^2
+    # softcore: chi-square confidence (2 dof) of an innovation gate for known-id detections (those outside are not used, counted in total_known_gated); 0: use every one
+    known_gate_confidence: 0.999
+    # softcore: linearise updates at the predicted pose and the landmarks' first estimates, and F at the last predicted pose (FEJ-EKF); false: the textbook EKF
+    first_estimate_jacobians: false
+    # softcore: epoch prediction: the odometry between two frames is composed in the soft-core and sent as one prediction with the next frame, or after this much time without a frame; slam/pose still follows every odometry message (0: one prediction per odometry message) [s]
+    max_predict_period: 0.1
+    # softcore: first-estimate Jacobians re-linearise a landmark (and F after an update) whose estimate moved farther than this (a loop closure is not motion) [m]
+    fej_max_shift: 5.0
+    # softcore: where tentative landmarks live: 'softcore' (held in the soft-core until confirmed) or 'provisional' (augmented at once, deleted unless confirmed)
+    tentative_mode: softcore
+    # softcore: nearest neighbour refuses a pair unless it beats every rival in its gate by this much in d² (0: plain nearest neighbour)
+    ambiguity_margin: 0.0
+    # softcore: sightings a new unknown-id landmark needs before it enters the map (1: at once)
     tentative_hits: 2
+    # softcore: frames within which those sightings must fall (>= tentative_hits)
     tentative_window: 5
+    # softcore: delete a landmark after this many frames predicted in view but not seen (0: never)
     delete_misses: 10
+    # softcore: the deletion policy also applies to known ids
     delete_known: false
-    max_range: 0.0            # 0: unbounded
+    # softcore: the sensor's range (0: unbounded) [m]
+    max_range: 0.0
+    # softcore: the sensor's field of view, centred on its x axis [rad]
     fov: 6.283185307179586
+    # softcore: margin of the candidate and in-view regions [m]
     view_margin: 0.5
+    # softcore: associate by joint compatibility branch and bound (else nearest neighbour)
     use_jcbb: false
+    # softcore: JCBB search budget per frame
     jcbb_max_nodes: 10000
+    # softcore: cell of the landmark spatial index (0: max_range / 2) [m]
     grid_cell: 0.0
-    start: reset              # reset | resume
-    # accelerator_node
+    # softcore: 'reset': restart the accelerator's map from the initial pose; 'resume': carry on with the map it holds
+    start: reset
+    # softcore, accelerator: period of the health status on /diagnostics (one DiagnosticArray per node; the per-iteration timing is on accelerator/timing) [s]
+    diagnostics_period_s: 1.0
+    # softcore, accelerator: the health level reflects the events of this recent window: OK again once it holds none [s]
+    diagnostics_window_s: 10.0
+    # accelerator: least time between slam/landmarks messages; the final map is always published when idle [s]
     map_period_s: 0.5
+    # accelerator: least time between slam/landmark_markers messages [s]
     markers_period_s: 1.0
+    # accelerator: at most this many landmarks drawn (nearest the robot)
     markers_max: 200
-    # both
-    diagnostics_period_s: 1.0     # one DiagnosticArray per node per period
-    diagnostics_window_s: 10.0    # levels from this recent window: OK once it is clean
+    # accelerator: where the save_map service writes the map
+    map_file: map.yaml
+    # accelerator: checkpoint the accelerator's state (a killed accelerator restarts from the newest valid one); false: never
+    checkpoints: true
+    # accelerator: directory of the accelerator's checkpoints ('' = $ROS_HOME/ekf_fpga_slam/checkpoints/<node name>, ROS_HOME defaulting to ~/.ros; replay passes OUT/checkpoints); the newest valid one is restored at start
+    checkpoint_dir: ''
+    # accelerator: checkpoint after this many requests (0: only by time and at shutdown)
+    checkpoint_every_ops: 200
+    # accelerator: checkpoint at least this often while requests arrive (0: never by time) [s]
+    checkpoint_period_s: 5.0
+    # accelerator: checkpoint files retained (the newest)
+    checkpoint_keep: 3
+    # accelerator: check the covariance diagonal blocks every this many requests (0: never)
+    health_every_ops: 50
+    # accelerator: sweep the whole covariance for symmetry every this many checks (0: never)
+    health_sweep_every: 20
+    # accelerator: smallest variance / block eigenvalue kept by the health repair [m², rad²]
+    health_variance_floor: 1.0e-12
+    # extractor: smallest pole or trunk diameter kept [m]
+    min_diameter: 0.05
+    # extractor: largest pole or trunk diameter kept (> min_diameter) [m]
+    max_diameter: 0.6
+    # extractor: a range step larger than this between neighbouring beams splits segments [m]
+    jump_distance: 0.3
+    # extractor: missing returns (or holes) bridged inside a segment
+    max_missing_beams: 1
+    # extractor: a segment needs at least this many usable beams
+    min_beams: 2
+    # extractor: keep only segments with a beam of at least this intensity (0: intensities not used)
+    reflector_intensity: 0.0

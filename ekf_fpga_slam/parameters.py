@@ -638,8 +638,45 @@ def rewrite_docs(text: str) -> str:
     return ''.join(lines[:at + 1]) + markdown_table() + ''.join(lines[end:])
 
 
+def _yaml_value(p: Param[bool] | Param[int] | Param[float] | Param[str]) -> str:
+    d = p.default
+    if isinstance(d, bool):
+        return 'true' if d else 'false'
+    if isinstance(d, str):
+        return d if d else "''"
+    if isinstance(d, float):
+        text = repr(d)
+        if 'e' in text and '.' not in text.split('e')[0]:   # YAML reads 1e-12 as a string
+            mant, exp = text.split('e')
+            text = f'{mant}.0e{exp}'
+        return text
+    return str(d)
+
+
+def default_yaml() -> str:
+    """Return config/default.yaml: every parameter of the three nodes at its default.
+
+    :return: the params file (``/**:`` → ``ros__parameters:``), one commented line per row
+    """
+    lines = ['# ekf_fpga_slam parameters at their defaults, one file for softcore_node,',
+             '# accelerator_node and landmark_extractor_node (each declares its own rows and',
+             '# ignores the others).',
+             '# Generated from ekf_fpga_slam/parameters.py by `make docs`: edit the table, not',
+             '# this file. Units SI, angles in radians, REP-103 axes.',
+             '/**:', '  ros__parameters:']
+    for p in SPECS:
+        unit = f' [{p.unit}]' if p.unit else ''
+        nodes = ', '.join(n for n in NODES if n in p.nodes)
+        lines.append(f'    # {nodes}: {p.description}{unit}'.replace('\n', ' '))
+        lines.append(f'    {p.name}: {_yaml_value(p)}')
+    return '\n'.join(lines) + '\n'
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Rewrite the parameters table of a Markdown file (``--check``: only compare).
+    """Rewrite a generated file (``--check``: only compare).
+
+    A ``.md`` file gets its parameters table rewritten (:func:`rewrite_docs`); a ``.yaml``
+    file becomes :func:`default_yaml`.
 
     :param argv: ``[--check] FILE``
     :return: 0, or 1 when ``--check`` finds the file out of date
@@ -651,12 +688,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         print('usage: python -m ekf_fpga_slam.parameters [--check] FILE', file=sys.stderr)
         return 2
     path = Path(files[0])
-    text = path.read_text(encoding='utf-8')
-    new = rewrite_docs(text)
+    text = path.read_text(encoding='utf-8') if path.is_file() else ''
+    new = default_yaml() if path.suffix == '.yaml' else rewrite_docs(text)
     if check:
         if new != text:
-            print(f'{path}: the parameters table differs from ekf_fpga_slam/parameters.py; '
-                  f'run make docs', file=sys.stderr)
+            print(f'{path}: differs from ekf_fpga_slam/parameters.py; run make docs',
+                  file=sys.stderr)
             return 1
         return 0
     if new != text:

@@ -20,16 +20,11 @@ def _file_values(name: str) -> dict[str, object]:
     return dict(data['/**']['ros__parameters'])
 
 
-def test_default_yaml_holds_every_parameter_at_its_default() -> None:
+def test_default_yaml_is_generated_and_holds_every_parameter_at_its_default() -> None:
+    """config/default.yaml is the table's (make docs writes it): no second declaration."""
+    assert (CONFIG / 'default.yaml').read_text() == pt.default_yaml(), 'run make docs'
     values = _file_values('default.yaml')
-    assert set(values) <= set(pt.SPEC_BY_NAME)
-    # every parameter of the two SLAM nodes except the accelerator's reliability settings
-    # (docs/reliability.md), which the file leaves at their defaults
-    reliability = {'map_file', 'checkpoints', 'checkpoint_dir', 'checkpoint_every_ops',
-                   'checkpoint_period_s', 'checkpoint_keep', 'health_every_ops',
-                   'health_sweep_every', 'health_variance_floor'}
-    assert set(values) == (pt.names_for(pt.SOFTCORE) | pt.names_for(pt.ACCELERATOR)) \
-        - reliability
+    assert set(values) == set(pt.SPEC_BY_NAME)
     for name, value in values.items():
         assert pt.SPEC_BY_NAME[name].check(value) == pt.SPEC_BY_NAME[name].default, name
 
