@@ -375,3 +375,26 @@ def test_accelerator_with_host_backend_answers_like_the_others(other: str) -> No
     assert rep_h.cycles == rep_o.cycles and rep_h.flops == rep_o.flops
     if other == 'emulate':                            # same precision: same bytes per bank
         assert rep_h.bank_bytes == rep_o.bank_bytes
+
+
+def test_host_backend_allocates_no_dense_store() -> None:
+    """The host accelerator's banked store holds the robot block only (the dense one would
+    be (2c + 3)² words), a dense view of it is refused instead of silently returning the
+    robot block, and a capacity beyond the machine is a clear error."""
+    from ekf_fpga_slam.accelerator.machine import Accelerator
+    from ekf_fpga_slam.errors import CapacityError, StateError
+    from ekf_fpga_slam.protocol import Augment
+
+    acc = Accelerator(AcceleratorConfig(capacity=20_000, backend='host'), np.zeros(3),
+                      np.eye(3) * 1e-4)
+    assert acc.store.Sigma.shape == (3, 3) and not acc.store.dense
+    acc.apply(Augment(7, np.array([1.0, 2.0]), np.c_[np.eye(2), np.zeros(2)], np.eye(2),
+                      np.eye(2) * 0.01))
+    assert acc.n_features == 1 and acc.covariance().shape == (5, 5)
+    with pytest.raises(StateError, match='this store holds only the robot block of Σ'):
+        acc.store.sigma_view()
+    emu = Accelerator(AcceleratorConfig(capacity=10), np.zeros(3), np.eye(3) * 1e-4)
+    assert emu.store.dense and emu.store.Sigma.shape == (23, 23)
+    with pytest.raises(CapacityError, match=r'capacity 100000000 needs a .* GiB covariance '
+                                            r'triangle \(float32\)'):
+        HostStore(100_000_000)

@@ -114,6 +114,8 @@ class Backend(ABC):
     """
 
     name: ClassVar[str] = ''
+    #: whether the BankedStore holds Σ for this backend (False: the backend keeps it)
+    dense_store: ClassVar[bool] = True
 
     def __init__(self, config: AcceleratorConfig) -> None:
         """Keep the configuration."""

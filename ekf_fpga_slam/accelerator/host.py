@@ -94,7 +94,13 @@ class HostStore:
         self.layout = PanelLayout(self.d_cap, panel_rows)
         self.kernel = Downdater(self.layout, self.dtype, kernel, threads)
         self._finalizer = weakref.finalize(self, self.kernel.close)
-        self.ff: AnyArray = np.zeros(self.layout.size, dtype=self.dtype)
+        try:
+            self.ff: AnyArray = np.zeros(self.layout.size, dtype=self.dtype)
+        except MemoryError:
+            gib = self.layout.size * self.dtype.itemsize / 2**30
+            raise CapacityError(f'capacity {capacity} needs a {gib:.1f} GiB covariance '
+                                f'triangle ({dtype}), more than this machine can allocate: '
+                                f'lower capacity') from None
         self.Svf: AnyArray = np.zeros((R_DIM, self.d_cap), dtype=self.dtype)
         self.mu: Array = np.zeros(R_DIM + self.d_cap, dtype=np.float64)
         self.ids: IntArray = np.full(capacity, -1, dtype=np.int64)
@@ -779,7 +785,8 @@ class HostBackend(Backend):
     The BankedStore still receives every traffic count (``charge``), the schedule still
     gives the timing, and ``store.mu`` / ``store.dim`` / ``store.Sigma[:3, :3]`` are kept
     current; the covariance itself lives in the HostStore (one valid triangle, packed), so
-    ``store.Sigma`` beyond the robot block is NOT maintained: read Σ through
+    ``store.Sigma`` is only the robot block (``dense_store`` False: no cap_dim² words are
+    allocated, and ``store.sigma_view()`` is refused once landmarks exist): read Σ through
     :meth:`read` (the shared read schedule), :meth:`gather`, :meth:`marginals`,
     :meth:`cross` or :meth:`to_dense`.
 
@@ -792,6 +799,7 @@ class HostBackend(Backend):
     """
 
     name = 'host'
+    dense_store = False   # Σ lives in the HostStore's packed triangle
 
     def __init__(self, config: AcceleratorConfig, kernel: str = 'auto',
                  threads: int | None = None, fuse: int = FRAME_FUSE) -> None:

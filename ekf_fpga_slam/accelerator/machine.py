@@ -186,8 +186,8 @@ class Accelerator:
             CheckpointDir(checkpoints.directory / 'global', checkpoints.keep)
         frame = dataclasses.replace(config, capacity=config.local_capacity) if self.local \
             else config
-        self.store = BankedStore(frame)
         self.backend = make_backend(frame)
+        self.store = BankedStore(frame, dense=self.backend.dense_store)
         self.ids: npt.NDArray[np.int64] = np.full(frame.capacity, -1, dtype=np.int64)
         #: the global map (``mapping: local``; None otherwise): its store holds
         #: ``capacity`` landmarks and, while joining, the local map below them
@@ -197,8 +197,8 @@ class Accelerator:
         if self.local:
             joined = dataclasses.replace(
                 config, capacity=config.capacity + config.local_capacity + 2)
-            self.global_store = BankedStore(joined)
             self.global_backend = make_backend(joined)
+            self.global_store = BankedStore(joined, dense=self.global_backend.dense_store)
             self.global_ids = np.full(joined.capacity, -1, dtype=np.int64)
         #: joins applied, landmarks fused by them, fusions skipped (S not positive definite)
         self.joins = 0
@@ -481,7 +481,7 @@ class Accelerator:
 
         :return: the landmark variance bound after the op (None: unchanged)
         """
-        Svv = np.asarray(self.store.sigma_view()[:R_DIM, :R_DIM], dtype=np.float64)
+        Svv = np.asarray(self.store.robot_block(), dtype=np.float64)
         vf = self._landmark_variance_bound()
         v = max(float(np.abs(np.diagonal(Svv)).max()), vf)
         if isinstance(op, Predict):
@@ -570,7 +570,7 @@ class Accelerator:
                 raise
             bound = self._guard(op, Sinv)
             prior = (store.mu[:R_DIM, 0].astype(np.float64),
-                     store.sigma_view()[:R_DIM, :R_DIM].astype(np.float64))
+                     store.robot_block().astype(np.float64))
             be.correct(store, sched, H, Sinv, nu)
             self._check_correction(op, Sinv, nu, *prior)
         elif isinstance(op, Augment):

@@ -320,16 +320,31 @@ class BankedStore:
     :raises CapacityError: if ``config.bank_words`` cannot hold an empty map
     """
 
-    def __init__(self, config: AcceleratorConfig) -> None:
-        """Allocate the store (untouched pages cost no RSS)."""
+    def __init__(self, config: AcceleratorConfig, dense: bool = True) -> None:
+        """Allocate the store (untouched pages cost no RSS).
+
+        :param config: the configuration
+        :param dense: hold Σ (cap_dim², the emulate and reference backends); False for a
+            backend that keeps Σ itself (host): only the robot block is allocated, so a
+            capacity of 100,000 landmarks does not ask for 149 GiB of address space
+        """
         self.config = config
+        self.dense = dense
         self.map = bank_map(int(config.banks), int(config.buffer))
         self._checked: weakref.WeakSet[object] = weakref.WeakSet()
         self.cap_dim = config.cap_dim
         self.dtype = config.dtype
         need = self.map.required(self.cap_dim)
         self.bank_words = int(config.bank_words) if config.bank_words else int(need.max())
-        self.Sigma: FloatArray = np.zeros((self.cap_dim, self.cap_dim), dtype=self.dtype)
+        side = self.cap_dim if dense else R_DIM
+        try:
+            self.Sigma: FloatArray = np.zeros((side, side), dtype=self.dtype)
+        except MemoryError:
+            gib = side * side * np.dtype(self.dtype).itemsize / 2**30
+            raise CapacityError(f'capacity {config.capacity} needs a {gib:.1f} GiB dense '
+                                f'covariance store ({config.precision}), more than this '
+                                f'machine can allocate: lower capacity, or use the host '
+                                f'backend (half of it, packed)') from None
         self.mu: FloatArray = np.zeros((self.cap_dim, 1), dtype=self.dtype)
         self.W: FloatArray = np.zeros((self.cap_dim, S_DIM), dtype=self.dtype)
         self.dim = R_DIM
@@ -371,9 +386,10 @@ class BankedStore:
     def _check(self, ref: Ref) -> None:
         if ref in self._checked:             # frozen and already inside this store
             return
-        arr = self._array(ref.space)
-        for name, ix, lim in (('row', ref.rows, arr.shape[0]), ('column', ref.cols,
-                                                                  arr.shape[1])):
+        # Σ's addresses are the full store's even when only its robot block is allocated
+        shape = (self.cap_dim, self.cap_dim) if ref.space == 'sigma' \
+            else self._array(ref.space).shape
+        for name, ix, lim in (('row', ref.rows, shape[0]), ('column', ref.cols, shape[1])):
             if ix.size and (int(ix.max()) >= lim or int(ix.min()) < 0):
                 raise CapacityError(f'{ref.space} {name} addresses must be in [0, {lim}), '
                                     f'not {int(ix.min())}..{int(ix.max())}')
@@ -493,9 +509,22 @@ class BankedStore:
         return self.reads.copy(), self.writes.copy()
 
     # -- uncounted views for the functional kernels (they count with count()) ---------------
+    def robot_block(self) -> FloatArray:
+        """Return Σ_vv as a view (no counting), kept by every backend.
+
+        :return: Σ[:3, :3]
+        """
+        return self.Sigma[:R_DIM, :R_DIM]
+
     def sigma_view(self) -> FloatArray:
         """Return the active block of Σ as a view (no counting: the caller counts).
 
         :return: Σ[:m, :m]
+        :raises StateError: if the store holds only the robot block (``dense`` False) and
+            landmarks are mapped
         """
+        if not self.dense and self.dim > R_DIM:
+            raise StateError(f'this store holds only the robot block of Σ (its backend keeps '
+                             f'Σ): a view of {self.dim} × {self.dim} must be read from the '
+                             f'backend')
         return self.Sigma[:self.dim, :self.dim]
