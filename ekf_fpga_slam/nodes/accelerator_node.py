@@ -228,13 +228,13 @@ class AcceleratorNode(ManagedNode):
         self._sub = self.subscribe(Float64MultiArray, 'accelerator/request',
                                    self._on_request, OFFLOAD_QOS)
         self._timers = [
-            self.create_timer(_IDLE_S, self._on_idle_timer),
+            self.steady_timer(_IDLE_S, self._on_idle_timer),
             self.create_timer(self.config[P.diagnostics_period_s], self._publish_health),
         ]
         period = self.config[P.checkpoint_period_s]
         if self.server is not None and self.server.accelerator.checkpoints:
             # also collects a finished background write while no request comes in
-            self._timers.append(self.create_timer(min(period, 1.0) if period > 0 else 1.0,
+            self._timers.append(self.steady_timer(min(period, 1.0) if period > 0 else 1.0,
                                                   self._on_checkpoint_timer))
         self._services = [
             self.create_service(Trigger, '~/save_map', self._srv_save_map),

@@ -7,6 +7,7 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 import rclpy
+from rclpy.clock import Clock, ClockType
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
@@ -46,6 +47,19 @@ class ManagedNode(LifecycleNode):
         self.get_logger().warn(
             f'a {other} on {topic!r} has QoS incompatible with this {side} ({policy}): no '
             f'messages flow between them (logged once per topic and policy)')
+
+    def steady_timer(self, period_s: float, callback: Callable[[], None]) -> Any:
+        """Create a timer on the steady clock, for housekeeping measured in wall time.
+
+        The node clock follows /clock under ``use_sim_time``; a player stops /clock at the
+        end of its bag, so a housekeeping timer on it (releasing held inputs, resends, the
+        idle flush) would stop exactly when the last inputs need it.
+
+        :param period_s: period [s]
+        :param callback: called every period
+        :return: the timer
+        """
+        return self.create_timer(period_s, callback, clock=Clock(clock_type=ClockType.STEADY_TIME))
 
     def subscribe(self, msg_type: Any, topic: str, callback: Callable[[Any], None],
                   qos: QoSProfile) -> Any:

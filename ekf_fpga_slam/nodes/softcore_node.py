@@ -229,7 +229,7 @@ class SoftcoreNode(ManagedNode):
                            OFFLOAD_QOS),
         ]
         self._timers = [
-            self.create_timer(_TICK_S, self._on_tick),
+            self.steady_timer(_TICK_S, self._on_tick),
             self.create_timer(cfg[P.diagnostics_period_s], self._publish_health),
         ]
         if self._tf is not None and cfg[P.transform_publish_period] > 0:
