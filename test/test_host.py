@@ -398,3 +398,24 @@ def test_host_backend_allocates_no_dense_store() -> None:
     with pytest.raises(CapacityError, match=r'capacity 100000000 needs a .* GiB covariance '
                                             r'triangle \(float32\)'):
         HostStore(100_000_000)
+
+
+def test_a_refused_update_leaves_the_deferred_prediction_unstored() -> None:
+    """An update whose S is not positive definite changes nothing, bit for bit, even with a
+    composed prediction pending (it used to be stored, rounded to float32, by innovation()).
+    Found by test_fuzz_offload's random requests."""
+    from ekf_fpga_slam.errors import NumericalError
+
+    hs = HostStore(4, 'float32', mu_v=np.zeros(3), Sigma_vv=np.eye(3) * 1e-2)
+    for k in range(2):
+        hs.augment(np.array([1.0 + k, 2.0]), np.array([[1.0, 0.0, -2.0], [0.0, 1.0, 1.0 + k]]),
+                   np.eye(2), np.eye(2) * 0.01, 10 + k)
+    F = np.array([[1.0, 0.0, -0.3], [0.0, 1.0, 0.7], [0.0, 0.0, 1.0]])
+    hs.predict(np.array([0.1, 0.2, 0.05]), F, np.eye(3) * 1e-3)
+    before = (hs.Svf.tobytes(), hs.ff.tobytes(), hs.mu.tobytes(), hs.Svv.tobytes())
+    Hv, Hf = -np.c_[np.eye(2), np.zeros(2)], np.eye(2)
+    with pytest.raises(NumericalError, match='S must be positive definite'):
+        hs.update(1, np.array([0.1, 0.0]), Hv, Hf, -np.eye(2))
+    assert (hs.Svf.tobytes(), hs.ff.tobytes(), hs.mu.tobytes(), hs.Svv.tobytes()) == before
+    hs.update(1, np.array([0.1, 0.0]), Hv, Hf, np.eye(2) * 0.01)   # and a good one goes on
+    assert hs.Svf.tobytes() != before[0]

@@ -109,7 +109,7 @@ class HostStore:
         self._Lv: Array = np.zeros((MAX_RANK, R_DIM))
         self._rank = 0
         self._F: Array | None = None
-        self._pending: tuple[int, int, Array, Array, Array] | None = None
+        self._pending: tuple[int, int, Array, Array, Array, Array | None] | None = None
         self._inflight: Callable[[], None] | None = None
         self.n_features = 0
         #: O(m²) passes over the triangle so far
@@ -559,8 +559,9 @@ class HostStore:
         Hf = np.asarray(Hf, dtype=np.float64)
         d = S_DIM * self.n_features
         a = S_DIM * i
-        self._apply_F()                                              # same Σ, stored differently
         vf = self.Svf[:, :d].astype(np.float64)                      # Σ_vf (3, d)
+        if self._F is not None:   # the composed predictions, applied here, stored by correct():
+            vf = self._F @ vf     # a refused update leaves the state as it was, bit for bit
         r = self._rank
         if r:
             vf -= self._Lv[:r].T @ self._Lf[:r, :d]
@@ -568,7 +569,7 @@ class HostStore:
         Pv = self.Svv @ Hv.T + vf[:, a:a + S_DIM] @ Hf.T             # Σ̄Hᵀ, robot rows
         Pf = vf.T @ Hv.T + cf @ Hf.T                                 # Σ̄Hᵀ, feature rows
         S = _sym(Hv @ Pv + Hf @ Pf[a:a + S_DIM] + np.asarray(R, dtype=np.float64))
-        self._pending = (i, d, Pv, Pf, S)
+        self._pending = (i, d, Pv, Pf, S, self._F)
         return S
 
     def correct(self, nu: AnyArray) -> None:
@@ -580,9 +581,9 @@ class HostStore:
         """
         if self._pending is None:
             raise StateError('correct() must follow innovation(), not come on its own')
-        i, d, Pv, Pf, S = self._pending
+        i, d, Pv, Pf, S, F_at = self._pending
         self._pending = None
-        if d != S_DIM * self.n_features or self._F is not None:
+        if d != S_DIM * self.n_features or self._F is not F_at:
             raise StateError(f'the state must not change between innovation() and correct() '
                              f'(feature {i})')
         try:
@@ -592,6 +593,7 @@ class HostStore:
         if not np.all(np.isfinite(C)):
             raise NumericalError(f'S must be finite, not {S.tolist()!r}')
         Ci = np.linalg.inv(C)
+        self._apply_F()                         # the update goes ahead: store the predictions
         lv = Pv @ Ci.T                                               # ℓ = Σ̄Hᵀ C⁻ᵀ
         lf = Pf @ Ci.T
         g = Ci @ np.asarray(nu, dtype=np.float64)                     # Wν = ℓ C⁻¹ν
@@ -729,7 +731,7 @@ class HostStore:
         Pv = vf[:, a:a + S_DIM] - vf[:, c:c + S_DIM]                 # Σ̄Hᵀ, robot rows
         Pf = self._ff_cols(a, S_DIM) - self._ff_cols(c, S_DIM)        # Σ̄Hᵀ, feature rows
         S = _sym(Pf[a:a + S_DIM] - Pf[c:c + S_DIM])
-        self._pending = (g, d, Pv, Pf, S)
+        self._pending = (g, d, Pv, Pf, S, self._F)   # (_F is None: applied above)
         return self.mu[R_DIM + c:R_DIM + c + S_DIM] - self.mu[R_DIM + a:R_DIM + a + S_DIM]
 
     def add_to_variances(self, robot: AnyArray, landmarks: AnyArray) -> None:
