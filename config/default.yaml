@@ -141,8 +141,12 @@
     jcbb_max_nodes: 10000
     # softcore: cell of the landmark spatial index (0: max_range / 2) [m]
     grid_cell: 0.0
-    # softcore: 'reset': restart the accelerator's map from the initial pose; 'resume': carry on with the map it holds
-    start: reset
+    # softcore: 'auto': resume the session of a soft-core that died (its snapshot left in session_dir) where it stopped, else as reset; 'reset': restart the accelerator's map from the initial pose; 'resume': carry on with the map it holds (read back)
+    start: auto
+    # softcore: directory of the soft-core's session snapshot ('' = $ROS_HOME/ekf_fpga_slam/sessions/<node name>; replay passes OUT/session): written while active, removed at a clean shutdown
+    session_dir: ''
+    # softcore: least time between two snapshots of the soft-core's state, taken between inputs (a crashed soft-core resumes from the last); 0: after every input [s]
+    session_snapshot_period_s: 0.5
     # softcore, accelerator: period of the health status on /diagnostics (one DiagnosticArray per node; the per-iteration timing is on accelerator/timing) [s]
     diagnostics_period_s: 1.0
     # softcore, accelerator: the health level reflects the events of this recent window: OK again once it holds none [s]

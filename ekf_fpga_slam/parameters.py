@@ -301,9 +301,19 @@ class P:
     jcbb_max_nodes = Param(10000, 'JCBB search budget per frame', _S, '', 1, 1_000_000_000)
     grid_cell = Param(0.0, 'cell of the landmark spatial index (0: max_range / 2)', _S, 'm',
                       0.0, 1e6)
-    start = Param('reset', "'reset': restart the accelerator's map from the initial pose; "
-                  "'resume': carry on with the map it holds", _S, choices=('reset', 'resume'),
-                  read_only=True)
+    start = Param('auto', "'auto': resume the session of a soft-core that died (its "
+                  'snapshot left in session_dir) where it stopped, else as reset; '
+                  "'reset': restart the accelerator's map from the initial pose; "
+                  "'resume': carry on with the map it holds (read back)", _S,
+                  choices=('auto', 'reset', 'resume'), read_only=True)
+    session_dir = Param('', "directory of the soft-core's session snapshot ('' = "
+                        '$ROS_HOME/ekf_fpga_slam/sessions/<node name>; replay passes '
+                        'OUT/session): written while active, removed at a clean shutdown',
+                        _S, read_only=True)
+    session_snapshot_period_s = Param(0.5, "least time between two snapshots of the "
+                                      "soft-core's state, taken between inputs (a crashed "
+                                      'soft-core resumes from the last); 0: after every '
+                                      'input', _S, 's', 0.0, 3600.0)
     # -- both nodes: health on /diagnostics
     diagnostics_period_s = Param(1.0, 'period of the health status on /diagnostics (one '
                                  'DiagnosticArray per node; the per-iteration timing is on '

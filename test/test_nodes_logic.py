@@ -33,13 +33,15 @@ def test_merge_waits_for_the_other_stream() -> None:
     assert m.released_by_timeout == 1
 
 
-def test_merge_ties_keep_arrival_order_and_flush() -> None:
+def test_merge_ties_go_in_stream_order_then_arrival_order_and_flush() -> None:
+    # whichever topic DDS delivers first, equal stamps merge the same way (streams' order)
     m: StampMerger[int] = StampMerger(('a', 'b'), timeout_s=1.0)
     m.push('b', 5, 1, 0.0)
     m.push('a', 5, 2, 0.0)
-    m.push('a', 9, 3, 0.0)
-    assert m.pop_ready(0.0) == [('b', 5, 1), ('a', 5, 2)]
-    assert m.flush() == [('a', 9, 3)] and len(m) == 0
+    m.push('a', 5, 3, 0.0)
+    m.push('a', 9, 4, 0.0)
+    assert m.pop_ready(0.0) == [('a', 5, 2), ('a', 5, 3), ('b', 5, 1)]
+    assert m.flush() == [('a', 9, 4)] and len(m) == 0
 
 
 @settings(max_examples=60, deadline=None)

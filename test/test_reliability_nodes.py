@@ -14,6 +14,7 @@ import yaml
 from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry
 from node_inputs import PARAMS, make_inputs, run_pure
+from process_kill import newest_applied, node_pid
 from rclpy.node import Node
 from sensor_msgs.msg import PointCloud2
 from std_srvs.srv import Trigger
@@ -148,25 +149,8 @@ def test_capacity_warning_on_diagnostics(ros_domain: int) -> None:
         assert sc.core is not None and sc.core.totals.capacity_refused > 0
 
 
-def _children(pid: int) -> list[int]:
-    out: list[int] = []
-    for task in Path(f'/proc/{pid}/task').iterdir():
-        try:
-            out += [int(x) for x in (task / 'children').read_text().split()]
-        except OSError:
-            pass
-    return out
-
-
 def _accelerator_pid(replay_pid: int) -> int | None:
-    for child in _children(replay_pid):
-        try:
-            cmd = Path(f'/proc/{child}/cmdline').read_bytes()
-        except OSError:
-            continue
-        if b'ekf_fpga_slam.nodes.accelerator_node' in cmd:
-            return child
-    return None
+    return node_pid(replay_pid, 'accelerator_node')
 
 
 def test_sigkill_of_the_accelerator_mid_replay_loses_nothing(ros_domain: int,
@@ -224,16 +208,6 @@ def test_sigkill_of_the_accelerator_mid_replay_loses_nothing(ros_domain: int,
                                rtol=1e-5, atol=1e-5)
 
 
-def _newest_applied(ck: Path) -> int:
-    from ekf_fpga_slam.accelerator.checkpoint import read_header
-    for p in list_checkpoints(ck) if ck.is_dir() else []:
-        try:
-            return read_header(p)[0].last_applied
-        except Exception:  # being replaced or deleted under us: look again
-            continue
-    return 0
-
-
 def _replay_with_defaults_and_a_kill(bag: Path, out: Path, kill_after_ops: int,
                                      timeout_s: float) -> tuple[str, int]:
     """Replay ``bag`` with only its own params; SIGKILL the accelerator once it has
@@ -247,7 +221,7 @@ def _replay_with_defaults_and_a_kill(bag: Path, out: Path, kill_after_ops: int,
     try:
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline and proc.poll() is None and not kills:
-            if _newest_applied(ck) >= kill_after_ops:
+            if newest_applied(ck) >= kill_after_ops:
                 pid = _accelerator_pid(proc.pid)
                 if pid is not None:
                     os.kill(pid, signal.SIGKILL)

@@ -64,7 +64,7 @@ def xyz_of(z):
     ('view_margin', math.inf, 'view_margin must be finite'),
     ('use_jcbb', 1, 'use_jcbb must be a bool'),
     ('jcbb_max_nodes', 0, 'jcbb_max_nodes must be >= 1'),
-    ('start', 'warm', "start must be 'reset' or 'resume'"),
+    ('start', 'warm', "start must be 'auto', 'reset' or 'resume'"),
     ('sensor', (0, 0, 0), 'sensor must be a SensorPose'),
 ])
 def test_config_rejects_each_bad_field(field, value, match):

@@ -21,6 +21,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -120,6 +121,12 @@ def _check_psd(name: str, M: Array) -> None:
         raise NumericalError(f'{name} must be positive semi-definite, not {M.tolist()!r}')
 
 
+
+#: requests (with their replies) an accelerator remembers for a resumed soft-core: its
+#: session snapshot is at most this many operations old (softcore_node snapshots well
+#: within it), so the operations it sends again were all answered and are answered again
+REPLY_CACHE = 2048
+
 def _row_norm(M: npt.ArrayLike) -> float:
     """Return the ∞-norm (largest absolute row sum) of a small matrix, in float64."""
     return float(np.abs(np.asarray(M, dtype=np.float64)).sum(axis=1).max())
@@ -210,6 +217,8 @@ class Accelerator:
         self._last = 0
         self._last_reply: Reply | None = None
         self._last_request: Request | None = None
+        #: the last REPLY_CACHE requests of the current epoch with their replies (seq order)
+        self._recent: deque[tuple[Request, Reply]] = deque(maxlen=REPLY_CACHE)
         self._generation = 0
         self._reset_notice = False
         self._init = (np.array(mu_v, dtype=np.float64), np.array(Sigma_vv, dtype=np.float64))
@@ -755,8 +764,10 @@ class Accelerator:
 
         Within one soft-core epoch only seq == last_applied + 1 is applied; a request of a
         new epoch with seq 1 restarts the count. A resend of seq == last_applied is answered
-        with the reply it got (read blocks included), without applying anything; older
-        resends → DUPLICATE (no read blocks: the soft-core has consumed their replies); a
+        with the reply it got (read blocks included), without applying anything, and so is
+        a resend of one of the last :data:`REPLY_CACHE` (a resumed soft-core's, see
+        :meth:`_cached_reply`); older resends, or ones that differ → DUPLICATE (no read
+        blocks); a
         gap → OUT_OF_ORDER with ``last_applied`` (0 for an epoch not followed) so the
         soft-core re-sends what is missing. An invalid operation → REJECTED (CAPACITY when
         the store is full) with the error text and the state untouched. A rejected request
@@ -773,6 +784,10 @@ class Accelerator:
                 and same_request(request, self._last_request):
             self.answered_resend = True
             return self._last_reply
+        cached = self._cached_reply(request)
+        if cached is not None:
+            self.answered_resend = True
+            return cached
         self.answered_resend = False
         if request.epoch != self._epoch:
             if request.seq != 1:
@@ -781,6 +796,7 @@ class Accelerator:
                                    f'not {request.seq}')
             self._epoch, self._last = request.epoch, 0
             self._checkpoint_seq = 0
+            self._recent.clear()
         if request.seq <= self._last:
             return self._reply(request, Status.DUPLICATE,
                                f'seq must be > {self._last}, not {request.seq} (duplicate)')
@@ -812,6 +828,7 @@ class Accelerator:
         reply = self._reply(request, status, error, result)
         self._last_reply = reply
         self._last_request = request
+        self._recent.append((request, reply))
         self._since_checkpoint += 1
         if self.checkpoints is not None and self.checkpoint_every_ops \
                 and not self.checkpoint_in_background \
@@ -819,6 +836,22 @@ class Accelerator:
             self.checkpoint()
             reply = self._last_reply
         return reply
+
+    def _cached_reply(self, request: Request) -> Reply | None:
+        """Return the reply an earlier request of this epoch got, if ``request`` repeats it.
+
+        A soft-core resumed from its snapshot after a crash sends again, with the same seqs,
+        the requests of the input it was in: those the accelerator applied before the crash
+        are answered from here, as they were the first time, and applied once.
+        """
+        recent = self._recent
+        if request.epoch != self._epoch or not recent or request.seq >= self._last:
+            return None
+        k = request.seq - recent[0][0].seq
+        if not 0 <= k < len(recent):
+            return None
+        old, reply = recent[k]
+        return reply if same_request(request, old) else None
 
     # -- reliability ------------------------------------------------------------------------
     def check_health(self, *, sweep: bool | None = None) -> HealthReport:

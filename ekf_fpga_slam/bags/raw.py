@@ -10,6 +10,7 @@ from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
+from typing import Literal
 
 from rosbags.interfaces import Connection
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
@@ -46,6 +47,20 @@ def _open_reader(path: Path) -> Reader:
     except Exception as exc:  # rosbags raises several unrelated types for a bad bag
         raise BagError(f'cannot read bag {str(path)!r}: {exc}') from exc
     return reader
+
+
+def header_stamp_ns(data: bytes) -> int | None:
+    """Return the header stamp of a CDR message whose first field is a std_msgs/Header.
+
+    :param data: serialized CDR bytes (4-byte encapsulation, then ``stamp.sec`` int32 and
+        ``stamp.nanosec`` uint32)
+    :return: sec * 10⁹ + nanosec [ns], or None when ``data`` is too short
+    """
+    if len(data) < 12:
+        return None
+    order: Literal['little', 'big'] = 'little' if data[1] & 1 else 'big'
+    sec = int.from_bytes(data[4:8], order, signed=True)
+    return sec * 1_000_000_000 + int.from_bytes(data[8:12], order)
 
 
 def read_raw(path: Path, topics: Iterable[str]) -> Iterator[RawMessage]:

@@ -46,7 +46,7 @@ from ekf_fpga_slam.accelerator.power import energy
 from ekf_fpga_slam.accelerator.server import Iteration, OffloadServer
 from ekf_fpga_slam.errors import EkfSlamError
 from ekf_fpga_slam.nodes import params
-from ekf_fpga_slam.nodes.common import ManagedNode, autostart, run_node
+from ekf_fpga_slam.nodes.common import ManagedNode, autostart, default_state_dir, run_node
 from ekf_fpga_slam.nodes.health_window import RecentCounts
 from ekf_fpga_slam.parameters import (
     ACCELERATOR,
@@ -84,12 +84,9 @@ def default_checkpoint_dir(node_name: str) -> Path:
     """Return where a node keeps its checkpoints when ``checkpoint_dir`` is ''.
 
     :param node_name: the node's fully qualified name (e.g. ``/accelerator_node``)
-    :return: ``$ROS_HOME/ekf_fpga_slam/checkpoints/<name>`` (ROS_HOME: ``~/.ros`` when unset;
-        a namespaced name's ``/`` become ``.``)
+    :return: ``$ROS_HOME/ekf_fpga_slam/checkpoints/<name>`` (:func:`default_state_dir`)
     """
-    home = os.environ.get('ROS_HOME') or os.path.join(os.path.expanduser('~'), '.ros')
-    return Path(home) / 'ekf_fpga_slam' / 'checkpoints' / \
-        (node_name.strip('/').replace('/', '.') or NAME)
+    return default_state_dir('checkpoints', node_name)
 
 
 def map_document(ids: Any, xy: Any, cov: Any, mu_v: Any, Sigma_vv: Any, stamp_ns: int,

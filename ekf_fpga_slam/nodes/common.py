@@ -1,9 +1,11 @@
 """Helpers shared by the two lifecycle nodes: the lifecycle teardown, autostart, ``main``."""
 from __future__ import annotations
 
+import os
 import signal
 import sys
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
 
 import rclpy
@@ -16,6 +18,20 @@ from rclpy.qos import QoSProfile, qos_policy_name_from_kind
 
 from ekf_fpga_slam.errors import ConfigError
 from ekf_fpga_slam.parameters import P
+
+
+def default_state_dir(kind: str, node_name: str) -> Path:
+    """Return where a node keeps the state it restarts from when its directory is ''.
+
+    :param kind: what it keeps ('checkpoints' for the accelerator, 'sessions' for the
+        soft-core)
+    :param node_name: the node's fully qualified name (e.g. ``/accelerator_node``)
+    :return: ``$ROS_HOME/ekf_fpga_slam/<kind>/<name>`` (ROS_HOME: ``~/.ros`` when unset;
+        a namespaced name's ``/`` become ``.``)
+    """
+    home = os.environ.get('ROS_HOME') or os.path.join(os.path.expanduser('~'), '.ros')
+    return Path(home) / 'ekf_fpga_slam' / kind / (node_name.strip('/').replace('/', '.')
+                                                  or 'node')
 
 
 class ManagedNode(LifecycleNode):

@@ -7,7 +7,9 @@ it is known to be the earliest: a queued message is released when every other st
 either has a message queued (necessarily not earlier) or has already delivered one with a
 stamp at or after it (its watermark). A stream that stays silent would hold the others
 forever, so a message that has waited ``timeout_s`` (wall clock) is released anyway. Equal
-stamps keep their arrival order.
+stamps go in the order of the streams given (``odom`` before ``landmarks``, as the in-process
+driver feeds them), then in arrival order: the merged order does not depend on which topic
+DDS delivered first, so inputs delivered again (a resumed soft-core) are merged as before.
 
 Time jumps: every message carries a ``timeline`` (0 unless given), the number of times its
 stream's clock has jumped back. Messages are ordered by (timeline, stamp), so after a bag
@@ -31,6 +33,7 @@ T = TypeVar('T')
 class _Entry(Generic[T]):
     timeline: int
     stamp_ns: int
+    rank: int
     order: int
     stream: str = field(compare=False)
     arrived_s: float = field(compare=False)
@@ -54,6 +57,7 @@ class StampMerger(Generic[T]):
         self.timeout_s = float(timeout_s)
         self._heap: list[_Entry[T]] = []
         self._queued = dict.fromkeys(streams, 0)
+        self._rank = {name: k for k, name in enumerate(streams)}
         self._watermark: dict[str, tuple[int, int] | None] = dict.fromkeys(streams, None)
         self._order = itertools.count()
         self.released_by_timeout = 0
@@ -76,8 +80,8 @@ class StampMerger(Generic[T]):
         if stream not in self._queued:
             raise ConfigError(f'stream must be one of {list(self._queued)}, not {stream!r}')
         key = (int(timeline), int(stamp_ns))
-        heapq.heappush(self._heap, _Entry(key[0], key[1], next(self._order), stream, now_s,
-                                          item))
+        heapq.heappush(self._heap, _Entry(key[0], key[1], self._rank[stream],
+                                          next(self._order), stream, now_s, item))
         self._queued[stream] += 1
         mark = self._watermark[stream]
         if mark is None or key > mark:

@@ -9,7 +9,12 @@ directory with MCAP storage. The default is lossless (paced by the soft-core's
 ``/clock`` published and ``use_sim_time`` set on the nodes. The accelerator checkpoints into
 ``OUT/checkpoints`` (unless the params file names a ``checkpoint_dir`` or turns
 ``checkpoints`` off), so a killed accelerator is respawned and restored without losing an
-input.
+input. The soft-core keeps its session snapshot in ``OUT/session`` (unless the params file
+names a ``session_dir``); a killed soft-core is respawned, resumes from it and announces
+where on ``softcore/session``, and the lossless player publishes again every input from that
+stamp on (the soft-core skips those it already holds), so each input is processed once. In
+real time (``--rate``) nothing is published again: the inputs of the downtime are lost, as a
+live robot's would be, and counted in ``lost``.
 
 A bag with ``scan`` (``sensor_msgs/LaserScan``) and no ``landmarks`` is played through the
 scan front-end in this process: each scan goes through the same conversion
@@ -34,10 +39,10 @@ import rclpy
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
-from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from ekf_fpga_slam.bags.playback import LosslessGate, RealTimeClock
-from ekf_fpga_slam.bags.raw import RawMessage, RawRecorder, read_raw
+from ekf_fpga_slam.bags.raw import RawMessage, RawRecorder, header_stamp_ns, read_raw
 from ekf_fpga_slam.bags.storage import bag_topics, params_path, read_params
 from ekf_fpga_slam.errors import BagError, ConfigError
 from ekf_fpga_slam.nodes.supervisor import ProcessSupervisor
@@ -47,7 +52,11 @@ INPUT_TOPICS = ('odom', 'landmarks')
 SCAN_TOPIC = 'scan'
 #: where replay's accelerator checkpoints, under the output directory
 CHECKPOINTS = 'checkpoints'
+#: where replay's soft-core keeps its session snapshot, under the output directory
+SESSION = 'session'
 PROCESSED_TOPIC = 'softcore/processed'
+#: the soft-core's session announcement (softcore_node.SESSION_TOPIC)
+SESSION_TOPIC = 'softcore/session'
 #: topic → message type of what replay records
 RECORDED: dict[str, str] = {
     'slam/pose': 'geometry_msgs/msg/PoseWithCovarianceStamped',
@@ -99,6 +108,8 @@ class ReplayResult:
     :ivar wall_s: wall time of the playback
     :ivar restarts: node restarts, by node
     :ivar bag_duration_s: stamp span of the played inputs
+    :ivar rewinds: times the player went back to a restarted soft-core's resume point
+    :ivar lost: real time: inputs published while a restarted soft-core was down
     """
 
     played: dict[str, int] = field(default_factory=dict)
@@ -107,6 +118,8 @@ class ReplayResult:
     wall_s: float = 0.0
     restarts: dict[str, int] = field(default_factory=dict)
     bag_duration_s: float = 0.0
+    rewinds: int = 0
+    lost: int = 0
 
     @property
     def real_time_factor(self) -> float:
@@ -126,12 +139,14 @@ def _node_argv(module: str, cfg: ReplayConfig, params: Path | None, name: str) -
     if params is not None:
         argv += ['--params-file', str(params)]
     argv += ['-p', f'use_sim_time:={"true" if cfg.rate is not None else "false"}']
+    given = read_params(params) if params is not None else {}
     if name == 'softcore_node':   # the lossless path: every message delivered
         argv += ['-p', 'input_reliability:=reliable']
+        if 'session_dir' not in given:
+            argv += ['-p', f'session_dir:={(cfg.out / SESSION).resolve()}']
     if cfg.backend is not None and name == 'accelerator_node':
         argv += ['-p', f'backend:={cfg.backend}']
-    if name == 'accelerator_node' and (
-            params is None or 'checkpoint_dir' not in read_params(params)):
+    if name == 'accelerator_node' and 'checkpoint_dir' not in given:
         argv += ['-p', f'checkpoint_dir:={(cfg.out / CHECKPOINTS).resolve()}']
     argv += list(cfg.extra_args)
     return argv
@@ -165,6 +180,9 @@ class _ReplayNode:
         self.recorder = recorder
         self.scan_front_end = scan_front_end
         self.processed = 0
+        self.session: int | None = None
+        #: the resume point of a restarted soft-core not yet acted on: (stamp, processed)
+        self.rewind: tuple[int, int] | None = None
         qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
                          history=HistoryPolicy.KEEP_LAST)
         self.pubs = {t: self.node.create_publisher(
@@ -175,6 +193,12 @@ class _ReplayNode:
         self.clock_pub = self.node.create_publisher(Clock, '/clock', 10)
         self._clock_cls = Clock
         self.node.create_subscription(UInt64, PROCESSED_TOPIC, self._on_processed, qos)
+        from std_msgs.msg import Int64MultiArray
+        latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                             history=HistoryPolicy.KEEP_LAST,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        self.node.create_subscription(Int64MultiArray, SESSION_TOPIC, self._on_session,
+                                      latched)
         for topic, msgtype in RECORDED.items():
             recorder.add_topic(topic, msgtype)
             self.node.create_subscription(_msg_class(msgtype), topic, self._recorder(topic),
@@ -182,6 +206,24 @@ class _ReplayNode:
 
     def _on_processed(self, msg: object) -> None:
         self.processed = max(self.processed, int(msg.data))  # type: ignore[attr-defined]
+
+    def _on_session(self, msg: object) -> None:
+        """Take a session announcement: a new session after the first is a restart."""
+        sid, resumed, stamp, _, _, processed = (int(x) for x in msg.data)  # type: ignore
+        if sid == self.session:
+            return
+        first, self.session = self.session is None, sid
+        if resumed:
+            self.rewind = (stamp, processed)
+        elif not first:
+            self.rewind = (-1, 0)    # a fresh session (no snapshot): everything again
+
+    def take_rewind(self) -> tuple[int, int] | None:
+        """Return the pending resume point (and forget it), or None."""
+        out, self.rewind = self.rewind, None
+        if out is not None:
+            self.processed = out[1]
+        return out
 
     def _recorder(self, topic: str) -> Callable[[bytes], None]:
         def write(data: bytes) -> None:
@@ -201,6 +243,7 @@ class _ReplayNode:
 
     def connected(self) -> bool:
         return (all(p.get_subscription_count() > 0 for p in self.pubs.values())
+                and self.session is not None
                 and self.node.count_publishers(PROCESSED_TOPIC) > 0
                 and self.node.count_publishers('slam/landmarks') > 0)
 
@@ -245,8 +288,6 @@ def run_replay(cfg: ReplayConfig) -> ReplayResult:
         sup.start()
         _wait(executor, player.connected, cfg.timeout_s, sup, 'the nodes to come up')
         result = _play(cfg, executor, player, sup, total, played)
-        _wait(executor, lambda: player.processed >= total, cfg.timeout_s, sup,
-              f'the soft-core to process all {total} inputs')
         # the nodes publish the final map and path on their timers: record for a short while
         end = time.monotonic() + 1.5
         while time.monotonic() < end:
@@ -299,21 +340,71 @@ def _scan_front_end(params: Path | None) -> Callable[[bytes], Any]:
 def _play(cfg: ReplayConfig, executor: SingleThreadedExecutor, player: _ReplayNode,
           sup: ProcessSupervisor, total: int,
           topics: tuple[str, ...] = INPUT_TOPICS) -> ReplayResult:
+    """Publish the inputs and wait until the soft-core has processed them all.
+
+    A restarted soft-core's resume point (:meth:`_ReplayNode.take_rewind`) sends the
+    lossless player back to its stamp; in real time the inputs it missed are counted lost.
+    """
     result = ReplayResult(played={t: 0 for t in topics})
     progress = _Progress(total, not cfg.quiet)
     gate = LosslessGate(cfg.window)
     clock: RealTimeClock | None = None
     first_ns = last_ns = 0
     t0 = time.monotonic()
-    progress_at = t0
     seen = 0
-    for msg in read_raw(cfg.bag, topics):
+    target = total
+    messages = read_raw(cfg.bag, topics)
+    pending: RawMessage | None = None
+    ended = False
+    before, progress_at = player.processed, t0
+
+    def rewind() -> None:
+        nonlocal messages, pending, target, ended
+        point = player.take_rewind()
+        if point is None:
+            return
+        stamp, processed = point
+        result.rewinds += 1
+        if clock is not None:      # a live robot's inputs of the downtime are lost
+            result.lost = max(gate.sent - processed, result.lost)
+            target = total - result.lost
+            return
+        gate.sent = processed
+        messages = (m for m in read_raw(cfg.bag, topics)
+                    if (h := header_stamp_ns(m.data)) is not None and h >= stamp)
+        pending, ended = None, False
+
+    def spin() -> None:
+        nonlocal before, progress_at
+        executor.spin_once(timeout_sec=0.01)
+        sup.poll()
+        if player.processed != before:
+            before, progress_at = player.processed, time.monotonic()
+        elif time.monotonic() - progress_at > cfg.timeout_s:
+            raise RuntimeError(f'no progress for {cfg.timeout_s:.0f} s: the soft-core '
+                               f'acknowledged {player.processed} of {gate.sent} inputs '
+                               f'({target} to process)')
+
+    while True:
+        if player.rewind is not None:
+            rewind()
+        if ended:
+            if player.processed >= target:
+                break
+            spin()
+            continue
+        msg = pending if pending is not None else next(messages, None)
+        pending = None
+        if msg is None:
+            ended = True
+            progress.show(total, force=True)
+            result.wall_s = time.monotonic() - t0
+            result.bag_duration_s = (last_ns - first_ns) * 1e-9
+            continue
         if seen == 0:
             first_ns = msg.log_time_ns
             if cfg.rate is not None:
                 clock = RealTimeClock(cfg.rate, msg.log_time_ns, time.monotonic())
-        seen += 1
-        last_ns = msg.log_time_ns
         if clock is not None:
             due = clock.due_s(msg.log_time_ns)
             while time.monotonic() < due:
@@ -321,23 +412,19 @@ def _play(cfg: ReplayConfig, executor: SingleThreadedExecutor, player: _ReplayNo
                 sup.poll()
             player.publish_clock(msg.log_time_ns)
         else:
-            before = player.processed
-            while not gate.may_send(msg.topic, player.processed):
-                executor.spin_once(timeout_sec=0.01)
-                sup.poll()
-                if player.processed != before:
-                    before, progress_at = player.processed, time.monotonic()
-                elif time.monotonic() - progress_at > cfg.timeout_s:
-                    raise RuntimeError(f'no progress for {cfg.timeout_s:.0f} s: the soft-core '
-                                       f'acknowledged {player.processed} of {gate.sent} inputs')
-            gate.mark_sent(msg.topic)
+            while not gate.may_send(msg.topic, player.processed) and player.rewind is None:
+                spin()
+            if player.rewind is not None:
+                pending = msg
+                continue
+        seen += 1
+        last_ns = max(last_ns, msg.log_time_ns)
+        gate.mark_sent(msg.topic)
         player.publish(msg)
         result.played[msg.topic] += 1
         executor.spin_once(timeout_sec=0)
         progress.show(player.processed if clock is None else seen)
-    progress.show(total, force=True)
     result.wall_s = time.monotonic() - t0
-    result.bag_duration_s = (last_ns - first_ns) * 1e-9
     return result
 
 
@@ -366,5 +453,7 @@ def cli_replay(args: argparse.Namespace) -> int:
     recorded = ', '.join(f'{k} {v}' for k, v in res.recorded.items())
     print(f'played {played}; processed {res.processed}; recorded {recorded}; '
           f'{res.wall_s:.1f} s wall, real-time factor {res.real_time_factor:.1f}'
-          + (f'; restarts {res.restarts}' if any(res.restarts.values()) else ''))
+          + (f'; restarts {res.restarts}' if any(res.restarts.values()) else '')
+          + (f'; rewinds {res.rewinds}' if res.rewinds else '')
+          + (f'; lost {res.lost}' if res.lost else ''))
     return 0

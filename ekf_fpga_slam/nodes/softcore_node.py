@@ -27,6 +27,7 @@ import time
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import asdict
+from pathlib import Path as FsPath
 from typing import Any, NamedTuple
 
 from diagnostic_msgs.msg import DiagnosticArray
@@ -35,13 +36,14 @@ from nav_msgs.msg import Odometry, Path
 from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import PointCloud2
-from std_msgs.msg import Float64MultiArray, UInt64
+from std_msgs.msg import Float64MultiArray, Int64MultiArray, UInt64
 
-from ekf_fpga_slam.errors import DesyncError, EkfSlamError, StampOrderError
+from ekf_fpga_slam.accelerator.machine import REPLY_CACHE
+from ekf_fpga_slam.errors import DesyncError, EkfSlamError, StampOrderError, StateError
 from ekf_fpga_slam.models import Array
 from ekf_fpga_slam.nodes import params
 from ekf_fpga_slam.nodes.accelerator_node import DIAG_QOS, OFFLOAD_QOS
-from ekf_fpga_slam.nodes.common import ManagedNode, autostart, run_node
+from ekf_fpga_slam.nodes.common import ManagedNode, autostart, default_state_dir, run_node
 from ekf_fpga_slam.nodes.health_window import RecentCounts
 from ekf_fpga_slam.nodes.input_guard import (
     INPUT_REASONS,
@@ -54,6 +56,12 @@ from ekf_fpga_slam.parameters import SOFTCORE, P, Values, softcore_config
 from ekf_fpga_slam.protocol import Status
 from ekf_fpga_slam.softcore.core import SoftCore
 from ekf_fpga_slam.softcore.records import Estimate
+from ekf_fpga_slam.softcore.session import (
+    SESSION_FILE,
+    ResumePoint,
+    SessionTracker,
+    load_session,
+)
 from msg_adapters import diagnostics as diag
 from msg_adapters.clouds import Detections, detections_from_cloud
 from msg_adapters.errors import AdapterError
@@ -70,6 +78,10 @@ from msg_adapters.offload import msg_to_reply, request_to_msg
 from msg_adapters.stamps import ns_to_stamp, stamp_to_ns
 
 NAME = 'softcore_node'
+#: where a soft-core announces its session: [session id, resumed (0/1), the resume point's
+#: stamp (-1: from the start), inputs at that stamp processed (odom, landmarks), inputs
+#: accounted for]; a player delivers again every input stamped at or after the stamp
+SESSION_TOPIC = 'softcore/session'
 
 #: QoS of the progress counter: reliable, the latest value kept for late joiners.
 PROGRESS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
@@ -94,6 +106,14 @@ class OdomSample(NamedTuple):
     pose: Array | None
 #: re-synchronisations in a row (no input processed in between) before the node goes to ERROR
 MAX_RESYNCS = 3
+
+
+def _header_ns(msg: Any) -> int | None:
+    """Return a message's header stamp [ns], or None when it has none."""
+    try:
+        return int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
+    except (AttributeError, TypeError, ValueError):
+        return None
 
 
 def tf_broadcaster_class() -> Any:
@@ -121,6 +141,9 @@ class SoftcoreNode(ManagedNode):
         params.declare(self, SOFTCORE)
         self.config: Values | None = None
         self.core: SoftCore | None = None
+        self.session: SessionTracker | None = None
+        self.resumed_from: ResumePoint | None = None
+        self.session_id = time.time_ns()
         self._pubs: dict[str, Any] = {}
         self._subs: list[Any] = []
         self._timers: list[Any] = []
@@ -142,6 +165,9 @@ class SoftcoreNode(ManagedNode):
             ('odom', 'landmarks'), cfg[P.reset_on_time_jump] if self.config else False,
             round(cfg[P.time_jump_threshold_s] * 1e9) if self.config else 0)
         self._pending_rejects: deque[int] = deque()
+        self._seen_at_point = {'odom': 0, 'landmarks': 0}
+        self._awaiting_redelivery = False
+        self.resume_skipped = 0
         self._rejects_done = 0
         self._accepted = 0
         self.bad_replies = 0
@@ -180,12 +206,41 @@ class SoftcoreNode(ManagedNode):
         """
         try:
             cfg = params.read(self, SOFTCORE)
-            core = SoftCore(softcore_config(cfg))
+            config = softcore_config(cfg)
         except EkfSlamError as exc:
             self.get_logger().error(f'configuration refused: {exc}')
             return TransitionCallbackReturn.FAILURE
-        self.config, self.core = cfg, core
+        tracker = SessionTracker(
+            (FsPath(cfg[P.session_dir]).expanduser() if cfg[P.session_dir] else
+             default_state_dir('sessions', self.get_fully_qualified_name())) / SESSION_FILE,
+            cfg[P.session_snapshot_period_s], REPLY_CACHE // 4)
+        resumed = None
+        if cfg[P.start] == 'auto':
+            try:
+                resumed = load_session(tracker.path, config)
+            except StateError as exc:
+                self.get_logger().error(f'the session left in {tracker.path} cannot be '
+                                        f'resumed: {exc}; starting afresh (as start: reset)')
+        if resumed is None:
+            tracker.remove()
+        core = resumed[0] if resumed is not None else SoftCore(config)
+        self.config, self.core, self.session = cfg, core, tracker
         self._reset_counters()
+        self.resumed_from = None
+        self.session_id = time.time_ns()
+        if resumed is not None:
+            point = resumed[1]
+            tracker.resumed(core, point)
+            self.resumed_from = point
+            self._awaiting_redelivery = True
+            self._rejects_done = point.processed - core.processed
+            self._accepted = core.processed
+            self.get_logger().warn(
+                f'the last soft-core did not shut down cleanly: resuming its session '
+                f'(epoch {core.epoch}, {core.totals.requests} requests, {point.processed} '
+                f'inputs up to stamp {point.stamp_ns} ns, {core.n_features} landmarks) from '
+                f'{tracker.path}; inputs up to that stamp are skipped, later ones processed')
+        core.on_input_done = self._on_input_done
         self._path.header.frame_id = cfg[P.map_frame]
         self._pubs = {
             'request': self.publisher(Float64MultiArray, 'accelerator/request',
@@ -198,6 +253,7 @@ class SoftcoreNode(ManagedNode):
             'map_to_odom': self.publisher(TransformStamped,
                                           'slam/map_to_odom', POSE_QOS),
             'diag': self.publisher(DiagnosticArray, '/diagnostics', DIAG_QOS),
+            'session': self.publisher(Int64MultiArray, SESSION_TOPIC, PROGRESS_QOS),
         }
         broadcaster = tf_broadcaster_class() if cfg[P.publish_tf] else None
         self._tf = broadcaster(self) if broadcaster is not None else None
@@ -237,11 +293,18 @@ class SoftcoreNode(ManagedNode):
                                                   self._republish_tf))
         super().on_activate(state)
         self.is_active = True
+        point = self.resumed_from or ResumePoint()
+        self._pubs['session'].publish(Int64MultiArray(data=[
+            self.session_id % 2 ** 63, int(self.resumed_from is not None), point.stamp_ns,
+            *point.at_stamp, point.processed]))
         self._publish_progress(force=True)
         self._pump()
         return TransitionCallbackReturn.SUCCESS
 
     def _release(self) -> None:
+        if self.session is not None:
+            self.session.remove()   # a clean end: the next soft-core starts afresh
+        self.session = None
         self.core = None
         self.config = None
         self._tf = None
@@ -254,9 +317,50 @@ class SoftcoreNode(ManagedNode):
             self.destroy_timer(t)
         self._timers = []
 
+    def destroy_node(self) -> None:
+        """Remove the session file (a clean shutdown), then destroy the node."""
+        if self.session is not None:
+            self.session.remove()
+        super().destroy_node()
+
+    def _on_input_done(self) -> None:
+        """Between two inputs: write the session snapshot when one is due."""
+        core, tracker = self.core, self.session
+        if core is None or tracker is None:
+            return
+        tracker.follow(core)
+        now = time.monotonic()
+        if tracker.due(core, now):
+            try:
+                tracker.write(core, now)
+            except OSError as exc:
+                self.last_error = f'session snapshot not written: {exc}'
+                self.get_logger().error(self.last_error, throttle_duration_sec=5.0)
+
     # -- inputs --------------------------------------------------------------------------
-    def _reject_input(self, what: str, exc: Exception) -> None:
+    def _covered(self, stream: str, stamp: Any) -> bool:
+        """Whether an input is one the resumed session already holds (skipped, not counted)."""
+        point = self.resumed_from
+        if point is None:
+            return False
+        # the player delivers the inputs again once it has seen the announcement: until
+        # then the composed odometry is held (a flush would send a Predict the dead
+        # soft-core did not send at this point)
+        self._awaiting_redelivery = False
+        self._last_input_at = time.monotonic()
+        ns = int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+        seen = self._seen_at_point[stream]
+        if ns == point.stamp_ns:
+            self._seen_at_point[stream] = seen + 1
+        if point.covers(stream, ns, seen):
+            self.resume_skipped += 1
+            return True
+        return False
+
+    def _reject_input(self, what: str, exc: Exception, stamp_ns: int | None) -> None:
         """Count and log a refused input; the soft-core's state is untouched."""
+        if self.session is not None:
+            self.session.rejected(stamp_ns)
         reason = input_reason(exc)
         self.rejected_inputs += 1
         self.rejected_by_reason.add(reason)
@@ -271,14 +375,14 @@ class SoftcoreNode(ManagedNode):
 
     def _on_odom(self, msg: Odometry) -> None:
         cfg = self.config
-        if self.core is None or cfg is None:
+        if self.core is None or cfg is None or self._covered('odom', msg.header.stamp):
             return
         try:
             stamp, v, w = odometry_input(msg, cfg[P.max_speed], cfg[P.max_yaw_rate])
             pose = odometry_pose(msg) if cfg[P.odom_source] == 'message' else None
             timeline, duplicate = self._stamp_order.admit('odom', stamp)
         except Exception as exc:  # typed (AdapterError, EkfSlamError) or, last resort, any
-            self._reject_input('odom', exc)
+            self._reject_input('odom', exc, _header_ns(msg))
             return
         self.duplicate_stamps += duplicate
         self._check_child_frame(msg.child_frame_id, cfg[P.base_frame])
@@ -288,14 +392,14 @@ class SoftcoreNode(ManagedNode):
 
     def _on_landmarks(self, msg: PointCloud2) -> None:
         cfg = self.config
-        if self.core is None or cfg is None:
+        if self.core is None or cfg is None or self._covered('landmarks', msg.header.stamp):
             return
         try:
             det = detections_from_cloud(msg, cfg[P.max_points_per_frame],
                                         cfg[P.max_point_range])
             timeline, duplicate = self._stamp_order.admit('landmarks', det.stamp_ns)
         except Exception as exc:  # typed (AdapterError, EkfSlamError) or, last resort, any
-            self._reject_input('landmarks', exc)
+            self._reject_input('landmarks', exc, _header_ns(msg))
             return
         self.duplicate_stamps += duplicate
         self._merger.push('landmarks', det.stamp_ns, (timeline, det), time.monotonic(), timeline)
@@ -367,7 +471,7 @@ class SoftcoreNode(ManagedNode):
             if timeline < self._timeline:
                 self._reject_input(stream, StampOrderError(
                     f'{stream} header.stamp {stamp} ns is from before the last clock jump '
-                    f'(timeline {timeline} < {self._timeline})'))
+                    f'(timeline {timeline} < {self._timeline})'), stamp)
                 continue
             if timeline > self._timeline:
                 self._start_timeline(stream, stamp, timeline)
@@ -377,8 +481,10 @@ class SoftcoreNode(ManagedNode):
                 else:
                     core.on_odom(stamp, item.v, item.omega)
             except Exception as exc:  # typed (EkfSlamError) or, last resort, any
-                self._reject_input(stream, exc)
+                self._reject_input(stream, exc, stamp)
                 continue
+            if self.session is not None:
+                self.session.fed(stream, stamp)
             self._accepted += 1
             self._last_input_at = time.monotonic()
             if not isinstance(item, Detections):
@@ -526,8 +632,8 @@ class SoftcoreNode(ManagedNode):
                 self._sent_at = time.monotonic()
         else:
             self._feed()
-            if core.idle and core.motion_pending and time.monotonic() - self._last_input_at \
-                    > core.config.max_predict_period:
+            if core.idle and core.motion_pending and not self._awaiting_redelivery \
+                    and time.monotonic() - self._last_input_at > core.config.max_predict_period:
                 core.flush()  # the inputs paused: let the accelerator catch up
                 self._pump()
             if core.idle and not len(self._merger) \
@@ -646,6 +752,8 @@ class SoftcoreNode(ManagedNode):
             'protocol_errors': self.protocol_errors, 'n_features': core.n_features,
             'poses_published': self.poses_published, 'tf': self._tf is not None,
             'incompatible_qos': self.incompatible_qos,
+            'session_snapshots': self.session.written if self.session is not None else 0,
+            'resumed': self.resumed_from is not None, 'resume_skipped': self.resume_skipped,
         }
         values.update({f'total_{k}': v for k, v in asdict(core.totals).items()})
         if core.last_stats is not None:

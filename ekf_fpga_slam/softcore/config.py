@@ -93,7 +93,9 @@ class SoftCoreConfig:
     :ivar jcbb_max_nodes: JCBB search budget per frame, ≥ 1
     :ivar grid_cell: cell of the spatial index [m], ≥ 0; 0 picks max_range / 2 (10 m if unbounded)
     :ivar start: 'reset' (the first request resets the accelerator to the initial pose) or
-        'resume' (read the accelerator's state and carry on with its map)
+        'resume' (read the accelerator's state and carry on with its map); 'auto' is
+        'reset' here (softcore_node resumes a crashed session from its snapshot instead of
+        building a new core)
     :ivar max_predict_period: epoch prediction: the odometry samples between two frames are
         composed in the soft-core (μ_v, Σ_vv propagated locally, F = F_k⋯F_1,
         Q = Σ_i F_k⋯F_{i+1} Q_i (F_k⋯F_{i+1})ᵀ) and sent as one Predict with the next frame,
@@ -174,12 +176,12 @@ class SoftCoreConfig:
                     raise ConfigError(f"tentative_mode must be 'softcore' or 'provisional', "
                                       f'not {v!r}')
             elif f.name == 'start':
-                if v not in ('reset', 'resume'):
-                    raise ConfigError(f"start must be 'reset' or 'resume', not {v!r}")
+                if v not in ('auto', 'reset', 'resume'):
+                    raise ConfigError(f"start must be 'auto', 'reset' or 'resume', not {v!r}")
             elif f.name == 'local_maps':
                 if v is not None and not isinstance(v, LocalMapper):
                     raise ConfigError(f'local_maps must be a LocalMapper or None, not {v!r}')
-                if v is not None and self.start != 'reset':
+                if v is not None and self.start == 'resume':
                     raise ConfigError(f"start must be 'reset' with local maps (the global "
                                       f"map is not read back on resume), not {self.start!r}")
             elif isinstance(v, bool) or not isinstance(v, int | float):

@@ -28,6 +28,7 @@ is :mod:`ekf_fpga_slam.softcore.config`, what the soft-core reports
 from __future__ import annotations
 
 import math
+import pickle
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, replace
@@ -137,13 +138,13 @@ class SoftCore:
         self._queue: deque[_Odom | Frame | _Restart | _Flush] = deque()
         self._markers_queued = 0
         self.restarts = 0
-        self._task: Task | None = (self._reset_task() if config.start == 'reset'
-                                   else self._resume_task())
+        self._task: Task | None = (self._resume_task() if config.start == 'resume'
+                                   else self._reset_task())
         self._task_counts = False
         self._outstanding: Request | None = None   # the task's request, not yet answered
         self.last_reply_kind = ''
         self._primed = False
-        self._synced = config.start == 'reset'
+        self._synced = config.start != 'resume'
         self._fresh: dict[int, Array] = {}
         self.last_stats: FrameStats | None = None
         self.last_pairs: tuple[AssociationPair, ...] = ()
@@ -152,6 +153,9 @@ class SoftCore:
         #: the global map's record with local maps (``config.local_maps``), else None
         self.local = None if config.local_maps is None else \
             LocalMapState(config.local_maps, config.mu_v0, config.Sigma_vv0)
+        #: called each time an input is fully processed, between two inputs (when
+        #: :meth:`snapshot` may be taken); None: nothing is called
+        self.on_input_done: Callable[[], None] | None = None
 
     # -- inputs ---------------------------------------------------------------------------
     def _check_stamp(self, stamp_ns: object) -> int:
@@ -466,16 +470,73 @@ class SoftCore:
                     self._primed = True
                     req = next(self._task)
             except StopIteration:
-                if self._task_counts:
-                    self.processed += 1
                 self._task = None
                 reply = None
+                if self._task_counts:
+                    self.processed += 1
+                    if self.on_input_done is not None:
+                        self.on_input_done()
                 continue
             except BaseException:
                 self._task = None
                 raise
             self._outstanding = req
             return
+
+    # -- crash recovery -------------------------------------------------------------------
+    @property
+    def between_inputs(self) -> bool:
+        """Whether no input is in progress and nothing is in flight (:meth:`snapshot` may run)."""
+        return (self._task is None and self._outstanding is None and self._channel.idle
+                and not self._channel.desync)
+
+    def snapshot(self) -> bytes:
+        """Return the soft-core's whole state between two inputs, for :meth:`from_snapshot`.
+
+        Everything the next input's processing depends on is in it: the pose, the landmark
+        table, the tentative set, the held twist and the composed prediction, the offload
+        session (epoch, seq, the log of operations a checkpoint does not cover yet) and the
+        counters. The queued inputs are not: they follow the snapshot. Restored, the core
+        sends the same requests, with the same seqs, for the same inputs (so an accelerator
+        that already applied some of them answers them from its reply cache).
+
+        :return: the serialised state (pickle: a private file format of this version)
+        :raises StateError: if an input is in progress or a request in flight
+        """
+        if not self.between_inputs:
+            raise StateError('snapshot must be taken between inputs, not with an input in '
+                             'progress or a request in flight')
+        kept = (self._queue, self._markers_queued, self._last_input, self._estimates,
+                self.on_input_done)
+        self._queue, self._markers_queued, self._last_input = deque(), 0, None
+        self._estimates, self.on_input_done = deque(), None
+        try:
+            return pickle.dumps(self, protocol=pickle.HIGHEST_PROTOCOL)
+        finally:
+            (self._queue, self._markers_queued, self._last_input, self._estimates,
+             self.on_input_done) = kept
+
+    @staticmethod
+    def from_snapshot(data: bytes, config: SoftCoreConfig) -> SoftCore:
+        """Rebuild a soft-core from :meth:`snapshot` (a crashed session, resumed).
+
+        :param data: the snapshot
+        :param config: the configuration it must have been taken with
+        :return: the soft-core, between inputs, nothing queued
+        :raises StateError: if ``data`` is not a snapshot or was taken with another
+            configuration
+        """
+        try:
+            core = pickle.loads(data)
+        except Exception as exc:  # any unpickling failure: a torn or foreign file
+            raise StateError(f'snapshot must be a soft-core snapshot, not unreadable '
+                             f'({type(exc).__name__}: {exc})') from exc
+        if not isinstance(core, SoftCore):
+            raise StateError(f'snapshot must hold a SoftCore, not {type(core).__name__}')
+        if pickle.dumps(core.config) != pickle.dumps(config):
+            raise StateError('snapshot must be taken with the same configuration, not '
+                             'another one (a parameter changed)')
+        return core
 
     # -- accessors ------------------------------------------------------------------------
     @property

@@ -1,0 +1,241 @@
+"""A killed soft-core resumes its session: in process (snapshots, reply cache) and SIGKILLed."""
+from __future__ import annotations
+
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from process_kill import newest_applied, node_pid
+
+from ekf_fpga_slam.accelerator.machine import Accelerator
+from ekf_fpga_slam.bags.raw import header_stamp_ns, read_raw
+from ekf_fpga_slam.bags.storage import bag_topics
+from ekf_fpga_slam.bags.streams import read_estimate_bag
+from ekf_fpga_slam.cli import main as cli
+from ekf_fpga_slam.errors import StateError
+from ekf_fpga_slam.evaluation.pipeline import (
+    initial_pose,
+    input_events,
+    load_inputs,
+    published_map,
+    run_pipeline,
+)
+from ekf_fpga_slam.parameters import Values, accelerator_config, softcore_config
+from ekf_fpga_slam.protocol import Predict, Read, Request, Status
+from ekf_fpga_slam.softcore.core import SoftCore
+from ekf_fpga_slam.softcore.session import ResumePoint, SessionTracker, load_session
+
+
+@pytest.fixture(scope='module')
+def world(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    bag = tmp_path_factory.mktemp('restart') / 'world'
+    assert cli(['sim', '--out', str(bag), '--landmarks', '20', '--duration', '40', '--seed',
+                '11', '--rate-hz', '5', '--odom-hz', '20']) == 0
+    return bag
+
+
+# -- in process -----------------------------------------------------------------------------
+@pytest.mark.parametrize('seed', [1, 2, 3])
+def test_a_core_resumed_from_its_snapshot_mid_input_runs_as_if_undisturbed(
+        world: Path, seed: int) -> None:
+    # Kill the core in the middle of inputs (requests applied, replies lost with it), resume
+    # from its last snapshot and feed the inputs after it again: bit-identical to no kill.
+    rng = random.Random(seed)
+    data, given = load_inputs(world, None)
+    cfg = Values(given)
+    clean = run_pipeline(world)
+    events = input_events(data)
+    acc = Accelerator(accelerator_config(cfg), *initial_pose(cfg))
+    snap: list[tuple[bytes, int]] = []
+
+    def watch(core: SoftCore) -> SoftCore:
+        def take() -> None:
+            if rng.random() < 0.3:
+                snap[:] = [(core.snapshot(), core.processed)]
+        core.on_input_done = take
+        return core
+
+    core = watch(SoftCore(softcore_config(cfg)))
+    i = kills = cached = 0
+    while i < len(events):
+        stamp, kind, k = events[i]
+        i += 1
+        if kind == 0:
+            core.on_odom(stamp, float(data.odom.v[k]), float(data.odom.omega[k]))
+        else:
+            f = data.frames[k]
+            core.on_frame(stamp, np.column_stack([f.xy, np.zeros(len(f.xy))]), f.ids)
+        while (req := core.next_request()) is not None:
+            core.on_reply(acc.handle(req))
+            cached += acc.answered_resend
+            if snap and rng.random() < 0.01:
+                kills += 1
+                core = watch(SoftCore.from_snapshot(snap[0][0], softcore_config(cfg)))
+                i = snap[0][1]
+                break
+    core.flush()
+    while (req := core.next_request()) is not None:
+        core.on_reply(acc.handle(req))
+    assert kills >= 3 and cached > 0
+    assert core.processed == len(events) and core.totals.resyncs == 0
+    ids, xy, _ = published_map(acc)
+    fm = clean.estimates.final_map
+    np.testing.assert_array_equal(ids, fm.ids)
+    np.testing.assert_array_equal(xy, fm.xy)
+    np.testing.assert_array_equal(core.mu_v, clean.estimates.poses.poses[-1])
+
+
+def test_a_snapshot_is_refused_with_an_input_in_progress(world: Path) -> None:
+    _, given = load_inputs(world, None)
+    core = SoftCore(softcore_config(Values(given)))
+    assert not core.between_inputs            # the reset is in flight
+    with pytest.raises(StateError, match='snapshot must be taken between inputs'):
+        core.snapshot()
+
+
+def test_a_session_file_that_is_torn_or_of_another_configuration_is_refused(
+        world: Path, tmp_path: Path) -> None:
+    _, given = load_inputs(world, None)
+    cfg = softcore_config(Values(given))
+    acc = Accelerator(accelerator_config(Values(given)), *initial_pose(Values(given)))
+    core = SoftCore(cfg)
+    core.run_with(acc.handle)
+    tracker = SessionTracker(tmp_path / 'session.pkl', 0.0, 100)
+    assert load_session(tracker.path, cfg) is None         # none: a clean start
+    point = tracker.write(core, 0.0)
+    resumed = load_session(tracker.path, cfg)
+    assert resumed is not None and resumed[1] == point and resumed[0].epoch == core.epoch
+    other = softcore_config(Values({**given, 'range_std': 0.2}))
+    with pytest.raises(StateError, match='same configuration'):
+        load_session(tracker.path, other)
+    tracker.path.write_bytes(tracker.path.read_bytes()[:40])
+    with pytest.raises(StateError, match='must be a soft-core session, not unreadable'):
+        load_session(tracker.path, cfg)
+    tracker.remove()
+    assert not tracker.path.exists()
+
+
+def test_the_resume_point_accounts_for_inputs_at_its_stamp_and_refused_ones(
+        tmp_path: Path, world: Path) -> None:
+    _, given = load_inputs(world, None)
+    core = SoftCore(softcore_config(Values(given)))
+    acc = Accelerator(accelerator_config(Values(given)), *initial_pose(Values(given)))
+    tracker = SessionTracker(tmp_path / 's.pkl', 0.0, 100)
+    core.on_odom(10, 0.1, 0.0)
+    tracker.fed('odom', 10)
+    tracker.rejected(5)        # refused, stamped before: accounted for
+    tracker.rejected(20)       # refused, stamped after: delivered again, refused again
+    tracker.rejected(None)     # no stamp: accounted for
+    core.on_frame(20, np.zeros((0, 3)))
+    tracker.fed('landmarks', 20)
+    core.on_odom(20, 0.1, 0.0)
+    tracker.fed('odom', 20)
+    core.run_with(acc.handle)
+    point = tracker.write(core, 0.0)
+    assert point == ResumePoint(20, (1, 1), 3 + 2)
+    assert point.covers('odom', 19, 0) and point.covers('odom', 20, 0)
+    assert not point.covers('odom', 20, 1) and not point.covers('landmarks', 21, 0)
+
+
+def test_the_accelerator_answers_a_resumed_cores_requests_from_its_reply_cache() -> None:
+    from ekf_fpga_slam.accelerator.config import AcceleratorConfig
+    acc = Accelerator(AcceleratorConfig(capacity=8), np.zeros(3), np.eye(3) * 1e-3)
+    F, Q = np.eye(3), np.eye(3) * 1e-4
+    reqs = [Request(s, 7, Predict(np.array([0.1 * s, 0.0, 0.0]), F, Q), (), False, s)
+            for s in range(1, 6)]
+    replies = [acc.handle(r) for r in reqs]
+    again = acc.handle(reqs[1])                         # seq 2 < last_applied 5
+    assert acc.answered_resend and again is replies[1] and acc.last_applied == 5
+    other = Request(2, 7, Read(), (), False, 2)         # seq 2, but another request
+    assert acc.handle(other).status == Status.DUPLICATE and not acc.answered_resend
+
+
+def test_a_cdr_header_stamp_is_read_from_the_raw_bytes(world: Path) -> None:
+    from nav_msgs.msg import Odometry
+    from rclpy.serialization import deserialize_message
+    msg = next(m for m in read_raw(world, ['odom']))
+    odom = deserialize_message(msg.data, Odometry)
+    assert header_stamp_ns(msg.data) == odom.header.stamp.sec * 10**9 + \
+        odom.header.stamp.nanosec
+    assert header_stamp_ns(b'\x00\x01') is None
+
+
+# -- real processes --------------------------------------------------------------------------
+def _replay_with_kills(bag: Path, out: Path, kills: list[tuple[str, int]],
+                       timeout_s: float = 120.0) -> str:
+    """Replay ``bag`` with its own params; SIGKILL each (node, after that many checkpointed
+    operations) in turn; return replay's stdout."""
+    proc = subprocess.Popen([sys.executable, '-m', 'ekf_fpga_slam.cli', 'replay', str(bag),
+                             '--record', str(out), '--quiet', '--timeout', '60'],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=os.environ.copy())
+    todo = list(kills)
+    try:
+        deadline = time.monotonic() + timeout_s
+        while todo and time.monotonic() < deadline and proc.poll() is None:
+            node, after = todo[0]
+            if newest_applied(out / 'checkpoints') >= after:
+                pid = node_pid(proc.pid, node)
+                if pid is not None:
+                    os.kill(pid, signal.SIGKILL)
+                    todo.pop(0)
+            time.sleep(0.05)
+        stdout, stderr = proc.communicate(timeout=timeout_s)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert not todo, f'not killed: {todo}'
+    assert proc.returncode == 0, stdout + stderr[-3000:]
+    return stdout
+
+
+def _assert_as_undisturbed(bag: Path, out: Path, stdout: str, restarts: dict[str, int]
+                           ) -> None:
+    topics = bag_topics(bag)
+    n_in = topics['odom'][1] + topics['landmarks'][1]
+    assert f'processed {n_in};' in stdout, stdout
+    assert f'restarts {restarts}' in stdout, stdout
+    assert f'rewinds {restarts["softcore_node"]}' in stdout, stdout
+    logs = out.with_name(out.name + '.logs')
+    sc_log = (logs / 'softcore_node.log').read_text()
+    assert 'the last soft-core did not shut down cleanly: resuming its session' in sc_log
+    assert 'offload protocol error' not in sc_log, sc_log[-3000:]
+    est = read_estimate_bag(out)
+    sc = [d.values for d in est.diagnostics if d.name == 'softcore_node: health']
+    assert sc and sc[-1]['resumed'] == 'True' and int(sc[-1]['processed']) == n_in
+    assert int(sc[-1]['total_resyncs']) == 0 and int(sc[-1]['total_replay_mismatches']) == 0
+    assert int(sc[-1]['total_map_resets']) == 0
+    clean = run_pipeline(bag)
+    fm, cm = est.final_map, clean.estimates.final_map
+    assert fm is not None and cm is not None
+    np.testing.assert_array_equal(fm.ids, cm.ids)
+    np.testing.assert_allclose(fm.xy, cm.xy, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(est.poses.poses[-1], clean.estimates.poses.poses[-1],
+                               rtol=1e-6, atol=1e-6)
+    assert not (out / 'session' / 'session.pkl').exists()   # removed at the clean end
+
+
+@pytest.mark.ros
+def test_sigkill_of_the_softcore_mid_replay_loses_nothing(ros_domain: int,
+                                                          tmp_path: Path, world: Path) -> None:
+    out = tmp_path / 'run'
+    stdout = _replay_with_kills(world, out, [('softcore_node', 400)])
+    _assert_as_undisturbed(world, out, stdout, {'softcore_node': 1, 'accelerator_node': 0})
+
+
+@pytest.mark.ros
+def test_sigkill_of_both_nodes_at_different_moments_loses_nothing(
+        ros_domain: int, tmp_path: Path, world: Path) -> None:
+    out = tmp_path / 'run'
+    stdout = _replay_with_kills(world, out, [('accelerator_node', 300),
+                                             ('softcore_node', 600)])
+    _assert_as_undisturbed(world, out, stdout, {'softcore_node': 1, 'accelerator_node': 1})
+    acc_log = (out.with_name(out.name + '.logs') / 'accelerator_node.log').read_text()
+    assert 'restored checkpoint' in acc_log
