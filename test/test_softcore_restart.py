@@ -29,6 +29,7 @@ from ekf_fpga_slam.evaluation.pipeline import (
 from ekf_fpga_slam.parameters import Values, accelerator_config, softcore_config
 from ekf_fpga_slam.protocol import Predict, Read, Request, Status
 from ekf_fpga_slam.softcore.core import SoftCore
+from ekf_fpga_slam.softcore.records import Estimate
 from ekf_fpga_slam.softcore.session import ResumePoint, SessionTracker, load_session
 
 
@@ -41,15 +42,16 @@ def world(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 # -- in process -----------------------------------------------------------------------------
-@pytest.mark.parametrize('seed', [1, 2, 3])
+@pytest.mark.parametrize(('seed', 'mapping'), [(1, 'global'), (2, 'global'), (3, 'local')])
 def test_a_core_resumed_from_its_snapshot_mid_input_runs_as_if_undisturbed(
-        world: Path, seed: int) -> None:
+        world: Path, seed: int, mapping: str) -> None:
     # Kill the core in the middle of inputs (requests applied, replies lost with it), resume
     # from its last snapshot and feed the inputs after it again: bit-identical to no kill.
     rng = random.Random(seed)
     data, given = load_inputs(world, None)
+    given = {**given, 'mapping': mapping, 'local_map_landmarks': 6}
     cfg = Values(given)
-    clean = run_pipeline(world)
+    clean = run_pipeline(world, given)
     events = input_events(data)
     acc = Accelerator(accelerator_config(cfg), *initial_pose(cfg))
     snap: list[tuple[bytes, int]] = []
@@ -63,6 +65,7 @@ def test_a_core_resumed_from_its_snapshot_mid_input_runs_as_if_undisturbed(
 
     core = watch(SoftCore(softcore_config(cfg)))
     i = kills = cached = 0
+    est: list[Estimate] = []
     while i < len(events):
         stamp, kind, k = events[i]
         i += 1
@@ -74,6 +77,7 @@ def test_a_core_resumed_from_its_snapshot_mid_input_runs_as_if_undisturbed(
         while (req := core.next_request()) is not None:
             core.on_reply(acc.handle(req))
             cached += acc.answered_resend
+            est = core.take_estimates() or est
             if snap and rng.random() < 0.01:
                 kills += 1
                 core = watch(SoftCore.from_snapshot(snap[0][0], softcore_config(cfg)))
@@ -82,13 +86,14 @@ def test_a_core_resumed_from_its_snapshot_mid_input_runs_as_if_undisturbed(
     core.flush()
     while (req := core.next_request()) is not None:
         core.on_reply(acc.handle(req))
+    est = core.take_estimates() or est
     assert kills >= 3 and cached > 0
     assert core.processed == len(events) and core.totals.resyncs == 0
     ids, xy, _ = published_map(acc)
     fm = clean.estimates.final_map
     np.testing.assert_array_equal(ids, fm.ids)
     np.testing.assert_array_equal(xy, fm.xy)
-    np.testing.assert_array_equal(core.mu_v, clean.estimates.poses.poses[-1])
+    np.testing.assert_array_equal(est[-1].mu_v, clean.estimates.poses.poses[-1])
 
 
 def test_a_snapshot_is_refused_with_an_input_in_progress(world: Path) -> None:
@@ -209,7 +214,7 @@ def _assert_as_undisturbed(bag: Path, out: Path, stdout: str, restarts: dict[str
     assert 'offload protocol error' not in sc_log, sc_log[-3000:]
     est = read_estimate_bag(out)
     sc = [d.values for d in est.diagnostics if d.name == 'softcore_node: health']
-    assert sc and sc[-1]['resumed'] == 'True' and int(sc[-1]['processed']) == n_in
+    assert sc and sc[-1]['resumed'] == 'true' and int(sc[-1]['processed']) == n_in
     assert int(sc[-1]['total_resyncs']) == 0 and int(sc[-1]['total_replay_mismatches']) == 0
     assert int(sc[-1]['total_map_resets']) == 0
     clean = run_pipeline(bag)
