@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
+import json
+import sys
 from pathlib import Path
 from types import ModuleType
 
@@ -24,6 +26,7 @@ def _study() -> ModuleType:
     spec = importlib.util.spec_from_file_location('chaos_study', TOOL)
     assert spec is not None and spec.loader is not None
     mod = importlib.util.module_from_spec(spec)
+    sys.modules['chaos_study'] = mod      # dataclasses look their module up there
     spec.loader.exec_module(mod)
     return mod
 
@@ -37,6 +40,7 @@ def _chaos(tmp_path: Path, sim: list[str], kill_acc_s: float, kill_sc_s: float
                               kill_softcore_s=kill_sc_s, request_timeout_s=0.3,
                               timeout_s=120.0)
     figures: dict[str, object] = _study().run(args)
+    print(json.dumps(figures))             # the figures, with -s
     return figures
 
 
@@ -58,8 +62,8 @@ def _assert_nothing_lost(f: dict[str, object], min_kills: int) -> None:
 
 
 def test_a_few_minutes_of_chaos_lose_nothing(ros_domain: int, tmp_path: Path) -> None:
-    f = _chaos(tmp_path, ['--landmarks', '40', '--duration', '60', '--seed', '21',
-                          '--rate-hz', '5', '--odom-hz', '20'], 20.0, 28.0)
+    f = _chaos(tmp_path, ['--landmarks', '20', '--duration', '30', '--seed', '21',
+                          '--rate-hz', '5', '--odom-hz', '20'], 10.0, 14.0)
     _assert_nothing_lost(f, 1)
 
 

@@ -272,13 +272,20 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                    rewinds=res.rewinds, bag_s=round(res.bag_duration_s, 1))
     est = read_estimate_bag(rec)
     health = [d.values for d in est.diagnostics if d.name == 'softcore_node: health']
-    per_epoch: dict[str, dict[str, str]] = {}
-    for h in health:      # the last report of each soft-core session (epoch)
-        per_epoch[h['epoch']] = h
-    figures['requests'] = sum(int(h['total_requests']) for h in per_epoch.values())
-    figures['resends'] = sum(int(h['resends']) for h in per_epoch.values())
-    figures['resyncs'] = sum(int(h['total_resyncs']) for h in per_epoch.values())
-    figures['rejected_inputs'] = int(health[-1]['rejected_inputs']) if health else -1
+    # the soft-core's totals carry on across a resume (they are in its snapshot); its node
+    # counters (resends, refused inputs) start at 0 in each process: summed over processes
+    last = health[-1] if health else {}
+    figures['requests'] = int(last.get('total_requests', -1))
+    figures['resyncs'] = int(last.get('total_resyncs', -1))
+    figures['replayed_ops'] = int(last.get('total_replayed_ops', -1))
+    for key in ('resends', 'rejected_inputs'):
+        total = prev = 0
+        for h in health:
+            v = int(h[key])
+            if v < prev:          # a new process
+                total += prev
+            prev = v
+        figures[key] = total + prev
     clean = run_pipeline(clean_bag)
     fm, cm = est.final_map, clean.estimates.final_map
     same_ids = fm is not None and cm is not None and np.array_equal(fm.ids, cm.ids)
