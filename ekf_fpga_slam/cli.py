@@ -163,6 +163,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument('--banks', type=_positive_int, default=P.banks.default)
     s.add_argument('--schedule', choices=P.schedule.choices, default=P.schedule.default,
                    help=P.schedule.description)
+    s.add_argument('--local-landmarks', type=_nonneg_int, default=P.local_map_landmarks.default,
+                   metavar='L', help='local map size of the join figures (default: '
+                   'local_map_landmarks)')
+    s.add_argument('--fused', type=_nonneg_int, default=0, metavar='K',
+                   help='landmarks of the local map the global map holds too (fused at the '
+                        'join; default 0)')
     s.add_argument('--json', action='store_true')
 
     s = sub.add_parser('paper', help="reproduce the paper's tables and figures from the emulator")

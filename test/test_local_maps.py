@@ -19,7 +19,7 @@ from ekf_fpga_slam.accelerator.schedule import (
     join_schedule,
 )
 from ekf_fpga_slam.accelerator.store import BankedStore
-from ekf_fpga_slam.accelerator.timing import time_schedule
+from ekf_fpga_slam.accelerator.timing import join_report, time_schedule
 from ekf_fpga_slam.bags.sim import SimConfig, simulate
 from ekf_fpga_slam.errors import CapacityError, ConfigError, ProtocolError, StateError
 from ekf_fpga_slam.evaluation.evaluate import evaluate
@@ -218,6 +218,34 @@ def test_join_cost_is_linear_in_the_global_map():
         4.5 * sum(b.read_bytes for b in small.bank_bytes)
 
 
+@pytest.mark.parametrize('backend', ['emulate', 'host'])
+@pytest.mark.parametrize('n_global,n_local,fused', [(3, 4, 0), (3, 4, 2), (5, 3, 3)])
+def test_join_report_is_what_the_join_costs(backend, n_global, n_local, fused):
+    """accel-report's join figures (timing model alone) = the report of an applied Join."""
+    rng = np.random.default_rng(7)
+    acc = _local(backend, 'float64')
+    first = _fill(rng, [acc], list(range(n_global)))
+    first.mu, first.Sigma = acc.mean(), acc.covariance()
+    acc.apply(_join_op(MU0, first, []))
+    ids = list(range(fused)) + list(range(100, 100 + n_local - fused))  # shared ones first
+    loc = _fill(rng, [acc], ids)
+    res = acc.apply(_join_op(acc.global_pose()[0], loc,
+                             list(acc.global_ids[:acc.global_store_features])))
+    assert acc.fused == fused
+    want = join_report(n_global, n_local, fused, acc.config)
+    assert (res.report.cycles, res.report.flops, res.report.bank_bytes) == \
+        (want.cycles, want.flops, want.bank_bytes)
+    assert want.flops['fuse'] > 0 if fused else want.flops['fuse'] == 0
+
+
+def test_join_report_errors():
+    cfg = AcceleratorConfig(capacity=0)
+    with pytest.raises(ConfigError, match=r'fused <= min\(n_global, n_local\).*fused=5'):
+        join_report(3, 4, 5, cfg)
+    with pytest.raises(ConfigError, match='n_global=-1'):
+        join_report(-1, 4, 0, cfg)
+
+
 def test_join_errors_leave_the_state_untouched():
     acc = _local('emulate', 'float64')
     loc = _fill(np.random.default_rng(5), [acc], [0, 1])
@@ -311,6 +339,27 @@ def test_join_through_the_channel_and_the_message_adapters():
     empty = Join(np.zeros(3), np.eye(3), np.eye(3), np.zeros((0, 2)), np.zeros((0, 2, 3)),
                  np.eye(2))
     assert msg_to_request(request_to_msg(Request(seq=2, epoch=3, op=empty))).op.n_local == 0
+
+
+def test_join_cost_on_the_timing_topic():
+    """The per-input timing (accelerator/timing) names the part of its cycles a Join took."""
+    from ekf_fpga_slam.accelerator.server import OffloadServer
+    from ekf_fpga_slam.protocol import Request
+
+    acc = _local('emulate', 'float64')
+    server = OffloadServer(acc, rate_hz=14.0)
+    loc = _fill(np.random.default_rng(7), [acc], [0, 1])
+    loc.mu, loc.Sigma = acc.mean(), acc.covariance()
+    pred = Predict(np.array([0.1, 0.0, 0.0]), np.eye(3), np.eye(3) * 1e-4)
+    r1 = server.handle(Request(seq=1, epoch=3, op=pred, stamp_ns=10))
+    r2 = server.handle(Request(seq=2, epoch=3, op=_join_op(MU0, loc, []), stamp_ns=10))
+    it = server.close_iteration()
+    assert it is not None and r1.ok and r2.ok
+    v = it.values(14.0)
+    assert v['ops'] == 'join=1 predict=1'
+    assert v['join_cycles'] == r2.cycles > 0 and v['emulated_cycles'] == r1.cycles + r2.cycles
+    assert v['join_emulated_time_s'] == pytest.approx(r2.emulated_s)
+    assert v['flops_join'] > 0
 
 
 @pytest.mark.parametrize('backend', ['emulate', 'host'])

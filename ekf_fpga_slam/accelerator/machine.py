@@ -46,19 +46,18 @@ from ekf_fpga_slam.accelerator.health import (
 )
 from ekf_fpga_slam.accelerator.schedule import (
     Schedule,
-    SmOp,
     augment_schedule,
     delete_schedule,
     fuse_schedule,
     join_registers,
     join_schedule,
+    local_read_schedule,
     predict_schedule,
     read_schedule,
     reset_schedule,
-    sigma,
     update_schedule,
 )
-from ekf_fpga_slam.accelerator.store import BankedStore, FloatArray, frozen_range, idx
+from ekf_fpga_slam.accelerator.store import BankedStore, FloatArray, idx
 from ekf_fpga_slam.accelerator.timing import OpReport, time_schedule, with_readback
 from ekf_fpga_slam.errors import (
     CapacityError,
@@ -643,8 +642,7 @@ class Accelerator:
         mG, mL = gs.dim, self.store.dim
         gs.require(mG + S_DIM * L + R_DIM)
         cfg, dt = self.config, self.store.dtype
-        read = Schedule('read', mL, (SmOp('join', 'read local map', 'copy', (
-            sigma(frozen_range(0, mL), frozen_range(0, mL)),), ()),), new_dim=mL)
+        read = local_read_schedule(mL)
         regs = join_registers(np.concatenate([op.mu_b, op.mu_f.reshape(-1)]), op.Jb, op.Jr,
                               op.Jf, op.Rot, self.covariance(), dt)
         for name, v in regs.items():

@@ -558,6 +558,16 @@ def _fuse_schedule(m: int, g: int, n: int, j: int, schedule: str, r: int,
                     meta={'index': g, 'other': n}, key=('fuse', m, g, n, j, schedule, r, s))
 
 
+def local_read_schedule(m: int) -> Schedule:
+    """Read the whole local map (μ and Σ of dimension m) out of its store: a Join's first step.
+
+    :param m: local state dimension
+    :return: the schedule (its words are charged as reads of the local store)
+    """
+    return Schedule('read', m, (SmOp('join', 'read local map', 'copy', (
+        sigma(frozen_range(0, m), frozen_range(0, m)),), ()),), new_dim=m)
+
+
 def join_schedule(m: int, n_local: int, j: int, r: int = R_DIM, s: int = S_DIM) -> Schedule:
     """Join a closed local map into the global map in this store (sequential map joining).
 

@@ -25,7 +25,7 @@ import numpy.typing as npt
 from std_msgs.msg import Float64MultiArray
 
 from ekf_fpga_slam.accelerator.machine import Accelerator
-from ekf_fpga_slam.protocol import Reply, Request, Status
+from ekf_fpga_slam.protocol import Join, Reply, Request, Status
 from msg_adapters.errors import AdapterError, reason_of
 from msg_adapters.offload import msg_to_request, reply_to_msg, request_header
 
@@ -44,6 +44,8 @@ class Iteration:
     :ivar bank_read: bytes read per bank
     :ivar bank_written: bytes written per bank
     :ivar n_features: landmarks after the iteration
+    :ivar join_cycles: of ``cycles``, those of Join operations (``mapping: local``)
+    :ivar join_emulated_s: of ``emulated_s``, that of Join operations [s]
     """
 
     stamp_ns: int
@@ -56,6 +58,8 @@ class Iteration:
     bank_read: npt.NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
     bank_written: npt.NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
     n_features: int = 0
+    join_cycles: int = 0
+    join_emulated_s: float = 0.0
 
     def add_traffic(self, read: npt.ArrayLike, written: npt.ArrayLike) -> None:
         """Accumulate bytes per bank.
@@ -88,6 +92,8 @@ class Iteration:
             'budget_s': budget,
             'realtime_margin_s': budget - self.emulated_s,
             'host_realtime_margin_s': budget - self.host_s,
+            'join_cycles': self.join_cycles,
+            'join_emulated_time_s': self.join_emulated_s,
         }
         for key in sorted(self.flops, key=_flops_order):
             out[f'flops_eq{key}' if key[:1].isdigit() else f'flops_{key}'] = self.flops[key]
@@ -274,6 +280,9 @@ class OffloadServer:
         it.ops[type(request.op).__name__.lower()] += 1
         it.cycles += reply.cycles
         it.emulated_s += reply.emulated_s
+        if isinstance(request.op, Join):
+            it.join_cycles += reply.cycles
+            it.join_emulated_s += reply.emulated_s
         it.host_s += host_s
         it.n_features = reply.n_features
         report = self.accelerator.last_report

@@ -42,8 +42,13 @@ from ekf_fpga_slam.accelerator.schedule import (
     SmOp,
     Step,
     augment_schedule,
+    delete_schedule,
+    fuse_schedule,
+    join_schedule,
+    local_read_schedule,
     predict_schedule,
     read_schedule,
+    reset_schedule,
     update_schedule,
 )
 from ekf_fpga_slam.accelerator.store import (
@@ -450,6 +455,41 @@ def iteration_report(n: int, config: AcceleratorConfig, s: int = S_DIM,
             update_schedule(m, n - 1, config.buffer, config.schedule, r, s), config))
         reports.append(readback)
     return OpReport.combine('iteration', reports, config.clock_hz)
+
+
+def join_report(n_global: int, n_local: int, fused: int, config: AcceleratorConfig,
+                s: int = S_DIM, r: int = R_DIM) -> OpReport:
+    """One Join of a closed local map into the global map (``mapping: local``).
+
+    As :meth:`Accelerator.apply` runs it: the local map read out, the join schedule (its
+    robot pose and landmarks moved into the global frame), for each of ``fused`` landmarks
+    held by both maps (here the first ones of each, paired in order) its fuse schedule, the duplicates
+    deleted, and the local store reset.
+    Timing model only: nothing of size n² is allocated.
+
+    :param n_global: landmarks of the global map before the join
+    :param n_local: landmarks of the local map
+    :param fused: of those, the ones the global map holds too (0 ≤ fused ≤ min of both)
+    :param config: the accelerator configuration
+    :param s: feature state size
+    :param r: robot state size
+    :return: the combined report (kind 'join')
+    :raises ConfigError: if a count is negative or fused exceeds either map
+    """
+    if min(n_global, n_local, fused) < 0 or fused > min(n_global, n_local):
+        raise ConfigError(f'join needs 0 <= fused <= min(n_global, n_local) and counts >= 0, '
+                          f'not n_global={n_global!r}, n_local={n_local!r}, fused={fused!r}')
+    m_g = r + s * n_global
+    reports = [time_schedule(local_read_schedule(r + s * n_local), config),
+               time_schedule(join_schedule(m_g, n_local, config.buffer, r, s), config)]
+    m = m_g + s * n_local
+    reports += [time_schedule(fuse_schedule(m, i, n_global + i, config.buffer,
+                                            config.schedule, r, s), config)
+                for i in range(fused)]
+    for k, i in enumerate(reversed(range(fused))):      # duplicates deleted last first
+        reports.append(time_schedule(delete_schedule(m - s * k, n_global + i, r, s), config))
+    reports.append(time_schedule(reset_schedule(r), config))
+    return OpReport.combine('join', reports, config.clock_hz)
 
 
 def register_words(schedule: Schedule) -> dict[str, int]:

@@ -76,31 +76,19 @@ def frame_and_join_cost(n_global: int, n_local: int, fused: int, updates: int = 
     :return: cycles per frame and per join, the join's FLOPs, host seconds per join
     """
     from ekf_fpga_slam.accelerator.config import AcceleratorConfig
-    from ekf_fpga_slam.accelerator.schedule import (
-        delete_schedule,
-        fuse_schedule,
-        join_schedule,
-        predict_schedule,
-        update_schedule,
-    )
-    from ekf_fpga_slam.accelerator.timing import time_schedule
+    from ekf_fpga_slam.accelerator.schedule import predict_schedule, update_schedule
+    from ekf_fpga_slam.accelerator.timing import join_report, time_schedule
 
     cfg = AcceleratorConfig(capacity=n_global + n_local + 2)
     mL, mG = R_DIM + S_DIM * n_local, R_DIM + S_DIM * n_global
     frame = time_schedule(predict_schedule(mL, cfg.buffer), cfg).cycles + updates * \
         time_schedule(update_schedule(mL, 0, cfg.buffer), cfg).cycles
-    m = mG + S_DIM * n_local
-    reps = [time_schedule(join_schedule(mG, n_local, cfg.buffer), cfg)]
-    if fused:       # every fuse and delete at the joined size: the same cost for any pair
-        f = time_schedule(fuse_schedule(m, 0, n_global, cfg.buffer), cfg)
-        d = time_schedule(delete_schedule(m, n_global), cfg)
-        reps += [f] * fused + [d] * fused
+    join = join_report(n_global, n_local, fused, cfg)
     out: dict[str, Any] = {
         'n_global': n_global, 'n_local': n_local, 'fused': fused,
         'frame_cycles': frame, 'frame_s': frame / cfg.clock_hz,
-        'join_cycles': sum(r.cycles for r in reps),
-        'join_s': sum(r.cycles for r in reps) / cfg.clock_hz,
-        'join_flops': sum(sum(r.flops.values()) for r in reps)}
+        'join_cycles': join.cycles, 'join_s': join.time_s,
+        'join_flops': join.total_flops}
     if host:
         import ekf_fpga_slam.accelerator.host  # noqa: F401  (registers the backend)
 
