@@ -463,8 +463,8 @@ def join_report(n_global: int, n_local: int, fused: int, config: AcceleratorConf
 
     As :meth:`Accelerator.apply` runs it: the local map read out, the join schedule (its
     robot pose and landmarks moved into the global frame), for each of ``fused`` landmarks
-    held by both maps (here the first ones of each, paired in order) its fuse schedule, the duplicates
-    deleted, and the local store reset.
+    held by both maps (here the first ones of each, paired in order) its fuse schedule,
+    the duplicates deleted, and the local store reset.
     Timing model only: nothing of size n² is allocated.
 
     :param n_global: landmarks of the global map before the join
