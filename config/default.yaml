@@ -79,7 +79,7 @@
     path_max_length: 10000
     # softcore: inputs queued in the soft-core at most: when full, the oldest queued input is dropped and counted (total_dropped_inputs; it counts as processed). A lossless replay never fills it
     max_pending_inputs: 1000
-    # softcore: least time between slam/path messages; the last path is always published when idle [s]
+    # softcore: least time between slam/path messages; the last path is always published when the inputs pause [s]
     path_period_s: 0.5
     # softcore: QoS of odom and landmarks: 'best_effort' (connects to best-effort sensor drivers and to reliable publishers alike) or 'reliable' (lossless; replay uses it; a best-effort publisher then never connects)
     input_reliability: best_effort

@@ -218,7 +218,7 @@ class P:
                                '(total_dropped_inputs; it counts as processed). A lossless '
                                'replay never fills it', _S, '', 1, 10_000_000)
     path_period_s = Param(0.5, 'least time between slam/path messages; the last path is '
-                          'always published when idle', _S, 's', 0.0, 3600.0)
+                          'always published when the inputs pause', _S, 's', 0.0, 3600.0)
     input_reliability = Param('best_effort', "QoS of odom and landmarks: 'best_effort' "
                               '(connects to best-effort sensor drivers and to reliable '
                               "publishers alike) or 'reliable' (lossless; replay uses it; a "

@@ -11,6 +11,7 @@ turns these values into ROS messages and back.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from enum import IntEnum
 
@@ -44,6 +45,20 @@ class Status(IntEnum):
     CAPACITY = 4
 
 
+def all_finite(arr: npt.NDArray[np.floating] | npt.NDArray[np.integer]) -> bool:
+    """Return whether every element of a numeric array is finite.
+
+    One reduction on the way that holds (a finite sum has finite terms); the element test
+    only when the sum is not finite (an inf or nan, or a sum that overflowed).
+
+    :param arr: the array
+    :return: whether all elements are finite
+    """
+    if math.isfinite(float(np.add.reduce(arr, axis=None))):
+        return True
+    return bool(np.isfinite(arr).all())
+
+
 def as_array(name: str, value: object, shape: tuple[int, ...]) -> Array:
     """Return ``value`` as a finite float64 array of ``shape`` (a copy).
 
@@ -53,13 +68,17 @@ def as_array(name: str, value: object, shape: tuple[int, ...]) -> Array:
     :return: the array
     :raises ProtocolError: on a wrong shape or a non-finite element
     """
-    try:
-        arr = np.array(value, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise ProtocolError(f'{name} must be numeric of shape {shape}, not {value!r}') from exc
+    if type(value) is np.ndarray and value.dtype == np.float64:
+        arr: Array = value.copy()
+    else:
+        try:
+            arr = np.array(value, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise ProtocolError(f'{name} must be numeric of shape {shape}, '
+                                f'not {value!r}') from exc
     if arr.shape != shape:
         raise ProtocolError(f'{name} must have shape {shape}, not {arr.shape}')
-    if not np.all(np.isfinite(arr)):
+    if not all_finite(arr):
         raise ProtocolError(f'{name} must be finite, not {arr.tolist()!r}')
     return arr
 

@@ -360,3 +360,121 @@ def odom_poses(stamps: Sequence[int] | npt.NDArray[np.int64], v: Sequence[float]
         frame.add(int(s), float(vk), float(wk))
         out[k] = frame.pose_at(int(s))
     return out
+
+
+#: CDR encapsulation header, little endian (what rmw writes before the payload)
+_CDR_LE = b'\x00\x01\x00\x00'
+
+
+class PathBuffer:
+    """The ``slam/path`` poses, kept as arrays and serialised to CDR bytes in one pass.
+
+    A ``nav_msgs/Path`` of k poses costs k PoseStamped objects to build and k Python
+    conversions to serialise on every publish; this keeps (stamp, x, y, yaw) in arrays
+    and writes the message's CDR bytes (byte for byte what ``rclpy`` serialises for
+    :meth:`to_msg`, checked by the tests) with numpy, for ``Publisher.publish(bytes)``.
+
+    :param frame_id: frame of the path and of every pose
+    :param max_length: keep at most this many poses, the oldest dropped (0: all)
+    :raises FieldError: if max_length is negative
+    """
+
+    def __init__(self, frame_id: str, max_length: int = 0) -> None:
+        """Start empty."""
+        if max_length < 0:
+            raise FieldError(f'max_length must be >= 0, not {max_length!r}')
+        self.frame_id = str(frame_id)
+        self.max_length = int(max_length)
+        cap = 2 * self.max_length if self.max_length else 1024
+        self._stamps = np.zeros(cap, dtype=np.int64)
+        self._poses = np.zeros((cap, 3))
+        self._a = self._b = 0
+        self.stamp_ns = 0
+
+    def __len__(self) -> int:
+        """Return the number of poses held."""
+        return self._b - self._a
+
+    def clear(self) -> None:
+        """Drop every pose."""
+        self._a = self._b = 0
+
+    def append(self, stamp_ns: int, mu_v: Sequence[float] | Array) -> None:
+        """Append a pose (and stamp the path with it), dropping the oldest beyond max_length.
+
+        :param stamp_ns: stamp [ns]
+        :param mu_v: (x, y, yaw)
+        :raises FieldError: if the stamp is outside what a ROS Time holds
+        """
+        ns_to_stamp(stamp_ns)                                # validates the range
+        if self._b == self._stamps.size:
+            n = len(self)
+            if self.max_length and n < self._stamps.size // 2 + 1:
+                self._stamps[:n] = self._stamps[self._a:self._b]     # slide back, O(1) amortised
+                self._poses[:n] = self._poses[self._a:self._b]
+            else:
+                self._stamps = np.concatenate([self._stamps[self._a:self._b],
+                                               np.zeros(max(n, 1), dtype=np.int64)])
+                self._poses = np.concatenate([self._poses[self._a:self._b],
+                                              np.zeros((max(n, 1), 3))])
+            self._a, self._b = 0, n
+        self._stamps[self._b] = int(stamp_ns)
+        self._poses[self._b] = (float(mu_v[0]), float(mu_v[1]), float(mu_v[2]))
+        self._b += 1
+        if self.max_length and len(self) > self.max_length:
+            self._a = self._b - self.max_length
+        self.stamp_ns = int(stamp_ns)
+
+    def arrays(self) -> tuple[npt.NDArray[np.int64], Array]:
+        """Return copies of the stamps (k,) and poses (k, 3) held.
+
+        :return: stamps [ns], poses (x, y, yaw)
+        """
+        return self._stamps[self._a:self._b].copy(), self._poses[self._a:self._b].copy()
+
+    def to_msg(self) -> Path:
+        """Return the path as a message.
+
+        :return: the ``nav_msgs/Path``
+        """
+        stamps, poses = self.arrays()
+        return path_from_poses(self.stamp_ns, self.frame_id, stamps, poses)
+
+    def to_cdr(self) -> bytes:
+        """Return the CDR bytes of :meth:`to_msg` (little endian, with encapsulation header).
+
+        :return: the serialised message
+        """
+        frame = self.frame_id.encode() + b'\0'
+        L = len(frame)
+        sec, nsec = divmod(self.stamp_ns, 1_000_000_000)
+        head = bytearray(np.array([sec, nsec, L], dtype='<u4').tobytes() + frame)
+        head += b'\0' * (-len(head) % 4)
+        k = len(self)
+        head += np.array([k], dtype='<u4').tobytes()
+        if k == 0:
+            return _CDR_LE + bytes(head)
+        # a record: sec, nanosec, frame_id (length, bytes), padding to 8, 7 doubles; the
+        # first starts at len(head) (4-aligned), every later one 8-aligned
+        stamps, poses = self._stamps[self._a:self._b], self._poses[self._a:self._b]
+        half = 0.5 * poses[:, 2]
+        values = np.zeros((k, 7))
+        values[:, 0:2] = poses[:, 0:2]
+        values[:, 5] = np.sin(half)
+        values[:, 6] = np.cos(half)
+        secs, nsecs = np.divmod(stamps, 1_000_000_000)
+        out = [_CDR_LE, bytes(head)]
+        for start, rows in ((len(head), slice(0, 1)), (0, slice(1, k))):
+            pad = -(start + 12 + L) % 8
+            size = 12 + L + pad + 56
+            dt = np.dtype({'names': ['sec', 'nsec', 'len', 'frame', 'd'],
+                           'formats': ['<i4', '<u4', '<u4', f'S{L}', ('<f8', (7,))],
+                           'offsets': [0, 4, 8, 12, 12 + L + pad], 'itemsize': size})
+            rec = np.zeros(rows.stop - rows.start if rows.stop > rows.start else 0, dtype=dt)
+            rec['sec'] = secs[rows]
+            rec['nsec'] = nsecs[rows]
+            rec['len'] = L
+            rec['frame'] = frame
+            rec['d'] = values[rows]
+            out.append(rec.tobytes())
+        return b''.join(out)

@@ -306,7 +306,7 @@ def test_time_jump_with_reset_repeats_the_first_pass_exactly(looping_pair):
     assert pair.accel_state()[:3] == acc_first
     np.testing.assert_array_equal(pair.core.landmark_means, map_first[0])
     np.testing.assert_array_equal(pair.core.landmark_ids, map_first[1])
-    assert len(pair.sc._path.poses) <= inputs.count        # the path restarted
+    assert len(pair.sc._path) <= inputs.count              # the path restarted
     pair.sc._publish_health()
     values = {kv.key: kv.value for kv in pair.sc._pubs['diag'].msgs[-1].status[0].values}
     assert values['time_jump_resets'] == '1' and values['reset_on_time_jump'] == 'true'

@@ -407,6 +407,35 @@ def test_path_append_caps_length() -> None:
     assert path.poses[0].header.frame_id == 'map' and stamp_to_ns(path.header.stamp) == 4
 
 
+@settings(max_examples=40, deadline=None)
+@given(frame=st.text(alphabet='abcdefghij_/', max_size=9), k=st.integers(0, 40),
+       cap=st.integers(0, 12), seed=st.integers(0, 2**31 - 1))
+def test_path_buffer_cdr_is_the_message(frame: str, k: int, cap: int, seed: int) -> None:
+    from nav_msgs.msg import Path
+    from rclpy.serialization import deserialize_message, serialize_message
+    buf = geometry.PathBuffer(frame, cap)
+    rng = np.random.default_rng(seed)
+    stamps = 1_700_000_000_000_000_000 + np.cumsum(rng.integers(0, 10**9, k))
+    poses = rng.standard_normal((k, 3)) * 10.0
+    for t, q in zip(stamps, poses, strict=True):
+        buf.append(int(t), q)
+    keep = slice(max(0, k - cap) if cap else 0, k)
+    ref = geometry.path_from_poses(int(stamps[-1]) if k else 0, frame, stamps[keep],
+                                   poses[keep])
+    raw = buf.to_cdr()
+    assert len(buf) == len(ref.poses) and deserialize_message(raw, Path) == ref
+    assert len(raw) == len(serialize_message(ref))      # same layout (padding bytes aside)
+
+
+def test_path_buffer_clear_and_bad_length() -> None:
+    buf = geometry.PathBuffer('map', 3)
+    buf.append(5, [1.0, 2.0, 0.5])
+    buf.clear()
+    assert len(buf) == 0 and buf.to_msg().poses == []
+    with pytest.raises(FieldError, match=r'max_length must be >= 0, not -1'):
+        geometry.PathBuffer('map', -1)
+
+
 # -- markers and diagnostics ---------------------------------------------------------------
 def test_ellipse_axes_known_cases() -> None:
     cov = np.array([[[4.0, 0.0], [0.0, 1.0]], [[1.0, 0.0], [0.0, 9.0]], [[2.0, 1.0], [1.0, 2.0]]])

@@ -33,6 +33,21 @@ def test_merge_waits_for_the_other_stream() -> None:
     assert m.released_by_timeout == 1
 
 
+def test_merger_waits_while_the_other_stream_is_catching_up() -> None:
+    # a frame overtook an odometry backlog that is still being delivered one by one
+    m: StampMerger[str] = StampMerger(('odom', 'landmarks'), timeout_s=0.1)
+    m.push('landmarks', 1000, 'f', 0.0)
+    out = []
+    for k in range(10):                       # one odom every 0.05 s, all before the frame
+        t = 0.05 * (k + 1)
+        m.push('odom', 100 * k, f'o{k}', t)
+        out += m.pop_ready(t)
+    assert [x[2] for x in out] == [f'o{k}' for k in range(10)]   # the frame still waits
+    assert m.pop_ready(0.55) == []            # odom delivered 0.05 s ago: still catching up
+    assert m.pop_ready(0.61) == [('landmarks', 1000, 'f')]       # silent for 0.1 s
+    assert m.released_by_timeout == 1
+
+
 def test_merge_ties_keep_arrival_order_and_flush() -> None:
     m: StampMerger[int] = StampMerger(('a', 'b'), timeout_s=1.0)
     m.push('b', 5, 1, 0.0)

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import importlib
 import math
+import threading
 from abc import ABC, abstractmethod
 from typing import Any, ClassVar
 
@@ -37,6 +38,7 @@ from ekf_fpga_slam.accelerator.store import BankedStore, FloatArray, IntArray, R
 from ekf_fpga_slam.accelerator.timing import step_words
 from ekf_fpga_slam.errors import ConfigError, NumericalError, StateError
 from ekf_fpga_slam.models import wrap_angle
+from ekf_fpga_slam.protocol import all_finite
 
 
 def charge(store: BankedStore, steps: tuple[Step, ...] | list[Step]) -> None:
@@ -54,11 +56,43 @@ def charge(store: BankedStore, steps: tuple[Step, ...] | list[Step]) -> None:
     :raises CapacityError: if an operand addresses words outside the store
     """
     bmap = store.map
+    key = (bmap.banks, bmap.block, *map(id, steps))
+    hit = _CHARGES.get(key)
+    if hit is not None and all(a is b for a, b in zip(hit.steps, steps, strict=True)):
+        store.count_words(hit.reads, hit.writes, hit.refs, hit)
+        return
     words = [step_words(op, bmap) for op in steps]
     for op, sw in zip(steps, words, strict=True):
         store.check_refs(sw.refs, op if sw.frozen else None)
     for sw in words:
         store.count_words(sw.reads, sw.writes, ())
+    if words and all(sw.frozen for sw in words):
+        with _CHARGES_LOCK:
+            while len(_CHARGES) >= CHARGE_CACHE_SIZE:
+                del _CHARGES[next(iter(_CHARGES))]
+            _CHARGES[key] = _Charge(tuple(steps), np.sum([sw.reads for sw in words], axis=0),
+                                    np.sum([sw.writes for sw in words], axis=0),
+                                    tuple(r for sw in words for r in sw.refs))
+
+
+class _Charge:
+    """The summed traffic of a run of memoised steps (what :func:`charge` counts at once).
+
+    Also the token under which a store remembers that the steps' operands are inside it.
+    """
+
+    __slots__ = ('__weakref__', 'reads', 'refs', 'steps', 'writes')
+
+    def __init__(self, steps: tuple[Step, ...], reads: IntArray, writes: IntArray,
+                 refs: tuple[Ref, ...]) -> None:
+        """Hold the steps (so their identities stay theirs while memoised) and the sums."""
+        self.steps, self.reads, self.writes, self.refs = steps, reads, writes, refs
+
+
+#: memoised step runs of :func:`charge` (bounded; oldest entries leave first)
+CHARGE_CACHE_SIZE = 4096
+_CHARGES: dict[tuple[int, ...], _Charge] = {}
+_CHARGES_LOCK = threading.Lock()
 
 
 def invert(S: FloatArray, dtype: np.dtype[Any]) -> FloatArray:
@@ -82,7 +116,7 @@ def invert(S: FloatArray, dtype: np.dtype[Any]) -> FloatArray:
         raise StateError(f'S must have shape {(S_DIM, S_DIM)}, not {S.shape}')
     a, b, d = S[0, 0], S[0, 1], S[1, 1]
     det = a * d - b * b
-    if not (np.all(np.isfinite(S)) and a > 0 and d > 0 and det > 0
+    if not (all_finite(S) and a > 0 and d > 0 and det > 0
             and np.isfinite(det)):
         raise NumericalError(f'S must be positive definite, not {S.tolist()!r}')
     out = np.empty((S_DIM, S_DIM), dtype=dtype)

@@ -45,6 +45,7 @@ import numpy.typing as npt
 from ekf_fpga_slam.accelerator.config import R_DIM, S_DIM
 from ekf_fpga_slam.errors import ConfigError
 from ekf_fpga_slam.parameters import P
+from ekf_fpga_slam.protocol import all_finite
 
 FloatArray = npt.NDArray[np.floating[Any]]
 _SWEEP_ELEMENTS = 1 << 20
@@ -512,7 +513,7 @@ def correction_excess(nis: float, delta: FloatArray, Sigma_vv: FloatArray,
     """
     P = np.asarray(Sigma_vv, dtype=np.float64)
     dv = np.asarray(delta, dtype=np.float64).reshape(R_DIM)
-    if not (np.all(np.isfinite(P)) and np.all(np.isfinite(dv)) and math.isfinite(nis)):
+    if not (all_finite(P) and all_finite(dv) and math.isfinite(nis)):
         return math.inf
     if slack is not None:
         sl = np.abs(np.asarray(slack, dtype=np.float64).reshape(R_DIM))

@@ -46,7 +46,16 @@ from ekf_fpga_slam.accelerator.schedule import Schedule, SmOp, has_landmark_nois
 from ekf_fpga_slam.accelerator.store import BankedStore, FloatArray, Ref
 from ekf_fpga_slam.errors import CapacityError, ConfigError, NumericalError, StateError
 from ekf_fpga_slam.models import R_DIM, S_DIM, wrap_angle
-from ekf_fpga_slam.protocol import Augment, Delete, Operation, Predict, Read, Reset, Update
+from ekf_fpga_slam.protocol import (
+    Augment,
+    Delete,
+    Operation,
+    Predict,
+    Read,
+    Reset,
+    Update,
+    all_finite,
+)
 
 Array = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -322,6 +331,8 @@ class HostStore:
             if r_ix.shape != c_ix.shape:
                 raise StateError(f'pairs need equal lengths, not {r_ix.size} and {c_ix.size}')
             R, C = r_ix, c_ix
+        elif r_ix.size and c_ix.size and int(r_ix.max()) < R_DIM and int(c_ix.max()) < R_DIM:
+            return self.Svv[r_ix[:, None], c_ix]             # within Σ_vv (every reply's)
         else:
             R, C = (g.reshape(-1) for g in np.meshgrid(r_ix, c_ix, indexing='ij'))
         hi, lo = np.maximum(R, C), np.minimum(R, C)
@@ -590,7 +601,7 @@ class HostStore:
             C = np.linalg.cholesky(S)
         except np.linalg.LinAlgError as exc:
             raise NumericalError(f'S must be positive definite, not {S.tolist()!r}') from exc
-        if not np.all(np.isfinite(C)):
+        if not all_finite(C):
             raise NumericalError(f'S must be finite, not {S.tolist()!r}')
         Ci = np.linalg.inv(C)
         self._apply_F()                         # the update goes ahead: store the predictions

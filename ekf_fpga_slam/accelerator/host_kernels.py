@@ -51,67 +51,118 @@ CHUNKS_PER_THREAD = 4
 DYNAMIC_MIN_DIM = 4096
 
 def _c_source(max_rank: int) -> str:
-    """Return the C kernel's source, unrolled for r = 1..max_rank (float and double)."""
-    def cases(fn: str, args: str) -> str:
-        return ''.join(f'    case {r}: {fn}_{r}({args}); break;\n' for r in range(1, max_rank))\
-            + f'    default: {fn}_{max_rank}({args}); break;\n'
+    """Return the C kernel's source, with the rank a constant in each r = 1..max_rank.
 
+    Register blocking: 4 rows × 2 vectors of columns accumulate Σ_k a_k · L[k, j] in
+    registers (k in order 0..r−1, one rounding into the stored word per pass), L is packed
+    into strips of 2 vectors' columns (k-major within a strip, so the r rows of L that
+    one strip needs are one contiguous run, not r cache lines 4·ld bytes apart that alias
+    in the L1 sets), and for r > 4 a panel is swept in column blocks of ``JB`` so the
+    packed block stays in L1 across the panel's rows.
+    """
     head = r'''
 #include <stddef.h>
-/* Σ_ff −= Lᵀ L on the panel-packed lower triangle, panels [p0, p1), rows and columns < n.
-   L is r × ldl row-major. Rows go four at a time (one load of L[k, j] serves four rows,
-   so L streams from the cache a quarter as often), the panel's last rows one at a time. */
-#define ROWS(T, R)                                                                          \
-static void rows_##T##_##R(T *restrict row, long wn, const T *restrict L, long ldl, long i) { \
-    T a[R];                                                                                 \
-    for (int k = 0; k < R; ++k) a[k] = L[k * ldl + i];                                      \
-    for (long j = 0; j < wn; ++j) {                                                         \
-        T acc = 0;                                                                          \
-        for (int k = 0; k < R; ++k) acc += a[k] * L[k * ldl + j];                           \
-        row[j] -= acc;                                                                      \
-    }                                                                                       \
-}                                                                                           \
-static void rows4_##T##_##R(T *restrict r0, T *restrict r1, T *restrict r2, T *restrict r3, \
-                            long wn, const T *restrict L, long ldl, long i) {               \
-    T a0[R], a1[R], a2[R], a3[R];                                                           \
-    for (int k = 0; k < R; ++k) {                                                           \
-        const T *c = L + k * ldl + i;                                                       \
-        a0[k] = c[0]; a1[k] = c[1]; a2[k] = c[2]; a3[k] = c[3];                             \
-    }                                                                                       \
-    for (long j = 0; j < wn; ++j) {                                                         \
-        T c0 = 0, c1 = 0, c2 = 0, c3 = 0;                                                   \
-        for (int k = 0; k < R; ++k) {                                                       \
-            T l = L[k * ldl + j];                                                           \
-            c0 += a0[k] * l; c1 += a1[k] * l; c2 += a2[k] * l; c3 += a3[k] * l;             \
-        }                                                                                   \
-        r0[j] -= c0; r1[j] -= c1; r2[j] -= c2; r3[j] -= c3;                                 \
-    }                                                                                       \
+#include <stdlib.h>
+#define JB 1024
+#if defined(__x86_64__) || defined(__i386__)
+/* keep a loaded vector in a register (x86: otherwise GCC re-reads it as an FMA operand) */
+#define HOLD(x) __asm__("" : "+x"(x))
+#else
+#define HOLD(x) ((void)0)
+#endif
+#define TYPES(T, VL)                                                                          \
+typedef T v_##T __attribute__((vector_size(VL * sizeof(T)), aligned(sizeof(T))));             \
+enum { NS_##T = 2 * VL };
+/* rows r0..r3 (or one row), columns [j0, j1): row[j] -= Σ_k a[k] · L[k, j] */
+#define RANK(T, VL, R)                                                                        \
+static void quad_##T##_##R(T *restrict r0, T *restrict r1, T *restrict r2, T *restrict r3,    \
+                           long j0, long j1, const T *restrict Lp, const T *restrict a) {     \
+    for (long j = j0; j < j1; j += NS_##T) {                                                  \
+        const T *l = Lp + (j / NS_##T) * R * NS_##T;                                          \
+        v_##T c00 = {0}, c01 = {0}, c10 = {0}, c11 = {0};                                     \
+        v_##T c20 = {0}, c21 = {0}, c30 = {0}, c31 = {0};                                     \
+        for (int k = 0; k < R; ++k, l += NS_##T) {                                            \
+            v_##T l0 = *(const v_##T *)l, l1 = *(const v_##T *)(l + VL);                      \
+            HOLD(l0); HOLD(l1);                                                               \
+            T b0 = a[4 * k], b1 = a[4 * k + 1], b2 = a[4 * k + 2], b3 = a[4 * k + 3];         \
+            c00 += b0 * l0; c01 += b0 * l1; c10 += b1 * l0; c11 += b1 * l1;                   \
+            c20 += b2 * l0; c21 += b2 * l1; c30 += b3 * l0; c31 += b3 * l1;                   \
+        }                                                                                     \
+        if (j + NS_##T <= j1) {                                                               \
+            *(v_##T *)(r0 + j) -= c00; *(v_##T *)(r0 + j + VL) -= c01;                        \
+            *(v_##T *)(r1 + j) -= c10; *(v_##T *)(r1 + j + VL) -= c11;                        \
+            *(v_##T *)(r2 + j) -= c20; *(v_##T *)(r2 + j + VL) -= c21;                        \
+            *(v_##T *)(r3 + j) -= c30; *(v_##T *)(r3 + j + VL) -= c31;                        \
+        } else {                                                                              \
+            for (long t = 0; t < j1 - j; ++t) {                                               \
+                int lo = t < VL; long u = lo ? t : t - VL;                                    \
+                r0[j + t] -= lo ? c00[u] : c01[u]; r1[j + t] -= lo ? c10[u] : c11[u];         \
+                r2[j + t] -= lo ? c20[u] : c21[u]; r3[j + t] -= lo ? c30[u] : c31[u];         \
+            }                                                                                 \
+        }                                                                                     \
+    }                                                                                         \
+}                                                                                             \
+static void one_##T##_##R(T *restrict row, long j0, long j1, const T *restrict Lp,            \
+                          const T *restrict a) {                                              \
+    for (long j = j0; j < j1; ++j) {                                                          \
+        const T *l = Lp + (j / NS_##T) * R * NS_##T + j % NS_##T;                             \
+        T acc = 0;                                                                            \
+        for (int k = 0; k < R; ++k) acc += a[k] * l[k * NS_##T];                              \
+        row[j] -= acc;                                                                        \
+    }                                                                                         \
 }
 '''
     out = [head]
-    for T in ('float', 'double'):
-        out.append(''.join(f'ROWS({T}, {r})\n' for r in range(1, max_rank + 1)))
+    for T, vl in (('float', 8), ('double', 4)):
+        out.append(f'TYPES({T}, {vl})\n')
+        out.append(''.join(f'RANK({T}, {vl}, {r})\n' for r in range(1, max_rank + 1)))
+        quads = ''.join(f'            case {r}: quad_{T}_{r}(row, row + w, row + 2 * w, '
+                        f'row + 3 * w, j0, j1, Lp, a); break;\n'
+                        for r in range(1, max_rank + 1))
+        ones = ''.join(f'            case {r}: one_{T}_{r}(row, j0, j1, Lp, a); break;\n'
+                       for r in range(1, max_rank + 1))
         out.append(f'''
+/* Σ_ff −= Lᵀ L on the panel-packed lower triangle, panels [p0, p1), rows and columns < n.
+   L is r × ldl row-major. Returns 0, -1 for a rank outside 1..{max_rank}, -2 without memory. */
 int downdate_{T}({T} *restrict S, long h, long n, const {T} *restrict L, long ldl, long r,
                  long p0, long p1) {{
     if (r < 1 || r > {max_rank}) return -1;
+    if (p1 <= p0) return 0;
+    long cols = p1 * h < n ? p1 * h : n, strips = (cols + NS_{T} - 1) / NS_{T};
+    {T} *Lp = malloc((size_t)strips * (size_t)r * NS_{T} * sizeof({T}));
+    if (!Lp) return -2;
+    for (long s = 0; s < strips; ++s)
+        for (long k = 0; k < r; ++k)
+            for (long t = 0; t < NS_{T}; ++t) {{
+                long j = s * NS_{T} + t;
+                Lp[(s * r + k) * NS_{T} + t] = j < cols ? L[k * ldl + j] : 0;
+            }}
+    {T} a[4 * {max_rank}];
+    long jb = r > 4 ? JB : n;
     for (long p = p0; p < p1; ++p) {{
         long w = (p + 1) * h, wn = w < n ? w : n;
         {T} *restrict P = S + (size_t)h * h * (size_t)p * (size_t)(p + 1) / 2;
-        long ii = 0;
-        for (; ii + 3 < h && p * h + ii + 3 < n; ii += 4) {{
-            long i = p * h + ii;
-            {T} *row = P + (size_t)ii * w;
-            switch (r) {{
-{cases('rows4_' + T, 'row, row + w, row + 2 * w, row + 3 * w, wn, L, ldl, i')}            }}
-        }}
-        for (; ii < h && p * h + ii < n; ++ii) {{
-            long i = p * h + ii;
-            {T} *row = P + (size_t)ii * w;
-            switch (r) {{
-{cases('rows_' + T, 'row, wn, L, ldl, i')}            }}
+        for (long j0 = 0; j0 < wn; j0 += jb) {{
+            long j1 = j0 + jb < wn ? j0 + jb : wn;
+            long ii = 0;
+            for (; ii + 3 < h && p * h + ii + 3 < n; ii += 4) {{
+                long i = p * h + ii;
+                for (long k = 0; k < r; ++k)
+                    for (int q = 0; q < 4; ++q) a[4 * k + q] = L[k * ldl + i + q];
+                {T} *row = P + (size_t)ii * w;
+                switch (r) {{
+{quads}                }}
+            }}
+            for (; ii < h && p * h + ii < n; ++ii) {{
+                long i = p * h + ii;
+                for (long k = 0; k < r; ++k) a[k] = L[k * ldl + i];
+                {T} *row = P + (size_t)ii * w;
+                switch (r) {{
+{ones}                }}
+            }}
         }}
     }}
+    free(Lp);
     return 0;
 }}
 ''')
@@ -238,9 +289,10 @@ def compile_kernel() -> ctypes.CDLL | None:
         if cc is None:
             _lib_error = 'no C compiler (cc, gcc or $CC) found'
             return None
-        flags = ['-O3', '-fPIC', '-shared', '-std=c99', '-fno-math-errno']
+        flags = ['-O3', '-fPIC', '-shared', '-std=gnu99', '-fno-math-errno',
+                 '-ffp-contract=fast']
         if platform.machine() in ('x86_64', 'AMD64'):
-            flags += ['-march=native', '-mprefer-vector-width=512']
+            flags += ['-march=native']
         key = hashlib.sha256('\0'.join([_C_SOURCE, cc, *flags, _cpu_key()]).encode())
         path = _cache_dir() / f'host_kernel_{key.hexdigest()[:16]}.so'
         try:
@@ -296,6 +348,19 @@ def _capsule_fn(name: str, nargs: int) -> Any:
 
 def _done() -> None:
     """Wait for nothing (a pass that already finished)."""
+
+
+def _kernel_status(status: int, r: int) -> None:
+    """Raise on a failed kernel call (the pass's rows it reached are already updated).
+
+    :param status: the C kernel's return value
+    :param r: the rank it was given
+    :raises StateError: if the rank was refused or the packing buffer not allocated
+    """
+    if status == -1:
+        raise StateError(f'the kernel rank must be in [1, {MAX_RANK}], not {r}')
+    if status != 0:
+        raise StateError(f'the kernel must get its {r}-row packing buffer (status {status})')
 
 
 class Downdater:
@@ -395,14 +460,14 @@ class Downdater:
         ranges = self.layout.split(d, chunks)
         if self._pool is None or len(ranges) == 1:
             for p0, p1 in ranges:
-                self._fn(sp, h, d, lp, ld, r, p0, p1)
+                _kernel_status(self._fn(sp, h, d, lp, ld, r, p0, p1), r)
             return _done
         futures = [self._pool.submit(self._fn, sp, h, d, lp, ld, r, p0, p1)
                    for p0, p1 in ranges]
 
         def wait() -> None:
             for f in futures:
-                f.result()
+                _kernel_status(f.result(), r)
 
         return wait
 

@@ -81,6 +81,7 @@ from ekf_fpga_slam.protocol import (
     Reset,
     Status,
     Update,
+    all_finite,
 )
 
 if TYPE_CHECKING:
@@ -430,7 +431,7 @@ class Accelerator:
     # -- operations -------------------------------------------------------------------------
     def _cast(self, name: str, value: Array) -> FloatArray:
         out = self.backend.cast(value)
-        if not np.all(np.isfinite(out)):
+        if not all_finite(out):
             raise NumericalError(f'{name} must be finite in {self.config.precision}, '
                                  f'not {np.asarray(value).tolist()!r}')
         return out

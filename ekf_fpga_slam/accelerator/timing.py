@@ -414,15 +414,32 @@ def _time_schedule(schedule: Schedule, config: AcceleratorConfig) -> OpReport:
                     tuple(steps))
 
 
+#: memoised sums of (operation, read-back) reports, by the identity of the two
+_SUMS: dict[tuple[int, int, float], tuple[OpReport, OpReport, OpReport]] = {}
+
+
 def with_readback(report: OpReport, readback: OpReport, clock_hz: float) -> OpReport:
     """Add the reply's read-back (a read schedule's report) to an operation's report.
+
+    Both are usually memoised reports of :func:`time_schedule` (shared values that nothing
+    modifies), so their sum is memoised too, by the identity of the two (the entry holds
+    them, so an identity is never reused while it is in the memo).
 
     :param report: the operation's report
     :param readback: the report of the read schedule that fills its reply
     :param clock_hz: clock to convert cycles into time
-    :return: the sum, with the operation's kind
+    :return: the sum, with the operation's kind (a shared value: do not modify its ``flops``)
     """
-    return OpReport.combine(report.kind, [report, readback], clock_hz)
+    key = (id(report), id(readback), clock_hz)
+    hit = _SUMS.get(key)
+    if hit is not None and hit[0] is report and hit[1] is readback:
+        return hit[2]
+    out = OpReport.combine(report.kind, [report, readback], clock_hz)
+    with _REPORTS_LOCK:
+        while len(_SUMS) >= REPORT_CACHE_SIZE:
+            del _SUMS[next(iter(_SUMS))]
+        _SUMS[key] = (report, readback, out)
+    return out
 
 
 def iteration_report(n: int, config: AcceleratorConfig, s: int = S_DIM,

@@ -10,7 +10,8 @@ section of the record (``bench.json``) comes from the module of the same name:
 * ``frames`` (:mod:`.frames`): the largest map at 14 Hz frames of 1, 4, 8 and 16
   detections, per backend;
 * ``dense_numpy`` (:mod:`.dense_numpy`) at n = 1000;
-* ``end_to_end`` (:mod:`.end_to_end`): a synthetic 2000-landmark run;
+* ``end_to_end`` (:mod:`.end_to_end`): a synthetic 2000-landmark run, and the node replay
+  of a 15-minute MRCLAM run (robot 1) when the datasets are there;
 * ``association`` (:mod:`.association`): the soft-core's association per frame;
 * ``scan_extractor`` (:mod:`.scan_extractor`);
 * ``emulate_profile_at_1800`` (:mod:`.iteration_profile`, full run only);
@@ -35,7 +36,13 @@ from ekf_fpga_slam.bench.bandwidth import bound_features, measure_bandwidth, tri
 from ekf_fpga_slam.bench.checkpoint_delay import checkpoint_delay
 from ekf_fpga_slam.bench.common import RATE_HZ, REPEATS, progress
 from ekf_fpga_slam.bench.dense_numpy import dense_numpy_iteration
-from ekf_fpga_slam.bench.end_to_end import end_to_end_inprocess, end_to_end_replay, lap_duration
+from ekf_fpga_slam.bench.end_to_end import (
+    MRCLAM_DIR,
+    end_to_end_inprocess,
+    end_to_end_mrclam,
+    end_to_end_replay,
+    lap_duration,
+)
 from ekf_fpga_slam.bench.frames import frames_benchmark
 from ekf_fpga_slam.bench.iteration import run_backend
 from ekf_fpga_slam.bench.iteration_profile import profile_iteration
@@ -133,6 +140,13 @@ def run(quick: bool = False, log: Callable[[str], None] = progress,
                              f'(the nodes do not report per-update wall latency)')
         else:
             e2e['method'] = inproc['method'] + ' (the node replay failed, see replay.error)'
+        e2e['mrclam_replay_real_time_factor'] = None
+        if MRCLAM_DIR.is_dir():
+            mr = end_to_end_mrclam(MRCLAM_DIR, replay_dir.with_name('replay_mrclam'))
+            e2e['mrclam_replay'] = mr
+            e2e['mrclam_replay_real_time_factor'] = mr.get('real_time_factor')
+            log(f"MRCLAM replay: real-time factor {mr.get('real_time_factor')}"
+                + (f" ({mr['error']})" if 'error' in mr else ''))
     out['end_to_end'] = e2e
     log(f'end to end: {out["end_to_end"]["landmarks"]} landmarks, RTF '
         f'{out["end_to_end"]["real_time_factor"]:.2f}')

@@ -130,16 +130,13 @@ def end_to_end_replay(landmarks: int, duration: float, workdir: Path, backend: s
     :param timeout_s: give up after this long
     :return: the record (``error`` set when the replay did not run)
     """
-    import re
     import shutil
 
     exe = [sys.executable, '-m', 'ekf_fpga_slam.cli']
     bag, rec = workdir / 'input', workdir / 'record'
-    for p in (bag, rec, workdir / 'record.logs'):
-        shutil.rmtree(p, ignore_errors=True)
+    shutil.rmtree(bag, ignore_errors=True)
     workdir.mkdir(parents=True, exist_ok=True)
     env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
-    domain = str(150 + os.getpid() % 80)
     out: dict[str, Any] = {'method': 'ekf-fpga-slam replay (two node processes, DDS, '
                                      'lossless as fast as possible)',
                            'world_landmarks': landmarks, 'sim_duration_s': duration,
@@ -152,15 +149,43 @@ def end_to_end_replay(landmarks: int, duration: float, workdir: Path, backend: s
         if res.returncode != 0:
             out['error'] = f'sim failed: {res.stderr.strip()[-1000:]}'
             return out
-        t0 = time.perf_counter()
-        res = subprocess.run([*exe, 'replay', str(bag), '--record', str(rec), '--backend',
-                              backend, '--quiet', '--domain-id', domain, '--timeout',
-                              str(timeout_s)], capture_output=True, text=True,
-                             timeout=timeout_s + 60, env=env, check=False)
-        out['process_wall_s'] = time.perf_counter() - t0
     except (OSError, subprocess.SubprocessError) as exc:
         out['error'] = f'replay did not run: {exc}'
         return out
+    return _replay(bag, rec, backend, timeout_s, out)
+
+
+def _replay(bag: Path, rec: Path, backend: str, timeout_s: float,
+            out: dict[str, Any]) -> dict[str, Any]:
+    """Run ``ekf-fpga-slam replay`` on a bag and add its wall time and real-time factor.
+
+    :param bag: the input bag
+    :param rec: the recording (replaced)
+    :param backend: accelerator backend
+    :param timeout_s: give up after this long
+    :param out: the record to fill (``error`` set when the replay did not run)
+    :return: ``out``
+    """
+    import re
+    import shutil
+
+    for p in (rec, rec.with_name(rec.name + '.logs')):
+        shutil.rmtree(p, ignore_errors=True)
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    domain = str(150 + os.getpid() % 80)
+    t0 = time.perf_counter()
+    load0 = os.getloadavg()[0]
+    try:
+        res = subprocess.run([sys.executable, '-m', 'ekf_fpga_slam.cli', 'replay', str(bag),
+                              '--record', str(rec), '--backend', backend, '--quiet',
+                              '--domain-id', domain, '--timeout', str(timeout_s)],
+                             capture_output=True, text=True, timeout=timeout_s + 60,
+                             env=env, check=False)
+    except (OSError, subprocess.SubprocessError) as exc:
+        out['error'] = f'replay did not run: {exc}'
+        return out
+    out['process_wall_s'] = time.perf_counter() - t0
+    out['load_average'] = [load0, os.getloadavg()[0]]
     out['stdout'] = res.stdout.strip()[-500:]
     if res.returncode != 0:
         out['error'] = f'replay failed ({res.returncode}): {res.stderr.strip()[-1000:]}'
@@ -172,3 +197,46 @@ def end_to_end_replay(landmarks: int, duration: float, workdir: Path, backend: s
     out['wall_s'] = float(m.group(1))
     out['real_time_factor'] = float(m.group(2))
     return out
+
+
+#: the real run the bench replays when the datasets are there (``make bench`` runs from the
+#: repository, next to ``../shared``)
+MRCLAM_DIR = Path('../shared/datasets/MRCLAM_Dataset6')
+
+
+def end_to_end_mrclam(dataset: Path, workdir: Path, robot: int = 1, duration_s: float = 900.0,
+                      backend: str = 'emulate', timeout_s: float = 1800.0) -> dict[str, Any]:
+    """Replay a MRCLAM run through both node processes (``convert mrclam``, then ``replay``).
+
+    Known ids, lossless, the converter's params file (float32), ``backend`` accelerator.
+
+    :param dataset: the MRCLAM dataset directory
+    :param workdir: where the bag and the recording go (replaced)
+    :param robot: robot number (1..5)
+    :param duration_s: the first seconds of the run
+    :param backend: accelerator backend
+    :param timeout_s: give up after this long
+    :return: the record (``error`` set when the replay did not run)
+    """
+    import shutil
+
+    bag, rec = workdir / 'input', workdir / 'record'
+    shutil.rmtree(bag, ignore_errors=True)
+    workdir.mkdir(parents=True, exist_ok=True)
+    out: dict[str, Any] = {'method': f'ekf-fpga-slam convert mrclam {dataset.name} --robot '
+                                     f'{robot} --duration {duration_s:g}, then replay (two '
+                                     f'node processes, DDS, lossless as fast as possible, '
+                                     f'known ids)',
+                           'robot': robot, 'duration_s': duration_s, 'backend': backend}
+    try:
+        res = subprocess.run([sys.executable, '-m', 'ekf_fpga_slam.cli', 'convert', 'mrclam',
+                              str(dataset), '--robot', str(robot), '--out', str(bag),
+                              '--duration', str(duration_s)], capture_output=True, text=True,
+                             timeout=timeout_s, check=False)
+    except (OSError, subprocess.SubprocessError) as exc:
+        out['error'] = f'convert did not run: {exc}'
+        return out
+    if res.returncode != 0:
+        out['error'] = f'convert failed: {res.stderr.strip()[-1000:]}'
+        return out
+    return _replay(bag, rec, backend, timeout_s, out)

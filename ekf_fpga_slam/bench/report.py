@@ -30,6 +30,10 @@ def targets(out: dict[str, Any]) -> dict[str, Any]:
         'peak_rss_over_covariance': (mem.get('ratio_to_covariance'), '<= 1.3',
                                      mem.get('ratio_to_covariance', 99) <= 1.3),
     }
+    for key, goal in (('replay_real_time_factor', 5.0), ('mrclam_replay_real_time_factor', 30.0)):
+        rtf = e.get(key)
+        if rtf is not None:
+            rows[f'end_to_end_{key}'] = (rtf, f'>= {goal:g}', rtf >= goal)
     fr = out.get('frames', {}).get('host', {})
     if '8' in fr:
         rows['host_max_features_at_14hz_frames_of_8'] = (fr['8'], '>= 12000', fr['8'] >= 12000)

@@ -6,7 +6,10 @@ soft-core needs one time-ordered stream, so :class:`StampMerger` holds each mess
 it is known to be the earliest: a queued message is released when every other stream
 either has a message queued (necessarily not earlier) or has already delivered one with a
 stamp at or after it (its watermark). A stream that stays silent would hold the others
-forever, so a message that has waited ``timeout_s`` (wall clock) is released anyway. Equal
+forever, so a message that has waited ``timeout_s`` (wall clock) is released anyway, once
+every stream it waits for has been silent that long too: a stream still delivering (a
+backlog drained one message at a time, with stamps still before the held one) is catching
+up, and releasing early would refuse the rest of its backlog as out of order. Equal
 stamps keep their arrival order.
 
 Time jumps: every message carries a ``timeline`` (0 unless given), the number of times its
@@ -55,6 +58,7 @@ class StampMerger(Generic[T]):
         self._heap: list[_Entry[T]] = []
         self._queued = dict.fromkeys(streams, 0)
         self._watermark: dict[str, tuple[int, int] | None] = dict.fromkeys(streams, None)
+        self._arrived: dict[str, float] = {}
         self._order = itertools.count()
         self.released_by_timeout = 0
 
@@ -79,6 +83,7 @@ class StampMerger(Generic[T]):
         heapq.heappush(self._heap, _Entry(key[0], key[1], next(self._order), stream, now_s,
                                           item))
         self._queued[stream] += 1
+        self._arrived[stream] = now_s
         mark = self._watermark[stream]
         if mark is None or key > mark:
             self._watermark[stream] = key
@@ -92,8 +97,23 @@ class StampMerger(Generic[T]):
                 return False
         return True
 
+    def _silent(self, head: _Entry[T], now_s: float) -> bool:
+        """Whether every stream ``head`` waits for has delivered nothing for ``timeout_s``."""
+        for name, count in self._queued.items():
+            if name == head.stream or count > 0:
+                continue
+            mark = self._watermark[name]
+            if mark is None or mark < (head.timeline, head.stamp_ns):
+                last = self._arrived.get(name)
+                if last is not None and now_s - last < self.timeout_s:
+                    return False
+        return True
+
     def pop_ready(self, now_s: float) -> list[tuple[str, int, T]]:
         """Release every message known to be next, and those that waited too long.
+
+        A message not known to be next is released when it has waited ``timeout_s`` and
+        every stream it waits for has been silent for ``timeout_s``.
 
         :param now_s: the current wall-clock time [s]
         :return: (stream, stamp_ns, item) in stamp order
@@ -102,7 +122,7 @@ class StampMerger(Generic[T]):
         while self._heap:
             head = self._heap[0]
             if not self._safe(head):
-                if now_s - head.arrived_s < self.timeout_s:
+                if now_s - head.arrived_s < self.timeout_s or not self._silent(head, now_s):
                     break
                 self.released_by_timeout += 1
             heapq.heappop(self._heap)

@@ -59,7 +59,7 @@ from msg_adapters.clouds import Detections, detections_from_cloud
 from msg_adapters.errors import AdapterError
 from msg_adapters.geometry import (
     OdomFrame,
-    append_path,
+    PathBuffer,
     map_to_odom,
     odometry_input,
     odometry_pose,
@@ -164,7 +164,7 @@ class SoftcoreNode(ManagedNode):
         self._tf_pending: TransformStamped | None = None
         self._tf_sent_at = 0.0
         self._child_frame_warned = False
-        self._path = Path()
+        self._path = PathBuffer('')
         self._merger: StampMerger[tuple[int, OdomSample | Detections]] = StampMerger(
             ('odom', 'landmarks'), cfg[P.input_merge_timeout_s])
 
@@ -186,7 +186,7 @@ class SoftcoreNode(ManagedNode):
             return TransitionCallbackReturn.FAILURE
         self.config, self.core = cfg, core
         self._reset_counters()
-        self._path.header.frame_id = cfg[P.map_frame]
+        self._path = PathBuffer(cfg[P.map_frame], cfg[P.path_max_length])
         self._pubs = {
             'request': self.publisher(Float64MultiArray, 'accelerator/request',
                                       OFFLOAD_QOS),
@@ -319,7 +319,7 @@ class SoftcoreNode(ManagedNode):
         while core is not None and self._odom_next and self._odom_restarts < core.restarts:
             self._odom = self._odom_next.pop(0)
             self._odom_restarts += 1
-            self._path.poses = []
+            self._path.clear()
             self._path_dirty = True
 
     def _merge_clock(self, core: SoftCore) -> float:
@@ -516,6 +516,7 @@ class SoftcoreNode(ManagedNode):
         if core is None or cfg is None:
             return
         out = core.outstanding
+        paused = False
         if out is not None and time.monotonic() - self._sent_at > cfg[P.request_timeout_s]:
             if self._link_ready():
                 self.resends += 1
@@ -530,10 +531,13 @@ class SoftcoreNode(ManagedNode):
                     > core.config.max_predict_period:
                 core.flush()  # the inputs paused: let the accelerator catch up
                 self._pump()
-            if core.idle and not len(self._merger) \
-                    and time.monotonic() - self._last_input_at >= _TICK_S:
+            paused = core.idle and not len(self._merger) \
+                and time.monotonic() - self._last_input_at >= _TICK_S
+            if paused:
                 self._flush_tf()
-        if self._path_dirty and (core.idle or time.monotonic() - self._last_path
+        # the whole path is serialised each time: at the period while inputs come, and once
+        # more when they pause (not after every input of a fast replay)
+        if self._path_dirty and (paused or time.monotonic() - self._last_path
                                  >= cfg[P.path_period_s]):
             self._publish_path()
 
@@ -546,7 +550,7 @@ class SoftcoreNode(ManagedNode):
         self._pubs['pose'].publish(pose_with_covariance(stamp_ns, s[P.map_frame], mu_v,
                                                         est.Sigma_vv))
         self.poses_published += 1
-        append_path(self._path, stamp_ns, mu_v, cfg[P.path_max_length])
+        self._path.append(stamp_ns, mu_v)
         self._path_dirty = True
         t = transform_stamped(stamp_ns, s[P.map_frame], s[P.odom_frame],
                               map_to_odom(mu_v, self._odom.pose_at(stamp_ns)))
@@ -620,7 +624,7 @@ class SoftcoreNode(ManagedNode):
         return (core.processed if core is not None else 0) + self._rejects_done
 
     def _publish_path(self) -> None:
-        self._pubs['path'].publish(self._path)
+        self._pubs['path'].publish(self._path.to_cdr())
         self._last_path = time.monotonic()
         self._path_dirty = False
 

@@ -53,6 +53,7 @@ from ekf_fpga_slam.protocol import (
     Reply,
     Request,
     Reset,
+    all_finite,
 )
 from ekf_fpga_slam.softcore.association import chi2_gate
 from ekf_fpga_slam.softcore.channel import APPLIED, OffloadChannel, Task
@@ -601,8 +602,7 @@ class SoftCore:
     def _predict_failed(self, reply: Reply) -> None:
         """Follow the accelerator's pose after a prediction it did not apply."""
         if reply.mu_v.shape == (3,) and reply.Sigma_vv.shape == (3, 3) and \
-                bool(np.all(np.isfinite(reply.mu_v))) and \
-                bool(np.all(np.isfinite(reply.Sigma_vv))):
+                all_finite(reply.mu_v) and all_finite(reply.Sigma_vv):
             self._mu_v = reply.mu_v.copy()
             self._Sigma_vv = reply.Sigma_vv.copy()
             self._lin = self._mu_v

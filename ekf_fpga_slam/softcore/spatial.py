@@ -14,6 +14,7 @@ import numpy as np
 import numpy.typing as npt
 
 from ekf_fpga_slam.errors import ConfigError, StateError
+from ekf_fpga_slam.protocol import all_finite
 
 Array = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -89,7 +90,7 @@ class GridIndex:
         if idx.size == 0:
             return
         p = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
-        if p.shape[0] != idx.size or not np.all(np.isfinite(p)):
+        if p.shape[0] != idx.size or not all_finite(p):
             raise StateError(f'positions must be finite of shape ({idx.size}, 2), not {p.shape}')
         n = len(self)
         if idx.min() < 0 or idx.max() >= n:
