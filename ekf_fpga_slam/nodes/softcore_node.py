@@ -333,12 +333,12 @@ class SoftcoreNode(ManagedNode):
         if tracker.due(core, now):
             try:
                 tracker.write(core, now)
-            except OSError as exc:
-                self.last_error = f'session snapshot not written: {exc}'
+            except Exception as exc:  # OSError, or the state not picklable: never fatal
+                self.last_error = f'session snapshot not written ({type(exc).__name__}): {exc}'
                 self.get_logger().error(self.last_error, throttle_duration_sec=5.0)
 
     # -- inputs --------------------------------------------------------------------------
-    def _covered(self, stream: str, stamp: Any) -> bool:
+    def _covered(self, stream: str, msg: Any) -> bool:
         """Whether an input is one the resumed session already holds (skipped, not counted)."""
         point = self.resumed_from
         if point is None:
@@ -348,7 +348,9 @@ class SoftcoreNode(ManagedNode):
         # soft-core did not send at this point)
         self._awaiting_redelivery = False
         self._last_input_at = time.monotonic()
-        ns = int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+        ns = _header_ns(msg)
+        if ns is None:
+            return False      # refused as it goes on
         seen = self._seen_at_point[stream]
         if ns == point.stamp_ns:
             self._seen_at_point[stream] = seen + 1
@@ -375,7 +377,7 @@ class SoftcoreNode(ManagedNode):
 
     def _on_odom(self, msg: Odometry) -> None:
         cfg = self.config
-        if self.core is None or cfg is None or self._covered('odom', msg.header.stamp):
+        if self.core is None or cfg is None or self._covered('odom', msg):
             return
         try:
             stamp, v, w = odometry_input(msg, cfg[P.max_speed], cfg[P.max_yaw_rate])
@@ -392,7 +394,7 @@ class SoftcoreNode(ManagedNode):
 
     def _on_landmarks(self, msg: PointCloud2) -> None:
         cfg = self.config
-        if self.core is None or cfg is None or self._covered('landmarks', msg.header.stamp):
+        if self.core is None or cfg is None or self._covered('landmarks', msg):
             return
         try:
             det = detections_from_cloud(msg, cfg[P.max_points_per_frame],
