@@ -34,6 +34,7 @@ from ekf_fpga_slam.parameters import (
 )
 from ekf_fpga_slam.protocol import Reply, Request
 from ekf_fpga_slam.softcore.core import SoftCore
+from ekf_fpga_slam.softcore.hypotheses import HypothesisManager, MultiConfig
 from ekf_fpga_slam.softcore.local_maps import published_map
 
 
@@ -104,7 +105,7 @@ class Drive:
     emulated_s: float
 
 
-def drive(core: SoftCore, handle: Callable[[Request], Reply], data: InputBag,
+def drive(core: SoftCore | HypothesisManager, handle: Callable[[Request], Reply], data: InputBag,
           after_frame: Callable[[int, int], None] | None = None) -> Drive:
     """Feed a bag's inputs to a soft-core in stamp order, each request answered by ``handle``.
 
@@ -114,7 +115,8 @@ def drive(core: SoftCore, handle: Callable[[Request], Reply], data: InputBag,
     odometry first. At the end the odometry composed since the last frame is sent
     (``SoftCore.flush``), so the accelerator's state is the last estimate's.
 
-    :param core: the soft-core (configured; inputs are queued after whatever it holds)
+    :param core: the soft-core (configured; inputs are queued after whatever it holds), or
+        a multi-hypothesis manager (with its ``handle``)
     :param handle: answers one request (``Accelerator.handle``, ``ReferenceAccelerator.handle``)
     :param data: the inputs
     :param after_frame: called with (frame number from 1, stamp) once each frame is applied
@@ -180,11 +182,15 @@ def load_inputs(source: str | Path | InputBag, params: Mapping[str, Any] | None,
 
 
 def run_pipeline(source: str | Path | InputBag, params: Mapping[str, Any] | None = None,
-                 **overrides: Any) -> PipelineRun:
+                 *, multi: MultiConfig | None = None, **overrides: Any) -> PipelineRun:
     """Run SoftCore and Accelerator over a bag's inputs, in stamp order.
 
     :param source: an input bag (rosbag2 directory / ``.mcap``) or its contents
     :param params: node parameters (default: the bag's params file)
+    :param multi: multi-hypothesis association with these settings
+        (:mod:`~ekf_fpga_slam.softcore.hypotheses`; the published map, the health record and
+        the totals are the best hypothesis', a second diagnostics record has the manager's
+        counters, ``emulated_s`` sums every hypothesis' accelerator); None: one hypothesis
     :param overrides: parameter overrides, e.g. ``precision='float64'``, ``backend='host'``
     :return: the estimates and timing
     :raises BagError: if params are needed and there is none
@@ -192,18 +198,33 @@ def run_pipeline(source: str | Path | InputBag, params: Mapping[str, Any] | None
     """
     data, given = load_inputs(source, params)
     cfg = Values({**given, **overrides})
-    core = SoftCore(softcore_config(cfg))
+    sc = softcore_config(cfg)
     acc = Accelerator(accelerator_config(cfg), *initial_pose(cfg))
+    driven: SoftCore | HypothesisManager
+    if multi is None:
+        core = SoftCore(sc)
+        driven, handle = core, acc.handle
+    else:
+        driven = HypothesisManager(sc, acc, multi)
+        handle = driven.handle
     t0 = time.perf_counter()
-    run = drive(core, acc.handle, data)
+    run = drive(driven, handle, data)
     host_s = time.perf_counter() - t0
-    ids, xy, cov = published_map(acc)
     stamps = run.poses.stamps
-    health = health_record(acc, int(stamps[-1]) if len(stamps) else 0)
+    last = int(stamps[-1]) if len(stamps) else 0
+    diagnostics: list[DiagnosticRecord] = []
+    if isinstance(driven, HypothesisManager):
+        best = driven.best.backend
+        assert isinstance(best, Accelerator)
+        acc = best
+        diagnostics.append(DiagnosticRecord(last, 'pipeline: hypotheses', 0, 'ok',
+                                            driven.values()))
+    ids, xy, cov = published_map(acc)
+    diagnostics.insert(0, health_record(acc, last))
     est = Estimates(
         poses=run.poses,
         final_map=LandmarkMap(np.asarray(ids, dtype=np.int64), np.asarray(xy, dtype=float),
                               np.asarray(cov, dtype=float)),
-        diagnostics=[health])
+        diagnostics=diagnostics)
     return PipelineRun(est, run.ops, len(data.odom.stamps) + len(data.frames), host_s,
-                       run.handle_s, run.emulated_s, asdict(core.totals))
+                       run.handle_s, run.emulated_s, asdict(driven.totals))

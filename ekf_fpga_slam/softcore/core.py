@@ -54,7 +54,7 @@ from ekf_fpga_slam.protocol import (
     Request,
     Reset,
 )
-from ekf_fpga_slam.softcore.association import chi2_gate
+from ekf_fpga_slam.softcore.association import Association, chi2_gate
 from ekf_fpga_slam.softcore.channel import APPLIED, OffloadChannel, Task
 from ekf_fpga_slam.softcore.config import SoftCoreConfig
 from ekf_fpga_slam.softcore.frame import Frame, FrameCount, Sightings, deferred_updates, frame_task
@@ -149,6 +149,11 @@ class SoftCore:
         self.last_pairs: tuple[AssociationPair, ...] = ()
         self._pending: _PendingPredict | None = None
         self._estimates: deque[Estimate] = deque()
+        #: decides each frame's unknown-id association in place of
+        #: :func:`~ekf_fpga_slam.softcore.association.associate` (same arguments and result),
+        #: or None; the multi-hypothesis manager (:mod:`~ekf_fpga_slam.softcore.hypotheses`)
+        #: scores and branches through it
+        self.association_hook: Callable[..., tuple[Association, Array, bool]] | None = None
         #: the global map's record with local maps (``config.local_maps``), else None
         self.local = None if config.local_maps is None else \
             LocalMapState(config.local_maps, config.mu_v0, config.Sigma_vv0)

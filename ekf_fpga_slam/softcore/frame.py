@@ -322,7 +322,8 @@ def _associate(core: SoftCore, fr: Frame, known_obs: list[tuple[int, int]],
     assoc: Association | None = None
     if reply is not None and cand.size and reply.Sigma_vf.shape[0]:
         cmu = m.cand_means
-        assoc, d2, m.jcbb = associate(
+        decide = core.association_hook or associate
+        assoc, d2, m.jcbb = decide(
             fr.z[unknown], mu_v, core._Sigma_vv, cmu, reply.Sigma_vf[pos],
             reply.Sigma_ff[pos], R_candidates(cfg, mu_v, cmu), cfg.sensor, ~m.seen,
             gate_confidence=cfg.gate_confidence, use_jcbb=cfg.use_jcbb,

@@ -1,0 +1,142 @@
+"""The multi-hypothesis manager (softcore/hypotheses.py) against the single soft-core."""
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import pytest
+
+from ekf_fpga_slam.errors import ConfigError, StateError
+from ekf_fpga_slam.evaluation.softcore_world import config_for, make_world
+from ekf_fpga_slam.protocol import Reply, Request
+from ekf_fpga_slam.reference import ReferenceAccelerator
+from ekf_fpga_slam.softcore.association import Association, chi2_gate
+from ekf_fpga_slam.softcore.core import SoftCore
+from ekf_fpga_slam.softcore.hypotheses import (
+    HypothesisManager,
+    MultiConfig,
+    alternatives,
+    frame_ll,
+    frame_terms,
+)
+
+WORLD: dict[str, Any] = dict(n_landmarks=40, size=(16.0, 10.0), duration=12.0, miss=0.1,
+                             clutter=0.5, close_pairs=4, close_dist=0.1, seed=3)
+
+
+class _Ref:
+    """A reference accelerator that does not keep its request log (copied every frame)."""
+
+    def __init__(self, ref: ReferenceAccelerator) -> None:
+        self.ref = ref
+
+    def handle(self, request: Request) -> Reply:
+        out = self.ref.handle(request)
+        self.ref.requests.clear()
+        return out
+
+
+def _run(driver: SoftCore | HypothesisManager, handle: Any, world: Any
+         ) -> list[np.ndarray]:
+    poses = []
+    for ev in world.events:
+        if ev[0] == 'odom':
+            driver.on_odom(ev[1], ev[2], ev[3])
+        else:
+            driver.on_frame(ev[1], ev[2], ev[3])
+        while (req := driver.next_request()) is not None:
+            driver.on_reply(handle(req))
+        poses.extend(e.mu_v for e in driver.take_estimates())
+    return poses
+
+
+def test_config_errors() -> None:
+    with pytest.raises(ConfigError, match='max_hypotheses must be an integer >= 1, not 0'):
+        MultiConfig(max_hypotheses=0)
+    with pytest.raises(ConfigError, match=r'ratio must be a finite number > 1, not 1\.0'):
+        MultiConfig(ratio=1.0)
+    with pytest.raises(ConfigError, match=r'prune must be in \(0, 1\), not 1\.0'):
+        MultiConfig(prune=1.0)
+
+
+def test_terms_and_likelihood() -> None:
+    gate = chi2_gate(0.99)
+    S = np.array([np.eye(2), 4.0 * np.eye(2)])
+    d2 = np.array([[1.0, 2.0], [np.inf, 3.0]])
+    L, unpaired = frame_terms(d2, S, gate)
+    ld = np.log(np.linalg.det(2.0 * math.pi * S))
+    assert L[0, 1] == pytest.approx(-1.0 - 0.5 * ld[1])
+    assert L[1, 0] == -np.inf
+    assert unpaired[1] == pytest.approx(-0.5 * gate - 0.5 * ld[1])   # nearest: candidate 1
+    assert frame_ll(np.array([0, -1]), L, unpaired) == pytest.approx(L[0, 0] + unpaired[1])
+
+
+def test_alternatives_offer_the_second_candidate_and_a_new_landmark() -> None:
+    gate = chi2_gate(0.99)
+    S = np.array([np.eye(2), np.eye(2), np.eye(2)])
+    # detection 0 between candidates 0 and 1; detection 1 near candidate 2 only but not
+    # clearly (d² = 7 of a gate of 9.2); detection 2 far from everything
+    d2 = np.array([[1.0, 1.5, 50.0], [50.0, 50.0, 7.0], [60.0, 60.0, 60.0]])
+    base = Association(np.array([0, 2, -1]), np.array([1.0, 7.0, np.inf]),
+                       d2.min(axis=1), 8.0)
+    L, unpaired = frame_terms(d2, S, gate)
+    alts = alternatives(base, d2, L, unpaired, gate, None, 10.0, 8)
+    got = {tuple(a.assoc.assignment.tolist()) for a in alts}
+    assert (1, 2, -1) in got            # detection 0 to its second candidate
+    assert (0, -1, -1) in got           # detection 1 as a new landmark
+    new = next(a for a in alts if tuple(a.assoc.assignment.tolist()) == (0, -1, -1))
+    assert math.isinf(new.assoc.min_d2[1]) and new.assoc.min_d2[0] == 1.0
+    assert [a.ll for a in alts] == sorted((a.ll for a in alts), reverse=True)
+    # a clear frame has no alternative
+    clear = np.array([[0.1, 60.0], [60.0, 0.2]])
+    b2 = Association(np.array([0, 1]), np.array([0.1, 0.2]), clear.min(axis=1), 0.3)
+    L2, u2 = frame_terms(clear, S[:2], gate)
+    assert alternatives(b2, clear, L2, u2, gate, None, 10.0, 8) == []
+
+
+def test_one_hypothesis_is_the_single_soft_core() -> None:
+    world = make_world(**WORLD)
+    cfg = config_for(WORLD)
+    core = SoftCore(cfg, epoch=1)
+    single = _run(core, ReferenceAccelerator(cfg.mu_v0, cfg.Sigma_vv0).handle, world)
+    mgr = HypothesisManager(cfg, _Ref(ReferenceAccelerator(cfg.mu_v0, cfg.Sigma_vv0)),
+                            MultiConfig(max_hypotheses=1), epoch=1)
+    multi = _run(mgr, mgr.handle, world)
+    assert len(multi) == len(single)
+    np.testing.assert_array_equal(np.array(multi), np.array(single))
+    assert mgr.stats.branches == 0 and len(mgr.hypotheses) == 1
+
+
+def test_branches_stay_within_the_cap_and_publish_the_best() -> None:
+    world = make_world(**WORLD)
+    cfg = config_for(WORLD)
+    mgr = HypothesisManager(cfg, _Ref(ReferenceAccelerator(cfg.mu_v0, cfg.Sigma_vv0)),
+                            MultiConfig(max_hypotheses=3, ratio=10.0), epoch=1)
+    poses = _run(mgr, mgr.handle, world)
+    n_inputs = sum(1 for _ in world.events)
+    assert len(poses) == n_inputs
+    st = mgr.stats
+    assert st.branches > 0 and st.ambiguous > 0
+    assert 1 <= len(mgr.hypotheses) <= 3 and st.max_alive <= 3
+    best = mgr.best
+    assert best.score == 0.0 and all(h.score <= 0.0 for h in mgr.hypotheses)
+    np.testing.assert_array_equal(poses[-1], best.core.mu_v)
+    truth = world.truth[max(world.truth)]
+    assert math.hypot(*(best.core.mu_v[:2] - truth[:2])) < 0.5
+    v = mgr.values()
+    assert v['hypotheses'] == str(len(mgr.hypotheses)) and int(v['branches']) == st.branches
+
+
+def test_an_input_before_the_frame_is_settled_is_refused() -> None:
+    world = make_world(**WORLD)
+    cfg = config_for(WORLD)
+    mgr = HypothesisManager(cfg, _Ref(ReferenceAccelerator(cfg.mu_v0, cfg.Sigma_vv0)),
+                            MultiConfig(max_hypotheses=2), epoch=1)
+    ev = next(e for e in world.events if e[0] == 'frame')
+    mgr.on_frame(ev[1], ev[2], ev[3])
+    with pytest.raises(StateError, match='must be settled'):
+        mgr.on_odom(ev[1], 0.0, 0.0)
+    with pytest.raises(ConfigError, match='config must be a MultiConfig'):
+        HypothesisManager(cfg, _Ref(ReferenceAccelerator(cfg.mu_v0, cfg.Sigma_vv0)),
+                          4)  # type: ignore[arg-type]
