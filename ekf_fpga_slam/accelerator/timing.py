@@ -42,8 +42,13 @@ from ekf_fpga_slam.accelerator.schedule import (
     SmOp,
     Step,
     augment_schedule,
+    delete_schedule,
+    fuse_schedule,
+    join_schedule,
+    local_read_schedule,
     predict_schedule,
     read_schedule,
+    reset_schedule,
     update_schedule,
 )
 from ekf_fpga_slam.accelerator.store import (
@@ -414,15 +419,32 @@ def _time_schedule(schedule: Schedule, config: AcceleratorConfig) -> OpReport:
                     tuple(steps))
 
 
+#: memoised sums of (operation, read-back) reports, by the identity of the two
+_SUMS: dict[tuple[int, int, float], tuple[OpReport, OpReport, OpReport]] = {}
+
+
 def with_readback(report: OpReport, readback: OpReport, clock_hz: float) -> OpReport:
     """Add the reply's read-back (a read schedule's report) to an operation's report.
+
+    Both are usually memoised reports of :func:`time_schedule` (shared values that nothing
+    modifies), so their sum is memoised too, by the identity of the two (the entry holds
+    them, so an identity is never reused while it is in the memo).
 
     :param report: the operation's report
     :param readback: the report of the read schedule that fills its reply
     :param clock_hz: clock to convert cycles into time
-    :return: the sum, with the operation's kind
+    :return: the sum, with the operation's kind (a shared value: do not modify its ``flops``)
     """
-    return OpReport.combine(report.kind, [report, readback], clock_hz)
+    key = (id(report), id(readback), clock_hz)
+    hit = _SUMS.get(key)
+    if hit is not None and hit[0] is report and hit[1] is readback:
+        return hit[2]
+    out = OpReport.combine(report.kind, [report, readback], clock_hz)
+    with _REPORTS_LOCK:
+        while len(_SUMS) >= REPORT_CACHE_SIZE:
+            del _SUMS[next(iter(_SUMS))]
+        _SUMS[key] = (report, readback, out)
+    return out
 
 
 def iteration_report(n: int, config: AcceleratorConfig, s: int = S_DIM,
@@ -450,6 +472,41 @@ def iteration_report(n: int, config: AcceleratorConfig, s: int = S_DIM,
             update_schedule(m, n - 1, config.buffer, config.schedule, r, s), config))
         reports.append(readback)
     return OpReport.combine('iteration', reports, config.clock_hz)
+
+
+def join_report(n_global: int, n_local: int, fused: int, config: AcceleratorConfig,
+                s: int = S_DIM, r: int = R_DIM) -> OpReport:
+    """One Join of a closed local map into the global map (``mapping: local``).
+
+    As :meth:`Accelerator.apply` runs it: the local map read out, the join schedule (its
+    robot pose and landmarks moved into the global frame), for each of ``fused`` landmarks
+    held by both maps (here the first ones of each, paired in order) its fuse schedule,
+    the duplicates deleted, and the local store reset.
+    Timing model only: nothing of size n² is allocated.
+
+    :param n_global: landmarks of the global map before the join
+    :param n_local: landmarks of the local map
+    :param fused: of those, the ones the global map holds too (0 ≤ fused ≤ min of both)
+    :param config: the accelerator configuration
+    :param s: feature state size
+    :param r: robot state size
+    :return: the combined report (kind 'join')
+    :raises ConfigError: if a count is negative or fused exceeds either map
+    """
+    if min(n_global, n_local, fused) < 0 or fused > min(n_global, n_local):
+        raise ConfigError(f'join needs 0 <= fused <= min(n_global, n_local) and counts >= 0, '
+                          f'not n_global={n_global!r}, n_local={n_local!r}, fused={fused!r}')
+    m_g = r + s * n_global
+    reports = [time_schedule(local_read_schedule(r + s * n_local), config),
+               time_schedule(join_schedule(m_g, n_local, config.buffer, r, s), config)]
+    m = m_g + s * n_local
+    reports += [time_schedule(fuse_schedule(m, i, n_global + i, config.buffer,
+                                            config.schedule, r, s), config)
+                for i in range(fused)]
+    for k, i in enumerate(reversed(range(fused))):      # duplicates deleted last first
+        reports.append(time_schedule(delete_schedule(m - s * k, n_global + i, r, s), config))
+    reports.append(time_schedule(reset_schedule(r), config))
+    return OpReport.combine('join', reports, config.clock_hz)
 
 
 def register_words(schedule: Schedule) -> dict[str, int]:
