@@ -13,7 +13,8 @@ A study script; run from the repository root:
 parameter overrides) on the small worlds and on MRCLAM with the ids stripped (the known-id
 run once per robot, with the defaults), one JSON line per run; ``sweep-mrclam`` keeps the
 converted bags in ``$ASSOC_BAGS`` (default a temporary directory) and takes an optional
-duration to cut the runs.
+duration to cut the runs (see :func:`sweep_mrclam` for ``$ASSOC_CAPACITY`` and
+``$ASSOC_SKIP_KNOWN``).
 
 ``seeds`` compares, per seed, known ids (clutter dropped) with unknown ids in the default
 tentative mode ('softcore') and in 'provisional' mode, and prints the mean ATE, the ratio of
@@ -102,11 +103,12 @@ def sweep_seeds(n: int, names: str) -> None:
 
 
 def sweep_mrclam(dataset: str, robots: list[int], names: str, seconds: float | None,
-                 capacity: int = 0) -> None:
+                 capacity: int = 0, skip_known: bool = False) -> None:
     """MRCLAM robots: known ids (defaults) and each variant with the ids stripped.
 
     ``capacity`` (``$ASSOC_CAPACITY``) > 0 sets the accelerator's capacity of every run: a
-    small store makes the multi-hypothesis copies cheap (no run here comes near it).
+    small store makes the multi-hypothesis copies cheap (no run here comes near it);
+    ``skip_known`` (``$ASSOC_SKIP_KNOWN=1``) leaves out the known-id runs.
     """
     import os
 
@@ -127,6 +129,8 @@ def sweep_mrclam(dataset: str, robots: list[int], names: str, seconds: float | N
             params = read_params(params_path(bag))
             assert data.truth is not None
             extra = {'capacity': capacity} if capacity else {}
+            if not strip and skip_known:
+                continue
             for v, over in (variants.items() if strip else [('known', {})]):
                 t = time.perf_counter()
                 run = run_pipeline(data, params, **extra, **over)
@@ -230,7 +234,8 @@ if __name__ == '__main__':
         import os
         sweep_mrclam(sys.argv[2], [int(x) for x in sys.argv[3].split(',')], sys.argv[4],
                      float(sys.argv[5]) if len(sys.argv) > 5 else None,
-                     int(os.environ.get('ASSOC_CAPACITY', '0')))
+                     int(os.environ.get('ASSOC_CAPACITY', '0')),
+                     os.environ.get('ASSOC_SKIP_KNOWN') == '1')
     elif cmd == 'cost':
         cost()
     else:
