@@ -8,7 +8,9 @@ import pytest
 
 from ekf_fpga_slam.bags import storage, streams
 from ekf_fpga_slam.bags.mrclam import (
+    dead_reckoning_horizon,
     fit_odometry_lag,
+    fit_odometry_noise,
     fit_range_noise,
     fit_sensor_pose,
     load_run,
@@ -144,3 +146,60 @@ def test_fit_sensor_pose_recovers_the_mounting() -> None:
     r0, b0 = sensor_residuals(pose, lm, np.zeros(m), np.zeros(m), mount)
     r, b = -r0 + rng.normal(0, 0.05, m), -b0 + rng.normal(0, 0.01, m)
     np.testing.assert_allclose(fit_sensor_pose(pose, lm, r, b), mount, atol=4e-3)
+
+
+def _odometry_world(v_err: np.ndarray, w_err: np.ndarray, dt: float = 0.01) -> streams.InputBag:
+    """A robot driving arcs (true v, ω integrated exactly), odometry = truth + the errors."""
+    n = v_err.size
+    k = np.arange(n)
+    v = 0.3 + 0.1 * np.sin(k * dt * 0.2)
+    w = 0.4 * np.sin(k * dt * 0.05)
+    yaw = np.concatenate([[0.0], np.cumsum(w * dt)])
+    mid = yaw[:-1] + 0.5 * w * dt
+    x = np.concatenate([[0.0], np.cumsum(v * dt * np.cos(mid))])
+    y = np.concatenate([[0.0], np.cumsum(v * dt * np.sin(mid))])
+    stamps = np.arange(n + 1, dtype=np.int64) * round(dt * 1e9)
+    truth = streams.PoseSeries(stamps, np.column_stack([x, y, yaw]))
+    odom = streams.OdomSeries(stamps[:-1], v + v_err, w + w_err)
+    return streams.InputBag(odom, [], truth, None)
+
+
+def test_fit_odometry_noise_recovers_white_noise_at_every_horizon() -> None:
+    rng = np.random.default_rng(7)
+    n, sv, sw = 60_000, 0.05, 0.2                               # 600 s at 100 Hz
+    data = _odometry_world(rng.normal(0.0, sv, n), rng.normal(0.0, sw, n))
+    for horizon in (0.0, 16.0):
+        v_std, w_std = fit_odometry_noise(data, 1.0, horizon_s=horizon)
+        assert v_std == pytest.approx(sv, rel=0.15)
+        assert w_std == pytest.approx(sw, rel=0.15)
+
+
+def test_fit_odometry_noise_bounds_a_bias_at_the_horizon() -> None:
+    rng = np.random.default_rng(8)
+    n, sv, bias = 60_000, 0.05, 0.01
+    data = _odometry_world(rng.normal(0.0, sv, n) + bias, rng.normal(0.0, 0.1, n))
+    single, _ = fit_odometry_noise(data, 1.0, horizon_s=0.0)
+    assert single == pytest.approx(sv, rel=0.15)                # std: blind to the bias
+    v_std, _ = fit_odometry_noise(data, 1.0, horizon_s=16.0)
+    # the white density v_std²·T̄ must give the drift over 16 s: (bias·16)² + sv²·T̄·16
+    drift = math.sqrt((bias * 16.0) ** 2 + sv ** 2 * 0.01 * 16.0)
+    assert v_std * math.sqrt(0.01 * 16.0) == pytest.approx(drift, rel=0.15)
+    frames = [round(t * 1e9) for t in (0.0, 1.0, 2.0, 3.0, 10.0)]
+    auto, _ = fit_odometry_noise(data, 1.0, horizon_s=None, frames=frames)
+    assert single < auto < v_std                                  # horizon 5.2 s: scales 1–4 s
+
+
+def test_dead_reckoning_horizon() -> None:
+    st = np.array([0, 1, 2, 3, 10, 10], dtype=np.int64) * 1_000_000_000
+    assert dead_reckoning_horizon(st) == pytest.approx((3 * 1 + 49) / 10)
+    assert dead_reckoning_horizon(st[:1]) == 0.0
+
+
+def test_fit_odometry_noise_errors() -> None:
+    data = _odometry_world(np.zeros(1000), np.zeros(1000))
+    with pytest.raises(ConfigError, match=r'window_s must be > 0, not 0\.0'):
+        fit_odometry_noise(data, 0.0)
+    with pytest.raises(ConfigError, match='needs the frame stamps'):
+        fit_odometry_noise(data, 1.0, horizon_s=None)
+    with pytest.raises(BagError, match='needs ground truth poses'):
+        fit_odometry_noise(streams.InputBag(data.odom, []), 1.0)

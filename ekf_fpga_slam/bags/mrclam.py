@@ -194,8 +194,127 @@ def fit_sensor_pose(pose: FloatArray, lm: FloatArray, r: FloatArray, b: FloatArr
     return np.asarray(least_squares(f, np.zeros(3), loss='soft_l1').x, dtype=np.float64)
 
 
+#: Odometry aggregation scales of :func:`fit_odometry_noise` grow by this factor.
+SCALE_STEP = 2.0
+#: A scale is used only when the run holds at least this many windows of it.
+MIN_WINDOWS = 8
+
+
+def dead_reckoning_horizon(frame_stamps: IntArray) -> float:
+    """Return the mean length of the sighting gap that holds a random instant: Σ g² / Σ g.
+
+    The gaps g between consecutive frames with detections are the intervals the filter
+    predicts on odometry alone; an instant picked uniformly lies in a gap of mean length
+    Σ g² / Σ g (long gaps weigh by their length).
+
+    :param frame_stamps: stamps of the frames with detections [ns]
+    :return: the horizon [s] (0 for fewer than two frames)
+    """
+    st = np.unique(np.asarray(frame_stamps, dtype=np.int64))
+    if st.size < 2:
+        return 0.0
+    g = np.diff(st).astype(np.float64) * 1e-9
+    return float(np.sum(g ** 2) / np.sum(g))
+
+
+def odometry_window_residuals(data: InputBag, window_s: float
+                              ) -> tuple[FloatArray, FloatArray, float]:
+    """Return the odometry's distance and heading errors over consecutive windows.
+
+    Per window of ``window_s`` inside the truth's span (a last partial window left out):
+    the travelled distance and heading change from odometry minus the truth's, and the
+    mean of Σ T̄_k dt_k over the windows (the filter carries a sample's σ as the density
+    σ²·T̄ over each interval dt_k, :class:`~ekf_fpga_slam.models.OdometryNoise`, T̄_k the
+    :class:`~ekf_fpga_slam.models.OdometryPeriod` it uses there, so a window's variance
+    is σ² Σ T̄_k dt_k).
+
+    :param data: inputs with ground truth poses
+    :param window_s: window length [s], > 0
+    :return: (distance errors [m], heading errors [rad], mean Σ T̄_k dt_k [s²]); empty
+        and 0 when fewer than two windows fit
+    :raises BagError: if the data lacks ground truth
+    """
+    if data.truth is None or len(data.truth) < 2:
+        raise BagError('odometry noise fitting needs ground truth poses, not None')
+    o = data.odom
+    t = (o.stamps - o.stamps[0]).astype(np.float64) * 1e-9
+    dt = np.diff(t, append=t[-1])
+    win = np.floor(t / window_s).astype(np.int64)
+    n_w = int(win[-1])  # the last window may be partial: leave it out
+    empty = np.zeros(0)
+    if n_w < 2:
+        return empty, empty, 0.0
+    keep = win < n_w
+    d_odo = np.bincount(win[keep], weights=(o.v * dt)[keep], minlength=n_w)
+    th_odo = np.bincount(win[keep], weights=(o.omega * dt)[keep], minlength=n_w)
+    period = np.append(odometry_periods(o.stamps), 0.0)
+    sdt2 = np.bincount(win[keep], weights=(period * dt)[keep], minlength=n_w)
+    # the truth's increments at the odometry stamps, along its local heading: the distance
+    # travelled (an arc), not the chord of a window, which turning shortens
+    at = np.append(o.stamps, o.stamps[-1])
+    gt, valid = interpolate_poses(data.truth, at)
+    step = np.diff(gt[:, :2], axis=0)
+    yaw = np.unwrap(gt[:, 2])
+    mid = yaw[:-1] + 0.5 * np.diff(yaw)
+    d_true = np.bincount(win[keep], weights=(step[:, 0] * np.cos(mid)
+                                             + step[:, 1] * np.sin(mid))[keep], minlength=n_w)
+    th_true = np.bincount(win[keep], weights=np.diff(yaw)[keep], minlength=n_w)
+    ok = valid[:-1] & valid[1:]
+    inside = np.bincount(win[keep], weights=(~ok[keep]).astype(np.float64),
+                         minlength=n_w) == 0.0
+    if not np.any(inside):
+        return empty, empty, 0.0
+    return ((d_odo - d_true)[inside], (th_odo - th_true)[inside],
+            float(np.mean(sdt2[inside])))
+
+
+def fit_odometry_noise(data: InputBag, window_s: float = FIT_WINDOW_S, *,
+                       horizon_s: float | None = 0.0,
+                       frames: list[int] | None = None) -> tuple[float, float]:
+    """Fit v_std and omega_std, white noise that bounds the odometry's drift up to a horizon.
+
+    At one scale W (:func:`odometry_window_residuals`) σ = std(error) / sqrt(mean Σ T̄ dt).
+    Commanded velocities are not white: their errors (a scale and a bias of v) add up
+    faster than the square root of time, so σ fitted at the frame interval understates the
+    drift the filter accumulates across a gap in the sightings. With a horizon, σ is the
+    largest RMS-equivalent (bias included) over the scales ``window_s`` × 2^k up to it
+    (each with at least :data:`MIN_WINDOWS` windows): a white density that is honest at
+    every scale the filter dead-reckons over.
+
+    :param data: inputs with ground truth poses
+    :param window_s: the smallest scale [s], > 0
+    :param horizon_s: the largest scale [s]; 0: ``window_s`` alone, std about the mean
+        (as a single-scale fit); None: :func:`dead_reckoning_horizon` of ``frames``
+    :param frames: stamps of the detections (for ``horizon_s=None``) [ns]
+    :return: (v_std [m/s], omega_std [rad/s]); (0, 0) when the data are too short
+    :raises ConfigError: if window_s is not > 0, or horizon_s is None without frames
+    """
+    if not window_s > 0.0:
+        raise ConfigError(f'window_s must be > 0, not {window_s!r}')
+    if horizon_s is None:
+        if frames is None:
+            raise ConfigError('a horizon from the data needs the frame stamps, not None')
+        horizon_s = dead_reckoning_horizon(np.asarray(frames, dtype=np.int64))
+    if horizon_s <= window_s:
+        ed, eth, m = odometry_window_residuals(data, window_s)
+        if m <= 0.0:
+            return 0.0, 0.0
+        return float(np.std(ed) / math.sqrt(m)), float(np.std(eth) / math.sqrt(m))
+    best = (0.0, 0.0)
+    w = window_s
+    while w <= horizon_s * (1.0 + 1e-9):
+        ed, eth, m = odometry_window_residuals(data, w)
+        if m <= 0.0 or ed.size < MIN_WINDOWS:
+            break
+        best = (max(best[0], math.sqrt(float(np.mean(ed ** 2)) / m)),
+                max(best[1], math.sqrt(float(np.mean(eth ** 2)) / m)))
+        w *= SCALE_STEP
+    return best
+
+
 def fit_noise(data: InputBag, window_s: float = FIT_WINDOW_S, *,
-              long_run: bool = False, sensor: bool = False) -> dict[str, float]:
+              long_run: bool = False, sensor: bool = False,
+              odometry_horizon_s: float | None = 0.0) -> dict[str, float]:
     """Fit the filter's noise values to a run against its ground truth.
 
     Measurement noise from the (range, bearing) residuals against the truth (robot pose
@@ -203,18 +322,16 @@ def fit_noise(data: InputBag, window_s: float = FIT_WINDOW_S, *,
     (:data:`OUTLIER_MADS`) left out: the range σ grows with
     the range (:func:`fit_range_noise`: range_std, range_std_per_m), the bearing σ is the
     RMS (bias included).
-    Odometry noise: per window of ``window_s``, the travelled distance and heading change
-    from odometry minus the truth's. The filter carries a sample's σ as the density σ²·T̄
-    over each interval dt_k (:class:`~ekf_fpga_slam.models.OdometryNoise`, T̄_k the
-    :class:`~ekf_fpga_slam.models.OdometryPeriod` it uses there), so the residual variance
-    is σ² Σ T̄_k dt_k and σ = std(residual) / sqrt(mean Σ T̄_k dt_k).
-    Nothing is inflated: the values are the data's.
+    Odometry noise: :func:`fit_odometry_noise` (at ``window_s``, or at every scale up to
+    the dead-reckoning horizon). Nothing is inflated: the values are the data's.
 
     :param data: inputs with ground truth (truth poses and map, known ids)
     :param window_s: odometry window [s]
     :param long_run: scale the measurement variances by their :func:`long_run_factor`
     :param sensor: fit the sensor's mounting pose too (:func:`fit_sensor_pose`; residuals
         then from that pose) and return it as sensor_x, sensor_y, sensor_yaw
+    :param odometry_horizon_s: :func:`fit_odometry_noise`'s horizon (0: ``window_s`` only;
+        None: the data's :func:`dead_reckoning_horizon`)
     :return: range_std, range_std_per_m, bearing_std, v_std, omega_std (each at least
         :data:`MIN_NOISE`)
     :raises BagError: if the data lacks ground truth or measurements of known landmarks
@@ -249,30 +366,10 @@ def fit_noise(data: InputBag, window_s: float = FIT_WINDOW_S, *,
         fb = long_run_factor(st_a, l_a, b_res, window_s)
         out = {'range_std': r_std * math.sqrt(fr), 'range_std_per_m': r_per_m * math.sqrt(fr),
                'bearing_std': out['bearing_std'] * math.sqrt(fb)}
-    # odometry over windows
-    o = data.odom
-    t = (o.stamps - o.stamps[0]).astype(np.float64) * 1e-9
-    dt = np.diff(t, append=t[-1])
-    win = np.floor(t / window_s).astype(np.int64)
-    n_w = int(win[-1])  # the last window may be partial: leave it out
-    if n_w >= 2:
-        keep = win < n_w
-        d_odo = np.bincount(win[keep], weights=(o.v * dt)[keep], minlength=n_w)
-        th_odo = np.bincount(win[keep], weights=(o.omega * dt)[keep], minlength=n_w)
-        period = np.append(odometry_periods(o.stamps), 0.0)
-        sdt2 = np.bincount(win[keep], weights=(period * dt)[keep], minlength=n_w)
-        edges = o.stamps[0] + np.round(np.arange(n_w + 1) * window_s * 1e9).astype(np.int64)
-        gt = interpolate_poses(data.truth, edges)[0]
-        yaw_u = np.unwrap(gt[:, 2])
-        step = np.diff(gt[:, :2], axis=0)
-        heading = gt[:-1, 2]
-        d_true = step[:, 0] * np.cos(heading) + step[:, 1] * np.sin(heading)
-        th_true = np.diff(yaw_u)
-        inside = (edges[:-1] >= data.truth.stamps[0]) & (edges[1:] <= data.truth.stamps[-1])
-        m = float(np.mean(sdt2[inside])) if np.any(inside) else 0.0
-        if m > 0.0:
-            out['v_std'] = float(np.std((d_odo - d_true)[inside]) / math.sqrt(m))
-            out['omega_std'] = float(np.std((th_odo - th_true)[inside]) / math.sqrt(m))
+    v_std, omega_std = fit_odometry_noise(data, window_s, horizon_s=odometry_horizon_s,
+                                          frames=fr_st)
+    if v_std > 0.0:
+        out['v_std'], out['omega_std'] = v_std, omega_std
     for k, lo in MIN_NOISE.items():
         out[k] = max(out.get(k, lo), lo)
     return out
@@ -320,7 +417,8 @@ def starts_empty() -> IntArray:
 
 def load_run(dataset_dir: str | Path, robot: int, *, strip_ids: bool = False,
              duration: float | None = None, lag: bool = False,
-             long_run: bool = False, sensor: bool = False) -> MrclamRun:
+             long_run: bool = False, sensor: bool = False,
+             odometry_horizon_s: float | None = 0.0) -> MrclamRun:
     """Load and convert one robot's run (pure: arrays in memory, no bag written).
 
     :param dataset_dir: the ``MRCLAM_DatasetK`` directory
@@ -331,6 +429,8 @@ def load_run(dataset_dir: str | Path, robot: int, *, strip_ids: bool = False,
         (when its commanded velocity takes effect)
     :param long_run: fit white-equivalent measurement noise (:func:`long_run_factor`)
     :param sensor: fit the sensor's mounting pose (:func:`fit_sensor_pose`)
+    :param odometry_horizon_s: the odometry fit's horizon (:func:`fit_odometry_noise`; 0:
+        the frame interval alone, None: the data's :func:`dead_reckoning_horizon`)
     :return: the run
     :raises ConfigError: if robot or duration is out of range
     :raises BagError: if a file is missing or malformed
@@ -395,7 +495,8 @@ def load_run(dataset_dir: str | Path, robot: int, *, strip_ids: bool = False,
         t_start += shift
     data = InputBag(odom, frames, truth, truth_map)
     noise_src = InputBag(odom, known, truth, truth_map)
-    noise = fit_noise(noise_src, long_run=long_run, sensor=sensor)
+    noise = fit_noise(noise_src, long_run=long_run, sensor=sensor,
+                      odometry_horizon_s=odometry_horizon_s)
     p0 = interpolate_poses(truth, np.array([t_start], dtype=np.int64))[0][0]
     params = {'sensor_x': 0.0, 'sensor_y': 0.0, 'sensor_yaw': 0.0, **noise,  # noise wins
               'init_x': float(p0[0]), 'init_y': float(p0[1]), 'init_yaw': float(p0[2]),

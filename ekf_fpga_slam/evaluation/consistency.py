@@ -52,12 +52,17 @@ CANDIDATES: dict[str, Params] = {
 }
 #: Candidates only for MRCLAM, converted with options of ``mrclam.load_run``: ``lag`` stamps
 #: the odometry later by its fitted lag, ``sensor`` fits the camera's mounting pose,
-#: ``long_run`` fits white-equivalent measurement noise. Name → (options, overrides).
+#: ``long_run`` fits white-equivalent measurement noise, ``scales`` fits the odometry noise
+#: at every scale up to the data's dead-reckoning horizon (``scales20``: up to 20 s).
+#: Name → (options, overrides).
 MRCLAM_CANDIDATES: dict[str, tuple[Params, Params]] = {
     'gate+lag': ({'lag': True}, {}),
     'gate+lag+FEJ': ({'lag': True}, {'first_estimate_jacobians': True}),
     'gate+sensor+FEJ': ({'sensor': True}, {'first_estimate_jacobians': True}),
     'gate+long-run+FEJ': ({'long_run': True}, {'first_estimate_jacobians': True}),
+    'gate+scales': ({'odometry_horizon_s': None}, {}),
+    'gate+scales+FEJ': ({'odometry_horizon_s': None}, {'first_estimate_jacobians': True}),
+    'gate+scales20': ({'odometry_horizon_s': 20.0}, {}),
 }
 #: The MRCLAM table as it was tuned (inflated noise, FEJ, the gate; reference f64 ATE [m],
 #: robots 1–5): the ATE target is 1.05 × these.
@@ -133,13 +138,13 @@ def run_one(world: World, params: Params, precision: str) -> dict[str, Any]:
 
 
 def mrclam_worlds(dataset: Path, robots: list[int], duration: float | None,
-                  **options: bool) -> list[World]:
+                  **options: Any) -> list[World]:
     """Convert the MRCLAM robots in memory.
 
     :param dataset: the MRCLAM_Dataset6 directory
     :param robots: robot numbers
     :param duration: seconds of each run (None: all)
-    :param options: ``mrclam.load_run`` options (lag, sensor, long_run)
+    :param options: ``mrclam.load_run`` options (lag, sensor, long_run, odometry_horizon_s)
     :return: one world per robot
     """
     out = []
