@@ -64,6 +64,8 @@ MRCLAM_CANDIDATES: dict[str, tuple[Params, Params]] = {
     'gate+scales+FEJ': ({'odometry_horizon_s': None}, {'first_estimate_jacobians': True}),
     'gate+scales20': ({'odometry_horizon_s': 20.0}, {}),
 }
+#: The noise variants: the fitted values and :func:`inflate`'s.
+NOISES = ('fitted', 'inflated')
 #: The MRCLAM table as it was tuned (inflated noise, FEJ, the gate; reference f64 ATE [m],
 #: robots 1–5): the ATE target is 1.05 × these.
 TUNED_ATE = {1: 0.318, 2: 0.358, 3: 0.202, 4: 0.479, 5: 0.464}
@@ -173,7 +175,8 @@ def sim_worlds(seeds: list[int], duration: float = SimConfig.duration) -> list[W
 def build(dataset: Path | None, seeds: list[int], robots: list[int], duration: float | None,
           float32: str, log: Callable[[dict[str, Any]], None] = lambda row: None,
           sim_duration: float = SimConfig.duration,
-          only: list[str] | None = None) -> list[dict[str, Any]]:
+          only: list[str] | None = None,
+          noises: tuple[str, ...] = NOISES) -> list[dict[str, Any]]:
     """Run every world × candidate × noise × precision.
 
     :param dataset: the MRCLAM_Dataset6 directory, or None
@@ -184,6 +187,7 @@ def build(dataset: Path | None, seeds: list[int], robots: list[int], duration: f
     :param log: called with each row as it is done
     :param sim_duration: length of the synthetic worlds [s]
     :param only: run only these candidates (None: all); no seeds: no synthetic worlds
+    :param noises: the noise variants to run (of :data:`NOISES`)
     :return: the rows
     """
     cands = {k: v for k, v in CANDIDATES.items() if only is None or k in only}
@@ -201,7 +205,7 @@ def build(dataset: Path | None, seeds: list[int], robots: list[int], duration: f
     for worlds, cands in groups:
         for world in worlds:
             for cand, over in cands.items():
-                for noise in ('fitted', 'inflated'):
+                for noise in noises:
                     base = world.params if noise == 'fitted' else inflate(world.params)
                     precs = ['float64']
                     if float32 == 'all' or (float32 == 'default' and cand == 'gate'
@@ -317,6 +321,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--sim-duration', type=float, default=SimConfig.duration,
                     help='length of the synthetic worlds [s] (default: the sim default)')
     ap.add_argument('--float32', choices=('all', 'default', 'none'), default='all')
+    ap.add_argument('--noise', choices=NOISES, nargs='+', default=list(NOISES),
+                    help='the noise variants (default: both)')
     ap.add_argument('--out', type=Path, default=Path('docs/results/consistency.md'))
     ap.add_argument('--no-dataset', action='store_true', help='synthetic worlds only')
     ap.add_argument('--render', type=Path, nargs='+', default=None, metavar='JSON',
@@ -340,7 +346,7 @@ def main(argv: list[str] | None = None) -> int:
         dataset = args.dataset if any(r['kind'] == 'mrclam' for r in rows) else None
     else:
         build(dataset, args.seeds, args.robots, args.duration, args.float32, log,
-              args.sim_duration, args.candidates)
+              args.sim_duration, args.candidates, tuple(args.noise))
     head = '\n'.join(['# Consistency of the filter candidates', '', provenance(args_in),
                       '- MRCLAM: ' + ('robots ' + ', '.join(map(str, args.robots))
                                       + (f', first {args.duration:g} s' if args.duration
