@@ -1,14 +1,18 @@
 """The consistency table's module: candidates, inflation, rendering, a tiny build."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 
 from ekf_fpga_slam.errors import ConfigError
 from ekf_fpga_slam.evaluation.consistency import (
     INFLATION,
+    SCALES_S,
     build,
     inflate,
     markdown,
+    odometry_scales,
     run_one,
     sim_worlds,
     summary,
@@ -41,3 +45,23 @@ def test_unknown_precision_is_refused() -> None:
     with pytest.raises(ConfigError, match=r"precision must be 'float64' or 'float32', "
                                           r"not 'float16'"):
         run_one(w, w.params, 'float16')
+
+
+def test_a_tiny_build_with_noise_variants() -> None:
+    rows = build(None, [3], [], None, 'none', sim_duration=2.0, only=['gate'],
+                 noises=('fitted',))
+    assert [(r['candidate'], r['noise'], r['precision']) for r in rows] == \
+        [('gate', 'fitted', 'float64')] * 2
+
+
+@pytest.mark.dataset
+def test_odometry_scales_table(mrclam6: Path) -> None:
+    text = odometry_scales(mrclam6, [2], 20.0)
+    row = [line for line in text.splitlines() if line.startswith('| 2 |')]
+    assert len(row) == 1
+    cells = row[0].strip('|').split('|')
+    assert len(cells) == 2 + len(SCALES_S)
+    assert float(cells[1]) > 0.0                       # the horizon
+    assert cells[-1].strip() == '—'                    # one 16 s window in 20 s: too few
+    v, w = (float(x) for x in cells[2].split('/'))     # 0.25 s windows
+    assert 0.0 < v < 1.0 and 0.0 < w < 2.0

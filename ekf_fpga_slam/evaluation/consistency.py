@@ -30,7 +30,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from ekf_fpga_slam.bags.mrclam import load_run
+import numpy as np
+
+from ekf_fpga_slam.bags.mrclam import (
+    dead_reckoning_horizon,
+    load_run,
+    odometry_window_residuals,
+)
 from ekf_fpga_slam.bags.sim import SimConfig, simulate
 from ekf_fpga_slam.bags.streams import InputBag
 from ekf_fpga_slam.errors import ConfigError
@@ -221,6 +227,42 @@ def build(dataset: Path | None, seeds: list[int], robots: list[int], duration: f
     return rows
 
 
+#: The aggregation scales of :func:`odometry_scales` [s].
+SCALES_S = (0.25, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0)
+
+
+def odometry_scales(dataset: Path, robots: list[int], duration: float | None) -> str:
+    """Tabulate each robot's odometry error at several aggregation scales.
+
+    Per scale W: the white-equivalent σ of v and ω (RMS of the windows' distance and
+    heading errors over sqrt(mean Σ T̄ dt), ``mrclam.odometry_window_residuals``): for
+    white noise every column reads the same; a σ that grows with W is an error that adds
+    up faster than white noise (a bias or scale of the commanded velocity). Also the
+    run's dead-reckoning horizon (``mrclam.dead_reckoning_horizon``).
+
+    :param dataset: the MRCLAM_Dataset6 directory
+    :param robots: robot numbers
+    :param duration: seconds of each run (None: all)
+    :return: markdown
+    """
+    head = ('| robot | horizon [s] | ' + ' | '.join(f'W = {w:g} s' for w in SCALES_S)
+            + ' |')
+    lines = ['σ of v [m/s] / σ of ω [rad/s] equivalent at scale W:', '', head,
+             '|' + '---|' * (len(SCALES_S) + 2)]
+    for r in robots:
+        run = load_run(dataset, r, duration=duration, odometry_horizon_s=0.0)
+        st = [f.stamp_ns for f in run.data.frames if f.ids.size]
+        cells = []
+        for w in SCALES_S:
+            ed, eth, m = odometry_window_residuals(run.data, w)
+            cells.append('—' if m <= 0.0 else
+                         f'{(float(np.mean(ed ** 2)) / m) ** 0.5:.3f} / '
+                         f'{(float(np.mean(eth ** 2)) / m) ** 0.5:.3f}')
+        lines.append(f'| {r} | {dead_reckoning_horizon(np.asarray(st, dtype=np.int64)):.1f} | '
+                     + ' | '.join(cells) + ' |')
+    return '\n'.join(lines) + '\n'
+
+
 def _f(v: Any, digits: int = 3) -> str:
     return '—' if v is None else f'{v:.{digits}f}'
 
@@ -326,11 +368,19 @@ def main(argv: list[str] | None = None) -> int:
                     help='the noise variants (default: both)')
     ap.add_argument('--out', type=Path, default=Path('docs/results/consistency.md'))
     ap.add_argument('--no-dataset', action='store_true', help='synthetic worlds only')
+    ap.add_argument('--odometry-scales', action='store_true',
+                    help="only print the odometry error at several scales (MRCLAM)")
     ap.add_argument('--render', type=Path, nargs='+', default=None, metavar='JSON',
                     help='only render the rows of these JSON files (earlier runs)')
     args = ap.parse_args(args_in)
     dataset = args.dataset if (args.dataset / 'Barcodes.dat').is_file() and \
         not args.no_dataset else None
+    if args.odometry_scales:
+        if dataset is None:
+            raise ConfigError(f'--odometry-scales needs the dataset, {str(args.dataset)!r} '
+                              'holds none')
+        print(odometry_scales(dataset, args.robots, args.duration))
+        return 0
     json_out = args.out.with_suffix('.json')
     args.out.parent.mkdir(parents=True, exist_ok=True)
     rows: list[dict[str, Any]] = []
