@@ -418,7 +418,7 @@ def starts_empty() -> IntArray:
 def load_run(dataset_dir: str | Path, robot: int, *, strip_ids: bool = False,
              duration: float | None = None, lag: bool = False,
              long_run: bool = False, sensor: bool = False,
-             odometry_horizon_s: float | None = None) -> MrclamRun:
+             odometry_horizon_s: float | None = 0.0) -> MrclamRun:
     """Load and convert one robot's run (pure: arrays in memory, no bag written).
 
     :param dataset_dir: the ``MRCLAM_DatasetK`` directory
@@ -429,8 +429,8 @@ def load_run(dataset_dir: str | Path, robot: int, *, strip_ids: bool = False,
         (when its commanded velocity takes effect)
     :param long_run: fit white-equivalent measurement noise (:func:`long_run_factor`)
     :param sensor: fit the sensor's mounting pose (:func:`fit_sensor_pose`)
-    :param odometry_horizon_s: the odometry fit's horizon (:func:`fit_odometry_noise`; 0:
-        the frame interval alone; None, the default: the data's
+    :param odometry_horizon_s: the odometry fit's horizon (:func:`fit_odometry_noise`; 0,
+        the default: the frame interval alone; None: the data's
         :func:`dead_reckoning_horizon`)
     :return: the run
     :raises ConfigError: if robot or duration is out of range

@@ -58,17 +58,19 @@ CANDIDATES: dict[str, Params] = {
 }
 #: Candidates only for MRCLAM, converted with options of ``mrclam.load_run``: ``lag`` stamps
 #: the odometry later by its fitted lag, ``sensor`` fits the camera's mounting pose,
-#: ``long_run`` fits white-equivalent measurement noise; ``one-scale`` fits the odometry
-#: noise at the frame interval alone (the default fits it at every scale up to the data's
-#: dead-reckoning horizon, ``mrclam.fit_odometry_noise``), ``horizon20`` up to 20 s.
+#: ``long_run`` fits white-equivalent measurement noise; ``scales`` fits the odometry noise
+#: at every scale up to the data's dead-reckoning horizon (``mrclam.fit_odometry_noise``;
+#: the default fits it at the frame interval alone), ``horizon20`` up to 20 s.
 #: Name → (options, overrides).
 MRCLAM_CANDIDATES: dict[str, tuple[Params, Params]] = {
     'gate+lag': ({'lag': True}, {}),
     'gate+lag+FEJ': ({'lag': True}, {'first_estimate_jacobians': True}),
     'gate+sensor+FEJ': ({'sensor': True}, {'first_estimate_jacobians': True}),
     'gate+long-run+FEJ': ({'long_run': True}, {'first_estimate_jacobians': True}),
-    'gate+one-scale': ({'odometry_horizon_s': 0.0}, {}),
-    'gate+one-scale+FEJ': ({'odometry_horizon_s': 0.0}, {'first_estimate_jacobians': True}),
+    'gate+scales': ({'odometry_horizon_s': None}, {}),
+    'gate+scales+FEJ': ({'odometry_horizon_s': None}, {'first_estimate_jacobians': True}),
+    'gate+scales+long-run+FEJ': ({'odometry_horizon_s': None, 'long_run': True},
+                                 {'first_estimate_jacobians': True}),
     'gate+horizon20': ({'odometry_horizon_s': 20.0}, {}),
 }
 #: The noise variants: the fitted values and :func:`inflate`'s.
