@@ -30,7 +30,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from ekf_fpga_slam.bags.mrclam import load_run
+import numpy as np
+
+from ekf_fpga_slam.bags.mrclam import (
+    dead_reckoning_horizon,
+    load_run,
+    odometry_window_residuals,
+)
 from ekf_fpga_slam.bags.sim import SimConfig, simulate
 from ekf_fpga_slam.bags.streams import InputBag
 from ekf_fpga_slam.errors import ConfigError
@@ -52,13 +58,23 @@ CANDIDATES: dict[str, Params] = {
 }
 #: Candidates only for MRCLAM, converted with options of ``mrclam.load_run``: ``lag`` stamps
 #: the odometry later by its fitted lag, ``sensor`` fits the camera's mounting pose,
-#: ``long_run`` fits white-equivalent measurement noise. Name → (options, overrides).
+#: ``long_run`` fits white-equivalent measurement noise; ``scales`` fits the odometry noise
+#: at every scale up to the data's dead-reckoning horizon (``mrclam.fit_odometry_noise``;
+#: the default fits it at the frame interval alone), ``horizon20`` up to 20 s.
+#: Name → (options, overrides).
 MRCLAM_CANDIDATES: dict[str, tuple[Params, Params]] = {
     'gate+lag': ({'lag': True}, {}),
     'gate+lag+FEJ': ({'lag': True}, {'first_estimate_jacobians': True}),
     'gate+sensor+FEJ': ({'sensor': True}, {'first_estimate_jacobians': True}),
     'gate+long-run+FEJ': ({'long_run': True}, {'first_estimate_jacobians': True}),
+    'gate+scales': ({'odometry_horizon_s': None}, {}),
+    'gate+scales+FEJ': ({'odometry_horizon_s': None}, {'first_estimate_jacobians': True}),
+    'gate+scales+long-run+FEJ': ({'odometry_horizon_s': None, 'long_run': True},
+                                 {'first_estimate_jacobians': True}),
+    'gate+horizon20': ({'odometry_horizon_s': 20.0}, {}),
 }
+#: The noise variants: the fitted values and :func:`inflate`'s.
+NOISES = ('fitted', 'inflated')
 #: The MRCLAM table as it was tuned (inflated noise, FEJ, the gate; reference f64 ATE [m],
 #: robots 1–5): the ATE target is 1.05 × these.
 TUNED_ATE = {1: 0.318, 2: 0.358, 3: 0.202, 4: 0.479, 5: 0.464}
@@ -133,13 +149,13 @@ def run_one(world: World, params: Params, precision: str) -> dict[str, Any]:
 
 
 def mrclam_worlds(dataset: Path, robots: list[int], duration: float | None,
-                  **options: bool) -> list[World]:
+                  **options: Any) -> list[World]:
     """Convert the MRCLAM robots in memory.
 
     :param dataset: the MRCLAM_Dataset6 directory
     :param robots: robot numbers
     :param duration: seconds of each run (None: all)
-    :param options: ``mrclam.load_run`` options (lag, sensor, long_run)
+    :param options: ``mrclam.load_run`` options (lag, sensor, long_run, odometry_horizon_s)
     :return: one world per robot
     """
     out = []
@@ -168,7 +184,8 @@ def sim_worlds(seeds: list[int], duration: float = SimConfig.duration) -> list[W
 def build(dataset: Path | None, seeds: list[int], robots: list[int], duration: float | None,
           float32: str, log: Callable[[dict[str, Any]], None] = lambda row: None,
           sim_duration: float = SimConfig.duration,
-          only: list[str] | None = None) -> list[dict[str, Any]]:
+          only: list[str] | None = None,
+          noises: tuple[str, ...] = NOISES) -> list[dict[str, Any]]:
     """Run every world × candidate × noise × precision.
 
     :param dataset: the MRCLAM_Dataset6 directory, or None
@@ -179,6 +196,7 @@ def build(dataset: Path | None, seeds: list[int], robots: list[int], duration: f
     :param log: called with each row as it is done
     :param sim_duration: length of the synthetic worlds [s]
     :param only: run only these candidates (None: all); no seeds: no synthetic worlds
+    :param noises: the noise variants to run (of :data:`NOISES`)
     :return: the rows
     """
     cands = {k: v for k, v in CANDIDATES.items() if only is None or k in only}
@@ -196,7 +214,7 @@ def build(dataset: Path | None, seeds: list[int], robots: list[int], duration: f
     for worlds, cands in groups:
         for world in worlds:
             for cand, over in cands.items():
-                for noise in ('fitted', 'inflated'):
+                for noise in noises:
                     base = world.params if noise == 'fitted' else inflate(world.params)
                     precs = ['float64']
                     if float32 == 'all' or (float32 == 'default' and cand == 'gate'
@@ -209,6 +227,42 @@ def build(dataset: Path | None, seeds: list[int], robots: list[int], duration: f
                         rows.append(row)
                         log(row)
     return rows
+
+
+#: The aggregation scales of :func:`odometry_scales` [s].
+SCALES_S = (0.25, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0)
+
+
+def odometry_scales(dataset: Path, robots: list[int], duration: float | None) -> str:
+    """Tabulate each robot's odometry error at several aggregation scales.
+
+    Per scale W: the white-equivalent σ of v and ω (RMS of the windows' distance and
+    heading errors over sqrt(mean Σ T̄ dt), ``mrclam.odometry_window_residuals``): for
+    white noise every column reads the same; a σ that grows with W is an error that adds
+    up faster than white noise (a bias or scale of the commanded velocity). Also the
+    run's dead-reckoning horizon (``mrclam.dead_reckoning_horizon``).
+
+    :param dataset: the MRCLAM_Dataset6 directory
+    :param robots: robot numbers
+    :param duration: seconds of each run (None: all)
+    :return: markdown
+    """
+    head = ('| robot | horizon [s] | ' + ' | '.join(f'W = {w:g} s' for w in SCALES_S)
+            + ' |')
+    lines = ['σ of v [m/s] / σ of ω [rad/s] equivalent at scale W:', '', head,
+             '|' + '---|' * (len(SCALES_S) + 2)]
+    for r in robots:
+        run = load_run(dataset, r, duration=duration, odometry_horizon_s=0.0)
+        st = [f.stamp_ns for f in run.data.frames if f.ids.size]
+        cells = []
+        for w in SCALES_S:
+            ed, eth, m = odometry_window_residuals(run.data, w)
+            cells.append('—' if m <= 0.0 else
+                         f'{(float(np.mean(ed ** 2)) / m) ** 0.5:.3f} / '
+                         f'{(float(np.mean(eth ** 2)) / m) ** 0.5:.3f}')
+        lines.append(f'| {r} | {dead_reckoning_horizon(np.asarray(st, dtype=np.int64)):.1f} | '
+                     + ' | '.join(cells) + ' |')
+    return '\n'.join(lines) + '\n'
 
 
 def _f(v: Any, digits: int = 3) -> str:
@@ -312,13 +366,23 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--sim-duration', type=float, default=SimConfig.duration,
                     help='length of the synthetic worlds [s] (default: the sim default)')
     ap.add_argument('--float32', choices=('all', 'default', 'none'), default='all')
+    ap.add_argument('--noise', choices=NOISES, nargs='+', default=list(NOISES),
+                    help='the noise variants (default: both)')
     ap.add_argument('--out', type=Path, default=Path('docs/results/consistency.md'))
     ap.add_argument('--no-dataset', action='store_true', help='synthetic worlds only')
+    ap.add_argument('--odometry-scales', action='store_true',
+                    help="only print the odometry error at several scales (MRCLAM)")
     ap.add_argument('--render', type=Path, nargs='+', default=None, metavar='JSON',
                     help='only render the rows of these JSON files (earlier runs)')
     args = ap.parse_args(args_in)
     dataset = args.dataset if (args.dataset / 'Barcodes.dat').is_file() and \
         not args.no_dataset else None
+    if args.odometry_scales:
+        if dataset is None:
+            raise ConfigError(f'--odometry-scales needs the dataset, {str(args.dataset)!r} '
+                              'holds none')
+        print(odometry_scales(dataset, args.robots, args.duration))
+        return 0
     json_out = args.out.with_suffix('.json')
     args.out.parent.mkdir(parents=True, exist_ok=True)
     rows: list[dict[str, Any]] = []
@@ -335,7 +399,7 @@ def main(argv: list[str] | None = None) -> int:
         dataset = args.dataset if any(r['kind'] == 'mrclam' for r in rows) else None
     else:
         build(dataset, args.seeds, args.robots, args.duration, args.float32, log,
-              args.sim_duration, args.candidates)
+              args.sim_duration, args.candidates, tuple(args.noise))
     head = '\n'.join(['# Consistency of the filter candidates', '', provenance(args_in),
                       '- MRCLAM: ' + ('robots ' + ', '.join(map(str, args.robots))
                                       + (f', first {args.duration:g} s' if args.duration
