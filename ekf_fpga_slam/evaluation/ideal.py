@@ -3,11 +3,12 @@
 The ideal EKF (Huang, Mourikis and Roumeliotis, "Observability-based rules for designing
 consistent EKF SLAM estimators", IJRR 2010) is the EKF whose Jacobians F, G, H and the
 landmark initialisation's Gv, Gz are evaluated at the **true** robot poses and landmark
-positions, while its means follow the estimates as any filter's do. It has the
-observability of the true system and no linearisation error in its covariance: it is the
-accuracy and consistency bound of every EKF variant (textbook, first-estimates Jacobians,
-local maps joined with the same models), as a yardstick for what an online filter of this
-data can reach, against a batch smoother that also uses the future.
+positions, while its means follow the estimates as any filter's do. Its covariance carries
+no linearisation error, so, where it stays consistent, it says how well the data up to each
+instant locate the robot: a yardstick for what an online filter of this data can reach, against
+a batch smoother that also uses the future. It holds only while the estimate stays near the
+truth (innovations at the estimate, Jacobians at the truth): a filter that has drifted far can
+break it down, as its NEES then shows.
 
 Float64, dense, known ids only (detections with id −1 are left out); a frame's detections
 are one stacked update (exact for the ideal EKF: its Jacobians do not move between them).
