@@ -1,4 +1,4 @@
-"""The ideal EKF: the online estimate no linearisation of the EKF can beat on a simulated world.
+"""The ideal EKF: the EKF linearised at the truth, a yardstick of online accuracy on a sim world.
 
 The ideal EKF (Huang, Mourikis and Roumeliotis, "Observability-based rules for designing
 consistent EKF SLAM estimators", IJRR 2010) is the EKF whose Jacobians F, G, H and the
@@ -11,7 +11,8 @@ truth (innovations at the estimate, Jacobians at the truth): a filter that has d
 break it down, as its NEES then shows.
 
 Float64, dense, known ids only (detections with id −1 are left out); a frame's detections
-are one stacked update (exact for the ideal EKF: its Jacobians do not move between them).
+are one stacked update (its Jacobians do not move between them, so it equals sequential
+updates to first order).
 The noise models are the soft-core's (:meth:`~ekf_fpga_slam.models.OdometryNoise.motion`,
 :func:`~ekf_fpga_slam.models.range_bearing_noise`, the landmark random walk), so the
 comparison with the product's runs is of linearisation only.
