@@ -43,6 +43,7 @@ from ekf_fpga_slam.models import (
     wrap_angle,
 )
 from ekf_fpga_slam.parameters import Values, softcore_config
+from ekf_fpga_slam.softcore.config import SoftCoreConfig
 
 
 def run_ideal(data: InputBag, params: Mapping[str, Any]) -> Estimates:
@@ -59,7 +60,6 @@ def run_ideal(data: InputBag, params: Mapping[str, Any]) -> Estimates:
                                             else 'no true poses'))
     cfg = softcore_config(Values(dict(params)))
     noise = cfg.odometry_noise
-    sensor = cfg.sensor
     true_xy = {int(i): xy for i, xy in zip(data.truth_map.ids.tolist(), data.truth_map.xy,
                                                      strict=True)}
     events = input_events(data)
@@ -98,7 +98,7 @@ def run_ideal(data: InputBag, params: Mapping[str, Any]) -> Estimates:
             period.observe(stamp)
             u = (float(data.odom.v[k]), float(data.odom.omega[k]))
         else:
-            dim = _frame(data, k, x_true, mu, Sig, dim, index, true_xy, cfg, sensor)
+            dim = _frame(data, k, x_true, mu, Sig, dim, index, true_xy, cfg)
         out_t.append(stamp)
         out_mu.append(mu[:R_DIM].copy())
         out_cov.append(Sig[:R_DIM, :R_DIM].copy())
@@ -112,9 +112,9 @@ def run_ideal(data: InputBag, params: Mapping[str, Any]) -> Estimates:
 
 
 def _frame(data: InputBag, k: int, x_true: Array, mu: Array, Sig: Array, dim: int,
-           index: dict[int, int], true_xy: dict[int, Array], cfg: Any,
-           sensor: Any) -> int:
+           index: dict[int, int], true_xy: dict[int, Array], cfg: SoftCoreConfig) -> int:
     """Apply one frame: a stacked update of the mapped ids, then the new ones augmented."""
+    sensor = cfg.sensor
     f = data.frames[k]
     rb = np.stack([f.ranges, f.bearings], axis=1)
     R = range_bearing_noise(rb[:, 0], cfg.range_std, cfg.range_std_per_m, cfg.bearing_std)
