@@ -371,7 +371,9 @@ def test_host_row_is_measured_with_the_stated_power():
     """
     from ekf_fpga_slam.paper import HOST_CORE_W, measure_host
 
-    row = measure_host(6.0, limit=24, grid=(8,), repeats=1, tolerance=0.5)
+    # a median of five: one iteration's CPU time can spike far past 1/14 s on a loaded machine
+    # (a CI run measured 97 ms at n = 18 once), the median of five at n <= 24 stays near 2 ms
+    row = measure_host(6.0, limit=24, grid=(8,), repeats=5, tolerance=0.5)
     assert row.max_features == 24 and 'capped at the benchmark capacity 24' in row.note
     assert row.package_w == 6.0 and set(row.cpu_s) >= {8, 24}
     assert all(t > 0.0 for t in row.cpu_s.values())
