@@ -187,3 +187,5 @@
     min_beams: 2
     # extractor: keep only segments with a beam of at least this intensity (0: intensities not used)
     reflector_intensity: 0.0
+    # extractor: keep a segment cut by an occluder, the scan edge or the maximum range when a circle fit of its visible arc has an admissible diameter and a well-conditioned centre (the fitted centre is the landmark); false: drop cut segments
+    fit_cut_segments: false

@@ -358,6 +358,10 @@ class P:
     min_beams = Param(2, 'a segment needs at least this many usable beams', _E, '', 1, 10_000)
     reflector_intensity = Param(0.0, 'keep only segments with a beam of at least this '
                                 'intensity (0: intensities not used)', _E, '', 0.0, 1e9)
+    fit_cut_segments = Param(False, 'keep a segment cut by an occluder, the scan edge or the '
+                             'maximum range when a circle fit of its visible arc has an '
+                             'admissible diameter and a well-conditioned centre (the fitted '
+                             'centre is the landmark); false: drop cut segments', _E)
 
 
 #: every row, in table order
@@ -564,7 +568,8 @@ def extractor_config(v: Values) -> ExtractorConfig:
                            jump_distance=v[P.jump_distance],
                            max_missing_beams=v[P.max_missing_beams],
                            min_beams=v[P.min_beams],
-                           reflector_intensity=v[P.reflector_intensity])
+                           reflector_intensity=v[P.reflector_intensity],
+                           fit_cut_segments=v[P.fit_cut_segments])
 
 
 def only(values: Mapping[str, object], node: str) -> dict[str, object]:

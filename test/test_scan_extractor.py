@@ -196,3 +196,57 @@ def test_scan_array_errors(kw: dict[str, object], match: str) -> None:
                                'ranges': np.ones(5), 'range_min': 0.0, 'range_max': 10.0}
     with pytest.raises(ScanError, match=match):
         ScanArrays(**{**base, **kw})  # type: ignore[arg-type]
+
+
+FIT = ExtractorConfig(fit_cut_segments=True)
+
+
+def test_a_partly_hidden_pole_is_kept_from_its_circle_fit_when_asked() -> None:
+    # a 0.5 m pole at 4 m, the right quarter of its width hidden by a nearer pole
+    poles, diam = [(4.0, 0.0), (2.0 * math.cos(-0.065), 2.0 * math.sin(-0.065))], [0.5, 0.14]
+    s = scan_of(poles, diam, noise=0.005, seed=3)
+    assert PoleExtractor().extract(s).rejected['occluded'] == 1
+    e = PoleExtractor(FIT).extract(s)
+    assert e.rejected['occluded'] == 0 and e.xy.shape == (2, 2)
+    assert nearest_error(e.xy, (4.0, 0.0)) < 0.03
+    k = int(np.argmin(np.hypot(e.xy[:, 0] - 4.0, e.xy[:, 1])))
+    assert abs(e.diameter[k] - 0.5) < 0.06
+
+
+def test_cut_wall_pieces_stay_dropped_with_the_fit() -> None:
+    # a wall behind poles is cut into occluded pieces: straight, so no admissible circle
+    wall = np.array([[[6.0, -3.0], [6.0, 3.0]]])
+    poles = [(3.0, 0.5), (3.0, -0.5), (3.0, 1.2)]
+    s = scan_of(poles, [0.2, 0.2, 0.2], wall, noise=0.01, seed=1)
+    e = PoleExtractor(FIT).extract(s)
+    assert e.xy.shape == (3, 2)
+    assert all(abs(x - 3.0) < 0.2 for x in e.xy[:, 0])
+
+
+def test_segments_give_every_verdict_that_extract_counts() -> None:
+    wall = np.array([[[5.0, -4.0], [5.0, 4.0]]])
+    s = scan_of([(3.0, 1.0)], [0.2], wall)
+    seg = PoleExtractor().segments(s)
+    e = PoleExtractor().extract(s)
+    assert seg.first.size == e.segments
+    kept = seg.reason < 0
+    assert np.array_equal(seg.xy[kept], e.xy) and np.array_equal(seg.first[kept], e.first)
+    assert [seg.reason_names[k] for k in seg.reason[~kept]] == ['occluded', 'occluded']
+
+
+@settings(max_examples=40, deadline=None)
+@given(r=st.floats(2.0, 8.0), bearing=st.floats(-1.5, 1.5), d=st.floats(0.2, 0.55),
+       hide=st.floats(0.0, 0.4), seed=st.integers(0, 2**31 - 1))
+def test_fitted_centres_of_cut_poles_stay_near_the_truth(r: float, bearing: float, d: float,
+                                                         hide: float, seed: int) -> None:
+    # a thin nearer pole hides up to 40 % of the far pole's width, on its right
+    c = (r * math.cos(bearing), r * math.sin(bearing))
+    w = 2.0 * math.asin(0.5 * d / r)
+    b2 = bearing - 0.5 * w + hide * w - 0.5 * 0.02 / 1.0
+    occ = (1.0 * math.cos(b2), 1.0 * math.sin(b2))
+    e = PoleExtractor(FIT).extract(scan_of([c, occ], [d, 0.02], noise=0.005, seed=seed))
+    if e.xy.shape[0]:
+        # whatever is kept near the far pole is a good centre (a fit is accepted or not)
+        near = np.hypot(e.xy[:, 0] - c[0], e.xy[:, 1] - c[1])
+        far = near[np.hypot(e.xy[:, 0], e.xy[:, 1]) > 1.5]
+        assert np.all(far < 0.1)

@@ -9,7 +9,10 @@ the figures are what the node chain computes.
   the same world fed with ideal point detections of the poles each scan hits (ids
   stripped): ``ideal`` as the point simulator makes them, the true centre with range and
   bearing noise drawn from the filter's R (params.yaml), the reference of the ATE ratio;
-  ``exact``, the true centres without noise, reported beside it.
+  ``exact``, the true centres without noise, reported beside it. One noise draw is one
+  sample of a widely spread ATE (docs/results/scan.md), so the ideal input is also run
+  with :data:`IDEAL_DRAWS` independent draws and the ratio is reported against their
+  median as well (``ideal_draws``, ``ate_over_ideal_median``).
 - **Car park**: beacons mapped within :data:`BEACON_GATE` of their survey, and the landmarks
   farther than that from every beacon (spurious).
 
@@ -32,6 +35,7 @@ from ekf_fpga_slam.bags.scan_sim import FIT_GATE, ScanSimConfig, simulate_scans
 from ekf_fpga_slam.bags.scans import extract_frames, label_frames
 from ekf_fpga_slam.bags.sim import SimConfig
 from ekf_fpga_slam.bags.streams import DetectionFrame, InputBag, IntArray, LandmarkMap
+from ekf_fpga_slam.errors import ConfigError
 from ekf_fpga_slam.evaluation.evaluate import ate_rmse, landmark_metrics, pose_metrics
 from ekf_fpga_slam.evaluation.pipeline import run_pipeline
 from ekf_fpga_slam.models import SensorPose
@@ -40,6 +44,8 @@ from ekf_fpga_slam.models import SensorPose
 MATCH_GATE = 1.0
 #: A beacon counts as mapped with a landmark within this distance of its survey [m].
 BEACON_GATE = 0.5
+#: Independent noise draws of the ideal input (the ratio's reference is their median ATE).
+IDEAL_DRAWS = 5
 #: The simulated world of the targets.
 WORLD = SimConfig(landmarks=300, duration=400.0, seed=0, unknown_ids=True, max_range=10.0,
                   rate_hz=10.0, speed=1.5)
@@ -55,8 +61,8 @@ def _only(frame: DetectionFrame, ids: IntArray) -> DetectionFrame:
 
 
 def _noisy(frames: list[DetectionFrame], range_std: float, bearing_std: float,
-           seed: int) -> list[DetectionFrame]:
-    rng = np.random.default_rng([seed, 2])
+           seed: int, draw: int = 0) -> list[DetectionFrame]:
+    rng = np.random.default_rng([seed, 2] if draw == 0 else [seed, 2, draw])
     out = []
     for f in frames:
         r = f.ranges + rng.normal(0.0, range_std, f.ids.size)
@@ -71,13 +77,18 @@ def _run(data: InputBag, params: dict[str, Any]) -> tuple[Any, float]:
     return run, time.perf_counter() - t
 
 
-def sim_targets(config: SimConfig = WORLD, scan: ScanSimConfig | None = None) -> dict[str, Any]:
+def sim_targets(config: SimConfig = WORLD, scan: ScanSimConfig | None = None,
+                ideal_draws: int = IDEAL_DRAWS) -> dict[str, Any]:
     """Measure the simulated world's figures.
 
     :param config: the world
     :param scan: the scanner and scene (None: defaults)
+    :param ideal_draws: noise draws of the ideal input, ≥ 1 (the first is ``ideal``)
     :return: the figures
+    :raises ConfigError: if ideal_draws < 1
     """
+    if ideal_draws < 1:
+        raise ConfigError(f'ideal_draws must be >= 1, not {ideal_draws!r}')
     t0 = time.perf_counter()
     sw = simulate_scans(config, scan)
     w = sw.world
@@ -107,6 +118,18 @@ def sim_targets(config: SimConfig = WORLD, scan: ScanSimConfig | None = None) ->
         pm = pose_metrics(est.poses, w.truth)
         out[name] = {'ate_m': ate_rmse(pm.errors), 'map': lm, 'pipeline_s': wall,
                      'detections_per_scan': float(np.mean([f.ids.size for f in fr]))}
+    draws = [out['ideal']]
+    for k in range(1, ideal_draws):
+        fr = _noisy(exact, params['range_std'], params['bearing_std'], config.seed, k)
+        run, wall = _run(InputBag(w.odom, fr, w.truth, None), params)
+        lm = landmark_metrics(run.estimates.final_map, w.truth_map, by_id=False,
+                              gate=MATCH_GATE)
+        draws.append({'ate_m': ate_rmse(pose_metrics(run.estimates.poses, w.truth).errors),
+                      'map': lm, 'pipeline_s': wall})
+    out['ideal_draws'] = [{'ate_m': d['ate_m'], 'truth_coverage': d['map']['truth_coverage'],
+                           'spurious_share': d['map']['spurious_share']} for d in draws]
+    median = float(np.median([d['ate_m'] for d in draws]))
+    out['ideal_median_ate_m'] = median
     s, i = out['scan'], out['ideal']
     out['targets'] = {
         'poles_mapped_share': _row(s['map']['truth_coverage'], '>= 0.95',
@@ -116,6 +139,9 @@ def sim_targets(config: SimConfig = WORLD, scan: ScanSimConfig | None = None) ->
         'ate_over_ideal': _row(s['ate_m'] / i['ate_m'] if i['ate_m'] else None, '<= 1.2',
                                i['ate_m'] > 0 and s['ate_m'] / i['ate_m'] <= 1.2),
     }
+    out['targets']['ate_over_ideal_median'] = _row(
+        s['ate_m'] / median if median else None, '<= 1.2', median > 0
+        and s['ate_m'] / median <= 1.2)
     out['ate_over_exact'] = s['ate_m'] / out['exact']['ate_m'] if out['exact']['ate_m'] else None
     d = out['ideal_detected']
     out['ate_over_ideal_detected'] = s['ate_m'] / d['ate_m'] if d['ate_m'] else None
@@ -195,10 +221,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument('--carpark', default=None, help='the ACFR_CarPark directory')
     p.add_argument('--seed', type=int, default=WORLD.seed)
     p.add_argument('--no-sim', action='store_true')
+    p.add_argument('--ideal-draws', type=int, default=IDEAL_DRAWS,
+                   help='noise draws of the ideal input (the reference is their median)')
     a = p.parse_args(argv)
     out: dict[str, Any] = {}
     if not a.no_sim:
-        out['sim'] = sim_targets(replace(WORLD, seed=a.seed))
+        out['sim'] = sim_targets(replace(WORLD, seed=a.seed), ideal_draws=a.ideal_draws)
     if a.carpark:
         out['carpark'] = carpark_targets(a.carpark)
     d = Path(a.out)

@@ -28,6 +28,15 @@ One scan → point detections (centres in the sensor frame), in five vectorised 
    R = m s / (1 − πs/4).
 5. **Centre**: bearing the middle of the segment's angular span, distance m + πR/4 with R
    clipped to ``[min_diameter, max_diameter] / 2``.
+6. **Cut segments** (only with ``fit_cut_segments``): a segment rejected as ``scan_edge``,
+   ``occluded`` or ``max_range`` only shows part of its object, so its extent says nothing
+   of the diameter. With at least :data:`FIT_MIN_BEAMS` beams, a reflector beam when one is
+   asked for and end points no farther apart than ``max_diameter``, it is kept when a
+   circle fit of its points is accepted (:func:`fit_circles`); the fitted centre and
+   diameter are the landmark's.
+
+:meth:`PoleExtractor.segments` returns every segment with its verdict (what
+:meth:`PoleExtractor.extract` keeps and counts).
 """
 from __future__ import annotations
 
@@ -44,6 +53,14 @@ from ekf_fpga_slam.parameters import EXTRACTOR, SPEC_BY_NAME, P, Values, extract
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
 
+#: A cut segment (scan edge, occluded, out of range) needs this many beams for a circle fit.
+FIT_MIN_BEAMS = 5
+#: Gauss-Newton steps of the circle fit.
+FIT_ITERATIONS = 5
+#: Smallest arc of its circle a fitted segment spans [rad].
+FIT_MIN_ARC = 1.0
+#: Largest centre error of a fit per unit range noise (root trace of (JᵀJ)⁻¹ over x, y).
+FIT_MAX_CONDITION = 3.0
 #: Rejection reasons, in the order they are tested.
 REASONS = ('few_beams', 'scan_edge', 'occluded', 'max_range', 'no_reflector', 'size')
 
@@ -58,6 +75,8 @@ class ExtractorConfig:
     :ivar min_beams: usable beams a segment needs
     :ivar reflector_intensity: a segment needs a beam of at least this intensity (0: off;
         scans without intensities then yield nothing)
+    :ivar fit_cut_segments: keep cut segments whose circle fit is accepted
+        (:func:`fit_circles`)
     """
 
     min_diameter: float = P.min_diameter.default
@@ -66,6 +85,7 @@ class ExtractorConfig:
     max_missing_beams: int = P.max_missing_beams.default
     min_beams: int = P.min_beams.default
     reflector_intensity: float = P.reflector_intensity.default
+    fit_cut_segments: bool = P.fit_cut_segments.default
 
     def __post_init__(self) -> None:
         """Check every value against its parameter row and min_diameter < max_diameter.
@@ -162,9 +182,32 @@ class Extraction:
     rejected: dict[str, int] = field(default_factory=dict)
 
 
-def _empty(n_seg: int = 0) -> Extraction:
-    return Extraction(np.zeros((0, 2)), np.zeros(0), np.zeros(0, dtype=np.int64),
-                      np.zeros(0, dtype=np.int64), n_seg, {r: 0 for r in REASONS})
+@dataclass(frozen=True)
+class Segments:
+    """Every segment of one scan with its verdict.
+
+    :ivar first: (s,) index of each segment's first beam
+    :ivar last: (s,) index of its last beam
+    :ivar reason: (s,) index into :data:`REASONS` of the rejection, −1 for a kept segment
+    :ivar xy: (s, 2) the centre estimated for each segment, kept or not [m]
+    :ivar diameter: (s,) its diameter, clipped to the configured range [m]
+    """
+
+    first: IntArray
+    last: IntArray
+    reason: IntArray
+    xy: FloatArray
+    diameter: FloatArray
+
+    @property
+    def reason_names(self) -> tuple[str, ...]:
+        """:data:`REASONS` (index with :attr:`reason`)."""
+        return REASONS
+
+
+def _no_segments() -> Segments:
+    z = np.zeros(0, dtype=np.int64)
+    return Segments(z, z, z, np.zeros((0, 2)), np.zeros(0))
 
 
 class PoleExtractor:
@@ -183,11 +226,24 @@ class PoleExtractor:
         :param scan: the scan
         :return: the landmark centres and the rejection counts
         """
+        seg = self.segments(scan)
+        keep = seg.reason < 0
+        counts = np.bincount(seg.reason[~keep], minlength=len(REASONS))
+        rejected = {name: int(counts[k]) for k, name in enumerate(REASONS)}
+        return Extraction(seg.xy[keep].reshape(-1, 2), seg.diameter[keep],
+                          seg.first[keep], seg.last[keep], int(seg.first.size), rejected)
+
+    def segments(self, scan: ScanArrays) -> Segments:
+        """Segment one scan and judge every segment (what :meth:`extract` keeps and drops).
+
+        :param scan: the scan
+        :return: every segment with its verdict
+        """
         c = self.config
         r = scan.ranges
         n = r.size
         if n == 0:
-            return _empty()
+            return _no_segments()
         inc = abs(scan.angle_increment)
         jump = c.jump_distance
         with np.errstate(invalid='ignore'):
@@ -203,7 +259,7 @@ class PoleExtractor:
         usable = valid & ~hole
         idx = np.flatnonzero(usable)
         if idx.size == 0:
-            return _empty()
+            return _no_segments()
         rr = r[idx]
         brk = (np.diff(idx) > 1 + c.max_missing_beams) | (np.abs(np.diff(rr)) > jump)
         ks = np.concatenate([[0], np.flatnonzero(brk) + 1])          # segment starts in idx
@@ -233,12 +289,14 @@ class PoleExtractor:
         far_l = ~valid[nb_l] & (r[first] > near_max)
         far_r = ~valid[nb_r] & (r[last] > near_max)
         reject(3, far_l | far_r)
+        refl_ok = np.ones(n_seg, dtype=bool)
         if c.reflector_intensity > 0.0:
             if scan.intensities is None:
-                reject(4, np.ones(n_seg, dtype=bool))
+                refl_ok[:] = False
             else:
                 peak = np.maximum.reduceat(scan.intensities[idx], ks)
-                reject(4, ~(peak >= c.reflector_intensity))
+                refl_ok = peak >= c.reflector_intensity
+        reject(4, ~refl_ok)
         span = (last - first + 1).astype(np.float64)
         s = np.sin(np.minimum(0.5 * span * inc, 0.5 * math.pi))
         radius = mean_r * s / np.maximum(1.0 - 0.25 * math.pi * s, 1e-9)
@@ -251,12 +309,86 @@ class PoleExtractor:
                                    0.0))
         reject(5, (diam - foot > c.max_diameter) | (diam + foot < c.min_diameter)
                | (chord - foot > c.max_diameter))
-        keep = reason < 0
-        counts = np.bincount(reason[~keep], minlength=len(REASONS))
-        rejected = {name: int(counts[k]) for k, name in enumerate(REASONS)}
-        rk = np.clip(radius[keep], 0.5 * c.min_diameter, 0.5 * c.max_diameter)
-        dist = mean_r[keep] + 0.25 * math.pi * rk
-        bearing = scan.angle_min + 0.5 * (first[keep] + last[keep]) * scan.angle_increment
+        rk = np.clip(radius, 0.5 * c.min_diameter, 0.5 * c.max_diameter)
+        dist = mean_r + 0.25 * math.pi * rk
+        bearing = scan.angle_min + 0.5 * (first + last) * scan.angle_increment
         xy = np.stack([dist * np.cos(bearing), dist * np.sin(bearing)], axis=1)
-        return Extraction(xy.reshape(-1, 2), 2.0 * rk, first[keep].astype(np.int64),
-                          last[keep].astype(np.int64), n_seg, rejected)
+        # cut segments (scan edge, occluded, out of range): a circle fit of the visible arc
+        cut = (reason >= 1) & (reason <= 3) & refl_ok & (used >= FIT_MIN_BEAMS) \
+            & (chord - foot <= c.max_diameter) & c.fit_cut_segments
+        if np.any(cut):
+            a = scan.angle_min + idx * scan.angle_increment
+            fx, fy, fr, ok = fit_circles(rr * np.cos(a), rr * np.sin(a), ks[cut], ke[cut],
+                                         0.5 * c.min_diameter, 0.5 * c.max_diameter)
+            k = np.flatnonzero(cut)[ok]
+            reason[k] = -1
+            xy[k, 0], xy[k, 1] = fx[ok], fy[ok]
+            rk[k] = fr[ok]
+        return Segments(first.astype(np.int64), last.astype(np.int64), reason,
+                        xy.reshape(-1, 2), 2.0 * rk)
+
+
+def fit_circles(x: FloatArray, y: FloatArray, starts: IntArray, ends: IntArray,
+                min_radius: float, max_radius: float
+                ) -> tuple[FloatArray, FloatArray, FloatArray, npt.NDArray[np.bool_]]:
+    """Fit one circle to each run of points seen from the origin (geometric least squares).
+
+    An algebraic fit starts :data:`FIT_ITERATIONS` Gauss-Newton steps on the points'
+    distances to the circle. A fit is accepted when its radius lies in
+    ``[min_radius, max_radius]``, its centre lies beyond the points' mean distance from the
+    origin (the arc faces the sensor), the points span at least :data:`FIT_MIN_ARC` of the
+    circle around the centre, and the centre is well conditioned: the root trace of its
+    covariance per unit point noise, ``sqrt(tr (JᵀJ)⁻¹)`` over x and y, is at most
+    :data:`FIT_MAX_CONDITION`.
+
+    :param x: (m,) point x [m]
+    :param y: (m,) point y [m]
+    :param starts: (c,) first point of each run
+    :param ends: (c,) last point of each run (≥ start + 2)
+    :param min_radius: smallest radius accepted [m]
+    :param max_radius: largest radius accepted [m]
+    :return: centre x, centre y, radius (each (c,)) and which fits are accepted
+    """
+    nc = starts.size
+    length = ends - starts + 1
+    cols = np.arange(int(length.max()))
+    j = starts[:, None] + cols
+    w = (cols < length[:, None]).astype(np.float64)
+    j = np.minimum(j, ends[:, None])
+    px, py = x[j], y[j]
+    ox = (px * w).sum(axis=1) / length
+    oy = (py * w).sum(axis=1) / length
+    u, v = px - ox[:, None], py - oy[:, None]                   # local coordinates
+    # algebraic start: u² + v² = 2 a u + 2 b v + c
+    basis = np.stack([u, v, np.ones_like(u)], axis=2) * w[:, :, None]
+    m = np.einsum('cli,clj->cij', basis, basis)
+    rhs = np.einsum('cli,cl->ci', basis, u * u + v * v)
+    ok = np.abs(np.linalg.det(m)) > 1e-18
+    m[~ok] = np.eye(3)
+    sol = np.linalg.solve(m, rhs[:, :, None])[:, :, 0]
+    cx, cy = 0.5 * sol[:, 0], 0.5 * sol[:, 1]
+    rad = np.sqrt(np.maximum(sol[:, 2] + cx * cx + cy * cy, 1e-12))
+    eye = np.eye(3)
+    jtj = np.broadcast_to(eye, (nc, 3, 3)).copy()
+    for _ in range(FIT_ITERATIONS):
+        du, dv = u - cx[:, None], v - cy[:, None]
+        d = np.maximum(np.hypot(du, dv), 1e-12)
+        e = (d - rad[:, None]) * w
+        jac = np.stack([-du / d, -dv / d, -np.ones_like(d)], axis=2) * w[:, :, None]
+        jtj = np.einsum('cli,clj->cij', jac, jac)
+        good = np.abs(np.linalg.det(jtj)) > 1e-18
+        ok &= good
+        jtj[~good] = eye
+        step = np.linalg.solve(jtj, -np.einsum('cli,cl->ci', jac, e)[:, :, None])[:, :, 0]
+        cx, cy, rad = cx + step[:, 0], cy + step[:, 1], rad + step[:, 2]
+    cov = np.linalg.inv(jtj)
+    cond = np.sqrt(np.maximum(cov[:, 0, 0] + cov[:, 1, 1], 0.0))
+    gx, gy = cx + ox, cy + oy
+    # the arc around the centre, measured from the direction back to the origin
+    phi = np.arctan2(py - gy[:, None], px - gx[:, None]) - np.arctan2(-gy, -gx)[:, None]
+    phi = np.angle(np.exp(1j * phi))
+    arc = np.where(w > 0, phi, -np.inf).max(axis=1) - np.where(w > 0, phi, np.inf).min(axis=1)
+    mean_d = (np.hypot(px, py) * w).sum(axis=1) / length
+    ok &= (np.isfinite(gx) & np.isfinite(gy) & (rad >= min_radius) & (rad <= max_radius)
+           & (np.hypot(gx, gy) > mean_d) & (arc >= FIT_MIN_ARC) & (cond <= FIT_MAX_CONDITION))
+    return gx, gy, rad, ok
