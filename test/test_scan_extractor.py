@@ -202,14 +202,14 @@ FIT = ExtractorConfig(fit_cut_segments=True)
 
 
 def test_a_partly_hidden_pole_is_kept_from_its_circle_fit_when_asked() -> None:
-    # a 0.5 m pole at 4 m, the right quarter of its width hidden by a nearer pole
-    poles, diam = [(4.0, 0.0), (2.0 * math.cos(-0.065), 2.0 * math.sin(-0.065))], [0.5, 0.14]
+    # a 0.5 m pole at 3 m, the right sixth of its width hidden by a nearer pole
+    poles, diam = [(3.0, 0.0), (2.0 * math.cos(-0.09), 2.0 * math.sin(-0.09))], [0.5, 0.14]
     s = scan_of(poles, diam, noise=0.005, seed=3)
     assert PoleExtractor().extract(s).rejected['occluded'] == 1
     e = PoleExtractor(FIT).extract(s)
     assert e.rejected['occluded'] == 0 and e.xy.shape == (2, 2)
-    assert nearest_error(e.xy, (4.0, 0.0)) < 0.03
-    k = int(np.argmin(np.hypot(e.xy[:, 0] - 4.0, e.xy[:, 1])))
+    assert nearest_error(e.xy, (3.0, 0.0)) < 0.03
+    k = int(np.argmin(np.hypot(e.xy[:, 0] - 3.0, e.xy[:, 1])))
     assert abs(e.diameter[k] - 0.5) < 0.06
 
 

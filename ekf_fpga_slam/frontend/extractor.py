@@ -54,13 +54,13 @@ FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
 
 #: A cut segment (scan edge, occluded, out of range) needs this many beams for a circle fit.
-FIT_MIN_BEAMS = 5
+FIT_MIN_BEAMS = 6
 #: Gauss-Newton steps of the circle fit.
 FIT_ITERATIONS = 5
 #: Smallest arc of its circle a fitted segment spans [rad].
 FIT_MIN_ARC = 1.0
 #: Largest centre error of a fit per unit range noise (root trace of (JᵀJ)⁻¹ over x, y).
-FIT_MAX_CONDITION = 3.0
+FIT_MAX_CONDITION = 2.0
 #: Rejection reasons, in the order they are tested.
 REASONS = ('few_beams', 'scan_edge', 'occluded', 'max_range', 'no_reflector', 'size')
 
