@@ -399,6 +399,35 @@ class PathBuffer:
         """Drop every pose."""
         self._a = self._b = 0
 
+    def extend(self, stamps: Sequence[int] | npt.NDArray[np.int64],
+               poses: Sequence[Sequence[float]] | Array) -> None:
+        """Append poses in order, as :meth:`append` one by one would (e.g. a restored path).
+
+        :param stamps: stamps [ns], (k,)
+        :param poses: poses (x, y, yaw), (k, 3)
+        :raises FieldError: if the shapes disagree or a stamp is outside what a ROS Time holds
+        """
+        st = np.asarray(stamps, dtype=np.int64).reshape(-1)
+        po = np.asarray(poses, dtype=float)
+        if po.shape != (st.size, 3):
+            raise FieldError(f'poses must have the shape ({st.size}, 3) of the stamps, not '
+                             f'{po.shape}')
+        if st.size == 0:
+            return
+        ns_to_stamp(int(st.min()))                           # validates the range
+        ns_to_stamp(int(st.max()))
+        old_s, old_p = self.arrays()
+        all_s, all_p = np.concatenate([old_s, st]), np.concatenate([old_p, po])
+        if self.max_length:
+            all_s, all_p = all_s[-self.max_length:], all_p[-self.max_length:]
+        n = all_s.size
+        cap = max(2 * self.max_length if self.max_length else 2 * n, n, 1024)
+        self._stamps = np.zeros(cap, dtype=np.int64)
+        self._poses = np.zeros((cap, 3))
+        self._stamps[:n], self._poses[:n] = all_s, all_p
+        self._a, self._b = 0, n
+        self.stamp_ns = int(st[-1])
+
     def append(self, stamp_ns: int, mu_v: Sequence[float] | Array) -> None:
         """Append a pose (and stamp the path with it), dropping the oldest beyond max_length.
 

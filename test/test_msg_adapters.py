@@ -427,6 +427,26 @@ def test_path_buffer_cdr_is_the_message(frame: str, k: int, cap: int, seed: int)
     assert len(raw) == len(serialize_message(ref))      # same layout (padding bytes aside)
 
 
+@settings(max_examples=40, deadline=None)
+@given(k=st.integers(0, 30), split=st.integers(0, 30), cap=st.integers(0, 12),
+       seed=st.integers(0, 2**31 - 1))
+def test_path_buffer_extend_is_append_one_by_one(k: int, split: int, cap: int,
+                                                 seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    stamps = np.cumsum(rng.integers(1, 10**9, k))
+    poses = rng.standard_normal((k, 3))
+    one, bulk = geometry.PathBuffer('map', cap), geometry.PathBuffer('map', cap)
+    for t, q in zip(stamps, poses, strict=True):
+        one.append(int(t), q)
+    cut = min(split, k)
+    for t, q in zip(stamps[:cut], poses[:cut], strict=True):
+        bulk.append(int(t), q)
+    bulk.extend(stamps[cut:], poses[cut:])           # e.g. a restored path, then more poses
+    bulk.append(int(stamps[-1]) + 1 if k else 1, [0.0, 0.0, 0.0])
+    one.append(int(stamps[-1]) + 1 if k else 1, [0.0, 0.0, 0.0])
+    assert bulk.to_cdr() == one.to_cdr()
+
+
 def test_path_buffer_clear_and_bad_length() -> None:
     buf = geometry.PathBuffer('map', 3)
     buf.append(5, [1.0, 2.0, 0.5])
@@ -434,6 +454,10 @@ def test_path_buffer_clear_and_bad_length() -> None:
     assert len(buf) == 0 and buf.to_msg().poses == []
     with pytest.raises(FieldError, match=r'max_length must be >= 0, not -1'):
         geometry.PathBuffer('map', -1)
+    with pytest.raises(FieldError, match=r'poses must have the shape \(2, 3\) of the stamps'):
+        buf.extend([1, 2], np.zeros((3, 3)))
+    with pytest.raises(FieldError, match=r'stamp'):
+        buf.extend([-1], np.zeros((1, 3)))
 
 
 # -- markers and diagnostics ---------------------------------------------------------------

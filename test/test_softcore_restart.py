@@ -15,8 +15,8 @@ from process_kill import newest_applied, node_pid
 
 from ekf_fpga_slam.accelerator.machine import Accelerator
 from ekf_fpga_slam.bags.raw import header_stamp_ns, read_raw
-from ekf_fpga_slam.bags.storage import bag_topics
-from ekf_fpga_slam.bags.streams import read_estimate_bag
+from ekf_fpga_slam.bags.storage import bag_topics, read_bag
+from ekf_fpga_slam.bags.streams import SLAM_PATH, read_estimate_bag
 from ekf_fpga_slam.cli import main as cli
 from ekf_fpga_slam.errors import StateError
 from ekf_fpga_slam.evaluation.pipeline import (
@@ -31,6 +31,7 @@ from ekf_fpga_slam.protocol import Predict, Read, Request, Status
 from ekf_fpga_slam.softcore.core import SoftCore
 from ekf_fpga_slam.softcore.records import Estimate
 from ekf_fpga_slam.softcore.session import ResumePoint, SessionTracker, load_session
+from msg_adapters.stamps import stamp_to_ns
 
 
 @pytest.fixture(scope='module')
@@ -115,7 +116,13 @@ def test_a_session_file_that_is_torn_or_of_another_configuration_is_refused(
     assert load_session(tracker.path, cfg) is None         # none: a clean start
     point = tracker.write(core, 0.0)
     resumed = load_session(tracker.path, cfg)
-    assert resumed is not None and resumed[1] == point and resumed[0].epoch == core.epoch
+    assert resumed is not None and resumed.point == point and resumed.core.epoch == core.epoch
+    assert resumed.node_state == {}
+    path = (np.array([5, 7]), np.array([[0.0, 1.0, 0.5], [2.0, 3.0, -0.5]]))
+    tracker.write(core, 1.0, {'path': path})               # the node's state beside the core
+    resumed = load_session(tracker.path, cfg)
+    assert resumed is not None
+    np.testing.assert_array_equal(resumed.node_state['path'][1], path[1])
     other = softcore_config(Values({**given, 'range_std': 0.2}))
     with pytest.raises(StateError, match='same configuration'):
         load_session(tracker.path, other)
@@ -224,6 +231,17 @@ def _assert_as_undisturbed(bag: Path, out: Path, stdout: str, restarts: dict[str
     np.testing.assert_allclose(fm.xy, cm.xy, rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(est.poses.poses[-1], clean.estimates.poses.poses[-1],
                                rtol=1e-6, atol=1e-6)
+    # every estimate of the undisturbed run was published (those after the resume point
+    # may be published twice), and slam/path holds each once, those before the resume too
+    want, n_want = np.unique(clean.estimates.poses.stamps, return_counts=True)
+    got, n_got = np.unique(est.poses.stamps, return_counts=True)
+    np.testing.assert_array_equal(got, want)
+    assert np.all(n_got >= n_want)
+    *_, last = read_bag(out, [SLAM_PATH])
+    stamps = [stamp_to_ns(p.header.stamp) for p in last.msg.poses]
+    np.testing.assert_array_equal(stamps, clean.estimates.poses.stamps)
+    np.testing.assert_allclose([p.pose.position.x for p in last.msg.poses],
+                               clean.estimates.poses.poses[:, 0], rtol=1e-6, atol=1e-6)
     assert not (out / 'session' / 'session.pkl').exists()   # removed at the clean end
 
 

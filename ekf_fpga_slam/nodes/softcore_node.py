@@ -223,13 +223,13 @@ class SoftcoreNode(ManagedNode):
                                         f'resumed: {exc}; starting afresh (as start: reset)')
         if resumed is None:
             tracker.remove()
-        core = resumed[0] if resumed is not None else SoftCore(config)
+        core = resumed.core if resumed is not None else SoftCore(config)
         self.config, self.core, self.session = cfg, core, tracker
         self._reset_counters()
         self.resumed_from = None
         self.session_id = time.time_ns()
         if resumed is not None:
-            point = resumed[1]
+            point = resumed.point
             tracker.resumed(core, point)
             self.resumed_from = point
             self._awaiting_redelivery = True
@@ -242,6 +242,9 @@ class SoftcoreNode(ManagedNode):
                 f'{tracker.path}; inputs up to that stamp are skipped, later ones processed')
         core.on_input_done = self._on_input_done
         self._path = PathBuffer(cfg[P.map_frame], cfg[P.path_max_length])
+        if resumed is not None and 'path' in resumed.node_state:
+            self._path.extend(*resumed.node_state['path'])   # slam/path as it was then
+            self._path_dirty = True
         self._pubs = {
             'request': self.publisher(Float64MultiArray, 'accelerator/request',
                                       OFFLOAD_QOS),
@@ -331,8 +334,11 @@ class SoftcoreNode(ManagedNode):
         tracker.follow(core)
         now = time.monotonic()
         if tracker.due(core, now):
+            # the estimates of the inputs the snapshot holds are published first, so that
+            # none is lost by a kill after it and its path holds them
+            self._publish_estimates(core)
             try:
-                tracker.write(core, now)
+                tracker.write(core, now, {'path': self._path.arrays()})
             except Exception as exc:  # OSError, or the state not picklable: never fatal
                 self.last_error = f'session snapshot not written ({type(exc).__name__}): {exc}'
                 self.get_logger().error(self.last_error, throttle_duration_sec=5.0)
@@ -650,6 +656,10 @@ class SoftcoreNode(ManagedNode):
             self._publish_path()
 
     # -- outputs -------------------------------------------------------------------------
+    def _publish_estimates(self, core: SoftCore) -> None:
+        for est in core.take_estimates():
+            self._publish_pose(est)
+
     def _publish_pose(self, est: Estimate) -> None:
         cfg = self.config
         assert cfg is not None
@@ -717,8 +727,7 @@ class SoftcoreNode(ManagedNode):
             self._pending_rejects.popleft()
             self._rejects_done += 1
             new = True
-        for est in core.take_estimates():
-            self._publish_pose(est)
+        self._publish_estimates(core)
         if n_in != self._last_processed:
             self._last_processed = n_in
             new = True

@@ -26,6 +26,7 @@ import pickle
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any, NamedTuple
 
 from ekf_fpga_slam.errors import StateError
 from ekf_fpga_slam.softcore.config import SoftCoreConfig
@@ -63,6 +64,19 @@ class ResumePoint:
         if stamp_ns != self.stamp_ns:
             return stamp_ns < self.stamp_ns
         return seen_at_stamp < self.at_stamp[STREAMS.index(stream)]
+
+
+class Resumed(NamedTuple):
+    """A session read back: the soft-core, its point, and what the node kept beside it.
+
+    :ivar core: the resumed soft-core
+    :ivar point: where the snapshot was taken
+    :ivar node_state: the node's own state written with it (e.g. the published path)
+    """
+
+    core: SoftCore
+    point: ResumePoint
+    node_state: dict[str, Any]
 
 
 @dataclass
@@ -142,11 +156,14 @@ class SessionTracker:
             now_s - self._last_s >= self.period_s
             or core.totals.requests - self._last_ops >= self.max_ops)
 
-    def write(self, core: SoftCore, now_s: float) -> ResumePoint:
+    def write(self, core: SoftCore, now_s: float,
+              node_state: dict[str, Any] | None = None) -> ResumePoint:
         """Write the snapshot (to a temporary file, then renamed over the last one).
 
         :param core: the soft-core, between inputs
         :param now_s: a monotonic time [s]
+        :param node_state: what the node keeps beside the core at the same point (picklable;
+            given back by :func:`load_session`)
         :return: the point written
         :raises StateError: if the core is not between inputs
         :raises OSError: if the file cannot be written
@@ -157,7 +174,8 @@ class SessionTracker:
         self._rejected_before += len(self._rejected) - len(keep)
         self._rejected = keep
         point = ResumePoint(stamp, tuple(self._at), core.processed + self._rejected_before)
-        data = pickle.dumps({'format': _FORMAT, 'point': point, 'core': core.snapshot()},
+        data = pickle.dumps({'format': _FORMAT, 'point': point, 'core': core.snapshot(),
+                             'node': dict(node_state or {})},
                             protocol=pickle.HIGHEST_PROTOCOL)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         tmp = self.path.with_name(self.path.name + '.tmp')
@@ -176,12 +194,13 @@ class SessionTracker:
                 pass
 
 
-def load_session(path: Path, config: SoftCoreConfig) -> tuple[SoftCore, ResumePoint] | None:
+def load_session(path: Path, config: SoftCoreConfig) -> Resumed | None:
     """Read the session a crashed soft-core left behind.
 
     :param path: the session file
     :param config: the new soft-core's configuration (the snapshot must have it)
-    :return: the resumed soft-core and its point, or None when there is no file
+    :return: the resumed soft-core, its point and the node's state, or None when there is
+        no file
     :raises StateError: if the file is unreadable or was written with another configuration
     """
     try:
@@ -196,6 +215,8 @@ def load_session(path: Path, config: SoftCoreConfig) -> tuple[SoftCore, ResumePo
         raise StateError(f'session file {str(path)!r} must be a soft-core session, not '
                          f'unreadable ({type(exc).__name__}: {exc})') from exc
     if not isinstance(doc, dict) or doc.get('format') != _FORMAT or \
-            not isinstance(doc.get('point'), ResumePoint):
+            not isinstance(doc.get('point'), ResumePoint) or \
+            not isinstance(doc.get('node', {}), dict):
         raise StateError(f'session file {str(path)!r} must be in the format {_FORMAT!r}')
-    return SoftCore.from_snapshot(doc['core'], config), doc['point']
+    return Resumed(SoftCore.from_snapshot(doc['core'], config), doc['point'],
+                   doc.get('node', {}))
