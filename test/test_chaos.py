@@ -31,12 +31,12 @@ def _study() -> ModuleType:
     return mod
 
 
-def _chaos(tmp_path: Path, sim: list[str], kill_acc_s: float, kill_sc_s: float
-           ) -> dict[str, object]:
+def _chaos(tmp_path: Path, sim: list[str], kill_acc_s: float, kill_sc_s: float,
+           malformed: float = 0.01) -> dict[str, object]:
     bag = tmp_path / 'world'
     assert cli(['sim', '--out', str(bag), *sim]) == 0
     args = argparse.Namespace(bag=str(bag), out=str(tmp_path / 'chaos'), seed=3, fault=0.10,
-                              malformed=0.01, kill_accelerator_s=kill_acc_s,
+                              malformed=malformed, kill_accelerator_s=kill_acc_s,
                               kill_softcore_s=kill_sc_s, request_timeout_s=0.3,
                               timeout_s=120.0)
     figures: dict[str, object] = _study().run(args)
@@ -61,10 +61,53 @@ def _assert_nothing_lost(f: dict[str, object], min_kills: int) -> None:
     assert isinstance(log, list) and any(k['while_writing_checkpoint'] for k in log), f
 
 
+def test_every_malformation_is_one_the_softcore_refuses(tmp_path: Path) -> None:
+    """Each way the chaos copy malforms an input is refused by the soft-core node's adapters
+    with the node's defaults (what :func:`_assert_nothing_lost` relies on), and only that input."""
+    from nav_msgs.msg import Odometry
+    from rclpy.serialization import deserialize_message
+    from sensor_msgs.msg import PointCloud2
+
+    from ekf_fpga_slam.bags.raw import read_raw
+    from ekf_fpga_slam.parameters import P
+    from msg_adapters.clouds import detections_from_cloud
+    from msg_adapters.geometry import odometry_input, odometry_pose
+    study = _study()
+    bag = tmp_path / 'world'
+    assert cli(['sim', '--out', str(bag), '--landmarks', '10', '--duration', '2']) == 0
+    first: dict[str, bytes] = {}
+    for m in read_raw(bag, ('odom', 'landmarks')):
+        if m.topic == 'landmarks' and not first.get(m.topic):
+            first[m.topic] = m.data if deserialize_message(m.data, PointCloud2).width else b''
+        first.setdefault(m.topic, m.data)
+
+    def read(topic: str, data: bytes) -> object:
+        if topic == 'odom':
+            msg = deserialize_message(data, Odometry)
+            odometry_pose(msg)
+            return odometry_input(msg, P.max_speed.default, P.max_yaw_rate.default)
+        return detections_from_cloud(deserialize_message(data, PointCloud2),
+                                     P.max_points_per_frame.default,
+                                     P.max_point_range.default)
+
+    assert first['landmarks'], 'the world must have a frame with detections'
+    for topic, kinds in study.MALFORMATIONS.items():
+        read(topic, first[topic])                                  # the input as it is: read
+        for kind in kinds:
+            with pytest.raises(Exception, match='must') as err:   # typed, saying what must hold
+                read(topic, study.malform(topic, first[topic], kind))
+            assert type(err.value).__module__.startswith('msg_adapters'), (kind, err.value)
+    with pytest.raises(ValueError, match="kind must be one of .* for 'odom', not 'nan_point'"):
+        study.malform('odom', first['odom'], 'nan_point')
+
+
 def test_a_few_minutes_of_chaos_lose_nothing(ros_domain: int, tmp_path: Path) -> None:
+    # 3 % malformed here (1 % in the hour): a 751-input run then malforms both streams
     f = _chaos(tmp_path, ['--landmarks', '20', '--duration', '30', '--seed', '21',
-                          '--rate-hz', '5', '--odom-hz', '20'], 10.0, 14.0)
+                          '--rate-hz', '5', '--odom-hz', '20'], 10.0, 14.0, malformed=0.03)
     _assert_nothing_lost(f, 1)
+    bad = f['malformed_inputs']
+    assert isinstance(bad, dict) and {k.split('/')[0] for k in bad} == {'odom', 'landmarks'}, f
 
 
 @pytest.mark.slow

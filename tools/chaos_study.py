@@ -12,8 +12,11 @@ Usage::
         [--kill-softcore-s 420] [--request-timeout-s 0.3]
 
 What it does, in this process: writes a copy of the bag in which a seeded ``--malformed``
-fraction of the odometry messages carry a non-finite twist (the soft-core refuses them),
-and a clean copy without them (the undisturbed run's inputs); runs ``run_replay`` on the
+fraction of the inputs is malformed, each in one of the ways :data:`MALFORMATIONS` lists
+(odometry: a non-finite twist, a speed beyond ``max_speed``, a zero quaternion; landmarks: a
+NaN point, data shorter than its layout says, no ``y`` field, a point beyond
+``max_point_range``; the soft-core refuses every one), and a clean copy without them (the
+undisturbed run's inputs); runs ``run_replay`` on the
 first, with both nodes' offload topics remapped (``--ros-args -r <node>:accelerator/request
 :=…``) through a relay that, on a seeded schedule, drops, duplicates or holds back (reorders
 past the next message) ``--fault`` of the messages each way; SIGKILLs the accelerator every
@@ -60,13 +63,63 @@ def remaps() -> tuple[str, ...]:
     return tuple(args)
 
 
-def write_bags(bag: Path, out: Path, fraction: float, seed: int) -> tuple[Path, Path, int]:
-    """Write the chaos copy (some odometry malformed) and the clean copy (without them).
+#: the ways an input is malformed, per stream (each one a refusal the soft-core must make)
+MALFORMATIONS = {
+    'odom': ('nan_twist', 'too_fast', 'zero_quaternion'),
+    'landmarks': ('nan_point', 'short_data', 'no_y_field', 'too_far'),
+}
 
-    :return: the chaos bag, the clean bag, the number of malformed messages
+
+def malform(topic: str, data: bytes, kind: str) -> bytes:
+    """Return an input's serialised message malformed in the way ``kind`` names.
+
+    :param topic: ``odom`` or ``landmarks``
+    :param data: the message's CDR bytes
+    :param kind: one of :data:`MALFORMATIONS` [topic]
+    :return: the malformed message's CDR bytes
+    :raises ValueError: if ``kind`` is not one of the topic's
     """
     from nav_msgs.msg import Odometry
     from rclpy.serialization import deserialize_message, serialize_message
+    from sensor_msgs.msg import PointCloud2
+    if kind not in MALFORMATIONS.get(topic, ()):
+        raise ValueError(f'kind must be one of {MALFORMATIONS.get(topic, ())} for {topic!r}, '
+                         f'not {kind!r}')
+    if topic == 'odom':
+        odom = deserialize_message(data, Odometry)
+        if kind == 'nan_twist':
+            odom.twist.twist.linear.x = math.nan
+        elif kind == 'too_fast':
+            odom.twist.twist.linear.x = 1e6
+        else:
+            q = odom.pose.pose.orientation
+            q.x = q.y = q.z = q.w = 0.0
+        return bytes(serialize_message(odom))
+    cloud = deserialize_message(data, PointCloud2)
+    raw = np.frombuffer(bytes(cloud.data), dtype=np.uint8).copy()
+    x_at = next(f.offset for f in cloud.fields if f.name == 'x')
+    if cloud.width == 0 or kind == 'short_data':     # an empty frame: claim one point more
+        if cloud.width == 0:
+            cloud.width = 1
+        else:
+            raw = raw[:-1]
+    elif kind == 'no_y_field':
+        for f in cloud.fields:
+            if f.name == 'y':
+                f.name = 'q'
+    else:
+        value = math.nan if kind == 'nan_point' else 1e9
+        raw[x_at:x_at + 4] = np.frombuffer(np.float32(value).tobytes(), dtype=np.uint8)
+    cloud.data = raw.tobytes()
+    return bytes(serialize_message(cloud))
+
+
+def write_bags(bag: Path, out: Path, fraction: float, seed: int
+               ) -> tuple[Path, Path, dict[str, int]]:
+    """Write the chaos copy (some inputs malformed) and the clean copy (without them).
+
+    :return: the chaos bag, the clean bag, the malformed messages per kind
+    """
     rng = random.Random(seed)
     topics = bag_topics(bag)
     paths = out / 'chaos_bag', out / 'clean_bag'
@@ -75,13 +128,12 @@ def write_bags(bag: Path, out: Path, fraction: float, seed: int) -> tuple[Path, 
         r.open()
         for t in ('odom', 'landmarks'):
             r.add_topic(t, topics[t][0])
-    bad = 0
+    bad: dict[str, int] = {}
     for m in read_raw(bag, ('odom', 'landmarks')):
-        if m.topic == 'odom' and rng.random() < fraction:
-            msg = deserialize_message(m.data, Odometry)
-            msg.twist.twist.linear.x = math.nan
-            recs[0].write(m.topic, m.log_time_ns, serialize_message(msg))
-            bad += 1
+        if rng.random() < fraction:
+            kind = rng.choice(MALFORMATIONS[m.topic])
+            recs[0].write(m.topic, m.log_time_ns, malform(m.topic, m.data, kind))
+            bad[f'{m.topic}/{kind}'] = bad.get(f'{m.topic}/{kind}', 0) + 1
             continue
         for r in recs:
             r.write(m.topic, m.log_time_ns, m.data)
