@@ -97,7 +97,7 @@ def test_every_malformation_is_one_the_softcore_refuses(tmp_path: Path) -> None:
             with pytest.raises(Exception, match='must') as err:   # typed, saying what must hold
                 read(topic, study.malform(topic, first[topic], kind))
             assert type(err.value).__module__.startswith('msg_adapters'), (kind, err.value)
-    with pytest.raises(ValueError, match="kind must be one of .* for 'odom', not 'nan_point'"):
+    with pytest.raises(ValueError, match=r"kind must be one of .* for 'odom', not 'nan_point'"):
         study.malform('odom', first['odom'], 'nan_point')
 
 
