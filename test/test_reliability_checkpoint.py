@@ -26,7 +26,7 @@ from ekf_fpga_slam.accelerator.host_kernels import MAX_RANK
 from ekf_fpga_slam.accelerator.machine import Accelerator
 from ekf_fpga_slam.accelerator.store import BankedStore
 from ekf_fpga_slam.errors import CheckpointError, StateError
-from ekf_fpga_slam.protocol import Augment, Predict, Read, Request, Status, Update
+from ekf_fpga_slam.protocol import Augment, Delete, Predict, Read, Request, Status, Update
 
 CFG = AcceleratorConfig(capacity=10)
 MU0 = np.array([0.5, -0.3, 0.2])
@@ -488,3 +488,117 @@ def test_a_writer_killed_mid_write_leaves_the_previous_checkpoint_valid(
     b = Accelerator(CFG, MU0, S0, accel_epoch=2, checkpoints=CheckpointDir(tmp_path))
     assert b.restored is not None and b.restored.serial == first.serial
     assert not list(tmp_path.glob('.*.tmp'))        # a leftover temporary is removed
+
+
+def _random_ops(rng: np.random.Generator, count: int, max_landmarks: int) -> list:
+    """Augments (up to max_landmarks), predictions (some with landmark noise), updates and
+    a few deletions: every way the host store's triangle changes."""
+    ops: list = []
+    n = 0
+    F = np.array([[1, 0, -0.01], [0, 1, 0.02], [0, 0, 1]])
+    Hv = np.array([[-0.8, -0.5, 0], [0.2, -0.3, -1]])
+    Hf = np.array([[0.8, 0.5], [-0.2, 0.3]])
+    for _ in range(count):
+        u = rng.random()
+        if n < 2 or (u < 0.35 and n < max_landmarks):
+            ops.append(Augment(-1, rng.normal(0.0, 5.0, 2), np.array([[1, 0, -0.5],
+                                                                      [0, 1, 0.8]]),
+                               np.array([[0.9, -0.4], [0.4, 0.9]]), R))
+            n += 1
+        elif u < 0.55:
+            ops.append(Predict(MU0 + rng.normal(0.0, 0.01, 3), F, np.diag([1e-4, 1e-4, 1e-5]),
+                               1e-6 if rng.random() < 0.3 else 0.0))
+        elif u < 0.97:
+            ops.append(Update(int(rng.integers(n)), rng.normal(0.0, 0.01, 2), Hv, Hf, R))
+        else:
+            ops.append(Delete(int(rng.integers(n))))
+            n -= 1
+    return ops
+
+
+@pytest.mark.parametrize('step_bytes', [1, 1 << 30])
+@pytest.mark.parametrize('seed', range(3))
+def test_a_host_snapshot_checkpoint_restores_the_state_at_its_seq(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, seed: int, step_bytes: int) -> None:
+    """The host backend's checkpoints come from a snapshot copied between requests and by
+    the next pass (step_bytes 1: a panel per call, so passes copy the rest) while the
+    store goes on; each one restores the state of its seq bit for bit (checked against a
+    twin without checkpoints), whatever ran meanwhile: frames of several updates, landmark
+    noise on the diagonal, deletions (which give a snapshot up).
+
+    Seen to fail: with the pass copying its panels after updating them (the rows it
+    rewrote came back with the next seq's values), and without the old diagonal words
+    restored (the landmark noise added after the snapshot's seq came back).
+    """
+    from ekf_fpga_slam.accelerator import machine as mmod
+    monkeypatch.setattr(mmod, 'SNAPSHOT_STEP_BYTES', step_bytes)
+    monkeypatch.setattr(mmod, 'SNAPSHOT_PACE', 0.0)
+    cfg = AcceleratorConfig(capacity=110, backend='host')
+    rng = np.random.default_rng(seed)
+    a = Accelerator(cfg, MU0, S0, accel_epoch=1, checkpoints=CheckpointDir(tmp_path / 'a',
+                                                                           keep=1),
+                    checkpoint_every_ops=9, checkpoint_in_background=True)
+    twin = Accelerator(cfg, MU0, S0, accel_epoch=1)
+    states = {}
+    checked = []
+    for seq, op in enumerate(_random_ops(rng, 500, 100), start=1):
+        for acc in (a, twin):
+            assert acc.handle(Request(seq, 7, op)).status == Status.OK
+        if rng.random() < 0.3:                       # a frame ends
+            for acc in (a, twin):
+                assert isinstance(acc.backend, HostBackend)
+                acc.backend.host.flush()
+        states[seq] = twin.mean(), twin.covariance()
+        info = a.background_checkpoint()
+        if info is None:
+            continue
+        copy = tmp_path / f'r{len(checked)}'
+        copy.mkdir()
+        (copy / info.path.name).write_bytes(info.path.read_bytes())
+        b = Accelerator(cfg, MU0, S0, accel_epoch=2, checkpoints=CheckpointDir(copy))
+        assert b.restored is not None and b.last_applied == info.last_applied
+        mean, cov = states[info.last_applied]
+        np.testing.assert_array_equal(b.mean(), mean)
+        np.testing.assert_array_equal(b.covariance(), cov)
+        checked.append(info.last_applied)
+    host = a.backend.host if isinstance(a.backend, HostBackend) else None
+    assert host is not None and host.passes > 20
+    assert host.snapshots_aborted >= 1 or step_bytes > 1     # copied at once: none to abort
+    assert len(checked) >= 10, checked
+
+
+def test_a_failed_snapshot_writer_leaves_the_last_checkpoint_and_frees_the_snapshot(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from ekf_fpga_slam.accelerator import checkpoint as ckmod
+    real = ckmod.write_checkpoint
+    cfg = AcceleratorConfig(capacity=10, backend='host')
+    a = Accelerator(cfg, MU0, S0, accel_epoch=1, checkpoints=CheckpointDir(tmp_path),
+                    checkpoint_every_ops=4, checkpoint_in_background=True)
+    ops = _ops()
+    _drive(a, ops[:4])
+    first = a.checkpoint()                          # synchronous: the valid one
+    assert first is not None
+    _drive(a, ops[4:8], start=5)
+
+    def broken(path: Path, *args: object, **kw: object) -> object:
+        path.with_name(f'.{path.name}.tmp').write_bytes(b'half')
+        raise OSError('disk full')
+    monkeypatch.setattr(ckmod, 'write_checkpoint', broken)
+    ck = a.checkpoints
+    assert ck is not None and a.background_checkpoint() is None and ck.writing
+    assert ck._writer is not None and ck._writer.thread is not None   # no fork on host
+    with pytest.raises(CheckpointError, match=r'must be written by its writer thread, which '
+                                              r'failed: OSError: disk full'):
+        a.finish_background_checkpoint()
+    assert [p.name for p in list_checkpoints(tmp_path)] == [first.path.name]
+    monkeypatch.setattr(ckmod, 'write_checkpoint', real)
+    _drive(a, ops[8:], start=9)
+    info = a.checkpoint()                           # the snapshot buffer was given back
+    assert info is not None and info.last_applied == len(ops)
+    b = Accelerator(cfg, MU0, S0, accel_epoch=2, checkpoints=CheckpointDir(tmp_path))
+    np.testing.assert_array_equal(b.covariance(), a.covariance())
+    host = a.backend.host if isinstance(a.backend, HostBackend) else None
+    assert host is not None
+    with pytest.raises(StateError, match='a snapshot must be begun when none is in progress'):
+        host.begin_snapshot()
+        host.begin_snapshot()

@@ -61,6 +61,7 @@ import json
 import os
 import signal
 import struct
+import threading
 import time
 import zlib
 from collections.abc import Iterator
@@ -104,7 +105,7 @@ from ekf_fpga_slam.protocol import (
 )
 
 if TYPE_CHECKING:
-    from ekf_fpga_slam.accelerator.host import HostStore
+    from ekf_fpga_slam.accelerator.host import HostSnapshot, HostStore
 
 MAGIC = b'EKFSLAMCKPT\x00'
 VERSION = 1
@@ -294,7 +295,7 @@ def _fsync_dir(directory: Path) -> None:
 
 def write_checkpoint(path: Path, store: BankedStore, ids: npt.NDArray[np.int64],
                      seq: SequenceState, *, serial: int, accel_epoch: int,
-                     host: HostStore | None = None) -> CheckpointInfo:
+                     host: HostStore | HostSnapshot | None = None) -> CheckpointInfo:
     """Write the store and the sequence state atomically to ``path``.
 
     Σ is streamed in blocks of at most 4 MiB (no covariance-sized temporary) in one pass:
@@ -599,12 +600,14 @@ def _die_with(parent: int) -> None:
 
 @dataclasses.dataclass
 class _Writer:
-    """A checkpoint being written by a forked child."""
+    """A checkpoint being written by a forked child (``pid``, ``fd``) or a thread."""
 
-    pid: int
+    pid: int | None
     serial: int
     path: Path
     fd: int
+    thread: threading.Thread | None = None
+    error: list[str] = dataclasses.field(default_factory=list)
 
 
 class CheckpointDir:
@@ -747,6 +750,42 @@ class CheckpointDir:
         self._next_serial = serial + 1
         return True
 
+    def start_write_thread(self, store: BankedStore, ids: npt.NDArray[np.int64],
+                           seq: SequenceState, accel_epoch: int,
+                           snapshot: HostSnapshot) -> bool:
+        """Start writing the next checkpoint from a host snapshot on a thread; return at once.
+
+        The snapshot is a copy nobody else writes (:meth:`HostStore.begin_snapshot`), so
+        the thread needs no fork and sees no copy-on-write; it writes as :meth:`write` does
+        (temporary file, fsync, atomic rename), its blocks paced by ``snapshot.pace``. A
+        process killed while it writes leaves the previous checkpoints valid.
+
+        :param store: the store (its capacity is written)
+        :param ids: landmark ids at the snapshot (a copy)
+        :param seq: sequence state at the snapshot
+        :param accel_epoch: the writer's accelerator epoch
+        :param snapshot: the host store's snapshot
+        :return: True when a write started, False while another one is in progress
+        """
+        if self._writer is not None:
+            return False
+        serial = self._next_serial
+        path = self.directory / checkpoint_name(serial)
+        wr = _Writer(None, serial, path, -1)
+
+        def run() -> None:
+            try:
+                write_checkpoint(path, store, ids, seq, serial=serial,
+                                 accel_epoch=accel_epoch, host=snapshot)
+            except BaseException as exc:   # everything must reach the caller
+                wr.error.append(f'{type(exc).__name__}: {exc}')
+
+        wr.thread = threading.Thread(target=run, name='checkpoint-writer', daemon=True)
+        wr.thread.start()
+        self._writer = wr
+        self._next_serial = serial + 1
+        return True
+
     def finish_write(self, wait: bool = False) -> CheckpointInfo | None:
         """Collect the background write when it has finished (or wait for it).
 
@@ -758,6 +797,18 @@ class CheckpointDir:
         wr = self._writer
         if wr is None:
             return None
+        if wr.thread is not None:
+            if wr.thread.is_alive() and not wait:
+                return None
+            wr.thread.join()
+            self._writer = None
+            if wr.error:
+                raise CheckpointError(f'checkpoint {str(wr.path)!r} must be written by its '
+                                      f'writer thread, which failed: {wr.error[0]}')
+            info = read_header(wr.path)[0]
+            self._commit(info)
+            return info
+        assert wr.pid is not None
         pid, status = os.waitpid(wr.pid, 0 if wait else os.WNOHANG)
         if pid == 0:
             return None

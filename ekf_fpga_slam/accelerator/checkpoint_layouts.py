@@ -23,7 +23,7 @@ from ekf_fpga_slam.accelerator.store import BankedStore
 from ekf_fpga_slam.errors import CheckpointError
 
 if TYPE_CHECKING:
-    from ekf_fpga_slam.accelerator.host import HostStore
+    from ekf_fpga_slam.accelerator.host import HostSnapshot, HostStore
 
 #: the largest block of Σ streamed at once [bytes]
 CHUNK_BYTES = 4 << 20
@@ -108,10 +108,11 @@ def dense_sections(store: BankedStore, ids: npt.NDArray[np.int64]) -> list[Secti
     ]
 
 
-def packed_sections(host: HostStore, ids: npt.NDArray[np.int64]) -> list[Section]:
+def packed_sections(host: HostStore | HostSnapshot, ids: npt.NDArray[np.int64]
+                    ) -> list[Section]:
     """Return the 'packed-lower' layout's sections of the host store, deferred work as it is.
 
-    :param host: the host backend's store
+    :param host: the host backend's store, or a snapshot of it
     :param ids: landmark ids (capacity,)
     :return: the sections, Σ_ff's lower triangle streamed by rows
     """

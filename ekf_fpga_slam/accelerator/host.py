@@ -26,8 +26,11 @@ from the same Schedule for every backend.
 """
 from __future__ import annotations
 
+import mmap
+import time
 import weakref
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -41,6 +44,7 @@ from ekf_fpga_slam.accelerator.host_kernels import (
     PANEL_ROWS,
     Downdater,
     PanelLayout,
+    Pass,
 )
 from ekf_fpga_slam.accelerator.schedule import Schedule, SmOp, has_landmark_noise
 from ekf_fpga_slam.accelerator.store import BankedStore, FloatArray, Ref
@@ -68,6 +72,123 @@ FRAME_FUSE = MAX_RANK // S_DIM
 
 def _sym(a: Array) -> Array:
     return 0.5 * (a + a.T)
+
+
+def triangle_pieces(layout: PanelLayout, ff: AnyArray, a0: int, a1: int
+                    ) -> Iterator[tuple[AnyArray, AnyArray, int]]:
+    """Yield (panel rows view, lower mask, offset into the packed rows) covering [a0, a1).
+
+    The packed rows are the canonical lower triangle, row-major: row i holds columns
+    0..i, so rows [a0, a1) hold T(a1) − T(a0) words (T(a) = a(a+1)/2).
+
+    :param layout: the panel geometry of ``ff``
+    :param ff: a panel-packed triangle (a store's, or a snapshot of it)
+    :param a0: first row
+    :param a1: one past the last row
+    :raises StateError: if the rows are outside the capacity
+    """
+    if not 0 <= a0 <= a1 <= layout.dim_cap:
+        raise StateError(f'triangle rows must satisfy 0 <= a0 <= a1 <= {layout.dim_cap}, '
+                         f'not {a0}..{a1}')
+    h = layout.h
+    ro = layout.row_offset
+    r0 = a0
+    while r0 < a1:
+        p = r0 // h
+        r1 = min(a1, (p + 1) * h)
+        w = (p + 1) * h
+        start = int(ro[r0])
+        view = ff[start:start + (r1 - r0) * w].reshape(r1 - r0, w)
+        rows = np.arange(r0, r1, dtype=np.int64)[:, None]
+        width = min(w, r1)
+        mask = np.arange(width, dtype=np.int64)[None, :] <= rows
+        yield view[:, :width], mask, (r0 * (r0 + 1) - a0 * (a0 + 1)) // 2
+        r0 = r1
+
+
+def packed_rows(layout: PanelLayout, ff: AnyArray, a0: int, a1: int) -> AnyArray:
+    """Return rows [a0, a1) of a panel-packed triangle, packed row-major (row i: columns 0..i).
+
+    :param layout: the panel geometry of ``ff``
+    :param ff: the panel-packed triangle
+    :param a0: first row
+    :param a1: one past the last row
+    :return: (T(a1) − T(a0),), T(a) = a(a+1)/2
+    :raises StateError: if the rows are outside the capacity
+    """
+    out = np.empty((a1 * (a1 + 1) - a0 * (a0 + 1)) // 2, dtype=ff.dtype)
+    for view, mask, off in triangle_pieces(layout, ff, a0, a1):
+        k = int(np.count_nonzero(mask))
+        out[off:off + k] = view[mask]
+    return out
+
+
+@dataclass(frozen=True)
+class HostSnapshot:
+    """The host store's state at one instant, for a checkpoint written while it goes on.
+
+    What :func:`~.checkpoint_layouts.packed_sections` reads from a :class:`HostStore`, from
+    copies: the small arrays copied when it was begun, the triangle copied panel by panel
+    before anything wrote to it (:meth:`HostStore.begin_snapshot`).
+
+    :ivar layout: the panel geometry
+    :ivar ff: the copied triangle (panel-packed, rows < 2n valid)
+    :ivar n_features: landmarks
+    :ivar mu: μ (3 + 2n,)
+    :ivar Svv: Σ_vv
+    :ivar Svf: Σ_vf as stored (3, 2n)
+    :ivar F: composed pending predictions or None
+    :ivar Lv: pending downdate factors, robot part
+    :ivar Lf: pending downdate factors, landmark part
+    :ivar pace: the writer sleeps this many times as long as it worked on each block
+    """
+
+    layout: PanelLayout
+    ff: AnyArray
+    n_features: int
+    mu: Array
+    Svv: Array
+    Svf: AnyArray
+    F: Array | None
+    Lv: Array
+    Lf: AnyArray
+    pace: float = 0.0
+
+    @property
+    def dtype(self) -> np.dtype[Any]:
+        """The triangle's dtype."""
+        return self.ff.dtype
+
+    @property
+    def dim(self) -> int:
+        """State dimension m = 3 + 2n."""
+        return R_DIM + S_DIM * self.n_features
+
+    def pending_state(self) -> tuple[Array | None, Array, AnyArray]:
+        """Return the deferred work (see :meth:`HostStore.pending_state`), copies."""
+        return (None if self.F is None else self.F.copy(), self.Lv.copy(), self.Lf.copy())
+
+    def triangle_rows(self, a0: int, a1: int) -> AnyArray:
+        """Return rows [a0, a1) of the copied triangle (see :meth:`HostStore.triangle_rows`).
+
+        Paced: the writer then sleeps ``pace`` times as long, leaving the cores to the store.
+        """
+        t0 = time.perf_counter()
+        out = packed_rows(self.layout, self.ff, a0, a1)
+        if self.pace > 0:
+            time.sleep(self.pace * (time.perf_counter() - t0))
+        return out
+
+
+@dataclass
+class _SnapshotInProgress:
+    """A snapshot being copied: its state, the next panel to copy, the pass copying the rest."""
+
+    state: HostSnapshot
+    end: int                                  # panels holding the snapshot's rows
+    next: int = 0                             # panels [0, next) are copied
+    copying: Pass | None = None               # the pass that copies panels [next, end)
+    diag: dict[int, Any] | None = None        # old diagonal words of panels not yet copied
 
 
 class HostStore:
@@ -119,7 +240,14 @@ class HostStore:
         self._rank = 0
         self._F: Array | None = None
         self._pending: tuple[int, int, Array, Array, Array, Array | None] | None = None
-        self._inflight: Callable[[], None] | None = None
+        self._inflight: Pass | None = None
+        self._snap: AnyArray | None = None             # the snapshot buffer, kept for reuse
+        self._snap_map: mmap.mmap | None = None
+        self._snap_touched = 0                         # words of it touched so far
+        self._snapshot: _SnapshotInProgress | None = None
+        self._snap_held = False                        # a writer reads the buffer
+        #: snapshots begun and given up (something other than a pass wrote the triangle)
+        self.snapshots_aborted = 0
         self.n_features = 0
         #: O(m²) passes over the triangle so far
         self.passes = 0
@@ -152,6 +280,126 @@ class HostStore:
         if w is not None:
             self._inflight = None
             w()
+            sn = self._snapshot
+            if sn is not None and sn.copying is w:   # that pass copied the rest
+                sn.copying, sn.next = None, sn.end
+
+    # -- snapshots for checkpoints written while the store goes on -----------------------
+    @property
+    def snapshot_in_progress(self) -> bool:
+        """Whether a snapshot was begun and is not complete yet."""
+        return self._snapshot is not None
+
+    def begin_snapshot(self, pace: float = 0.0) -> None:
+        """Begin a snapshot of the state as it is now, without copying the triangle yet.
+
+        The small arrays are copied now; the triangle's panels are copied later, before
+        anything writes to them: between requests by :meth:`snapshot_step`, and by the next
+        covariance pass, which copies the panels not yet copied on its own reads (so a pass
+        costs the snapshot one extra write stream, not a stop). Diagonal additions keep the
+        old words of panels not yet copied. Anything else that writes the triangle's rows
+        (a deletion, a reset, a load) gives the snapshot up (``snapshots_aborted``).
+
+        :param pace: passed to the :class:`HostSnapshot` (its writer's pacing)
+        :raises StateError: if a snapshot is in progress or a writer still holds the last one
+        """
+        if self._snapshot is not None or self._snap_held:
+            raise StateError('a snapshot must be begun when none is in progress or being '
+                             'written, not while one is')
+        if self._inflight is not None and self._rank:
+            self.sync()      # (never: new factors are written after a sync) keep L exact
+        self.enable_snapshots()
+        assert self._snap is not None
+        n, r = self.n_features, self._rank
+        d = S_DIM * n
+        state = HostSnapshot(self.layout, self._snap, n, self.mu[:R_DIM + d].copy(),
+                             self.Svv.copy(), self.Svf[:, :d].copy(),
+                             None if self._F is None else self._F.copy(),
+                             self._Lv[:r].copy(), self._Lf[:r, :d].copy(), pace)
+        self._snapshot = _SnapshotInProgress(state, -(-d // self.layout.h))
+
+    def enable_snapshots(self) -> None:
+        """Keep a snapshot buffer beside the triangle, its pages touched as the map grows.
+
+        A snapshot is then copied into memory that is already mapped: no page faults land
+        on the pass that copies it (at 12,000 landmarks a first touch of the 1.1 GiB would
+        cost that pass hundreds of milliseconds). The price is a second copy of the used
+        triangle in memory. The buffer asks for transparent huge pages where Linux has them.
+        """
+        if self._snap is None:
+            nbytes = max(self.layout.size, 1) * self.dtype.itemsize
+            mm = mmap.mmap(-1, nbytes)
+            if hasattr(mmap, 'MADV_HUGEPAGE'):
+                try:
+                    mm.madvise(mmap.MADV_HUGEPAGE)
+                except OSError:
+                    pass                            # not supported here: small pages
+            self._snap_map = mm
+            self._snap = np.frombuffer(mm, dtype=self.dtype, count=self.layout.size)
+            self._snap_touched = 0
+        self._touch_snapshot()
+
+    def _touch_snapshot(self) -> None:
+        """Touch the snapshot buffer's pages up to the used triangle.
+
+        The pages touched here are never part of a snapshot in progress or held: those end
+        at the used triangle of their start, which was touched then.
+        """
+        if self._snap is None:
+            return
+        used = self.layout.used(S_DIM * self.n_features)
+        if used > self._snap_touched:
+            self._snap[self._snap_touched:used] = 0
+            self._snap_touched = used
+
+    def snapshot_step(self, max_bytes: int) -> HostSnapshot | None:
+        """Copy up to ``max_bytes`` more of the triangle (never waiting for a pass).
+
+        :param max_bytes: the most bytes copied by this call
+        :return: the snapshot once complete (its buffer is then held until
+            :meth:`release_snapshot`), else None
+        """
+        sn = self._snapshot
+        if sn is None:
+            return None
+        if sn.copying is not None:
+            if not sn.copying.done():
+                return None
+            self.sync()                       # done: collect it (re-raises its errors)
+        elif self._inflight is not None:
+            return None                       # a pass writes the triangle: copy later
+        assert self._snap is not None
+        lay, item = self.layout, self.dtype.itemsize
+        while sn.next < sn.end and max_bytes > 0:
+            o0 = lay.panel_offset(sn.next)
+            o1 = lay.panel_offset(sn.next + 1)
+            self._snap[o0:o1] = self.ff[o0:o1]
+            max_bytes -= (o1 - o0) * item
+            sn.next += 1
+        if sn.next < sn.end:
+            return None
+        if sn.diag:
+            pos = np.fromiter(sn.diag.keys(), dtype=np.int64, count=len(sn.diag))
+            self._snap[pos] = np.array(list(sn.diag.values()), dtype=self.dtype)
+        self._snapshot = None
+        self._snap_held = True
+        return sn.state
+
+    @property
+    def snapshot_held(self) -> bool:
+        """Whether a complete snapshot's buffer is held by its writer."""
+        return self._snap_held
+
+    def release_snapshot(self) -> None:
+        """Give the snapshot buffer back (its writer has finished with it)."""
+        self._snap_held = False
+
+    def abort_snapshot(self) -> None:
+        """Give up the snapshot in progress (e.g. the triangle's rows are about to move)."""
+        if self._snapshot is not None:
+            self.sync()                       # a pass copying into the buffer finishes first
+            self._snapshot = None
+            self.snapshots_aborted += 1
 
     @property
     def mu_v(self) -> Array:
@@ -357,28 +605,7 @@ class HostStore:
 
     # -- checkpoint state: streamed in row ranges, never dense --------------------------------
     def _triangle_pieces(self, a0: int, a1: int) -> Iterator[tuple[AnyArray, AnyArray, int]]:
-        """Yield (panel rows view, lower mask, offset into the packed rows) covering [a0, a1).
-
-        The packed rows are the canonical lower triangle, row-major: row i holds columns
-        0..i, so rows [a0, a1) hold T(a1) − T(a0) words (T(a) = a(a+1)/2).
-        """
-        if not 0 <= a0 <= a1 <= self.d_cap:
-            raise StateError(f'triangle rows must satisfy 0 <= a0 <= a1 <= {self.d_cap}, '
-                             f'not {a0}..{a1}')
-        h = self.layout.h
-        ro = self.layout.row_offset
-        r0 = a0
-        while r0 < a1:
-            p = r0 // h
-            r1 = min(a1, (p + 1) * h)
-            w = (p + 1) * h
-            start = int(ro[r0])
-            view = self.ff[start:start + (r1 - r0) * w].reshape(r1 - r0, w)
-            rows = np.arange(r0, r1, dtype=np.int64)[:, None]
-            width = min(w, r1)
-            mask = np.arange(width, dtype=np.int64)[None, :] <= rows
-            yield view[:, :width], mask, (r0 * (r0 + 1) - a0 * (a0 + 1)) // 2
-            r0 = r1
+        return triangle_pieces(self.layout, self.ff, a0, a1)
 
     def triangle_rows(self, a0: int, a1: int) -> AnyArray:
         """Return rows [a0, a1) of the stored lower triangle of Σ_ff, packed row-major.
@@ -392,11 +619,7 @@ class HostStore:
         :raises StateError: if the rows are outside the capacity
         """
         self.sync()
-        out = np.empty((a1 * (a1 + 1) - a0 * (a0 + 1)) // 2, dtype=self.dtype)
-        for view, mask, off in self._triangle_pieces(a0, a1):
-            k = int(np.count_nonzero(mask))
-            out[off:off + k] = view[mask]
-        return out
+        return packed_rows(self.layout, self.ff, a0, a1)
 
     def load_triangle_rows(self, a0: int, a1: int, values: AnyArray) -> None:
         """Write rows [a0, a1) of the stored lower triangle of Σ_ff (see :meth:`triangle_rows`).
@@ -412,6 +635,7 @@ class HostStore:
             raise StateError(f'triangle rows {a0}..{a1} must hold {want} values, '
                              f'not {vals.size}')
         self.sync()
+        self.abort_snapshot()
         for view, mask, off in self._triangle_pieces(a0, a1):
             k = int(np.count_nonzero(mask))
             view[mask] = vals[off:off + k]
@@ -460,6 +684,7 @@ class HostStore:
         if not 0 <= r <= MAX_RANK:
             raise StateError(f'the pending rank must be in [0, {MAX_RANK}], not {r}')
         self.sync()
+        self.abort_snapshot()
         self.n_features = n_features
         self.mu[:R_DIM + d] = mu
         self.Svv = np.array(Sigma_vv, dtype=np.float64)
@@ -472,6 +697,7 @@ class HostStore:
         self.ids[:] = -1
         if ids is not None:
             self.ids[:n_features] = np.asarray(ids, dtype=np.int64).reshape(n_features)
+        self._touch_snapshot()
 
     # -- the operations ---------------------------------------------------------------------
     def apply(self, op: Operation) -> int:
@@ -504,6 +730,7 @@ class HostStore:
         :param Sigma_vv: pose covariance (3, 3)
         """
         self.sync()
+        self.abort_snapshot()
         self.mu[:R_DIM] = np.asarray(mu_v, dtype=np.float64).reshape(R_DIM)
         self.Svv = _sym(np.asarray(Sigma_vv, dtype=np.float64).reshape(R_DIM, R_DIM))
         self.n_features = 0
@@ -547,8 +774,14 @@ class HostStore:
             return
         d = S_DIM * self.n_features
         self.sync()                                  # one pass at a time on the triangle
-        # the pass runs on the kernel's workers; the next access to ff or _Lf waits for it
-        self._inflight = self.kernel.submit(self.ff, d, self._Lf[:r])
+        sn = self._snapshot
+        if sn is not None and sn.copying is None and sn.next < sn.end:
+            # the pass copies the panels not yet copied, as they were, before it updates them
+            self._inflight = self.kernel.submit(self.ff, d, self._Lf[:r], self._snap, sn.next)
+            sn.copying = self._inflight
+        else:
+            # the pass runs on the kernel's workers; the next access to ff or _Lf waits for it
+            self._inflight = self.kernel.submit(self.ff, d, self._Lf[:r])
         if d:
             vf = self.Svf[:, :d]
             vf[...] = vf.astype(np.float64) - self._Lv[:r].T @ self._Lf[:r, :d]
@@ -676,6 +909,7 @@ class HostStore:
         self.mu[R_DIM + d:R_DIM + d + S_DIM] = mu_f
         self.ids[n] = landmark_id
         self.n_features = n + 1
+        self._touch_snapshot()
         return n
 
     def join(self, regs: dict[str, AnyArray]) -> None:
@@ -722,6 +956,7 @@ class HostStore:
         self.mu[:R_DIM] = muN[:R_DIM]
         self.mu[2] = wrap_angle(float(self.mu[2]))
         self.n_features = n + L
+        self._touch_snapshot()
 
     def fuse_pair(self, g: int, n: int) -> Array:
         """First half of fusing feature n into g (h = f_g − f_n = 0, R = 0): S; O(m).
@@ -764,6 +999,14 @@ class HostStore:
         self.Svv = self.Svv + np.diag(rv)
         d = np.arange(S_DIM * self.n_features, dtype=np.int64)
         pos = self.layout.row_offset[d] + d
+        sn = self._snapshot
+        if sn is not None and sn.next < sn.end:      # the snapshot's words, as they were
+            first = sn.next * self.layout.h
+            old = pos[first:S_DIM * sn.state.n_features]
+            if sn.diag is None:
+                sn.diag = {}
+            for q, v in zip(old.tolist(), self.ff[old].tolist(), strict=True):
+                sn.diag.setdefault(q, v)
         self.ff[pos] = (self.ff[pos].astype(np.float64) + lf.reshape(-1)).astype(self.dtype)
 
     def delete(self, i: int) -> None:
@@ -775,6 +1018,7 @@ class HostStore:
         self._check_index(i)
         self.flush()
         self.sync()
+        self.abort_snapshot()                        # rows move
         last = self.n_features - 1
         if i != last:
             d_old = S_DIM * self.n_features

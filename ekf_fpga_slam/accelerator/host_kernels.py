@@ -28,8 +28,7 @@ import shutil
 import subprocess
 import tempfile
 import threading
-from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -63,6 +62,7 @@ def _c_source(max_rank: int) -> str:
     head = r'''
 #include <stddef.h>
 #include <stdlib.h>
+#include <string.h>
 #define JB 1024
 #if defined(__x86_64__) || defined(__i386__)
 /* keep a loaded vector in a register (x86: otherwise GCC re-reads it as an FMA operand) */
@@ -123,9 +123,11 @@ static void one_##T##_##R(T *restrict row, long j0, long j1, const T *restrict L
                        for r in range(1, max_rank + 1))
         out.append(f'''
 /* Σ_ff −= Lᵀ L on the panel-packed lower triangle, panels [p0, p1), rows and columns < n.
-   L is r × ldl row-major. Returns 0, -1 for a rank outside 1..{max_rank}, -2 without memory. */
+   L is r × ldl row-major. With snap, every block of a panel p >= pc is copied there (same
+   layout) just before it is updated: snap then holds the values from before the pass.
+   Returns 0, -1 for a rank outside 1..{max_rank}, -2 without memory. */
 int downdate_{T}({T} *restrict S, long h, long n, const {T} *restrict L, long ldl, long r,
-                 long p0, long p1) {{
+                 long p0, long p1, {T} *restrict snap, long pc) {{
     if (r < 1 || r > {max_rank}) return -1;
     if (p1 <= p0) return 0;
     long cols = p1 * h < n ? p1 * h : n, strips = (cols + NS_{T} - 1) / NS_{T};
@@ -138,12 +140,18 @@ int downdate_{T}({T} *restrict S, long h, long n, const {T} *restrict L, long ld
                 Lp[(s * r + k) * NS_{T} + t] = j < cols ? L[k * ldl + j] : 0;
             }}
     {T} a[4 * {max_rank}];
-    long jb = r > 4 ? JB : n;
+    long jb = r > 4 || snap ? JB : n;
     for (long p = p0; p < p1; ++p) {{
         long w = (p + 1) * h, wn = w < n ? w : n;
-        {T} *restrict P = S + (size_t)h * h * (size_t)p * (size_t)(p + 1) / 2;
+        size_t off = (size_t)h * h * (size_t)p * (size_t)(p + 1) / 2;
+        {T} *restrict P = S + off;
+        long rows = n - p * h < h ? n - p * h : h;
         for (long j0 = 0; j0 < wn; j0 += jb) {{
             long j1 = j0 + jb < wn ? j0 + jb : wn;
+            if (snap && p >= pc)   /* the block is read next anyway: copied from cache */
+                for (long q = 0; q < rows; ++q)
+                    memcpy(snap + off + (size_t)q * w + j0, P + (size_t)q * w + j0,
+                           (size_t)(j1 - j0) * sizeof({T}));
             long ii = 0;
             for (; ii + 3 < h && p * h + ii + 3 < n; ii += 4) {{
                 long i = p * h + ii;
@@ -319,7 +327,8 @@ def compile_kernel() -> ctypes.CDLL | None:
             fn.restype = ctypes.c_int
             fn.argtypes = [ctypes.POINTER(ctype), ctypes.c_long, ctypes.c_long,
                            ctypes.POINTER(ctype), ctypes.c_long, ctypes.c_long,
-                           ctypes.c_long, ctypes.c_long]
+                           ctypes.c_long, ctypes.c_long, ctypes.POINTER(ctype),
+                           ctypes.c_long]
         _lib = lib
         return _lib
 
@@ -346,8 +355,29 @@ def _capsule_fn(name: str, nargs: int) -> Any:
     return proto(get_ptr(cap, get_name(cap)))
 
 
-def _done() -> None:
-    """Wait for nothing (a pass that already finished)."""
+class Pass:
+    """A covariance pass: call it to wait for it (re-raising a worker's exception).
+
+    :param futures: the workers' calls (none: the pass already finished)
+    :param r: its rank (for the error message)
+    """
+
+    def __init__(self, futures: list[Future[int]] | None = None, r: int = 0) -> None:
+        """Hold the calls."""
+        self._futures = futures or []
+        self._r = r
+
+    def done(self) -> bool:
+        """Return whether every worker has finished (without waiting)."""
+        return all(f.done() for f in self._futures)
+
+    def __call__(self) -> None:
+        """Wait for the pass.
+
+        :raises StateError: if the kernel refused the rank or had no packing buffer
+        """
+        for f in self._futures:
+            _kernel_status(f.result(), self._r)
 
 
 def _kernel_status(status: int, r: int) -> None:
@@ -418,19 +448,27 @@ class Downdater:
         """
         self.submit(S, d, L)()
 
-    def submit(self, S: AnyArray, d: int, L: AnyArray) -> Callable[[], None]:
+    def submit(self, S: AnyArray, d: int, L: AnyArray, snap: AnyArray | None = None,
+               snap_from: int = 0) -> Pass:
         """Start S ← S − Lᵀ L (see :meth:`__call__`) and return a function that waits for it.
 
         With the compiled kernel and a thread pool the pass runs on the workers while the
-        caller goes on; S and L must not be touched until the returned waiter was called.
-        Otherwise the pass is done before this returns.
+        caller goes on; S and L (and ``snap``) must not be touched until the returned waiter
+        was called. Otherwise the pass is done before this returns.
 
         :param S: the flat packed array
         :param d: active dimension
         :param L: (r, ld) factors
+        :param snap: an array like S: the panels from ``snap_from`` on (of the d rows) are
+            copied there, as they were before the pass, on the pass's own reads
+        :param snap_from: the first panel copied
         :return: the waiter (re-raises a worker's exception)
         :raises StateError: on a wrong shape, dtype or layout
         """
+        if snap is not None and (snap.dtype != S.dtype or snap.shape != S.shape
+                                 or not snap.flags.c_contiguous):
+            raise StateError(f'snap must be C-contiguous like S ({S.dtype}, {S.shape}), not '
+                             f'{snap.dtype}, {snap.shape}')
         r = int(L.shape[0])
         if S.dtype != self.dtype or L.dtype != self.dtype:
             raise StateError(f'S and L must be {self.dtype}, not {S.dtype} and {L.dtype}')
@@ -443,16 +481,19 @@ class Downdater:
             raise StateError(f'L must be (r, >= {d}) with 1 <= r <= {MAX_RANK}, '
                              f'not {L.shape}')
         if d == 0:
-            return _done
+            return Pass()
         if self.name == 'c':
-            return self._c(S, d, L)
-        self._blas(S, d, L)
-        return _done
+            return self._c(S, d, L, snap, snap_from)
+        self._blas(S, d, L, snap, snap_from)
+        return Pass()
 
-    def _c(self, S: AnyArray, d: int, L: AnyArray) -> Callable[[], None]:
+    def _c(self, S: AnyArray, d: int, L: AnyArray, snap: AnyArray | None,
+           snap_from: int) -> Pass:
         ct = ctypes.c_float if self.dtype == np.float32 else ctypes.c_double
         sp = S.ctypes.data_as(ctypes.POINTER(ct))
         lp = L.ctypes.data_as(ctypes.POINTER(ct))
+        cp = (snap.ctypes.data_as(ctypes.POINTER(ct)) if snap is not None
+              else ctypes.POINTER(ct)())
         h, ld, r = self.layout.h, int(L.shape[1]), int(L.shape[0])
         # Large passes are cut into several equal-area chunks per thread, pulled by the
         # workers as they finish: a thread the OS delays does not hold up the whole pass.
@@ -460,18 +501,14 @@ class Downdater:
         ranges = self.layout.split(d, chunks)
         if self._pool is None or len(ranges) == 1:
             for p0, p1 in ranges:
-                _kernel_status(self._fn(sp, h, d, lp, ld, r, p0, p1), r)
-            return _done
-        futures = [self._pool.submit(self._fn, sp, h, d, lp, ld, r, p0, p1)
+                _kernel_status(self._fn(sp, h, d, lp, ld, r, p0, p1, cp, snap_from), r)
+            return Pass()
+        futures = [self._pool.submit(self._fn, sp, h, d, lp, ld, r, p0, p1, cp, snap_from)
                    for p0, p1 in ranges]
+        return Pass(futures, r)
 
-        def wait() -> None:
-            for f in futures:
-                _kernel_status(f.result(), r)
-
-        return wait
-
-    def _blas(self, S: AnyArray, d: int, L: AnyArray) -> None:
+    def _blas(self, S: AnyArray, d: int, L: AnyArray, snap: AnyArray | None = None,
+              snap_from: int = 0) -> None:
         # Panel p, seen column-major, is a w × h matrix with leading dimension w:
         #   P_F −= L_F[0:w] · L_F[rows]ᵀ, L_F = Lᵀ (d × r, leading dimension ld).
         h, ld, r = self.layout.h, int(L.shape[1]), int(L.shape[0])
@@ -484,6 +521,9 @@ class Downdater:
             w = (p + 1) * h
             rows = min(h, d - p * h)
             wn = min(w, d)
+            if snap is not None and p >= snap_from:
+                o = self.layout.panel_offset(p)
+                snap[o:o + rows * w] = S[o:o + rows * w]
             self._gemm(b'N', b'T', ctypes.byref(ctypes.c_int(wn)),
                        ctypes.byref(ctypes.c_int(rows)), ctypes.byref(ir),
                        ctypes.byref(alpha), ctypes.c_void_p(lbase), ctypes.byref(ild),

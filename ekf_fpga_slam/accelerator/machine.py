@@ -126,6 +126,12 @@ def _check_psd(name: str, M: Array) -> None:
 #: session snapshot is at most this many operations old (softcore_node snapshots well
 #: within it), so the operations it sends again were all answered and are answered again
 REPLY_CACHE = 2048
+#: bytes of the host store's triangle a snapshot copies between two requests
+SNAPSHOT_STEP_BYTES = 8 << 20
+#: the host snapshot's writer thread sleeps this many times as long as it works
+SNAPSHOT_PACE = 3.0
+#: snapshots given up in a row (a deletion moved rows) before one is written by a fork
+SNAPSHOT_ABORTS = 3
 
 def _row_norm(M: npt.ArrayLike) -> float:
     """Return the ∞-norm (largest absolute row sum) of a small matrix, in float64."""
@@ -232,6 +238,11 @@ class Accelerator:
         self._since_checkpoint = 0
         self._checkpoint_seq = 0
         self.last_checkpoint_s = time.monotonic()
+        # a host snapshot being copied: its sequence state, ids, epoch, the ops it covers
+        self._snap_pending: tuple[SequenceState, npt.NDArray[np.int64], int, int] | None = None
+        self._snap_aborts = 0
+        if checkpoints is not None and self.checkpoint_in_background:
+            self.prepare_background_checkpoints()
         self.health = HealthMonitor(health)
         self.capacity_refused = 0
         #: whether the last :meth:`handle` answered a resend with the stored reply
@@ -900,16 +911,68 @@ class Accelerator:
                                                    checkpoint_seq=self._checkpoint_seq)
 
     def _collect(self, wait: bool = False) -> CheckpointInfo | None:
-        """Collect a finished background write (see :meth:`background_checkpoint`)."""
+        """Collect a finished background write (see :meth:`background_checkpoint`).
+
+        With ``wait``, a host snapshot still being copied is given up (its operations count
+        as not checkpointed again) and a write in progress is waited for.
+        """
         ck, gck = self.checkpoints, self.global_checkpoints
+        if wait and self._snap_pending is not None:
+            self._abort_snapshot()
         if gck is not None and gck.writing:
             gck.finish_write(wait=wait)
         if ck is None or not ck.writing:
             return None
-        info = ck.finish_write(wait=wait)
+        host = self._host_store()
+        try:
+            info = ck.finish_write(wait=wait)
+        finally:
+            if host is not None and not ck.writing:
+                host.release_snapshot()      # no writer reads its buffer any more
         if info is not None:
             self._covered()
         return info
+
+    def _abort_snapshot(self) -> None:
+        """Give up the host snapshot being copied: its operations are due again."""
+        host, pending = self._host_store(), self._snap_pending
+        self._snap_pending = None
+        if pending is not None:
+            self._since_checkpoint += pending[3]
+            self._snap_aborts += 1
+            if host is not None:
+                host.abort_snapshot()
+
+    def _snapshot_step(self) -> None:
+        """Copy more of the host snapshot; start its writer thread once it is complete."""
+        host, pending, ck = self._host_store(), self._snap_pending, self.checkpoints
+        assert host is not None and pending is not None and ck is not None
+        if not host.snapshot_in_progress and not host.snapshot_held:
+            self._abort_snapshot()           # the store gave it up (rows moved)
+            return
+        snap = host.snapshot_step(SNAPSHOT_STEP_BYTES)
+        if snap is None:
+            return
+        self._snap_pending = None
+        self._snap_aborts = 0
+        seq, ids, epoch, _ = pending
+        ck.start_write_thread(self.store, ids, seq, epoch, snap)
+
+    def prepare_background_checkpoints(self) -> None:
+        """Keep the host store's snapshot buffer mapped as the map grows (one map only).
+
+        Called at construction when checkpoints are written in the background; a driver
+        that configures them later calls it itself.
+        """
+        host = self._host_store()
+        if host is not None and self.global_store is None:
+            host.enable_snapshots()
+
+    @property
+    def checkpoint_in_progress(self) -> bool:
+        """Whether a background checkpoint is being copied or written."""
+        ck = self.checkpoints
+        return self._snap_pending is not None or (ck is not None and ck.writing)
 
     def finish_background_checkpoint(self) -> CheckpointInfo | None:
         """Wait for a background write in progress (e.g. before shutting down).
@@ -939,10 +1002,15 @@ class Accelerator:
     def background_checkpoint(self, period_s: float = 0.0) -> CheckpointInfo | None:
         """Collect a finished background write, and start the next one when it is due.
 
-        The write runs in a forked child on a copy-on-write snapshot of the state (see
-        :meth:`CheckpointDir.start_write`), so no request waits for it; the soft-core may
-        forget the operations it covers (``checkpoint_seq``) once it is complete. A due
-        checkpoint waits while the previous one is still being written.
+        Call it between requests. On the host backend (one map) the state is snapshotted
+        in the store (:meth:`HostStore.begin_snapshot`: the small arrays now, the triangle
+        copied ``SNAPSHOT_STEP_BYTES`` per call or by the next covariance pass on its own
+        reads) and written by a paced thread from the copy. Otherwise, and after
+        ``SNAPSHOT_ABORTS`` snapshots in a row were given up, the write runs in a forked
+        child on a copy-on-write image of the process (:meth:`CheckpointDir.start_write`).
+        Either way no request waits for the file; the soft-core may forget the operations
+        a checkpoint covers (``checkpoint_seq``) once it is complete. A due checkpoint
+        waits while the previous one is still being copied or written.
 
         :param period_s: also due after this long with requests handled [s] (≤ 0: by
             count only)
@@ -950,11 +1018,24 @@ class Accelerator:
         :raises CheckpointError: if the finished writer failed, or no writer can start
         """
         info = self._collect()
+        if self._snap_pending is not None:
+            self._snapshot_step()
+            return info
         ck, gck = self.checkpoints, self.global_checkpoints
         if ck is None or ck.writing or (gck is not None and gck.writing) \
                 or not self.checkpoint_due(period_s):
             return info
         host = self._host_store()
+        if host is not None and self.global_store is None \
+                and self._snap_aborts < SNAPSHOT_ABORTS:
+            host.begin_snapshot(SNAPSHOT_PACE)
+            self._snap_pending = (self.sequence_state(), self.ids.copy(), self._accel_epoch,
+                                  self._since_checkpoint)
+            self._since_checkpoint = 0
+            self.last_checkpoint_s = time.monotonic()
+            self._snapshot_step()             # a small map is copied at once
+            return info
+        self._snap_aborts = 0
         if host is not None:
             host.sync()   # the pass in flight runs on threads the child would not have
         if gck is not None and self.global_store is not None:   # the same instant's state
@@ -987,7 +1068,7 @@ class Accelerator:
             return False
         if self.checkpoint_in_background:
             self.background_checkpoint(period_s)
-            return self.checkpoints.writing
+            return self.checkpoint_in_progress
         self.checkpoint()
         return True
 

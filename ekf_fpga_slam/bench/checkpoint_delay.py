@@ -1,6 +1,7 @@
 """``checkpoint_delay``: how much a checkpoint being written delays the replies.
 
-At n landmarks (host backend, the node's background writer: a forked copy-on-write child).
+At n landmarks (host backend, the node's background checkpoint: a snapshot in the store,
+written by a paced thread).
 """
 from __future__ import annotations
 
@@ -15,15 +16,16 @@ from ekf_fpga_slam.bench.iteration import IterationBench
 
 
 def checkpoint_delay(n: int, workdir: Path, repeats: int = REPEATS) -> dict[str, Any]:
-    """Measure the reply delay while a background checkpoint is written at n landmarks.
+    """Measure the reply delay while a background checkpoint is taken and written at n landmarks.
 
-    The accelerator node sends a reply, then starts the due checkpoint
-    (``Accelerator.background_checkpoint``: wait for the pass in flight, fork a writer), and
-    handles the next requests while the child writes. The delay of a reply is therefore the
-    start call plus what the writer costs the iterations that run meanwhile (copy-on-write
-    page copies on the parent's first writes to the covariance, disk and CPU contention):
-    ``reply_delay_s`` = start call + (slowest iteration during the write − the median
-    iteration without a checkpoint).
+    The accelerator node calls ``Accelerator.background_checkpoint`` after every request it
+    answers; here too (``IterationBench.after_request``). On the host backend that call
+    begins a snapshot, copies a step of the covariance triangle per call (the next pass
+    copies the rest on its own reads) and hands the copy to a paced writer thread. A
+    reply's delay is therefore the checkpoint's share of an iteration:
+    ``reply_delay_s`` = slowest iteration from the snapshot's start to the file's rename −
+    the median iteration without a checkpoint (an iteration: a predict and an update
+    request, each followed by the checkpoint step).
 
     :param n: landmarks (host backend, float32)
     :param workdir: where the checkpoint is written
@@ -31,29 +33,46 @@ def checkpoint_delay(n: int, workdir: Path, repeats: int = REPEATS) -> dict[str,
     :return: the figures, with ``method``
     """
     from ekf_fpga_slam.accelerator.checkpoint import CheckpointDir
+    from ekf_fpga_slam.accelerator.host import HostBackend
     bench = IterationBench('host', n)
-    bench.resize(n)
     acc = bench.accel
     acc.checkpoints = CheckpointDir(workdir, keep=1)
     acc.checkpoint_in_background = True
+    acc.checkpoint_every_ops = 0                      # by time only: one checkpoint here
+    acc.prepare_background_checkpoints()              # as the node's accelerator is built
+    bench.resize(n)
     base = bench.measure(repeats)
+    steps: list[float] = []
+
+    def step() -> None:
+        t = time.perf_counter()
+        acc.background_checkpoint(period_s=1e9)      # collect / copy / start the writer
+        steps.append(time.perf_counter() - t)
     t0 = time.perf_counter()
     acc.background_checkpoint(period_s=1e-9)          # due: requests were handled
     start_s = time.perf_counter() - t0
+    bench.after_request = step
     during: list[float] = []
-    while acc.checkpoints.writing:
+    while acc.checkpoint_in_progress:
         during.append(bench.iteration())
-        acc.checkpoints.finish_write()
     write_s = time.perf_counter() - t0
+    bench.after_request = None
+    control = [bench.iteration() for _ in range(len(during))]   # the same count, no checkpoint
     slowest = max(during) if during else base
     size = sum(p.stat().st_size for p in workdir.glob('checkpoint-*'))
+    host = acc.backend.host if isinstance(acc.backend, HostBackend) else None
     return {
         'landmarks': n, 'backend': 'host', 'iteration_s': base, 'start_s': start_s,
         'iterations_during_write': len(during), 'slowest_iteration_during_write_s': slowest,
         'median_iteration_during_write_s': float(np.median(during)) if during else base,
-        'reply_delay_s': start_s + max(0.0, slowest - base), 'write_s': write_s,
+        'slowest_step_s': max(steps) if steps else 0.0,
+        'slowest_iteration_without_s': max(control) if control else base,
+        'reply_delay_s': max(start_s, max(0.0, slowest - base)), 'write_s': write_s,
+        'snapshots_aborted': host.snapshots_aborted if host is not None else 0,
         'file_bytes': size, 'target_s': 0.05,
         'method': 'host backend, float32; one checkpoint by Accelerator.background_checkpoint '
-                  '(fork, copy-on-write) while predict+update iterations go on; reply delay = '
-                  'start call + slowest iteration during the write − median iteration without',
+                  '(a snapshot copied between requests and by the next pass, written by a '
+                  'paced thread) called after every request while predict+update iterations '
+                  'go on; reply delay = max(start call, slowest iteration from the start to '
+                  'the rename − median iteration without)',
     }

@@ -65,6 +65,8 @@ class IterationBench:
         self.seq = 0
         self.radius = 8.0
         self.sensor = SensorPose()
+        #: called after every request, as the accelerator node does its checkpoint step
+        self.after_request: Callable[[], object] | None = None
 
     def _request(self, op: Any, read: tuple[int, ...] = (), marginals: bool = False,
                  stamp_ns: int = 0) -> Any:
@@ -72,6 +74,8 @@ class IterationBench:
         reply = self.server.handle(Request(self.seq, 1, op, read=read, marginals=marginals,
                                            stamp_ns=stamp_ns))
         self.server.take_finished()
+        if self.after_request is not None:
+            self.after_request()
         if not reply.ok:
             raise ConfigError(f'benchmark request must be applied, not {reply.status.name}: '
                               f'{reply.error}')
