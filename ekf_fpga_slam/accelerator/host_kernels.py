@@ -64,6 +64,32 @@ def _c_source(max_rank: int) -> str:
 #include <stdlib.h>
 #include <string.h>
 #define JB 1024
+#if defined(__SSE2__)
+#include <emmintrin.h>
+/* copy with non-temporal stores: the snapshot is not read again soon, and the stores need
+   not read the destination lines first (half the copy's memory traffic) */
+static void stream_float(float *restrict d, const float *restrict s, long n) {
+    long i = 0;
+    if (((size_t)d & 15) == 0)
+        for (; i + 4 <= n; i += 4) _mm_stream_ps(d + i, _mm_loadu_ps(s + i));
+    for (; i < n; ++i) d[i] = s[i];
+}
+static void stream_double(double *restrict d, const double *restrict s, long n) {
+    long i = 0;
+    if (((size_t)d & 15) == 0)
+        for (; i + 2 <= n; i += 2) _mm_stream_pd(d + i, _mm_loadu_pd(s + i));
+    for (; i < n; ++i) d[i] = s[i];
+}
+#define FENCE() _mm_sfence()
+#else
+static void stream_float(float *restrict d, const float *restrict s, long n) {
+    memcpy(d, s, (size_t)n * sizeof(float));
+}
+static void stream_double(double *restrict d, const double *restrict s, long n) {
+    memcpy(d, s, (size_t)n * sizeof(double));
+}
+#define FENCE() ((void)0)
+#endif
 #if defined(__x86_64__) || defined(__i386__)
 /* keep a loaded vector in a register (x86: otherwise GCC re-reads it as an FMA operand) */
 #define HOLD(x) __asm__("" : "+x"(x))
@@ -150,8 +176,8 @@ int downdate_{T}({T} *restrict S, long h, long n, const {T} *restrict L, long ld
             long j1 = j0 + jb < wn ? j0 + jb : wn;
             if (snap && p >= pc)   /* the block is read next anyway: copied from cache */
                 for (long q = 0; q < rows; ++q)
-                    memcpy(snap + off + (size_t)q * w + j0, P + (size_t)q * w + j0,
-                           (size_t)(j1 - j0) * sizeof({T}));
+                    stream_{T}(snap + off + (size_t)q * w + j0, P + (size_t)q * w + j0,
+                               j1 - j0);
             long ii = 0;
             for (; ii + 3 < h && p * h + ii + 3 < n; ii += 4) {{
                 long i = p * h + ii;
@@ -171,6 +197,7 @@ int downdate_{T}({T} *restrict S, long h, long n, const {T} *restrict L, long ld
         }}
     }}
     free(Lp);
+    if (snap) FENCE();   /* the streamed stores are visible before the pass is reported done */
     return 0;
 }}
 ''')
