@@ -11,6 +11,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from process_kill import newest_applied, node_pid
 
 from ekf_fpga_slam.accelerator.machine import Accelerator
@@ -95,6 +97,41 @@ def test_a_core_resumed_from_its_snapshot_mid_input_runs_as_if_undisturbed(
     np.testing.assert_array_equal(ids, fm.ids)
     np.testing.assert_array_equal(xy, fm.xy)
     np.testing.assert_array_equal(est[-1].mu_v, clean.estimates.poses.poses[-1])
+
+
+@settings(max_examples=60, deadline=None)
+@given(steps=st.lists(st.tuples(st.sampled_from(['append', 'trim', 'clear', 'restart',
+                                                'snapshot']),
+                                st.integers(1, 7)), max_size=40))
+def test_the_replay_log_pickles_incrementally_and_restores_exactly(
+        steps: list[tuple[str, int]]) -> None:
+    """The channel pickles each log entry once and reuses it; whatever the log went through
+    between two snapshots (appends, trims at its start, a clear, seqs starting again), the
+    restored log is the live one, and a snapshot equals a fresh channel's pickle of the
+    same state."""
+    import pickle
+
+    from ekf_fpga_slam.softcore.channel import OffloadChannel
+    ch = OffloadChannel(5, 10_000)
+    seq = 0
+    for what, k in steps:
+        if what == 'append':
+            for _ in range(k):
+                seq += 1
+                ch._log.append((Request(seq, 5, Predict(np.full(3, 0.1 * seq), np.eye(3),
+                                                        np.eye(3) * 1e-4)), Status.OK))
+        elif what == 'trim':
+            ch._trim(ch._log[min(k, len(ch._log)) - 1][0].seq if ch._log else 0)
+        elif what == 'clear':
+            ch._log.clear()
+        elif what == 'restart':                 # a new session: seqs start again at 1
+            ch._log.clear()
+            seq = 0
+        back = pickle.loads(pickle.dumps(ch))
+        assert [(r.seq, r.op.mu_v.tolist(), st_) for r, st_ in back._log] == \
+            [(r.seq, r.op.mu_v.tolist(), st_) for r, st_ in ch._log]
+        fresh = pickle.loads(pickle.dumps(back))          # no memo: pickled from scratch
+        assert pickle.dumps(fresh) == pickle.dumps(ch)
 
 
 def test_a_snapshot_is_refused_with_an_input_in_progress(world: Path) -> None:

@@ -9,10 +9,11 @@ stops sending until :meth:`OffloadChannel.resync` starts a new session.
 """
 from __future__ import annotations
 
+import pickle
 import time
 from collections import deque
 from collections.abc import Generator
-from typing import Literal
+from typing import Any, Literal
 
 from ekf_fpga_slam.errors import ConfigError, DesyncError, ProtocolError
 from ekf_fpga_slam.protocol import (
@@ -72,6 +73,49 @@ class OffloadChannel:
         self._replay: deque[tuple[Request, Status]] = deque()
         self.accel_epoch: int | None = None
         self._generation: int | None = None
+
+    # -- pickling (the soft-core's session snapshot) ---------------------------------------
+    def __getstate__(self) -> dict[str, Any]:
+        """Return the state to pickle, the log's entries as their own pickles in one blob.
+
+        Each entry is pickled once, when a snapshot first finds it in the log (entries are
+        immutable; the log grows at its end and is trimmed at its start), so a snapshot
+        costs the entries logged since the last one, not the whole log (thousands of
+        operations while a checkpoint of a large map is written).
+        """
+        state = dict(vars(self))
+        seqs: deque[int] = state.pop('_log_seqs', deque())
+        blobs: deque[bytes] = state.pop('_log_blobs', deque())
+        log = self._log
+        first = log[0][0].seq if log else None
+        while seqs and first is not None and seqs[0] < first:
+            seqs.popleft()
+            blobs.popleft()
+        k = len(seqs)
+        if k and (first is None or k > len(log) or seqs[0] != first
+                  or seqs[-1] != log[k - 1][0].seq):
+            seqs.clear()                                 # the log was cleared or rebuilt
+            blobs.clear()
+            k = 0
+        for i in range(k, len(log)):
+            seqs.append(log[i][0].seq)
+            blobs.append(pickle.dumps(log[i], protocol=pickle.HIGHEST_PROTOCOL))
+        self.__dict__['_log_seqs'], self.__dict__['_log_blobs'] = seqs, blobs
+        state['_log'] = (list(map(len, blobs)), b''.join(blobs))
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        """Restore the state pickled by :meth:`__getstate__`."""
+        state = dict(state)
+        sizes, blob = state['_log']
+        view = memoryview(blob)
+        log: deque[tuple[Request, Status]] = deque()
+        at = 0
+        for n in sizes:
+            log.append(pickle.loads(view[at:at + n]))
+            at += n
+        state['_log'] = log
+        self.__dict__.update(state)
 
     # -- state ----------------------------------------------------------------------------
     @property
