@@ -17,6 +17,8 @@ section of the record (``bench.json``) comes from the module of the same name:
 * ``emulate_profile_at_1800`` (:mod:`.iteration_profile`, full run only);
 * ``memory`` (:mod:`.memory`): peak RSS at 12,000 landmarks (host backend);
 * ``checkpoint_delay`` (:mod:`.checkpoint_delay`) at 12,000 landmarks;
+* ``session_snapshot`` (:mod:`.session_snapshot`): the soft-core's session snapshot with
+  its replay log at the limit;
 * ``targets`` (:mod:`.report`, which also writes the table and the figure).
 
 ``--quick`` runs a reduced version (small n, small arrays) in seconds, for the tests.
@@ -50,6 +52,7 @@ from ekf_fpga_slam.bench.machine import machine_info
 from ekf_fpga_slam.bench.memory import peak_rss
 from ekf_fpga_slam.bench.report import format_table, targets, write_figure
 from ekf_fpga_slam.bench.scan_extractor import scan_extractor_benchmark
+from ekf_fpga_slam.bench.session_snapshot import session_snapshot
 
 PAPER_FPGA_FEATURES = 1800       # Bonato et al., Section 5.1
 PAPER_PENTIUM_FEATURES = 572     # Table 6
@@ -171,6 +174,10 @@ def run(quick: bool = False, log: Callable[[str], None] = progress,
     c = out['checkpoint_delay']
     log(f'checkpoint at {ck_n}: reply delay {c["reply_delay_s"] * 1e3:.1f} ms (start '
         f'{c["start_s"] * 1e3:.1f} ms), written in {c["write_s"]:.1f} s')
+    out['session_snapshot'] = session_snapshot(50 if quick else 2000, 10.0 if quick else 120.0)
+    ss = out['session_snapshot']
+    log(f"session snapshot: {ss['median_s'] * 1e3:.1f} ms (first {ss['first_s'] * 1e3:.0f} ms) "
+        f"with a {ss['replay_log']}-operation replay log, {ss['bytes'] / 2**20:.1f} MiB")
     out['targets'] = targets(out)
     if quick:
         out['targets_note'] = 'quick run: small n, the targets apply to the full run only'
