@@ -217,11 +217,12 @@ def test_a_cdr_header_stamp_is_read_from_the_raw_bytes(world: Path) -> None:
 
 # -- real processes --------------------------------------------------------------------------
 def _replay_with_kills(bag: Path, out: Path, kills: list[tuple[str, int]],
-                       timeout_s: float = 120.0) -> str:
-    """Replay ``bag`` with its own params; SIGKILL each (node, after that many checkpointed
-    operations) in turn; return replay's stdout."""
+                       timeout_s: float = 120.0, backend: str | None = None) -> str:
+    """Replay ``bag`` with its own params (and ``backend``); SIGKILL each (node, after that
+    many checkpointed operations) in turn; return replay's stdout."""
+    extra = ['--backend', backend] if backend else []
     proc = subprocess.Popen([sys.executable, '-m', 'ekf_fpga_slam.cli', 'replay', str(bag),
-                             '--record', str(out), '--quiet', '--timeout', '60'],
+                             '--record', str(out), '--quiet', '--timeout', '60', *extra],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env=os.environ.copy())
     todo = list(kills)
@@ -245,8 +246,8 @@ def _replay_with_kills(bag: Path, out: Path, kills: list[tuple[str, int]],
     return stdout
 
 
-def _assert_as_undisturbed(bag: Path, out: Path, stdout: str, restarts: dict[str, int]
-                           ) -> None:
+def _assert_as_undisturbed(bag: Path, out: Path, stdout: str, restarts: dict[str, int],
+                           **overrides: str) -> None:
     topics = bag_topics(bag)
     n_in = topics['odom'][1] + topics['landmarks'][1]
     assert f'processed {n_in};' in stdout, stdout
@@ -261,7 +262,7 @@ def _assert_as_undisturbed(bag: Path, out: Path, stdout: str, restarts: dict[str
     assert sc and sc[-1]['resumed'] == 'true' and int(sc[-1]['processed']) == n_in
     assert int(sc[-1]['total_resyncs']) == 0 and int(sc[-1]['total_replay_mismatches']) == 0
     assert int(sc[-1]['total_map_resets']) == 0
-    clean = run_pipeline(bag)
+    clean = run_pipeline(bag, **overrides)
     fm, cm = est.final_map, clean.estimates.final_map
     assert fm is not None and cm is not None
     np.testing.assert_array_equal(fm.ids, cm.ids)
@@ -291,11 +292,15 @@ def test_sigkill_of_the_softcore_mid_replay_loses_nothing(ros_domain: int,
 
 
 @pytest.mark.ros
+@pytest.mark.parametrize('backend', ['emulate', 'host'])
 def test_sigkill_of_both_nodes_at_different_moments_loses_nothing(
-        ros_domain: int, tmp_path: Path, world: Path) -> None:
+        ros_domain: int, tmp_path: Path, world: Path, backend: str) -> None:
+    """Both nodes killed; on the host backend its checkpoints come from a snapshot in the
+    store written by a thread (the emulate backend's from a forked child)."""
     out = tmp_path / 'run'
     stdout = _replay_with_kills(world, out, [('accelerator_node', 300),
-                                             ('softcore_node', 600)])
-    _assert_as_undisturbed(world, out, stdout, {'softcore_node': 1, 'accelerator_node': 1})
+                                             ('softcore_node', 600)], backend=backend)
+    _assert_as_undisturbed(world, out, stdout, {'softcore_node': 1, 'accelerator_node': 1},
+                           backend=backend)
     acc_log = (out.with_name(out.name + '.logs') / 'accelerator_node.log').read_text()
     assert 'restored checkpoint' in acc_log
