@@ -11,12 +11,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from process_kill import newest_applied, node_pid
 
 from ekf_fpga_slam.accelerator.machine import Accelerator
 from ekf_fpga_slam.bags.raw import header_stamp_ns, read_raw
-from ekf_fpga_slam.bags.storage import bag_topics
-from ekf_fpga_slam.bags.streams import read_estimate_bag
+from ekf_fpga_slam.bags.storage import bag_topics, read_bag
+from ekf_fpga_slam.bags.streams import SLAM_PATH, read_estimate_bag
 from ekf_fpga_slam.cli import main as cli
 from ekf_fpga_slam.errors import StateError
 from ekf_fpga_slam.evaluation.pipeline import (
@@ -31,6 +33,7 @@ from ekf_fpga_slam.protocol import Predict, Read, Request, Status
 from ekf_fpga_slam.softcore.core import SoftCore
 from ekf_fpga_slam.softcore.records import Estimate
 from ekf_fpga_slam.softcore.session import ResumePoint, SessionTracker, load_session
+from msg_adapters.stamps import stamp_to_ns
 
 
 @pytest.fixture(scope='module')
@@ -96,6 +99,41 @@ def test_a_core_resumed_from_its_snapshot_mid_input_runs_as_if_undisturbed(
     np.testing.assert_array_equal(est[-1].mu_v, clean.estimates.poses.poses[-1])
 
 
+@settings(max_examples=60, deadline=None)
+@given(steps=st.lists(st.tuples(st.sampled_from(['append', 'trim', 'clear', 'restart',
+                                                'snapshot']),
+                                st.integers(1, 7)), max_size=40))
+def test_the_replay_log_pickles_incrementally_and_restores_exactly(
+        steps: list[tuple[str, int]]) -> None:
+    """The channel pickles each log entry once and reuses it; whatever the log went through
+    between two snapshots (appends, trims at its start, a clear, seqs starting again), the
+    restored log is the live one, and a snapshot equals a fresh channel's pickle of the
+    same state."""
+    import pickle
+
+    from ekf_fpga_slam.softcore.channel import OffloadChannel
+    ch = OffloadChannel(5, 10_000)
+    seq = 0
+    for what, k in steps:
+        if what == 'append':
+            for _ in range(k):
+                seq += 1
+                ch._log.append((Request(seq, 5, Predict(np.full(3, 0.1 * seq), np.eye(3),
+                                                        np.eye(3) * 1e-4)), Status.OK))
+        elif what == 'trim':
+            ch._trim(ch._log[min(k, len(ch._log)) - 1][0].seq if ch._log else 0)
+        elif what == 'clear':
+            ch._log.clear()
+        elif what == 'restart':                 # a new session: seqs start again at 1
+            ch._log.clear()
+            seq = 0
+        back = pickle.loads(pickle.dumps(ch))
+        assert [(r.seq, r.op.mu_v.tolist(), st_) for r, st_ in back._log] == \
+            [(r.seq, r.op.mu_v.tolist(), st_) for r, st_ in ch._log]
+        fresh = pickle.loads(pickle.dumps(back))          # no memo: pickled from scratch
+        assert pickle.dumps(fresh) == pickle.dumps(ch)
+
+
 def test_a_snapshot_is_refused_with_an_input_in_progress(world: Path) -> None:
     _, given = load_inputs(world, None)
     core = SoftCore(softcore_config(Values(given)))
@@ -115,7 +153,13 @@ def test_a_session_file_that_is_torn_or_of_another_configuration_is_refused(
     assert load_session(tracker.path, cfg) is None         # none: a clean start
     point = tracker.write(core, 0.0)
     resumed = load_session(tracker.path, cfg)
-    assert resumed is not None and resumed[1] == point and resumed[0].epoch == core.epoch
+    assert resumed is not None and resumed.point == point and resumed.core.epoch == core.epoch
+    assert resumed.node_state == {}
+    path = (np.array([5, 7]), np.array([[0.0, 1.0, 0.5], [2.0, 3.0, -0.5]]))
+    tracker.write(core, 1.0, {'path': path})               # the node's state beside the core
+    resumed = load_session(tracker.path, cfg)
+    assert resumed is not None
+    np.testing.assert_array_equal(resumed.node_state['path'][1], path[1])
     other = softcore_config(Values({**given, 'range_std': 0.2}))
     with pytest.raises(StateError, match='same configuration'):
         load_session(tracker.path, other)
@@ -173,11 +217,12 @@ def test_a_cdr_header_stamp_is_read_from_the_raw_bytes(world: Path) -> None:
 
 # -- real processes --------------------------------------------------------------------------
 def _replay_with_kills(bag: Path, out: Path, kills: list[tuple[str, int]],
-                       timeout_s: float = 120.0) -> str:
-    """Replay ``bag`` with its own params; SIGKILL each (node, after that many checkpointed
-    operations) in turn; return replay's stdout."""
+                       timeout_s: float = 120.0, backend: str | None = None) -> str:
+    """Replay ``bag`` with its own params (and ``backend``); SIGKILL each (node, after that
+    many checkpointed operations) in turn; return replay's stdout."""
+    extra = ['--backend', backend] if backend else []
     proc = subprocess.Popen([sys.executable, '-m', 'ekf_fpga_slam.cli', 'replay', str(bag),
-                             '--record', str(out), '--quiet', '--timeout', '60'],
+                             '--record', str(out), '--quiet', '--timeout', '60', *extra],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env=os.environ.copy())
     todo = list(kills)
@@ -201,8 +246,8 @@ def _replay_with_kills(bag: Path, out: Path, kills: list[tuple[str, int]],
     return stdout
 
 
-def _assert_as_undisturbed(bag: Path, out: Path, stdout: str, restarts: dict[str, int]
-                           ) -> None:
+def _assert_as_undisturbed(bag: Path, out: Path, stdout: str, restarts: dict[str, int],
+                           **overrides: str) -> None:
     topics = bag_topics(bag)
     n_in = topics['odom'][1] + topics['landmarks'][1]
     assert f'processed {n_in};' in stdout, stdout
@@ -217,13 +262,24 @@ def _assert_as_undisturbed(bag: Path, out: Path, stdout: str, restarts: dict[str
     assert sc and sc[-1]['resumed'] == 'true' and int(sc[-1]['processed']) == n_in
     assert int(sc[-1]['total_resyncs']) == 0 and int(sc[-1]['total_replay_mismatches']) == 0
     assert int(sc[-1]['total_map_resets']) == 0
-    clean = run_pipeline(bag)
+    clean = run_pipeline(bag, **overrides)
     fm, cm = est.final_map, clean.estimates.final_map
     assert fm is not None and cm is not None
     np.testing.assert_array_equal(fm.ids, cm.ids)
     np.testing.assert_allclose(fm.xy, cm.xy, rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(est.poses.poses[-1], clean.estimates.poses.poses[-1],
                                rtol=1e-6, atol=1e-6)
+    # every estimate of the undisturbed run was published (those after the resume point
+    # may be published twice), and slam/path holds each once, those before the resume too
+    want, n_want = np.unique(clean.estimates.poses.stamps, return_counts=True)
+    got, n_got = np.unique(est.poses.stamps, return_counts=True)
+    np.testing.assert_array_equal(got, want)
+    assert np.all(n_got >= n_want)
+    *_, last = read_bag(out, [SLAM_PATH])
+    stamps = [stamp_to_ns(p.header.stamp) for p in last.msg.poses]
+    np.testing.assert_array_equal(stamps, clean.estimates.poses.stamps)
+    np.testing.assert_allclose([p.pose.position.x for p in last.msg.poses],
+                               clean.estimates.poses.poses[:, 0], rtol=1e-6, atol=1e-6)
     assert not (out / 'session' / 'session.pkl').exists()   # removed at the clean end
 
 
@@ -236,11 +292,15 @@ def test_sigkill_of_the_softcore_mid_replay_loses_nothing(ros_domain: int,
 
 
 @pytest.mark.ros
+@pytest.mark.parametrize('backend', ['emulate', 'host'])
 def test_sigkill_of_both_nodes_at_different_moments_loses_nothing(
-        ros_domain: int, tmp_path: Path, world: Path) -> None:
+        ros_domain: int, tmp_path: Path, world: Path, backend: str) -> None:
+    """Both nodes killed; on the host backend its checkpoints come from a snapshot in the
+    store written by a thread (the emulate backend's from a forked child)."""
     out = tmp_path / 'run'
     stdout = _replay_with_kills(world, out, [('accelerator_node', 300),
-                                             ('softcore_node', 600)])
-    _assert_as_undisturbed(world, out, stdout, {'softcore_node': 1, 'accelerator_node': 1})
+                                             ('softcore_node', 600)], backend=backend)
+    _assert_as_undisturbed(world, out, stdout, {'softcore_node': 1, 'accelerator_node': 1},
+                           backend=backend)
     acc_log = (out.with_name(out.name + '.logs') / 'accelerator_node.log').read_text()
     assert 'restored checkpoint' in acc_log
