@@ -5,6 +5,7 @@ import itertools
 import os
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -87,3 +88,19 @@ def colcon_install(tmp_path_factory: pytest.TempPathFactory) -> Path:
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, f'colcon build failed:\n{proc.stdout}\n{proc.stderr}'
     return ws / 'install'
+
+
+def per_update(acc: Any) -> Any:
+    """Give an emulate Accelerator one covariance pass per update (the paper's schedule).
+
+    :param acc: an :class:`~ekf_fpga_slam.accelerator.machine.Accelerator`, before any
+        update was applied
+    :return: the same accelerator, its backend built with ``fuse=1`` (other backends: as is)
+    """
+    from ekf_fpga_slam.accelerator.emulate import EmulateBackend
+
+    if acc.backend.name != 'emulate':
+        return acc
+    assert acc.backend.pending_updates == 0
+    acc.backend = EmulateBackend(acc.store.config, fuse=1)
+    return acc

@@ -10,6 +10,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from conftest import per_update
 
 from ekf_fpga_slam.accelerator.config import PAPER_ONCHIP_BITS, AcceleratorConfig, PowerParams
 from ekf_fpga_slam.accelerator.machine import Accelerator
@@ -108,7 +109,7 @@ def _grow(cfg: AcceleratorConfig, n: int, seed: int) -> tuple[Accelerator, Banke
                                                                list, np.ndarray]:
     rng = np.random.default_rng(seed)
     lms = rng.uniform(-6, 6, (n, 2))
-    acc = Accelerator(cfg, MU0, S0, accel_epoch=0)
+    acc = per_update(Accelerator(cfg, MU0, S0, accel_epoch=0))
     lit = BankedStore(cfg)
     apply_literal(lit, Reset(MU0, S0), cfg)
     pose = MU0.copy()
@@ -193,7 +194,7 @@ def test_reply_read_back_is_in_the_cycles():
     read-back.
     """
     cfg = AcceleratorConfig(capacity=12)
-    acc = Accelerator(cfg, MU0, S0, accel_epoch=1)
+    acc = per_update(Accelerator(cfg, MU0, S0, accel_epoch=1))
     rng = np.random.default_rng(2)
     seq = 0
     pose = MU0
@@ -337,7 +338,7 @@ def test_iteration_accounting_carries_the_read_backs_and_their_energy():
     from ekf_fpga_slam.accelerator.server import OffloadServer
 
     cfg = AcceleratorConfig(capacity=8)
-    acc = Accelerator(cfg, MU0, S0, accel_epoch=1)
+    acc = per_update(Accelerator(cfg, MU0, S0, accel_epoch=1))
     server = OffloadServer(acc, cfg.rate_hz)
     rng = np.random.default_rng(4)
     for k in range(6):

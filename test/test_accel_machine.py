@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import per_update
 
 from ekf_fpga_slam.accelerator.config import AcceleratorConfig
 from ekf_fpga_slam.accelerator.machine import Accelerator
@@ -139,6 +140,7 @@ def test_delete_compacts(acc):
 
 
 def test_reports_and_margin(acc):
+    acc = per_update(acc)                     # the paper's (6): one pass per update
     assert acc.iteration_report() is None and acc.real_time_margin_s() is None
     m = motion_model(acc.pose()[0], 0.5, 0.1, 0.1, 0.05, 0.02)
     p = acc.apply(Predict(m.mu_v, m.F, m.Q))

@@ -6,6 +6,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+from conftest import per_update
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from test_accel_pe import _ops
@@ -125,8 +126,8 @@ def test_update_placement_class():
                                                ('reference', 'float64')])
 def test_store_counters_equal_uncached_reports(backend, precision):
     cfg = AcceleratorConfig(capacity=12, backend=backend, precision=precision)
-    acc = Accelerator(cfg, np.array([0.1, -0.2, 0.3]), np.diag([1e-3, 2e-3, 5e-4]),
-                      accel_epoch=0)
+    acc = per_update(Accelerator(cfg, np.array([0.1, -0.2, 0.3]),
+                                 np.diag([1e-3, 2e-3, 5e-4]), accel_epoch=0))
     for op in _ops(3, 10, 14):
         fresh = _fresh(schedule_for(op, acc.store.dim, cfg))
         r0, w0 = acc.store.traffic()
@@ -144,7 +145,7 @@ def test_blocked_equation_6_is_bit_exact(monkeypatch):
     monkeypatch.setattr(emulate, 'SCRATCH_ELEMENTS', 5 * 19)
     cfg = AcceleratorConfig(capacity=8)
     mu0, S0 = np.array([0.1, -0.2, 0.3]), np.diag([1e-3, 2e-3, 5e-4])
-    acc = Accelerator(cfg, mu0, S0, accel_epoch=0)
+    acc = per_update(Accelerator(cfg, mu0, S0, accel_epoch=0))
     lit = BankedStore(cfg)
     apply_literal(lit, Reset(mu0, S0), cfg)
     seen = False

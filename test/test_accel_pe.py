@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import per_update
 
 from ekf_fpga_slam.accelerator.config import AcceleratorConfig
 from ekf_fpga_slam.accelerator.machine import Accelerator
@@ -49,7 +50,7 @@ def test_vectorised_equals_literal_bit_for_bit(precision, schedule, pes, buffer,
     cfg = AcceleratorConfig(pes=pes, buffer=buffer, banks=banks, precision=precision,
                             schedule=schedule, capacity=6)
     mu0, S0 = np.array([0.1, -0.2, 0.3]), np.diag([1e-3, 2e-3, 5e-4])
-    acc = Accelerator(cfg, mu0, S0, accel_epoch=0)
+    acc = per_update(Accelerator(cfg, mu0, S0, accel_epoch=0))
     lit = BankedStore(cfg)
     apply_literal(lit, Reset(mu0, S0), cfg)
     for op in _ops(7, 4, 6):

@@ -14,12 +14,13 @@ from ekf_fpga_slam.accelerator.machine import Accelerator
 from ekf_fpga_slam.accelerator.pe import execute
 from ekf_fpga_slam.accelerator.schedule import (
     MatOp,
+    frame_pass_schedule,
     fuse_schedule,
     join_registers,
     join_schedule,
 )
 from ekf_fpga_slam.accelerator.store import BankedStore
-from ekf_fpga_slam.accelerator.timing import join_report, time_schedule
+from ekf_fpga_slam.accelerator.timing import OpReport, join_report, time_schedule
 from ekf_fpga_slam.bags.sim import SimConfig, simulate
 from ekf_fpga_slam.errors import CapacityError, ConfigError, ProtocolError, StateError
 from ekf_fpga_slam.evaluation.evaluate import evaluate
@@ -229,10 +230,14 @@ def test_join_report_is_what_the_join_costs(backend, n_global, n_local, fused):
     acc.apply(_join_op(MU0, first, []))
     ids = list(range(fused)) + list(range(100, 100 + n_local - fused))  # shared ones first
     loc = _fill(rng, [acc], ids)
+    u, m_local = acc.backend.pending_updates, acc.store.dim
     res = acc.apply(_join_op(acc.global_pose()[0], loc,
                              list(acc.global_ids[:acc.global_store_features])))
     assert acc.fused == fused
     want = join_report(n_global, n_local, fused, acc.config)
+    if u:                                 # the local map's frame pass comes first (emulate)
+        want = OpReport.combine('join', [time_schedule(frame_pass_schedule(
+            m_local, u, acc.config.buffer), acc.config), want], acc.config.clock_hz)
     assert (res.report.cycles, res.report.flops, res.report.bank_bytes) == \
         (want.cycles, want.flops, want.bank_bytes)
     assert want.flops['fuse'] > 0 if fused else want.flops['fuse'] == 0

@@ -338,6 +338,32 @@ class Backend(ABC):
                           None if op.c is None else _get(store, chip, op.c))
         return np.asarray(out.T if op.transposed else out).reshape(S_DIM)
 
+    # -- frames (see :func:`~.schedule.frame_update_schedule`) -------------------------------
+    #: updates whose landmark-block downdates the backend stacks into one schedule pass
+    #: (1: every update runs :func:`~.schedule.update_schedule`, (6) over the whole Σ)
+    frame_updates: int = 1
+
+    @property
+    def pending_updates(self) -> int:
+        """Updates whose landmark-block downdate waits for :meth:`frame_pass` (0 here)."""
+        return 0
+
+    def frame_pass(self, store: BankedStore) -> Schedule | None:
+        """Apply the pending downdates in one pass; return its schedule (None: none pending).
+
+        :param store: the store
+        :return: the schedule executed, for the timing model
+        """
+        return None
+
+    def current_sigma(self, store: BankedStore) -> FloatArray:
+        """Return the active Σ as the state holds it (a copy: tests and small maps only).
+
+        :param store: the store
+        :return: Σ (m, m) in the configured precision
+        """
+        return np.array(store.sigma_view(), copy=True)
+
     def discard(self) -> None:  # noqa: B027  (no prepared state here; host keeps one)
         """Forget an innovation prepared by :meth:`innovation` that will not be corrected."""
 

@@ -22,14 +22,27 @@ import numpy as np
 
 from ekf_fpga_slam.accelerator.backend import (
     Backend,
+    _get,
     _nonzero,
+    _put,
     add_landmark_noise,
     charge,
     wrap_word,
 )
 from ekf_fpga_slam.accelerator.config import R_DIM, S_DIM, AcceleratorConfig
-from ekf_fpga_slam.accelerator.schedule import MatOp, Schedule
-from ekf_fpga_slam.accelerator.store import BankedStore, FloatArray
+from ekf_fpga_slam.accelerator.health import HealthMonitor, HealthReport
+from ekf_fpga_slam.accelerator.host import FRAME_FUSE
+from ekf_fpga_slam.accelerator.schedule import (
+    MatOp,
+    Schedule,
+    SmOp,
+    Step,
+    frame_pass_schedule,
+    frame_slot_columns,
+    has_landmark_noise,
+)
+from ekf_fpga_slam.accelerator.store import BankedStore, FloatArray, IntArray, Ref, ref_index
+from ekf_fpga_slam.errors import ConfigError, StateError
 
 #: words of one row block of (6) and of its scratch (256 KiB in float32: both stay in L2)
 SCRATCH_ELEMENTS = 1 << 16
@@ -66,6 +79,37 @@ def mmacc(C: FloatArray, A: FloatArray, B: FloatArray, sign: int) -> FloatArray:
     return acc
 
 
+def run_steps(backend: Backend, store: BankedStore, steps: tuple[Step, ...] | list[Step],
+              chip: dict[str, FloatArray]) -> None:
+    """Execute steps one by one with the backend's arithmetic (not counted here).
+
+    Each MatOp reads its operands, computes with ``backend.matmul`` and writes every
+    destination; 'copy' and 'wrap' steps run as the state machine's (the divider is the
+    caller's: its result must be in ``chip['Sinv']`` before the steps that read it).
+
+    :param backend: whose :meth:`~.Backend.matmul` computes
+    :param store: the store
+    :param steps: the steps
+    :param chip: on-chip registers by name (inputs; results are added)
+    :raises StateError: on a state-machine step other than 'copy' or 'wrap'
+    """
+    for op in steps:
+        if isinstance(op, MatOp):
+            out = backend.matmul(op, _get(store, chip, op.a), _get(store, chip, op.b),
+                                 None if op.c is None else _get(store, chip, op.c))
+            for ref in op.outs:
+                _put(store, chip, ref, out)
+        elif op.kind == 'copy':
+            vals = [_get(store, chip, ref) for ref in op.src]
+            for ref, val in zip(op.dst, vals, strict=True):
+                _put(store, chip, ref, val)
+        elif op.kind == 'wrap':
+            ix = ref_index(op.src[0])
+            store.mu[ix] = wrap_word(store.mu[ix].reshape(()), backend.dtype)
+        else:
+            raise StateError(f'run_steps executes copy and wrap steps, not {op.kind!r}')
+
+
 class EmulateBackend(Backend):
     """Bit-exact functional model of the PE array on the banked store.
 
@@ -74,13 +118,30 @@ class EmulateBackend(Backend):
 
     name = 'emulate'
 
-    def __init__(self, config: AcceleratorConfig) -> None:
-        """Preallocate the scratch of (6)."""
+    def __init__(self, config: AcceleratorConfig, fuse: int = FRAME_FUSE) -> None:
+        """Preallocate the scratch of (6).
+
+        :param config: the accelerator configuration
+        :param fuse: updates whose landmark-block downdates one covariance pass applies at
+            most (1: :func:`~.schedule.update_schedule`, a pass per update; the default,
+            the host backend's, lets a frame of up to FRAME_FUSE detections cost one pass)
+        :raises ConfigError: if fuse is not an integer in [1, FRAME_FUSE]
+        """
         super().__init__(config)
+        if isinstance(fuse, bool) or not isinstance(fuse, int) or not 1 <= fuse <= FRAME_FUSE:
+            raise ConfigError(f'fuse must be an integer in [1, {FRAME_FUSE}], not {fuse!r}')
+        self.frame_updates = fuse
         cap = max(config.cap_dim, 1)
         self._scratch: FloatArray = np.zeros(
             min(max(SCRATCH_ELEMENTS, MIN_BLOCK_ROWS * cap), cap * cap), dtype=self.dtype)
         self._Y: FloatArray = np.zeros((S_DIM, 0), dtype=self.dtype)
+        self._slots = 0
+        self._chip: dict[str, FloatArray] = {}
+
+    @property
+    def pending_updates(self) -> int:
+        """Updates of the frame whose landmark-block downdate waits for the pass."""
+        return self._slots
 
     def matmul(self, op: MatOp, A: FloatArray, B: FloatArray, C: FloatArray | None
                ) -> FloatArray:
@@ -119,6 +180,8 @@ class EmulateBackend(Backend):
         :param Q: (3, 3)
         :param Qf: (1, 1) register
         """
+        if has_landmark_noise(sched):
+            self._require_flushed(sched)            # Σ_ff's diagonal: after the pass
         m, S = store.dim, store.Sigma
         charge(store, sched.steps)
         store.mu[:R_DIM, 0] = mu_v
@@ -140,6 +203,12 @@ class EmulateBackend(Backend):
         """
         m, nz, S = store.dim, _nonzero(sched), store.Sigma
         charge(store, sched.steps[:sched.split])
+        if 'slot' in sched.meta:                    # inside a frame: see frame_update_schedule
+            self._frame_slot(store, sched)
+            self._chip = {'H': H, 'R': R, 'zero': np.zeros((S_DIM, S_DIM * self._slots),
+                                                           dtype=self.dtype)}
+            run_steps(self, store, sched.steps[:sched.split], self._chip)
+            return self._chip['S']
         if self.config.schedule == 'reuse':
             self._Y = mm00(H, S[nz, :m])
             Yi = self._Y[:, nz]
@@ -159,12 +228,21 @@ class EmulateBackend(Backend):
         """
         m, nz, S = store.dim, _nonzero(sched), store.Sigma
         charge(store, sched.steps[sched.split:])
+        if 'slot' in sched.meta:                    # inside a frame: see frame_update_schedule
+            self._frame_slot(store, sched)
+            chip = self._chip
+            chip.update(Sinv=Sinv, nu=nu.reshape(S_DIM, 1))
+            run_steps(self, store, sched.steps[sched.split + 1:], chip)   # after the divider
+            self._chip = {}
+            self._slots += 1
+            return
+        self._require_flushed(sched)
         if self.config.schedule == 'reuse':
             WT = self._Y
         else:
             WT = mm00(H, S[:m, nz].T)              # transposed form: (H Σ̄ᵀ)ᵀ
-        store.W[:m] = WT.T
-        W = store.W[:m]
+        store.W[:m, :S_DIM] = WT.T
+        W = store.W[:m, :S_DIM]
         t = mm00(Sinv, nu.reshape(S_DIM, 1))        # (5)
         store.mu[:m, 0] = mmacc(store.mu[:m, 0][None, :], t.T, WT, +1)[0]
         store.mu[2, 0] = wrap_word(store.mu[2, 0], self.dtype)
@@ -180,6 +258,143 @@ class EmulateBackend(Backend):
                 np.multiply(W[r0:r1, k:k + 1], Bk[k], out=tmp)
                 np.subtract(blk, tmp, out=blk)
 
+    # -- frames: the landmark-block downdates of a frame's updates in one pass --------------
+    def _frame_slot(self, store: BankedStore, sched: Schedule) -> None:
+        """Check that a frame update's slot is the next one, and that the gain banks hold it.
+
+        :raises StateError: if the slot is not the number of pending updates
+        """
+        u = int(sched.meta['slot'])
+        if u != self._slots or u >= self.frame_updates:
+            raise StateError(f'a frame update must take slot {self._slots} of '
+                             f'{self.frame_updates}, not {u}')
+        need = 2 * S_DIM * (u + 1)
+        if store.W.shape[1] < need:                 # the gain banks hold the frame's slots
+            grown = np.zeros((store.W.shape[0], 2 * S_DIM * self.frame_updates),
+                             dtype=store.W.dtype)
+            grown[:, :store.W.shape[1]] = store.W
+            store.W = grown
+
+    def _factors(self, store: BankedStore) -> tuple[FloatArray, FloatArray]:
+        """Return the pending A (m × s·u, W'_f of each slot) and Bᵀ (m × s·u), copies."""
+        Ac, Bc = frame_slot_columns(self._slots)
+        m = store.dim
+        return store.W[:m, Ac], store.W[:m, Bc]
+
+    def _downdate_block(self, S: FloatArray, A: FloatArray, Bt: FloatArray, m: int) -> None:
+        """Σ[3:m, 3:m] −= A Bᵀᵀ in place, in row blocks, k = 0 … s·u − 1 in order (code 11)."""
+        rows = self.block_rows(m)
+        d = m - R_DIM
+        if d <= 0:
+            return
+        scr = self._scratch[:rows * d].reshape(rows, d)
+        Bk = [np.ascontiguousarray(Bt[R_DIM:m, k])[None, :] for k in range(A.shape[1])]
+        for r0 in range(R_DIM, m, rows):
+            r1 = min(m, r0 + rows)
+            blk = S[r0:r1, R_DIM:m]
+            tmp = scr[:r1 - r0]
+            for k in range(A.shape[1]):
+                np.multiply(A[r0:r1, k:k + 1], Bk[k], out=tmp)
+                np.subtract(blk, tmp, out=blk)
+
+    def frame_pass(self, store: BankedStore) -> Schedule | None:
+        """Apply the pending landmark-block downdates: :func:`~.schedule.frame_pass_schedule`.
+
+        :param store: the store
+        :return: the schedule executed (for the timing model), None when nothing is pending
+        """
+        u = self._slots
+        if not u:
+            return None
+        sched = frame_pass_schedule(store.dim, u, self.config.buffer)
+        charge(store, sched.steps)
+        A, Bt = self._factors(store)
+        self._downdate_block(store.Sigma, A, Bt, store.dim)
+        self._slots = 0
+        return sched
+
+    def _pending_words(self, store: BankedStore, rows: IntArray, cols: IntArray,
+                       values: FloatArray) -> FloatArray:
+        """Return Σ words (rows[e], cols[e]) as the pass will leave them (PE order)."""
+        A, Bt = self._factors(store)
+        ff = (rows >= R_DIM) & (cols >= R_DIM)
+        acc = np.array(values, copy=True)
+        r, c = rows[ff], cols[ff]
+        sub = acc[ff]
+        for k in range(A.shape[1]):
+            sub = sub - A[r, k] * Bt[c, k]
+        acc[ff] = sub
+        return acc
+
+    def read(self, store: BankedStore, sched: Schedule) -> list[FloatArray]:
+        """Read back what a read schedule lists; Σ_ff words account for the pending pass.
+
+        :param store: the store
+        :param sched: the read schedule
+        :return: the values, in the schedule's order
+        """
+        out = super().read(store, sched)
+        if not self._slots:
+            return out
+        srcs = [ref for op in sched.steps if isinstance(op, SmOp) for ref in op.src]
+        for e, ref in enumerate(srcs):
+            if ref.space == 'sigma':
+                out[e] = self._read_pending(store, ref, out[e])
+        return out
+
+    def _read_pending(self, store: BankedStore, ref: Ref, val: FloatArray) -> FloatArray:
+        if ref.pairs:
+            return self._pending_words(store, ref.rows, ref.cols, val[:, 0])[:, None]
+        phys = val.T if ref.t else val
+        R, C = np.meshgrid(ref.rows, ref.cols, indexing='ij')
+        got = self._pending_words(store, R.reshape(-1), C.reshape(-1),
+                                  phys.reshape(-1)).reshape(phys.shape)
+        return got.T if ref.t else got
+
+    def current_sigma(self, store: BankedStore) -> FloatArray:
+        """Return the active Σ as the pending pass will leave it (a copy: tests, small maps).
+
+        :param store: the store
+        :return: Σ (m, m) in the configured precision
+        """
+        S = np.array(store.sigma_view(), copy=True)
+        if self._slots:
+            A, Bt = self._factors(store)
+            self._downdate_block(S, A, Bt, store.dim)
+        return S
+
+    def reset(self, store: BankedStore, sched: Schedule, mu_v: FloatArray,
+              Sigma_vv: FloatArray) -> None:
+        """Load a pose and empty the map; pending downdates are dropped with it."""
+        self._slots = 0
+        super().reset(store, sched, mu_v, Sigma_vv)
+
+    def _require_flushed(self, sched: Schedule) -> None:
+        """Refuse a schedule that needs Σ_ff whole while downdates are pending.
+
+        :raises StateError: if any are pending (the Accelerator runs :meth:`frame_pass`
+            before such operations)
+        """
+        if self._slots:
+            raise StateError(f'a {sched.kind} schedule must not run with {self._slots} '
+                             f'downdates pending: run frame_pass() first')
+
+    def delete(self, store: BankedStore, sched: Schedule) -> None:
+        """See :meth:`Backend.delete` (after the frame's pass)."""
+        self._require_flushed(sched)
+        super().delete(store, sched)
+
+    def join(self, store: BankedStore, sched: Schedule, chip: dict[str, FloatArray]) -> None:
+        """See :meth:`Backend.join` (after the frame's pass)."""
+        self._require_flushed(sched)
+        super().join(store, sched, chip)
+
+    def check_health(self, store: BankedStore, monitor: HealthMonitor, *,
+                     sweep: bool | None = None) -> HealthReport:
+        """See :meth:`Backend.check_health` (after the frame's pass)."""
+        self._require_flushed(Schedule('health', store.dim, ()))
+        return super().check_health(store, monitor, sweep=sweep)
+
     def augment(self, store: BankedStore, sched: Schedule, mu_f: FloatArray, Gv: FloatArray,
                 Gz: FloatArray, R: FloatArray) -> None:
         """L = G_vΣ_v·, Σ_ll = (G_z R) G_zᵀ + L_v G_vᵀ, μ_l.
@@ -191,6 +406,7 @@ class EmulateBackend(Backend):
         :param Gz: (2, 2)
         :param R: (2, 2)
         """
+        self._require_flushed(sched)
         m, S = store.dim, store.Sigma
         charge(store, sched.steps)
         L = mm00(Gv, S[:R_DIM, :m])

@@ -49,6 +49,7 @@ from ekf_fpga_slam.accelerator.schedule import (
     Schedule,
     augment_schedule,
     delete_schedule,
+    frame_update_schedule,
     fuse_schedule,
     join_registers,
     join_schedule,
@@ -238,6 +239,9 @@ class Accelerator:
         self.answered_resend = False
         self.restored: CheckpointInfo | None = None
         self._vf_bound: float | None = None
+        #: a frame pass run outside an operation (health check, checkpoint), whose report
+        #: the next applied operation carries
+        self._carried: OpReport | None = None
         self.last_report: OpReport | None = None
         self.last_predict: OpReport | None = None
         self.last_update: OpReport | None = None
@@ -408,7 +412,7 @@ class Accelerator:
         if to_dense is not None:  # the host backend keeps Σ outside the banked store
             dense: Array = to_dense()
             return dense
-        return self.store.sigma_view().astype(np.float64)
+        return self.backend.current_sigma(self.store).astype(np.float64)
 
     def mean(self) -> Array:
         """Return a float64 copy of μ.
@@ -559,6 +563,14 @@ class Accelerator:
         new_index = -1
         bound: float | None = None
         sched: Schedule
+        passes: list[OpReport | None] = []
+        if not (isinstance(op, Update | Read | Reset)
+                or (isinstance(op, Predict) and op.Qf == 0.0)):
+            self._pass_outside()      # the frame's pass first: the op needs the whole Σ_ff
+        if isinstance(op, Join):
+            res = self._join(op)
+            self.last_report = self._with_passes(res.report, passes)
+            return dataclasses.replace(res, report=self.last_report)
         if isinstance(op, Predict):
             _check_psd('Q', op.Q)
             mu_v, F, Q = self._cast('mu_v', op.mu_v), self._cast('F', op.F), \
@@ -567,7 +579,9 @@ class Accelerator:
             sched = predict_schedule(m, self.config.buffer, landmark_noise=op.Qf > 0.0)
             be.predict(store, sched, mu_v, F, Q, self._cast('Qf', np.array([[op.Qf]])))
         elif isinstance(op, Update):
-            sched = update_schedule(m, op.index, self.config.buffer, self.config.schedule)
+            sched = update_schedule(m, op.index, self.config.buffer, self.config.schedule) \
+                if be.frame_updates == 1 else frame_update_schedule(
+                    m, op.index, self.config.buffer, be.pending_updates, self.config.schedule)
             H = self._cast('H', np.hstack([op.Hv, op.Hf]))
             R = self._cast('R', op.R)
             nu = self._cast('nu', op.nu)
@@ -582,6 +596,8 @@ class Accelerator:
                      store.robot_block().astype(np.float64))
             be.correct(store, sched, H, Sinv, nu)
             self._check_correction(op, Sinv, nu, *prior)
+            if be.pending_updates >= be.frame_updates:
+                passes.append(self.end_input())       # the slots are full: the pass now
         elif isinstance(op, Augment):
             _check_psd('R', op.R)
             store.require(m + S_DIM)
@@ -609,8 +625,6 @@ class Accelerator:
                 mu_v, Svv = (self.backend.cast(np.zeros(s)) for s in ((R_DIM,), (R_DIM, R_DIM)))
             be.reset(store, sched, mu_v, Svv)
             self.ids[:] = -1
-        elif isinstance(op, Join):
-            return self._join(op)
         elif isinstance(op, Read):
             sched = read_schedule(m, (), False)
             be.read(store, sched)
@@ -620,13 +634,41 @@ class Accelerator:
             self._vf_bound = None
         elif bound is not None:
             self._vf_bound = bound
-        report = time_schedule(sched, self.config)
+        report = self._with_passes(time_schedule(sched, self.config), passes)
         self.last_report = report
         if sched.kind == 'predict':
             self.last_predict = report
         elif sched.kind == 'update':
             self.last_update = report
         return OpResult(sched.kind, report, new_index, self.n_features)
+
+    def end_input(self) -> OpReport | None:
+        """Apply the downdates the backend stacked for this input: one covariance pass.
+
+        The emulate backend runs (6) of a frame's updates on Σ_ff in one pass
+        (:func:`~.schedule.frame_pass_schedule`); the offload server calls this when an
+        input ends, :meth:`apply` before an operation that needs the whole Σ_ff or when the
+        backend's slots are full. The represented state does not change (bit for bit).
+
+        :return: the pass's report, None when nothing was pending
+        """
+        sched = self.backend.frame_pass(self.store)
+        return None if sched is None else time_schedule(sched, self.config)
+
+    def _with_passes(self, report: OpReport, passes: list[OpReport | None]) -> OpReport:
+        """Add the frame passes an operation ran (and the carried ones) to its report."""
+        parts = [p for p in (self._carried, *passes) if p is not None]
+        self._carried = None
+        if not parts:
+            return report
+        return OpReport.combine(report.kind, [*parts, report], self.config.clock_hz)
+
+    def _pass_outside(self) -> None:
+        """Run the pending pass before Σ_ff is needed whole; the next applied op carries it."""
+        rep = self.end_input()
+        if rep is not None:
+            self._carried = rep if self._carried is None else OpReport.combine(
+                'frame', [self._carried, rep], self.config.clock_hz)
 
     def _join(self, op: Join) -> OpResult:
         """Join the local map into the global map, then restart the local map empty.
@@ -859,6 +901,7 @@ class Accelerator:
         :param sweep: force or skip the whole-matrix symmetry sweep (None: on schedule)
         :return: the report
         """
+        self._pass_outside()
         return self.backend.check_health(self.store, self.health, sweep=sweep)
 
     def sequence_state(self) -> SequenceState:
@@ -879,6 +922,7 @@ class Accelerator:
         """
         if self.checkpoints is None:
             return None
+        self._pass_outside()
         self._collect(wait=True)
         if self.global_checkpoints is not None and self.global_store is not None:
             self.global_checkpoints.write(self.global_store, self.global_ids,
@@ -954,6 +998,7 @@ class Accelerator:
         if ck is None or ck.writing or (gck is not None and gck.writing) \
                 or not self.checkpoint_due(period_s):
             return info
+        self._pass_outside()
         host = self._host_store()
         if host is not None:
             host.sync()   # the pass in flight runs on threads the child would not have

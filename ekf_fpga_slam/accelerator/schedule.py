@@ -120,7 +120,8 @@ Step = MatOp | SmOp
 class Schedule:
     """The steps of one protocol operation.
 
-    :ivar kind: 'predict', 'update', 'augment', 'delete', 'read', 'reset', 'join' or 'fuse'
+    :ivar kind: 'predict', 'update', 'augment', 'delete', 'read', 'reset', 'join', 'fuse' or
+        'frame' (a frame's covariance pass)
     :ivar dim: state dimension m before the operation
     :ivar steps: the steps, in order
     :ivar split: for an update, the number of steps that produce S; the state machine
@@ -322,7 +323,8 @@ def _update_schedule(m: int, i: int, j: int, schedule: str, r: int, s: int) -> S
 
 
 def _update_steps(m: int, nz: IntArray, j: int, schedule: str, s: int,
-                  steps: list[Step], eq: dict[str, str] | None = None) -> tuple[list[Step], int]:
+                  steps: list[Step], eq: dict[str, str] | None = None, W: Ref | None = None,
+                  downdate: bool = True) -> tuple[list[Step], int]:
     """Append (11), the divider, (12), (5), (6) for an H whose non-zero columns are nz.
 
     :param m: state dimension
@@ -332,13 +334,16 @@ def _update_steps(m: int, nz: IntArray, j: int, schedule: str, s: int,
     :param s: rows of H
     :param steps: steps before (the returned list extends it)
     :param eq: equation key of each of '11', '12', '5', '6' (default: themselves)
+    :param W: where the gain W' (m × s) lives (default: :func:`gain`)
+    :param downdate: append (6) (False: the caller appends its own)
     :return: the steps and the split (steps that produce S)
     """
     e = {k: k for k in ('11', '12', '5', '6')} if eq is None else eq
     all_m = _rng(0, m)
     H = chip('H', s, nz.size)
     Y = chip('Y', s, m)
-    outs11 = (Y, gain(m, s).T) if schedule == 'reuse' else (Y,)
+    Wg = gain(m, s) if W is None else W
+    outs11 = (Y, Wg.T) if schedule == 'reuse' else (Y,)
     steps.extend([
         matop(e['11'], 'Y = H Sbar', '00', H, sigma(nz, all_m), None, outs11, j),
         matop(e['11'], 'S = R + Y Ht', '10', Ref('Y', _rng(0, s), nz), H.T, chip('R', s, s),
@@ -350,18 +355,145 @@ def _update_steps(m: int, nz: IntArray, j: int, schedule: str, s: int,
                       (chip('Sinv', s, s),), adds, muls, divs))
     if schedule == 'paper':
         steps.append(matop(e['12'], "W' = Sbar Ht", '00', sigma(all_m, nz), H.T, None,
-                           (gain(m, s),), j))
+                           (Wg,), j))
     Sinv = chip('Sinv', s, s)
     steps.append(matop(e['5'], 't = Sinv nu', '00', Sinv, chip('nu', s, 1), None,
                        (chip('t', s, 1),), j))
-    steps.append(matop(e['5'], "mu = mu + W' t", '10', gain(m, s), chip('t', s, 1),
+    steps.append(matop(e['5'], "mu = mu + W' t", '10', Wg, chip('t', s, 1),
                        mu(all_m), (mu(all_m),), j))
     steps.append(SmOp(e['5'], 'wrap theta', 'wrap', (mu(_rng(2, 3)),), (mu(_rng(2, 3)),)))
-    steps.append(matop(e['6'], "B = Sinv W't", '00', Sinv, gain(m, s).T, None,
-                       (chip('B', s, m),), j))
-    steps.append(matop(e['6'], "Sigma = Sigma - W' B", '11', gain(m, s), chip('B', s, m),
-                       sigma(all_m, all_m), (sigma(all_m, all_m),), j))
+    if downdate:
+        steps.append(matop(e['6'], "B = Sinv W't", '00', Sinv, Wg.T, None,
+                           (chip('B', s, m),), j))
+        steps.append(matop(e['6'], "Sigma = Sigma - W' B", '11', Wg, chip('B', s, m),
+                           sigma(all_m, all_m), (sigma(all_m, all_m),), j))
     return steps, split
+
+
+# -- frames: the downdates of a frame's updates stacked into one covariance pass -------------
+#
+# Inside a frame, update u (u = 0, 1, …, the updates before it in the frame) keeps its gain
+# W'_u and B_uᵀ = (S⁻¹W'_uᵀ)ᵀ in slot u of the gain banks ('w' columns 2su … 2su + 2s − 1:
+# W'_u, then B_uᵀ). Its (6) runs at once on the robot rows and columns of Σ (what every
+# reply reads back), while the landmark block waits: one pass per frame,
+#
+#     Σ_ff = Σ_ff − A B,  A = [W'_0,f … W'_{k−1},f] (d × sk),  B = [B_0,f; …; B_{k−1},f],
+#
+# a single code-11 operation with inner dimension sk. A later update of the frame reads the
+# rows (and, for the 'paper' schedule's (12), the columns) of its feature through what is
+# pending: R = C − A_i B over those rows, written back, then A_i (and B_i) zeroed so the
+# pass leaves them alone. Every word of Σ thus receives the same rounded products in the
+# same order as with one (6) per update: the frame's result is the per-update result, bit
+# for bit. All of that downdate work is counted under (6): its FLOPs are those of the k
+# per-update passes (4·k·m² of them), plus the early applications, O(m·k) per update.
+
+
+@functools.lru_cache(maxsize=64)
+def frame_slot_columns(u: int, s: int = S_DIM) -> tuple[IntArray, IntArray]:
+    """Return the gain-bank columns of the slots before u: the stacked A and Bᵀ.
+
+    :param u: slots (updates of the frame so far)
+    :param s: feature state size
+    :return: (A's columns, Bᵀ's columns), s·u each (read-only)
+    """
+    base = 2 * s * np.arange(u, dtype=np.int64)[:, None]
+    a = (base + np.arange(s)[None, :]).reshape(-1)
+    return freeze(a), freeze(a + s)
+
+
+def frame_update_schedule(m: int, i: int, j: int, u: int, schedule: str = 'paper',
+                          r: int = R_DIM, s: int = S_DIM) -> Schedule:
+    """Build an update inside a frame, after u whose landmark-block downdates are pending.
+
+    The rows of feature i (and for 'paper' its columns) get what is pending first; then
+    (11), the divider, (12) and (5) as in :func:`update_schedule` with W' in slot u, and
+    (6) on the robot rows and columns now, its landmark block left to
+    :func:`frame_pass_schedule`.
+
+    :param m: state dimension
+    :param i: feature index
+    :param j: PE buffer size
+    :param u: updates of the frame before this one (its slot)
+    :param schedule: 'paper' or 'reuse'
+    :param r: robot state size
+    :param s: feature state size
+    :return: the schedule (kind 'update', meta 'index' i and 'slot' u; shared)
+    :raises StateError: if i is out of range or u < 0
+    """
+    n = (m - r) // s
+    if not 0 <= i < n:
+        raise StateError(f'feature index must be < {n}, not {i!r}')
+    if u < 0:
+        raise StateError(f'the slot must be >= 0, not {u!r}')
+    return _frame_update_schedule(int(m), int(i), int(j), int(u), str(schedule), int(r),
+                                  int(s))
+
+
+@functools.lru_cache(maxsize=CACHE_SIZE)
+def _frame_update_schedule(m: int, i: int, j: int, u: int, schedule: str, r: int,
+                           s: int) -> Schedule:
+    k = r + s * i
+    kf, f, v, all_m = _rng(k, k + s), _rng(r, m), _rng(0, r), _rng(0, m)
+    steps: list[Step] = []
+    if u:
+        Ac, Bc = frame_slot_columns(u, s)
+        steps.append(matop('6', 'Sigma_i. = Sigma_i. - A_i B (pending)', '11',
+                           Ref('w', kf, Ac), Ref('w', f, Bc).T, sigma(kf, f), (sigma(kf, f),),
+                           j))
+        zero = chip('zero', s, s * u)
+        src, dst = [zero], [Ref('w', kf, Ac)]
+        rest = freeze(np.concatenate([idx(r, k), idx(k + s, m)]))
+        if schedule == 'paper' and rest.size:
+            steps.append(matop('6', 'Sigma_.i = Sigma_.i - A B_i (pending)', '11',
+                               Ref('w', rest, Ac), Ref('w', kf, Bc).T, sigma(rest, kf),
+                               (sigma(rest, kf),), j))
+        if schedule == 'paper':
+            src.append(zero)
+            dst.append(Ref('w', kf, Bc))
+        steps.append(SmOp('6', 'A_i = 0 (applied)', 'copy', tuple(src), tuple(dst)))
+    wc = frame_slot_columns(u + 1, s)
+    W = Ref('w', all_m, freeze(wc[0][s * u:]))
+    Bt = Ref('w', all_m, freeze(wc[1][s * u:]))
+    steps, split = _update_steps(m, nonzero_columns(i, r, s), j, schedule, s, steps, W=W,
+                                 downdate=False)
+    Sinv = chip('Sinv', s, s)
+    steps.append(matop('6', "B = Sinv W't", '00', Sinv, W.T, None, (chip('B', s, m), Bt.T),
+                       j))
+    steps.append(matop('6', "Sigma_v. = Sigma_v. - W'_v B", '11', Ref('w', v, W.cols),
+                       chip('B', s, m), sigma(v, all_m), (sigma(v, all_m),), j))
+    if m > r:
+        steps.append(matop('6', "Sigma_fv = Sigma_fv - W'_f B_v", '11', Ref('w', f, W.cols),
+                           Ref('B', _rng(0, s), v), sigma(f, v), (sigma(f, v),), j))
+    return Schedule('update', m, tuple(steps), split=split, new_dim=m,
+                    meta={'index': i, 'slot': u},
+                    key=('frame_update', m, i, j, schedule, u, r, s))
+
+
+def frame_pass_schedule(m: int, u: int, j: int, r: int = R_DIM, s: int = S_DIM) -> Schedule:
+    """Build the frame's covariance pass: Σ_ff = Σ_ff − A B over u pending slots (key '6').
+
+    :param m: state dimension
+    :param u: pending updates (≥ 1)
+    :param j: PE buffer size
+    :param r: robot state size
+    :param s: feature state size
+    :return: the schedule (kind 'frame', meta 'updates' u; shared)
+    :raises StateError: if u < 1
+    """
+    if u < 1:
+        raise StateError(f'a frame pass needs >= 1 pending update, not {u!r}')
+    return _frame_pass_schedule(int(m), int(u), int(j), int(r), int(s))
+
+
+@functools.lru_cache(maxsize=256)
+def _frame_pass_schedule(m: int, u: int, j: int, r: int, s: int) -> Schedule:
+    Ac, Bc = frame_slot_columns(u, s)
+    f = _rng(r, m)
+    steps: tuple[Step, ...] = (matop('6', "Sigma_ff = Sigma_ff - A B (the frame's downdates)",
+                                     '11', Ref('w', f, Ac), Ref('w', f, Bc).T, sigma(f, f),
+                                     (sigma(f, f),), j),)
+    return Schedule('frame', m, steps, new_dim=m, meta={'updates': u},
+                    key=('frame', m, u, j, r, s))
 
 
 def augment_schedule(m: int, j: int, r: int = R_DIM, s: int = S_DIM) -> Schedule:

@@ -252,7 +252,7 @@ class OffloadServer:
             if it is not None and new_input:
                 # the last input has ended: its pass is its own. Only an applied request
                 # ends it, so a refused one leaves the state bit for bit as it was.
-                it.host_s += self._wait_for_pass()
+                self._end_input(it)
             self.stats.applied += 1
             self._last_ok = reply
             self.dirty = True
@@ -302,9 +302,25 @@ class OffloadServer:
         it, self._open = self._open, None
         if it is not None:
             if wait:
-                it.host_s += self._wait_for_pass()
+                self._end_input(it)
             self.finished.append(it)
         return it
+
+    def _end_input(self, it: Iteration) -> None:
+        """End an input: its stacked downdates in one pass (emulated and host time in ``it``).
+
+        The emulate backend's pass (:meth:`Accelerator.end_input`) is a schedule: its
+        cycles, FLOPs and bytes join the input's; the host backend's is host time only.
+        """
+        t0 = time.perf_counter()
+        report = self.accelerator.end_input()
+        if report is not None:
+            it.cycles += report.cycles
+            it.emulated_s += report.time_s
+            it.flops.update({str(k): int(v) for k, v in report.flops.items()})
+            it.add_traffic([b.read_bytes for b in report.bank_bytes],
+                           [b.write_bytes for b in report.bank_bytes])
+        it.host_s += time.perf_counter() - t0 + self._wait_for_pass()
 
     def _wait_for_pass(self) -> float:
         """End the input for the host backend: apply its stacked downdates, wait for the pass.

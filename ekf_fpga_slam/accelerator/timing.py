@@ -43,6 +43,8 @@ from ekf_fpga_slam.accelerator.schedule import (
     Step,
     augment_schedule,
     delete_schedule,
+    frame_pass_schedule,
+    frame_update_schedule,
     fuse_schedule,
     join_schedule,
     local_read_schedule,
@@ -269,8 +271,8 @@ _REPORTS_LOCK = threading.Lock()
 def timing_key(key: tuple[Any, ...], config: AcceleratorConfig) -> tuple[Any, ...]:
     """Reduce a schedule key to what its report depends on (the memo's key).
 
-    An update's feature index i only matters through k = r + s·i modulo j·B, the period of
-    the bank placement of its rows (k mod B) and columns ((k // j) mod B).
+    An update's feature index i (in a frame too) only matters through k = r + s·i modulo
+    j·B, the period of the bank placement of its rows (k mod B) and columns ((k // j) mod B).
 
     :param key: :attr:`Schedule.key`
     :param config: the configuration (j = buffer, B = banks)
@@ -279,6 +281,10 @@ def timing_key(key: tuple[Any, ...], config: AcceleratorConfig) -> tuple[Any, ..
     if key[0] == 'update':
         _, m, i, j, sched, r, s = key
         return ('update', m, (r + s * i) % (config.buffer * config.banks), j, sched, r, s)
+    if key[0] == 'frame_update':
+        _, m, i, j, sched, u, r, s = key
+        return ('frame_update', m, (r + s * i) % (config.buffer * config.banks), j, sched, u,
+                r, s)
     return key
 
 
@@ -472,6 +478,45 @@ def iteration_report(n: int, config: AcceleratorConfig, s: int = S_DIM,
             update_schedule(m, n - 1, config.buffer, config.schedule, r, s), config))
         reports.append(readback)
     return OpReport.combine('iteration', reports, config.clock_hz)
+
+
+def frame_report(n: int, k: int, config: AcceleratorConfig, fuse: int = 1, s: int = S_DIM,
+                 r: int = R_DIM) -> OpReport:
+    """One frame: a prediction and k updates (features n−1, n−2, …) at n features.
+
+    With ``fuse`` = 1 every update runs :func:`update_schedule`; with ``fuse`` > 1 up to
+    ``fuse`` updates in a row run :func:`frame_update_schedule` and one
+    :func:`frame_pass_schedule` applies their landmark-block downdates (when the slots are
+    full and at the frame's end), as the emulate backend and the offload server do. Each
+    reply reads μ_v and Σ_vv back. Timing model only: nothing of size n² is allocated.
+
+    :param n: number of features (≥ k)
+    :param k: updates in the frame (≥ 0)
+    :param config: the accelerator configuration
+    :param fuse: updates per pass at most (≥ 1)
+    :param s: feature state size
+    :param r: robot state size
+    :return: the combined report (kind 'frame')
+    :raises ConfigError: if k < 0, n < k or fuse < 1
+    """
+    if k < 0 or n < k or fuse < 1:
+        raise ConfigError(f'a frame needs 0 <= k <= n and fuse >= 1, not n={n!r}, k={k!r}, '
+                          f'fuse={fuse!r}')
+    m, j = r + s * n, config.buffer
+    readback = time_schedule(read_schedule(m, (), False, r, s), config)
+    reports = [time_schedule(predict_schedule(m, j, r), config), readback]
+    u = 0
+    for e in range(k):
+        if fuse == 1:
+            sched = update_schedule(m, n - 1 - e, j, config.schedule, r, s)
+        else:
+            sched = frame_update_schedule(m, n - 1 - e, j, u, config.schedule, r, s)
+            u += 1
+        reports += [time_schedule(sched, config), readback]
+        if u and (u == fuse or e == k - 1):
+            reports.append(time_schedule(frame_pass_schedule(m, u, j, r, s), config))
+            u = 0
+    return OpReport.combine('frame', reports, config.clock_hz)
 
 
 def join_report(n_global: int, n_local: int, fused: int, config: AcceleratorConfig,

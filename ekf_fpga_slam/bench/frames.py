@@ -4,9 +4,11 @@
 frame (a prediction with the association read-back and k updates, with one stamp, through
 the offload server: :class:`~.iteration.IterationBench` with ``updates=k``) fits 1/14 s,
 found by the same bisection on measured frame times as the per-update figure
-(:class:`~.iteration.Search`). The host backend applies a frame's downdates in one pass
-(up to ``FRAME_FUSE`` detections; a frame of 16 takes two), the emulate backend one
-schedule per update.
+(:class:`~.iteration.Search`). Both backends apply a frame's downdates in one covariance
+pass (up to ``FRAME_FUSE`` detections; a frame of 16 takes two): the host backend's
+stacked factors, the emulate backend's frame schedules
+(:func:`~ekf_fpga_slam.accelerator.schedule.frame_update_schedule`, one
+:func:`~ekf_fpga_slam.accelerator.schedule.frame_pass_schedule` per frame).
 """
 from __future__ import annotations
 
@@ -26,7 +28,8 @@ FRAME_SIZES = (1, 4, 8, 16)
 
 def frames_backend(backend: str, sizes: tuple[int, ...], start: int, limit: int,
                    repeats: int = REPEATS, tolerance: float = 0.01,
-                   log: Callable[[str], None] = progress) -> dict[str, Any]:
+                   log: Callable[[str], None] = progress,
+                   fuse: int | None = None) -> dict[str, Any]:
     """Search the largest map at 14 Hz frames of each size, for one backend.
 
     :param backend: 'emulate' or 'host'
@@ -36,9 +39,11 @@ def frames_backend(backend: str, sizes: tuple[int, ...], start: int, limit: int,
     :param repeats: frames timed per n (median)
     :param tolerance: relative bisection tolerance
     :param log: progress sink
+    :param fuse: detections per covariance pass at most (None: the backend's default, one
+        pass per frame; 1: a pass per detection, for comparison)
     :return: {'max_features_at_14hz': {k: n}, 'searched_s': {k: {n: s}}, 'notes': {k: ...}}
     """
-    bench = IterationBench(backend, limit)
+    bench = IterationBench(backend, limit, fuse=fuse)
 
     def measure(n: int, reps: int) -> float:
         bench.resize(n)
@@ -88,9 +93,9 @@ def frames_benchmark(starts: dict[str, int], limits: dict[str, int],
             notes[name] = rec['notes']
     out['method'] = (f'largest n whose median frame time fits 1/{RATE_HZ:g} s: a Predict '
                      'with the association read-back, then k Updates of distinct landmarks '
-                     "with one stamp, through the offload server (host: the frame's "
-                     f'downdates in passes of up to {FRAME_FUSE} detections; emulate: one '
-                     'schedule per update); bisection on measured times')
+                     "with one stamp, through the offload server (the frame's downdates in "
+                     f'passes of up to {FRAME_FUSE} detections: host, stacked factors; '
+                     'emulate, frame schedules); bisection on measured times')
     out['searched_s'] = searched
     if notes:
         out['notes'] = notes

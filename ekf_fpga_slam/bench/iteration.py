@@ -37,7 +37,7 @@ class IterationBench:
     does per frame: a Predict request (its reply carries the association candidates' means
     and marginals), the spatial query that finds those candidates, and ``updates`` Update
     requests (distinct candidates), all with the frame's stamp, through the offload server
-    as the accelerator node runs them (the host backend applies a frame's downdates in one
+    as the accelerator node runs them (both backends apply a frame's downdates in one
     pass when the next stamp comes). That pass may overlap the next request, so the median
     over consecutive iterations is the sustained rate, every pass included.
 
@@ -45,9 +45,12 @@ class IterationBench:
     :param capacity: landmarks the store is built for
     :param seed: random seed
     :param updates: Update requests per iteration (detections per frame)
+    :param fuse: updates whose downdates one covariance pass applies at most (None: the
+        backend's default; 1: a pass per update, the comparison's baseline)
     """
 
-    def __init__(self, backend: str, capacity: int, seed: int = 0, updates: int = 1) -> None:
+    def __init__(self, backend: str, capacity: int, seed: int = 0, updates: int = 1,
+                 fuse: int | None = None) -> None:
         """Build the accelerator with an empty map."""
         from ekf_fpga_slam.accelerator.server import OffloadServer
         from ekf_fpga_slam.softcore.spatial import GridIndex
@@ -57,6 +60,8 @@ class IterationBench:
         self.config = AcceleratorConfig(backend=backend, capacity=capacity, rate_hz=RATE_HZ)
         self.accel = Accelerator(self.config, np.zeros(3), np.diag([1e-4, 1e-4, 1e-5]),
                                  accel_epoch=1)
+        if fuse is not None:
+            self._set_fuse(fuse)
         self.server = OffloadServer(self.accel, RATE_HZ)
         self.frame = 0
         self.rng = np.random.default_rng(seed)
@@ -65,6 +70,20 @@ class IterationBench:
         self.seq = 0
         self.radius = 8.0
         self.sensor = SensorPose()
+
+    def _set_fuse(self, fuse: int) -> None:
+        """Rebuild the emulate backend, or set the host store's bound, to ``fuse``."""
+        from ekf_fpga_slam.accelerator.emulate import EmulateBackend
+        from ekf_fpga_slam.accelerator.host import HostBackend
+
+        be = self.accel.backend
+        if isinstance(be, HostBackend):
+            be.host.fuse = fuse
+        elif isinstance(be, EmulateBackend):
+            self.accel.backend = EmulateBackend(self.config, fuse=fuse)
+        else:
+            raise ConfigError(f"fuse applies to the 'emulate' and 'host' backends, "
+                              f'not {be.name!r}')
 
     def _request(self, op: Any, read: tuple[int, ...] = (), marginals: bool = False,
                  stamp_ns: int = 0) -> Any:
