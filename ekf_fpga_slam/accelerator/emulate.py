@@ -22,9 +22,7 @@ import numpy as np
 
 from ekf_fpga_slam.accelerator.backend import (
     Backend,
-    _get,
     _nonzero,
-    _put,
     add_landmark_noise,
     charge,
     wrap_word,
@@ -36,12 +34,11 @@ from ekf_fpga_slam.accelerator.schedule import (
     MatOp,
     Schedule,
     SmOp,
-    Step,
     frame_pass_schedule,
     frame_slot_columns,
     has_landmark_noise,
 )
-from ekf_fpga_slam.accelerator.store import BankedStore, FloatArray, IntArray, Ref, ref_index
+from ekf_fpga_slam.accelerator.store import BankedStore, FloatArray, IntArray, Ref
 from ekf_fpga_slam.errors import ConfigError, StateError
 
 #: words of one row block of (6) and of its scratch (256 KiB in float32: both stay in L2)
@@ -79,37 +76,6 @@ def mmacc(C: FloatArray, A: FloatArray, B: FloatArray, sign: int) -> FloatArray:
     return acc
 
 
-def run_steps(backend: Backend, store: BankedStore, steps: tuple[Step, ...] | list[Step],
-              chip: dict[str, FloatArray]) -> None:
-    """Execute steps one by one with the backend's arithmetic (not counted here).
-
-    Each MatOp reads its operands, computes with ``backend.matmul`` and writes every
-    destination; 'copy' and 'wrap' steps run as the state machine's (the divider is the
-    caller's: its result must be in ``chip['Sinv']`` before the steps that read it).
-
-    :param backend: whose :meth:`~.Backend.matmul` computes
-    :param store: the store
-    :param steps: the steps
-    :param chip: on-chip registers by name (inputs; results are added)
-    :raises StateError: on a state-machine step other than 'copy' or 'wrap'
-    """
-    for op in steps:
-        if isinstance(op, MatOp):
-            out = backend.matmul(op, _get(store, chip, op.a), _get(store, chip, op.b),
-                                 None if op.c is None else _get(store, chip, op.c))
-            for ref in op.outs:
-                _put(store, chip, ref, out)
-        elif op.kind == 'copy':
-            vals = [_get(store, chip, ref) for ref in op.src]
-            for ref, val in zip(op.dst, vals, strict=True):
-                _put(store, chip, ref, val)
-        elif op.kind == 'wrap':
-            ix = ref_index(op.src[0])
-            store.mu[ix] = wrap_word(store.mu[ix].reshape(()), backend.dtype)
-        else:
-            raise StateError(f'run_steps executes copy and wrap steps, not {op.kind!r}')
-
-
 class EmulateBackend(Backend):
     """Bit-exact functional model of the PE array on the banked store.
 
@@ -136,7 +102,6 @@ class EmulateBackend(Backend):
             min(max(SCRATCH_ELEMENTS, MIN_BLOCK_ROWS * cap), cap * cap), dtype=self.dtype)
         self._Y: FloatArray = np.zeros((S_DIM, 0), dtype=self.dtype)
         self._slots = 0
-        self._chip: dict[str, FloatArray] = {}
 
     @property
     def pending_updates(self) -> int:
@@ -205,10 +170,7 @@ class EmulateBackend(Backend):
         charge(store, sched.steps[:sched.split])
         if 'slot' in sched.meta:                    # inside a frame: see frame_update_schedule
             self._frame_slot(store, sched)
-            self._chip = {'H': H, 'R': R, 'zero': np.zeros((S_DIM, S_DIM * self._slots),
-                                                           dtype=self.dtype)}
-            run_steps(self, store, sched.steps[:sched.split], self._chip)
-            return self._chip['S']
+            self._read_through(store, R_DIM + S_DIM * int(sched.meta['index']))
         if self.config.schedule == 'reuse':
             self._Y = mm00(H, S[nz, :m])
             Yi = self._Y[:, nz]
@@ -228,25 +190,28 @@ class EmulateBackend(Backend):
         """
         m, nz, S = store.dim, _nonzero(sched), store.Sigma
         charge(store, sched.steps[sched.split:])
-        if 'slot' in sched.meta:                    # inside a frame: see frame_update_schedule
+        frame = 'slot' in sched.meta
+        if frame:
             self._frame_slot(store, sched)
-            chip = self._chip
-            chip.update(Sinv=Sinv, nu=nu.reshape(S_DIM, 1))
-            run_steps(self, store, sched.steps[sched.split + 1:], chip)   # after the divider
-            self._chip = {}
-            self._slots += 1
-            return
-        self._require_flushed(sched)
+        else:
+            self._require_flushed(sched)
         if self.config.schedule == 'reuse':
             WT = self._Y
         else:
             WT = mm00(H, S[:m, nz].T)              # transposed form: (H Σ̄ᵀ)ᵀ
-        store.W[:m, :S_DIM] = WT.T
-        W = store.W[:m, :S_DIM]
+        c0 = 2 * S_DIM * self._slots if frame else 0
+        store.W[:m, c0:c0 + S_DIM] = WT.T
+        W = store.W[:m, c0:c0 + S_DIM]
         t = mm00(Sinv, nu.reshape(S_DIM, 1))        # (5)
         store.mu[:m, 0] = mmacc(store.mu[:m, 0][None, :], t.T, WT, +1)[0]
         store.mu[2, 0] = wrap_word(store.mu[2, 0], self.dtype)
         Bm = mm00(Sinv, WT)                          # (6) B = S⁻¹W'ᵀ, on chip
+        if frame:                                    # robot rows and columns now, Bᵀ kept
+            store.W[:m, c0 + S_DIM:c0 + 2 * S_DIM] = Bm.T
+            S[:R_DIM, :m] = mmacc(S[:R_DIM, :m], W[:R_DIM], Bm, -1)
+            S[R_DIM:m, :R_DIM] = mmacc(S[R_DIM:m, :R_DIM], W[R_DIM:], Bm[:, :R_DIM], -1)
+            self._slots += 1
+            return
         rows = self.block_rows(m)
         scr = self._scratch[:rows * m].reshape(rows, m)
         Bk = [Bm[k:k + 1, :] for k in range(S_DIM)]
@@ -274,6 +239,28 @@ class EmulateBackend(Backend):
                              dtype=store.W.dtype)
             grown[:, :store.W.shape[1]] = store.W
             store.W = grown
+
+    def _read_through(self, store: BankedStore, k: int) -> None:
+        """Give the rows (and for 'paper' the columns) of the feature at k what is pending.
+
+        R = C − A_i B over them, written back; then A_i (and B_i) zeroed, so that the pass
+        leaves them alone (see :func:`~.schedule.frame_update_schedule`).
+        """
+        u = self._slots
+        if not u:
+            return
+        m, S, Wb = store.dim, store.Sigma, store.W
+        Ac, Bc = frame_slot_columns(u)
+        Bt = Wb[:m, Bc]
+        S[k:k + S_DIM, R_DIM:m] = mmacc(S[k:k + S_DIM, R_DIM:m], Wb[k:k + S_DIM, Ac],
+                                        Bt[R_DIM:].T, -1)
+        if self.config.schedule == 'paper':
+            Bk = Bt[k:k + S_DIM].T
+            for a, b in ((R_DIM, k), (k + S_DIM, m)):
+                if b > a:
+                    S[a:b, k:k + S_DIM] = mmacc(S[a:b, k:k + S_DIM], Wb[a:b, Ac], Bk, -1)
+            Wb[k:k + S_DIM, Bc] = 0
+        Wb[k:k + S_DIM, Ac] = 0
 
     def _factors(self, store: BankedStore) -> tuple[FloatArray, FloatArray]:
         """Return the pending A (m × s·u, W'_f of each slot) and Bᵀ (m × s·u), copies."""
@@ -316,9 +303,11 @@ class EmulateBackend(Backend):
     def _pending_words(self, store: BankedStore, rows: IntArray, cols: IntArray,
                        values: FloatArray) -> FloatArray:
         """Return Σ words (rows[e], cols[e]) as the pass will leave them (PE order)."""
-        A, Bt = self._factors(store)
         ff = (rows >= R_DIM) & (cols >= R_DIM)
         acc = np.array(values, copy=True)
+        if not ff.any():                            # robot rows or columns: always current
+            return acc
+        A, Bt = self._factors(store)
         r, c = rows[ff], cols[ff]
         sub = acc[ff]
         for k in range(A.shape[1]):
@@ -343,6 +332,9 @@ class EmulateBackend(Backend):
         return out
 
     def _read_pending(self, store: BankedStore, ref: Ref, val: FloatArray) -> FloatArray:
+        if not (ref.rows.size and ref.cols.size) or int(ref.rows.max()) < R_DIM \
+                or int(ref.cols.max()) < R_DIM:
+            return val                              # no landmark-block word
         if ref.pairs:
             return self._pending_words(store, ref.rows, ref.cols, val[:, 0])[:, None]
         phys = val.T if ref.t else val
