@@ -195,12 +195,12 @@ def test_literal_pes_execute_a_frame_bit_for_bit(schedule: str, pes: int, buffer
     cfg = AcceleratorConfig(pes=pes, buffer=buffer, banks=banks, schedule=schedule,
                             capacity=n)
     acc, _ = _map(n, cfg)
-    lit = BankedStore(cfg)
+    lit = BankedStore(cfg, gain_columns=acc.backend.gain_columns)
+    assert lit.W.shape[1] == 2 * 2 * FRAME_FUSE            # W' and Bᵀ of every slot
     m = acc.store.dim
     lit.dim = m
     lit.Sigma[:m, :m] = acc.store.Sigma[:m, :m]
     lit.mu[:m] = acc.store.mu[:m]
-    lit.W = np.zeros((lit.W.shape[0], 2 * 2 * FRAME_FUSE), dtype=lit.W.dtype)
     rng = np.random.default_rng(3)
     for u, i in enumerate((4, 1, 4, 0)):
         lm = acc.mean()[3 + 2 * i:5 + 2 * i]
@@ -289,6 +289,12 @@ def test_frame_errors() -> None:
     be, store = acc.backend, acc.store
     with pytest.raises(StateError, match='must not run with 1 downdates pending'):
         be.delete(store, delete_schedule(store.dim, 0))
+    narrow = BankedStore(cfg)                    # gain banks for one W' only
+    narrow.dim = store.dim
+    with pytest.raises(StateError, match='the gain banks must hold 4 columns for slot 0, '
+                                         'not 2'):
+        EmulateBackend(cfg).innovation(narrow, frame_update_schedule(store.dim, 0, 8, 0),
+                                       np.ones((2, 5)), np.eye(2))
     assert math.isfinite(float(acc.covariance().sum()))
 
 

@@ -342,6 +342,8 @@ class Backend(ABC):
     #: updates whose landmark-block downdates the backend stacks into one schedule pass
     #: (1: every update runs :func:`~.schedule.update_schedule`, (6) over the whole Σ)
     frame_updates: int = 1
+    #: columns of the gain banks the backend's schedules address (the store allocates them)
+    gain_columns: int = S_DIM
 
     @property
     def pending_updates(self) -> int:

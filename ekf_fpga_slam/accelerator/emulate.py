@@ -97,6 +97,7 @@ class EmulateBackend(Backend):
         if isinstance(fuse, bool) or not isinstance(fuse, int) or not 1 <= fuse <= FRAME_FUSE:
             raise ConfigError(f'fuse must be an integer in [1, {FRAME_FUSE}], not {fuse!r}')
         self.frame_updates = fuse
+        self.gain_columns = S_DIM if fuse == 1 else 2 * S_DIM * fuse   # W', Bᵀ per slot
         cap = max(config.cap_dim, 1)
         self._scratch: FloatArray = np.zeros(
             min(max(SCRATCH_ELEMENTS, MIN_BLOCK_ROWS * cap), cap * cap), dtype=self.dtype)
@@ -227,18 +228,18 @@ class EmulateBackend(Backend):
     def _frame_slot(self, store: BankedStore, sched: Schedule) -> None:
         """Check that a frame update's slot is the next one, and that the gain banks hold it.
 
-        :raises StateError: if the slot is not the number of pending updates
+        :raises StateError: if the slot is not the number of pending updates, or the store's
+            gain banks are narrower than the slot needs
         """
         u = int(sched.meta['slot'])
         if u != self._slots or u >= self.frame_updates:
             raise StateError(f'a frame update must take slot {self._slots} of '
                              f'{self.frame_updates}, not {u}')
         need = 2 * S_DIM * (u + 1)
-        if store.W.shape[1] < need:                 # the gain banks hold the frame's slots
-            grown = np.zeros((store.W.shape[0], 2 * S_DIM * self.frame_updates),
-                             dtype=store.W.dtype)
-            grown[:, :store.W.shape[1]] = store.W
-            store.W = grown
+        if store.gain_columns < need:
+            raise StateError(f'the gain banks must hold {need} columns for slot {u}, not '
+                             f'{store.gain_columns}: build the store with this backend\'s '
+                             f'gain_columns')
 
     def _read_through(self, store: BankedStore, k: int) -> None:
         """Give the rows (and for 'paper' the columns) of the feature at k what is pending.

@@ -195,7 +195,8 @@ class Accelerator:
         frame = dataclasses.replace(config, capacity=config.local_capacity) if self.local \
             else config
         self.backend = make_backend(frame)
-        self.store = BankedStore(frame, dense=self.backend.dense_store)
+        self.store = BankedStore(frame, dense=self.backend.dense_store,
+                                 gain_columns=self.backend.gain_columns)
         self.ids: npt.NDArray[np.int64] = np.full(frame.capacity, -1, dtype=np.int64)
         #: the global map (``mapping: local``; None otherwise): its store holds
         #: ``capacity`` landmarks and, while joining, the local map below them
@@ -206,7 +207,8 @@ class Accelerator:
             joined = dataclasses.replace(
                 config, capacity=config.capacity + config.local_capacity + 2)
             self.global_backend = make_backend(joined)
-            self.global_store = BankedStore(joined, dense=self.global_backend.dense_store)
+            self.global_store = BankedStore(joined, dense=self.global_backend.dense_store,
+                                            gain_columns=self.global_backend.gain_columns)
             self.global_ids = np.full(joined.capacity, -1, dtype=np.int64)
         #: joins applied, landmarks fused by them, fusions skipped (S not positive definite)
         self.joins = 0

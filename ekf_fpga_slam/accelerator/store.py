@@ -320,13 +320,16 @@ class BankedStore:
     :raises CapacityError: if ``config.bank_words`` cannot hold an empty map
     """
 
-    def __init__(self, config: AcceleratorConfig, dense: bool = True) -> None:
+    def __init__(self, config: AcceleratorConfig, dense: bool = True,
+                 gain_columns: int = S_DIM) -> None:
         """Allocate the store (untouched pages cost no RSS).
 
         :param config: the configuration
         :param dense: hold Σ (cap_dim², the emulate and reference backends); False for a
             backend that keeps Σ itself (host): only the robot block is allocated, so a
             capacity of 100,000 landmarks does not ask for 149 GiB of address space
+        :param gain_columns: columns of the gain banks' W (s: one gain W'; a backend that
+            keeps a frame's gains and Bᵀ there asks for more, see the emulate backend)
         """
         self.config = config
         self.dense = dense
@@ -334,7 +337,8 @@ class BankedStore:
         self._checked: weakref.WeakSet[object] = weakref.WeakSet()
         self.cap_dim = config.cap_dim
         self.dtype = config.dtype
-        need = self.map.required(self.cap_dim)
+        self.gain_columns = int(gain_columns)
+        need = self.map.required(self.cap_dim, self.gain_columns)
         self.bank_words = int(config.bank_words) if config.bank_words else int(need.max())
         side = self.cap_dim if dense else R_DIM
         try:
@@ -346,7 +350,7 @@ class BankedStore:
                                 f'machine can allocate: lower capacity, or use the host '
                                 f'backend (half of it, packed)') from None
         self.mu: FloatArray = np.zeros((self.cap_dim, 1), dtype=self.dtype)
-        self.W: FloatArray = np.zeros((self.cap_dim, S_DIM), dtype=self.dtype)
+        self.W: FloatArray = np.zeros((self.cap_dim, self.gain_columns), dtype=self.dtype)
         self.dim = R_DIM
         self.reads = np.zeros(config.banks, dtype=np.int64)
         self.writes = np.zeros(config.banks, dtype=np.int64)
@@ -368,7 +372,7 @@ class BankedStore:
             n = (dim - R_DIM) // S_DIM
             raise CapacityError(f'landmarks must be <= capacity {self.config.capacity}, '
                                 f'not {n}')
-        need = self.map.required(dim)
+        need = self.map.required(dim, self.gain_columns)
         worst = int(np.argmax(need))
         if int(need[worst]) > self.bank_words:
             raise CapacityError(f'bank {worst} must hold <= {self.bank_words} words, '
