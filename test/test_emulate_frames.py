@@ -53,6 +53,7 @@ def _servers(backend: str, capacity: int, sc: Scenario, schedule: str = 'paper'
         assert fused.backend.frame_updates == FRAME_FUSE         # the default: per frame
     else:
         seq.backend.host.fuse = 1                   # type: ignore[attr-defined]
+        assert seq.backend.frame_updates == 1
     return seq, fused, OffloadServer(seq, 14.0), OffloadServer(fused, 14.0)
 
 

@@ -348,6 +348,9 @@ def test_accelerator_with_host_backend_answers_like_the_others(other: str) -> No
                                             else 'float32'),
                           sc.ref.mu_v, sc.ref.Sigma[:3, :3], accel_epoch=1)
               for b in ('host', other)]
+    if other == 'reference':          # its schedules run (6) per update: the host's too
+        accels[0].backend.host.fuse = 1  # type: ignore[attr-defined]
+    assert accels[0].backend.frame_updates == accels[1].backend.frame_updates
     seq = 0
     for ops in sc.frames(30):
         for op in ops:

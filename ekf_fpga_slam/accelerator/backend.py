@@ -339,9 +339,14 @@ class Backend(ABC):
         return np.asarray(out.T if op.transposed else out).reshape(S_DIM)
 
     # -- frames (see :func:`~.schedule.frame_update_schedule`) -------------------------------
-    #: updates whose landmark-block downdates the backend stacks into one schedule pass
-    #: (1: every update runs :func:`~.schedule.update_schedule`, (6) over the whole Σ)
-    frame_updates: int = 1
+    @property
+    def frame_updates(self) -> int:
+        """Updates whose landmark-block downdates one schedule pass applies at most.
+
+        1 (here): every update runs :func:`~.schedule.update_schedule`, (6) over the whole Σ.
+        """
+        return 1
+
     #: columns of the gain banks the backend's schedules address (the store allocates them)
     gain_columns: int = S_DIM
 

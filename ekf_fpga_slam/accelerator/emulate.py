@@ -96,13 +96,18 @@ class EmulateBackend(Backend):
         super().__init__(config)
         if isinstance(fuse, bool) or not isinstance(fuse, int) or not 1 <= fuse <= FRAME_FUSE:
             raise ConfigError(f'fuse must be an integer in [1, {FRAME_FUSE}], not {fuse!r}')
-        self.frame_updates = fuse
+        self._fuse = fuse
         self.gain_columns = S_DIM if fuse == 1 else 2 * S_DIM * fuse   # W', Bᵀ per slot
         cap = max(config.cap_dim, 1)
         self._scratch: FloatArray = np.zeros(
             min(max(SCRATCH_ELEMENTS, MIN_BLOCK_ROWS * cap), cap * cap), dtype=self.dtype)
         self._Y: FloatArray = np.zeros((S_DIM, 0), dtype=self.dtype)
         self._slots = 0
+
+    @property
+    def frame_updates(self) -> int:
+        """Updates whose landmark-block downdates one pass applies at most (``fuse``)."""
+        return self._fuse
 
     @property
     def pending_updates(self) -> int:

@@ -42,7 +42,12 @@ from ekf_fpga_slam.accelerator.host_kernels import (
     Downdater,
     PanelLayout,
 )
-from ekf_fpga_slam.accelerator.schedule import Schedule, SmOp, has_landmark_noise
+from ekf_fpga_slam.accelerator.schedule import (
+    Schedule,
+    SmOp,
+    frame_pass_schedule,
+    has_landmark_noise,
+)
 from ekf_fpga_slam.accelerator.store import BankedStore, FloatArray, Ref
 from ekf_fpga_slam.errors import CapacityError, ConfigError, NumericalError, StateError
 from ekf_fpga_slam.models import R_DIM, S_DIM, wrap_angle
@@ -820,6 +825,33 @@ class HostBackend(Backend):
         super().__init__(config)
         self.host = HostStore(int(config.capacity), config.precision, kernel=kernel,
                               threads=threads, fuse=fuse)
+        # the timing follows the emulated hardware's frame schedules, as for emulate
+        self.gain_columns = S_DIM if fuse == 1 else 2 * S_DIM * fuse
+        self._slots = 0
+
+    @property
+    def frame_updates(self) -> int:
+        """Updates per covariance pass at most: the host store's ``fuse``."""
+        return self.host.fuse
+
+    @property
+    def pending_updates(self) -> int:
+        """Frame updates since the last :meth:`frame_pass` (the schedules' slots)."""
+        return self._slots
+
+    def frame_pass(self, store: BankedStore) -> Schedule | None:
+        """Charge the frame's pass schedule (the host store applies its factors in flush()).
+
+        :param store: the banked store (its counters advance)
+        :return: the pass schedule, for the timing model; None without frame updates
+        """
+        u = self._slots
+        if not u:
+            return None
+        sched = frame_pass_schedule(store.dim, u, self.config.buffer)
+        charge(store, sched.steps)
+        self._slots = 0
+        return sched
 
     def _sync_robot(self, store: BankedStore) -> None:
         store.mu[:R_DIM, 0] = self.host.mu[:R_DIM]
@@ -857,6 +889,8 @@ class HostBackend(Backend):
         charge(store, sched.steps[sched.split:])
         self.host.correct(np.asarray(nu, dtype=np.float64))
         self._sync_mu(store)
+        if 'slot' in sched.meta:
+            self._slots += 1
 
     def augment(self, store: BankedStore, sched: Schedule, mu_f: FloatArray, Gv: FloatArray,
                 Gz: FloatArray, R: FloatArray) -> None:
@@ -912,6 +946,7 @@ class HostBackend(Backend):
               Sigma_vv: FloatArray) -> None:
         """Load a pose and empty the map."""
         charge(store, sched.steps)
+        self._slots = 0
         self.host.reset(np.asarray(mu_v, dtype=np.float64), Sigma_vv)
         self._sync_mu(store)
 

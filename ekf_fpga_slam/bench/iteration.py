@@ -72,7 +72,7 @@ class IterationBench:
         self.sensor = SensorPose()
 
     def _set_fuse(self, fuse: int) -> None:
-        """Rebuild the emulate backend, or set the host store's bound, to ``fuse``."""
+        """Rebuild the emulate backend, or set the host store's bound (its ``fuse``)."""
         from ekf_fpga_slam.accelerator.emulate import EmulateBackend
         from ekf_fpga_slam.accelerator.host import HostBackend
 
