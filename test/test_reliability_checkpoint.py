@@ -520,19 +520,22 @@ def _random_ops(rng: np.random.Generator, count: int, max_landmarks: int) -> lis
 @pytest.mark.parametrize('seed', range(3))
 def test_a_host_snapshot_checkpoint_restores_the_state_at_its_seq(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch, seed: int, step_bytes: int) -> None:
-    """The host backend's checkpoints come from a snapshot copied between requests and by
-    the next pass (step_bytes 1: a panel per call, so passes copy the rest) while the
-    store goes on; each one restores the state of its seq bit for bit (checked against a
-    twin without checkpoints), whatever ran meanwhile: frames of several updates, landmark
-    noise on the diagonal, deletions (which give a snapshot up).
+    """The host backend's checkpoints come from a snapshot copied between requests
+    (step_bytes 1: a panel per call, so passes and diagonal additions land between the
+    copies and are rolled forward by the writer) while the store goes on; each one restores
+    the state of its seq bit for bit (checked against a twin without checkpoints),
+    whatever ran meanwhile: frames of several updates, landmark noise on the diagonal,
+    deletions (which give a snapshot up).
 
-    Seen to fail: with the pass copying its panels after updating them (the rows it
-    rewrote came back with the next seq's values), and without the old diagonal words
-    restored (the landmark noise added after the snapshot's seq came back).
+    Seen to fail: with the roll-forward applying a logged pass to one panel too many, and
+    without the diagonal additions logged.
     """
     from ekf_fpga_slam.accelerator import machine as mmod
     monkeypatch.setattr(mmod, 'SNAPSHOT_STEP_BYTES', step_bytes)
     monkeypatch.setattr(mmod, 'SNAPSHOT_PACE', 0.0)
+    kw = HostStore.__init__.__kwdefaults__
+    assert kw is not None
+    monkeypatch.setitem(kw, 'panel_rows', 8)       # 25 panels at 100 landmarks
     cfg = AcceleratorConfig(capacity=110, backend='host')
     rng = np.random.default_rng(seed)
     a = Accelerator(cfg, MU0, S0, accel_epoch=1, checkpoints=CheckpointDir(tmp_path / 'a',

@@ -30,7 +30,7 @@ import mmap
 import time
 import weakref
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -123,13 +123,22 @@ def packed_rows(layout: PanelLayout, ff: AnyArray, a0: int, a1: int) -> AnyArray
     return out
 
 
-@dataclass(frozen=True)
+#: a change to the triangle logged while a snapshot is copied: ('pass', L (r × d), d) or
+#: ('diag', positions, values added)
+Redo = tuple[str, AnyArray, Any]
+
+
+@dataclass
 class HostSnapshot:
     """The host store's state at one instant, for a checkpoint written while it goes on.
 
-    What :func:`~.checkpoint_layouts.packed_sections` reads from a :class:`HostStore`, from
-    copies: the small arrays copied when it was begun, the triangle copied panel by panel
-    before anything wrote to it (:meth:`HostStore.begin_snapshot`).
+    What :func:`~.checkpoint_layouts.packed_sections` reads from a :class:`HostStore`. The
+    small arrays were copied at the instant; the triangle's panels were copied earlier,
+    one step at a time while the store went on (:meth:`HostStore.begin_snapshot`), panel p
+    after the first ``versions[p]`` logged changes. :meth:`roll_forward` applies to each
+    panel the changes logged after its copy, with the store's own kernel, so the copy
+    becomes the triangle of the instant to the bit (a pass is the same computation panel
+    by panel); the writer does that on its own thread before it writes.
 
     :ivar layout: the panel geometry
     :ivar ff: the copied triangle (panel-packed, rows < 2n valid)
@@ -140,6 +149,9 @@ class HostSnapshot:
     :ivar F: composed pending predictions or None
     :ivar Lv: pending downdate factors, robot part
     :ivar Lf: pending downdate factors, landmark part
+    :ivar versions: changes logged before each panel's copy (non-decreasing)
+    :ivar redo: the changes logged, in order
+    :ivar kernel: the store's downdate kernel
     :ivar pace: the writer sleeps this many times as long as it worked on each block
     """
 
@@ -152,7 +164,11 @@ class HostSnapshot:
     F: Array | None
     Lv: Array
     Lf: AnyArray
+    versions: IntArray
+    redo: list[Redo]
+    kernel: Downdater
     pace: float = 0.0
+    rolled: bool = False
 
     @property
     def dtype(self) -> np.dtype[Any]:
@@ -168,27 +184,52 @@ class HostSnapshot:
         """Return the deferred work (see :meth:`HostStore.pending_state`), copies."""
         return (None if self.F is None else self.F.copy(), self.Lv.copy(), self.Lf.copy())
 
+    def _paced(self, t0: float) -> None:
+        if self.pace > 0:
+            time.sleep(self.pace * (time.perf_counter() - t0))
+
+    def roll_forward(self) -> None:
+        """Apply to every panel the changes logged after its copy (once; paced).
+
+        Change i (1-based) applies to the panels copied before it: those with
+        ``versions[p] < i``, a prefix of the panels.
+        """
+        if self.rolled:
+            return
+        for i, (kind, a, b) in enumerate(self.redo, start=1):
+            t0 = time.perf_counter()
+            k = int(np.searchsorted(self.versions, i, side='left'))   # panels [0, k)
+            if kind == 'pass':
+                self.kernel.apply_panels(self.ff, int(b), a, 0, k)
+            else:
+                keep = a < self.layout.panel_offset(k) if k < self.layout.panels else \
+                    np.ones(a.size, dtype=bool)
+                pos = a[keep]
+                self.ff[pos] = (self.ff[pos].astype(np.float64) + b[keep]).astype(self.dtype)
+            self._paced(t0)
+        self.redo = []
+        self.rolled = True
+
     def triangle_rows(self, a0: int, a1: int) -> AnyArray:
-        """Return rows [a0, a1) of the copied triangle (see :meth:`HostStore.triangle_rows`).
+        """Return rows [a0, a1) of the snapshot's triangle (see :meth:`HostStore.triangle_rows`).
 
         Paced: the writer then sleeps ``pace`` times as long, leaving the cores to the store.
         """
+        self.roll_forward()
         t0 = time.perf_counter()
         out = packed_rows(self.layout, self.ff, a0, a1)
-        if self.pace > 0:
-            time.sleep(self.pace * (time.perf_counter() - t0))
+        self._paced(t0)
         return out
 
 
 @dataclass
 class _SnapshotInProgress:
-    """A snapshot being copied: its state, the next panel to copy, the pass copying the rest."""
+    """A snapshot being copied: panels [0, next) of [0, end) copied, and what changed since."""
 
-    state: HostSnapshot
-    end: int                                  # panels holding the snapshot's rows
-    next: int = 0                             # panels [0, next) are copied
-    copying: Pass | None = None               # the pass that copies panels [next, end)
-    diag: dict[int, Any] | None = None        # old diagonal words of panels not yet copied
+    end: int                                  # complete panels of the used triangle at start
+    versions: IntArray                        # changes logged before each panel's copy
+    next: int = 0
+    redo: list[Redo] = field(default_factory=list)
 
 
 class HostStore:
@@ -280,9 +321,6 @@ class HostStore:
         if w is not None:
             self._inflight = None
             w()
-            sn = self._snapshot
-            if sn is not None and sn.copying is w:   # that pass copied the rest
-                sn.copying, sn.next = None, sn.end
 
     # -- snapshots for checkpoints written while the store goes on -----------------------
     @property
@@ -290,40 +328,33 @@ class HostStore:
         """Whether a snapshot was begun and is not complete yet."""
         return self._snapshot is not None
 
-    def begin_snapshot(self, pace: float = 0.0) -> None:
-        """Begin a snapshot of the state as it is now, without copying the triangle yet.
+    def begin_snapshot(self) -> None:
+        """Begin a snapshot: its triangle is copied by :meth:`snapshot_step`, a step at a time.
 
-        The small arrays are copied now; the triangle's panels are copied later, before
-        anything writes to them: between requests by :meth:`snapshot_step`, and by the next
-        covariance pass, which copies the panels not yet copied on its own reads (so a pass
-        costs the snapshot one extra write stream, not a stop). Diagonal additions keep the
-        old words of panels not yet copied. Anything else that writes the triangle's rows
-        (a deletion, a reset, a load) gives the snapshot up (``snapshots_aborted``).
+        Nothing is copied now and the store goes on as usual. Each step copies the next
+        complete panels of the triangle as they are then; every change to the triangle
+        meanwhile (a covariance pass: its factors; a diagonal addition) is logged. The
+        snapshot is taken when the last of those panels is copied: the small arrays and the
+        partly filled panels at the end then, and the log lets the writer bring the earlier
+        panels to that instant (:meth:`HostSnapshot.roll_forward`). Anything else that
+        writes the triangle's rows (a deletion, a reset, a load) gives the snapshot up
+        (``snapshots_aborted``).
 
-        :param pace: passed to the :class:`HostSnapshot` (its writer's pacing)
         :raises StateError: if a snapshot is in progress or a writer still holds the last one
         """
         if self._snapshot is not None or self._snap_held:
             raise StateError('a snapshot must be begun when none is in progress or being '
                              'written, not while one is')
-        if self._inflight is not None and self._rank:
-            self.sync()      # (never: new factors are written after a sync) keep L exact
         self.enable_snapshots()
-        assert self._snap is not None
-        n, r = self.n_features, self._rank
-        d = S_DIM * n
-        state = HostSnapshot(self.layout, self._snap, n, self.mu[:R_DIM + d].copy(),
-                             self.Svv.copy(), self.Svf[:, :d].copy(),
-                             None if self._F is None else self._F.copy(),
-                             self._Lv[:r].copy(), self._Lf[:r, :d].copy(), pace)
-        self._snapshot = _SnapshotInProgress(state, -(-d // self.layout.h))
+        end = S_DIM * self.n_features // self.layout.h
+        self._snapshot = _SnapshotInProgress(end, np.zeros(end, dtype=np.int64))
 
     def enable_snapshots(self) -> None:
         """Keep a snapshot buffer beside the triangle, its pages touched as the map grows.
 
-        A snapshot is then copied into memory that is already mapped: no page faults land
-        on the pass that copies it (at 12,000 landmarks a first touch of the 1.1 GiB would
-        cost that pass hundreds of milliseconds). The price is a second copy of the used
+        A snapshot is then copied into memory that is already mapped: its steps pay no page
+        faults (at 12,000 landmarks a first touch of the 1.1 GiB costs hundreds of
+        milliseconds). The price is a second copy of the used
         triangle in memory. The buffer asks for transparent huge pages where Linux has them.
         """
         if self._snap is None:
@@ -352,38 +383,46 @@ class HostStore:
             self._snap[self._snap_touched:used] = 0
             self._snap_touched = used
 
-    def snapshot_step(self, max_bytes: int) -> HostSnapshot | None:
+    def snapshot_step(self, max_bytes: int, pace: float = 0.0) -> HostSnapshot | None:
         """Copy up to ``max_bytes`` more of the triangle (never waiting for a pass).
 
-        :param max_bytes: the most bytes copied by this call
-        :return: the snapshot once complete (its buffer is then held until
+        :param max_bytes: the most bytes copied by this call (at least one panel)
+        :param pace: passed to the :class:`HostSnapshot` (its writer's pacing)
+        :return: the snapshot once the last panel is copied (its buffer is then held until
             :meth:`release_snapshot`), else None
         """
         sn = self._snapshot
         if sn is None:
             return None
-        if sn.copying is not None:
-            if not sn.copying.done():
-                return None
-            self.sync()                       # done: collect it (re-raises its errors)
-        elif self._inflight is not None:
-            return None                       # a pass writes the triangle: copy later
+        w = self._inflight
+        if w is not None and not w.done():
+            return None                       # a pass is writing the triangle: copy later
+        self.sync()
         assert self._snap is not None
         lay, item = self.layout, self.dtype.itemsize
+        clock = len(sn.redo)
         while sn.next < sn.end and max_bytes > 0:
-            o0 = lay.panel_offset(sn.next)
-            o1 = lay.panel_offset(sn.next + 1)
+            o0, o1 = lay.panel_offset(sn.next), lay.panel_offset(sn.next + 1)
             self._snap[o0:o1] = self.ff[o0:o1]
+            sn.versions[sn.next] = clock
             max_bytes -= (o1 - o0) * item
             sn.next += 1
         if sn.next < sn.end:
             return None
-        if sn.diag:
-            pos = np.fromiter(sn.diag.keys(), dtype=np.int64, count=len(sn.diag))
-            self._snap[pos] = np.array(list(sn.diag.values()), dtype=self.dtype)
+        # the instant: the rest of the triangle (partly filled panels), the small arrays
+        n, r = self.n_features, self._rank
+        d = S_DIM * n
+        o0, o1 = lay.panel_offset(sn.end), lay.used(d)
+        if o1 > o0:
+            self._snap[o0:o1] = self.ff[o0:o1]
+        state = HostSnapshot(self.layout, self._snap, n, self.mu[:R_DIM + d].copy(),
+                             self.Svv.copy(), self.Svf[:, :d].copy(),
+                             None if self._F is None else self._F.copy(),
+                             self._Lv[:r].copy(), self._Lf[:r, :d].copy(), sn.versions,
+                             sn.redo, self.kernel, pace)
         self._snapshot = None
         self._snap_held = True
-        return sn.state
+        return state
 
     @property
     def snapshot_held(self) -> bool:
@@ -775,13 +814,10 @@ class HostStore:
         d = S_DIM * self.n_features
         self.sync()                                  # one pass at a time on the triangle
         sn = self._snapshot
-        if sn is not None and sn.copying is None and sn.next < sn.end:
-            # the pass copies the panels not yet copied, as they were, before it updates them
-            self._inflight = self.kernel.submit(self.ff, d, self._Lf[:r], self._snap, sn.next)
-            sn.copying = self._inflight
-        else:
-            # the pass runs on the kernel's workers; the next access to ff or _Lf waits for it
-            self._inflight = self.kernel.submit(self.ff, d, self._Lf[:r])
+        if sn is not None and sn.next:        # panels already copied: log the pass for them
+            sn.redo.append(('pass', self._Lf[:r, :d].copy(), d))
+        # the pass runs on the kernel's workers; the next access to ff or _Lf waits for it
+        self._inflight = self.kernel.submit(self.ff, d, self._Lf[:r])
         if d:
             vf = self.Svf[:, :d]
             vf[...] = vf.astype(np.float64) - self._Lv[:r].T @ self._Lf[:r, :d]
@@ -1000,13 +1036,8 @@ class HostStore:
         d = np.arange(S_DIM * self.n_features, dtype=np.int64)
         pos = self.layout.row_offset[d] + d
         sn = self._snapshot
-        if sn is not None and sn.next < sn.end:      # the snapshot's words, as they were
-            first = sn.next * self.layout.h
-            old = pos[first:S_DIM * sn.state.n_features]
-            if sn.diag is None:
-                sn.diag = {}
-            for q, v in zip(old.tolist(), self.ff[old].tolist(), strict=True):
-                sn.diag.setdefault(q, v)
+        if sn is not None and sn.next:        # panels already copied: log the addition
+            sn.redo.append(('diag', pos.copy(), lf.reshape(-1).copy()))
         self.ff[pos] = (self.ff[pos].astype(np.float64) + lf.reshape(-1)).astype(self.dtype)
 
     def delete(self, i: int) -> None:

@@ -62,34 +62,7 @@ def _c_source(max_rank: int) -> str:
     head = r'''
 #include <stddef.h>
 #include <stdlib.h>
-#include <string.h>
 #define JB 1024
-#if defined(__SSE2__)
-#include <emmintrin.h>
-/* copy with non-temporal stores: the snapshot is not read again soon, and the stores need
-   not read the destination lines first (half the copy's memory traffic) */
-static void stream_float(float *restrict d, const float *restrict s, long n) {
-    long i = 0;
-    if (((size_t)d & 15) == 0)
-        for (; i + 4 <= n; i += 4) _mm_stream_ps(d + i, _mm_loadu_ps(s + i));
-    for (; i < n; ++i) d[i] = s[i];
-}
-static void stream_double(double *restrict d, const double *restrict s, long n) {
-    long i = 0;
-    if (((size_t)d & 15) == 0)
-        for (; i + 2 <= n; i += 2) _mm_stream_pd(d + i, _mm_loadu_pd(s + i));
-    for (; i < n; ++i) d[i] = s[i];
-}
-#define FENCE() _mm_sfence()
-#else
-static void stream_float(float *restrict d, const float *restrict s, long n) {
-    memcpy(d, s, (size_t)n * sizeof(float));
-}
-static void stream_double(double *restrict d, const double *restrict s, long n) {
-    memcpy(d, s, (size_t)n * sizeof(double));
-}
-#define FENCE() ((void)0)
-#endif
 #if defined(__x86_64__) || defined(__i386__)
 /* keep a loaded vector in a register (x86: otherwise GCC re-reads it as an FMA operand) */
 #define HOLD(x) __asm__("" : "+x"(x))
@@ -149,11 +122,9 @@ static void one_##T##_##R(T *restrict row, long j0, long j1, const T *restrict L
                        for r in range(1, max_rank + 1))
         out.append(f'''
 /* Σ_ff −= Lᵀ L on the panel-packed lower triangle, panels [p0, p1), rows and columns < n.
-   L is r × ldl row-major. With snap, every block of a panel p >= pc is copied there (same
-   layout) just before it is updated: snap then holds the values from before the pass.
-   Returns 0, -1 for a rank outside 1..{max_rank}, -2 without memory. */
+   L is r × ldl row-major. Returns 0, -1 for a rank outside 1..{max_rank}, -2 without memory. */
 int downdate_{T}({T} *restrict S, long h, long n, const {T} *restrict L, long ldl, long r,
-                 long p0, long p1, {T} *restrict snap, long pc) {{
+                 long p0, long p1) {{
     if (r < 1 || r > {max_rank}) return -1;
     if (p1 <= p0) return 0;
     long cols = p1 * h < n ? p1 * h : n, strips = (cols + NS_{T} - 1) / NS_{T};
@@ -166,18 +137,12 @@ int downdate_{T}({T} *restrict S, long h, long n, const {T} *restrict L, long ld
                 Lp[(s * r + k) * NS_{T} + t] = j < cols ? L[k * ldl + j] : 0;
             }}
     {T} a[4 * {max_rank}];
-    long jb = r > 4 || snap ? JB : n;
+    long jb = r > 4 ? JB : n;
     for (long p = p0; p < p1; ++p) {{
         long w = (p + 1) * h, wn = w < n ? w : n;
-        size_t off = (size_t)h * h * (size_t)p * (size_t)(p + 1) / 2;
-        {T} *restrict P = S + off;
-        long rows = n - p * h < h ? n - p * h : h;
+        {T} *restrict P = S + (size_t)h * h * (size_t)p * (size_t)(p + 1) / 2;
         for (long j0 = 0; j0 < wn; j0 += jb) {{
             long j1 = j0 + jb < wn ? j0 + jb : wn;
-            if (snap && p >= pc)   /* the block is read next anyway: copied from cache */
-                for (long q = 0; q < rows; ++q)
-                    stream_{T}(snap + off + (size_t)q * w + j0, P + (size_t)q * w + j0,
-                               j1 - j0);
             long ii = 0;
             for (; ii + 3 < h && p * h + ii + 3 < n; ii += 4) {{
                 long i = p * h + ii;
@@ -197,7 +162,6 @@ int downdate_{T}({T} *restrict S, long h, long n, const {T} *restrict L, long ld
         }}
     }}
     free(Lp);
-    if (snap) FENCE();   /* the streamed stores are visible before the pass is reported done */
     return 0;
 }}
 ''')
@@ -354,8 +318,7 @@ def compile_kernel() -> ctypes.CDLL | None:
             fn.restype = ctypes.c_int
             fn.argtypes = [ctypes.POINTER(ctype), ctypes.c_long, ctypes.c_long,
                            ctypes.POINTER(ctype), ctypes.c_long, ctypes.c_long,
-                           ctypes.c_long, ctypes.c_long, ctypes.POINTER(ctype),
-                           ctypes.c_long]
+                           ctypes.c_long, ctypes.c_long]
         _lib = lib
         return _lib
 
@@ -475,27 +438,54 @@ class Downdater:
         """
         self.submit(S, d, L)()
 
-    def submit(self, S: AnyArray, d: int, L: AnyArray, snap: AnyArray | None = None,
-               snap_from: int = 0) -> Pass:
+    def apply_panels(self, S: AnyArray, d: int, L: AnyArray, p0: int, p1: int) -> None:
+        """Apply S ← S − Lᵀ L to panels [p0, p1) only, on the calling thread.
+
+        Each panel's words come out exactly as a whole pass (:meth:`submit`) makes them:
+        a pass is the same computation panel by panel.
+
+        :param S: the flat packed array
+        :param d: active dimension (rows and columns ≥ d untouched)
+        :param L: (r, ld) factors
+        :param p0: first panel
+        :param p1: one past the last panel (clipped to the panels of d rows)
+        :raises StateError: on a wrong shape, dtype or layout
+        """
+        self._check(S, d, L)
+        p1 = min(p1, -(-d // self.layout.h))
+        if d == 0 or p1 <= p0:
+            return
+        if self.name == 'c':
+            ct = ctypes.c_float if self.dtype == np.float32 else ctypes.c_double
+            r = int(L.shape[0])
+            _kernel_status(self._fn(S.ctypes.data_as(ctypes.POINTER(ct)), self.layout.h, d,
+                                    L.ctypes.data_as(ctypes.POINTER(ct)), int(L.shape[1]), r,
+                                    p0, p1), r)
+        else:
+            self._blas(S, d, L, p0, p1)
+
+    def submit(self, S: AnyArray, d: int, L: AnyArray) -> Pass:
         """Start S ← S − Lᵀ L (see :meth:`__call__`) and return a function that waits for it.
 
         With the compiled kernel and a thread pool the pass runs on the workers while the
-        caller goes on; S and L (and ``snap``) must not be touched until the returned waiter
-        was called. Otherwise the pass is done before this returns.
+        caller goes on; S and L must not be touched until the returned waiter was called.
+        Otherwise the pass is done before this returns.
 
         :param S: the flat packed array
         :param d: active dimension
         :param L: (r, ld) factors
-        :param snap: an array like S: the panels from ``snap_from`` on (of the d rows) are
-            copied there, as they were before the pass, on the pass's own reads
-        :param snap_from: the first panel copied
         :return: the waiter (re-raises a worker's exception)
         :raises StateError: on a wrong shape, dtype or layout
         """
-        if snap is not None and (snap.dtype != S.dtype or snap.shape != S.shape
-                                 or not snap.flags.c_contiguous):
-            raise StateError(f'snap must be C-contiguous like S ({S.dtype}, {S.shape}), not '
-                             f'{snap.dtype}, {snap.shape}')
+        self._check(S, d, L)
+        if d == 0:
+            return Pass()
+        if self.name == 'c':
+            return self._c(S, d, L)
+        self._blas(S, d, L)
+        return Pass()
+
+    def _check(self, S: AnyArray, d: int, L: AnyArray) -> None:
         r = int(L.shape[0])
         if S.dtype != self.dtype or L.dtype != self.dtype:
             raise StateError(f'S and L must be {self.dtype}, not {S.dtype} and {L.dtype}')
@@ -507,20 +497,11 @@ class Downdater:
         if L.ndim != 2 or not 1 <= r <= MAX_RANK or L.shape[1] < d:
             raise StateError(f'L must be (r, >= {d}) with 1 <= r <= {MAX_RANK}, '
                              f'not {L.shape}')
-        if d == 0:
-            return Pass()
-        if self.name == 'c':
-            return self._c(S, d, L, snap, snap_from)
-        self._blas(S, d, L, snap, snap_from)
-        return Pass()
 
-    def _c(self, S: AnyArray, d: int, L: AnyArray, snap: AnyArray | None,
-           snap_from: int) -> Pass:
+    def _c(self, S: AnyArray, d: int, L: AnyArray) -> Pass:
         ct = ctypes.c_float if self.dtype == np.float32 else ctypes.c_double
         sp = S.ctypes.data_as(ctypes.POINTER(ct))
         lp = L.ctypes.data_as(ctypes.POINTER(ct))
-        cp = (snap.ctypes.data_as(ctypes.POINTER(ct)) if snap is not None
-              else ctypes.POINTER(ct)())
         h, ld, r = self.layout.h, int(L.shape[1]), int(L.shape[0])
         # Large passes are cut into several equal-area chunks per thread, pulled by the
         # workers as they finish: a thread the OS delays does not hold up the whole pass.
@@ -528,14 +509,14 @@ class Downdater:
         ranges = self.layout.split(d, chunks)
         if self._pool is None or len(ranges) == 1:
             for p0, p1 in ranges:
-                _kernel_status(self._fn(sp, h, d, lp, ld, r, p0, p1, cp, snap_from), r)
+                _kernel_status(self._fn(sp, h, d, lp, ld, r, p0, p1), r)
             return Pass()
-        futures = [self._pool.submit(self._fn, sp, h, d, lp, ld, r, p0, p1, cp, snap_from)
+        futures = [self._pool.submit(self._fn, sp, h, d, lp, ld, r, p0, p1)
                    for p0, p1 in ranges]
         return Pass(futures, r)
 
-    def _blas(self, S: AnyArray, d: int, L: AnyArray, snap: AnyArray | None = None,
-              snap_from: int = 0) -> None:
+    def _blas(self, S: AnyArray, d: int, L: AnyArray, p0: int = 0,
+              p1: int | None = None) -> None:
         # Panel p, seen column-major, is a w × h matrix with leading dimension w:
         #   P_F −= L_F[0:w] · L_F[rows]ᵀ, L_F = Lᵀ (d × r, leading dimension ld).
         h, ld, r = self.layout.h, int(L.shape[1]), int(L.shape[0])
@@ -544,13 +525,10 @@ class Downdater:
         isz = self.dtype.itemsize
         base, lbase = S.ctypes.data, L.ctypes.data
         ir, ild = ctypes.c_int(r), ctypes.c_int(ld)
-        for p in range(-(-d // h)):
+        for p in range(p0, -(-d // h) if p1 is None else p1):
             w = (p + 1) * h
             rows = min(h, d - p * h)
             wn = min(w, d)
-            if snap is not None and p >= snap_from:
-                o = self.layout.panel_offset(p)
-                snap[o:o + rows * w] = S[o:o + rows * w]
             self._gemm(b'N', b'T', ctypes.byref(ctypes.c_int(wn)),
                        ctypes.byref(ctypes.c_int(rows)), ctypes.byref(ir),
                        ctypes.byref(alpha), ctypes.c_void_p(lbase), ctypes.byref(ild),

@@ -127,7 +127,7 @@ def _check_psd(name: str, M: Array) -> None:
 #: within it), so the operations it sends again were all answered and are answered again
 REPLY_CACHE = 2048
 #: bytes of the host store's triangle a snapshot copies between two requests
-SNAPSHOT_STEP_BYTES = 8 << 20
+SNAPSHOT_STEP_BYTES = 16 << 20
 #: the host snapshot's writer thread sleeps this many times as long as it works
 SNAPSHOT_PACE = 3.0
 #: snapshots given up in a row (a deletion moved rows) before one is written by a fork
@@ -238,8 +238,7 @@ class Accelerator:
         self._since_checkpoint = 0
         self._checkpoint_seq = 0
         self.last_checkpoint_s = time.monotonic()
-        # a host snapshot being copied: its sequence state, ids, epoch, the ops it covers
-        self._snap_pending: tuple[SequenceState, npt.NDArray[np.int64], int, int] | None = None
+        self._snap_pending = False        # a host snapshot is being copied
         self._snap_aborts = 0
         if checkpoints is not None and self.checkpoint_in_background:
             self.prepare_background_checkpoints()
@@ -917,7 +916,7 @@ class Accelerator:
         as not checkpointed again) and a write in progress is waited for.
         """
         ck, gck = self.checkpoints, self.global_checkpoints
-        if wait and self._snap_pending is not None:
+        if wait and self._snap_pending:
             self._abort_snapshot()
         if gck is not None and gck.writing:
             gck.finish_write(wait=wait)
@@ -934,29 +933,31 @@ class Accelerator:
         return info
 
     def _abort_snapshot(self) -> None:
-        """Give up the host snapshot being copied: its operations are due again."""
+        """Give up the host snapshot being copied (the checkpoint stays due)."""
         host, pending = self._host_store(), self._snap_pending
-        self._snap_pending = None
-        if pending is not None:
-            self._since_checkpoint += pending[3]
+        self._snap_pending = False
+        if pending:
             self._snap_aborts += 1
             if host is not None:
                 host.abort_snapshot()
 
     def _snapshot_step(self) -> None:
         """Copy more of the host snapshot; start its writer thread once it is complete."""
-        host, pending, ck = self._host_store(), self._snap_pending, self.checkpoints
-        assert host is not None and pending is not None and ck is not None
+        host, ck = self._host_store(), self.checkpoints
+        assert host is not None and self._snap_pending and ck is not None
         if not host.snapshot_in_progress and not host.snapshot_held:
             self._abort_snapshot()           # the store gave it up (rows moved)
             return
-        snap = host.snapshot_step(SNAPSHOT_STEP_BYTES)
+        snap = host.snapshot_step(SNAPSHOT_STEP_BYTES, SNAPSHOT_PACE)
         if snap is None:
             return
-        self._snap_pending = None
+        # the instant of the snapshot: now, between two requests
+        self._snap_pending = False
         self._snap_aborts = 0
-        seq, ids, epoch, _ = pending
-        ck.start_write_thread(self.store, ids, seq, epoch, snap)
+        self._since_checkpoint = 0
+        self.last_checkpoint_s = time.monotonic()
+        ck.start_write_thread(self.store, self.ids.copy(), self.sequence_state(),
+                              self._accel_epoch, snap)
 
     def prepare_background_checkpoints(self) -> None:
         """Keep the host store's snapshot buffer mapped as the map grows (one map only).
@@ -972,7 +973,7 @@ class Accelerator:
     def checkpoint_in_progress(self) -> bool:
         """Whether a background checkpoint is being copied or written."""
         ck = self.checkpoints
-        return self._snap_pending is not None or (ck is not None and ck.writing)
+        return self._snap_pending or (ck is not None and ck.writing)
 
     def finish_background_checkpoint(self) -> CheckpointInfo | None:
         """Wait for a background write in progress (e.g. before shutting down).
@@ -1003,9 +1004,10 @@ class Accelerator:
         """Collect a finished background write, and start the next one when it is due.
 
         Call it between requests. On the host backend (one map) the state is snapshotted
-        in the store (:meth:`HostStore.begin_snapshot`: the small arrays now, the triangle
-        copied ``SNAPSHOT_STEP_BYTES`` per call or by the next covariance pass on its own
-        reads) and written by a paced thread from the copy. Otherwise, and after
+        in the store (:meth:`HostStore.begin_snapshot`: the triangle copied
+        ``SNAPSHOT_STEP_BYTES`` per call while the passes go on and are logged, the rest of
+        the state taken when the last step is done) and written by a paced thread, which
+        first brings the early panels to that instant from the log. Otherwise, and after
         ``SNAPSHOT_ABORTS`` snapshots in a row were given up, the write runs in a forked
         child on a copy-on-write image of the process (:meth:`CheckpointDir.start_write`).
         Either way no request waits for the file; the soft-core may forget the operations
@@ -1018,7 +1020,7 @@ class Accelerator:
         :raises CheckpointError: if the finished writer failed, or no writer can start
         """
         info = self._collect()
-        if self._snap_pending is not None:
+        if self._snap_pending:
             self._snapshot_step()
             return info
         ck, gck = self.checkpoints, self.global_checkpoints
@@ -1028,11 +1030,8 @@ class Accelerator:
         host = self._host_store()
         if host is not None and self.global_store is None \
                 and self._snap_aborts < SNAPSHOT_ABORTS:
-            host.begin_snapshot(SNAPSHOT_PACE)
-            self._snap_pending = (self.sequence_state(), self.ids.copy(), self._accel_epoch,
-                                  self._since_checkpoint)
-            self._since_checkpoint = 0
-            self.last_checkpoint_s = time.monotonic()
+            host.begin_snapshot()
+            self._snap_pending = True
             self._snapshot_step()             # a small map is copied at once
             return info
         self._snap_aborts = 0

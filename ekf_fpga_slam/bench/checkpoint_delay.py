@@ -20,8 +20,9 @@ def checkpoint_delay(n: int, workdir: Path, repeats: int = REPEATS) -> dict[str,
 
     The accelerator node calls ``Accelerator.background_checkpoint`` after every request it
     answers; here too (``IterationBench.after_request``). On the host backend that call
-    begins a snapshot, copies a step of the covariance triangle per call (the next pass
-    copies the rest on its own reads) and hands the copy to a paced writer thread. A
+    begins a snapshot, copies a step of the covariance triangle per call while the passes
+    go on (they are logged) and hands the copy to a paced writer thread, which brings it to
+    the snapshot's instant from the log before it writes. A
     reply's delay is therefore the checkpoint's share of an iteration:
     ``reply_delay_s`` = slowest iteration from the snapshot's start to the file's rename −
     the median iteration without a checkpoint (an iteration: a predict and an update
@@ -71,8 +72,9 @@ def checkpoint_delay(n: int, workdir: Path, repeats: int = REPEATS) -> dict[str,
         'snapshots_aborted': host.snapshots_aborted if host is not None else 0,
         'file_bytes': size, 'target_s': 0.05,
         'method': 'host backend, float32; one checkpoint by Accelerator.background_checkpoint '
-                  '(a snapshot copied between requests and by the next pass, written by a '
-                  'paced thread) called after every request while predict+update iterations '
+                  '(a snapshot copied a step per request while the passes are logged, '
+                  'rolled forward and written by a paced thread) called after every '
+                  'request while predict+update iterations '
                   'go on; reply delay = max(start call, slowest iteration from the start to '
                   'the rename − median iteration without)',
     }
