@@ -23,10 +23,13 @@ def checkpoint_delay(n: int, workdir: Path, repeats: int = REPEATS) -> dict[str,
     begins a snapshot, copies a step of the covariance triangle per call while the passes
     go on (they are logged) and hands the copy to a paced writer thread, which brings it to
     the snapshot's instant from the log before it writes. A
-    reply's delay is therefore the checkpoint's share of an iteration:
-    ``reply_delay_s`` = slowest iteration from the snapshot's start to the file's rename −
-    the median iteration without a checkpoint (an iteration: a predict and an update
-    request, each followed by the checkpoint step).
+    reply's delay has two parts: what a checkpoint step itself does before the next
+    request is handled (``direct_delay_s``: the slowest step, or the call that starts
+    it), and the slowdown of the iterations while the thread rolls forward and writes
+    (``slowdown_s``: their median against the median of as many iterations run right
+    after without a checkpoint; an iteration: a predict and an update request, each
+    followed by the checkpoint step). ``reply_delay_s`` is the larger. The slowest
+    iterations with and without are reported too: on a loaded machine they are the load's.
 
     :param n: landmarks (host backend, float32)
     :param workdir: where the checkpoint is written
@@ -60,6 +63,9 @@ def checkpoint_delay(n: int, workdir: Path, repeats: int = REPEATS) -> dict[str,
     bench.after_request = None
     control = [bench.iteration() for _ in range(len(during))]   # the same count, no checkpoint
     slowest = max(during) if during else base
+    direct = max([start_s, *steps])
+    slowdown = max(0.0, float(np.median(during)) - float(np.median(control))) if during \
+        else 0.0
     size = sum(p.stat().st_size for p in workdir.glob('checkpoint-*'))
     host = acc.backend.host if isinstance(acc.backend, HostBackend) else None
     return {
@@ -68,13 +74,14 @@ def checkpoint_delay(n: int, workdir: Path, repeats: int = REPEATS) -> dict[str,
         'median_iteration_during_write_s': float(np.median(during)) if during else base,
         'slowest_step_s': max(steps) if steps else 0.0,
         'slowest_iteration_without_s': max(control) if control else base,
-        'reply_delay_s': max(start_s, max(0.0, slowest - base)), 'write_s': write_s,
+        'direct_delay_s': direct, 'slowdown_s': slowdown,
+        'reply_delay_s': max(direct, slowdown), 'write_s': write_s,
         'snapshots_aborted': host.snapshots_aborted if host is not None else 0,
         'file_bytes': size, 'target_s': 0.05,
         'method': 'host backend, float32; one checkpoint by Accelerator.background_checkpoint '
                   '(a snapshot copied a step per request while the passes are logged, '
                   'rolled forward and written by a paced thread) called after every '
-                  'request while predict+update iterations '
-                  'go on; reply delay = max(start call, slowest iteration from the start to '
-                  'the rename − median iteration without)',
+                  'request while predict+update iterations go on; reply delay = max(the '
+                  'slowest checkpoint step or start call, median iteration during the write '
+                  '− median of as many iterations right after without)',
     }
