@@ -33,6 +33,8 @@ class OpCode(IntEnum):
     DELETE = 5
     RESET = 6
     JOIN = 7
+    BRANCH = 8
+    DROP = 9
 
 
 class Status(IntEnum):
@@ -285,7 +287,49 @@ class Join:
         return int(self.mu_f.shape[0])
 
 
-Operation = Predict | Update | Augment | Read | Delete | Reset | Join
+@dataclass(frozen=True)
+class Branch:
+    """Copy hypothesis ``src``'s state (μ, Σ, landmark ids) into slot ``dst`` (multi-hypothesis).
+
+    ``dst`` may be free or live (a live one is overwritten); it must differ from ``src``. The
+    request's own ``hypothesis`` is the slot whose pose the reply carries.
+
+    :ivar src: the hypothesis copied, ≥ 0
+    :ivar dst: the slot written, ≥ 0, ≠ src
+    """
+
+    src: int
+    dst: int
+    code = OpCode.BRANCH
+
+    def __post_init__(self) -> None:
+        """Validate the slots."""
+        _set(self, 'src', as_index('src', self.src))
+        _set(self, 'dst', as_index('dst', self.dst))
+        if self.src == self.dst:
+            raise ProtocolError(f'dst must differ from src {self.src}, not {self.dst!r}')
+
+
+@dataclass(frozen=True)
+class Drop:
+    """Free hypothesis slot ``slot`` (multi-hypothesis).
+
+    Slot 0 is never freed (it is the one a checkpoint holds): branch another hypothesis into
+    it instead. The request's own ``hypothesis`` (whose pose the reply carries) must be
+    another, live slot.
+
+    :ivar slot: the slot freed, ≥ 1
+    """
+
+    slot: int
+    code = OpCode.DROP
+
+    def __post_init__(self) -> None:
+        """Validate the slot."""
+        _set(self, 'slot', as_index('slot', self.slot, minimum=1))
+
+
+Operation = Predict | Update | Augment | Read | Delete | Reset | Join | Branch | Drop
 
 
 @dataclass(frozen=True)
@@ -298,6 +342,8 @@ class Request:
     :ivar read: landmark indices whose μ_fi (and marginals) the reply must carry
     :ivar marginals: also return Σ_vfi and Σ_fifi for ``read``
     :ivar stamp_ns: the input stamp the operation belongs to [ns]
+    :ivar hypothesis: the hypothesis slot the operation (and the reply's read-back)
+        addresses, 0 with a single hypothesis
     """
 
     seq: int
@@ -306,13 +352,16 @@ class Request:
     read: tuple[int, ...] = ()
     marginals: bool = False
     stamp_ns: int = 0
+    hypothesis: int = 0
 
     def __post_init__(self) -> None:
         """Validate sequence numbers and the read list."""
         _set(self, 'seq', as_index('seq', self.seq, minimum=1))
         _set(self, 'epoch', as_index('epoch', self.epoch))
         _set(self, 'stamp_ns', as_index('stamp_ns', self.stamp_ns))
-        if not isinstance(self.op, Predict | Update | Augment | Read | Delete | Reset | Join):
+        _set(self, 'hypothesis', as_index('hypothesis', self.hypothesis))
+        if not isinstance(self.op, Predict | Update | Augment | Read | Delete | Reset | Join
+                          | Branch | Drop):
             raise ProtocolError(f'op must be an Operation, not {self.op!r}')
         _set(self, 'read', tuple(as_index('read', i) for i in self.read))
 
@@ -350,6 +399,7 @@ class Reply:
         the operations up to it
     :ivar map_generation: how many times the map was cleared by the accelerator's ``reset``
         service (the soft-core clears its own map when it changes)
+    :ivar hypothesis: the request's hypothesis slot (whose state the reply carries)
     """
 
     seq: int
@@ -371,11 +421,12 @@ class Reply:
     last_applied: int = 0
     checkpoint_seq: int = 0
     map_generation: int = 0
+    hypothesis: int = 0
 
     def __post_init__(self) -> None:
         """Validate shapes against the read list."""
         k = len(self.read)
-        for name in ('last_applied', 'checkpoint_seq', 'map_generation'):
+        for name in ('last_applied', 'checkpoint_seq', 'map_generation', 'hypothesis'):
             _set(self, name, as_index(name, getattr(self, name)))
         _set(self, 'status', Status(self.status))
         _set(self, 'mu_v', as_array('mu_v', self.mu_v, (3,)))

@@ -13,6 +13,8 @@ SoftCore`) is the one driver of the reference, for the evaluation
 """
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 from scipy.sparse import csr_matrix
 
@@ -31,7 +33,9 @@ from ekf_fpga_slam.models import (
 )
 from ekf_fpga_slam.protocol import (
     Augment,
+    Branch,
     Delete,
+    Drop,
     Operation,
     Predict,
     Read,
@@ -255,22 +259,38 @@ class ReferenceAccelerator:
     :param mu_v: initial pose (3,)
     :param Sigma_vv: initial pose covariance (3, 3)
     :param dense: the literal dense :class:`ReferenceEkf` (else :class:`BlockReferenceEkf`)
-    :ivar ekf: the filter
+    :param max_hypotheses: hypothesis slots (``Request.hypothesis``; Branch copies a slot's
+        filter, Drop frees one), as the accelerator's
+    :ivar ekf: the filter of hypothesis slot 0
+    :ivar slots: every slot's filter (None: free)
     :ivar requests: every request handled, in order
     :ivar fail_next: answer the next in-order request with this status (a test's injected
         failure), without applying it
     """
 
-    def __init__(self, mu_v: Array, Sigma_vv: Array, dense: bool = True) -> None:
+    def __init__(self, mu_v: Array, Sigma_vv: Array, dense: bool = True,
+                 max_hypotheses: int = 1) -> None:
         """Start the filter at the initial pose with an empty map."""
         self.ekf: ReferenceEkf = (ReferenceEkf if dense else BlockReferenceEkf)(mu_v, Sigma_vv)
+        self.slots: list[ReferenceEkf | None] = [self.ekf] + [None] * (max_hypotheses - 1)
         self.last_seq: dict[int, int] = {}
         self.requests: list[Request] = []
         self.fail_next: Status | None = None
 
+    def _slot(self, name: str, h: int, live: bool = True) -> ReferenceEkf | None:
+        k = len(self.slots)
+        if not 0 <= h < k:
+            raise StateError(f'{name} index must be < {k}, not {h!r}')
+        if live and self.slots[h] is None:
+            raise StateError(f'{name} {h} must be live (branched into), not free')
+        return self.slots[h]
+
     def _reply(self, req: Request, status: Status, error: str = '',
                new_index: int = -1) -> Reply:
-        e = self.ekf
+        h = req.hypothesis if 0 <= req.hypothesis < len(self.slots) \
+            and self.slots[req.hypothesis] is not None else 0
+        e = self.slots[h]
+        assert e is not None
         ok = status == Status.OK
         read = tuple(req.read) if ok else ()
         idx = np.asarray(read, dtype=np.int64)
@@ -284,7 +304,8 @@ class ReferenceAccelerator:
             Sff = e.Sigma[both[:, :, None], both[:, None, :]]          # (k, 2, 2)
         return Reply(req.seq, req.epoch, 0, status, error, e.n_features, e.mu_v,
                      e.Sigma[:R_DIM, :R_DIM], read, tuple(int(e.ids[i]) for i in read), mu_f,
-                     Svf, Sff, new_index, last_applied=self.last_seq.get(req.epoch, 0))
+                     Svf, Sff, new_index, last_applied=self.last_seq.get(req.epoch, 0),
+                     hypothesis=h)
 
     def handle(self, req: Request) -> Reply:
         """Apply one request and answer it.
@@ -302,12 +323,18 @@ class ReferenceAccelerator:
         if self.fail_next is not None:
             status, self.fail_next = self.fail_next, None
             return self._reply(req, status, 'injected failure')
-        n_after = self.ekf.n_features + (1 if isinstance(req.op, Augment) else 0)
+        try:
+            e = self._slot('hypothesis', req.hypothesis)
+            assert e is not None
+            if isinstance(req.op, Branch | Drop):
+                return self._slot_op(req, req.op)
+        except StateError as exc:
+            return self._reply(req, Status.REJECTED, str(exc))
+        n_after = e.n_features + (1 if isinstance(req.op, Augment) else 0)
         bad = [i for i in req.read if i >= n_after]
         if bad:
             return self._reply(req, Status.REJECTED,
                                f'read indices must be < {n_after}, not {bad!r}')
-        e = self.ekf
         mu, Sigma, ids = e.mu.copy(), e.Sigma.copy(), list(e.ids)
         try:
             new_index = e.apply(req.op)
@@ -315,6 +342,34 @@ class ReferenceAccelerator:
             e.mu, e.Sigma, e.ids = mu, Sigma, ids
             return self._reply(req, Status.REJECTED, str(exc))
         return self._reply(req, Status.OK, '', new_index)
+
+    def _slot_op(self, req: Request, op: Branch | Drop) -> Reply:
+        """Apply a Branch (a deep copy of the source filter) or a Drop."""
+        e = self.slots[req.hypothesis]
+        assert e is not None
+        if isinstance(op, Branch):
+            src = self._slot('src hypothesis', op.src)
+            assert src is not None
+            self._slot('dst hypothesis', op.dst, live=False)
+            n_after = src.n_features if op.dst == req.hypothesis else e.n_features
+        else:
+            self._slot('dropped hypothesis', op.slot)
+            if op.slot == req.hypothesis:
+                raise StateError(f'the request must address a hypothesis other than the '
+                                 f'one it drops, not {op.slot}')
+            n_after = e.n_features
+        bad = [i for i in req.read if i >= n_after]
+        if bad:
+            raise StateError(f'read indices must be < {n_after}, not {bad!r}')
+        if isinstance(op, Branch):
+            assert src is not None
+            new = copy.deepcopy(src)
+            self.slots[op.dst] = new
+            if op.dst == 0:
+                self.ekf = new
+        else:
+            self.slots[op.slot] = None
+        return self._reply(req, Status.OK)
 
     __call__ = handle
 

@@ -10,10 +10,13 @@ as its UTF-8 bytes, one byte per element of the field ``error``.
 A :class:`~ekf_fpga_slam.protocol.Request` carries the fields ``op`` (an
 :class:`~ekf_fpga_slam.protocol.OpCode`), ``seq``, ``epoch``, ``stamp_sec``,
 ``stamp_nanosec``, ``marginals`` (0/1), ``read`` (k indices), followed by the operation's
-own fields (see :data:`OP_FIELDS`). A :class:`~ekf_fpga_slam.protocol.Reply` carries the
-fields of :data:`REPLY_FIELDS` (a decoder takes the ones of :data:`OPTIONAL_REPLY_FIELDS` as
-0 when they are absent; of a request, those of :data:`OPTIONAL_OP_FIELDS` with their
-defaults).
+own fields (see :data:`OP_FIELDS`), then ``hypothesis`` (the hypothesis slot addressed)
+only when it is not 0 (:data:`OPTIONAL_REQUEST_FIELDS`), so a single-hypothesis request is
+encoded exactly as before hypothesis slots existed. A
+:class:`~ekf_fpga_slam.protocol.Reply` carries the fields of :data:`REPLY_FIELDS`, then
+those of :data:`SPARSE_REPLY_FIELDS` when not 0. A decoder takes the fields of
+:data:`OPTIONAL_REPLY_FIELDS` as 0 when they are absent; of a request, those of
+:data:`OPTIONAL_OP_FIELDS` and :data:`OPTIONAL_REQUEST_FIELDS` with their defaults.
 
 Decoding validates everything (labels known and not repeated, sizes matching the data and
 the operation's shapes, integers integral and in range, values finite, a known operation)
@@ -33,7 +36,9 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from ekf_fpga_slam.errors import ProtocolError
 from ekf_fpga_slam.protocol import (
     Augment,
+    Branch,
     Delete,
+    Drop,
     Join,
     OpCode,
     Operation,
@@ -76,7 +81,14 @@ OP_FIELDS: dict[OpCode, tuple[tuple[str, int | None], ...]] = {
     OpCode.RESET: (('mu_v', 3), ('Sigma_vv', 9)),
     OpCode.JOIN: (('mu_b', 3), ('Jb', 9), ('Jr', 9), ('mu_f', 0), ('Jf', 0), ('Rot', 4),
                   ('pairs', 0)),
+    OpCode.BRANCH: (('src', None), ('dst', None)),
+    OpCode.DROP: (('slot', None),),
 }
+
+#: Request fields an encoder writes only when they differ from their default (so that the
+#: single-hypothesis stream is what it was before they existed), last, and a decoder takes
+#: as the default when absent.
+OPTIONAL_REQUEST_FIELDS: dict[str, int] = {'hypothesis': 0}
 
 #: Operation fields a decoder accepts as absent (an older encoder), with their value then.
 OPTIONAL_OP_FIELDS: dict[str, float] = {'Qf': 0.0}
@@ -88,7 +100,11 @@ REPLY_FIELDS: tuple[str, ...] = (
     'Sigma_vf', 'Sigma_ff', 'checkpoint_seq', 'map_generation')
 
 #: Reply fields a decoder accepts as absent (an older encoder), with their value then.
-OPTIONAL_REPLY_FIELDS: dict[str, int] = {'checkpoint_seq': 0, 'map_generation': 0}
+OPTIONAL_REPLY_FIELDS: dict[str, int] = {'checkpoint_seq': 0, 'map_generation': 0,
+                                         'hypothesis': 0}
+
+#: Reply fields an encoder writes only when they differ from their default, last.
+SPARSE_REPLY_FIELDS: tuple[str, ...] = ('hypothesis',)
 
 _NS = 1_000_000_000
 
@@ -136,6 +152,9 @@ def request_to_msg(request: Request) -> Float64MultiArray:
     for name, size in OP_FIELDS[op.code]:
         value = getattr(op, name)
         fields.append((name, _scalar(value) if size is None else np.asarray(value).ravel()))
+    for name, default in OPTIONAL_REQUEST_FIELDS.items():
+        if getattr(request, name) != default:
+            fields.append((name, _scalar(getattr(request, name))))
     return _pack(fields)
 
 
@@ -167,6 +186,8 @@ def reply_to_msg(reply: Reply) -> Float64MultiArray:
         ('checkpoint_seq', _scalar(reply.checkpoint_seq)),
         ('map_generation', _scalar(reply.map_generation)),
     ]
+    fields.extend((name, _scalar(getattr(reply, name))) for name in SPARSE_REPLY_FIELDS
+                  if getattr(reply, name) != OPTIONAL_REPLY_FIELDS[name])
     return _pack(fields)
 
 
@@ -273,6 +294,10 @@ def _operation(code: OpCode, f: _Fields) -> Operation:
         return Delete(f.int('index'))
     if code is OpCode.RESET:
         return Reset(f.floats('mu_v', (3,)), f.floats('Sigma_vv', (3, 3)))
+    if code is OpCode.BRANCH:
+        return Branch(f.int('src'), f.int('dst'))
+    if code is OpCode.DROP:
+        return Drop(f.int('slot'))
     if code is OpCode.JOIN:
         n = f.raw('mu_f').size // 2
         pairs = f.ints('pairs')
@@ -311,7 +336,8 @@ def msg_to_request(msg: object, *, max_index: int | None = None) -> Request:
     f = _Fields(msg, 'request')
     code = _op_code(f)
     own = OP_FIELDS[code]
-    f.check_labels(set(REQUEST_FIELDS) | {name for name, _ in own})
+    f.check_labels(set(REQUEST_FIELDS) | set(OPTIONAL_REQUEST_FIELDS)
+                   | {name for name, _ in own})
     seq = f.int('seq', minimum=1)
     epoch = f.int('epoch')
     sec = f.int('stamp_sec')
@@ -322,6 +348,8 @@ def msg_to_request(msg: object, *, max_index: int | None = None) -> Request:
     if marginals > 1:
         raise RangeError(f"request field 'marginals' must be 0 or 1, not {marginals!r}")
     read = f.ints('read')
+    hypothesis = f.int('hypothesis') if 'hypothesis' in f.slices \
+        else OPTIONAL_REQUEST_FIELDS['hypothesis']
     try:
         op = _operation(code, f)
         if max_index is not None:
@@ -334,7 +362,7 @@ def msg_to_request(msg: object, *, max_index: int | None = None) -> Request:
                 raise IndexRangeError(f"request field 'read' must hold indices < {max_index}, "
                                  f'not {bad!r}')
         return Request(seq=seq, epoch=epoch, op=op, read=read, marginals=bool(marginals),
-                       stamp_ns=sec * _NS + nsec)
+                       stamp_ns=sec * _NS + nsec, hypothesis=hypothesis)
     except ProtocolError as exc:
         raise FieldError(f'request {exc}') from exc
 
@@ -347,7 +375,7 @@ def msg_to_reply(msg: object) -> Reply:
     :raises FieldError: naming the field that is missing, mis-sized or invalid
     """
     f = _Fields(msg, 'reply')
-    f.check_labels(set(REPLY_FIELDS))
+    f.check_labels(set(REPLY_FIELDS) | set(SPARSE_REPLY_FIELDS))
     status_code = f.int('status')
     try:
         status = Status(status_code)
@@ -384,7 +412,7 @@ def msg_to_reply(msg: object) -> Reply:
             new_index=f.int('new_index', minimum=-1), cycles=f.int('cycles'),
             emulated_s=float(f.floats('emulated_s', (1,))[0]),
             last_applied=f.int('last_applied'), checkpoint_seq=extra['checkpoint_seq'],
-            map_generation=extra['map_generation'])
+            map_generation=extra['map_generation'], hypothesis=extra['hypothesis'])
     except ProtocolError as exc:
         raise FieldError(f'reply {exc}') from exc
 

@@ -92,7 +92,9 @@ from ekf_fpga_slam.accelerator.store import BankedStore
 from ekf_fpga_slam.errors import CheckpointError
 from ekf_fpga_slam.protocol import (
     Augment,
+    Branch,
     Delete,
+    Drop,
     Operation,
     Predict,
     Read,
@@ -175,7 +177,7 @@ def reply_to_json(reply: Reply) -> dict[str, Any]:
     :param reply: the reply
     :return: field → value
     """
-    return {
+    out: dict[str, Any] = {
         'seq': reply.seq, 'epoch': reply.epoch, 'accel_epoch': reply.accel_epoch,
         'status': int(reply.status), 'error': reply.error, 'n_features': reply.n_features,
         'mu_v': reply.mu_v.tolist(), 'Sigma_vv': reply.Sigma_vv.tolist(),
@@ -185,6 +187,9 @@ def reply_to_json(reply: Reply) -> dict[str, Any]:
         'last_applied': reply.last_applied, 'checkpoint_seq': reply.checkpoint_seq,
         'map_generation': reply.map_generation,
     }
+    if reply.hypothesis:                # absent for hypothesis 0: files as they were
+        out['hypothesis'] = reply.hypothesis
+    return out
 
 
 def reply_from_json(d: dict[str, Any]) -> Reply:
@@ -208,14 +213,16 @@ def reply_from_json(d: dict[str, Any]) -> Reply:
             Sigma_ff=np.array(d['Sigma_ff'], dtype=np.float64).reshape(kk, S_DIM, S_DIM),
             new_index=int(d['new_index']), cycles=int(d['cycles']),
             emulated_s=float(d['emulated_s']), last_applied=int(d['last_applied']),
-            checkpoint_seq=int(d['checkpoint_seq']), map_generation=int(d['map_generation']))
+            checkpoint_seq=int(d['checkpoint_seq']), map_generation=int(d['map_generation']),
+            hypothesis=int(d.get('hypothesis', 0)))
     except (KeyError, TypeError, ValueError) as exc:
         raise CheckpointError(f'the saved reply must have every Reply field, valid; '
                               f'found {exc!r}') from exc
 
 
 _OPS: dict[str, type[Operation]] = {c.__name__: c for c in
-                                    (Predict, Update, Augment, Read, Delete, Reset)}
+                                    (Predict, Update, Augment, Read, Delete, Reset, Branch,
+                                     Drop)}
 
 
 def request_to_json(request: Request) -> dict[str, Any]:
@@ -228,9 +235,13 @@ def request_to_json(request: Request) -> dict[str, Any]:
     values = {f.name: (getattr(op, f.name).tolist() if isinstance(getattr(op, f.name),
                                                                    np.ndarray)
                        else getattr(op, f.name)) for f in dataclasses.fields(op)}
-    return {'seq': request.seq, 'epoch': request.epoch, 'read': list(request.read),
-            'marginals': request.marginals, 'stamp_ns': request.stamp_ns,
-            'op': type(op).__name__, 'values': values}
+    out: dict[str, Any] = {'seq': request.seq, 'epoch': request.epoch,
+                           'read': list(request.read),
+                           'marginals': request.marginals, 'stamp_ns': request.stamp_ns,
+                           'op': type(op).__name__, 'values': values}
+    if request.hypothesis:              # absent for hypothesis 0: files as they were
+        out['hypothesis'] = request.hypothesis
+    return out
 
 
 def request_from_json(d: dict[str, Any]) -> Request:
@@ -243,7 +254,7 @@ def request_from_json(d: dict[str, Any]) -> Request:
     try:
         op = _OPS[str(d['op'])](**d['values'])
         return Request(int(d['seq']), int(d['epoch']), op, tuple(int(i) for i in d['read']),
-                       bool(d['marginals']), int(d['stamp_ns']))
+                       bool(d['marginals']), int(d['stamp_ns']), int(d.get('hypothesis', 0)))
     except (KeyError, TypeError, ValueError) as exc:
         raise CheckpointError(f'the saved request must have every Request field, valid; '
                               f'found {exc!r}') from exc

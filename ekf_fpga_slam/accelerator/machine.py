@@ -48,7 +48,9 @@ from ekf_fpga_slam.accelerator.health import (
 from ekf_fpga_slam.accelerator.schedule import (
     Schedule,
     augment_schedule,
+    branch_schedule,
     delete_schedule,
+    drop_schedule,
     fuse_schedule,
     join_registers,
     join_schedule,
@@ -58,6 +60,7 @@ from ekf_fpga_slam.accelerator.schedule import (
     reset_schedule,
     update_schedule,
 )
+from ekf_fpga_slam.accelerator.slots import Slot, copy_slot
 from ekf_fpga_slam.accelerator.store import BankedStore, FloatArray, idx
 from ekf_fpga_slam.accelerator.timing import OpReport, time_schedule, with_readback
 from ekf_fpga_slam.errors import (
@@ -71,7 +74,9 @@ from ekf_fpga_slam.errors import (
 from ekf_fpga_slam.protocol import (
     Array,
     Augment,
+    Branch,
     Delete,
+    Drop,
     Join,
     Operation,
     Predict,
@@ -92,7 +97,8 @@ if TYPE_CHECKING:
 class OpResult:
     """The outcome of one applied operation.
 
-    :ivar kind: 'predict', 'update', 'augment', 'read', 'delete', 'reset' or 'join'
+    :ivar kind: 'predict', 'update', 'augment', 'read', 'delete', 'reset', 'join', 'branch'
+        or 'drop'
     :ivar report: its cycles, time, FLOPs and bank traffic
     :ivar new_index: the new landmark's index for Augment, −1 otherwise
     :ivar n_features: landmarks after the operation
@@ -139,8 +145,9 @@ def same_request(a: Request, b: Request | None) -> bool:
     :param b: another request (None: never the same)
     :return: True when every field is equal (arrays element-wise)
     """
-    if b is None or (a.seq, a.epoch, a.stamp_ns, a.read, a.marginals) != (
-            b.seq, b.epoch, b.stamp_ns, b.read, b.marginals) or type(a.op) is not type(b.op):
+    if b is None or (a.seq, a.epoch, a.stamp_ns, a.read, a.marginals, a.hypothesis) != (
+            b.seq, b.epoch, b.stamp_ns, b.read, b.marginals, b.hypothesis) \
+            or type(a.op) is not type(b.op):
         return False
     for f in dataclasses.fields(a.op):
         x, y = getattr(a.op, f.name), getattr(b.op, f.name)
@@ -168,8 +175,21 @@ class Accelerator:
         calls :meth:`background_checkpoint` after sending each reply, which writes the due
         ones from a forked child (off the request path)
     :param health: numerical health checks (None: the defaults of HealthConfig)
-    :raises ConfigError: if the backend cannot be loaded
+    :param max_hypotheses: hypothesis slots k (multi-hypothesis association, ``mapping:
+        global`` only): every request addresses one (``Request.hypothesis``, 0 by default)
+    :raises ConfigError: if the backend cannot be loaded, or max_hypotheses is not an
+        integer >= 1 (1 with local maps)
     :raises NumericalError: if Sigma_vv is not positive definite
+
+    Hypothesis slots: slot 0 is the store made here and is always live; ``Branch(src,
+    dst)`` copies a live slot into another (allocating its store on first use), ``Drop``
+    frees a slot other than 0. ``store``, ``backend`` and ``ids`` are the *active* slot's:
+    the one the last request addressed (:meth:`select` changes it), so the read methods
+    (:meth:`pose`, :meth:`landmarks`, :meth:`covariance`, ...) read that hypothesis.
+    Checkpoints hold slot 0 only: a restart restores slot 0 (exactly as with one
+    hypothesis) and every other slot is free, so a request addressing one is REJECTED
+    until it is branched into again. The health monitor and the ``last_*`` reports are
+    shared by the slots.
 
     With ``config.mapping == 'local'`` the per-frame operations (``store``, ``backend``,
     ``ids``) work on the open local map, of at most ``config.local_capacity`` landmarks,
@@ -182,10 +202,14 @@ class Accelerator:
     def __init__(self, config: AcceleratorConfig, mu_v: Array, Sigma_vv: Array, *,
                  accel_epoch: int | None = None, checkpoints: CheckpointDir | None = None,
                  checkpoint_every_ops: int = 0, health: HealthConfig | None = None,
-                 checkpoint_in_background: bool = False) -> None:
+                 checkpoint_in_background: bool = False, max_hypotheses: int = 1) -> None:
         """Allocate the store, load the initial pose, restore a checkpoint if any."""
         self.config = config
         self.local = config.mapping == 'local'
+        if isinstance(max_hypotheses, bool) or not isinstance(max_hypotheses, int) \
+                or max_hypotheses < 1 or (self.local and max_hypotheses != 1):
+            raise ConfigError(f'max_hypotheses must be an integer >= 1 (1 with mapping '
+                              f"'local'), not {max_hypotheses!r}")
         #: with ``mapping: local``, the global map's checkpoints (``global/`` below the
         #: local map's); a restore takes the newest local file with a global file of the
         #: same sequence state
@@ -241,6 +265,12 @@ class Accelerator:
         self.last_report: OpReport | None = None
         self.last_predict: OpReport | None = None
         self.last_update: OpReport | None = None
+        #: the hypothesis slots (None: free); slot 0 is the store above
+        self._slots: list[Slot | None] = [None] * max_hypotheses
+        self._slots[0] = Slot(self.store, self.backend, self.ids)
+        #: stores allocated for slots since freed, kept for reuse (slot → its store)
+        self._spare: dict[int, Slot] = {}
+        self._active = 0
         self.apply(Reset(mu_v, Sigma_vv))
         if checkpoints is not None:
             self._restore(checkpoints)
@@ -303,6 +333,102 @@ class Accelerator:
         if self.global_checkpoints is not None:
             seq = min(seq, self.global_checkpoints.safe_seq(self._epoch))
         return seq
+
+    # -- hypothesis slots ---------------------------------------------------------------------
+    @property
+    def max_hypotheses(self) -> int:
+        """Hypothesis slots k."""
+        return len(self._slots)
+
+    @property
+    def active_hypothesis(self) -> int:
+        """The slot ``store``, ``backend``, ``ids`` and the read methods address."""
+        return self._active
+
+    @property
+    def live_hypotheses(self) -> tuple[int, ...]:
+        """The live slots, ascending (0 is always one)."""
+        return tuple(h for h, s in enumerate(self._slots) if s is not None)
+
+    def _check_slot(self, name: str, h: int, live: bool = True) -> None:
+        """Refuse a slot index out of range (or free, when ``live``).
+
+        :raises StateError: naming the field
+        """
+        k = len(self._slots)
+        if isinstance(h, bool) or not isinstance(h, int) or not 0 <= h < k:
+            raise StateError(f'{name} index must be < {k}, not {h!r}')
+        if live and self._slots[h] is None:
+            raise StateError(f'{name} {h} must be live (branched into), not free')
+
+    def select(self, h: int) -> None:
+        """Make slot ``h`` the active one (``store``, ``backend``, ``ids``, the reads).
+
+        :param h: a live slot
+        :raises StateError: if h is out of range or free
+        """
+        self._check_slot('hypothesis', h)
+        if h == self._active:
+            return
+        cur = self._slots[self._active]
+        if cur is not None:
+            cur.vf_bound = self._vf_bound
+        nxt = self._slots[h]
+        assert nxt is not None
+        self.store, self.backend, self.ids = nxt.store, nxt.backend, nxt.ids
+        self._vf_bound = nxt.vf_bound
+        self._active = h
+
+    def _slot(self, h: int) -> Slot:
+        """Return live slot ``h`` with the active slot's carried bound saved."""
+        s = self._slots[h]
+        assert s is not None
+        if h == self._active:
+            s.vf_bound = self._vf_bound
+        return s
+
+    def _branch(self, op: Branch) -> OpResult:
+        """Copy slot ``op.src`` into ``op.dst`` (validated before anything is written)."""
+        self._check_slot('src hypothesis', op.src)
+        self._check_slot('dst hypothesis', op.dst, live=False)
+        src = self._slot(op.src)
+        dst = self._slots[op.dst] or self._spare.pop(op.dst, None)
+        if dst is None:
+            backend = make_backend(self.config)
+            dst = Slot(BankedStore(self.config, dense=backend.dense_store), backend,
+                       np.full(self.config.capacity, -1, dtype=np.int64))
+        sched = branch_schedule(src.store.dim)
+        copy_slot(src, dst, sched)
+        self._slots[op.dst] = dst
+        if op.dst == self._active:
+            self._vf_bound = dst.vf_bound
+        report = time_schedule(sched, self.config)
+        self.last_report = report
+        return OpResult('branch', report, -1, self.n_features)
+
+    def _drop(self, op: Drop) -> OpResult:
+        """Free slot ``op.slot`` (never 0, never the active one)."""
+        self._check_slot('dropped hypothesis', op.slot)
+        if op.slot == self._active:
+            raise StateError(f'the request must address a hypothesis other than the one it '
+                             f'drops, not {op.slot}')
+        dropped = self._slots[op.slot]
+        assert dropped is not None
+        self._slots[op.slot] = None
+        self._spare[op.slot] = dropped
+        sched = drop_schedule()
+        report = time_schedule(sched, self.config)
+        self.last_report = report
+        return OpResult('drop', report, -1, self.n_features)
+
+    def _free_others(self) -> None:
+        """Free every slot but 0 and make 0 the active one (a restore, a service reset)."""
+        self.select(0)
+        for h in range(1, len(self._slots)):
+            s = self._slots[h]
+            if s is not None:
+                self._spare[h] = s
+                self._slots[h] = None
 
     # -- state ------------------------------------------------------------------------------
     @property
@@ -452,6 +578,9 @@ class Accelerator:
             return n - 1
         if isinstance(op, Reset | Join):
             return 0
+        if isinstance(op, Branch) and op.dst == self._active and 0 <= op.src < len(
+                self._slots) and self._slots[op.src] is not None:
+            return self._slot(op.src).store.n_features
         return n
 
     def _landmark_variance_bound(self) -> float:
@@ -549,7 +678,8 @@ class Accelerator:
     def apply(self, op: Operation) -> OpResult:
         """Apply one operation fully, or raise and leave the state exactly as it was.
 
-        :param op: Predict, Update, Augment, Read, Delete or Reset
+        :param op: Predict, Update, Augment, Read, Delete, Reset, Join, Branch or Drop (on
+            the active hypothesis slot)
         :return: the result and its report
         :raises StateError: if a feature index is out of range
         :raises CapacityError: if an Augment exceeds the store
@@ -611,6 +741,10 @@ class Accelerator:
             self.ids[:] = -1
         elif isinstance(op, Join):
             return self._join(op)
+        elif isinstance(op, Branch):
+            return self._branch(op)
+        elif isinstance(op, Drop):
+            return self._drop(op)
         elif isinstance(op, Read):
             sched = read_schedule(m, (), False)
             be.read(store, sched)
@@ -810,6 +944,7 @@ class Accelerator:
                 f'soft-core must clear its map; request {request.seq} not applied')
         else:
             try:
+                self.select(request.hypothesis)
                 n_after = self._n_after(request.op)
                 bad = [i for i in request.read if i >= n_after]
                 if bad:
@@ -880,6 +1015,16 @@ class Accelerator:
         if self.checkpoints is None:
             return None
         self._collect(wait=True)
+        active = self._active
+        self.select(0)                  # checkpoints hold hypothesis slot 0
+        try:
+            return self._checkpoint_now()
+        finally:
+            self.select(active)
+
+    def _checkpoint_now(self) -> CheckpointInfo:
+        """Write the checkpoint of the active slot (0) now."""
+        assert self.checkpoints is not None
         if self.global_checkpoints is not None and self.global_store is not None:
             self.global_checkpoints.write(self.global_store, self.global_ids,
                                           self.sequence_state(), self._accel_epoch,
@@ -954,6 +1099,16 @@ class Accelerator:
         if ck is None or ck.writing or (gck is not None and gck.writing) \
                 or not self.checkpoint_due(period_s):
             return info
+        active = self._active
+        self.select(0)                  # checkpoints hold hypothesis slot 0
+        try:
+            self._start_background(ck, gck)
+        finally:
+            self.select(active)
+        return info
+
+    def _start_background(self, ck: CheckpointDir, gck: CheckpointDir | None) -> None:
+        """Start the background write of the active slot (0)."""
         host = self._host_store()
         if host is not None:
             host.sync()   # the pass in flight runs on threads the child would not have
@@ -966,7 +1121,6 @@ class Accelerator:
         ck.start_write(self.store, self.ids, self.sequence_state(), self._accel_epoch, host)
         self._since_checkpoint = 0
         self.last_checkpoint_s = time.monotonic()
-        return info
 
     @property
     def uncheckpointed_ops(self) -> int:
@@ -999,7 +1153,10 @@ class Accelerator:
         at once when checkpoints are configured, so a restart cannot bring the old map back.
 
         :raises CheckpointError: if that checkpoint cannot be written
+
+        Every hypothesis slot but 0 is freed; slot 0 restarts from the initial pose.
         """
+        self._free_others()
         self.apply(Reset(*self._init))
         self._generation += 1
         self._reset_notice = True
@@ -1031,7 +1188,7 @@ class Accelerator:
             cycles=report.cycles, emulated_s=report.time_s,
             last_applied=self._last if ours else 0,
             checkpoint_seq=self._checkpoint_seq if ours else 0,
-            map_generation=self._generation)
+            map_generation=self._generation, hypothesis=self._active)
 
 
 def open_checkpoints(directory: str | Path, keep: int = 3) -> CheckpointDir | None:

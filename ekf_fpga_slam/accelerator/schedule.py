@@ -41,7 +41,7 @@ READ_CACHE_MAX_FEATURES = 64
 
 #: every key a FLOP/traffic report carries: Table 2's equations plus the other operations
 EQ_KEYS = ('2', '3', '4', '10', '11', '12', '5', '6', 'augment', 'read', 'delete', 'reset',
-           'landmark_noise', 'join', 'fuse')
+           'landmark_noise', 'join', 'fuse', 'branch')
 CODES = ('00', '10', '11')
 
 
@@ -666,3 +666,41 @@ def join_registers(mu_N: npt.ArrayLike, Jb: npt.ArrayLike, Jr: npt.ArrayLike,
             'Jr': Jr_, 'Rot': Rot_, 'K': K, 'M': np.vstack([Jr_.T, Jb_.T]),
             'muN': np.asarray(mu_N, dtype=np.float64).reshape(-1, 1)}
     return {k: v.astype(dtype) for k, v in regs.items()}
+
+
+def branch_schedule(m: int) -> Schedule:
+    """Copy one hypothesis' store into another's (multi-hypothesis ``Branch``): a block copy.
+
+    Step 0 streams the source's μ and Σ (m × m) out of its banks, step 1 writes them into
+    the destination's banks at the same addresses (the stores share the placement), so the
+    copy costs the read and the write of the whole active state through the banks; the
+    landmark ids are the state machine's registers.
+
+    :param m: state dimension of the source
+    :return: the schedule (shared; its first step is charged to the source store, its second
+        to the destination store)
+    """
+    return _branch_schedule(int(m))
+
+
+@functools.lru_cache(maxsize=CACHE_SIZE)
+def _branch_schedule(m: int) -> Schedule:
+    a = _rng(0, m)
+    steps: tuple[Step, ...] = (
+        SmOp('branch', 'read source store', 'copy', (sigma(a, a), mu(a)), ()),
+        SmOp('branch', 'write destination store', 'copy', (), (sigma(a, a), mu(a))))
+    return Schedule('branch', m, steps, new_dim=m, key=('branch', m))
+
+
+def drop_schedule(r: int = R_DIM) -> Schedule:
+    """Free a hypothesis slot (multi-hypothesis ``Drop``): no word moves, no cycle.
+
+    :param r: robot state size
+    :return: the schedule (shared, no steps)
+    """
+    return _drop_schedule(int(r))
+
+
+@functools.lru_cache(maxsize=8)
+def _drop_schedule(r: int) -> Schedule:
+    return Schedule('drop', r, (), new_dim=r, key=('drop', r))
