@@ -277,6 +277,11 @@ class ReferenceAccelerator:
         self.requests: list[Request] = []
         self.fail_next: Status | None = None
 
+    @property
+    def max_hypotheses(self) -> int:
+        """Hypothesis slots."""
+        return len(self.slots)
+
     def _slot(self, name: str, h: int, live: bool = True) -> ReferenceEkf | None:
         k = len(self.slots)
         if not 0 <= h < k:

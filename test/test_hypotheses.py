@@ -7,6 +7,8 @@ from typing import Any
 import numpy as np
 import pytest
 
+from ekf_fpga_slam.accelerator.config import AcceleratorConfig
+from ekf_fpga_slam.accelerator.machine import Accelerator
 from ekf_fpga_slam.errors import ConfigError, StateError
 from ekf_fpga_slam.evaluation.softcore_world import config_for, make_world
 from ekf_fpga_slam.protocol import Reply, Request
@@ -30,6 +32,7 @@ class _Ref:
 
     def __init__(self, ref: ReferenceAccelerator) -> None:
         self.ref = ref
+        self.max_hypotheses = ref.max_hypotheses
 
     def handle(self, request: Request) -> Reply:
         out = self.ref.handle(request)
@@ -95,29 +98,41 @@ def test_alternatives_offer_the_second_candidate_and_a_new_landmark() -> None:
     assert alternatives(b2, clear, L2, u2, gate, None, 10.0, 8) == []
 
 
-def test_one_hypothesis_is_the_single_soft_core() -> None:
+def _accelerator(kind: str, cfg: Any, k: int) -> Any:
+    if kind == 'reference':
+        return _Ref(ReferenceAccelerator(cfg.mu_v0, cfg.Sigma_vv0, max_hypotheses=k))
+    return Accelerator(AcceleratorConfig(capacity=160, backend=kind), cfg.mu_v0, cfg.Sigma_vv0,
+                       accel_epoch=1, max_hypotheses=k)
+
+
+KINDS = ['reference', 'emulate', 'host']
+
+
+@pytest.mark.parametrize('kind', KINDS)
+def test_one_hypothesis_is_the_single_soft_core(kind: str) -> None:
     world = make_world(**WORLD)
     cfg = config_for(WORLD)
     core = SoftCore(cfg, epoch=1)
-    single = _run(core, ReferenceAccelerator(cfg.mu_v0, cfg.Sigma_vv0).handle, world)
-    mgr = HypothesisManager(cfg, _Ref(ReferenceAccelerator(cfg.mu_v0, cfg.Sigma_vv0)),
-                            MultiConfig(max_hypotheses=1), epoch=1)
+    single = _run(core, _accelerator(kind, cfg, 1).handle, world)
+    mgr = HypothesisManager(cfg, _accelerator(kind, cfg, 1), MultiConfig(max_hypotheses=1),
+                            epoch=1)
     multi = _run(mgr, mgr.handle, world)
     assert len(multi) == len(single)
     np.testing.assert_array_equal(np.array(multi), np.array(single))
     assert mgr.stats.branches == 0 and len(mgr.hypotheses) == 1
 
 
-def test_branches_stay_within_the_cap_and_publish_the_best() -> None:
+@pytest.mark.parametrize('kind', KINDS)
+def test_branches_stay_within_the_cap_and_publish_the_best(kind: str) -> None:
     world = make_world(**WORLD)
     cfg = config_for(WORLD)
-    mgr = HypothesisManager(cfg, _Ref(ReferenceAccelerator(cfg.mu_v0, cfg.Sigma_vv0)),
-                            MultiConfig(max_hypotheses=3, ratio=10.0), epoch=1)
+    acc = _accelerator(kind, cfg, 3)
+    mgr = HypothesisManager(cfg, acc, MultiConfig(max_hypotheses=3, ratio=10.0), epoch=1)
     poses = _run(mgr, mgr.handle, world)
     n_inputs = sum(1 for _ in world.events)
     assert len(poses) == n_inputs
     st = mgr.stats
-    assert st.branches > 0 and st.ambiguous > 0
+    assert st.branches > 0 and st.ambiguous > 0 and st.copies > 0 and st.drops > 0
     assert 1 <= len(mgr.hypotheses) <= 3 and st.max_alive <= 3
     best = mgr.best
     assert best.score == 0.0 and all(h.score <= 0.0 for h in mgr.hypotheses)
@@ -126,17 +141,43 @@ def test_branches_stay_within_the_cap_and_publish_the_best() -> None:
     assert math.hypot(*(best.core.mu_v[:2] - truth[:2])) < 0.5
     v = mgr.values()
     assert v['hypotheses'] == str(len(mgr.hypotheses)) and int(v['branches']) == st.branches
+    # every hypothesis' soft-core follows its own slot of the one accelerator
+    mgr.flush()                   # the odometry composed since the last frame
+    while (req := mgr.next_request()) is not None:
+        mgr.on_reply(mgr.handle(req))
+    slots = sorted(h.slot for h in mgr.hypotheses)
+    assert len(set(slots)) == len(slots) and 0 in slots
+    if isinstance(acc, Accelerator):
+        assert acc.live_hypotheses == tuple(slots)
+        for h in mgr.hypotheses:
+            acc.select(h.slot)
+            np.testing.assert_allclose(acc.pose()[0], h.core.mu_v, rtol=0, atol=1e-12)
+            assert acc.n_features == h.core.n_features
+    else:
+        live = [i for i, e in enumerate(acc.ref.slots) if e is not None]
+        assert live == slots
+        for h in mgr.hypotheses:
+            e = acc.ref.slots[h.slot]
+            np.testing.assert_allclose(e.mu_v, h.core.mu_v, rtol=0, atol=1e-12)
+            assert e.n_features == h.core.n_features
+
+
+def test_the_accelerator_must_have_the_slots() -> None:
+    cfg = config_for(WORLD)
+    with pytest.raises(ConfigError, match='the accelerator must have >= 4 hypothesis slots '
+                                          r'\(max_hypotheses\), not 2'):
+        HypothesisManager(cfg, _accelerator('reference', cfg, 2), MultiConfig(max_hypotheses=4))
 
 
 def test_an_input_before_the_frame_is_settled_is_refused() -> None:
     world = make_world(**WORLD)
     cfg = config_for(WORLD)
-    mgr = HypothesisManager(cfg, _Ref(ReferenceAccelerator(cfg.mu_v0, cfg.Sigma_vv0)),
+    mgr = HypothesisManager(cfg, _accelerator('reference', cfg, 2),
                             MultiConfig(max_hypotheses=2), epoch=1)
     ev = next(e for e in world.events if e[0] == 'frame')
     mgr.on_frame(ev[1], ev[2], ev[3])
     with pytest.raises(StateError, match='must be settled'):
         mgr.on_odom(ev[1], 0.0, 0.0)
     with pytest.raises(ConfigError, match='config must be a MultiConfig'):
-        HypothesisManager(cfg, _Ref(ReferenceAccelerator(cfg.mu_v0, cfg.Sigma_vv0)),
+        HypothesisManager(cfg, _accelerator('reference', cfg, 2),
                           4)  # type: ignore[arg-type]

@@ -190,7 +190,8 @@ def run_pipeline(source: str | Path | InputBag, params: Mapping[str, Any] | None
     :param multi: multi-hypothesis association with these settings
         (:mod:`~ekf_fpga_slam.softcore.hypotheses`; the published map, the health record and
         the totals are the best hypothesis', a second diagnostics record has the manager's
-        counters, ``emulated_s`` sums every hypothesis' accelerator); None: one hypothesis
+        counters, ``emulated_s`` sums the work of every hypothesis' slot of the one
+        accelerator, copies included); None: one hypothesis
     :param overrides: parameter overrides, e.g. ``precision='float64'``, ``backend='host'``
     :return: the estimates and timing
     :raises BagError: if params are needed and there is none
@@ -199,7 +200,8 @@ def run_pipeline(source: str | Path | InputBag, params: Mapping[str, Any] | None
     data, given = load_inputs(source, params)
     cfg = Values({**given, **overrides})
     sc = softcore_config(cfg)
-    acc = Accelerator(accelerator_config(cfg), *initial_pose(cfg))
+    acc = Accelerator(accelerator_config(cfg), *initial_pose(cfg),
+                      max_hypotheses=1 if multi is None else multi.max_hypotheses)
     driven: SoftCore | HypothesisManager
     if multi is None:
         core = SoftCore(sc)
@@ -214,9 +216,7 @@ def run_pipeline(source: str | Path | InputBag, params: Mapping[str, Any] | None
     last = int(stamps[-1]) if len(stamps) else 0
     diagnostics: list[DiagnosticRecord] = []
     if isinstance(driven, HypothesisManager):
-        best = driven.best.backend
-        assert isinstance(best, Accelerator)
-        acc = best
+        acc.select(driven.best.slot)        # the published map is the best hypothesis'
         diagnostics.append(DiagnosticRecord(last, 'pipeline: hypotheses', 0, 'ok',
                                             driven.values()))
     ids, xy, cov = published_map(acc)

@@ -1,10 +1,12 @@
 """Multi-hypothesis association: several full EKF states kept through ambiguous frames.
 
 A :class:`HypothesisManager` holds k hypotheses, each a soft-core (its association state:
-landmark table, tentative set, pose) with its own accelerator (its own μ, Σ). Every input
-goes to every hypothesis. Each hypothesis decides its frames' unknown-id association as the
-single-hypothesis soft-core does (:func:`~ekf_fpga_slam.softcore.association.associate`,
-through ``SoftCore.association_hook``) and is scored by the frame's log-likelihood:
+landmark table, tentative set, pose) and a hypothesis slot of ONE accelerator (a full EKF
+state, μ, Σ and ids, in the accelerator's k banked stores: ``Request.hypothesis``, the
+``Branch`` and ``Drop`` operations). Every input goes to every hypothesis. Each hypothesis
+decides its frames' unknown-id association as the single-hypothesis soft-core does
+(:func:`~ekf_fpga_slam.softcore.association.associate`, through
+``SoftCore.association_hook``) and is scored by the frame's log-likelihood:
 
 * a detection j paired with landmark a: log N(ν; 0, S_a) = −½ d²_ja − ½ log det(2π S_a);
 * a detection not paired (a new landmark, a tentative one or refused): the same at the gate's
@@ -14,25 +16,35 @@ through ``SoftCore.association_hook``) and is scored by the frame's log-likeliho
 
 A frame is ambiguous for a hypothesis when a detection has a second option (another gated
 candidate, a new landmark instead of a pairing, or a pairing instead of none) whose
-likelihood is within a factor ``ratio`` of the chosen one. It then branches: copies of the
-hypothesis taken before the frame process the frame again with an alternative assignment
-(each detection's second option on its own, and all of them together), each child scored
-with its own assignment. After every frame the hypotheses whose likelihood is below
-``prune`` × the best one's are dropped, those that agree with a better one (same landmark
-count, poses and landmark means within :data:`MERGE_POS_M` / :data:`MERGE_YAW_RAD`) are
-merged into it (dropped), and beyond ``max_hypotheses`` the least likely are dropped. The
-published pose and map are the best hypothesis's.
+likelihood is within a factor ``ratio`` of the chosen one. Every hypothesis pauses at its
+frame's association (after the frame's prediction and read-back, before its updates), so
+that when all have reached it the frame's likelihoods are known: the candidates (each
+hypothesis with its own assignment, and each alternative: every ambiguous detection's second
+option on its own, and all of them together) less likely than ``prune`` × the best are
+dropped, and beyond ``max_hypotheses`` the least likely. A kept alternative becomes a child:
+its slot is a ``Branch`` of its parent's slot at that point (or the parent's own slot when the
+parent is dropped: no copy), and its soft-core is a copy of the parent's taken before the
+frame, which processes the frame again with the alternative assignment (the requests the
+parent sent before its association are answered from the parent's replies, without the
+accelerator: its slot already holds their outcome). After the frame, hypotheses that agree
+with a better one (same landmark count, poses and landmark means within
+:data:`MERGE_POS_M` / :data:`MERGE_YAW_RAD`) are merged into it; the slot of every dropped
+hypothesis is freed (``Drop``). Slot 0 is never freed: when its hypothesis goes, the best
+one is copied into it. The published pose and map are the best hypothesis's.
 
 The manager has the soft-core's driver interface (``on_odom``, ``on_frame``, ``flush``,
-``next_request``, ``on_reply``, ``take_estimates``) plus :meth:`HypothesisManager.handle`, which
-answers a request with the accelerator of the hypothesis that sent it, so
-:func:`~ekf_fpga_slam.evaluation.pipeline.drive` runs it as it runs one soft-core; the
-replies' emulated time then sums the work of every hypothesis' store (k banked stores).
+``next_request``, ``on_reply``, ``take_estimates``) plus :meth:`HypothesisManager.handle`,
+which sends a request to the accelerator addressed to the hypothesis' slot, renumbered in
+the manager's own sequence (one epoch for the accelerator; each soft-core keeps its own
+numbering), so :func:`~ekf_fpga_slam.evaluation.pipeline.drive` runs it as it runs one
+soft-core. The manager's own Branch and Drop requests go through the same interface, so the
+replies' emulated time sums the work of every hypothesis' store, the copies included.
 """
 from __future__ import annotations
 
 import copy
 import math
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
@@ -42,7 +54,7 @@ import numpy.typing as npt
 
 from ekf_fpga_slam.errors import ConfigError, StateError
 from ekf_fpga_slam.models import SensorPose
-from ekf_fpga_slam.protocol import Reply, Request
+from ekf_fpga_slam.protocol import Branch, Drop, Operation, Reply, Request
 from ekf_fpga_slam.softcore.association import (
     Association,
     associate,
@@ -66,10 +78,14 @@ MERGE_YAW_RAD = 0.01
 
 
 class Backend(Protocol):
-    """What a hypothesis' accelerator must offer: answer one request."""
+    """What the hypotheses' accelerator must offer: hypothesis slots, answering requests."""
+
+    @property
+    def max_hypotheses(self) -> int:
+        """Its hypothesis slots."""
 
     def handle(self, request: Request) -> Reply:
-        """Answer one request."""
+        """Answer one request (addressed to ``request.hypothesis``)."""
 
 
 @dataclass(frozen=True)
@@ -114,6 +130,8 @@ class MultiStats:
     :ivar capped: hypotheses dropped beyond ``max_hypotheses`` (or not created for it)
     :ivar max_alive: most hypotheses alive after a frame
     :ivar switches: frames after which a different hypothesis became the best
+    :ivar copies: Branch operations sent (store copies)
+    :ivar drops: Drop operations sent (slots freed)
     """
 
     frames: int = 0
@@ -124,6 +142,8 @@ class MultiStats:
     capped: int = 0
     max_alive: int = 1
     switches: int = 0
+    copies: int = 0
+    drops: int = 0
 
 
 @dataclass(frozen=True)
@@ -134,23 +154,30 @@ class _Alternative:
 
 @dataclass
 class Hypothesis:
-    """One hypothesis: a soft-core, its accelerator and its score.
+    """One hypothesis: a soft-core, its accelerator slot and its score.
 
     :ivar core: the soft-core
-    :ivar backend: its accelerator
+    :ivar slot: its hypothesis slot on the accelerator
     :ivar score: accumulated log-likelihood (relative: the best is 0 after each frame)
     :ivar uid: a number unique within the manager
     :ivar parent: the uid of the hypothesis it branched from (−1: the first)
     """
 
     core: SoftCore
-    backend: Backend
+    slot: int = 0
     score: float = 0.0
     uid: int = 0
     parent: int = -1
     _frame_ll: float = 0.0
     _alternatives: list[_Alternative] = field(default_factory=list)
-    _snapshot: tuple[SoftCore, Backend] | None = None
+    _snapshot: SoftCore | None = None
+    #: waiting at its frame's association for the branching decision
+    _paused: bool = False
+    #: the frame's requests (with their replies) sent before its association
+    _prefix: list[tuple[Request, Reply]] = field(default_factory=list)
+    _recording: bool = False
+    #: a child's requests still answered from its parent's prefix
+    _replay: deque[tuple[Request, Reply]] = field(default_factory=deque)
 
 
 def _logdet_2pi(S: Array) -> Array:
@@ -273,38 +300,50 @@ AssociateFn = Callable[..., tuple[Association, Array, bool]]
 
 
 class HypothesisManager:
-    """k (soft-core, accelerator) hypotheses driven as one soft-core (module docstring).
+    """k hypotheses on one accelerator's k slots, driven as one soft-core (module docstring).
 
     The first hypothesis' soft-core is made here from ``softcore`` with a one-operation
-    replay log: hypotheses are copied every frame, and in process an accelerator never
-    restarts, so the log would only be copied. Its start-up request (the Reset) is answered
-    here, so a driver counts every request but that one.
+    replay log: soft-cores are copied every frame that may branch, and in process an
+    accelerator never restarts, so the log would only be copied. Its start-up request (the
+    Reset of slot 0) is answered here, so a driver counts every request but that one.
 
     :param softcore: the soft-core configuration
-    :param backend: the first hypothesis' accelerator (at its reset state)
+    :param accelerator: the accelerator, at its reset state, with at least
+        ``config.max_hypotheses`` hypothesis slots
     :param config: the multi-hypothesis settings
-    :param epoch: the soft-cores' epoch (default: from the clock)
-    :raises ConfigError: if config is not a :class:`MultiConfig`
+    :param epoch: the soft-cores' epoch, and the manager's towards the accelerator (default:
+        from the clock)
+    :raises ConfigError: if config is not a :class:`MultiConfig`, or the accelerator has
+        fewer slots
     """
 
-    def __init__(self, softcore: SoftCoreConfig, backend: Backend, config: MultiConfig,
+    def __init__(self, softcore: SoftCoreConfig, accelerator: Backend, config: MultiConfig,
                  epoch: int | None = None) -> None:
-        """Start with one hypothesis."""
+        """Start with one hypothesis, in slot 0."""
         if not isinstance(config, MultiConfig):
             raise ConfigError(f'config must be a MultiConfig, not {config!r}')
+        slots = int(getattr(accelerator, 'max_hypotheses', 1))
+        if slots < config.max_hypotheses:
+            raise ConfigError(f'the accelerator must have >= {config.max_hypotheses} '
+                              f'hypothesis slots (max_hypotheses), not {slots}')
         core = SoftCore(replace(softcore, replay_log_limit=1), epoch)
-        core.run_with(backend.handle)   # the start-up Reset: a soft-core is copied only idle
+        self.accelerator = accelerator
         self.config = config
         self.stats = MultiStats()
+        self._epoch = core.epoch
+        self._seq = 0
         self._gate = chi2_gate(core.config.gate_confidence, 2)
         self._next_uid = 1
-        first = Hypothesis(core, backend)
+        first = Hypothesis(core)
+        self._cur: Hypothesis | None = first
+        core.run_with(self.handle)   # the start-up Reset: a soft-core is copied only idle
         first.core.association_hook = self._scoring_hook(first)
         self.hypotheses: list[Hypothesis] = [first]
-        self._children: list[Hypothesis] = []
-        self._cur: Hypothesis | None = None
+        #: the manager's own operations (Branch, Drop) to send, with the slot addressed
+        self._own: deque[tuple[Operation, int]] = deque()
+        self._own_req: Request | None = None
         self._frame: tuple[int, Array, IntArray | None] | None = None
-        self._branched = False
+        self._may_branch = False
         self._best_uid = first.uid
 
     # -- scoring ----------------------------------------------------------------------
@@ -323,6 +362,9 @@ class HypothesisManager:
             if cfg.max_hypotheses > 1:
                 h._alternatives = alternatives(assoc, d2, L, unpaired, self._gate, usable,
                                                cfg.ratio, cfg.max_hypotheses - 1)
+            if self._may_branch and h._recording:
+                h._recording = False
+                h._paused = True        # until every hypothesis' frame likelihood is known
             return assoc, d2, jc
         return hook
 
@@ -364,7 +406,7 @@ class HypothesisManager:
 
     def on_frame(self, stamp_ns: int, xyz: npt.ArrayLike, ids: npt.ArrayLike | None = None
                  ) -> None:
-        """Queue a frame on every hypothesis, each copied first in case it branches.
+        """Queue a frame on every hypothesis; a soft-core is copied first if it may branch.
 
         :param stamp_ns: its stamp [ns]
         :param xyz: detections (k, 3)
@@ -374,18 +416,19 @@ class HypothesisManager:
         self._settled()
         xyz_a = np.asarray(xyz, dtype=np.float64)
         ids_a = None if ids is None else np.asarray(ids)
-        branch = self.config.max_hypotheses > 1 and (
+        self._may_branch = self.config.max_hypotheses > 1 and (
             ids_a is None or bool(np.any(ids_a < 0)))
         for h in self.hypotheses:
             h._frame_ll = 0.0
             h._alternatives = []
-            if branch:
+            h._prefix = []
+            h._recording = self._may_branch
+            if self._may_branch:
                 hook, h.core.association_hook = h.core.association_hook, None
-                h._snapshot = copy.deepcopy((h.core, h.backend))
+                h._snapshot = copy.deepcopy(h.core)
                 h.core.association_hook = hook
             h.core.on_frame(stamp_ns, xyz_a, ids_a)
         self._frame = (stamp_ns, xyz_a, ids_a)
-        self._branched = False
 
     def flush(self) -> None:
         """Send every hypothesis' composed odometry (``SoftCore.flush``).
@@ -397,35 +440,82 @@ class HypothesisManager:
             h.core.flush()
 
     def next_request(self) -> Request | None:
-        """Return the next request of some hypothesis (then :meth:`handle`, :meth:`on_reply`).
+        """Return the next request (then :meth:`handle`, :meth:`on_reply`).
 
-        A frame is settled (branches created and run, hypotheses pruned, merged and capped)
-        before None is returned.
+        The manager's own Branch and Drop requests come first, then the hypotheses'. A frame
+        is decided (when every hypothesis reached its association) and settled (merged,
+        slots freed) before None is returned.
 
         :return: the request, or None when every hypothesis is idle
         """
         while True:
-            for h in (*self.hypotheses, *self._children):
+            if self._own:
+                op, slot = self._own.popleft()
+                self._cur = None
+                self._own_req = Request(self._seq + 1, self._epoch, op, hypothesis=slot)
+                return self._own_req
+            for h in self.hypotheses:
+                if h._paused:
+                    continue
                 req = h.core.next_request()
                 if req is not None:
                     self._cur = h
                     return req
+            if any(h._paused for h in self.hypotheses):
+                self._decide()
+                continue
             if not self._settle():
                 return None
 
     def handle(self, request: Request) -> Reply:
-        """Answer a request with the accelerator of the hypothesis that sent it.
+        """Send the last request :meth:`next_request` returned to the accelerator.
+
+        A hypothesis' request is renumbered in the manager's sequence and addressed to its
+        slot; the reply is renumbered back. A child's requests of its frame before its
+        association are answered with its parent's replies (its slot already holds their
+        outcome; no emulated time).
 
         :param request: the last request :meth:`next_request` returned
         :return: its reply
+        :raises StateError: if a child's request differs from its parent's
         """
-        assert self._cur is not None
-        return self._cur.backend.handle(request)
+        h = self._cur
+        if h is None:
+            assert request is self._own_req
+            self._seq += 1
+            return self.accelerator.handle(request)
+        if h._replay:
+            old, reply = h._replay.popleft()
+            if old.seq != request.seq or type(old.op) is not type(request.op) \
+                    or old.read != request.read:
+                raise StateError(f'a branched soft-core must repeat its parent\'s request '
+                                 f'{old.seq} ({type(old.op).__name__}), not {request.seq} '
+                                 f'({type(request.op).__name__})')
+            return replace(reply, cycles=0, emulated_s=0.0)
+        self._seq += 1
+        wire = replace(request, seq=self._seq, epoch=self._epoch, hypothesis=h.slot)
+        got = self.accelerator.handle(wire)
+        reply = replace(got, seq=request.seq, epoch=request.epoch, last_applied=request.seq,
+                        checkpoint_seq=0, hypothesis=0)
+        if h._recording:
+            h._prefix.append((request, reply))
+        return reply
 
     def on_reply(self, reply: Reply) -> bool:
-        """Give the reply to the hypothesis that sent the request (``SoftCore.on_reply``)."""
-        assert self._cur is not None
-        return self._cur.core.on_reply(reply)
+        """Give the reply to the hypothesis that sent the request (``SoftCore.on_reply``).
+
+        :raises StateError: if one of the manager's own operations was not applied
+        """
+        h = self._cur
+        if h is None:
+            req = self._own_req
+            assert req is not None
+            if not reply.ok:
+                raise StateError(f'the accelerator must apply {req.op!r} (hypothesis '
+                                 f'{req.hypothesis}), not answer {reply.status.name}: '
+                                 f'{reply.error}')
+            return True
+        return h.core.on_reply(reply)
 
     def take_estimates(self) -> list[Estimate]:
         """Return the best hypothesis' estimates since the last call (the others' are dropped).
@@ -443,76 +533,116 @@ class HypothesisManager:
     def values(self) -> dict[str, str]:
         """Return the counters and scores as diagnostic key-values."""
         st = self.stats
+        ranked = sorted(self.hypotheses, key=lambda h: -h.score)
         return {'hypotheses': str(len(self.hypotheses)),
-                'scores': ' '.join(f'{h.score:.2f}' for h in
-                                   sorted(self.hypotheses, key=lambda h: -h.score)),
+                'scores': ' '.join(f'{h.score:.2f}' for h in ranked),
+                'slots': ' '.join(str(h.slot) for h in ranked),
                 'frames': str(st.frames), 'ambiguous_frames': str(st.ambiguous),
                 'branches': str(st.branches), 'prunes': str(st.prunes),
                 'merges': str(st.merges), 'capped': str(st.capped),
-                'max_alive': str(st.max_alive), 'best_switches': str(st.switches)}
+                'max_alive': str(st.max_alive), 'best_switches': str(st.switches),
+                'store_copies': str(st.copies), 'slots_freed': str(st.drops)}
 
-    # -- settling a frame -------------------------------------------------------------
+    # -- deciding and settling a frame --------------------------------------------------
+    def _decide(self) -> None:
+        """Every hypothesis reached its association: choose the frame's hypotheses.
+
+        Candidates are the hypotheses (with their own assignment) and their alternatives,
+        scored by their accumulated likelihood with this frame's; those below ``prune`` × the
+        best and beyond ``max_hypotheses`` are dropped. Children get their slots (their
+        dropped parent's, else a free one through a Branch), dropped parents' slots are
+        freed, and the kept hypotheses go on.
+        """
+        cfg = self.config
+        parents = self.hypotheses
+        for h in parents:
+            h._paused = False
+            h._recording = False
+        offers = [(h.score + a.ll, h, a) for h in parents for a in h._alternatives]
+        if not offers:
+            return
+        self.stats.ambiguous += 1
+        cands: list[tuple[float, Hypothesis, _Alternative | None]] = [
+            (h.score + h._frame_ll, h, None) for h in parents]
+        cands.extend(offers)
+        cands.sort(key=lambda c: -c[0])       # stable: a parent before its equal child
+        floor = cands[0][0] + math.log(cfg.prune)
+        kept: list[tuple[float, Hypothesis, _Alternative | None]] = []
+        for c in cands:
+            if c[0] < floor:
+                if c[2] is None:
+                    self.stats.prunes += 1
+            elif len(kept) >= cfg.max_hypotheses:
+                self.stats.capped += 1
+            else:
+                kept.append(c)
+        alive = [h for _, h, a in kept if a is None]
+        gone = [h for h in parents if all(h is not k for k in alive)]
+        children = [(h, a) for _, h, a in kept if a is not None]
+        used = {h.slot for h in parents}
+        inherited: set[int] = set()
+        sources = {id(h) for h, _ in children}
+        reusable = sorted(set(range(cfg.max_hypotheses)) - used) + sorted(
+            h.slot for h in gone if id(h) not in sources)
+        reusable.sort(key=lambda s: s != 0)   # slot 0 first: it must stay live
+        made: list[Hypothesis] = []
+        for parent, alt in children:
+            if any(parent is g for g in gone) and parent.slot not in inherited:
+                slot = parent.slot            # the parent is dropped: its slot, no copy
+                inherited.add(slot)
+            else:
+                slot = reusable.pop(0)
+                self._own.append((Branch(parent.slot, slot), parent.slot))
+                self.stats.copies += 1
+            made.append(self._child(parent, alt, slot))
+        self.stats.branches += len(made)
+        hyps = alive + made
+        taken = {h.slot for h in hyps}
+        self._release([h.slot for h in gone if h.slot not in taken], hyps)
+        self.hypotheses = hyps
+
+    def _child(self, parent: Hypothesis, alt: _Alternative, slot: int) -> Hypothesis:
+        """Make a child of ``parent`` with assignment ``alt`` in ``slot``, its frame queued."""
+        assert parent._snapshot is not None and self._frame is not None
+        core = copy.deepcopy(parent._snapshot)
+        child = Hypothesis(core, slot, parent.score, self._next_uid, parent.uid)
+        self._next_uid += 1
+        child._frame_ll = alt.ll
+        child._replay = deque(parent._prefix)
+        core.association_hook = self._forced_hook(alt)
+        core.on_frame(*self._frame)
+        return child
+
+    def _release(self, slots: list[int], kept: list[Hypothesis]) -> None:
+        """Queue the Drops of ``slots``; keep slot 0 live (the best kept one moves into it)."""
+        if 0 in slots:
+            slots = [s for s in slots if s != 0]
+            if all(h.slot != 0 for h in kept):
+                best = max(kept, key=lambda h: h.score + h._frame_ll)
+                self._own.append((Branch(best.slot, 0), best.slot))
+                self.stats.copies += 1
+                slots.append(best.slot)
+                best.slot = 0
+        for s in slots:
+            self._own.append((Drop(s), 0))
+            self.stats.drops += 1
+
     def _settle(self) -> bool:
-        """Branch (once per frame), then prune, merge and cap; return whether work was added."""
+        """Score the frame, merge and cap; return whether Drops were queued."""
         if self._frame is None:
             return False
-        if not self._branched:
-            self._branched = True
-            if self._branch():
-                return True
-        for c in self._children:
-            c.core.association_hook = self._scoring_hook(c)
-        self.hypotheses.extend(self._children)
-        self._children = []
         for h in self.hypotheses:
             h.score += h._frame_ll
             h._frame_ll = 0.0
             h._alternatives = []
             h._snapshot = None
+            h._prefix = []
+            h._replay.clear()
+            h.core.association_hook = self._scoring_hook(h)
         self._frame = None
-        self._reduce()
-        return False
-
-    def _branch(self) -> bool:
-        """Create the children worth keeping; return whether any was created."""
-        cfg = self.config
-        offers: list[tuple[float, Hypothesis, _Alternative]] = []
-        for h in self.hypotheses:
-            offers.extend((h.score + a.ll, h, a) for a in h._alternatives)
         self.stats.frames += 1
-        if not offers:
-            return False
-        self.stats.ambiguous += 1
-        scores = sorted((h.score + h._frame_ll for h in self.hypotheses), reverse=True)
-        best = scores[0]
-        floor = best + math.log(cfg.prune)
-        offers.sort(key=lambda o: -o[0])
-        room = cfg.max_hypotheses - len(self.hypotheses)
-        made = 0
-        for s, h, alt in offers:
-            if s < floor:
-                break
-            if made >= max(room, 0):
-                # a child would only be kept by displacing a weaker parent
-                worst = min(scores) if scores else -math.inf
-                if s <= worst:
-                    self.stats.capped += 1
-                    continue
-            assert h._snapshot is not None
-            core, backend = copy.deepcopy(h._snapshot)
-            child = Hypothesis(core, backend, h.score, self._next_uid, h.uid)
-            self._next_uid += 1
-            child._frame_ll = alt.ll
-            core.association_hook = self._forced_hook(alt)
-            assert self._frame is not None
-            core.on_frame(*self._frame)
-            self._children.append(child)
-            scores.append(s)
-            scores.sort(reverse=True)
-            scores = scores[:cfg.max_hypotheses]
-            made += 1
-        self.stats.branches += made
-        return made > 0
+        self._reduce()
+        return bool(self._own)
 
     def _reduce(self) -> None:
         """Drop the unlikely, the agreeing and those beyond the cap; rescale the scores."""
@@ -520,6 +650,7 @@ class HypothesisManager:
         hs = sorted(self.hypotheses, key=lambda h: -h.score)
         top = hs[0].score
         kept: list[Hypothesis] = []
+        gone: list[Hypothesis] = []
         for h in hs:
             if h.score - top < math.log(cfg.prune):
                 self.stats.prunes += 1
@@ -529,8 +660,11 @@ class HypothesisManager:
                 self.stats.capped += 1
             else:
                 kept.append(h)
+                continue
+            gone.append(h)
         for h in kept:
             h.score -= top
+        self._release([h.slot for h in gone], kept)
         self.hypotheses = kept
         self.stats.max_alive = max(self.stats.max_alive, len(kept))
         if kept[0].uid != self._best_uid:
