@@ -181,3 +181,25 @@ def test_an_input_before_the_frame_is_settled_is_refused() -> None:
     with pytest.raises(ConfigError, match='config must be a MultiConfig'):
         HypothesisManager(cfg, _accelerator('reference', cfg, 2),
                           4)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize('backend', ['emulate', 'host'])
+def test_the_pipeline_runs_the_hypotheses_on_one_accelerator(backend: str) -> None:
+    from ekf_fpga_slam.bags.sim import SimConfig, simulate
+    from ekf_fpga_slam.evaluation.pipeline import run_pipeline
+
+    w = simulate(SimConfig(landmarks=20, duration=8.0, seed=3, unknown_ids=True))
+    data = w.to_input_bag()
+    params = {**w.params(), 'capacity': 60, 'backend': backend}
+    single = run_pipeline(data, params)
+    one = run_pipeline(data, params, multi=MultiConfig(max_hypotheses=1))
+    np.testing.assert_array_equal(one.estimates.poses.poses, single.estimates.poses.poses)
+    np.testing.assert_array_equal(one.estimates.final_map.xy, single.estimates.final_map.xy)
+    # the same work but the start-up Reset, which the manager answers before the drive
+    assert one.ops == single.ops - 1
+    assert 0.0 < single.emulated_s - one.emulated_s < 1e-6
+    four = run_pipeline(data, params, multi=MultiConfig(max_hypotheses=4, ratio=10.0))
+    rec = four.estimates.diagnostics[-1]
+    assert rec.name == 'pipeline: hypotheses' and int(rec.values['frames']) == len(data.frames)
+    assert len(four.estimates.poses.stamps) == len(single.estimates.poses.stamps)
+    assert four.emulated_s >= single.emulated_s
