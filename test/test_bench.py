@@ -101,6 +101,10 @@ def test_quick_json_has_the_interface_fields(quick: tuple[dict[str, Any], str]) 
     mem = res['memory']
     assert mem['peak_rss_bytes'] > 0 and mem['ratio_to_covariance'] > 0
     assert set(res['targets']) >= {'host_max_features_at_14hz', 'peak_rss_over_covariance'}
+    mh = res['hypotheses']
+    assert set(mh['per_k']) == {'1', '2', '4', '8'} and mh['emulated_over_k_single']['1'] == 1.0
+    assert {'hypotheses_bookkeeping_s_per_frame_at_k8',
+            'hypotheses_emulated_over_k_times_single'} <= set(res['targets'])
     assert res['quick'] is True
 
 
@@ -109,3 +113,22 @@ def test_quick_table_prints(quick: tuple[dict[str, Any], str]) -> None:
     text = format_table(res)
     assert 'bandwidth' in text and 'host' in text and 'emulate' in text
     assert 'frames of k detections' in text
+
+
+def test_hypotheses_bench_counts_every_slot() -> None:
+    from ekf_fpga_slam.bags.sim import SimConfig
+    from ekf_fpga_slam.bench.hypotheses import run_k, wrapper_overhead
+
+    sim = SimConfig(landmarks=15, duration=3.0, seed=1, unknown_ids=True, clutter=0.5,
+                    miss_rate=0.1)
+    one, four = run_k(1, sim), run_k(4, sim)
+    assert one['frames'] == four['frames'] > 0 and one['live_per_frame'] == 1.0
+    assert one['copies_per_frame'] == 0.0 and one['branches'] == 0
+    assert four['live_per_frame'] >= 1.0
+    # more live hypotheses, more emulated work: each slot's operations are counted
+    assert (four['emulated_s_per_frame'] > one['emulated_s_per_frame']) == (
+        four['branches'] > 0)
+    for rec in (one, four):       # the bookkeeping is a part of the soft-core side's time
+        assert rec['bookkeeping_s_per_frame'] <= rec['softcore_s_per_frame']
+        assert rec['scoring_s_per_frame'] <= rec['softcore_s_per_frame']
+    assert 0.0 <= wrapper_overhead(2000) < 1e-4

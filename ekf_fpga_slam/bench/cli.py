@@ -13,6 +13,9 @@ section of the record (``bench.json``) comes from the module of the same name:
 * ``end_to_end`` (:mod:`.end_to_end`): a synthetic 2000-landmark run, and the node replay
   of a 15-minute MRCLAM run (robot 1) when the datasets are there;
 * ``association`` (:mod:`.association`): the soft-core's association per frame;
+* ``hypotheses`` (:mod:`.hypotheses`): multi-hypothesis association on one accelerator of k
+  slots, k ∈ {1, 2, 4, 8}: the manager's bookkeeping and the emulated accelerator time per
+  frame;
 * ``scan_extractor`` (:mod:`.scan_extractor`);
 * ``emulate_profile_at_1800`` (:mod:`.iteration_profile`, full run only);
 * ``memory`` (:mod:`.memory`): peak RSS at 12,000 landmarks (host backend);
@@ -158,6 +161,14 @@ def run(quick: bool = False, log: Callable[[str], None] = progress,
                   'gate, nearest neighbour), ~40 candidates per frame at every map size; '
                   'median seconds', 'seconds_per_frame': {str(n): t for n, t in nn.items()}}
     log('association per frame: ' + ', '.join(f'n={n} {t * 1e3:.2f} ms' for n, t in nn.items()))
+    from ekf_fpga_slam.bench.hypotheses import hypotheses_benchmark
+    out['hypotheses'] = hypotheses_benchmark(
+        (1, 2, 4, 8), landmarks=20 if quick else 60, duration=4.0 if quick else 30.0)
+    per_k = out['hypotheses']['per_k']
+    log('hypotheses: ' + ', '.join(
+        f"k={k} bookkeeping {r['bookkeeping_s_per_frame_median'] * 1e3:.2f} ms, emulated "
+        f"{out['hypotheses']['emulated_over_k_single'][k]:.2f} × k single"
+        for k, r in per_k.items()))
     out['scan_extractor'] = scan_extractor_benchmark(50 if quick else 500)
     log(f"scan extractor: {out['scan_extractor']['median_s'] * 1e3:.2f} ms per "
         f"{out['scan_extractor']['beams']}-beam scan (median)")

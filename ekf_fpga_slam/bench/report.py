@@ -40,6 +40,12 @@ def targets(out: dict[str, Any]) -> dict[str, Any]:
     if 'scan_extractor' in out:
         se = out['scan_extractor']['median_s']
         rows['scan_extractor_s_per_1080_beam_scan'] = (se, '<= 0.002', se <= 0.002)
+    mh = out.get('hypotheses')
+    if mh is not None and '8' in mh['per_k']:
+        book = mh['per_k']['8']['bookkeeping_s_per_frame_median']
+        rows['hypotheses_bookkeeping_s_per_frame_at_k8'] = (book, '<= 0.002', book <= 0.002)
+        worst = max(mh['emulated_over_k_single'].values())
+        rows['hypotheses_emulated_over_k_times_single'] = (worst, '<= 1', worst <= 1.0)
     ck = out.get('checkpoint_delay')
     if ck is not None:
         rows['checkpoint_reply_delay_s'] = (ck['reply_delay_s'], '< 0.05',
@@ -93,6 +99,12 @@ def format_table(out: dict[str, Any]) -> str:
     if assoc:
         lines.append('association per frame: ' + ', '.join(
             f'n={n} {t * 1e3:.2f} ms' for n, t in assoc.items()))
+    mh = out.get('hypotheses', {}).get('per_k', {})
+    if mh:
+        lines.append('hypotheses per frame: ' + ', '.join(
+            f"k={k} bookkeeping {r['bookkeeping_s_per_frame_median'] * 1e3:.2f} ms, emulated "
+            f"{r['emulated_s_per_frame'] * 1e6:.0f} µs ({r['live_per_frame']:.1f} live)"
+            for k, r in mh.items()))
     lines.append('')
     for k, v in out['targets'].items():
         lines.append(f"{'ok  ' if v['met'] else 'MISS'} {k}: {v['value']} (target {v['target']})")

@@ -42,12 +42,12 @@ replies' emulated time sums the work of every hypothesis' store, the copies incl
 """
 from __future__ import annotations
 
-import copy
 import math
+import pickle
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
-from typing import Any, Protocol
+from typing import Any, Protocol, TypeVar
 
 import numpy as np
 import numpy.typing as npt
@@ -170,7 +170,7 @@ class Hypothesis:
     parent: int = -1
     _frame_ll: float = 0.0
     _alternatives: list[_Alternative] = field(default_factory=list)
-    _snapshot: SoftCore | None = None
+    _snapshot: bytes | None = None
     #: waiting at its frame's association for the branching decision
     _paused: bool = False
     #: the frame's requests (with their replies) sent before its association
@@ -425,8 +425,10 @@ class HypothesisManager:
             h._recording = self._may_branch
             if self._may_branch:
                 hook, h.core.association_hook = h.core.association_hook, None
-                h._snapshot = copy.deepcopy(h.core)
-                h.core.association_hook = hook
+                try:
+                    h._snapshot = h.core.snapshot()
+                finally:
+                    h.core.association_hook = hook
             h.core.on_frame(stamp_ns, xyz_a, ids_a)
         self._frame = (stamp_ns, xyz_a, ids_a)
 
@@ -491,12 +493,12 @@ class HypothesisManager:
                 raise StateError(f'a branched soft-core must repeat its parent\'s request '
                                  f'{old.seq} ({type(old.op).__name__}), not {request.seq} '
                                  f'({type(request.op).__name__})')
-            return replace(reply, cycles=0, emulated_s=0.0)
+            return _renumbered(reply, cycles=0, emulated_s=0.0)
         self._seq += 1
-        wire = replace(request, seq=self._seq, epoch=self._epoch, hypothesis=h.slot)
+        wire = _renumbered(request, seq=self._seq, epoch=self._epoch, hypothesis=h.slot)
         got = self.accelerator.handle(wire)
-        reply = replace(got, seq=request.seq, epoch=request.epoch, last_applied=request.seq,
-                        checkpoint_seq=0, hypothesis=0)
+        reply = _renumbered(got, seq=request.seq, epoch=request.epoch,
+                            last_applied=request.seq, checkpoint_seq=0, hypothesis=0)
         if h._recording:
             h._prefix.append((request, reply))
         return reply
@@ -604,7 +606,7 @@ class HypothesisManager:
     def _child(self, parent: Hypothesis, alt: _Alternative, slot: int) -> Hypothesis:
         """Make a child of ``parent`` with assignment ``alt`` in ``slot``, its frame queued."""
         assert parent._snapshot is not None and self._frame is not None
-        core = copy.deepcopy(parent._snapshot)
+        core = pickle.loads(parent._snapshot)     # SoftCore.snapshot() of the same config
         child = Hypothesis(core, slot, parent.score, self._next_uid, parent.uid)
         self._next_uid += 1
         child._frame_ll = alt.ll
@@ -670,6 +672,21 @@ class HypothesisManager:
         if kept[0].uid != self._best_uid:
             self.stats.switches += 1
             self._best_uid = kept[0].uid
+
+
+_Msg = TypeVar('_Msg', Request, Reply)
+
+
+def _renumbered(msg: _Msg, **fields: int | float) -> _Msg:
+    """Return a shallow copy of a validated request or reply with other header values.
+
+    The arrays are shared (neither is ever written after construction); the values are the
+    manager's own sequence numbers and slot indices (valid by construction), so nothing is
+    validated again.
+    """
+    out = object.__new__(type(msg))
+    out.__dict__.update(msg.__dict__, **fields)
+    return out
 
 
 def _agree(a: Hypothesis, b: Hypothesis) -> bool:
