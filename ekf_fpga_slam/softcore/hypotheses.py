@@ -356,12 +356,13 @@ class HypothesisManager:
                  ) -> tuple[Association, Array, bool]:
             assoc, d2, jc = associate(z, mu_v, Sigma_vv, mu_f, Sigma_vf, Sigma_ff, R, sensor,
                                       usable, **kw)
+            if cfg.max_hypotheses == 1:
+                return assoc, d2, jc    # one hypothesis: its score decides nothing
             S = _terms(z, mu_v, Sigma_vv, mu_f, Sigma_vf, Sigma_ff, R, sensor)
             L, unpaired = frame_terms(d2, S, self._gate)
             h._frame_ll = frame_ll(assoc.assignment, L, unpaired)
-            if cfg.max_hypotheses > 1:
-                h._alternatives = alternatives(assoc, d2, L, unpaired, self._gate, usable,
-                                               cfg.ratio, cfg.max_hypotheses - 1)
+            h._alternatives = alternatives(assoc, d2, L, unpaired, self._gate, usable,
+                                           cfg.ratio, cfg.max_hypotheses - 1)
             if self._may_branch and h._recording:
                 h._recording = False
                 h._paused = True        # until every hypothesis' frame likelihood is known
