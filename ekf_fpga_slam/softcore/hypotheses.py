@@ -33,12 +33,13 @@ hypothesis is freed (``Drop``). Slot 0 is never freed: when its hypothesis goes,
 one is copied into it. The published pose and map are the best hypothesis's.
 
 The manager has the soft-core's driver interface (``on_odom``, ``on_frame``, ``flush``,
-``next_request``, ``on_reply``, ``take_estimates``) plus :meth:`HypothesisManager.handle`,
-which sends a request to the accelerator addressed to the hypothesis' slot, renumbered in
-the manager's own sequence (one epoch for the accelerator; each soft-core keeps its own
-numbering), so :func:`~ekf_fpga_slam.evaluation.pipeline.drive` runs it as it runs one
-soft-core. The manager's own Branch and Drop requests go through the same interface, so the
-replies' emulated time sums the work of every hypothesis' store, the copies included.
+``next_request``, ``on_reply``, ``take_estimates``): the requests it returns are the
+accelerator's, each hypothesis' addressed to its slot and renumbered in the manager's own
+sequence (one epoch for the accelerator; each soft-core keeps its own numbering), and the
+replies it takes are the accelerator's, so :func:`~ekf_fpga_slam.evaluation.pipeline.drive`
+runs it over the accelerator as it runs one soft-core (:meth:`HypothesisManager.handle` is
+the accelerator's ``handle``). The manager's own Branch and Drop requests go the same way, so
+the replies' emulated time sums the work of every hypothesis' store, the copies included.
 """
 from __future__ import annotations
 
@@ -335,16 +336,19 @@ class HypothesisManager:
         self._gate = chi2_gate(core.config.gate_confidence, 2)
         self._next_uid = 1
         first = Hypothesis(core)
-        self._cur: Hypothesis | None = first
-        core.run_with(self.handle)   # the start-up Reset: a soft-core is copied only idle
-        first.core.association_hook = self._scoring_hook(first)
         self.hypotheses: list[Hypothesis] = [first]
         #: the manager's own operations (Branch, Drop) to send, with the slot addressed
         self._own: deque[tuple[Operation, int]] = deque()
-        self._own_req: Request | None = None
+        #: the request in flight as sent, and whose it is (None: the manager's) with the
+        #: soft-core's own request
+        self._wire: Request | None = None
+        self._sender: tuple[Hypothesis, Request] | None = None
         self._frame: tuple[int, Array, IntArray | None] | None = None
         self._may_branch = False
         self._best_uid = first.uid
+        while (req := self.next_request()) is not None:   # the start-up Reset: a soft-core
+            self.on_reply(accelerator.handle(req))       # is copied only idle
+        first.core.association_hook = self._scoring_hook(first)
 
     # -- scoring ----------------------------------------------------------------------
     def _scoring_hook(self, h: Hypothesis) -> AssociateFn:
@@ -443,82 +447,94 @@ class HypothesisManager:
             h.core.flush()
 
     def next_request(self) -> Request | None:
-        """Return the next request (then :meth:`handle`, :meth:`on_reply`).
+        """Return the next request to send to the accelerator (then :meth:`on_reply`).
 
-        The manager's own Branch and Drop requests come first, then the hypotheses'. A frame
-        is decided (when every hypothesis reached its association) and settled (merged,
-        slots freed) before None is returned.
+        The manager's own Branch and Drop requests come first, then the hypotheses', each
+        renumbered in the manager's sequence and addressed to its slot. A child's requests of
+        its frame before its association are answered here with its parent's replies (its
+        slot already holds their outcome) and never sent. A frame is decided (when every
+        hypothesis reached its association) and settled (merged, slots freed) before None is
+        returned.
 
         :return: the request, or None when every hypothesis is idle
+        :raises StateError: if a child's request differs from its parent's
         """
         while True:
             if self._own:
                 op, slot = self._own.popleft()
-                self._cur = None
-                self._own_req = Request(self._seq + 1, self._epoch, op, hypothesis=slot)
-                return self._own_req
+                self._seq += 1
+                self._sender = None
+                self._wire = Request(self._seq, self._epoch, op, hypothesis=slot)
+                return self._wire
+            sent = False
             for h in self.hypotheses:
                 if h._paused:
                     continue
                 req = h.core.next_request()
-                if req is not None:
-                    self._cur = h
-                    return req
+                if req is None:
+                    continue
+                if h._replay:
+                    self._answer_locally(h, req)
+                    sent = True
+                    break
+                self._seq += 1
+                self._sender = (h, req)
+                self._wire = _renumbered(req, seq=self._seq, epoch=self._epoch,
+                                         hypothesis=h.slot)
+                return self._wire
+            if sent:
+                continue
             if any(h._paused for h in self.hypotheses):
                 self._decide()
                 continue
             if not self._settle():
                 return None
 
-    def handle(self, request: Request) -> Reply:
-        """Send the last request :meth:`next_request` returned to the accelerator.
+    @staticmethod
+    def _answer_locally(h: Hypothesis, request: Request) -> None:
+        """Answer a child's request with its parent's reply to the same request."""
+        old, reply = h._replay.popleft()
+        if old.seq != request.seq or type(old.op) is not type(request.op) \
+                or old.read != request.read:
+            raise StateError(f"a branched soft-core must repeat its parent's request "
+                             f'{old.seq} ({type(old.op).__name__}), not {request.seq} '
+                             f'({type(request.op).__name__})')
+        h.core.on_reply(_renumbered(reply, cycles=0, emulated_s=0.0))
 
-        A hypothesis' request is renumbered in the manager's sequence and addressed to its
-        slot; the reply is renumbered back. A child's requests of its frame before its
-        association are answered with its parent's replies (its slot already holds their
-        outcome; no emulated time).
+    def handle(self, request: Request) -> Reply:
+        """Send a request to the accelerator (what an in-process driver calls).
 
         :param request: the last request :meth:`next_request` returned
-        :return: its reply
-        :raises StateError: if a child's request differs from its parent's
+        :return: the accelerator's reply
         """
-        h = self._cur
-        if h is None:
-            assert request is self._own_req
-            self._seq += 1
-            return self.accelerator.handle(request)
-        if h._replay:
-            old, reply = h._replay.popleft()
-            if old.seq != request.seq or type(old.op) is not type(request.op) \
-                    or old.read != request.read:
-                raise StateError(f'a branched soft-core must repeat its parent\'s request '
-                                 f'{old.seq} ({type(old.op).__name__}), not {request.seq} '
-                                 f'({type(request.op).__name__})')
-            return _renumbered(reply, cycles=0, emulated_s=0.0)
-        self._seq += 1
-        wire = _renumbered(request, seq=self._seq, epoch=self._epoch, hypothesis=h.slot)
-        got = self.accelerator.handle(wire)
-        reply = _renumbered(got, seq=request.seq, epoch=request.epoch,
-                            last_applied=request.seq, checkpoint_seq=0, hypothesis=0)
-        if h._recording:
-            h._prefix.append((request, reply))
-        return reply
+        return self.accelerator.handle(request)
 
     def on_reply(self, reply: Reply) -> bool:
-        """Give the reply to the hypothesis that sent the request (``SoftCore.on_reply``).
+        """Consume the accelerator's reply to the request in flight.
 
+        A hypothesis' reply is renumbered back and given to its soft-core
+        (``SoftCore.on_reply``); a reply to another request (another seq or epoch) is ignored.
+
+        :param reply: the reply
+        :return: True when consumed, False when ignored
         :raises StateError: if one of the manager's own operations was not applied
         """
-        h = self._cur
-        if h is None:
-            req = self._own_req
-            assert req is not None
+        wire = self._wire
+        if wire is None or reply.seq != wire.seq or reply.epoch != wire.epoch:
+            return False
+        self._wire = None
+        if self._sender is None:
             if not reply.ok:
-                raise StateError(f'the accelerator must apply {req.op!r} (hypothesis '
-                                 f'{req.hypothesis}), not answer {reply.status.name}: '
+                raise StateError(f'the accelerator must apply {wire.op!r} (hypothesis '
+                                 f'{wire.hypothesis}), not answer {reply.status.name}: '
                                  f'{reply.error}')
             return True
-        return h.core.on_reply(reply)
+        h, req = self._sender
+        out = _renumbered(reply, seq=req.seq, epoch=req.epoch, last_applied=req.seq,
+                          checkpoint_seq=0, hypothesis=0)
+        if h._recording:
+            h._prefix.append((req, out))
+        return h.core.on_reply(out)
 
     def take_estimates(self) -> list[Estimate]:
         """Return the best hypothesis' estimates since the last call (the others' are dropped).
