@@ -11,7 +11,7 @@ from ekf_fpga_slam.accelerator.config import AcceleratorConfig
 from ekf_fpga_slam.accelerator.machine import Accelerator
 from ekf_fpga_slam.errors import ConfigError, StateError
 from ekf_fpga_slam.evaluation.softcore_world import config_for, make_world
-from ekf_fpga_slam.protocol import Reply, Request
+from ekf_fpga_slam.protocol import Branch, Drop, Reply, Request, Status
 from ekf_fpga_slam.reference import ReferenceAccelerator
 from ekf_fpga_slam.softcore.association import Association, chi2_gate
 from ekf_fpga_slam.softcore.core import SoftCore
@@ -203,3 +203,31 @@ def test_the_pipeline_runs_the_hypotheses_on_one_accelerator(backend: str) -> No
     assert rec.name == 'pipeline: hypotheses' and int(rec.values['frames']) == len(data.frames)
     assert len(four.estimates.poses.stamps) == len(single.estimates.poses.stamps)
     assert four.emulated_s >= single.emulated_s
+
+
+def test_one_sequence_reaches_the_accelerator() -> None:
+    world = make_world(**WORLD)
+    cfg = config_for(WORLD)
+    ref = _accelerator('reference', cfg, 3)
+    seen: list[tuple[Request, Reply]] = []
+
+    class _Log:
+        max_hypotheses = 3
+
+        def handle(self, request: Request) -> Reply:
+            reply = ref.handle(request)
+            seen.append((request, reply))
+            return reply
+
+    mgr = HypothesisManager(cfg, _Log(), MultiConfig(max_hypotheses=3, ratio=10.0), epoch=5)
+    _run(mgr, mgr.handle, world)
+    assert [r.seq for r, _ in seen] == list(range(1, len(seen) + 1))
+    assert {r.epoch for r, _ in seen} == {5}
+    assert all(rep.status == Status.OK for _, rep in seen)
+    assert all(0 <= r.hypothesis < 3 for r, _ in seen)
+    ops = [type(r.op) for r, _ in seen]
+    assert ops.count(Branch) == mgr.stats.copies > 0 and ops.count(Drop) == mgr.stats.drops
+    assert all(r.op.slot != 0 for r, _ in seen if isinstance(r.op, Drop))
+    # a reply that answers nothing in flight is ignored
+    stale = seen[-1][1]
+    assert not mgr.on_reply(stale)
