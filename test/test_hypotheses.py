@@ -228,6 +228,10 @@ def test_one_sequence_reaches_the_accelerator() -> None:
     ops = [type(r.op) for r, _ in seen]
     assert ops.count(Branch) == mgr.stats.copies > 0 and ops.count(Drop) == mgr.stats.drops
     assert all(r.op.slot != 0 for r, _ in seen if isinstance(r.op, Drop))
+    # the manager's own requests belong to the input they follow (per-input accounting)
+    for i, (r, _) in enumerate(seen):
+        if isinstance(r.op, Branch | Drop):
+            assert r.stamp_ns == seen[i - 1][0].stamp_ns > 0
     # a reply that answers nothing in flight is ignored
     stale = seen[-1][1]
     assert not mgr.on_reply(stale)

@@ -344,6 +344,9 @@ class HypothesisManager:
         self._wire: Request | None = None
         self._sender: tuple[Hypothesis, Request] | None = None
         self._frame: tuple[int, Array, IntArray | None] | None = None
+        #: the stamp of the last input: the manager's own requests belong to it (the
+        #: accelerator's per-input accounting groups by stamp)
+        self._stamp_ns = 0
         self._may_branch = False
         self._best_uid = first.uid
         while (req := self.next_request()) is not None:   # the start-up Reset: a soft-core
@@ -408,6 +411,7 @@ class HypothesisManager:
         self._settled()
         for h in self.hypotheses:
             h.core.on_odom(stamp_ns, v, omega)
+        self._stamp_ns = int(stamp_ns)
 
     def on_frame(self, stamp_ns: int, xyz: npt.ArrayLike, ids: npt.ArrayLike | None = None
                  ) -> None:
@@ -419,6 +423,7 @@ class HypothesisManager:
         :raises StateError: if the last frame is not settled yet
         """
         self._settled()
+        self._stamp_ns = int(stamp_ns)
         xyz_a = np.asarray(xyz, dtype=np.float64)
         ids_a = None if ids is None else np.asarray(ids)
         self._may_branch = self.config.max_hypotheses > 1 and (
@@ -464,7 +469,8 @@ class HypothesisManager:
                 op, slot = self._own.popleft()
                 self._seq += 1
                 self._sender = None
-                self._wire = Request(self._seq, self._epoch, op, hypothesis=slot)
+                self._wire = Request(self._seq, self._epoch, op, stamp_ns=self._stamp_ns,
+                                     hypothesis=slot)
                 return self._wire
             sent = False
             for h in self.hypotheses:
