@@ -4,9 +4,11 @@ A synthetic run with unknown ids and clutter (:func:`ekf_fpga_slam.bags.sim.simu
 through :func:`~ekf_fpga_slam.evaluation.pipeline.drive` with a
 :class:`~ekf_fpga_slam.softcore.hypotheses.HypothesisManager` over ONE
 :class:`~ekf_fpga_slam.accelerator.machine.Accelerator` of k hypothesis slots, for each k.
-Per frame (inputs are frames and odometry; the figures divide by the frames):
+Per frame (inputs are frames and odometry; the figures divide by the frames), in CPU
+seconds of the driving thread (``time.thread_time``: what other processes on a shared
+machine take is not counted; ``elapsed_s_per_frame`` is the wall time):
 
-* ``bookkeeping_s_per_frame``: the manager's own host time, i.e. the run's wall time less
+* ``bookkeeping_s_per_frame``: the manager's own host time, i.e. the run's time less
   the time inside the accelerator's ``handle`` and inside the hypotheses' soft-core methods
   (``on_odom``, ``on_frame``, ``flush``, ``next_request``, ``on_reply``), plus the scoring
   the manager adds to each association (likelihood terms, alternatives): soft-core copies,
@@ -36,6 +38,10 @@ from ekf_fpga_slam.protocol import Reply, Request
 from ekf_fpga_slam.softcore import hypotheses as mh
 from ekf_fpga_slam.softcore.core import SoftCore
 
+#: the clock of every figure: this thread's CPU time, so that other processes on a shared
+#: machine do not count (the accelerator's own threads, if any, are not this thread's)
+_now = time.thread_time
+
 #: soft-core methods whose time is the hypotheses' own work, not the manager's
 CORE_METHODS = ('on_odom', 'on_frame', 'flush', 'next_request', 'on_reply')
 #: the manager's scoring, run inside a soft-core's association hook
@@ -52,9 +58,9 @@ class _Clock:
         self.depth = 0
         self.calls = 0        # instrumented calls (each costs the wrapper's own time)
 
-    def bookkeeping(self, wall: float, overhead: float) -> float:
-        """Return the manager's seconds within ``wall`` (the wrappers' own cost taken out)."""
-        return wall - self.accel - self.core + self.scoring - self.calls * overhead
+    def bookkeeping(self, total: float, overhead: float) -> float:
+        """Return the manager's seconds within ``total`` (the wrappers' own cost taken out)."""
+        return total - self.accel - self.core + self.scoring - self.calls * overhead
 
 
 def _timed(fn: Callable[..., Any], clock: _Clock, name: str) -> Callable[..., Any]:
@@ -64,11 +70,11 @@ def _timed(fn: Callable[..., Any], clock: _Clock, name: str) -> Callable[..., An
         if clock.depth:
             return fn(*a, **kw)
         clock.depth += 1
-        t = time.perf_counter()
+        t = _now()
         try:
             return fn(*a, **kw)
         finally:
-            setattr(clock, name, getattr(clock, name) + time.perf_counter() - t)
+            setattr(clock, name, getattr(clock, name) + _now() - t)
             clock.depth -= 1
     return timed
 
@@ -94,11 +100,11 @@ def _scoring_timed(clock: _Clock) -> Iterator[None]:
     def timed(fn: Callable[..., Any]) -> Callable[..., Any]:
         def call(*a: Any, **kw: Any) -> Any:
             clock.calls += 1
-            t = time.perf_counter()
+            t = _now()
             try:
                 return fn(*a, **kw)
             finally:
-                clock.scoring += time.perf_counter() - t
+                clock.scoring += _now() - t
         return call
 
     for name, fn in saved.items():
@@ -119,12 +125,12 @@ class _TimedAccelerator:
 
     def handle(self, request: Request) -> Reply:
         self.clock.calls += 1
-        t = time.perf_counter()
+        t = _now()
         depth, self.clock.depth = self.clock.depth, 1   # not core time, even inside one
         try:
             return self.acc.handle(request)
         finally:
-            dt = time.perf_counter() - t
+            dt = _now() - t
             self.clock.accel += dt
             self.clock.depth = depth
 
@@ -139,14 +145,14 @@ def wrapper_overhead(calls: int = 20000) -> float:
         return None
 
     wrapped = _timed(noop, _Clock(), 'core')
-    t = time.perf_counter()
+    t = _now()
     for _ in range(calls):
         noop()
-    base = time.perf_counter() - t
-    t = time.perf_counter()
+    base = _now() - t
+    t = _now()
     for _ in range(calls):
         wrapped()
-    return max(0.0, (time.perf_counter() - t - base) / calls)
+    return max(0.0, (_now() - t - base) / calls)
 
 
 def run_k(k: int, sim: SimConfig, backend: str = 'emulate', ratio: float = 10.0,
@@ -173,25 +179,28 @@ def run_k(k: int, sim: SimConfig, backend: str = 'emulate', ratio: float = 10.0,
     live = [0]
     overhead = wrapper_overhead()
     per_frame: list[float] = []
-    mark = [0.0, 0.0]                          # wall, bookkeeping at the last frame
+    mark = [0.0, 0.0]                          # time, bookkeeping at the last frame
 
     def after_frame(_n: int, _stamp: int) -> None:
         live[0] += len(mgr.hypotheses)
-        now = time.perf_counter() - t0
+        now = _now() - t0
         book_now = clock.bookkeeping(now, overhead)
         per_frame.append(book_now - mark[1])
         mark[:] = [now, book_now]
 
     with _instrumented(clock), _scoring_timed(clock):
-        t0 = time.perf_counter()
+        t0 = _now()
+        w0 = time.perf_counter()
         run = drive(mgr, mgr.handle, data, after_frame)
-        wall = time.perf_counter() - t0
-    soft = wall - clock.accel
-    book = clock.bookkeeping(wall, overhead)
+        total = _now() - t0
+        elapsed = time.perf_counter() - w0
+    soft = total - clock.accel
+    book = clock.bookkeeping(total, overhead)
     return {'k': k, 'frames': frames, 'bookkeeping_s_per_frame': book / frames,
             'bookkeeping_s_per_frame_median': float(np.median(per_frame)),
             'scoring_s_per_frame': clock.scoring / frames,
             'softcore_s_per_frame': soft / frames,
+            'elapsed_s_per_frame': elapsed / frames,
             'accelerator_host_s_per_frame': clock.accel / frames,
             'emulated_s_per_frame': run.emulated_s / frames,
             'live_per_frame': live[0] / frames,
@@ -220,8 +229,9 @@ def hypotheses_benchmark(ks: tuple[int, ...] = (1, 2, 4, 8), *, landmarks: int =
     return {
         'method': f'simulate(landmarks={landmarks}, duration={duration:g}, seed={seed}, '
                   f'unknown_ids, clutter={clutter:g}, miss_rate=0.1), {backend} backend, '
-                  f'MultiConfig(ratio=10, prune=1e-3); bookkeeping = wall − accelerator '
-                  f'handle − soft-core methods + manager scoring, per frame',
+                  f'MultiConfig(ratio=10, prune=1e-3); thread CPU seconds per frame; '
+                  f'bookkeeping = all − accelerator handle − soft-core methods + manager '
+                  f'scoring',
         'per_k': per_k,
         'emulated_over_k_single': {k: rec['emulated_s_per_frame'] / (int(k) * one)
                                    for k, rec in per_k.items()},
