@@ -13,6 +13,8 @@ machine take is not counted; ``elapsed_s_per_frame`` is the wall time):
   (``on_odom``, ``on_frame``, ``flush``, ``next_request``, ``on_reply``), plus the scoring
   the manager adds to each association (likelihood terms, alternatives): soft-core copies,
   the branching decision, renumbering, scoring (``scoring_s_per_frame`` of it), merging;
+  ``copying_s_per_frame`` of it: the soft-core snapshots taken before each frame that may
+  branch and the children made from them;
 * ``softcore_s_per_frame``: every soft-core-side second (the k soft-cores and the manager);
 * ``emulated_s_per_frame``: the accelerator's emulated time (timing model) summed over every
   reply, the manager's Branch and Drop included, against ``k × emulated_s_per_frame`` of
@@ -54,6 +56,7 @@ class _Clock:
     def __init__(self) -> None:
         self.core = 0.0
         self.scoring = 0.0
+        self.copying = 0.0    # soft-core snapshots and children made from them (bookkeeping)
         self.accel = 0.0
         self.depth = 0
         self.calls = 0        # instrumented calls (each costs the wrapper's own time)
@@ -83,13 +86,18 @@ def _timed(fn: Callable[..., Any], clock: _Clock, name: str) -> Callable[..., An
 def _instrumented(clock: _Clock) -> Iterator[None]:
     """Time the soft-cores' methods while the block runs."""
     saved = {name: getattr(SoftCore, name) for name in CORE_METHODS}
+    snapshot, child = SoftCore.snapshot, mh.HypothesisManager._child
     for name, fn in saved.items():
         setattr(SoftCore, name, _timed(fn, clock, 'core'))
+    SoftCore.snapshot = _timed(snapshot, clock, 'copying')       # type: ignore[method-assign]
+    mh.HypothesisManager._child = _timed(child, clock, 'copying')  # type: ignore[method-assign]
     try:
         yield
     finally:
         for name, fn in saved.items():
             setattr(SoftCore, name, fn)
+        SoftCore.snapshot = snapshot                              # type: ignore[method-assign]
+        mh.HypothesisManager._child = child                       # type: ignore[method-assign]
 
 
 @contextmanager
@@ -199,6 +207,7 @@ def run_k(k: int, sim: SimConfig, backend: str = 'emulate', ratio: float = 10.0,
     return {'k': k, 'frames': frames, 'bookkeeping_s_per_frame': book / frames,
             'bookkeeping_s_per_frame_median': float(np.median(per_frame)),
             'scoring_s_per_frame': clock.scoring / frames,
+            'copying_s_per_frame': clock.copying / frames,
             'softcore_s_per_frame': soft / frames,
             'elapsed_s_per_frame': elapsed / frames,
             'accelerator_host_s_per_frame': clock.accel / frames,
