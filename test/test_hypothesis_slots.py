@@ -322,3 +322,42 @@ def test_hypothesis_zero_is_encoded_as_before() -> None:
     back = offload.msg_to_reply(offload.reply_to_msg(rep2))
     assert back.hypothesis == 4 and offload.msg_to_reply(offload.reply_to_msg(reply)
                                                          ).hypothesis == 0
+
+
+def test_background_checkpoints_hold_slot_zero_while_others_work(tmp_path: Path) -> None:
+    cfg = _cfg('host', capacity=12)
+    a = Accelerator(cfg, MU0, S0, accel_epoch=1, max_hypotheses=3,
+                    checkpoints=CheckpointDir(tmp_path), checkpoint_every_ops=4,
+                    checkpoint_in_background=True)
+    s = _Stream(a)
+    for i in range(4):
+        assert s.send(_augment(a.pose()[0], (1.0 + i, 2.0 - i), i)).ok
+    a.select(0)
+    at_start = _state(a)
+    a.background_checkpoint()                       # slot 0's snapshot starts
+    assert a.checkpoint_in_progress or list(tmp_path.glob('*.ekfckpt'))
+    assert s.send(Branch(0, 1)).ok
+    a.select(1)
+    assert s.send(_update(a.pose()[0], a.mean(), 2, 0.05), 1).ok   # slot 1 works meanwhile
+    while a.checkpoint_in_progress:
+        a.background_checkpoint()
+    assert a.active_hypothesis == 1
+    b = Accelerator(cfg, MU0, S0, accel_epoch=2, max_hypotheses=3,
+                    checkpoints=CheckpointDir(tmp_path))
+    assert b.restored is not None and b.last_applied == 4 and b.live_hypotheses == (0,)
+    for got, want in zip(_state(b), at_start, strict=True):
+        np.testing.assert_array_equal(got, want)
+    # a Branch into slot 0 after a background checkpoint started: the next holds the copy
+    for _ in range(4):
+        assert s.send(_predict(MU0), 1).ok
+    a.background_checkpoint()
+    assert s.send(Branch(1, 0), 1).ok
+    while a.checkpoint_in_progress:
+        a.background_checkpoint()
+    a.select(0)
+    now = _state(a)
+    a.checkpoint()
+    c = Accelerator(cfg, MU0, S0, accel_epoch=3, max_hypotheses=3,
+                    checkpoints=CheckpointDir(tmp_path))
+    for got, want in zip(_state(c), now, strict=True):
+        np.testing.assert_array_equal(got, want)
