@@ -363,6 +363,9 @@ class Backend(ABC):
         """
         return None
 
+    def discard_frame(self) -> None:  # noqa: B027  (nothing pending here)
+        """Forget the pending downdates: the store's state is about to be replaced whole."""
+
     def current_sigma(self, store: BankedStore) -> FloatArray:
         """Return the active Σ as the state holds it (a copy: tests and small maps only).
 

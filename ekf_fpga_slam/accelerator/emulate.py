@@ -361,6 +361,10 @@ class EmulateBackend(Backend):
             self._downdate_block(S, A, Bt, store.dim)
         return S
 
+    def discard_frame(self) -> None:
+        """See :meth:`Backend.discard_frame`."""
+        self._slots = 0
+
     def reset(self, store: BankedStore, sched: Schedule, mu_v: FloatArray,
               Sigma_vv: FloatArray) -> None:
         """Load a pose and empty the map; pending downdates are dropped with it."""

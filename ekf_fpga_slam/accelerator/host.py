@@ -26,8 +26,11 @@ from the same Schedule for every backend.
 """
 from __future__ import annotations
 
+import mmap
+import time
 import weakref
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -41,6 +44,7 @@ from ekf_fpga_slam.accelerator.host_kernels import (
     PANEL_ROWS,
     Downdater,
     PanelLayout,
+    Pass,
 )
 from ekf_fpga_slam.accelerator.schedule import (
     Schedule,
@@ -73,6 +77,164 @@ FRAME_FUSE = MAX_RANK // S_DIM
 
 def _sym(a: Array) -> Array:
     return 0.5 * (a + a.T)
+
+
+def triangle_pieces(layout: PanelLayout, ff: AnyArray, a0: int, a1: int
+                    ) -> Iterator[tuple[AnyArray, AnyArray, int]]:
+    """Yield (panel rows view, lower mask, offset into the packed rows) covering [a0, a1).
+
+    The packed rows are the canonical lower triangle, row-major: row i holds columns
+    0..i, so rows [a0, a1) hold T(a1) − T(a0) words (T(a) = a(a+1)/2).
+
+    :param layout: the panel geometry of ``ff``
+    :param ff: a panel-packed triangle (a store's, or a snapshot of it)
+    :param a0: first row
+    :param a1: one past the last row
+    :raises StateError: if the rows are outside the capacity
+    """
+    if not 0 <= a0 <= a1 <= layout.dim_cap:
+        raise StateError(f'triangle rows must satisfy 0 <= a0 <= a1 <= {layout.dim_cap}, '
+                         f'not {a0}..{a1}')
+    h = layout.h
+    ro = layout.row_offset
+    r0 = a0
+    while r0 < a1:
+        p = r0 // h
+        r1 = min(a1, (p + 1) * h)
+        w = (p + 1) * h
+        start = int(ro[r0])
+        view = ff[start:start + (r1 - r0) * w].reshape(r1 - r0, w)
+        rows = np.arange(r0, r1, dtype=np.int64)[:, None]
+        width = min(w, r1)
+        mask = np.arange(width, dtype=np.int64)[None, :] <= rows
+        yield view[:, :width], mask, (r0 * (r0 + 1) - a0 * (a0 + 1)) // 2
+        r0 = r1
+
+
+def packed_rows(layout: PanelLayout, ff: AnyArray, a0: int, a1: int) -> AnyArray:
+    """Return rows [a0, a1) of a panel-packed triangle, packed row-major (row i: columns 0..i).
+
+    :param layout: the panel geometry of ``ff``
+    :param ff: the panel-packed triangle
+    :param a0: first row
+    :param a1: one past the last row
+    :return: (T(a1) − T(a0),), T(a) = a(a+1)/2
+    :raises StateError: if the rows are outside the capacity
+    """
+    out = np.empty((a1 * (a1 + 1) - a0 * (a0 + 1)) // 2, dtype=ff.dtype)
+    for view, mask, off in triangle_pieces(layout, ff, a0, a1):
+        k = int(np.count_nonzero(mask))
+        out[off:off + k] = view[mask]
+    return out
+
+
+#: a change to the triangle logged while a snapshot is copied: ('pass', L (r × d), d) or
+#: ('diag', positions, values added)
+Redo = tuple[str, AnyArray, Any]
+
+
+@dataclass
+class HostSnapshot:
+    """The host store's state at one instant, for a checkpoint written while it goes on.
+
+    What :func:`~.checkpoint_layouts.packed_sections` reads from a :class:`HostStore`. The
+    small arrays were copied at the instant; the triangle's panels were copied earlier,
+    one step at a time while the store went on (:meth:`HostStore.begin_snapshot`), panel p
+    after the first ``versions[p]`` logged changes. :meth:`roll_forward` applies to each
+    panel the changes logged after its copy, with the store's own kernel, so the copy
+    becomes the triangle of the instant to the bit (a pass is the same computation panel
+    by panel); the writer does that on its own thread before it writes.
+
+    :ivar layout: the panel geometry
+    :ivar ff: the copied triangle (panel-packed, rows < 2n valid)
+    :ivar n_features: landmarks
+    :ivar mu: μ (3 + 2n,)
+    :ivar Svv: Σ_vv
+    :ivar Svf: Σ_vf as stored (3, 2n)
+    :ivar F: composed pending predictions or None
+    :ivar Lv: pending downdate factors, robot part
+    :ivar Lf: pending downdate factors, landmark part
+    :ivar versions: changes logged before each panel's copy (non-decreasing)
+    :ivar redo: the changes logged, in order
+    :ivar kernel: the store's downdate kernel
+    :ivar pace: the writer sleeps this many times as long as it worked on each block
+    """
+
+    layout: PanelLayout
+    ff: AnyArray
+    n_features: int
+    mu: Array
+    Svv: Array
+    Svf: AnyArray
+    F: Array | None
+    Lv: Array
+    Lf: AnyArray
+    versions: IntArray
+    redo: list[Redo]
+    kernel: Downdater
+    pace: float = 0.0
+    rolled: bool = False
+
+    @property
+    def dtype(self) -> np.dtype[Any]:
+        """The triangle's dtype."""
+        return self.ff.dtype
+
+    @property
+    def dim(self) -> int:
+        """State dimension m = 3 + 2n."""
+        return R_DIM + S_DIM * self.n_features
+
+    def pending_state(self) -> tuple[Array | None, Array, AnyArray]:
+        """Return the deferred work (see :meth:`HostStore.pending_state`), copies."""
+        return (None if self.F is None else self.F.copy(), self.Lv.copy(), self.Lf.copy())
+
+    def _paced(self, t0: float) -> None:
+        if self.pace > 0:
+            time.sleep(self.pace * (time.perf_counter() - t0))
+
+    def roll_forward(self) -> None:
+        """Apply to every panel the changes logged after its copy (once; paced).
+
+        Change i (1-based) applies to the panels copied before it: those with
+        ``versions[p] < i``, a prefix of the panels.
+        """
+        if self.rolled:
+            return
+        for i, (kind, a, b) in enumerate(self.redo, start=1):
+            t0 = time.perf_counter()
+            k = int(np.searchsorted(self.versions, i, side='left'))   # panels [0, k)
+            if kind == 'pass':
+                self.kernel.apply_panels(self.ff, int(b), a, 0, k)
+            else:
+                keep = a < self.layout.panel_offset(k) if k < self.layout.panels else \
+                    np.ones(a.size, dtype=bool)
+                pos = a[keep]
+                self.ff[pos] = (self.ff[pos].astype(np.float64) + b[keep]).astype(self.dtype)
+            self._paced(t0)
+        self.redo = []
+        self.rolled = True
+
+    def triangle_rows(self, a0: int, a1: int) -> AnyArray:
+        """Return rows [a0, a1) of the snapshot's triangle (see :meth:`HostStore.triangle_rows`).
+
+        Paced: the writer then sleeps ``pace`` times as long, leaving the cores to the store.
+        """
+        self.roll_forward()
+        t0 = time.perf_counter()
+        out = packed_rows(self.layout, self.ff, a0, a1)
+        self._paced(t0)
+        return out
+
+
+@dataclass
+class _SnapshotInProgress:
+    """A snapshot being copied: panels [0, next) of [0, end) copied, and what changed since."""
+
+    end: int                                  # complete panels of the used triangle at start
+    versions: IntArray                        # changes logged before each panel's copy
+    next: int = 0
+    redo: list[Redo] = field(default_factory=list)
 
 
 class HostStore:
@@ -124,7 +286,14 @@ class HostStore:
         self._rank = 0
         self._F: Array | None = None
         self._pending: tuple[int, int, Array, Array, Array, Array | None] | None = None
-        self._inflight: Callable[[], None] | None = None
+        self._inflight: Pass | None = None
+        self._snap: AnyArray | None = None             # the snapshot buffer, kept for reuse
+        self._snap_map: mmap.mmap | None = None
+        self._snap_touched = 0                         # words of it touched so far
+        self._snapshot: _SnapshotInProgress | None = None
+        self._snap_held = False                        # a writer reads the buffer
+        #: snapshots begun and given up (something other than a pass wrote the triangle)
+        self.snapshots_aborted = 0
         self.n_features = 0
         #: O(m²) passes over the triangle so far
         self.passes = 0
@@ -157,6 +326,124 @@ class HostStore:
         if w is not None:
             self._inflight = None
             w()
+
+    # -- snapshots for checkpoints written while the store goes on -----------------------
+    @property
+    def snapshot_in_progress(self) -> bool:
+        """Whether a snapshot was begun and is not complete yet."""
+        return self._snapshot is not None
+
+    def begin_snapshot(self) -> None:
+        """Begin a snapshot: its triangle is copied by :meth:`snapshot_step`, a step at a time.
+
+        Nothing is copied now and the store goes on as usual. Each step copies the next
+        complete panels of the triangle as they are then; every change to the triangle
+        meanwhile (a covariance pass: its factors; a diagonal addition) is logged. The
+        snapshot is taken when the last of those panels is copied: the small arrays and the
+        partly filled panels at the end then, and the log lets the writer bring the earlier
+        panels to that instant (:meth:`HostSnapshot.roll_forward`). Anything else that
+        writes the triangle's rows (a deletion, a reset, a load) gives the snapshot up
+        (``snapshots_aborted``).
+
+        :raises StateError: if a snapshot is in progress or a writer still holds the last one
+        """
+        if self._snapshot is not None or self._snap_held:
+            raise StateError('a snapshot must be begun when none is in progress or being '
+                             'written, not while one is')
+        self.enable_snapshots()
+        end = S_DIM * self.n_features // self.layout.h
+        self._snapshot = _SnapshotInProgress(end, np.zeros(end, dtype=np.int64))
+
+    def enable_snapshots(self) -> None:
+        """Keep a snapshot buffer beside the triangle, its pages touched as the map grows.
+
+        A snapshot is then copied into memory that is already mapped: its steps pay no page
+        faults (at 12,000 landmarks a first touch of the 1.1 GiB costs hundreds of
+        milliseconds). The price is a second copy of the used
+        triangle in memory. The buffer asks for transparent huge pages where Linux has them.
+        """
+        if self._snap is None:
+            nbytes = max(self.layout.size, 1) * self.dtype.itemsize
+            mm = mmap.mmap(-1, nbytes)
+            if hasattr(mmap, 'MADV_HUGEPAGE'):
+                try:
+                    mm.madvise(mmap.MADV_HUGEPAGE)
+                except OSError:
+                    pass                            # not supported here: small pages
+            self._snap_map = mm
+            self._snap = np.frombuffer(mm, dtype=self.dtype, count=self.layout.size)
+            self._snap_touched = 0
+        self._touch_snapshot()
+
+    def _touch_snapshot(self) -> None:
+        """Touch the snapshot buffer's pages up to the used triangle.
+
+        The pages touched here are never part of a snapshot in progress or held: those end
+        at the used triangle of their start, which was touched then.
+        """
+        if self._snap is None:
+            return
+        used = self.layout.used(S_DIM * self.n_features)
+        if used > self._snap_touched:
+            self._snap[self._snap_touched:used] = 0
+            self._snap_touched = used
+
+    def snapshot_step(self, max_bytes: int, pace: float = 0.0) -> HostSnapshot | None:
+        """Copy up to ``max_bytes`` more of the triangle (never waiting for a pass).
+
+        :param max_bytes: the most bytes copied by this call (at least one panel)
+        :param pace: passed to the :class:`HostSnapshot` (its writer's pacing)
+        :return: the snapshot once the last panel is copied (its buffer is then held until
+            :meth:`release_snapshot`), else None
+        """
+        sn = self._snapshot
+        if sn is None:
+            return None
+        w = self._inflight
+        if w is not None and not w.done():
+            return None                       # a pass is writing the triangle: copy later
+        self.sync()
+        assert self._snap is not None
+        lay, item = self.layout, self.dtype.itemsize
+        clock = len(sn.redo)
+        while sn.next < sn.end and max_bytes > 0:
+            o0, o1 = lay.panel_offset(sn.next), lay.panel_offset(sn.next + 1)
+            self._snap[o0:o1] = self.ff[o0:o1]
+            sn.versions[sn.next] = clock
+            max_bytes -= (o1 - o0) * item
+            sn.next += 1
+        if sn.next < sn.end:
+            return None
+        # the instant: the rest of the triangle (partly filled panels), the small arrays
+        n, r = self.n_features, self._rank
+        d = S_DIM * n
+        o0, o1 = lay.panel_offset(sn.end), lay.used(d)
+        if o1 > o0:
+            self._snap[o0:o1] = self.ff[o0:o1]
+        state = HostSnapshot(self.layout, self._snap, n, self.mu[:R_DIM + d].copy(),
+                             self.Svv.copy(), self.Svf[:, :d].copy(),
+                             None if self._F is None else self._F.copy(),
+                             self._Lv[:r].copy(), self._Lf[:r, :d].copy(), sn.versions,
+                             sn.redo, self.kernel, pace)
+        self._snapshot = None
+        self._snap_held = True
+        return state
+
+    @property
+    def snapshot_held(self) -> bool:
+        """Whether a complete snapshot's buffer is held by its writer."""
+        return self._snap_held
+
+    def release_snapshot(self) -> None:
+        """Give the snapshot buffer back (its writer has finished with it)."""
+        self._snap_held = False
+
+    def abort_snapshot(self) -> None:
+        """Give up the snapshot in progress (e.g. the triangle's rows are about to move)."""
+        if self._snapshot is not None:
+            self.sync()                       # a pass copying into the buffer finishes first
+            self._snapshot = None
+            self.snapshots_aborted += 1
 
     @property
     def mu_v(self) -> Array:
@@ -362,28 +649,7 @@ class HostStore:
 
     # -- checkpoint state: streamed in row ranges, never dense --------------------------------
     def _triangle_pieces(self, a0: int, a1: int) -> Iterator[tuple[AnyArray, AnyArray, int]]:
-        """Yield (panel rows view, lower mask, offset into the packed rows) covering [a0, a1).
-
-        The packed rows are the canonical lower triangle, row-major: row i holds columns
-        0..i, so rows [a0, a1) hold T(a1) − T(a0) words (T(a) = a(a+1)/2).
-        """
-        if not 0 <= a0 <= a1 <= self.d_cap:
-            raise StateError(f'triangle rows must satisfy 0 <= a0 <= a1 <= {self.d_cap}, '
-                             f'not {a0}..{a1}')
-        h = self.layout.h
-        ro = self.layout.row_offset
-        r0 = a0
-        while r0 < a1:
-            p = r0 // h
-            r1 = min(a1, (p + 1) * h)
-            w = (p + 1) * h
-            start = int(ro[r0])
-            view = self.ff[start:start + (r1 - r0) * w].reshape(r1 - r0, w)
-            rows = np.arange(r0, r1, dtype=np.int64)[:, None]
-            width = min(w, r1)
-            mask = np.arange(width, dtype=np.int64)[None, :] <= rows
-            yield view[:, :width], mask, (r0 * (r0 + 1) - a0 * (a0 + 1)) // 2
-            r0 = r1
+        return triangle_pieces(self.layout, self.ff, a0, a1)
 
     def triangle_rows(self, a0: int, a1: int) -> AnyArray:
         """Return rows [a0, a1) of the stored lower triangle of Σ_ff, packed row-major.
@@ -397,11 +663,7 @@ class HostStore:
         :raises StateError: if the rows are outside the capacity
         """
         self.sync()
-        out = np.empty((a1 * (a1 + 1) - a0 * (a0 + 1)) // 2, dtype=self.dtype)
-        for view, mask, off in self._triangle_pieces(a0, a1):
-            k = int(np.count_nonzero(mask))
-            out[off:off + k] = view[mask]
-        return out
+        return packed_rows(self.layout, self.ff, a0, a1)
 
     def load_triangle_rows(self, a0: int, a1: int, values: AnyArray) -> None:
         """Write rows [a0, a1) of the stored lower triangle of Σ_ff (see :meth:`triangle_rows`).
@@ -417,6 +679,7 @@ class HostStore:
             raise StateError(f'triangle rows {a0}..{a1} must hold {want} values, '
                              f'not {vals.size}')
         self.sync()
+        self.abort_snapshot()
         for view, mask, off in self._triangle_pieces(a0, a1):
             k = int(np.count_nonzero(mask))
             view[mask] = vals[off:off + k]
@@ -465,6 +728,7 @@ class HostStore:
         if not 0 <= r <= MAX_RANK:
             raise StateError(f'the pending rank must be in [0, {MAX_RANK}], not {r}')
         self.sync()
+        self.abort_snapshot()
         self.n_features = n_features
         self.mu[:R_DIM + d] = mu
         self.Svv = np.array(Sigma_vv, dtype=np.float64)
@@ -477,6 +741,7 @@ class HostStore:
         self.ids[:] = -1
         if ids is not None:
             self.ids[:n_features] = np.asarray(ids, dtype=np.int64).reshape(n_features)
+        self._touch_snapshot()
 
     # -- the operations ---------------------------------------------------------------------
     def apply(self, op: Operation) -> int:
@@ -509,6 +774,7 @@ class HostStore:
         :param Sigma_vv: pose covariance (3, 3)
         """
         self.sync()
+        self.abort_snapshot()
         self.mu[:R_DIM] = np.asarray(mu_v, dtype=np.float64).reshape(R_DIM)
         self.Svv = _sym(np.asarray(Sigma_vv, dtype=np.float64).reshape(R_DIM, R_DIM))
         self.n_features = 0
@@ -552,6 +818,9 @@ class HostStore:
             return
         d = S_DIM * self.n_features
         self.sync()                                  # one pass at a time on the triangle
+        sn = self._snapshot
+        if sn is not None and sn.next:        # panels already copied: log the pass for them
+            sn.redo.append(('pass', self._Lf[:r, :d].copy(), d))
         # the pass runs on the kernel's workers; the next access to ff or _Lf waits for it
         self._inflight = self.kernel.submit(self.ff, d, self._Lf[:r])
         if d:
@@ -681,6 +950,7 @@ class HostStore:
         self.mu[R_DIM + d:R_DIM + d + S_DIM] = mu_f
         self.ids[n] = landmark_id
         self.n_features = n + 1
+        self._touch_snapshot()
         return n
 
     def join(self, regs: dict[str, AnyArray]) -> None:
@@ -727,6 +997,7 @@ class HostStore:
         self.mu[:R_DIM] = muN[:R_DIM]
         self.mu[2] = wrap_angle(float(self.mu[2]))
         self.n_features = n + L
+        self._touch_snapshot()
 
     def fuse_pair(self, g: int, n: int) -> Array:
         """First half of fusing feature n into g (h = f_g − f_n = 0, R = 0): S; O(m).
@@ -769,6 +1040,9 @@ class HostStore:
         self.Svv = self.Svv + np.diag(rv)
         d = np.arange(S_DIM * self.n_features, dtype=np.int64)
         pos = self.layout.row_offset[d] + d
+        sn = self._snapshot
+        if sn is not None and sn.next:        # panels already copied: log the addition
+            sn.redo.append(('diag', pos.copy(), lf.reshape(-1).copy()))
         self.ff[pos] = (self.ff[pos].astype(np.float64) + lf.reshape(-1)).astype(self.dtype)
 
     def delete(self, i: int) -> None:
@@ -780,6 +1054,7 @@ class HostStore:
         self._check_index(i)
         self.flush()
         self.sync()
+        self.abort_snapshot()                        # rows move
         last = self.n_features - 1
         if i != last:
             d_old = S_DIM * self.n_features
@@ -838,6 +1113,10 @@ class HostBackend(Backend):
     def pending_updates(self) -> int:
         """Frame updates since the last :meth:`frame_pass` (the schedules' slots)."""
         return self._slots
+
+    def discard_frame(self) -> None:
+        """See :meth:`Backend.discard_frame` (the host store's own pending work is loaded)."""
+        self._slots = 0
 
     def frame_pass(self, store: BankedStore) -> Schedule | None:
         """Charge the frame's pass schedule (the host store applies its factors in flush()).

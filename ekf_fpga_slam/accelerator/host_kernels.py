@@ -28,8 +28,7 @@ import shutil
 import subprocess
 import tempfile
 import threading
-from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -346,8 +345,29 @@ def _capsule_fn(name: str, nargs: int) -> Any:
     return proto(get_ptr(cap, get_name(cap)))
 
 
-def _done() -> None:
-    """Wait for nothing (a pass that already finished)."""
+class Pass:
+    """A covariance pass: call it to wait for it (re-raising a worker's exception).
+
+    :param futures: the workers' calls (none: the pass already finished)
+    :param r: its rank (for the error message)
+    """
+
+    def __init__(self, futures: list[Future[int]] | None = None, r: int = 0) -> None:
+        """Hold the calls."""
+        self._futures = futures or []
+        self._r = r
+
+    def done(self) -> bool:
+        """Return whether every worker has finished (without waiting)."""
+        return all(f.done() for f in self._futures)
+
+    def __call__(self) -> None:
+        """Wait for the pass.
+
+        :raises StateError: if the kernel refused the rank or had no packing buffer
+        """
+        for f in self._futures:
+            _kernel_status(f.result(), self._r)
 
 
 def _kernel_status(status: int, r: int) -> None:
@@ -418,7 +438,33 @@ class Downdater:
         """
         self.submit(S, d, L)()
 
-    def submit(self, S: AnyArray, d: int, L: AnyArray) -> Callable[[], None]:
+    def apply_panels(self, S: AnyArray, d: int, L: AnyArray, p0: int, p1: int) -> None:
+        """Apply S ← S − Lᵀ L to panels [p0, p1) only, on the calling thread.
+
+        Each panel's words come out exactly as a whole pass (:meth:`submit`) makes them:
+        a pass is the same computation panel by panel.
+
+        :param S: the flat packed array
+        :param d: active dimension (rows and columns ≥ d untouched)
+        :param L: (r, ld) factors
+        :param p0: first panel
+        :param p1: one past the last panel (clipped to the panels of d rows)
+        :raises StateError: on a wrong shape, dtype or layout
+        """
+        self._check(S, d, L)
+        p1 = min(p1, -(-d // self.layout.h))
+        if d == 0 or p1 <= p0:
+            return
+        if self.name == 'c':
+            ct = ctypes.c_float if self.dtype == np.float32 else ctypes.c_double
+            r = int(L.shape[0])
+            _kernel_status(self._fn(S.ctypes.data_as(ctypes.POINTER(ct)), self.layout.h, d,
+                                    L.ctypes.data_as(ctypes.POINTER(ct)), int(L.shape[1]), r,
+                                    p0, p1), r)
+        else:
+            self._blas(S, d, L, p0, p1)
+
+    def submit(self, S: AnyArray, d: int, L: AnyArray) -> Pass:
         """Start S ← S − Lᵀ L (see :meth:`__call__`) and return a function that waits for it.
 
         With the compiled kernel and a thread pool the pass runs on the workers while the
@@ -431,6 +477,15 @@ class Downdater:
         :return: the waiter (re-raises a worker's exception)
         :raises StateError: on a wrong shape, dtype or layout
         """
+        self._check(S, d, L)
+        if d == 0:
+            return Pass()
+        if self.name == 'c':
+            return self._c(S, d, L)
+        self._blas(S, d, L)
+        return Pass()
+
+    def _check(self, S: AnyArray, d: int, L: AnyArray) -> None:
         r = int(L.shape[0])
         if S.dtype != self.dtype or L.dtype != self.dtype:
             raise StateError(f'S and L must be {self.dtype}, not {S.dtype} and {L.dtype}')
@@ -442,14 +497,8 @@ class Downdater:
         if L.ndim != 2 or not 1 <= r <= MAX_RANK or L.shape[1] < d:
             raise StateError(f'L must be (r, >= {d}) with 1 <= r <= {MAX_RANK}, '
                              f'not {L.shape}')
-        if d == 0:
-            return _done
-        if self.name == 'c':
-            return self._c(S, d, L)
-        self._blas(S, d, L)
-        return _done
 
-    def _c(self, S: AnyArray, d: int, L: AnyArray) -> Callable[[], None]:
+    def _c(self, S: AnyArray, d: int, L: AnyArray) -> Pass:
         ct = ctypes.c_float if self.dtype == np.float32 else ctypes.c_double
         sp = S.ctypes.data_as(ctypes.POINTER(ct))
         lp = L.ctypes.data_as(ctypes.POINTER(ct))
@@ -461,17 +510,13 @@ class Downdater:
         if self._pool is None or len(ranges) == 1:
             for p0, p1 in ranges:
                 _kernel_status(self._fn(sp, h, d, lp, ld, r, p0, p1), r)
-            return _done
+            return Pass()
         futures = [self._pool.submit(self._fn, sp, h, d, lp, ld, r, p0, p1)
                    for p0, p1 in ranges]
+        return Pass(futures, r)
 
-        def wait() -> None:
-            for f in futures:
-                _kernel_status(f.result(), r)
-
-        return wait
-
-    def _blas(self, S: AnyArray, d: int, L: AnyArray) -> None:
+    def _blas(self, S: AnyArray, d: int, L: AnyArray, p0: int = 0,
+              p1: int | None = None) -> None:
         # Panel p, seen column-major, is a w × h matrix with leading dimension w:
         #   P_F −= L_F[0:w] · L_F[rows]ᵀ, L_F = Lᵀ (d × r, leading dimension ld).
         h, ld, r = self.layout.h, int(L.shape[1]), int(L.shape[0])
@@ -480,7 +525,7 @@ class Downdater:
         isz = self.dtype.itemsize
         base, lbase = S.ctypes.data, L.ctypes.data
         ir, ild = ctypes.c_int(r), ctypes.c_int(ld)
-        for p in range(-(-d // h)):
+        for p in range(p0, -(-d // h) if p1 is None else p1):
             w = (p + 1) * h
             rows = min(h, d - p * h)
             wn = min(w, d)

@@ -48,7 +48,9 @@ from ekf_fpga_slam.accelerator.health import (
 from ekf_fpga_slam.accelerator.schedule import (
     Schedule,
     augment_schedule,
+    branch_schedule,
     delete_schedule,
+    drop_schedule,
     frame_update_schedule,
     fuse_schedule,
     join_registers,
@@ -59,6 +61,7 @@ from ekf_fpga_slam.accelerator.schedule import (
     reset_schedule,
     update_schedule,
 )
+from ekf_fpga_slam.accelerator.slots import Slot, copy_slot
 from ekf_fpga_slam.accelerator.store import BankedStore, FloatArray, idx
 from ekf_fpga_slam.accelerator.timing import OpReport, time_schedule, with_readback
 from ekf_fpga_slam.errors import (
@@ -72,7 +75,9 @@ from ekf_fpga_slam.errors import (
 from ekf_fpga_slam.protocol import (
     Array,
     Augment,
+    Branch,
     Delete,
+    Drop,
     Join,
     Operation,
     Predict,
@@ -93,7 +98,8 @@ if TYPE_CHECKING:
 class OpResult:
     """The outcome of one applied operation.
 
-    :ivar kind: 'predict', 'update', 'augment', 'read', 'delete', 'reset' or 'join'
+    :ivar kind: 'predict', 'update', 'augment', 'read', 'delete', 'reset', 'join', 'branch'
+        or 'drop'
     :ivar report: its cycles, time, FLOPs and bank traffic
     :ivar new_index: the new landmark's index for Augment, −1 otherwise
     :ivar n_features: landmarks after the operation
@@ -127,6 +133,12 @@ def _check_psd(name: str, M: Array) -> None:
 #: session snapshot is at most this many operations old (softcore_node snapshots well
 #: within it), so the operations it sends again were all answered and are answered again
 REPLY_CACHE = 2048
+#: bytes of the host store's triangle a snapshot copies between two requests
+SNAPSHOT_STEP_BYTES = 16 << 20
+#: the host snapshot's writer thread sleeps this many times as long as it works
+SNAPSHOT_PACE = 3.0
+#: snapshots given up in a row (a deletion moved rows) before one is written by a fork
+SNAPSHOT_ABORTS = 3
 
 def _row_norm(M: npt.ArrayLike) -> float:
     """Return the ∞-norm (largest absolute row sum) of a small matrix, in float64."""
@@ -140,8 +152,9 @@ def same_request(a: Request, b: Request | None) -> bool:
     :param b: another request (None: never the same)
     :return: True when every field is equal (arrays element-wise)
     """
-    if b is None or (a.seq, a.epoch, a.stamp_ns, a.read, a.marginals) != (
-            b.seq, b.epoch, b.stamp_ns, b.read, b.marginals) or type(a.op) is not type(b.op):
+    if b is None or (a.seq, a.epoch, a.stamp_ns, a.read, a.marginals, a.hypothesis) != (
+            b.seq, b.epoch, b.stamp_ns, b.read, b.marginals, b.hypothesis) \
+            or type(a.op) is not type(b.op):
         return False
     for f in dataclasses.fields(a.op):
         x, y = getattr(a.op, f.name), getattr(b.op, f.name)
@@ -169,8 +182,21 @@ class Accelerator:
         calls :meth:`background_checkpoint` after sending each reply, which writes the due
         ones from a forked child (off the request path)
     :param health: numerical health checks (None: the defaults of HealthConfig)
-    :raises ConfigError: if the backend cannot be loaded
+    :param max_hypotheses: hypothesis slots k (multi-hypothesis association, ``mapping:
+        global`` only): every request addresses one (``Request.hypothesis``, 0 by default)
+    :raises ConfigError: if the backend cannot be loaded, or max_hypotheses is not an
+        integer >= 1 (1 with local maps)
     :raises NumericalError: if Sigma_vv is not positive definite
+
+    Hypothesis slots: slot 0 is the store made here and is always live; ``Branch(src,
+    dst)`` copies a live slot into another (allocating its store on first use), ``Drop``
+    frees a slot other than 0. ``store``, ``backend`` and ``ids`` are the *active* slot's:
+    the one the last request addressed (:meth:`select` changes it), so the read methods
+    (:meth:`pose`, :meth:`landmarks`, :meth:`covariance`, ...) read that hypothesis.
+    Checkpoints hold slot 0 only: a restart restores slot 0 (exactly as with one
+    hypothesis) and every other slot is free, so a request addressing one is REJECTED
+    until it is branched into again. The health monitor and the ``last_*`` reports are
+    shared by the slots.
 
     With ``config.mapping == 'local'`` the per-frame operations (``store``, ``backend``,
     ``ids``) work on the open local map, of at most ``config.local_capacity`` landmarks,
@@ -183,10 +209,14 @@ class Accelerator:
     def __init__(self, config: AcceleratorConfig, mu_v: Array, Sigma_vv: Array, *,
                  accel_epoch: int | None = None, checkpoints: CheckpointDir | None = None,
                  checkpoint_every_ops: int = 0, health: HealthConfig | None = None,
-                 checkpoint_in_background: bool = False) -> None:
+                 checkpoint_in_background: bool = False, max_hypotheses: int = 1) -> None:
         """Allocate the store, load the initial pose, restore a checkpoint if any."""
         self.config = config
         self.local = config.mapping == 'local'
+        if isinstance(max_hypotheses, bool) or not isinstance(max_hypotheses, int) \
+                or max_hypotheses < 1 or (self.local and max_hypotheses != 1):
+            raise ConfigError(f'max_hypotheses must be an integer >= 1 (1 with mapping '
+                              f"'local'), not {max_hypotheses!r}")
         #: with ``mapping: local``, the global map's checkpoints (``global/`` below the
         #: local map's); a restore takes the newest local file with a global file of the
         #: same sequence state
@@ -198,6 +228,12 @@ class Accelerator:
         self.store = BankedStore(frame, dense=self.backend.dense_store,
                                  gain_columns=self.backend.gain_columns)
         self.ids: npt.NDArray[np.int64] = np.full(frame.capacity, -1, dtype=np.int64)
+        #: the hypothesis slots (None: free); slot 0 is the store above
+        self._slots: list[Slot | None] = [None] * max_hypotheses
+        self._slots[0] = Slot(self.store, self.backend, self.ids)
+        #: stores allocated for slots since freed, kept for reuse (slot → its store)
+        self._spare: dict[int, Slot] = {}
+        self._active = 0
         #: the global map (``mapping: local``; None otherwise): its store holds
         #: ``capacity`` landmarks and, while joining, the local map below them
         self.global_store: BankedStore | None = None
@@ -235,6 +271,10 @@ class Accelerator:
         self._since_checkpoint = 0
         self._checkpoint_seq = 0
         self.last_checkpoint_s = time.monotonic()
+        self._snap_pending = False        # a host snapshot is being copied
+        self._snap_aborts = 0
+        if checkpoints is not None and self.checkpoint_in_background:
+            self.prepare_background_checkpoints()
         self.health = HealthMonitor(health)
         self.capacity_refused = 0
         #: whether the last :meth:`handle` answered a resend with the stored reply
@@ -257,6 +297,13 @@ class Accelerator:
             return None
         from ekf_fpga_slam.accelerator.host import HostBackend
         return self.backend.host if isinstance(self.backend, HostBackend) else None
+
+    def _checkpoint_host(self) -> HostStore | None:
+        """Return hypothesis slot 0's host store (what checkpoints hold; None off host)."""
+        from ekf_fpga_slam.accelerator.host import HostBackend
+        s = self._slots[0]
+        return s.backend.host if s is not None and isinstance(s.backend, HostBackend) \
+            else None
 
     def _global_host_store(self) -> HostStore | None:
         """Return the global map's host store (None unless local maps on the host)."""
@@ -309,6 +356,109 @@ class Accelerator:
         if self.global_checkpoints is not None:
             seq = min(seq, self.global_checkpoints.safe_seq(self._epoch))
         return seq
+
+    # -- hypothesis slots ---------------------------------------------------------------------
+    @property
+    def max_hypotheses(self) -> int:
+        """Hypothesis slots k."""
+        return len(self._slots)
+
+    @property
+    def active_hypothesis(self) -> int:
+        """The slot ``store``, ``backend``, ``ids`` and the read methods address."""
+        return self._active
+
+    @property
+    def live_hypotheses(self) -> tuple[int, ...]:
+        """The live slots, ascending (0 is always one)."""
+        return tuple(h for h, s in enumerate(self._slots) if s is not None)
+
+    def _check_slot(self, name: str, h: int, live: bool = True) -> None:
+        """Refuse a slot index out of range (or free, when ``live``).
+
+        :raises StateError: naming the field
+        """
+        k = len(self._slots)
+        if isinstance(h, bool) or not isinstance(h, int) or not 0 <= h < k:
+            raise StateError(f'{name} index must be < {k}, not {h!r}')
+        if live and self._slots[h] is None:
+            raise StateError(f'{name} {h} must be live (branched into), not free')
+
+    def select(self, h: int) -> None:
+        """Make slot ``h`` the active one (``store``, ``backend``, ``ids``, the reads).
+
+        :param h: a live slot
+        :raises StateError: if h is out of range or free
+        """
+        self._check_slot('hypothesis', h)
+        if h == self._active:
+            return
+        cur = self._slots[self._active]
+        if cur is not None:
+            cur.vf_bound = self._vf_bound
+        nxt = self._slots[h]
+        assert nxt is not None
+        self.store, self.backend, self.ids = nxt.store, nxt.backend, nxt.ids
+        self._vf_bound = nxt.vf_bound
+        self._active = h
+
+    def _slot(self, h: int) -> Slot:
+        """Return live slot ``h`` with the active slot's carried bound saved."""
+        s = self._slots[h]
+        assert s is not None
+        if h == self._active:
+            s.vf_bound = self._vf_bound
+        return s
+
+    def _branch(self, op: Branch) -> OpResult:
+        """Copy slot ``op.src`` into ``op.dst`` (validated before anything is written)."""
+        self._check_slot('src hypothesis', op.src)
+        self._check_slot('dst hypothesis', op.dst, live=False)
+        src = self._slot(op.src)
+        done = src.backend.frame_pass(src.store)      # the copy takes the source's Σ whole
+        if done is not None:
+            self._carry(time_schedule(done, self.config))
+        if op.dst == 0 and self._snap_pending:
+            self._abort_snapshot()            # slot 0's snapshot is being copied: given up
+        dst = self._slots[op.dst] or self._spare.pop(op.dst, None)
+        if dst is None:
+            backend = make_backend(self.config)
+            dst = Slot(BankedStore(self.config, dense=backend.dense_store,
+                                   gain_columns=backend.gain_columns), backend,
+                       np.full(self.config.capacity, -1, dtype=np.int64))
+        sched = branch_schedule(src.store.dim)
+        dst.backend.discard_frame()                   # its state is replaced whole
+        copy_slot(src, dst, sched)
+        self._slots[op.dst] = dst
+        if op.dst == self._active:
+            self._vf_bound = dst.vf_bound
+        report = time_schedule(sched, self.config)
+        self.last_report = report
+        return OpResult('branch', report, -1, self.n_features)
+
+    def _drop(self, op: Drop) -> OpResult:
+        """Free slot ``op.slot`` (never 0, never the active one)."""
+        self._check_slot('dropped hypothesis', op.slot)
+        if op.slot == self._active:
+            raise StateError(f'the request must address a hypothesis other than the one it '
+                             f'drops, not {op.slot}')
+        dropped = self._slots[op.slot]
+        assert dropped is not None
+        self._slots[op.slot] = None
+        self._spare[op.slot] = dropped
+        sched = drop_schedule()
+        report = time_schedule(sched, self.config)
+        self.last_report = report
+        return OpResult('drop', report, -1, self.n_features)
+
+    def _free_others(self) -> None:
+        """Free every slot but 0 and make 0 the active one (a restore, a service reset)."""
+        self.select(0)
+        for h in range(1, len(self._slots)):
+            s = self._slots[h]
+            if s is not None:
+                self._spare[h] = s
+                self._slots[h] = None
 
     # -- state ------------------------------------------------------------------------------
     @property
@@ -458,6 +608,9 @@ class Accelerator:
             return n - 1
         if isinstance(op, Reset | Join):
             return 0
+        if isinstance(op, Branch) and op.dst == self._active and 0 <= op.src < len(
+                self._slots) and self._slots[op.src] is not None:
+            return self._slot(op.src).store.n_features
         return n
 
     def _landmark_variance_bound(self) -> float:
@@ -555,7 +708,8 @@ class Accelerator:
     def apply(self, op: Operation) -> OpResult:
         """Apply one operation fully, or raise and leave the state exactly as it was.
 
-        :param op: Predict, Update, Augment, Read, Delete or Reset
+        :param op: Predict, Update, Augment, Read, Delete, Reset, Join, Branch or Drop (on
+            the active hypothesis slot)
         :return: the result and its report
         :raises StateError: if a feature index is out of range
         :raises CapacityError: if an Augment exceeds the store
@@ -566,11 +720,12 @@ class Accelerator:
         bound: float | None = None
         sched: Schedule
         passes: list[OpReport | None] = []
-        if not (isinstance(op, Update | Read | Reset)
+        if not (isinstance(op, Update | Read | Reset | Branch | Drop)
                 or (isinstance(op, Predict) and op.Qf == 0.0)):
             self._pass_outside()      # the frame's pass first: the op needs the whole Σ_ff
-        if isinstance(op, Join):
-            res = self._join(op)
+        if isinstance(op, Join | Branch | Drop):
+            res = self._join(op) if isinstance(op, Join) else self._branch(op) \
+                if isinstance(op, Branch) else self._drop(op)
             self.last_report = self._with_passes(res.report, passes)
             return dataclasses.replace(res, report=self.last_report)
         if isinstance(op, Predict):
@@ -669,8 +824,12 @@ class Accelerator:
         """Run the pending pass before Σ_ff is needed whole; the next applied op carries it."""
         rep = self.end_input()
         if rep is not None:
-            self._carried = rep if self._carried is None else OpReport.combine(
-                'frame', [self._carried, rep], self.config.clock_hz)
+            self._carry(rep)
+
+    def _carry(self, rep: OpReport) -> None:
+        """Keep a pass's report for the next applied operation's."""
+        self._carried = rep if self._carried is None else OpReport.combine(
+            'frame', [self._carried, rep], self.config.clock_hz)
 
     def _join(self, op: Join) -> OpResult:
         """Join the local map into the global map, then restart the local map empty.
@@ -854,6 +1013,7 @@ class Accelerator:
                 f'soft-core must clear its map; request {request.seq} not applied')
         else:
             try:
+                self.select(request.hypothesis)
                 n_after = self._n_after(request.op)
                 bad = [i for i in request.read if i >= n_after]
                 if bad:
@@ -924,8 +1084,18 @@ class Accelerator:
         """
         if self.checkpoints is None:
             return None
-        self._pass_outside()
         self._collect(wait=True)
+        active = self._active
+        self.select(0)                  # checkpoints hold hypothesis slot 0
+        try:
+            return self._checkpoint_now()
+        finally:
+            self.select(active)
+
+    def _checkpoint_now(self) -> CheckpointInfo:
+        """Write the checkpoint of the active slot (0) now."""
+        assert self.checkpoints is not None
+        self._pass_outside()
         if self.global_checkpoints is not None and self.global_store is not None:
             self.global_checkpoints.write(self.global_store, self.global_ids,
                                           self.sequence_state(), self._accel_epoch,
@@ -946,16 +1116,70 @@ class Accelerator:
                                                    checkpoint_seq=self._checkpoint_seq)
 
     def _collect(self, wait: bool = False) -> CheckpointInfo | None:
-        """Collect a finished background write (see :meth:`background_checkpoint`)."""
+        """Collect a finished background write (see :meth:`background_checkpoint`).
+
+        With ``wait``, a host snapshot still being copied is given up (its operations count
+        as not checkpointed again) and a write in progress is waited for.
+        """
         ck, gck = self.checkpoints, self.global_checkpoints
+        if wait and self._snap_pending:
+            self._abort_snapshot()
         if gck is not None and gck.writing:
             gck.finish_write(wait=wait)
         if ck is None or not ck.writing:
             return None
-        info = ck.finish_write(wait=wait)
+        host = self._checkpoint_host()
+        try:
+            info = ck.finish_write(wait=wait)
+        finally:
+            if host is not None and not ck.writing:
+                host.release_snapshot()      # no writer reads its buffer any more
         if info is not None:
             self._covered()
         return info
+
+    def _abort_snapshot(self) -> None:
+        """Give up the host snapshot being copied (the checkpoint stays due)."""
+        host, pending = self._checkpoint_host(), self._snap_pending
+        self._snap_pending = False
+        if pending:
+            self._snap_aborts += 1
+            if host is not None:
+                host.abort_snapshot()
+
+    def _snapshot_step(self) -> None:
+        """Copy more of the host snapshot; start its writer thread once it is complete."""
+        host, ck, slot0 = self._checkpoint_host(), self.checkpoints, self._slots[0]
+        assert host is not None and self._snap_pending and ck is not None and slot0 is not None
+        if not host.snapshot_in_progress and not host.snapshot_held:
+            self._abort_snapshot()           # the store gave it up (rows moved)
+            return
+        snap = host.snapshot_step(SNAPSHOT_STEP_BYTES, SNAPSHOT_PACE)
+        if snap is None:
+            return
+        # the instant of the snapshot: now, between two requests
+        self._snap_pending = False
+        self._snap_aborts = 0
+        self._since_checkpoint = 0
+        self.last_checkpoint_s = time.monotonic()
+        ck.start_write_thread(slot0.store, slot0.ids.copy(), self.sequence_state(),
+                              self._accel_epoch, snap)
+
+    def prepare_background_checkpoints(self) -> None:
+        """Keep the host store's snapshot buffer mapped as the map grows (one map only).
+
+        Called at construction when checkpoints are written in the background; a driver
+        that configures them later calls it itself.
+        """
+        host = self._checkpoint_host()
+        if host is not None and self.global_store is None:
+            host.enable_snapshots()
+
+    @property
+    def checkpoint_in_progress(self) -> bool:
+        """Whether a background checkpoint is being copied or written."""
+        ck = self.checkpoints
+        return self._snap_pending or (ck is not None and ck.writing)
 
     def finish_background_checkpoint(self) -> CheckpointInfo | None:
         """Wait for a background write in progress (e.g. before shutting down).
@@ -985,10 +1209,16 @@ class Accelerator:
     def background_checkpoint(self, period_s: float = 0.0) -> CheckpointInfo | None:
         """Collect a finished background write, and start the next one when it is due.
 
-        The write runs in a forked child on a copy-on-write snapshot of the state (see
-        :meth:`CheckpointDir.start_write`), so no request waits for it; the soft-core may
-        forget the operations it covers (``checkpoint_seq``) once it is complete. A due
-        checkpoint waits while the previous one is still being written.
+        Call it between requests. On the host backend (one map) the state is snapshotted
+        in the store (:meth:`HostStore.begin_snapshot`: the triangle copied
+        ``SNAPSHOT_STEP_BYTES`` per call while the passes go on and are logged, the rest of
+        the state taken when the last step is done) and written by a paced thread, which
+        first brings the early panels to that instant from the log. Otherwise, and after
+        ``SNAPSHOT_ABORTS`` snapshots in a row were given up, the write runs in a forked
+        child on a copy-on-write image of the process (:meth:`CheckpointDir.start_write`).
+        Either way no request waits for the file; the soft-core may forget the operations
+        a checkpoint covers (``checkpoint_seq``) once it is complete. A due checkpoint
+        waits while the previous one is still being copied or written.
 
         :param period_s: also due after this long with requests handled [s] (≤ 0: by
             count only)
@@ -996,12 +1226,32 @@ class Accelerator:
         :raises CheckpointError: if the finished writer failed, or no writer can start
         """
         info = self._collect()
+        if self._snap_pending:
+            self._snapshot_step()
+            return info
         ck, gck = self.checkpoints, self.global_checkpoints
         if ck is None or ck.writing or (gck is not None and gck.writing) \
                 or not self.checkpoint_due(period_s):
             return info
+        active = self._active
+        self.select(0)                  # checkpoints hold hypothesis slot 0
+        try:
+            self._start_background(ck, gck)
+        finally:
+            self.select(active)
+        return info
+
+    def _start_background(self, ck: CheckpointDir, gck: CheckpointDir | None) -> None:
+        """Start the background write of the active slot (0)."""
         self._pass_outside()
         host = self._host_store()
+        if host is not None and self.global_store is None \
+                and self._snap_aborts < SNAPSHOT_ABORTS:
+            host.begin_snapshot()
+            self._snap_pending = True
+            self._snapshot_step()             # a small map is copied at once
+            return
+        self._snap_aborts = 0
         if host is not None:
             host.sync()   # the pass in flight runs on threads the child would not have
         if gck is not None and self.global_store is not None:   # the same instant's state
@@ -1013,7 +1263,6 @@ class Accelerator:
         ck.start_write(self.store, self.ids, self.sequence_state(), self._accel_epoch, host)
         self._since_checkpoint = 0
         self.last_checkpoint_s = time.monotonic()
-        return info
 
     @property
     def uncheckpointed_ops(self) -> int:
@@ -1034,7 +1283,7 @@ class Accelerator:
             return False
         if self.checkpoint_in_background:
             self.background_checkpoint(period_s)
-            return self.checkpoints.writing
+            return self.checkpoint_in_progress
         self.checkpoint()
         return True
 
@@ -1046,7 +1295,10 @@ class Accelerator:
         at once when checkpoints are configured, so a restart cannot bring the old map back.
 
         :raises CheckpointError: if that checkpoint cannot be written
+
+        Every hypothesis slot but 0 is freed; slot 0 restarts from the initial pose.
         """
+        self._free_others()
         self.apply(Reset(*self._init))
         self._generation += 1
         self._reset_notice = True
@@ -1078,7 +1330,7 @@ class Accelerator:
             cycles=report.cycles, emulated_s=report.time_s,
             last_applied=self._last if ours else 0,
             checkpoint_seq=self._checkpoint_seq if ours else 0,
-            map_generation=self._generation)
+            map_generation=self._generation, hypothesis=self._active)
 
 
 def open_checkpoints(directory: str | Path, keep: int = 3) -> CheckpointDir | None:

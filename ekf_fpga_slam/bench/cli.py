@@ -13,10 +13,15 @@ section of the record (``bench.json``) comes from the module of the same name:
 * ``end_to_end`` (:mod:`.end_to_end`): a synthetic 2000-landmark run, and the node replay
   of a 15-minute MRCLAM run (robot 1) when the datasets are there;
 * ``association`` (:mod:`.association`): the soft-core's association per frame;
+* ``hypotheses`` (:mod:`.hypotheses`): multi-hypothesis association on one accelerator of k
+  slots, k ∈ {1, 2, 4, 8}: the manager's bookkeeping and the emulated accelerator time per
+  frame;
 * ``scan_extractor`` (:mod:`.scan_extractor`);
 * ``emulate_profile_at_1800`` (:mod:`.iteration_profile`, full run only);
 * ``memory`` (:mod:`.memory`): peak RSS at 12,000 landmarks (host backend);
 * ``checkpoint_delay`` (:mod:`.checkpoint_delay`) at 12,000 landmarks;
+* ``session_snapshot`` (:mod:`.session_snapshot`): the soft-core's session snapshot with
+  its replay log at the limit;
 * ``targets`` (:mod:`.report`, which also writes the table and the figure).
 
 ``--quick`` runs a reduced version (small n, small arrays) in seconds, for the tests.
@@ -50,6 +55,7 @@ from ekf_fpga_slam.bench.machine import machine_info
 from ekf_fpga_slam.bench.memory import peak_rss
 from ekf_fpga_slam.bench.report import format_table, targets, write_figure
 from ekf_fpga_slam.bench.scan_extractor import scan_extractor_benchmark
+from ekf_fpga_slam.bench.session_snapshot import session_snapshot
 
 PAPER_FPGA_FEATURES = 1800       # Bonato et al., Section 5.1
 PAPER_PENTIUM_FEATURES = 572     # Table 6
@@ -158,6 +164,14 @@ def run(quick: bool = False, log: Callable[[str], None] = progress,
                   'gate, nearest neighbour), ~40 candidates per frame at every map size; '
                   'median seconds', 'seconds_per_frame': {str(n): t for n, t in nn.items()}}
     log('association per frame: ' + ', '.join(f'n={n} {t * 1e3:.2f} ms' for n, t in nn.items()))
+    from ekf_fpga_slam.bench.hypotheses import hypotheses_benchmark
+    out['hypotheses'] = hypotheses_benchmark(
+        (1, 2, 4, 8), landmarks=20 if quick else 60, duration=4.0 if quick else 30.0)
+    per_k = out['hypotheses']['per_k']
+    log('hypotheses: ' + ', '.join(
+        f"k={k} bookkeeping {r['bookkeeping_s_per_frame_median'] * 1e3:.2f} ms, emulated "
+        f"{out['hypotheses']['emulated_over_k_single'][k]:.2f} × k single"
+        for k, r in per_k.items()))
     out['scan_extractor'] = scan_extractor_benchmark(50 if quick else 500)
     log(f"scan extractor: {out['scan_extractor']['median_s'] * 1e3:.2f} ms per "
         f"{out['scan_extractor']['beams']}-beam scan (median)")
@@ -171,6 +185,10 @@ def run(quick: bool = False, log: Callable[[str], None] = progress,
     c = out['checkpoint_delay']
     log(f'checkpoint at {ck_n}: reply delay {c["reply_delay_s"] * 1e3:.1f} ms (start '
         f'{c["start_s"] * 1e3:.1f} ms), written in {c["write_s"]:.1f} s')
+    out['session_snapshot'] = session_snapshot(50 if quick else 2000, 10.0 if quick else 120.0)
+    ss = out['session_snapshot']
+    log(f"session snapshot: {ss['median_s'] * 1e3:.1f} ms (first {ss['first_s'] * 1e3:.0f} ms) "
+        f"with a {ss['replay_log']}-operation replay log, {ss['bytes'] / 2**20:.1f} MiB")
     out['targets'] = targets(out)
     if quick:
         out['targets_note'] = 'quick run: small n, the targets apply to the full run only'

@@ -70,6 +70,8 @@ class IterationBench:
         self.seq = 0
         self.radius = 8.0
         self.sensor = SensorPose()
+        #: called after every request, as the accelerator node does its checkpoint step
+        self.after_request: Callable[[], object] | None = None
 
     def _set_fuse(self, fuse: int) -> None:
         """Rebuild the emulate backend, or set the host store's bound (its ``fuse``)."""
@@ -91,6 +93,8 @@ class IterationBench:
         reply = self.server.handle(Request(self.seq, 1, op, read=read, marginals=marginals,
                                            stamp_ns=stamp_ns))
         self.server.take_finished()
+        if self.after_request is not None:
+            self.after_request()
         if not reply.ok:
             raise ConfigError(f'benchmark request must be applied, not {reply.status.name}: '
                               f'{reply.error}')
