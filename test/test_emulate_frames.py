@@ -115,9 +115,9 @@ def test_random_frames_are_the_per_update_result_bit_for_bit(
     _run_frames('emulate', sc, 12, landmarks, schedule)
 
 
-def _map(n: int, cfg: AcceleratorConfig, fuse: int = FRAME_FUSE,
-         seed: int = 0) -> tuple[Accelerator, OffloadServer]:
-    acc = Accelerator(cfg, MU0, S0, accel_epoch=1)
+def _map(n: int, cfg: AcceleratorConfig, fuse: int = FRAME_FUSE, seed: int = 0,
+         hypotheses: int = 1) -> tuple[Accelerator, OffloadServer]:
+    acc = Accelerator(cfg, MU0, S0, accel_epoch=1, max_hypotheses=hypotheses)
     if fuse != FRAME_FUSE:
         acc.backend = EmulateBackend(cfg, fuse=fuse)
     server = OffloadServer(acc, cfg.rate_hz)
@@ -310,3 +310,22 @@ def test_blocked_frame_pass_is_bit_exact(monkeypatch: pytest.MonkeyPatch) -> Non
     be = fused.backend
     assert isinstance(be, EmulateBackend) and be.block_rows(fused.store.dim) < 12
     assert np.array_equal(seq.store.Sigma, fused.store.Sigma)
+
+
+def test_a_branch_inside_a_frame_copies_the_state_as_it_stands() -> None:
+    """The source's pending frame is applied before the copy; both slots then go on alike."""
+    from ekf_fpga_slam.protocol import Branch
+
+    cfg = AcceleratorConfig(capacity=6)
+    acc, server = _map(6, cfg, hypotheses=2)
+    seq_acc, seq_server = _map(6, cfg, fuse=1)
+    for a, s in ((acc, server), (seq_acc, seq_server)):
+        _frame(a, s, 3, 2, np.random.default_rng(1))
+    assert acc.backend.pending_updates == 3
+    assert server.handle(Request(acc.last_applied + 1, 1, Branch(0, 1), stamp_ns=2)).ok
+    assert acc.backend.pending_updates == 0
+    want = seq_acc.covariance()
+    assert np.array_equal(acc.covariance(), want)
+    acc.select(1)
+    assert np.array_equal(acc.covariance(), want) and acc.backend.pending_updates == 0
+    acc.select(0)
