@@ -13,6 +13,13 @@ the k order is unchanged). Equation (6) runs in place on ``store.Sigma`` in row 
 through a preallocated scratch, so there is no covariance-sized temporary; a block is sized
 (:data:`SCRATCH_ELEMENTS` words) so that it and the scratch stay in the core's L2 cache
 between the s passes, and Σ streams from memory once per update.
+Inside a frame (``fuse`` > 1, the default) the updates run
+:func:`~ekf_fpga_slam.accelerator.schedule.frame_update_schedule`: (6) at once on the robot
+rows and columns, the landmark block's W' and Bᵀ kept in slots of the gain banks, and one
+:func:`~ekf_fpga_slam.accelerator.schedule.frame_pass_schedule` per frame
+(:meth:`EmulateBackend.frame_pass`, in the same row blocks), so Σ streams from memory once
+per frame; every word gets the same rounded products in the same order, bit for bit the
+per-update result. Reads of Σ_ff words while downdates are pending account for them.
 :mod:`ekf_fpga_slam.accelerator.pe` executes the same schedules element by element through
 :class:`~ekf_fpga_slam.accelerator.pe.ProcessingElement` objects; the tests compare bits.
 """
