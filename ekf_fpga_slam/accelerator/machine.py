@@ -51,6 +51,7 @@ from ekf_fpga_slam.accelerator.schedule import (
     branch_schedule,
     delete_schedule,
     drop_schedule,
+    frame_update_schedule,
     fuse_schedule,
     join_registers,
     join_schedule,
@@ -224,7 +225,8 @@ class Accelerator:
         frame = dataclasses.replace(config, capacity=config.local_capacity) if self.local \
             else config
         self.backend = make_backend(frame)
-        self.store = BankedStore(frame, dense=self.backend.dense_store)
+        self.store = BankedStore(frame, dense=self.backend.dense_store,
+                                 gain_columns=self.backend.gain_columns)
         self.ids: npt.NDArray[np.int64] = np.full(frame.capacity, -1, dtype=np.int64)
         #: the hypothesis slots (None: free); slot 0 is the store above
         self._slots: list[Slot | None] = [None] * max_hypotheses
@@ -241,7 +243,8 @@ class Accelerator:
             joined = dataclasses.replace(
                 config, capacity=config.capacity + config.local_capacity + 2)
             self.global_backend = make_backend(joined)
-            self.global_store = BankedStore(joined, dense=self.global_backend.dense_store)
+            self.global_store = BankedStore(joined, dense=self.global_backend.dense_store,
+                                            gain_columns=self.global_backend.gain_columns)
             self.global_ids = np.full(joined.capacity, -1, dtype=np.int64)
         #: joins applied, landmarks fused by them, fusions skipped (S not positive definite)
         self.joins = 0
@@ -278,6 +281,9 @@ class Accelerator:
         self.answered_resend = False
         self.restored: CheckpointInfo | None = None
         self._vf_bound: float | None = None
+        #: a frame pass run outside an operation (health check, checkpoint), whose report
+        #: the next applied operation carries
+        self._carried: OpReport | None = None
         self.last_report: OpReport | None = None
         self.last_predict: OpReport | None = None
         self.last_update: OpReport | None = None
@@ -409,14 +415,19 @@ class Accelerator:
         self._check_slot('src hypothesis', op.src)
         self._check_slot('dst hypothesis', op.dst, live=False)
         src = self._slot(op.src)
+        done = src.backend.frame_pass(src.store)      # the copy takes the source's Σ whole
+        if done is not None:
+            self._carry(time_schedule(done, self.config))
         if op.dst == 0 and self._snap_pending:
             self._abort_snapshot()            # slot 0's snapshot is being copied: given up
         dst = self._slots[op.dst] or self._spare.pop(op.dst, None)
         if dst is None:
             backend = make_backend(self.config)
-            dst = Slot(BankedStore(self.config, dense=backend.dense_store), backend,
+            dst = Slot(BankedStore(self.config, dense=backend.dense_store,
+                                   gain_columns=backend.gain_columns), backend,
                        np.full(self.config.capacity, -1, dtype=np.int64))
         sched = branch_schedule(src.store.dim)
+        dst.backend.discard_frame()                   # its state is replaced whole
         copy_slot(src, dst, sched)
         self._slots[op.dst] = dst
         if op.dst == self._active:
@@ -553,7 +564,7 @@ class Accelerator:
         if to_dense is not None:  # the host backend keeps Σ outside the banked store
             dense: Array = to_dense()
             return dense
-        return self.store.sigma_view().astype(np.float64)
+        return self.backend.current_sigma(self.store).astype(np.float64)
 
     def mean(self) -> Array:
         """Return a float64 copy of μ.
@@ -708,6 +719,15 @@ class Accelerator:
         new_index = -1
         bound: float | None = None
         sched: Schedule
+        passes: list[OpReport | None] = []
+        if not (isinstance(op, Update | Read | Reset | Branch | Drop)
+                or (isinstance(op, Predict) and op.Qf == 0.0)):
+            self._pass_outside()      # the frame's pass first: the op needs the whole Σ_ff
+        if isinstance(op, Join | Branch | Drop):
+            res = self._join(op) if isinstance(op, Join) else self._branch(op) \
+                if isinstance(op, Branch) else self._drop(op)
+            self.last_report = self._with_passes(res.report, passes)
+            return dataclasses.replace(res, report=self.last_report)
         if isinstance(op, Predict):
             _check_psd('Q', op.Q)
             mu_v, F, Q = self._cast('mu_v', op.mu_v), self._cast('F', op.F), \
@@ -716,7 +736,9 @@ class Accelerator:
             sched = predict_schedule(m, self.config.buffer, landmark_noise=op.Qf > 0.0)
             be.predict(store, sched, mu_v, F, Q, self._cast('Qf', np.array([[op.Qf]])))
         elif isinstance(op, Update):
-            sched = update_schedule(m, op.index, self.config.buffer, self.config.schedule)
+            sched = update_schedule(m, op.index, self.config.buffer, self.config.schedule) \
+                if be.frame_updates == 1 else frame_update_schedule(
+                    m, op.index, self.config.buffer, be.pending_updates, self.config.schedule)
             H = self._cast('H', np.hstack([op.Hv, op.Hf]))
             R = self._cast('R', op.R)
             nu = self._cast('nu', op.nu)
@@ -731,6 +753,8 @@ class Accelerator:
                      store.robot_block().astype(np.float64))
             be.correct(store, sched, H, Sinv, nu)
             self._check_correction(op, Sinv, nu, *prior)
+            if be.pending_updates >= be.frame_updates:
+                passes.append(self.end_input())       # the slots are full: the pass now
         elif isinstance(op, Augment):
             _check_psd('R', op.R)
             store.require(m + S_DIM)
@@ -758,12 +782,6 @@ class Accelerator:
                 mu_v, Svv = (self.backend.cast(np.zeros(s)) for s in ((R_DIM,), (R_DIM, R_DIM)))
             be.reset(store, sched, mu_v, Svv)
             self.ids[:] = -1
-        elif isinstance(op, Join):
-            return self._join(op)
-        elif isinstance(op, Branch):
-            return self._branch(op)
-        elif isinstance(op, Drop):
-            return self._drop(op)
         elif isinstance(op, Read):
             sched = read_schedule(m, (), False)
             be.read(store, sched)
@@ -773,13 +791,45 @@ class Accelerator:
             self._vf_bound = None
         elif bound is not None:
             self._vf_bound = bound
-        report = time_schedule(sched, self.config)
+        report = self._with_passes(time_schedule(sched, self.config), passes)
         self.last_report = report
         if sched.kind == 'predict':
             self.last_predict = report
         elif sched.kind == 'update':
             self.last_update = report
         return OpResult(sched.kind, report, new_index, self.n_features)
+
+    def end_input(self) -> OpReport | None:
+        """Apply the downdates the backend stacked for this input: one covariance pass.
+
+        The emulate backend runs (6) of a frame's updates on Σ_ff in one pass
+        (:func:`~.schedule.frame_pass_schedule`); the offload server calls this when an
+        input ends, :meth:`apply` before an operation that needs the whole Σ_ff or when the
+        backend's slots are full. The represented state does not change (bit for bit).
+
+        :return: the pass's report, None when nothing was pending
+        """
+        sched = self.backend.frame_pass(self.store)
+        return None if sched is None else time_schedule(sched, self.config)
+
+    def _with_passes(self, report: OpReport, passes: list[OpReport | None]) -> OpReport:
+        """Add the frame passes an operation ran (and the carried ones) to its report."""
+        parts = [p for p in (self._carried, *passes) if p is not None]
+        self._carried = None
+        if not parts:
+            return report
+        return OpReport.combine(report.kind, [*parts, report], self.config.clock_hz)
+
+    def _pass_outside(self) -> None:
+        """Run the pending pass before Σ_ff is needed whole; the next applied op carries it."""
+        rep = self.end_input()
+        if rep is not None:
+            self._carry(rep)
+
+    def _carry(self, rep: OpReport) -> None:
+        """Keep a pass's report for the next applied operation's."""
+        self._carried = rep if self._carried is None else OpReport.combine(
+            'frame', [self._carried, rep], self.config.clock_hz)
 
     def _join(self, op: Join) -> OpResult:
         """Join the local map into the global map, then restart the local map empty.
@@ -1013,6 +1063,7 @@ class Accelerator:
         :param sweep: force or skip the whole-matrix symmetry sweep (None: on schedule)
         :return: the report
         """
+        self._pass_outside()
         return self.backend.check_health(self.store, self.health, sweep=sweep)
 
     def sequence_state(self) -> SequenceState:
@@ -1044,6 +1095,7 @@ class Accelerator:
     def _checkpoint_now(self) -> CheckpointInfo:
         """Write the checkpoint of the active slot (0) now."""
         assert self.checkpoints is not None
+        self._pass_outside()
         if self.global_checkpoints is not None and self.global_store is not None:
             self.global_checkpoints.write(self.global_store, self.global_ids,
                                           self.sequence_state(), self._accel_epoch,
@@ -1191,6 +1243,7 @@ class Accelerator:
 
     def _start_background(self, ck: CheckpointDir, gck: CheckpointDir | None) -> None:
         """Start the background write of the active slot (0)."""
+        self._pass_outside()
         host = self._host_store()
         if host is not None and self.global_store is None \
                 and self._snap_aborts < SNAPSHOT_ABORTS:
