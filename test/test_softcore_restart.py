@@ -247,7 +247,7 @@ def _replay_with_kills(bag: Path, out: Path, kills: list[tuple[str, int]],
 
 
 def _assert_as_undisturbed(bag: Path, out: Path, stdout: str, restarts: dict[str, int],
-                           **overrides: str) -> None:
+                           tol: float = 1e-6, **overrides: str) -> None:
     topics = bag_topics(bag)
     n_in = topics['odom'][1] + topics['landmarks'][1]
     assert f'processed {n_in};' in stdout, stdout
@@ -266,9 +266,9 @@ def _assert_as_undisturbed(bag: Path, out: Path, stdout: str, restarts: dict[str
     fm, cm = est.final_map, clean.estimates.final_map
     assert fm is not None and cm is not None
     np.testing.assert_array_equal(fm.ids, cm.ids)
-    np.testing.assert_allclose(fm.xy, cm.xy, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(fm.xy, cm.xy, rtol=tol, atol=tol)
     np.testing.assert_allclose(est.poses.poses[-1], clean.estimates.poses.poses[-1],
-                               rtol=1e-6, atol=1e-6)
+                               rtol=tol, atol=tol)
     # every estimate of the undisturbed run was published (those after the resume point
     # may be published twice), and slam/path holds each once, those before the resume too
     want, n_want = np.unique(clean.estimates.poses.stamps, return_counts=True)
@@ -279,7 +279,7 @@ def _assert_as_undisturbed(bag: Path, out: Path, stdout: str, restarts: dict[str
     stamps = [stamp_to_ns(p.header.stamp) for p in last.msg.poses]
     np.testing.assert_array_equal(stamps, clean.estimates.poses.stamps)
     np.testing.assert_allclose([p.pose.position.x for p in last.msg.poses],
-                               clean.estimates.poses.poses[:, 0], rtol=1e-6, atol=1e-6)
+                               clean.estimates.poses.poses[:, 0], rtol=tol, atol=tol)
     assert not (out / 'session' / 'session.pkl').exists()   # removed at the clean end
 
 
@@ -300,7 +300,9 @@ def test_sigkill_of_both_nodes_at_different_moments_loses_nothing(
     out = tmp_path / 'run'
     stdout = _replay_with_kills(world, out, [('accelerator_node', 300),
                                              ('softcore_node', 600)], backend=backend)
+    # the host backend's passes group a frame's downdates as the inputs arrive, which a
+    # restart can regroup: equal to float32 rounding, not to the bit
     _assert_as_undisturbed(world, out, stdout, {'softcore_node': 1, 'accelerator_node': 1},
-                           backend=backend)
+                           tol=1e-6 if backend == 'emulate' else 1e-5, backend=backend)
     acc_log = (out.with_name(out.name + '.logs') / 'accelerator_node.log').read_text()
     assert 'restored checkpoint' in acc_log
