@@ -300,8 +300,8 @@ def test_sigkill_of_both_nodes_at_different_moments_loses_nothing(
     out = tmp_path / 'run'
     stdout = _replay_with_kills(world, out, [('accelerator_node', 300),
                                              ('softcore_node', 600)], backend=backend)
-    # the host backend's passes group a frame's downdates as the inputs arrive, which a
-    # restart can regroup: equal to float32 rounding, not to the bit
+    # the host backend's passes stack downdates differently in process (up to 8 updates a
+    # pass) and in the node (a pass at each input's end): equal to float32 rounding only
     _assert_as_undisturbed(world, out, stdout, {'softcore_node': 1, 'accelerator_node': 1},
                            tol=1e-6 if backend == 'emulate' else 1e-5, backend=backend)
     acc_log = (out.with_name(out.name + '.logs') / 'accelerator_node.log').read_text()
