@@ -338,6 +338,42 @@ class Backend(ABC):
                           None if op.c is None else _get(store, chip, op.c))
         return np.asarray(out.T if op.transposed else out).reshape(S_DIM)
 
+    # -- frames (see :func:`~.schedule.frame_update_schedule`) -------------------------------
+    @property
+    def frame_updates(self) -> int:
+        """Updates whose landmark-block downdates one schedule pass applies at most.
+
+        1 (here): every update runs :func:`~.schedule.update_schedule`, (6) over the whole Σ.
+        """
+        return 1
+
+    #: columns of the gain banks the backend's schedules address (the store allocates them)
+    gain_columns: int = S_DIM
+
+    @property
+    def pending_updates(self) -> int:
+        """Updates whose landmark-block downdate waits for :meth:`frame_pass` (0 here)."""
+        return 0
+
+    def frame_pass(self, store: BankedStore) -> Schedule | None:
+        """Apply the pending downdates in one pass; return its schedule (None: none pending).
+
+        :param store: the store
+        :return: the schedule executed, for the timing model
+        """
+        return None
+
+    def discard_frame(self) -> None:  # noqa: B027  (nothing pending here)
+        """Forget the pending downdates: the store's state is about to be replaced whole."""
+
+    def current_sigma(self, store: BankedStore) -> FloatArray:
+        """Return the active Σ as the state holds it (a copy: tests and small maps only).
+
+        :param store: the store
+        :return: Σ (m, m) in the configured precision
+        """
+        return np.array(store.sigma_view(), copy=True)
+
     def discard(self) -> None:  # noqa: B027  (no prepared state here; host keeps one)
         """Forget an innovation prepared by :meth:`innovation` that will not be corrected."""
 
