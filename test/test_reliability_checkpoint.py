@@ -605,3 +605,26 @@ def test_a_failed_snapshot_writer_leaves_the_last_checkpoint_and_frees_the_snaps
     with pytest.raises(StateError, match='a snapshot must be begun when none is in progress'):
         host.begin_snapshot()
         host.begin_snapshot()
+
+
+def test_without_room_for_a_snapshot_buffer_the_host_checkpoints_by_fork(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from ekf_fpga_slam.accelerator import host as hostmod
+    from ekf_fpga_slam.errors import CapacityError
+
+    def refuse(*args: object, **kw: object) -> object:
+        raise OSError(12, 'Cannot allocate memory')
+    monkeypatch.setattr(hostmod.mmap, 'mmap', refuse)
+    cfg = AcceleratorConfig(capacity=10, backend='host')
+    with pytest.raises(CapacityError, match=r'a snapshot buffer of .* GiB must be mappable '
+                                            r'for checkpoints in the background, not: '):
+        HostStore(10).enable_snapshots()
+    a = Accelerator(cfg, MU0, S0, accel_epoch=1, checkpoints=CheckpointDir(tmp_path),
+                    checkpoint_every_ops=4, checkpoint_in_background=True)
+    assert 'must be mappable' in a.snapshot_unavailable
+    _drive(a, _ops()[:4])
+    assert a.background_checkpoint() is None
+    ck = a.checkpoints
+    assert ck is not None and ck._writer is not None and ck._writer.pid is not None  # forked
+    info = a.finish_background_checkpoint()
+    assert info is not None and info.last_applied == 4

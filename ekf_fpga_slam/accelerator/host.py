@@ -359,12 +359,19 @@ class HostStore:
 
         A snapshot is then copied into memory that is already mapped: its steps pay no page
         faults (at 12,000 landmarks a first touch of the 1.1 GiB costs hundreds of
-        milliseconds). The price is a second copy of the used
-        triangle in memory. The buffer asks for transparent huge pages where Linux has them.
+        milliseconds). The price is a second copy of the used triangle in memory. The buffer
+        asks for transparent huge pages where Linux has them.
+
+        :raises CapacityError: if the buffer (the triangle's size at capacity) cannot be mapped
         """
         if self._snap is None:
             nbytes = max(self.layout.size, 1) * self.dtype.itemsize
-            mm = mmap.mmap(-1, nbytes)
+            try:
+                mm = mmap.mmap(-1, nbytes)
+            except (OSError, MemoryError, OverflowError) as exc:
+                raise CapacityError(f'a snapshot buffer of {nbytes / 2**30:.1f} GiB must be '
+                                    f'mappable for checkpoints in the background, not: '
+                                    f'{exc}') from None
             if hasattr(mmap, 'MADV_HUGEPAGE'):
                 try:
                     mm.madvise(mmap.MADV_HUGEPAGE)

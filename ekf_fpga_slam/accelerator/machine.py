@@ -272,6 +272,8 @@ class Accelerator:
         self._checkpoint_seq = 0
         self.last_checkpoint_s = time.monotonic()
         self._snap_pending = False        # a host snapshot is being copied
+        #: why checkpoints are not taken from a host snapshot ('' when they are)
+        self.snapshot_unavailable = ''
         self._snap_aborts = 0
         if checkpoints is not None and self.checkpoint_in_background:
             self.prepare_background_checkpoints()
@@ -1173,7 +1175,10 @@ class Accelerator:
         """
         host = self._checkpoint_host()
         if host is not None and self.global_store is None:
-            host.enable_snapshots()
+            try:
+                host.enable_snapshots()
+            except CapacityError as exc:    # the forked writer does without the buffer
+                self.snapshot_unavailable = str(exc)
 
     @property
     def checkpoint_in_progress(self) -> bool:
@@ -1245,7 +1250,7 @@ class Accelerator:
         """Start the background write of the active slot (0)."""
         self._pass_outside()
         host = self._host_store()
-        if host is not None and self.global_store is None \
+        if host is not None and self.global_store is None and not self.snapshot_unavailable \
                 and self._snap_aborts < SNAPSHOT_ABORTS:
             host.begin_snapshot()
             self._snap_pending = True
