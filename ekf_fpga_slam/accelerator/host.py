@@ -436,11 +436,6 @@ class HostStore:
         self._snap_held = True
         return state
 
-    @property
-    def snapshot_held(self) -> bool:
-        """Whether a complete snapshot's buffer is held by its writer."""
-        return self._snap_held
-
     def release_snapshot(self) -> None:
         """Give the snapshot buffer back (its writer has finished with it)."""
         self._snap_held = False
@@ -448,8 +443,7 @@ class HostStore:
     def abort_snapshot(self) -> None:
         """Give up the snapshot in progress (e.g. the triangle's rows are about to move)."""
         if self._snapshot is not None:
-            self.sync()                       # a pass copying into the buffer finishes first
-            self._snapshot = None
+            self._snapshot = None             # the buffer is only written by its own steps
             self.snapshots_aborted += 1
 
     @property

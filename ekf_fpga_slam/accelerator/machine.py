@@ -1153,7 +1153,7 @@ class Accelerator:
         """Copy more of the host snapshot; start its writer thread once it is complete."""
         host, ck, slot0 = self._checkpoint_host(), self.checkpoints, self._slots[0]
         assert host is not None and self._snap_pending and ck is not None and slot0 is not None
-        if not host.snapshot_in_progress and not host.snapshot_held:
+        if not host.snapshot_in_progress:
             self._abort_snapshot()           # the store gave it up (rows moved)
             return
         snap = host.snapshot_step(SNAPSHOT_STEP_BYTES, SNAPSHOT_PACE)
