@@ -17,6 +17,7 @@ from ekf_fpga_slam.accelerator.checkpoint import (
     list_checkpoints,
     load_checkpoint,
     read_header,
+    reply_to_json,
     verify_checkpoint,
     write_checkpoint,
 )
@@ -26,7 +27,16 @@ from ekf_fpga_slam.accelerator.host_kernels import MAX_RANK
 from ekf_fpga_slam.accelerator.machine import Accelerator
 from ekf_fpga_slam.accelerator.store import BankedStore
 from ekf_fpga_slam.errors import CheckpointError, StateError
-from ekf_fpga_slam.protocol import Augment, Delete, Predict, Read, Request, Status, Update
+from ekf_fpga_slam.protocol import (
+    Augment,
+    Delete,
+    Predict,
+    Read,
+    Reply,
+    Request,
+    Status,
+    Update,
+)
 
 CFG = AcceleratorConfig(capacity=10)
 MU0 = np.array([0.5, -0.3, 0.2])
@@ -76,6 +86,63 @@ def test_checkpoint_restores_bit_identically_and_answers_the_last_resend(tmp_pat
     assert nxt.ok and nxt.accel_epoch == 2 and nxt.checkpoint_seq >= 4
     # retention: only the newest 3 files are kept
     assert len(list_checkpoints(tmp_path)) == 3
+
+
+def test_a_restored_accelerator_answers_older_resends_from_the_saved_reply_cache(
+        tmp_path: Path) -> None:
+    """Both nodes killed at once: a soft-core resumed from a snapshot older than the
+    checkpoint sends again requests the checkpoint covers; they are answered as the first
+    time, read blocks included, and nothing is applied twice."""
+    ops = _ops()
+    a = Accelerator(CFG, MU0, S0, accel_epoch=1, checkpoints=CheckpointDir(tmp_path))
+    replies = _drive(a, ops)
+    info = a.checkpoint()
+    assert info is not None
+    b = Accelerator(CFG, MU0, S0, accel_epoch=2, checkpoints=CheckpointDir(tmp_path))
+    mean, cov = b.mean(), b.covariance()
+    for i in (0, 4, len(ops) - 2):                        # every one the cache holds
+        again = b.handle(Request(1 + i, 7, ops[i], read=(0,) if i > 3 else ()))
+        assert b.answered_resend and reply_to_json(again) == reply_to_json(replies[i])
+    np.testing.assert_array_equal(b.mean(), mean)         # nothing applied again
+    np.testing.assert_array_equal(b.covariance(), cov)
+    other = b.handle(Request(3, 7, Read()))               # seq 3, but another request
+    assert other.status == Status.DUPLICATE and not b.answered_resend
+    assert b.handle(Request(len(ops) + 1, 7, Read())).ok
+
+
+def test_a_checkpoint_saves_only_the_newest_part_of_the_reply_cache(tmp_path: Path) -> None:
+    from ekf_fpga_slam.accelerator.machine import CHECKPOINT_REPLIES
+    a = Accelerator(CFG, MU0, S0, accel_epoch=1)
+    n = CHECKPOINT_REPLIES + 5
+    for s in range(1, n + 1):
+        a.handle(Request(s, 7, Read()))
+    seq = a.sequence_state()
+    assert len(seq.recent) == CHECKPOINT_REPLIES and seq.recent[-1][0].seq == n
+    assert seq.recent[0][0].seq == n - CHECKPOINT_REPLIES + 1
+
+
+def test_a_reply_cache_that_is_not_consecutive_is_refused(tmp_path: Path) -> None:
+    from ekf_fpga_slam.protocol import Join
+    a = Accelerator(CFG, MU0, S0, accel_epoch=1)
+    for s in (1, 2):
+        a.handle(Request(s, 7, Read()))
+    seq = a.sequence_state()
+    join = Request(9, 7, Join(MU0, np.eye(3), np.eye(3), np.zeros((0, 2)),
+                              np.zeros((0, 2, 3)), np.eye(2)))
+    store = BankedStore(CFG)
+    ids = np.full(CFG.capacity, -1, dtype=np.int64)
+    bad = SequenceState(7, 2, 0, seq.last_reply, seq.last_request,
+                        (seq.recent[0], (join, seq.recent[1][1])))
+    path = tmp_path / 'c.ekfckpt'
+    write_checkpoint(path, store, ids, bad, serial=1, accel_epoch=1)
+    with pytest.raises(CheckpointError, match=r'reply cache must hold seqs 1\.\.2 of epoch 7 '
+                       r'in order, found request 9 / reply 2 of epoch 7 at position 1'):
+        load_checkpoint(path, store, ids)
+    good = SequenceState(9, 1, 0, None, None, ((Request(1, 9, join.op),
+                                                 Reply(1, 9, 1, Status.OK)),))
+    write_checkpoint(path, store, ids, good, serial=2, accel_epoch=1)
+    (q, r), = load_checkpoint(path, store, ids)[1].recent       # a Join of no landmarks
+    assert q.op.mu_f.shape == (0, 2) and q.op.Jf.shape == (0, 2, 3) and r.seq == 1
 
 
 def _one_checkpoint(tmp_path: Path) -> tuple[Accelerator, Path]:

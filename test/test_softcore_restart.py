@@ -99,6 +99,74 @@ def test_a_core_resumed_from_its_snapshot_mid_input_runs_as_if_undisturbed(
     np.testing.assert_array_equal(est[-1].mu_v, clean.estimates.poses.poses[-1])
 
 
+@pytest.mark.parametrize(('seed', 'mapping'), [(4, 'global'), (5, 'global'), (6, 'local')])
+def test_both_killed_at_once_with_a_checkpoint_newer_than_the_snapshot_run_as_undisturbed(
+        world: Path, tmp_path: Path, seed: int, mapping: str) -> None:
+    # Both die in the same instant: the accelerator restarts from its newest checkpoint,
+    # written after the soft-core's last snapshot (seq c > s), the soft-core from that
+    # snapshot; the inputs after the snapshot are delivered again. Its requests s+1..c were
+    # applied before the kill: answered from the reply cache the checkpoint carries, they
+    # are applied once, and the run ends bit-identical to the undisturbed one.
+    from ekf_fpga_slam.accelerator.checkpoint import CheckpointDir
+    rng = random.Random(seed)
+    data, given = load_inputs(world, None)
+    given = {**given, 'mapping': mapping, 'local_map_landmarks': 6}
+    cfg = Values(given)
+    clean = run_pipeline(world, given)
+    events = input_events(data)
+
+    def accelerator() -> Accelerator:
+        return Accelerator(accelerator_config(cfg), *initial_pose(cfg),
+                           checkpoints=CheckpointDir(tmp_path / 'ck', keep=3),
+                           checkpoint_every_ops=int(rng.choice([7, 13, 40])))
+
+    acc = accelerator()
+    snap: list[tuple[bytes, int, int]] = []        # snapshot, inputs, seq it covers
+
+    def watch(core: SoftCore) -> SoftCore:
+        def take() -> None:
+            if rng.random() < 0.2:
+                snap[:] = [(core.snapshot(), core.processed, acc.last_applied)]
+        core.on_input_done = take
+        return core
+
+    core = watch(SoftCore(softcore_config(cfg)))
+    i = kills = 0
+    est: list[Estimate] = []
+    while i < len(events):
+        stamp, kind, k = events[i]
+        i += 1
+        if kind == 0:
+            core.on_odom(stamp, float(data.odom.v[k]), float(data.odom.omega[k]))
+        else:
+            f = data.frames[k]
+            core.on_frame(stamp, np.column_stack([f.xy, np.zeros(len(f.xy))]), f.ids)
+        while (req := core.next_request()) is not None:
+            core.on_reply(acc.handle(req))
+            est = core.take_estimates() or est
+            ck = acc.checkpoints.retained if acc.checkpoints is not None else []
+            if snap and ck and ck[0].epoch == core.epoch and ck[0].last_applied > snap[0][2] \
+                    and rng.random() < 0.15:
+                kills += 1                          # both, in the same instant
+                acc = accelerator()
+                assert acc.last_applied > snap[0][2]
+                core = watch(SoftCore.from_snapshot(snap[0][0], softcore_config(cfg)))
+                i = snap[0][1]
+                snap.clear()
+                break
+    core.flush()
+    while (req := core.next_request()) is not None:
+        core.on_reply(acc.handle(req))
+    est = core.take_estimates() or est
+    assert kills >= 2
+    assert core.processed == len(events) and core.totals.resyncs == 0
+    ids, xy, _ = published_map(acc)
+    fm = clean.estimates.final_map
+    np.testing.assert_array_equal(ids, fm.ids)
+    np.testing.assert_array_equal(xy, fm.xy)
+    np.testing.assert_array_equal(est[-1].mu_v, clean.estimates.poses.poses[-1])
+
+
 @settings(max_examples=60, deadline=None)
 @given(steps=st.lists(st.tuples(st.sampled_from(['append', 'trim', 'clear', 'restart',
                                                 'snapshot']),

@@ -3,8 +3,11 @@
 A checkpoint holds what a restarted accelerator needs to carry on exactly where the last
 durable state was: the store contents (μ, the active Σ block, the landmark ids,
 ``n_features``), the sequence state (the soft-core epoch it follows, ``last_applied``,
-``map_generation``) and the reply of the last applied request (so a resend of that request
-is answered with its read blocks after a restart).
+``map_generation``), the reply of the last applied request (so a resend of that request
+is answered with its read blocks after a restart) and the reply cache: the last requests
+applied with their replies, so that a soft-core resumed from a session snapshot older than
+the checkpoint (both nodes killed at once) is answered the requests it sends again as the
+first time, and nothing is applied twice.
 
 File format (version 1), all integers little-endian::
 
@@ -13,7 +16,8 @@ File format (version 1), all integers little-endian::
     header       H bytes    UTF-8 JSON object (fields below; may end in spaces)
     header_crc   uint32     zlib.crc32 of the header bytes
     payload      sections in header order (below), then reply (UTF-8 JSON: the last reply
-                 and its request)
+                 and its request, and ``recent``: [request, reply] pairs of the reply
+                 cache, in seq order, ending at ``last_applied``; absent: none)
 
 Header fields: ``version``, ``layout`` ('dense' when absent), ``dtype`` ('float32' /
 'float64', the precision of Σ), ``capacity`` (of the writer), ``dim`` (m = 3 + 2n),
@@ -96,6 +100,7 @@ from ekf_fpga_slam.protocol import (
     Branch,
     Delete,
     Drop,
+    Join,
     Operation,
     Predict,
     Read,
@@ -132,6 +137,8 @@ class SequenceState:
     :ivar map_generation: maps cleared by the reset service so far
     :ivar last_reply: the reply of the request ``last_applied`` (None if none)
     :ivar last_request: that request (a resend must equal it to get the reply)
+    :ivar recent: the reply cache: (request, reply) of the last requests applied in
+        ``epoch``, consecutive seqs ending at ``last_applied`` (empty: none)
     """
 
     epoch: int | None
@@ -139,6 +146,7 @@ class SequenceState:
     map_generation: int = 0
     last_reply: Reply | None = None
     last_request: Request | None = None
+    recent: tuple[tuple[Request, Reply], ...] = ()
 
 
 @dataclass(frozen=True)
@@ -222,8 +230,8 @@ def reply_from_json(d: dict[str, Any]) -> Reply:
 
 
 _OPS: dict[str, type[Operation]] = {c.__name__: c for c in
-                                    (Predict, Update, Augment, Read, Delete, Reset, Branch,
-                                     Drop)}
+                                    (Predict, Update, Augment, Read, Delete, Reset, Join,
+                                     Branch, Drop)}
 
 
 def request_to_json(request: Request) -> dict[str, Any]:
@@ -253,7 +261,14 @@ def request_from_json(d: dict[str, Any]) -> Request:
     :raises CheckpointError: if a field is missing or invalid
     """
     try:
-        op = _OPS[str(d['op'])](**d['values'])
+        cls = _OPS[str(d['op'])]
+        values = dict(d['values'])
+        if cls is Join:                 # arrays of no landmarks keep their shape
+            L = len(values['mu_f'])
+            values['mu_f'] = np.array(values['mu_f'], dtype=np.float64).reshape(L, S_DIM)
+            values['Jf'] = np.array(values['Jf'], dtype=np.float64).reshape(L, S_DIM, R_DIM)
+            values['pairs'] = tuple((int(a), int(b)) for a, b in values['pairs'])
+        op = cls(**values)
         return Request(int(d['seq']), int(d['epoch']), op, tuple(int(i) for i in d['read']),
                        bool(d['marginals']), int(d['stamp_ns']), int(d.get('hypothesis', 0)))
     except (KeyError, TypeError, ValueError) as exc:
@@ -334,7 +349,9 @@ def write_checkpoint(path: Path, store: BankedStore, ids: npt.NDArray[np.int64],
     reply_bytes = json.dumps({
         'reply': reply_to_json(seq.last_reply) if seq.last_reply is not None else None,
         'request': request_to_json(seq.last_request) if seq.last_request is not None
-        else None}).encode('utf-8')
+        else None,
+        'recent': [[request_to_json(q), reply_to_json(r)] for q, r in seq.recent],
+    }).encode('utf-8')
     sections.append(Section('reply', 'json', (len(reply_bytes),), len(reply_bytes),
                              [reply_bytes]))
     header: dict[str, Any] = {
@@ -592,8 +609,26 @@ def load_checkpoint(path: Path, store: BankedStore, ids: npt.NDArray[np.int64],
     reply = reply_from_json(raw['reply']) if raw.get('reply') is not None else None
     request = request_from_json(raw['request']) if raw.get('request') is not None else None
     h = info.header
+    recent = _recent_from_json(path, raw.get('recent', []), h['epoch'], int(h['last_applied']))
     return info, SequenceState(h['epoch'], int(h['last_applied']), int(h['map_generation']),
-                               reply, request)
+                               reply, request, recent)
+
+
+def _recent_from_json(path: Path, raw: object, epoch: int | None, last_applied: int
+                      ) -> tuple[tuple[Request, Reply], ...]:
+    """Rebuild and check the saved reply cache (consecutive seqs up to ``last_applied``)."""
+    if not isinstance(raw, list) or not all(isinstance(e, list) and len(e) == 2 for e in raw):
+        raise CheckpointError(f'checkpoint {str(path)!r} reply cache must be a list of '
+                              f'[request, reply] pairs, found {str(raw)[:80]}')
+    recent = tuple((request_from_json(q), reply_from_json(r)) for q, r in raw)
+    first = last_applied - len(recent) + 1
+    for k, (q, r) in enumerate(recent):
+        if not (q.seq == r.seq == first + k and q.epoch == r.epoch == epoch):
+            raise CheckpointError(
+                f'checkpoint {str(path)!r} reply cache must hold seqs {first}..{last_applied} '
+                f'of epoch {epoch} in order, found request {q.seq} / reply {r.seq} of epoch '
+                f'{q.epoch} at position {k}')
+    return recent
 
 
 _PR_SET_PDEATHSIG = 1

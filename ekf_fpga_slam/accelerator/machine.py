@@ -133,6 +133,11 @@ def _check_psd(name: str, M: Array) -> None:
 #: session snapshot is at most this many operations old (softcore_node snapshots well
 #: within it), so the operations it sends again were all answered and are answered again
 REPLY_CACHE = 2048
+#: the last requests of the reply cache a checkpoint saves with their replies: twice the
+#: soft-core's snapshot bound (a quarter of REPLY_CACHE requests), so a soft-core resumed
+#: from its snapshot meets, in an accelerator restored from a newer checkpoint, the answers
+#: to every request it sends again (both nodes killed at once)
+CHECKPOINT_REPLIES = REPLY_CACHE // 2
 #: bytes of the host store's triangle a snapshot copies between two requests
 SNAPSHOT_STEP_BYTES = 16 << 20
 #: the host snapshot's writer thread sleeps this many times as long as it works
@@ -349,6 +354,7 @@ class Accelerator:
             seq.map_generation
         self._last_reply = seq.last_reply
         self._last_request = seq.last_request
+        self._recent = deque(seq.recent, maxlen=REPLY_CACHE)
         self._checkpoint_seq = self._safe_seq()
 
     def _safe_seq(self) -> int:
@@ -1071,10 +1077,14 @@ class Accelerator:
     def sequence_state(self) -> SequenceState:
         """Return the channel state a checkpoint saves.
 
-        :return: epoch, last_applied, map_generation, the last reply
+        :return: epoch, last_applied, map_generation, the last reply and the newest
+            :data:`CHECKPOINT_REPLIES` entries of the reply cache
         """
+        recent = self._recent
+        keep = tuple(recent)[-CHECKPOINT_REPLIES:] if len(recent) > CHECKPOINT_REPLIES \
+            else tuple(recent)
         return SequenceState(self._epoch, self._last, self._generation, self._last_reply,
-                             self._last_request)
+                             self._last_request, keep)
 
     def checkpoint(self) -> CheckpointInfo | None:
         """Write a checkpoint now (when a checkpoint directory is configured).
