@@ -32,12 +32,13 @@ def _study() -> ModuleType:
 
 
 def _chaos(tmp_path: Path, sim: list[str], kill_acc_s: float, kill_sc_s: float,
-           malformed: float = 0.01) -> dict[str, object]:
+           malformed: float = 0.01, kill_both_s: float = 0.0) -> dict[str, object]:
     bag = tmp_path / 'world'
     assert cli(['sim', '--out', str(bag), *sim]) == 0
     args = argparse.Namespace(bag=str(bag), out=str(tmp_path / 'chaos'), seed=3, fault=0.10,
                               malformed=malformed, kill_accelerator_s=kill_acc_s,
-                              kill_softcore_s=kill_sc_s, request_timeout_s=0.3,
+                              kill_softcore_s=kill_sc_s, kill_both_s=kill_both_s,
+                              request_timeout_s=0.3,
                               timeout_s=120.0)
     figures: dict[str, object] = _study().run(args)
     print(json.dumps(figures))             # the figures, with -s
@@ -108,6 +109,23 @@ def test_a_few_minutes_of_chaos_lose_nothing(ros_domain: int, tmp_path: Path) ->
     _assert_nothing_lost(f, 1)
     bad = f['malformed_inputs']
     assert isinstance(bad, dict) and {k.split('/')[0] for k in bad} == {'odom', 'landmarks'}, f
+
+
+def test_both_nodes_killed_at_once_lose_nothing(ros_domain: int, tmp_path: Path) -> None:
+    """Both SIGKILLed in the same instant, each time with the accelerator's newest checkpoint
+    newer than the soft-core's session snapshot: every input once, the undisturbed map."""
+    f = _chaos(tmp_path, ['--landmarks', '20', '--duration', '40', '--seed', '11',
+                          '--rate-hz', '5', '--odom-hz', '20'], 0.0, 0.0, malformed=0.0,
+               kill_both_s=8.0)
+    assert 'error' not in f, f
+    log = f['kill_log']
+    assert isinstance(log, list) and len(log) >= 2 and f['both_kills'] == len(log), f
+    assert all(k['node'] == 'both' and k['checkpoint_seq'] > k['snapshot_seq'] for k in log), f
+    assert f['restarts'] == f['kills'] == dict.fromkeys(('accelerator_node', 'softcore_node'),
+                                                        len(log)), f
+    assert f['processed'] == f['inputs'] and f['resyncs'] == 0, f
+    assert f['map_ids_equal'] and float(f['map_max_diff_m']) <= 1e-5, f
+    assert float(f['pose_max_diff']) <= 1e-5, f
 
 
 @pytest.mark.slow

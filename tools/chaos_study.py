@@ -9,7 +9,7 @@ Usage::
         --seed 21 --rate-hz 5 --odom-hz 20
     nice -n 10 .venv/bin/python tools/chaos_study.py /tmp/chaos_world /tmp/chaos_run \
         [--seed 1] [--fault 0.10] [--malformed 0.01] [--kill-accelerator-s 300] \
-        [--kill-softcore-s 420] [--request-timeout-s 0.3]
+        [--kill-softcore-s 420] [--kill-both-s 0] [--request-timeout-s 0.3]
 
 What it does, in this process: writes a copy of the bag in which a seeded ``--malformed``
 fraction of the inputs is malformed, each in one of the ways :data:`MALFORMATIONS` lists
@@ -24,7 +24,10 @@ past the next message) ``--fault`` of the messages each way; SIGKILLs the accele
 stamps of the requests the relay forwards), the first accelerator kill while a checkpoint is
 being written, and no kill before the run has gone on ``KILL_GAP_S`` of bag time after the
 last one (a kill that waited for a checkpoint write must not take the other node down in
-the same instant: the kills are separate failures); samples the nodes' RSS every second. At
+the same instant: the kills are separate failures); with ``--kill-both-s`` (0: never) it
+also SIGKILLs both nodes in the same instant every that much bag time, as soon as the
+accelerator's newest checkpoint is newer than the soft-core's session snapshot (the kill log
+records both seqs); samples the nodes' RSS every second. At
 the end it compares the final map and pose with the in-process run of the clean copy
 (``run_pipeline``) and prints one JSON line of figures: kills, restarts, rewinds, requests
 and re-sends (from the soft-core's health, per process), relay faults, RSS of the first and
@@ -233,6 +236,42 @@ def _writing_checkpoint(ck: Path) -> bool:
     return ck.is_dir() and any(p.name.endswith('.tmp') for p in ck.iterdir())
 
 
+def _newest_checkpoint(ck: Path) -> tuple[int | None, int]:
+    """Return (soft-core epoch, last_applied) of the newest readable checkpoint."""
+    from ekf_fpga_slam.accelerator.checkpoint import list_checkpoints, read_header
+    for p in list_checkpoints(ck) if ck.is_dir() else []:
+        try:
+            h = read_header(p)[0]
+        except Exception:  # being replaced or deleted under us: look again
+            continue
+        return h.epoch, h.last_applied
+    return None, 0
+
+
+def _snapshot_seq(session: Path) -> tuple[int | None, int]:
+    """Return (epoch, seq) of the soft-core's session snapshot ((None, 0): none)."""
+    import pickle
+    try:
+        doc = pickle.loads((session / 'session.pkl').read_bytes())
+        core = pickle.loads(doc['core'])
+        channel = core._channel
+        return int(channel.epoch), int(channel._seq)
+    except Exception:  # none yet, or being replaced under us
+        return None, 0
+
+
+def _both_due(rec: Path) -> dict[str, Any] | None:
+    """Return the seqs of a both-nodes kill once the newest checkpoint is past the snapshot.
+
+    :return: the checkpoint's and the snapshot's seq, or None while not (or not readable)
+    """
+    ck_epoch, ck_seq = _newest_checkpoint(rec / 'checkpoints')
+    sn_epoch, sn_seq = _snapshot_seq(rec / 'session')
+    if ck_epoch is None or ck_epoch != sn_epoch or ck_seq <= sn_seq:
+        return None
+    return {'checkpoint_seq': ck_seq, 'snapshot_seq': sn_seq}
+
+
 def run(args: argparse.Namespace) -> dict[str, Any]:
     """Run the chaos replay and return its figures (see the module docstring)."""
     import rclpy
@@ -275,6 +314,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     kill_log: list[dict[str, Any]] = []
     every = {'accelerator_node': args.kill_accelerator_s * 1e9,
              'softcore_node': args.kill_softcore_s * 1e9}
+    every_both = getattr(args, 'kill_both_s', 0.0) * 1e9
+    both = 0
+    last_look = 0.0
     first_ns: int | None = None
     rss: dict[str, list[tuple[float, int]]] = {n: [] for n in kills}
     last_rss = 0.0
@@ -295,8 +337,28 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             if first_ns is None:
                 continue
             elapsed = relay.stamp_ns - first_ns
+            if every_both and elapsed >= (both + 1) * every_both and (
+                    last_kill_ns is None or elapsed - last_kill_ns >= KILL_GAP_S * 1e9) \
+                    and now - last_look >= 0.1:
+                last_look = now
+                seqs = _both_due(rec)
+                pids = [_node_pid(n) for n in kills]
+                if seqs is not None and all(pids):
+                    for pid in pids:                 # the same instant
+                        assert pid is not None
+                        os.kill(pid, signal.SIGKILL)
+                    both += 1
+                    for n in kills:
+                        kills[n] += 1
+                    last_kill_ns = elapsed
+                    kill_log.append({'node': 'both', 'bag_s': round(elapsed * 1e-9, 1),
+                                     'wall_s': round(time.monotonic() - t0, 1), **seqs,
+                                     'while_writing_checkpoint': False})
+                    continue
             for n in kills:
-                if elapsed < (kills[n] + 1) * every[n]:
+                if not every[n]:
+                    continue
+                if elapsed < (kills[n] - both + 1) * every[n]:
                     continue
                 if last_kill_ns is not None and elapsed - last_kill_ns < KILL_GAP_S * 1e9:
                     continue          # the last kill's node has not brought the run on yet
@@ -315,14 +377,15 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                     kill_log.append({'node': n, 'bag_s': round(elapsed * 1e-9, 1),
                                      'wall_s': round(time.monotonic() - t0, 1),
                                      'while_writing_checkpoint': n == 'accelerator_node'
-                                     and kills[n] == 1 and during_write})
+                                     and kills[n] - both == 1 and during_write})
     finally:
         thread.join(timeout=60)
         executor.shutdown()
         node.destroy_node()
         rclpy.try_shutdown(context=context)
     wall = time.monotonic() - t0
-    figures: dict[str, Any] = {'wall_s': round(wall, 1), 'kills': kills, 'kill_log': kill_log,
+    figures: dict[str, Any] = {'wall_s': round(wall, 1), 'kills': kills, 'both_kills': both,
+                               'kill_log': kill_log,
                                'malformed_inputs': malformed, 'relay': relay.counts}
     if 'error' in result:
         figures['error'] = result['error']
@@ -379,6 +442,8 @@ def main() -> int:
     ap.add_argument('--malformed', type=float, default=0.01)
     ap.add_argument('--kill-accelerator-s', type=float, default=300.0)
     ap.add_argument('--kill-softcore-s', type=float, default=420.0)
+    ap.add_argument('--kill-both-s', type=float, default=0.0,
+                    help='also kill both nodes at once every this much bag time (0: never)')
     ap.add_argument('--request-timeout-s', type=float, default=0.3)
     ap.add_argument('--timeout-s', type=float, default=120.0)
     args = ap.parse_args()

@@ -74,6 +74,8 @@ def _tf_topic(topic: str) -> str | None:
 SCAN_TOPIC = 'scan'
 #: where replay's accelerator checkpoints, under the output directory
 CHECKPOINTS = 'checkpoints'
+#: at most this long the player waits for a restarted soft-core's input subscriptions [s]
+RENEW_WAIT_S = 10.0
 #: where replay's soft-core keeps its session snapshot, under the output directory
 SESSION = 'session'
 PROCESSED_TOPIC = 'softcore/processed'
@@ -304,6 +306,17 @@ class _ReplayNode:
         clock.clock.sec, clock.clock.nanosec = divmod(stamp_ns, 1_000_000_000)
         self.clock_pub.publish(clock)
 
+    def input_readers(self) -> dict[str, frozenset[bytes]]:
+        """Return the subscriptions to each input topic the graph knows (endpoint ids)."""
+        return {t: frozenset(bytes(i.endpoint_gid)
+                             for i in self.node.get_subscriptions_info_by_topic(t))
+                for t in self.pubs}
+
+    def readers_renewed(self, before: dict[str, frozenset[bytes]]) -> bool:
+        """Whether each input topic read before has a subscription not among ``before``'s."""
+        now = self.input_readers()
+        return all(not before.get(t) or bool(now[t] - before[t]) for t in now)
+
     def connected(self) -> bool:
         return (all(p.get_subscription_count() > 0 for p in self.pubs.values())
                 and self.session is not None
@@ -431,9 +444,10 @@ def _play(cfg: ReplayConfig, executor: Executor, player: _ReplayNode,
     pending: RawMessage | None = None
     ended = False
     before, progress_at = player.processed, t0
+    readers = player.input_readers()
 
     def rewind() -> None:
-        nonlocal messages, pending, target, ended
+        nonlocal messages, pending, target, ended, readers
         point = player.take_rewind()
         if point is None:
             return
@@ -443,6 +457,13 @@ def _play(cfg: ReplayConfig, executor: Executor, player: _ReplayNode,
             result.lost = max(gate.sent - processed, result.lost)
             target = total - result.lost
             return
+        # the restarted soft-core announced itself: wait (a while) until the graph shows its
+        # input subscriptions too, or what is sent now, before they match, is lost for good
+        deadline = time.monotonic() + RENEW_WAIT_S
+        while not player.readers_renewed(readers) and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.01)
+            sup.poll()
+        readers = player.input_readers()
         gate.sent = processed
         # (/tf_static needs no second delivery: it is transient local)
         messages = (m for m in read_raw(cfg.bag, topics)
