@@ -121,6 +121,17 @@ def test_a_checkpoint_saves_only_the_newest_part_of_the_reply_cache(tmp_path: Pa
     assert seq.recent[0][0].seq == n - CHECKPOINT_REPLIES + 1
 
 
+def test_no_replies_are_saved_while_another_hypothesis_slot_is_live() -> None:
+    from ekf_fpga_slam.protocol import Branch, Drop
+    a = Accelerator(CFG, MU0, S0, accel_epoch=1, max_hypotheses=2)
+    a.handle(Request(1, 7, Read()))
+    assert len(a.sequence_state().recent) == 1
+    a.handle(Request(2, 7, Branch(0, 1)))
+    assert a.sequence_state().recent == ()      # slot 1 would be lost with the restore
+    a.handle(Request(3, 7, Drop(1)))
+    assert [q.seq for q, _ in a.sequence_state().recent] == [1, 2, 3]
+
+
 def test_a_reply_cache_that_is_not_consecutive_is_refused(tmp_path: Path) -> None:
     from ekf_fpga_slam.protocol import Join
     a = Accelerator(CFG, MU0, S0, accel_epoch=1)

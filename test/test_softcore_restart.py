@@ -167,6 +167,52 @@ def test_both_killed_at_once_with_a_checkpoint_newer_than_the_snapshot_run_as_un
     np.testing.assert_array_equal(est[-1].mu_v, clean.estimates.poses.poses[-1])
 
 
+def test_a_snapshot_older_than_the_saved_replies_is_refused_saying_why(
+        world: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # The sub-case that cannot be exact: the checkpoint holds no reply to the resumed
+    # soft-core's next request (here: checkpoints saving none). Its DUPLICATE reply says
+    # so; the node then re-synchronises (test_reliability_escalation).
+    from ekf_fpga_slam.accelerator import machine
+    from ekf_fpga_slam.accelerator.checkpoint import CheckpointDir
+    from ekf_fpga_slam.errors import ProtocolError
+    monkeypatch.setattr(machine, 'CHECKPOINT_REPLIES', 0)
+    data, given = load_inputs(world, None)
+    cfg = Values(given)
+    events = input_events(data)[:120]
+    acc = Accelerator(accelerator_config(cfg), *initial_pose(cfg),
+                      checkpoints=CheckpointDir(tmp_path))
+    core = SoftCore(softcore_config(cfg))
+    core.run_with(acc.handle)
+    snap = core.snapshot()
+    for stamp, kind, k in events:
+        if kind == 0:
+            core.on_odom(stamp, float(data.odom.v[k]), float(data.odom.omega[k]))
+        else:
+            f = data.frames[k]
+            core.on_frame(stamp, np.column_stack([f.xy, np.zeros(len(f.xy))]), f.ids)
+    core.run_with(acc.handle)
+    acc.checkpoint()
+    last = acc.last_applied
+    acc = Accelerator(accelerator_config(cfg), *initial_pose(cfg),
+                      checkpoints=CheckpointDir(tmp_path))
+    core = SoftCore.from_snapshot(snap, softcore_config(cfg))
+    req = None
+    for stamp, kind, k in events:            # delivered again, until the first request
+        if kind == 0:
+            core.on_odom(stamp, float(data.odom.v[k]), float(data.odom.omega[k]))
+        else:
+            f = data.frames[k]
+            core.on_frame(stamp, np.column_stack([f.xy, np.zeros(len(f.xy))]), f.ids)
+        if (req := core.next_request()) is not None:
+            break
+    assert req is not None and req.seq < last
+    with pytest.raises(ProtocolError, match=(
+            rf'not DUPLICATE: .*; the accelerator has applied this session up to seq {last} '
+            rf'and keeps no reply to request {req.seq} .*applies the inputs of seqs '
+            rf'{req.seq}..{last} again')):
+        core.on_reply(acc.handle(req))
+
+
 @settings(max_examples=60, deadline=None)
 @given(steps=st.lists(st.tuples(st.sampled_from(['append', 'trim', 'clear', 'restart',
                                                 'snapshot']),

@@ -1078,11 +1078,12 @@ class Accelerator:
         """Return the channel state a checkpoint saves.
 
         :return: epoch, last_applied, map_generation, the last reply and the newest
-            :data:`CHECKPOINT_REPLIES` entries of the reply cache
+            :data:`CHECKPOINT_REPLIES` entries of the reply cache (none while a hypothesis
+            slot other than 0 is live: a checkpoint holds slot 0 only, and the cached
+            replies would answer for slots a restored accelerator has lost)
         """
-        recent = self._recent
-        keep = tuple(recent)[-CHECKPOINT_REPLIES:] if len(recent) > CHECKPOINT_REPLIES \
-            else tuple(recent)
+        recent = tuple(self._recent) if self.live_hypotheses == (0,) else ()
+        keep = recent[max(len(recent) - CHECKPOINT_REPLIES, 0):]
         return SequenceState(self._epoch, self._last, self._generation, self._last_reply,
                              self._last_request, keep)
 

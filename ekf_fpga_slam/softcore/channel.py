@@ -224,8 +224,14 @@ class OffloadChannel:
     def _precheck(self, req: Request, reply: Reply, n_features: int | None) -> None:
         """Check the reply to ``req`` against it before anything changes."""
         if reply.status == Status.DUPLICATE:
+            ahead = '' if reply.last_applied < req.seq else (
+                f'; the accelerator has applied this session up to seq {reply.last_applied} '
+                f'and keeps no reply to request {req.seq} (as for a soft-core resumed from a '
+                f"snapshot older than the replies the accelerator's checkpoint holds): "
+                f're-synchronising from its state applies the inputs of seqs {req.seq}..'
+                f'{reply.last_applied} again')
             raise ProtocolError(f'reply to request {req.seq} must carry its outcome, not '
-                                f'DUPLICATE: {reply.error}')
+                                f'DUPLICATE: {reply.error}{ahead}')
         if reply.status in APPLIED and not self._is_replay(req) and \
                 not self._is_map_reset(reply):
             self._check_reply(req, reply, n_features)
