@@ -1,0 +1,70 @@
+"""What saving the reply cache costs a checkpoint: write time, file size, restore time.
+
+Usage::
+
+    .venv/bin/ekf-fpga-slam sim --out /tmp/w40 --landmarks 20 --duration 40 --seed 11 \
+        --rate-hz 5 --odom-hz 20
+    nice -n 10 .venv/bin/python tools/checkpoint_replies_study.py /tmp/w40
+
+Runs the world in process (``SoftCore`` over an ``Accelerator``), then writes five
+synchronous checkpoints of the final state saving no replies and then the newest
+``CHECKPOINT_REPLIES``, and restores the last of each; prints one line per case.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from ekf_fpga_slam.accelerator import machine
+from ekf_fpga_slam.accelerator.checkpoint import CheckpointDir
+from ekf_fpga_slam.accelerator.machine import Accelerator
+from ekf_fpga_slam.evaluation.pipeline import initial_pose, input_events, load_inputs
+from ekf_fpga_slam.parameters import Values, accelerator_config, softcore_config
+from ekf_fpga_slam.softcore.core import SoftCore
+
+
+def main() -> int:
+    """Run the world, then time the checkpoints; print the figures."""
+    ap = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
+    ap.add_argument('bag')
+    args = ap.parse_args()
+    data, given = load_inputs(Path(args.bag), None)
+    cfg = Values(given)
+    acc = Accelerator(accelerator_config(cfg), *initial_pose(cfg))
+    core = SoftCore(softcore_config(cfg))
+    for stamp, kind, k in input_events(data):
+        if kind == 0:
+            core.on_odom(stamp, float(data.odom.v[k]), float(data.odom.omega[k]))
+        else:
+            f = data.frames[k]
+            core.on_frame(stamp, np.column_stack([f.xy, np.zeros(len(f.xy))]), f.ids)
+        core.run_with(acc.handle)
+    print(f'{acc.last_applied} requests, {acc.n_features} landmarks')
+    for n in (0, machine.CHECKPOINT_REPLIES):
+        machine.CHECKPOINT_REPLIES = n
+        times, size, d = [], 0, Path()
+        for _ in range(5):
+            d = Path(tempfile.mkdtemp())
+            acc.checkpoints = CheckpointDir(d)
+            t = time.perf_counter()
+            info = acc.checkpoint()
+            times.append(time.perf_counter() - t)
+            assert info is not None
+            size = info.path.stat().st_size
+        t = time.perf_counter()
+        Accelerator(accelerator_config(cfg), *initial_pose(cfg), checkpoints=CheckpointDir(d))
+        restore = time.perf_counter() - t
+        print(f'replies saved {n}: write median {np.median(times) * 1e3:.1f} ms, '
+              f'file {size / 1024:.0f} KiB, restore {restore * 1e3:.1f} ms')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
