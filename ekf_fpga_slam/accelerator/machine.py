@@ -1053,7 +1053,9 @@ class Accelerator:
 
         A soft-core resumed from its snapshot after a crash sends again, with the same seqs,
         the requests of the input it was in: those the accelerator applied before the crash
-        are answered from here, as they were the first time, and applied once.
+        are answered from here, as they were the first time, and applied once. A restored
+        accelerator starts with the newest :data:`CHECKPOINT_REPLIES` of its checkpoint, so
+        the same holds when both were killed and its checkpoint is newer than the snapshot.
         """
         recent = self._recent
         if request.epoch != self._epoch or not recent or request.seq >= self._last:
