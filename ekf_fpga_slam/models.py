@@ -85,6 +85,37 @@ def angle_diff(a: float, b: float) -> float:
     return wrap_angle(a - b)
 
 
+def quaternion_yaw(x: float, y: float, z: float, w: float) -> float:
+    """Return the yaw of a quaternion: its rotation about z (REP-103).
+
+    Exact for any non-zero quaternion, normalised or not: yaw = atan2(2(wz + xy),
+    w² + x² − y² − z²). The caller checks that the quaternion is finite and non-zero.
+
+    :param x: quaternion x
+    :param y: quaternion y
+    :param z: quaternion z
+    :param w: quaternion w
+    :return: yaw in [−π, π)
+    """
+    return wrap_angle(math.atan2(2.0 * (w * z + x * y), w * w + x * x - y * y - z * z))
+
+
+def quaternion_tilt(x: float, y: float, z: float, w: float) -> float:
+    """Return the angle between a rotation's z axis and the parent's z axis.
+
+    Zero for a rotation about z alone (a planar pose); roll and pitch make it grow.
+
+    :param x: quaternion x
+    :param y: quaternion y
+    :param z: quaternion z
+    :param w: quaternion w
+    :return: tilt in [0, π] [rad]
+    """
+    n = x * x + y * y + z * z + w * w
+    cos_tilt = 1.0 - 2.0 * (x * x + y * y) / n      # the (2, 2) entry of the rotation matrix
+    return math.acos(max(-1.0, min(1.0, cos_tilt)))
+
+
 def _sinc_terms(phi: float) -> tuple[float, float, float, float]:
     """Return s1 = sin φ/φ, c1 = (1 − cos φ)/φ and their derivatives, smooth at φ = 0."""
     if abs(phi) < SMALL_ANGLE:

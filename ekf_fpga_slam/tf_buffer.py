@@ -19,6 +19,7 @@ import numpy as np
 import numpy.typing as npt
 
 from ekf_fpga_slam.errors import ExtrapolationError, TransformError, UnknownFrameError
+from ekf_fpga_slam.models import quaternion_tilt, quaternion_yaw
 
 Array = npt.NDArray[np.float64]
 
@@ -101,9 +102,15 @@ class Transform:
 
         :return: (3,) array
         """
-        x, y, z, w = self.rotation
         return np.array([self.translation[0], self.translation[1],
-                         math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))])
+                         quaternion_yaw(*(float(v) for v in self.rotation))])
+
+    def tilt(self) -> float:
+        """Return the angle between the rotation's z axis and the parent's (0 when planar).
+
+        :return: [rad]
+        """
+        return quaternion_tilt(*(float(v) for v in self.rotation))
 
     @staticmethod
     def from_planar(x: float, y: float, yaw: float) -> Transform:

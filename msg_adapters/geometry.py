@@ -20,7 +20,13 @@ from geometry_msgs.msg import (
 )
 from nav_msgs.msg import Odometry, Path
 
-from ekf_fpga_slam.models import motion_model, se2_compose, se2_inverse, wrap_angle
+from ekf_fpga_slam.models import (
+    motion_model,
+    quaternion_yaw,
+    se2_compose,
+    se2_inverse,
+    wrap_angle,
+)
 from msg_adapters.errors import FieldError, NonFiniteError, RangeError
 from msg_adapters.stamps import ns_to_stamp, stamp_to_ns
 
@@ -54,7 +60,7 @@ def quaternion_to_yaw(q: Any) -> float:
     if not all(math.isfinite(v) for v in (x, y, z, w)) or not any((x, y, z, w)):
         raise FieldError(f'orientation must be a finite non-zero quaternion, not '
                          f'{(x, y, z, w)!r}')
-    return wrap_angle(math.atan2(2.0 * (w * z + x * y), w * w + x * x - y * y - z * z))
+    return quaternion_yaw(x, y, z, w)
 
 
 def _pose(x: float, y: float, yaw: float) -> Pose:

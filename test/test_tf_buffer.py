@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 from ekf_fpga_slam.errors import ExtrapolationError, TransformError, UnknownFrameError
 from ekf_fpga_slam.models import se2_compose, se2_inverse, wrap_angle
-from ekf_fpga_slam.tf_buffer import TfBuffer, Transform
+from ekf_fpga_slam.tf_buffer import TfBuffer, Transform, quat_rotate
 
 coord = st.floats(-50.0, 50.0)
 angle = st.floats(-math.pi, math.pi)
@@ -168,3 +168,26 @@ def test_clear_moving_keeps_the_static_transforms() -> None:
     np.testing.assert_allclose(buf.lookup('base', 'laser', 7).planar(), [0.5, 0, 0])
     _put(buf, 'odom', 'base', 5, (2, 0, 0))            # an earlier stamp is taken again
     np.testing.assert_allclose(buf.lookup('odom', 'laser', 5).planar(), [2.5, 0, 0])
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.lists(st.floats(-1.0, 1.0), min_size=4, max_size=4).filter(
+    lambda q: sum(v * v for v in q) > 1e-3))
+def test_planar_yaw_and_tilt_are_those_of_the_rotation_matrix(q: list[float]) -> None:
+    """planar() and tilt() of any rotation: yaw of the rotated x axis, angle of the rotated
+    z axis from z (the rotation matrix's own entries)."""
+    u = np.array(q) / np.linalg.norm(q)
+    t = Transform(np.zeros(3), u)
+    x_axis = quat_rotate(u, np.array([1.0, 0.0, 0.0]))
+    z_axis = quat_rotate(u, np.array([0.0, 0.0, 1.0]))
+    tilt = math.acos(max(-1.0, min(1.0, float(z_axis[2]))))
+    assert abs(t.tilt() - tilt) < 1e-7
+    if math.hypot(x_axis[0], x_axis[1]) > 1e-3:      # the x axis' heading is defined
+        want = math.atan2(float(x_axis[1]), float(x_axis[0]))
+        assert abs(wrap_angle(float(t.planar()[2]) - want)) < 1e-6
+    # the same yaw as the message adapter's, for a non-unit quaternion too
+    from geometry_msgs.msg import Quaternion
+
+    from msg_adapters.geometry import quaternion_to_yaw
+    m = Quaternion(x=2 * q[0], y=2 * q[1], z=2 * q[2], w=2 * q[3])
+    assert abs(wrap_angle(quaternion_to_yaw(m) - float(t.planar()[2]))) < 1e-12

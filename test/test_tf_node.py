@@ -124,3 +124,42 @@ def test_a_malformed_transform_is_refused_counted_and_the_rest_kept(ros_domain: 
                                    SENSOR)
     finally:
         pair.close()
+
+
+def test_a_tilted_sensor_frame_is_warned_about_and_its_planar_pose_used(
+        ros_domain: int, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A sensor frame with roll/pitch: x, y, yaw are taken and the node says it ignores the
+    tilt; a level one gives no warning."""
+    from geometry_msgs.msg import TransformStamped
+    said: list[tuple[str, str]] = []
+
+    class Log:
+        def warn(self, m: str, **_: object) -> None:
+            said.append(('warn', m))
+
+        def info(self, m: str, **_: object) -> None:
+            said.append(('info', m))
+
+    for pitch, warned in ((0.1, True), (0.0, False)):
+        said.clear()
+        pair = NodePair({**OVERRIDES, 'sensor_pose_source': 'tf'})
+        try:
+            monkeypatch.setattr(pair.sc, 'get_logger', lambda: Log())
+            t = TransformStamped()
+            t.header.frame_id, t.child_frame_id = 'base_link', 'laser'
+            t.transform.translation.x, t.transform.translation.y = SENSOR[0], SENSOR[1]
+            # yaw about z, then pitch about the new y: q = q_z(yaw) * q_y(pitch)
+            cz, sz = np.cos(SENSOR[2] / 2), np.sin(SENSOR[2] / 2)
+            cy, sy = np.cos(pitch / 2), np.sin(pitch / 2)
+            r = t.transform.rotation
+            r.x, r.y, r.z, r.w = -sz * sy, cz * sy, sz * cy, cz * cy
+            pair.sc._on_tf(TFMessage(transforms=[t]), True)
+            _feed(pair, 'laser', upto=6)
+            assert pair.sc._sensor_fixed
+            assert pair.core.config.sensor.yaw == pytest.approx(SENSOR[2], abs=1e-12)
+            tilts = [m for k, m in said if k == 'warn' and 'tilted' in m]
+            assert bool(tilts) == warned, said
+            if warned:
+                assert "'laser' is tilted 5.73 deg from the plane of 'base_link'" in tilts[0]
+        finally:
+            pair.close()

@@ -113,6 +113,8 @@ PROGRESS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
 POSE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
                       reliability=ReliabilityPolicy.RELIABLE)
 _TICK_S = 0.05
+#: a sensor frame tilted more than this from base_frame's plane is warned about [rad]
+SENSOR_TILT_WARN_RAD = math.radians(1.0)
 #: QoS of the /tf and /tf_static subscriptions (tf2_ros's listener's: the static transforms
 #: transient local, so they are heard from publishers that sent them before we joined)
 TF_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
@@ -582,6 +584,12 @@ class SoftcoreNode(ManagedNode):
         self._sensor_fixed = True
         self.get_logger().info(f"sensor_pose_source 'tf': the sensor pose is {base!r} -> "
                                f'{frame!r} = (x {x:.4f} m, y {y:.4f} m, yaw {yaw:.4f} rad)')
+        tilt = t.tilt()
+        if tilt > SENSOR_TILT_WARN_RAD:
+            self.get_logger().warn(
+                f"sensor_pose_source 'tf': {frame!r} is tilted {math.degrees(tilt):.2f} deg "
+                f'from the plane of {base!r} (roll/pitch); the planar model takes x, y and yaw '
+                f'only, so detections are used as if the sensor were level')
         return True
 
     def _tf_refused(self, exc: Exception) -> None:
