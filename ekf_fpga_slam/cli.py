@@ -42,6 +42,21 @@ def _nonneg_int(text: str) -> int:
     return value
 
 
+#: the largest ROS_DOMAIN_ID whose DDS ports fit in 16 bits (ROS 2's "About Domain ID")
+MAX_DOMAIN_ID = 232
+#: the largest ROS_DOMAIN_ID whose ports stay below Linux's ephemeral range (32768 on): a
+#: higher one can share ports with other processes' sockets and hear another domain
+SAFE_DOMAIN_ID = 101
+
+
+def _domain_id(text: str) -> int:
+    value = int(text)
+    if not 0 <= value <= MAX_DOMAIN_ID:
+        raise argparse.ArgumentTypeError(
+            f'must be an integer in 0..{MAX_DOMAIN_ID} (a DDS domain), not {text!r}')
+    return value
+
+
 def _positive_float(text: str) -> float:
     value = float(text)
     if not value > 0.0:
@@ -66,8 +81,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help='playback rate (1 = real time); default: lossless, as fast as possible')
     s.add_argument('--backend', choices=P.backend.choices, default=None,
                    help='accelerator backend (overrides the params file)')
-    s.add_argument('--domain-id', type=_nonneg_int, default=None,
-                   help='ROS_DOMAIN_ID for the nodes (default: the environment)')
+    s.add_argument('--domain-id', type=_domain_id, default=None,
+                   help=f'ROS_DOMAIN_ID for the nodes, 0..{SAFE_DOMAIN_ID} on Linux (default: '
+                        f'the environment)')
     s.add_argument('--timeout', type=_positive_float, default=600.0,
                    help='give up after this many seconds without progress')
     s.add_argument('--quiet', action='store_true', help='no progress bar')

@@ -221,3 +221,25 @@ def test_table_module_imports_no_ros_and_no_core() -> None:
         {n.module or '' for n in top if isinstance(n, ast.ImportFrom)}
     assert not any(m.startswith(('rclpy', 'rcl_interfaces')) for m in modules)
     assert {m for m in modules if m.startswith('ekf_fpga_slam')} == {'ekf_fpga_slam.errors'}
+
+
+def test_replay_domain_ids_are_dds_domains_and_high_ones_are_warned_about(
+        capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch,
+        tmp_path: Path) -> None:
+    assert build_parser().parse_args(['replay', 'b', '--record', 'o', '--domain-id',
+                                      '232']).domain_id == 232
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(['replay', 'b', '--record', 'o', '--domain-id', '233'])
+    assert 'must be an integer in 0..232 (a DDS domain), not' in capsys.readouterr().err
+    from ekf_fpga_slam.nodes import replay
+    monkeypatch.setattr(replay, 'run_replay', lambda cfg: (_ for _ in ()).throw(
+        RuntimeError('stop here')))
+    monkeypatch.setattr(replay.signal, 'signal', lambda *a: None)
+    for domain, warned in (('137', True), ('101', False)):
+        args = build_parser().parse_args(['replay', str(tmp_path / 'b'), '--record',
+                                          str(tmp_path / 'o'), '--domain-id', domain])
+        monkeypatch.setenv('ROS_DOMAIN_ID', '0')
+        replay.cli_replay(args)
+        err = capsys.readouterr().err
+        assert ("ROS_DOMAIN_ID 137 is above 101: its DDS ports lie in Linux's ephemeral port "
+                'range' in err) == warned, err

@@ -519,8 +519,15 @@ def cli_replay(args: argparse.Namespace) -> int:
     :param args: parsed arguments
     :return: exit status
     """
+    from ekf_fpga_slam.cli import SAFE_DOMAIN_ID
     if args.domain_id is not None:
         os.environ['ROS_DOMAIN_ID'] = str(args.domain_id)
+    domain = os.environ.get('ROS_DOMAIN_ID', '0')
+    if domain.isdigit() and int(domain) > SAFE_DOMAIN_ID:
+        print(f'replay: ROS_DOMAIN_ID {domain} is above {SAFE_DOMAIN_ID}: its DDS ports lie in '
+              f"Linux's ephemeral port range, where another process's socket can take them and "
+              f'traffic of another domain can reach the nodes; choose 0..{SAFE_DOMAIN_ID}',
+              file=sys.stderr)
     signal.signal(signal.SIGTERM, _interrupt)  # stop the nodes and close the bag on SIGTERM
     cfg = ReplayConfig(bag=Path(args.bag), out=Path(args.record),
                        params=Path(args.params) if args.params else None, rate=args.rate,
