@@ -91,13 +91,42 @@ def test_supervisor_respawns_a_dead_child_and_gives_up_after_the_limit(tmp_path:
     sup.add('quick', [sys.executable, '-c', 'print("hello")'])
     sup.start()
     restarts = 0
-    with pytest.raises(RuntimeError, match=r'quick exited with status 0 \(restarts 2/2\)'):
+    with pytest.raises(RuntimeError, match=r'quick exited with status 0 \(2 restarts within '
+                       r'60 s, at most 2 allowed: a crash loop; 2 restarts in all\)'):
         for _ in range(1000):
             restarts += len(sup.poll())
             import time
             time.sleep(0.01)
     assert restarts == 2
     assert 'hello' in sup.log_tail('quick')
+    sup.stop()
+
+
+def test_supervisor_restarts_a_child_that_dies_less_often_than_the_crash_loop_window(
+        tmp_path: Path):
+    """Deaths further apart than the window are restarted whatever their number; a child
+    that may not respawn is given up at once."""
+    import time
+    sup = ProcessSupervisor(tmp_path / 'logs', env={}, max_restarts=2, respawn_delay_s=0.0,
+                            restart_window_s=0.2)
+    sup.add('quick', [sys.executable, '-c', 'print("hello")'])
+    sup.add('once', [sys.executable, '-c', 'import time; time.sleep(3)'], respawn=False)
+    sup.start()
+    restarts = 0
+    while restarts < 6:
+        got = sup.poll()
+        restarts += len(got)
+        if got:
+            time.sleep(0.25)        # further apart than the window
+        time.sleep(0.01)
+    assert sup.children['quick'].restarts == 6
+    with pytest.raises(RuntimeError, match=r'once exited with status -9 \(it does not '
+                                           r'respawn; 0 restarts in all\)'):
+        proc = sup.children['once'].proc
+        assert proc is not None
+        proc.kill()
+        proc.wait()
+        sup.poll()
     sup.stop()
 
 

@@ -6,6 +6,7 @@ import os
 import signal
 import subprocess
 import time
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,12 +30,15 @@ class Child:
     :ivar name: short name (also the log file's stem)
     :ivar argv: command line
     :ivar respawn: restart it when it exits while the supervisor runs
+    :ivar restarts: restarts so far
+    :ivar restart_times: monotonic times of the restarts within the crash-loop window
     """
 
     name: str
     argv: list[str]
     respawn: bool = True
     restarts: int = 0
+    restart_times: deque[float] = field(default_factory=deque)
     proc: subprocess.Popen[bytes] | None = None
     log: IO[bytes] | None = None
     exit_codes: list[int] = field(default_factory=list)
@@ -45,16 +49,20 @@ class ProcessSupervisor:
 
     :param log_dir: directory for ``<name>.log`` files
     :param env: environment for the children
-    :param max_restarts: restarts allowed per child before giving up
+    :param max_restarts: restarts allowed per child within ``restart_window_s``: one more
+        death inside that window is a crash loop, and the supervisor gives up
     :param respawn_delay_s: pause before a restart (launch's ``respawn_delay``)
+    :param restart_window_s: the crash-loop window [s]; a child that dies less often is
+        restarted however long the run goes on
     """
 
     def __init__(self, log_dir: Path, env: dict[str, str], max_restarts: int = 5,
-                 respawn_delay_s: float = 0.5) -> None:
+                 respawn_delay_s: float = 0.5, restart_window_s: float = 60.0) -> None:
         """Prepare; nothing runs until :meth:`start`."""
         self.log_dir = log_dir
         self.env = env
         self.max_restarts = max_restarts
+        self.restart_window_s = restart_window_s
         self.respawn_delay_s = respawn_delay_s
         self.children: dict[str, Child] = {}
 
@@ -93,7 +101,8 @@ class ProcessSupervisor:
         """Respawn children that died.
 
         :return: the names of the children restarted by this call
-        :raises RuntimeError: if a child died more often than ``max_restarts`` or may not respawn
+        :raises RuntimeError: if a child may not respawn, or died again after
+            ``max_restarts`` restarts within ``restart_window_s`` (a crash loop)
         """
         restarted = []
         for child in self.children.values():
@@ -101,13 +110,21 @@ class ProcessSupervisor:
             if proc is None or proc.poll() is None:
                 continue
             child.exit_codes.append(int(proc.returncode))
-            if not child.respawn or child.restarts >= self.max_restarts:
+            now = time.monotonic()
+            recent = child.restart_times
+            while recent and now - recent[0] > self.restart_window_s:
+                recent.popleft()
+            if not child.respawn or len(recent) >= self.max_restarts:
                 tail = self.log_tail(child.name)
+                why = ('it does not respawn' if not child.respawn else
+                       f'{len(recent)} restarts within {self.restart_window_s:g} s, at most '
+                       f'{self.max_restarts} allowed: a crash loop')
                 raise RuntimeError(f'{child.name} exited with status {proc.returncode} '
-                                   f'(restarts {child.restarts}/{self.max_restarts}); '
+                                   f'({why}; {child.restarts} restarts in all); '
                                    f'last log lines:\n{tail}')
             time.sleep(self.respawn_delay_s)
             child.restarts += 1
+            recent.append(time.monotonic())
             self._spawn(child)
             restarted.append(child.name)
         return restarted
