@@ -346,12 +346,7 @@ def write_checkpoint(path: Path, store: BankedStore, ids: npt.NDArray[np.int64],
     else:
         layout, dim, n, dt = PACKED, host.dim, host.n_features, np.dtype(host.dtype)
         sections = packed_sections(host, ids)
-    reply_bytes = json.dumps({
-        'reply': reply_to_json(seq.last_reply) if seq.last_reply is not None else None,
-        'request': request_to_json(seq.last_request) if seq.last_request is not None
-        else None,
-        'recent': [[request_to_json(q), reply_to_json(r)] for q, r in seq.recent],
-    }).encode('utf-8')
+    reply_bytes = _reply_section(seq)
     sections.append(Section('reply', 'json', (len(reply_bytes),), len(reply_bytes),
                              [reply_bytes]))
     header: dict[str, Any] = {
@@ -402,6 +397,27 @@ def write_checkpoint(path: Path, store: BankedStore, ids: npt.NDArray[np.int64],
                               f'found {exc}') from exc
     _fsync_dir(path.parent)
     return _info(path, header)
+
+
+def _reply_section(seq: SequenceState) -> bytes:
+    """Return the reply section: the last reply and request, and the saved reply cache.
+
+    Each cache entry is encoded by a call of its own and, on a writer thread, the
+    interpreter is handed on after each (``time.sleep(0)``), so that the writer never keeps
+    the request path waiting for more than one entry (tens of microseconds): the whole
+    cache takes tens of milliseconds.
+    """
+    hand_on = threading.current_thread() is not threading.main_thread()
+    head = json.dumps({
+        'reply': reply_to_json(seq.last_reply) if seq.last_reply is not None else None,
+        'request': request_to_json(seq.last_request) if seq.last_request is not None
+        else None})
+    recent: list[str] = []
+    for q, r in seq.recent:
+        recent.append(json.dumps([request_to_json(q), reply_to_json(r)]))
+        if hand_on:
+            time.sleep(0)
+    return f'{head[:-1]}, "recent": [{", ".join(recent)}]}}'.encode()
 
 
 def _info(path: Path, h: dict[str, Any]) -> CheckpointInfo:
