@@ -50,6 +50,7 @@ from ekf_fpga_slam.protocol import (
     Status,
     Update,
 )
+from msg_adapters.cdr import float64_multiarray_cdr
 from msg_adapters.errors import (
     FieldError,
     FieldTypeError,
@@ -136,6 +137,21 @@ def request_to_msg(request: Request) -> Float64MultiArray:
     :return: the message
     :raises FieldError: if the stamp is too large to encode
     """
+    return _pack(_request_fields(request))
+
+
+def request_to_cdr(request: Request) -> bytes:
+    """Encode a request as the CDR bytes of :func:`request_to_msg` (to publish as is).
+
+    :param request: the protocol request (already validated on construction)
+    :return: the serialised message
+    :raises FieldError: if the stamp is too large to encode
+    """
+    return float64_multiarray_cdr(_request_fields(request))
+
+
+def _request_fields(request: Request) -> list[tuple[str, Array]]:
+    """Return a request's named fields, in order."""
     sec, nsec = divmod(request.stamp_ns, _NS)
     if sec >= MAX_EXACT_INT:
         raise FieldError(f'stamp_ns must be < {MAX_EXACT_INT * _NS}, not {request.stamp_ns!r}')
@@ -155,7 +171,7 @@ def request_to_msg(request: Request) -> Float64MultiArray:
     for name, default in OPTIONAL_REQUEST_FIELDS.items():
         if getattr(request, name) != default:
             fields.append((name, _scalar(getattr(request, name))))
-    return _pack(fields)
+    return fields
 
 
 def reply_to_msg(reply: Reply) -> Float64MultiArray:
@@ -164,6 +180,20 @@ def reply_to_msg(reply: Reply) -> Float64MultiArray:
     :param reply: the protocol reply
     :return: the message
     """
+    return _pack(_reply_fields(reply))
+
+
+def reply_to_cdr(reply: Reply) -> bytes:
+    """Encode a reply as the CDR bytes of :func:`reply_to_msg` (to publish as is).
+
+    :param reply: the protocol reply
+    :return: the serialised message
+    """
+    return float64_multiarray_cdr(_reply_fields(reply))
+
+
+def _reply_fields(reply: Reply) -> list[tuple[str, Array]]:
+    """Return a reply's named fields, in order."""
     err = np.frombuffer(reply.error.encode('utf-8'), dtype=np.uint8).astype(np.float64)
     fields: list[tuple[str, Array]] = [
         ('seq', _scalar(reply.seq)),
@@ -188,7 +218,7 @@ def reply_to_msg(reply: Reply) -> Float64MultiArray:
     ]
     fields.extend((name, _scalar(getattr(reply, name))) for name in SPARSE_REPLY_FIELDS
                   if getattr(reply, name) != OPTIONAL_REPLY_FIELDS[name])
-    return _pack(fields)
+    return fields
 
 
 # -- reading messages ----------------------------------------------------------------------

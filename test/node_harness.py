@@ -22,6 +22,7 @@ import numpy as np
 import rclpy
 from rclpy.context import Context
 from rclpy.parameter import Parameter
+from rclpy.serialization import deserialize_message
 
 from ekf_fpga_slam.accelerator.machine import Accelerator
 from ekf_fpga_slam.nodes.accelerator_node import AcceleratorNode
@@ -39,16 +40,25 @@ from msg_adapters.offload import request_to_msg
 
 
 class FakePub:
-    """A publisher stand-in: keeps messages (all, or only the last) or forwards them."""
+    """A publisher stand-in: keeps messages (all, or only the last) or forwards them.
 
-    def __init__(self, keep_all: bool = False, sink: deque | None = None) -> None:
+    Serialised messages (what the nodes publish as CDR bytes) are kept deserialised as
+    ``msg_type``, the type of the publisher it stands in for.
+    """
+
+    def __init__(self, keep_all: bool = False, sink: deque | None = None,
+                 msg_type: Any = None) -> None:
         self.keep_all = keep_all
         self.sink = sink
+        self.msg_type = msg_type
         self.msgs: list[Any] = []
         self.count = 0
 
     def publish(self, msg: Any) -> None:
         self.count += 1
+        if isinstance(msg, bytes):
+            assert self.msg_type is not None, 'bytes published on a publisher of no type'
+            msg = deserialize_message(msg, self.msg_type)
         if self.sink is not None:
             self.sink.append(msg)
         elif self.keep_all:
@@ -71,11 +81,13 @@ class NodePair:
         self.requests: deque = deque()
         self.replies: deque = deque()
         self._real = (self.sc._pubs, self.acc._pubs)
-        self.sc._pubs = {k: FakePub(keep_all=k in ('pose', 'map_to_odom')) for k in
-                         self.sc._pubs}
-        self.sc._pubs['request'] = FakePub(sink=self.requests)
-        self.acc._pubs = {k: FakePub() for k in self.acc._pubs}
-        self.acc._pubs['reply'] = FakePub(sink=self.replies)
+        self.sc._pubs = {k: FakePub(keep_all=k in ('pose', 'map_to_odom'),
+                                    msg_type=p.msg_type) for k, p in self.sc._pubs.items()}
+        self.sc._pubs['request'] = FakePub(sink=self.requests,
+                                           msg_type=self._real[0]['request'].msg_type)
+        self.acc._pubs = {k: FakePub(msg_type=p.msg_type) for k, p in self.acc._pubs.items()}
+        self.acc._pubs['reply'] = FakePub(sink=self.replies,
+                                          msg_type=self._real[1]['reply'].msg_type)
         self.sc._link_ready = lambda: True  # type: ignore[method-assign]
         # The start-up Reset may already have gone out on the real publisher (the accelerator
         # in this context matched it): hand it over again, as a resend would.

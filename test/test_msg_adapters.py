@@ -549,3 +549,73 @@ def test_quaternion_to_yaw_unnormalised_known_case() -> None:
     q = geometry.yaw_to_quaternion(0.0)
     q.x, q.y, q.z, q.w = 0.0, 0.0, 1.0, 1.0
     assert geometry.quaternion_to_yaw(q) == pytest.approx(math.pi / 2, abs=1e-15)
+
+
+# -- CDR writers (msg_adapters.cdr): the bytes of the message the builder returns ----------
+_frames = st.text(alphabet='abcdefghij_/ä', max_size=9)
+
+
+@settings(max_examples=60, deadline=None)
+@given(frame=_frames, stamp=stamps, mu=arrays(3), cov=arrays(3, 3))
+def test_pose_cdr_is_the_message(frame: str, stamp: int, mu: np.ndarray,
+                                 cov: np.ndarray) -> None:
+    from geometry_msgs.msg import PoseWithCovarianceStamped
+    from rclpy.serialization import deserialize_message, serialize_message
+
+    from msg_adapters import cdr
+    ref = geometry.pose_with_covariance(stamp, frame, mu, cov)
+    raw = cdr.pose_with_covariance_cdr(stamp, frame, mu, cov)
+    assert deserialize_message(raw, PoseWithCovarianceStamped) == ref
+    assert len(raw) == len(serialize_message(ref))
+
+
+def test_pose_cdr_refuses_bad_shapes() -> None:
+    from msg_adapters import cdr
+    with pytest.raises(FieldError, match=r'must have shapes \(3,\), \(3, 3\), not \(2,\)'):
+        cdr.pose_with_covariance_cdr(0, 'map', np.zeros(2), np.eye(3))
+    with pytest.raises(FieldError, match='stamp_ns must be in'):
+        cdr.pose_with_covariance_cdr(-1, 'map', np.zeros(3), np.eye(3))
+
+
+@settings(max_examples=60, deadline=None)
+@given(parent=_frames, child=_frames, stamp=stamps, pose=arrays(3), k=st.integers(0, 3))
+def test_transform_cdr_is_the_message(parent: str, child: str, stamp: int, pose: np.ndarray,
+                                      k: int) -> None:
+    from geometry_msgs.msg import TransformStamped
+    from rclpy.serialization import deserialize_message, serialize_message
+    from tf2_msgs.msg import TFMessage
+
+    from msg_adapters import cdr
+    t = cdr.PlanarTransform(stamp, parent, child, tuple(pose.tolist()))
+    ref = geometry.transform_stamped(stamp, parent, child, pose)
+    assert t.to_msg() == ref
+    assert deserialize_message(t.cdr(), TransformStamped) == ref
+    assert len(t.cdr()) == len(serialize_message(ref))
+    tf = TFMessage(transforms=[ref] * k)
+    assert deserialize_message(cdr.tf_message_cdr([t] * k), TFMessage) == tf
+    assert len(cdr.tf_message_cdr([t] * k)) == len(serialize_message(tf))
+
+
+@given(value=st.integers(0, 2 ** 64 - 1))
+def test_uint64_cdr_is_the_message(value: int) -> None:
+    from rclpy.serialization import serialize_message
+    from std_msgs.msg import UInt64
+
+    from msg_adapters import cdr
+    assert cdr.uint64_cdr(value) == serialize_message(UInt64(data=value))
+
+
+def test_uint64_cdr_refuses_out_of_range() -> None:
+    from msg_adapters import cdr
+    with pytest.raises(FieldError, match=r'value must be in \[0, 2\*\*64\), not -1'):
+        cdr.uint64_cdr(-1)
+
+
+@settings(max_examples=100, deadline=None)
+@given(req=requests, rep=replies())
+def test_offload_cdr_is_the_message(req: Request, rep: Reply) -> None:
+    from rclpy.serialization import deserialize_message, serialize_message
+    for raw, ref in ((offload.request_to_cdr(req), offload.request_to_msg(req)),
+                     (offload.reply_to_cdr(rep), offload.reply_to_msg(rep))):
+        assert deserialize_message(raw, Float64MultiArray) == ref
+        assert len(raw) == len(serialize_message(ref))

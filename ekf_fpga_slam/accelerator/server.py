@@ -18,11 +18,12 @@ from __future__ import annotations
 
 import time
 from collections import Counter, deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-from std_msgs.msg import Float64MultiArray
 
 from ekf_fpga_slam.accelerator.machine import Accelerator
 from ekf_fpga_slam.protocol import Join, Reply, Request, Status
@@ -151,12 +152,16 @@ class OffloadServer:
     :param accelerator: the emulated accelerator (it owns the state and the seq check)
     :param rate_hz: the target iteration rate for the real-time margin
     :param max_held: requests queued at most while paused (the oldest are dropped beyond)
+    :param encode_reply: how :meth:`handle_msg` encodes a reply: the message
+        (:func:`~msg_adapters.offload.reply_to_msg`) or its CDR bytes
+        (:func:`~msg_adapters.offload.reply_to_cdr`, what the node publishes)
     """
 
-    def __init__(self, accelerator: Accelerator, rate_hz: float, max_held: int = 10_000
-                 ) -> None:
+    def __init__(self, accelerator: Accelerator, rate_hz: float, max_held: int = 10_000,
+                 encode_reply: Callable[[Reply], Any] = reply_to_msg) -> None:
         """Wrap an accelerator."""
         self.accelerator = accelerator
+        self.encode_reply = encode_reply
         self.rate_hz = rate_hz
         self.stats = ServerStats()
         self._last_ok: Reply | None = None
@@ -191,24 +196,25 @@ class OffloadServer:
         """Stop applying requests: queue them (unanswered) until :meth:`resume`."""
         self._paused = True
 
-    def resume(self) -> list[Float64MultiArray]:
+    def resume(self) -> list[Any]:
         """Apply the queued requests in arrival order and return their replies.
 
-        :return: the reply messages (the unanswerable ones left out)
+        :return: the encoded replies (the unanswerable ones left out)
         """
         self._paused = False
-        out: list[Float64MultiArray] = []
+        out: list[Any] = []
         while self._held:
             reply = self.handle_msg(self._held.popleft())
             if reply is not None:
                 out.append(reply)
         return out
 
-    def handle_msg(self, msg: object) -> Float64MultiArray | None:
+    def handle_msg(self, msg: object) -> Any:
         """Decode, apply and answer one request message (queue it while paused).
 
         :param msg: the ``accelerator/request`` message
-        :return: the reply message, or None for a request too broken to answer or held
+        :return: the reply, encoded by ``encode_reply``, or None for a request too broken to
+            answer or held
         """
         if self._paused:
             if len(self._held) == self._held.maxlen:
@@ -226,9 +232,9 @@ class OffloadServer:
             if header is None:
                 self.stats.unanswerable += 1
                 return None
-            return reply_to_msg(self._state_reply(header[0], header[1], Status.REJECTED,
-                                                  f'malformed request: {exc}'))
-        return reply_to_msg(self.handle(request))
+            return self.encode_reply(self._state_reply(header[0], header[1], Status.REJECTED,
+                                                       f'malformed request: {exc}'))
+        return self.encode_reply(self.handle(request))
 
     def handle(self, request: Request) -> Reply:
         """Apply one decoded request through the accelerator's sequence check.

@@ -60,6 +60,7 @@ from ekf_fpga_slam.softcore.local_maps import published_map
 from msg_adapters import diagnostics as diag
 from msg_adapters.clouds import map_to_cloud
 from msg_adapters.markers import landmark_markers, select_nearest
+from msg_adapters.offload import reply_to_cdr
 
 #: QoS of the offload channel: reliable, deep enough that nothing is dropped.
 OFFLOAD_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
@@ -182,7 +183,7 @@ class AcceleratorNode(ManagedNode):
                 f'epoch {r.epoch}, last applied seq {r.last_applied}; accel_epoch now '
                 f'{accel.accel_epoch}' if r is not None else
                 f'no valid checkpoint in {ckpt.directory}: starting from the initial pose')
-        self.server = OffloadServer(accel, cfg[P.rate_hz])
+        self.server = OffloadServer(accel, cfg[P.rate_hz], encode_reply=reply_to_cdr)
         self._pubs = {
             'reply': self.publisher(Float64MultiArray, 'accelerator/reply',
                                     OFFLOAD_QOS),

@@ -84,6 +84,7 @@ from ekf_fpga_slam.softcore.session import (
 )
 from ekf_fpga_slam.tf_buffer import TfBuffer
 from msg_adapters import diagnostics as diag
+from msg_adapters.cdr import PlanarTransform, pose_with_covariance_cdr, tf_message_cdr, uint64_cdr
 from msg_adapters.clouds import Detections, detections_from_cloud
 from msg_adapters.errors import AdapterError
 from msg_adapters.geometry import (
@@ -92,12 +93,9 @@ from msg_adapters.geometry import (
     map_to_odom,
     odometry_input,
     odometry_pose,
-    pose_with_covariance,
     tf_entries,
-    transform_stamped,
 )
-from msg_adapters.offload import msg_to_reply, request_to_msg
-from msg_adapters.stamps import ns_to_stamp, stamp_to_ns
+from msg_adapters.offload import msg_to_reply, request_to_cdr
 
 NAME = 'softcore_node'
 #: where a soft-core announces its session: [session id, resumed (0/1), the resume point's
@@ -165,6 +163,13 @@ class TfMessageBroadcaster:
         :param t: the transform
         """
         self._pub.publish(self._msg(transforms=[t]))
+
+    def send_planar(self, t: PlanarTransform) -> None:
+        """Publish one planar transform, serialised without building the message.
+
+        :param t: the transform
+        """
+        self._pub.publish(tf_message_cdr([t]))
 
 
 def tf_broadcaster_class() -> Any:
@@ -253,8 +258,8 @@ class SoftcoreNode(ManagedNode):
         self._last_path = 0.0
         self._path_dirty = False
         self._odom = self._odom_frame()
-        self._latest_tf: TransformStamped | None = None
-        self._tf_pending: TransformStamped | None = None
+        self._latest_tf: PlanarTransform | None = None
+        self._tf_pending: PlanarTransform | None = None
         self._tf_sent_at = 0.0
         self._child_frame_warned = False
         self._tf_buffer = TfBuffer()
@@ -697,7 +702,7 @@ class SoftcoreNode(ManagedNode):
             self._protocol_error(exc)
             return
         if req is not None:
-            self._pubs['request'].publish(request_to_msg(req))
+            self._pubs['request'].publish(request_to_cdr(req))
             self._sent_at = time.monotonic()
         self._publish_progress()
 
@@ -823,7 +828,7 @@ class SoftcoreNode(ManagedNode):
                 self.get_logger().warn(f'no reply to request {out.seq} after '
                                        f'{cfg[P.request_timeout_s]} s: sending it again',
                                        throttle_duration_sec=1.0)
-                self._pubs['request'].publish(request_to_msg(out))
+                self._pubs['request'].publish(request_to_cdr(out))
                 self._sent_at = time.monotonic()
         else:
             self._feed()
@@ -853,8 +858,8 @@ class SoftcoreNode(ManagedNode):
         assert cfg is not None
         stamp_ns, mu_v = est.stamp_ns, est.mu_v
         s = cfg
-        self._pubs['pose'].publish(pose_with_covariance(stamp_ns, s[P.map_frame], mu_v,
-                                                        est.Sigma_vv))
+        self._pubs['pose'].publish(pose_with_covariance_cdr(stamp_ns, s[P.map_frame], mu_v,
+                                                            est.Sigma_vv))
         self.poses_published += 1
         self._path.append(stamp_ns, mu_v)
         self._path_dirty = True
@@ -887,23 +892,25 @@ class SoftcoreNode(ManagedNode):
             else:
                 odom_base = self._odom.pose_at(stamp_ns)
             self._map_odom_waiting.popleft()
-            self._send_map_to_odom(transform_stamped(
-                stamp_ns, cfg[P.map_frame], cfg[P.odom_frame], map_to_odom(mu_v, odom_base)))
+            x, y, yaw = map_to_odom(mu_v, odom_base).tolist()
+            self._send_map_to_odom(PlanarTransform(stamp_ns, cfg[P.map_frame],
+                                                   cfg[P.odom_frame], (x, y, yaw)))
 
-    def _send_map_to_odom(self, t: TransformStamped) -> None:
+    def _send_map_to_odom(self, t: PlanarTransform) -> None:
         """Publish one estimate's map -> odom; /tf gets the last of each stamp."""
-        stamp_ns = stamp_to_ns(t.header.stamp)
-        self._pubs['map_to_odom'].publish(t)
-        if self._tf_pending is not None and \
-                stamp_to_ns(self._tf_pending.header.stamp) < stamp_ns:
+        self._pubs['map_to_odom'].publish(t.cdr())
+        if self._tf_pending is not None and self._tf_pending.stamp_ns < t.stamp_ns:
             self._send_tf(self._tf_pending)
         self._tf_pending = t   # an input at the same stamp may follow: TF keeps its last
 
-    def _send_tf(self, t: TransformStamped) -> None:
+    def _send_tf(self, t: PlanarTransform) -> None:
         """Broadcast one map -> odom on /tf (once per stamp: tf2 drops a repeated stamp)."""
         self._latest_tf = t
-        if self._tf is not None:
-            self._tf.sendTransform(t)
+        if isinstance(self._tf, TfMessageBroadcaster):
+            self._tf.send_planar(t)
+            self._tf_sent_at = time.monotonic()
+        elif self._tf is not None:
+            self._tf.sendTransform(t.to_msg())
             self._tf_sent_at = time.monotonic()
 
     def _flush_tf(self) -> None:
@@ -921,13 +928,9 @@ class SoftcoreNode(ManagedNode):
         if period <= 0 or time.monotonic() - self._tf_sent_at < period:
             return
         now = int(self.get_clock().now().nanoseconds)
-        if now <= stamp_to_ns(t.header.stamp):
+        if now <= t.stamp_ns:
             return  # (sim time not yet past the estimate: the estimate's own is the latest)
-        again = TransformStamped()
-        again.header.frame_id, again.child_frame_id = t.header.frame_id, t.child_frame_id
-        again.header.stamp = ns_to_stamp(now)
-        again.transform = t.transform
-        self._send_tf(again)
+        self._send_tf(t._replace(stamp_ns=now))
 
     def _check_child_frame(self, child: str, base_frame: str) -> None:
         """Warn once when the odometry's child frame is not ``base_frame``."""
@@ -953,7 +956,7 @@ class SoftcoreNode(ManagedNode):
             self._last_processed = n_in
             new = True
         if new or force:
-            self._pubs['processed'].publish(UInt64(data=self.processed))
+            self._pubs['processed'].publish(uint64_cdr(self.processed))
 
     @property
     def processed(self) -> int:
