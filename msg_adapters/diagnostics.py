@@ -5,6 +5,7 @@ from collections.abc import Iterable, Mapping
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 
+from msg_adapters.cdr import CdrWriter
 from msg_adapters.errors import FieldError
 from msg_adapters.stamps import ns_to_stamp
 
@@ -34,10 +35,45 @@ def status(name: str, hardware_id: str, level: bytes, message: str,
     :return: the status
     :raises FieldError: if level is not one of the four levels
     """
-    if level not in (OK, WARN, ERROR, STALE):
-        raise FieldError(f'level must be one of OK, WARN, ERROR, STALE, not {level!r}')
+    _check_level(level)
     return DiagnosticStatus(level=level, name=name, message=message, hardware_id=hardware_id,
                             values=[KeyValue(key=k, value=_text(v)) for k, v in values.items()])
+
+
+def _check_level(level: bytes) -> None:
+    if level not in (OK, WARN, ERROR, STALE):
+        raise FieldError(f'level must be one of OK, WARN, ERROR, STALE, not {level!r}')
+
+
+#: one status' arguments of :func:`status`: name, hardware_id, level, message, values
+StatusArgs = tuple[str, str, bytes, str, Mapping[str, object]]
+
+
+def array_cdr(stamp_ns: int, statuses: Iterable[StatusArgs]) -> bytes:
+    """Return the CDR bytes of ``array(stamp_ns, [status(*a) for a in statuses])``.
+
+    Written without building the messages (``Publisher.publish(bytes)``).
+
+    :param stamp_ns: stamp [ns]
+    :param statuses: each status' arguments of :func:`status`
+    :return: the serialised ``diagnostic_msgs/DiagnosticArray``
+    :raises FieldError: if a level is not one of the four levels
+    """
+    items = list(statuses)
+    w = CdrWriter()
+    w.header(stamp_ns, '')
+    w.u32(len(items))
+    for name, hardware_id, level, message, values in items:
+        _check_level(level)
+        w.buf += level
+        w.string(name)
+        w.string(message)
+        w.string(hardware_id)
+        w.u32(len(values))
+        for k, v in values.items():
+            w.string(k)
+            w.string(_text(v))
+    return w.bytes()
 
 
 def array(stamp_ns: int, statuses: Iterable[DiagnosticStatus]) -> DiagnosticArray:

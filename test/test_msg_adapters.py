@@ -619,3 +619,27 @@ def test_offload_cdr_is_the_message(req: Request, rep: Reply) -> None:
                      (offload.reply_to_cdr(rep), offload.reply_to_msg(rep))):
         assert deserialize_message(raw, Float64MultiArray) == ref
         assert len(raw) == len(serialize_message(ref))
+
+
+_values = st.dictionaries(st.text(max_size=8), st.one_of(
+    st.booleans(), st.integers(-2 ** 62, 2 ** 62), st.floats(allow_nan=False, width=64),
+    st.text(max_size=12)), max_size=6)
+
+
+@settings(max_examples=60, deadline=None)
+@given(stamp=stamps, statuses=st.lists(st.tuples(
+    st.text(max_size=10), st.text(max_size=10),
+    st.sampled_from([diagnostics.OK, diagnostics.WARN, diagnostics.ERROR, diagnostics.STALE]),
+    st.text(max_size=20), _values), max_size=3))
+def test_diagnostic_array_cdr_is_the_message(stamp: int, statuses: list) -> None:
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.serialization import deserialize_message, serialize_message
+    ref = diagnostics.array(stamp, [diagnostics.status(*a) for a in statuses])
+    raw = diagnostics.array_cdr(stamp, statuses)
+    assert deserialize_message(raw, DiagnosticArray) == ref
+    assert len(raw) == len(serialize_message(ref))
+
+
+def test_diagnostic_array_cdr_refuses_a_bad_level() -> None:
+    with pytest.raises(FieldError, match="level must be one of OK, WARN, ERROR, STALE, not b'"):
+        diagnostics.array_cdr(0, [('n', 'hw', b'\x07', 'm', {})])

@@ -425,7 +425,7 @@ class AcceleratorNode(ManagedNode):
         if not done or self.server is None:
             return
         hw = self._hardware_id()
-        statuses = []
+        statuses: list[diag.StatusArgs] = []
         for it in done:
             self._iterations += 1
             values = it.values(self.server.rate_hz)
@@ -438,8 +438,8 @@ class AcceleratorNode(ManagedNode):
             level = diag.OK if margin >= 0.0 else diag.WARN
             text = (f'{it.n_features} landmarks, {it.emulated_s * 1e3:.3f} ms emulated, '
                     f'margin {margin * 1e3:.3f} ms')
-            statuses.append(diag.status(f'{self.get_name()}: timing', hw, level, text, values))
-        self._pubs['timing'].publish(diag.array(self._now_ns(), statuses))
+            statuses.append((f'{self.get_name()}: timing', hw, level, text, values))
+        self._pubs['timing'].publish(diag.array_cdr(self._now_ns(), statuses))
 
     def _publish_health(self) -> None:
         server = self.server
