@@ -267,3 +267,50 @@ def test_derived_schedule_is_not_timed_from_the_memo():
     only6 = dataclasses.replace(full, steps=tuple(s for s in full.steps if s.eq == '6'))
     assert time_schedule(only6, cfg) == time_schedule(_fresh(only6), cfg, memo=False)
     assert time_schedule(only6, cfg).cycles < time_schedule(full, cfg).cycles
+
+
+@settings(max_examples=150, deadline=None)
+@given(a=st.integers(0, 500), n=st.integers(0, 300), banks=st.integers(1, 7),
+       block=st.integers(1, 17))
+def test_range_histograms_are_the_counted_ones(a, n, banks, block):
+    from ekf_fpga_slam.accelerator.store import frozen_range, index_facts, range_hist
+    x = idx(a, a + n)
+    for div in (1, block):
+        ref = np.bincount((x // div) % banks, minlength=banks)
+        assert np.array_equal(range_hist(a, a + n, banks, div), ref)
+    facts = index_facts(frozen_range(a, a + n))
+    assert facts is not None and facts.span == (a, a + n)
+    assert (facts.lo, facts.hi) == (a, a + n - 1)
+
+
+@settings(max_examples=150, deadline=None)
+@given(rows=st.lists(st.integers(0, 400), max_size=40), cols=st.lists(st.integers(0, 400),
+       max_size=40), banks=st.integers(1, 7), block=st.integers(1, 17),
+       freeze_rows=st.booleans(), ranged=st.booleans())
+def test_sigma_words_are_the_words_one_by_one(rows, cols, banks, block, freeze_rows, ranged):
+    """The memoised histograms and the circulant product give every word's own bank."""
+    from ekf_fpga_slam.accelerator.store import freeze, frozen_range
+    r = np.array(rows, dtype=np.int64)
+    if ranged and rows:
+        r = frozen_range(min(rows), min(rows) + len(rows))
+    elif freeze_rows:
+        r = freeze(r.copy())
+    c = freeze(np.array(cols, dtype=np.int64))
+    bm = BankMap(banks, block)
+    rr, cc = np.meshgrid(r, c, indexing='ij')
+    one_by_one = bm.pair_words('sigma', rr.ravel(), cc.ravel()) if r.size and c.size \
+        else np.zeros(banks, dtype=np.int64)
+    assert np.array_equal(bm.words('sigma', r, c), one_by_one)
+    assert np.array_equal(bm.words('sigma', r, c), one_by_one)     # memoised: the same
+
+
+def test_frozen_bounds_are_checked_from_the_facts():
+    from ekf_fpga_slam.accelerator.store import freeze, frozen_range
+    st_ = BankedStore(AcceleratorConfig(capacity=3))
+    st_.count(Ref('sigma', frozen_range(0, 9), frozen_range(0, 9)))
+    with pytest.raises(CapacityError, match=r'sigma row addresses must be in \[0, 9\), '
+                                            r'not 2\.\.9'):
+        st_.count(Ref('sigma', frozen_range(2, 10), frozen_range(0, 3)))
+    with pytest.raises(CapacityError, match=r'sigma column addresses must be in \[0, 9\), '
+                                            r'not 0\.\.11'):
+        st_.count(Ref('sigma', frozen_range(0, 3), freeze(np.array([11, 0, 4]))))

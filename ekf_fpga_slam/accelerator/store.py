@@ -69,11 +69,106 @@ def freeze(a: IntArray) -> IntArray:
 def frozen_range(a: int, b: int) -> IntArray:
     """Return the index range a..b−1 as a shared, read-only int64 array.
 
+    Its bounds and bank histograms are known without reading it (:func:`index_facts`).
+
     :param a: first index
     :param b: one past the last index
     :return: the indices (never write to them)
     """
-    return freeze(idx(a, b))
+    out = freeze(idx(a, b))
+    _remember(out, _IndexFacts(out, a, b - 1, (a, b)))
+    return out
+
+
+class _IndexFacts:
+    """What the timing model and the bounds checks derive from one read-only index array.
+
+    :ivar lo: its smallest index (0 when empty)
+    :ivar hi: its largest index (−1 when empty)
+    :ivar span: (a, b) when it is the range a..b−1 (:func:`frozen_range`), else None
+    :ivar hists: histograms by (kind, modulus, divisor): the count of indices x with
+        (x // divisor) mod modulus == k, for each k
+    """
+
+    __slots__ = ('hi', 'hists', 'lo', 'ref', 'span')
+
+    def __init__(self, a: IntArray, lo: int, hi: int, span: tuple[int, int] | None) -> None:
+        """Hold the facts (and a weak reference to the array they describe)."""
+        self.ref = weakref.ref(a, _forget(id(a)))
+        self.lo, self.hi, self.span = lo, hi, span
+        self.hists: dict[tuple[int, int], IntArray] = {}
+
+    def hist(self, a: IntArray, modulus: int, divisor: int) -> IntArray:
+        """Return the histogram of (x // divisor) mod modulus over the array (memoised).
+
+        :param a: the array these facts describe
+        :param modulus: number of bins
+        :param divisor: the block width (1: the index itself)
+        :return: counts (modulus,), read-only
+        """
+        key = (modulus, divisor)
+        got = self.hists.get(key)
+        if got is None:
+            if self.span is not None:
+                got = range_hist(self.span[0], self.span[1], modulus, divisor)
+            else:
+                got = np.bincount((a // divisor) % modulus if divisor != 1 else a % modulus,
+                                  minlength=modulus).astype(np.int64)
+            got = freeze(got)
+            self.hists[key] = got
+        return got
+
+
+def range_hist(a: int, b: int, modulus: int, divisor: int) -> IntArray:
+    """Count the x in a..b−1 with (x // divisor) mod modulus == k, for each k (closed form).
+
+    :param a: first index (≥ 0)
+    :param b: one past the last index
+    :param modulus: number of bins
+    :param divisor: block width (≥ 1)
+    :return: counts (modulus,)
+    """
+    period = modulus * divisor
+
+    def below(n: int) -> list[int]:        # the counts over 0..n−1
+        q, rem = divmod(max(n, 0), period)
+        return [q * divisor + min(max(rem - k * divisor, 0), divisor) for k in range(modulus)]
+
+    hi, lo = below(b), below(a)
+    return np.array([h - low for h, low in zip(hi, lo, strict=True)], dtype=np.int64)
+
+
+#: facts of live read-only index arrays, by id (an entry leaves when its array dies)
+_FACTS: dict[int, _IndexFacts] = {}
+
+
+def _forget(key: int) -> Any:
+    def drop(dead: weakref.ref[IntArray]) -> None:
+        got = _FACTS.get(key)
+        if got is not None and got.ref is dead:
+            del _FACTS[key]
+    return drop
+
+
+def _remember(a: IntArray, facts: _IndexFacts) -> None:
+    _FACTS[id(a)] = facts
+
+
+def index_facts(a: IntArray) -> _IndexFacts | None:
+    """Return the memoised facts of a read-only index array (None for a writable one).
+
+    :param a: the index array
+    :return: its facts, computed on the first call
+    """
+    if a.flags.writeable or a.base is not None:
+        return None
+    got = _FACTS.get(id(a))
+    if got is not None and got.ref() is a:
+        return got
+    lo, hi = (int(a.min()), int(a.max())) if a.size else (0, -1)
+    got = _IndexFacts(a, lo, hi, None)
+    _remember(a, got)
+    return got
 
 
 def is_frozen(ref: Ref) -> bool:
@@ -205,7 +300,8 @@ class BankMap:
         self.block = int(block)
         self.w_banks = tuple(b % self.banks for b in (2, 3))
         b = np.arange(self.banks, dtype=np.int64)
-        self._conv = ((b[:, None] + b[None, :]) % self.banks).ravel()
+        #: (k − b) mod B: words in bank k of a Σ block = Σ_b hr[(k − b) mod B] · hc[b]
+        self._circ = (b[:, None] - b[None, :]) % self.banks
         self._none = freeze(np.zeros(self.banks, dtype=np.int64))
         self._memo: weakref.WeakKeyDictionary[Ref, IntArray] = weakref.WeakKeyDictionary()
 
@@ -223,9 +319,12 @@ class BankMap:
         if rows.size == 0 or cols.size == 0:
             return out
         if space == 'sigma':
-            hr = np.bincount(rows % B, minlength=B).astype(np.int64)
-            hc = np.bincount((cols // self.block) % B, minlength=B).astype(np.int64)
-            np.add.at(out, self._conv, np.outer(hr, hc).ravel())   # cyclic convolution
+            fr, fc = index_facts(rows), index_facts(cols)
+            hr = fr.hist(rows, B, 1) if fr is not None else \
+                np.bincount(rows % B, minlength=B).astype(np.int64)
+            hc = fc.hist(cols, B, self.block) if fc is not None else \
+                np.bincount((cols // self.block) % B, minlength=B).astype(np.int64)
+            out = (hr[self._circ] * hc[None, :]).sum(axis=1)        # cyclic convolution
         elif space == 'mu':
             out[0] = rows.size * cols.size
         elif space == 'w':
@@ -394,9 +493,14 @@ class BankedStore:
         shape = (self.cap_dim, self.cap_dim) if ref.space == 'sigma' \
             else self._array(ref.space).shape
         for name, ix, lim in (('row', ref.rows, shape[0]), ('column', ref.cols, shape[1])):
-            if ix.size and (int(ix.max()) >= lim or int(ix.min()) < 0):
+            if not ix.size:
+                continue
+            facts = index_facts(ix)
+            lo, hi = (facts.lo, facts.hi) if facts is not None else \
+                (int(ix.min()), int(ix.max()))
+            if hi >= lim or lo < 0:
                 raise CapacityError(f'{ref.space} {name} addresses must be in [0, {lim}), '
-                                    f'not {int(ix.min())}..{int(ix.max())}')
+                                    f'not {lo}..{hi}')
         if is_frozen(ref):
             self._checked.add(ref)
 
