@@ -621,16 +621,21 @@ def test_offload_cdr_is_the_message(req: Request, rep: Reply) -> None:
         assert len(raw) == len(serialize_message(ref))
 
 
-_values = st.dictionaries(st.text(max_size=8), st.one_of(
+def _texts(max_size: int) -> st.SearchStrategy[str]:
+    """Text a ROS string holds (a C string: no NUL)."""
+    return st.text(st.characters(blacklist_characters='\x00'), max_size=max_size)
+
+
+_values = st.dictionaries(_texts(8), st.one_of(
     st.booleans(), st.integers(-2 ** 62, 2 ** 62), st.floats(allow_nan=False, width=64),
-    st.text(max_size=12)), max_size=6)
+    _texts(12)), max_size=6)
 
 
 @settings(max_examples=60, deadline=None)
 @given(stamp=stamps, statuses=st.lists(st.tuples(
-    st.text(max_size=10), st.text(max_size=10),
+    _texts(10), _texts(10),
     st.sampled_from([diagnostics.OK, diagnostics.WARN, diagnostics.ERROR, diagnostics.STALE]),
-    st.text(max_size=20), _values), max_size=3))
+    _texts(20), _values), max_size=3))
 def test_diagnostic_array_cdr_is_the_message(stamp: int, statuses: list) -> None:
     from diagnostic_msgs.msg import DiagnosticArray
     from rclpy.serialization import deserialize_message, serialize_message
