@@ -21,7 +21,12 @@ import numpy as np
 import numpy.typing as npt
 
 from msg_adapters.errors import FieldError
-from msg_adapters.geometry import _CDR_LE, transform_stamped, yaw_to_quaternion
+from msg_adapters.geometry import (
+    _CDR_LE,
+    planar_pose_arrays,
+    transform_stamped,
+    yaw_to_quaternion,
+)
 from msg_adapters.stamps import ns_to_stamp
 
 Array = npt.NDArray[np.float64]
@@ -119,11 +124,7 @@ def pose_with_covariance_cdr(stamp_ns: int, frame_id: str, mu_v: Array,
     :return: the serialised ``geometry_msgs/PoseWithCovarianceStamped``
     :raises FieldError: if the shapes are wrong or the stamp is out of range
     """
-    mu = np.asarray(mu_v, dtype=np.float64)
-    cov = np.asarray(Sigma_vv, dtype=np.float64)
-    if mu.shape != (3,) or cov.shape != (3, 3):
-        raise FieldError(f'mu_v and Sigma_vv must have shapes (3,), (3, 3), '
-                         f'not {mu.shape}, {cov.shape}')
+    mu, cov = planar_pose_arrays(mu_v, Sigma_vv)
     q = yaw_to_quaternion(float(mu[2]))
     (a, b, c), (d, e, f), (g, h, i) = cov.tolist()
     z = 0.0

@@ -85,6 +85,22 @@ def pose_stamped(stamp_ns: int, frame_id: str, mu_v: Sequence[float] | Array) ->
     return msg
 
 
+def planar_pose_arrays(mu_v: Array, Sigma_vv: Array) -> tuple[Array, Array]:
+    """Return a planar pose and its covariance as float64 arrays, checking their shapes.
+
+    :param mu_v: (x, y, yaw)
+    :param Sigma_vv: its 3×3 covariance
+    :return: mu (3,), cov (3, 3)
+    :raises FieldError: if the shapes are wrong
+    """
+    mu = np.asarray(mu_v, dtype=np.float64)
+    cov = np.asarray(Sigma_vv, dtype=np.float64)
+    if mu.shape != (3,) or cov.shape != (3, 3):
+        raise FieldError(f'mu_v and Sigma_vv must have shapes (3,), (3, 3), '
+                         f'not {mu.shape}, {cov.shape}')
+    return mu, cov
+
+
 def pose_with_covariance(stamp_ns: int, frame_id: str, mu_v: Array,
                          Sigma_vv: Array) -> PoseWithCovarianceStamped:
     """Build the ``slam/pose`` message.
@@ -96,11 +112,7 @@ def pose_with_covariance(stamp_ns: int, frame_id: str, mu_v: Array,
     :return: the message (z, roll and pitch variances 0)
     :raises FieldError: if the shapes are wrong
     """
-    mu = np.asarray(mu_v, dtype=np.float64)
-    cov = np.asarray(Sigma_vv, dtype=np.float64)
-    if mu.shape != (3,) or cov.shape != (3, 3):
-        raise FieldError(f'mu_v and Sigma_vv must have shapes (3,), (3, 3), '
-                         f'not {mu.shape}, {cov.shape}')
+    mu, cov = planar_pose_arrays(mu_v, Sigma_vv)
     msg = PoseWithCovarianceStamped()
     msg.header.stamp = ns_to_stamp(stamp_ns)
     msg.header.frame_id = frame_id

@@ -622,8 +622,9 @@ def test_offload_cdr_is_the_message(req: Request, rep: Reply) -> None:
 
 
 def _texts(max_size: int) -> st.SearchStrategy[str]:
-    """Text a ROS string holds (a C string: no NUL)."""
-    return st.text(st.characters(blacklist_characters='\x00'), max_size=max_size)
+    """Text a ROS string holds (valid UTF-8, a C string: no NUL)."""
+    return st.text(st.characters(blacklist_categories=('Cs',), blacklist_characters='\x00'),
+                   max_size=max_size)
 
 
 _values = st.dictionaries(_texts(8), st.one_of(
