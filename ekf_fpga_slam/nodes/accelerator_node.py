@@ -60,6 +60,7 @@ from ekf_fpga_slam.softcore.local_maps import published_map
 from msg_adapters import diagnostics as diag
 from msg_adapters.clouds import map_to_cloud
 from msg_adapters.markers import landmark_markers, select_nearest
+from msg_adapters.offload import reply_to_cdr
 
 #: QoS of the offload channel: reliable, deep enough that nothing is dropped.
 OFFLOAD_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
@@ -182,7 +183,7 @@ class AcceleratorNode(ManagedNode):
                 f'epoch {r.epoch}, last applied seq {r.last_applied}; accel_epoch now '
                 f'{accel.accel_epoch}' if r is not None else
                 f'no valid checkpoint in {ckpt.directory}: starting from the initial pose')
-        self.server = OffloadServer(accel, cfg[P.rate_hz])
+        self.server = OffloadServer(accel, cfg[P.rate_hz], encode_reply=reply_to_cdr)
         self._pubs = {
             'reply': self.publisher(Float64MultiArray, 'accelerator/reply',
                                     OFFLOAD_QOS),
@@ -424,7 +425,7 @@ class AcceleratorNode(ManagedNode):
         if not done or self.server is None:
             return
         hw = self._hardware_id()
-        statuses = []
+        statuses: list[diag.StatusArgs] = []
         for it in done:
             self._iterations += 1
             values = it.values(self.server.rate_hz)
@@ -437,8 +438,8 @@ class AcceleratorNode(ManagedNode):
             level = diag.OK if margin >= 0.0 else diag.WARN
             text = (f'{it.n_features} landmarks, {it.emulated_s * 1e3:.3f} ms emulated, '
                     f'margin {margin * 1e3:.3f} ms')
-            statuses.append(diag.status(f'{self.get_name()}: timing', hw, level, text, values))
-        self._pubs['timing'].publish(diag.array(self._now_ns(), statuses))
+            statuses.append((f'{self.get_name()}: timing', hw, level, text, values))
+        self._pubs['timing'].publish(diag.array_cdr(self._now_ns(), statuses))
 
     def _publish_health(self) -> None:
         server = self.server
