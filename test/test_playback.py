@@ -147,3 +147,25 @@ def test_supervisor_stops_children_with_sigint(tmp_path: Path):
     assert 'bye' in sup.log_tail('sleeper')
     assert sup.children['sleeper'].proc is not None
     assert sup.children['sleeper'].proc.returncode == 0
+
+
+def test_the_replay_records_until_the_estimates_stop_coming(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """After the last input, the recorder keeps taking poses while they come (a player
+    that lags behind the soft-core), and stops once none came for RECORD_QUIET_S."""
+    import time
+    from types import SimpleNamespace
+
+    from ekf_fpga_slam.nodes import replay
+    monkeypatch.setattr(replay, 'RECORD_QUIET_S', 0.2)
+    rec = SimpleNamespace(counts={'slam/pose': 0})
+    arrivals = [0.05 * i for i in range(1, 30)]      # poses for 1.45 s, 0.05 s apart
+    t0 = time.monotonic()
+
+    def spin_once(timeout_sec: float) -> None:
+        time.sleep(0.01)
+        rec.counts['slam/pose'] = sum(1 for a in arrivals if time.monotonic() - t0 >= a)
+
+    replay._drain(SimpleNamespace(spin_once=spin_once), rec)  # type: ignore[arg-type]
+    assert rec.counts['slam/pose'] == len(arrivals)
+    assert time.monotonic() - t0 < arrivals[-1] + 0.2 + 0.3

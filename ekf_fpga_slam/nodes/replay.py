@@ -88,6 +88,14 @@ RECORDED: dict[str, str] = {
     '/diagnostics': 'diagnostic_msgs/msg/DiagnosticArray',
     'accelerator/timing': 'diagnostic_msgs/msg/DiagnosticArray',
 }
+#: QoS of the recorder's subscriptions: reliable, and deep enough that a player busy
+#: publishing inputs does not let its reader history overwrite estimates it has not taken
+RECORD_QOS = QoSProfile(depth=10_000, reliability=ReliabilityPolicy.RELIABLE,
+                        history=HistoryPolicy.KEEP_LAST)
+#: after the last input is processed, record until no new ``slam/pose`` came for this long [s]
+RECORD_QUIET_S = 1.5
+#: ... but at most this long [s]
+RECORD_DRAIN_MAX_S = 30.0
 NODES = {
     'softcore_node': 'ekf_fpga_slam.nodes.softcore_node',
     'accelerator_node': 'ekf_fpga_slam.nodes.accelerator_node',
@@ -244,7 +252,7 @@ class _ReplayNode:
         for topic, msgtype in recorded.items():
             recorder.add_topic(topic, msgtype)
             self.node.create_subscription(_msg_class(msgtype), topic, self._recorder(topic),
-                                          qos, raw=True)
+                                          RECORD_QOS, raw=True)
 
     def _on_processed(self, msg: object) -> None:
         self.processed = max(self.processed, int(msg.data))  # type: ignore[attr-defined]
@@ -358,10 +366,9 @@ def run_replay(cfg: ReplayConfig) -> ReplayResult:
         sup.start()
         _wait(executor, player.connected, cfg.timeout_s, sup, 'the nodes to come up')
         result = _play(cfg, executor, player, sup, total, played)
-        # the nodes publish the final map and path on their timers: record for a short while
-        end = time.monotonic() + 1.5
-        while time.monotonic() < end:
-            executor.spin_once(timeout_sec=0.05)
+        # the nodes publish the final map and path on their timers, and estimates may still
+        # be on their way: record until no new pose came for a while
+        _drain(executor, recorder)
         result.processed = player.processed
         result.recorded = dict(recorder.counts)
         result.restarts = {c.name: c.restarts for c in sup.children.values()}
@@ -375,6 +382,23 @@ def run_replay(cfg: ReplayConfig) -> ReplayResult:
         recorder.close()
         rclpy.try_shutdown(context=context)
     return result
+
+
+def _drain(executor: Executor, recorder: RawRecorder) -> None:
+    """Record until no ``slam/pose`` came for :data:`RECORD_QUIET_S`.
+
+    :param executor: the player's executor
+    :param recorder: the recorder whose counts show what came (at most
+        :data:`RECORD_DRAIN_MAX_S` of waiting)
+    """
+    start = time.monotonic()
+    last, quiet_from = recorder.counts.get('slam/pose', 0), start
+    while time.monotonic() - quiet_from < RECORD_QUIET_S and \
+            time.monotonic() - start < RECORD_DRAIN_MAX_S:
+        executor.spin_once(timeout_sec=0.05)
+        now = recorder.counts.get('slam/pose', 0)
+        if now != last:
+            last, quiet_from = now, time.monotonic()
 
 
 def _wait(executor: Executor, cond: Callable[[], bool], timeout_s: float,
