@@ -21,6 +21,7 @@ from ekf_fpga_slam.evaluation.evaluate import evaluate
 from ekf_fpga_slam.evaluation.offline import run_reference
 from ekf_fpga_slam.evaluation.pipeline import (
     drive,
+    feed_input,
     initial_pose,
     input_events,
     run_pipeline,
@@ -224,11 +225,7 @@ def test_a_core_resumed_from_its_snapshot_keeps_the_linearisation(mapping: str) 
 
     def feed(core: SoftCore, acc: Accelerator, todo: list[tuple[int, int, int]]) -> None:
         for stamp, kind, k in todo:
-            if kind == 0:
-                core.on_odom(stamp, float(data.odom.v[k]), float(data.odom.omega[k]))
-            else:
-                f = data.frames[k]
-                core.on_frame(stamp, np.column_stack([f.xy, np.zeros(len(f.xy))]), f.ids)
+            feed_input(core, data, kind, k, stamp)
             while (req := core.next_request()) is not None:
                 core.on_reply(acc.handle(req))
 

@@ -22,6 +22,7 @@ from ekf_fpga_slam.bags.streams import SLAM_PATH, read_estimate_bag
 from ekf_fpga_slam.cli import main as cli
 from ekf_fpga_slam.errors import StateError
 from ekf_fpga_slam.evaluation.pipeline import (
+    feed_input,
     initial_pose,
     input_events,
     load_inputs,
@@ -72,11 +73,7 @@ def test_a_core_resumed_from_its_snapshot_mid_input_runs_as_if_undisturbed(
     while i < len(events):
         stamp, kind, k = events[i]
         i += 1
-        if kind == 0:
-            core.on_odom(stamp, float(data.odom.v[k]), float(data.odom.omega[k]))
-        else:
-            f = data.frames[k]
-            core.on_frame(stamp, np.column_stack([f.xy, np.zeros(len(f.xy))]), f.ids)
+        feed_input(core, data, kind, k, stamp)
         while (req := core.next_request()) is not None:
             core.on_reply(acc.handle(req))
             cached += acc.answered_resend
@@ -136,11 +133,7 @@ def test_both_killed_at_once_with_a_checkpoint_newer_than_the_snapshot_run_as_un
     while i < len(events):
         stamp, kind, k = events[i]
         i += 1
-        if kind == 0:
-            core.on_odom(stamp, float(data.odom.v[k]), float(data.odom.omega[k]))
-        else:
-            f = data.frames[k]
-            core.on_frame(stamp, np.column_stack([f.xy, np.zeros(len(f.xy))]), f.ids)
+        feed_input(core, data, kind, k, stamp)
         while (req := core.next_request()) is not None:
             core.on_reply(acc.handle(req))
             est = core.take_estimates() or est
@@ -185,11 +178,7 @@ def test_a_snapshot_older_than_the_saved_replies_is_refused_saying_why(
     core.run_with(acc.handle)
     snap = core.snapshot()
     for stamp, kind, k in events:
-        if kind == 0:
-            core.on_odom(stamp, float(data.odom.v[k]), float(data.odom.omega[k]))
-        else:
-            f = data.frames[k]
-            core.on_frame(stamp, np.column_stack([f.xy, np.zeros(len(f.xy))]), f.ids)
+        feed_input(core, data, kind, k, stamp)
     core.run_with(acc.handle)
     acc.checkpoint()
     last = acc.last_applied
@@ -198,11 +187,7 @@ def test_a_snapshot_older_than_the_saved_replies_is_refused_saying_why(
     core = SoftCore.from_snapshot(snap, softcore_config(cfg))
     req = None
     for stamp, kind, k in events:            # delivered again, until the first request
-        if kind == 0:
-            core.on_odom(stamp, float(data.odom.v[k]), float(data.odom.omega[k]))
-        else:
-            f = data.frames[k]
-            core.on_frame(stamp, np.column_stack([f.xy, np.zeros(len(f.xy))]), f.ids)
+        feed_input(core, data, kind, k, stamp)
         if (req := core.next_request()) is not None:
             break
     assert req is not None and req.seq < last

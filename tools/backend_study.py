@@ -34,7 +34,12 @@ from ekf_fpga_slam.accelerator.machine import Accelerator
 from ekf_fpga_slam.bags.storage import params_path, read_params
 from ekf_fpga_slam.bags.streams import read_input_bag
 from ekf_fpga_slam.evaluation.evaluate import evaluate
-from ekf_fpga_slam.evaluation.pipeline import health_record, input_events, run_pipeline
+from ekf_fpga_slam.evaluation.pipeline import (
+    feed_input,
+    health_record,
+    input_events,
+    run_pipeline,
+)
 from ekf_fpga_slam.parameters import Values, accelerator_config, initial_pose, softcore_config
 from ekf_fpga_slam.softcore.core import SoftCore
 
@@ -102,11 +107,7 @@ class _Side:
         self.ops: list[str] = []
 
     def feed(self, data: Any, kind: int, k: int, stamp: int) -> None:
-        if kind == 0:
-            self.core.on_odom(stamp, float(data.odom.v[k]), float(data.odom.omega[k]))
-        else:
-            f = data.frames[k]
-            self.core.on_frame(stamp, np.column_stack([f.xy, np.zeros(len(f.xy))]), f.ids)
+        feed_input(self.core, data, kind, k, stamp)
         self.ops = []
         while (req := self.core.next_request()) is not None:
             reply = self.acc.handle(req)
@@ -166,11 +167,7 @@ def cmd_trace(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     t_start = int(data.odom.stamps[0])
     for n, (stamp, kind, k) in enumerate(input_events(data)):
-        if kind == 0:
-            core.on_odom(stamp, float(data.odom.v[k]), float(data.odom.omega[k]))
-        else:
-            f = data.frames[k]
-            core.on_frame(stamp, np.column_stack([f.xy, np.zeros(len(f.xy))]), f.ids)
+        feed_input(core, data, kind, k, stamp)
         while (req := core.next_request()) is not None:
             reply = acc.handle(req)
             core.on_reply(reply)

@@ -28,7 +28,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from ekf_fpga_slam.accelerator import machine
 from ekf_fpga_slam.accelerator.checkpoint import CheckpointDir
 from ekf_fpga_slam.accelerator.machine import Accelerator
-from ekf_fpga_slam.evaluation.pipeline import initial_pose, input_events, load_inputs
+from ekf_fpga_slam.evaluation.pipeline import (
+    feed_input,
+    initial_pose,
+    input_events,
+    load_inputs,
+)
 from ekf_fpga_slam.parameters import Values, accelerator_config, softcore_config
 from ekf_fpga_slam.softcore.core import SoftCore
 
@@ -46,11 +51,7 @@ def main() -> int:
     acc = Accelerator(accelerator_config(cfg), *initial_pose(cfg))
     core = SoftCore(softcore_config(cfg))
     for stamp, kind, k in input_events(data):
-        if kind == 0:
-            core.on_odom(stamp, float(data.odom.v[k]), float(data.odom.omega[k]))
-        else:
-            f = data.frames[k]
-            core.on_frame(stamp, np.column_stack([f.xy, np.zeros(len(f.xy))]), f.ids)
+        feed_input(core, data, kind, k, stamp)
         core.run_with(acc.handle)
     print(f'{acc.last_applied} requests, {acc.n_features} landmarks')
     for n in (0, machine.CHECKPOINT_REPLIES):

@@ -90,6 +90,23 @@ def input_events(data: InputBag) -> list[tuple[int, int, int]]:
     return ev
 
 
+def feed_input(core: SoftCore | HypothesisManager, data: InputBag, kind: int, k: int,
+               stamp: int) -> None:
+    """Hand one input of :func:`input_events` to a soft-core (queued; nothing is sent).
+
+    :param core: the soft-core or a multi-hypothesis manager
+    :param data: the bag's inputs
+    :param kind: 0 odometry, 1 frame
+    :param k: the input's index in its series
+    :param stamp: its stamp [ns]
+    """
+    if kind == 0:
+        core.on_odom(stamp, float(data.odom.v[k]), float(data.odom.omega[k]))
+    else:
+        f = data.frames[k]
+        core.on_frame(stamp, np.column_stack([f.xy, np.zeros(len(f.xy))]), f.ids)
+
+
 @dataclass(frozen=True)
 class Drive:
     """What :func:`drive` produced.
@@ -142,11 +159,7 @@ def drive(core: SoftCore | HypothesisManager, handle: Callable[[Request], Reply]
             covs.append(e.Sigma_vv)
     frames = 0
     for stamp, kind, k in input_events(data):
-        if kind == 0:
-            core.on_odom(stamp, float(data.odom.v[k]), float(data.odom.omega[k]))
-        else:
-            f = data.frames[k]
-            core.on_frame(stamp, np.column_stack([f.xy, np.zeros(len(f.xy))]), f.ids)
+        feed_input(core, data, kind, k, stamp)
         pump()
         if kind == 1 and after_frame is not None:
             frames += 1

@@ -8,13 +8,12 @@ from __future__ import annotations
 from collections.abc import Callable
 from pathlib import Path
 
-import numpy as np
-
 from ekf_fpga_slam.accelerator.health import HealthConfig
 from ekf_fpga_slam.accelerator.machine import Accelerator
 from ekf_fpga_slam.bags.storage import params_path, read_params
 from ekf_fpga_slam.bags.streams import InputBag, read_input_bag
 from ekf_fpga_slam.errors import BagError
+from ekf_fpga_slam.evaluation.pipeline import feed_input
 from ekf_fpga_slam.parameters import Values, accelerator_config, initial_pose, softcore_config
 from ekf_fpga_slam.protocol import Reply, Request
 from ekf_fpga_slam.softcore.core import SoftCore
@@ -52,9 +51,6 @@ def feed(core: SoftCore, data: InputBag, kind: int, k: int, stamp: int,
     :param stamp: its stamp [ns]
     :param handle: the accelerator's request handler
     """
-    if kind == 0:
-        core.on_odom(stamp, float(data.odom.v[k]), float(data.odom.omega[k]))
-        return
-    f = data.frames[k]
-    core.on_frame(stamp, np.column_stack([f.xy, np.zeros(len(f.xy))]), f.ids)
-    core.run_with(handle)
+    feed_input(core, data, kind, k, stamp)
+    if kind == 1:
+        core.run_with(handle)
