@@ -45,7 +45,7 @@ def _nonneg_int(text: str) -> int:
 #: the largest ROS_DOMAIN_ID whose DDS ports fit in 16 bits (ROS 2's "About Domain ID")
 MAX_DOMAIN_ID = 232
 #: the largest ROS_DOMAIN_ID whose ports stay below Linux's ephemeral range (32768 on): a
-#: higher one can share ports with other processes' sockets and hear another domain
+#: higher one's ports may already be held by other processes' sockets (ROS 2's advice)
 SAFE_DOMAIN_ID = 101
 
 

@@ -570,8 +570,8 @@ def cli_replay(args: argparse.Namespace) -> int:
     domain = os.environ.get('ROS_DOMAIN_ID', '0')
     if domain.isdigit() and int(domain) > SAFE_DOMAIN_ID:
         print(f'replay: ROS_DOMAIN_ID {domain} is above {SAFE_DOMAIN_ID}: its DDS ports lie in '
-              f"Linux's ephemeral port range, where another process's socket can take them and "
-              f'traffic of another domain can reach the nodes; choose 0..{SAFE_DOMAIN_ID}',
+              f"Linux's ephemeral port range, where another process's socket may already hold "
+              f'them (ROS 2 advises 0..{SAFE_DOMAIN_ID})',
               file=sys.stderr)
     signal.signal(signal.SIGTERM, _interrupt)  # stop the nodes and close the bag on SIGTERM
     cfg = ReplayConfig(bag=Path(args.bag), out=Path(args.record),
