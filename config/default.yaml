@@ -121,7 +121,7 @@
     first_estimate_jacobians: false
     # softcore: linearise updates at the latest estimates, projected to the nearest Jacobians that leave global translation and rotation unobserved, and F at the last predicted pose (OC-EKF); not with first_estimate_jacobians
     observability_constrained: false
-    # softcore: epoch prediction: the odometry between two frames is composed in the soft-core and sent as one prediction with the next frame, or after this much time without a frame; slam/pose still follows every odometry message (0: one prediction per odometry message) [s]
+    # softcore: epoch prediction: the odometry between two frames is composed in the soft-core and sent as one prediction with the next frame, or once it spans this much time (odometry stamps) without a frame; slam/pose still follows every odometry message (0: one prediction per odometry message) [s]
     max_predict_period: 0.1
     # softcore: first-estimate (and observability-constrained) Jacobians re-linearise a landmark (and F after an update) whose estimate moved farther than this (a loop closure is not motion) [m]
     fej_max_shift: 5.0

@@ -295,7 +295,8 @@ class P:
                                       'first_estimate_jacobians', _S)
     max_predict_period = Param(0.1, 'epoch prediction: the odometry between two frames is '
                                'composed in the soft-core and sent as one prediction with the '
-                               'next frame, or after this much time without a frame; '
+                               'next frame, or once it spans this much time (odometry stamps) '
+                               'without a frame; '
                                'slam/pose still follows every odometry message (0: one '
                                'prediction per odometry message)', _S, 's', 0.0, 60.0)
     fej_max_shift = Param(5.0, 'first-estimate (and observability-constrained) Jacobians '

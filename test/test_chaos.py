@@ -111,16 +111,13 @@ def test_a_few_minutes_of_chaos_lose_nothing(ros_domain: int, tmp_path: Path) ->
     assert isinstance(bad, dict) and {k.split('/')[0] for k in bad} == {'odom', 'landmarks'}, f
 
 
-@pytest.mark.slow
 def test_both_nodes_killed_at_once_lose_nothing(ros_domain: int, tmp_path: Path) -> None:
     """Both SIGKILLed in the same instant, each time with the accelerator's newest checkpoint
     newer than the soft-core's session snapshot: every input once, the undisturbed map.
 
-    Slow, and known to fail in about one run of six: softcore_node flushes the composed
-    odometry when its inputs pause for ``max_predict_period`` of wall time, so a resumed
-    soft-core can compose the Predict of a repeated seq differently from the first one; the
-    saved reply then does not match it and the soft-core re-synchronises (docs/results/
-    reliability.md). The in-process tests of test_softcore_restart.py pin the exact case.
+    The resumed soft-core sends the requests after its snapshot again and the accelerator
+    answers them from the replies its checkpoint saved; that holds because the requests
+    depend on the inputs alone (test_request_determinism.py), not on wall-time pauses.
     """
     f = _chaos(tmp_path, ['--landmarks', '20', '--duration', '40', '--seed', '11',
                           '--rate-hz', '5', '--odom-hz', '20'], 0.0, 0.0, malformed=0.0,

@@ -240,7 +240,6 @@ class SoftcoreNode(ManagedNode):
             round(cfg[P.time_jump_threshold_s] * 1e9) if self.config else 0)
         self._pending_rejects: deque[int] = deque()
         self._seen_at_point = {'odom': 0, 'landmarks': 0}
-        self._awaiting_redelivery = False
         self.resume_skipped = 0
         self._rejects_done = 0
         self._accepted = 0
@@ -333,7 +332,6 @@ class SoftcoreNode(ManagedNode):
             point = resumed.point
             tracker.resumed(core, point)
             self.resumed_from = point
-            self._awaiting_redelivery = True
             self._rejects_done = point.processed - core.processed
             self._accepted = core.processed
             self.get_logger().warn(
@@ -463,10 +461,6 @@ class SoftcoreNode(ManagedNode):
         point = self.resumed_from
         if point is None:
             return False
-        # the player delivers the inputs again once it has seen the announcement: until
-        # then the composed odometry is held (a flush would send a Predict the dead
-        # soft-core did not send at this point)
-        self._awaiting_redelivery = False
         self._last_input_at = time.monotonic()
         ns = _header_ns(msg)
         if ns is None:
@@ -839,12 +833,11 @@ class SoftcoreNode(ManagedNode):
                 self._pubs['request'].publish(request_to_cdr(out))
                 self._sent_at = time.monotonic()
         else:
+            # no Predict is ever sent because the inputs paused: what the soft-core sends
+            # depends on the inputs alone (their stamps), so a resumed soft-core fed the
+            # same inputs sends the same requests; the composed odometry waits for the next
+            # frame or ``max_predict_period`` of stamps (its pose estimates include it)
             self._feed()
-            if core.idle and core.motion_pending and not self._awaiting_redelivery \
-                    and self.sc_config is not None \
-                    and time.monotonic() - self._last_input_at > self.sc_config.max_predict_period:
-                core.flush()  # the inputs paused: let the accelerator catch up
-                self._pump()
             paused = core.idle and not len(self._merger) \
                 and time.monotonic() - self._last_input_at >= _TICK_S
             self._drain_map_to_odom()

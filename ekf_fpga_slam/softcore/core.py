@@ -247,8 +247,10 @@ class SoftCore:
         """Send the odometry composed since the last prediction, after the queued inputs.
 
         Epoch prediction holds the motion since the last frame in the soft-core (its pose
-        estimates include it) until the next frame or ``max_predict_period``; a driver calls
-        this when the inputs pause, so that the accelerator's state catches up.
+        estimates include it) until the next frame or ``max_predict_period`` of stamps; a
+        driver calls this at the end of its inputs, so that the accelerator's state catches
+        up. The nodes never call it on a pause of wall time: the requests would then depend
+        on timing, and a resumed soft-core could not send the same ones again.
         """
         self._queue.append(_Flush())
         self._markers_queued += 1
