@@ -117,10 +117,10 @@
     new_landmark_confidence: 0.9999
     # softcore: chi-square confidence (2 dof) of an innovation gate for known-id detections (those outside are not used, counted in total_known_gated); 0: use every one
     known_gate_confidence: 0.999
-    # softcore: linearise updates at the predicted pose and the landmarks' first estimates, and F at the last predicted pose (FEJ-EKF); false: the textbook EKF
+    # softcore: linearise updates at the predicted pose and the landmarks' first estimates, and F at the last predicted pose (FEJ-EKF), in place of the default observability-constrained linearisation
     first_estimate_jacobians: false
-    # softcore: linearise updates at the latest estimates, projected to the nearest Jacobians that leave global translation and rotation unobserved, and F at the last predicted pose (OC-EKF); not with first_estimate_jacobians
-    observability_constrained: false
+    # softcore: linearise updates at the latest estimates, projected to the nearest Jacobians that leave global translation and rotation unobserved, and F at the last predicted pose (OC-EKF); false (and first_estimate_jacobians false): the textbook EKF
+    observability_constrained: true
     # softcore: epoch prediction: the odometry between two frames is composed in the soft-core and sent as one prediction with the next frame, or once it spans this much time (odometry stamps) without a frame; slam/pose still follows every odometry message (0: one prediction per odometry message) [s]
     max_predict_period: 0.1
     # softcore: first-estimate (and observability-constrained) Jacobians re-linearise a landmark (and F after an update) whose estimate moved farther than this (a loop closure is not motion) [m]

@@ -287,12 +287,14 @@ class P:
                                   0.0, 0.999999)
     first_estimate_jacobians = Param(False, 'linearise updates at the predicted pose and the '
                                      "landmarks' first estimates, and F at the last predicted "
-                                     'pose (FEJ-EKF); false: the textbook EKF', _S)
-    observability_constrained = Param(False, 'linearise updates at the latest estimates, '
+                                     'pose (FEJ-EKF), in place of the default '
+                                     'observability-constrained linearisation', _S)
+    observability_constrained = Param(True, 'linearise updates at the latest estimates, '
                                       'projected to the nearest Jacobians that leave global '
                                       'translation and rotation unobserved, and F at the '
-                                      'last predicted pose (OC-EKF); not with '
-                                      'first_estimate_jacobians', _S)
+                                      'last predicted pose (OC-EKF); false (and '
+                                      'first_estimate_jacobians false): the textbook EKF',
+                                      _S)
     max_predict_period = Param(0.1, 'epoch prediction: the odometry between two frames is '
                                'composed in the soft-core and sent as one prediction with the '
                                'next frame, or once it spans this much time (odometry stamps) '

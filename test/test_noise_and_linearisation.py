@@ -112,7 +112,8 @@ def test_first_estimate_jacobians_change_the_linearisation_only() -> None:
 
 def _one_update_then_predict(fej: bool, max_shift: float = 1.0) -> list[Operation]:
     """Augment, update (moves the pose), predict; return the Predict and Update ops sent."""
-    cfg = SoftCoreConfig(**BASE, first_estimate_jacobians=fej, init_yaw_std=0.2,
+    cfg = SoftCoreConfig(**BASE, first_estimate_jacobians=fej, observability_constrained=False,
+                         init_yaw_std=0.2,
                          fej_max_shift=max_shift, known_gate_confidence=0.0)
     core = SoftCore(cfg, epoch=1)
     acc = Accelerator(AcceleratorConfig(capacity=4, precision='float64'), cfg.mu_v0,

@@ -85,11 +85,15 @@ def test_the_projected_jacobians_leave_the_basis_unobserved(
                                atol=1e-12 * scale)
 
 
-def test_both_linearisations_at_once_are_refused() -> None:
-    with pytest.raises(ConfigError, match=r'first_estimate_jacobians and '
-                       r'observability_constrained are two linearisations: at most one may '
-                       r'be true, not both'):
-        SoftCoreConfig(**BASE, first_estimate_jacobians=True, observability_constrained=True)
+def test_first_estimates_take_the_place_of_the_default_linearisation() -> None:
+    assert SoftCoreConfig(**BASE).observability_constrained      # the default
+    w = simulate(SimConfig(landmarks=15, duration=8, seed=4))
+    fej = {'first_estimate_jacobians': True}
+    both = run_reference(w.to_input_bag(), {**w.params(), **fej})
+    alone = run_reference(w.to_input_bag(), {**w.params(), **fej,
+                                             'observability_constrained': False})
+    assert np.array_equal(both.ekf.Sigma, alone.ekf.Sigma)
+    assert np.array_equal(both.ekf.mu, alone.ekf.mu)
     with pytest.raises(ConfigError, match=r"observability_constrained must be a bool, not 1"):
         SoftCoreConfig(**BASE, observability_constrained=1)  # type: ignore[arg-type]
 
@@ -151,7 +155,8 @@ def test_every_jacobian_sent_keeps_the_unobservable_directions(
     assert (oc['joins'] > 0) == ('mapping' in extra)
     assert oc['F'] < 1e-12 and oc['H'] < 1e-12 and oc['G'] < 1e-12
     # the textbook filter's H does not keep them: the test can tell the two apart
-    plain = _constraint_residuals(params, w.to_input_bag())
+    plain = _constraint_residuals({**params, 'observability_constrained': False},
+                                  w.to_input_bag())
     assert plain['H'] > 1e-6
 
 
@@ -168,7 +173,7 @@ def test_pipeline_equals_the_float64_reference(backend: str, unknown: bool) -> N
     assert len(a) == len(b)
     np.testing.assert_allclose(np.sort(a.xy, axis=0), np.sort(b.xy, axis=0), atol=1e-7)
     # a filter of its own: not the textbook one, nor FEJ
-    for other in ({}, {'first_estimate_jacobians': True}):
+    for other in ({'observability_constrained': False}, {'first_estimate_jacobians': True}):
         o = run_reference(w.to_input_bag(), {**w.params(), **other})
         assert not np.allclose(o.ekf.Sigma[:3, :3], ref.ekf.Sigma[:3, :3], rtol=1e-6)
 

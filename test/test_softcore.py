@@ -118,7 +118,9 @@ def textbook(world, config):
 def test_known_ids_match_reference_ekf_exactly():
     kw = dict(n_landmarks=25, size=(14.0, 8.0), duration=12.0, seed=3, sensor=SENSOR)
     world = make_world(**kw, unknown=False)
-    config = config_for(kw, sensor=SENSOR, known_gate_confidence=0.0)  # the textbook: no gate
+    # the textbook: no gate, Jacobians at the latest estimates
+    config = config_for(kw, sensor=SENSOR, known_gate_confidence=0.0,
+                        observability_constrained=False)
     run = drive(world, config, known_ids=True, drop_clutter=True, fast=False)
     e, _ = textbook(world, config)
     assert run.core.n_features == e.n_features > 5

@@ -62,9 +62,11 @@ VARIANTS: dict[str, dict[str, Any]] = {
     'nn_mh8': dict(gate_confidence=0.999, new_landmark_confidence=0.99999, tentative_hits=1,
                    multi=MultiConfig(max_hypotheses=8, ratio=10.0, prune=1e-3)),
     'defaults_mh4': dict(multi=MultiConfig(max_hypotheses=4, ratio=10.0, prune=1e-3)),
-    # the linearisations (consistency.md): first-estimate and observability-constrained
+    # the linearisations (consistency.md): first-estimate, observability-constrained (the
+    # default) and the textbook EKF's latest estimates
     'fej': dict(first_estimate_jacobians=True),
     'oc': dict(observability_constrained=True),
+    'latest': dict(observability_constrained=False),
 }
 
 

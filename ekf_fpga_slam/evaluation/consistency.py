@@ -49,14 +49,20 @@ Params = dict[str, Any]
 #: The inflated noise: odometry σ × the first, measurement σ × the second (the factors the
 #: MRCLAM table was once tuned with).
 INFLATION = (2.0, 1.5)
+#: The textbook linearisation (the latest estimates), in place of the default OC-EKF.
+_LATEST: Params = {'observability_constrained': False}
 #: Candidates: name → parameter overrides on top of the defaults (the default filter is
-#: ``gate``: known ids gated at χ²₂ 99.9 %).
+#: :data:`DEFAULT_CANDIDATE`: known ids gated at χ²₂ 99.9 %, the observability-constrained
+#: linearisation; ``gate`` is the filter before OC became the default, the yardstick of the
+#: synthetic "no regression" target).
 CANDIDATES: dict[str, Params] = {
-    'textbook': {'known_gate_confidence': 0.0},
-    'gate': {},
+    'textbook': {'known_gate_confidence': 0.0, **_LATEST},
+    'gate': _LATEST,
     'gate+FEJ': {'first_estimate_jacobians': True},
-    'gate+OC': {'observability_constrained': True},
+    'gate+OC': {},
 }
+#: The candidate the product's defaults are
+DEFAULT_CANDIDATE = 'gate+OC'
 #: Candidates only for MRCLAM, converted with options of ``mrclam.load_run``: ``lag`` stamps
 #: the odometry later by its fitted lag, ``sensor`` fits the camera's mounting pose,
 #: ``long_run`` fits white-equivalent measurement noise; ``scales`` fits the odometry noise
@@ -64,15 +70,15 @@ CANDIDATES: dict[str, Params] = {
 #: the default fits it at the frame interval alone), ``horizon20`` up to 20 s.
 #: Name → (options, overrides).
 MRCLAM_CANDIDATES: dict[str, tuple[Params, Params]] = {
-    'gate+lag': ({'lag': True}, {}),
+    'gate+lag': ({'lag': True}, _LATEST),
     'gate+lag+FEJ': ({'lag': True}, {'first_estimate_jacobians': True}),
     'gate+sensor+FEJ': ({'sensor': True}, {'first_estimate_jacobians': True}),
     'gate+long-run+FEJ': ({'long_run': True}, {'first_estimate_jacobians': True}),
-    'gate+scales': ({'odometry_horizon_s': None}, {}),
+    'gate+scales': ({'odometry_horizon_s': None}, _LATEST),
     'gate+scales+FEJ': ({'odometry_horizon_s': None}, {'first_estimate_jacobians': True}),
     'gate+scales+long-run+FEJ': ({'odometry_horizon_s': None, 'long_run': True},
                                  {'first_estimate_jacobians': True}),
-    'gate+horizon20': ({'odometry_horizon_s': 20.0}, {}),
+    'gate+horizon20': ({'odometry_horizon_s': 20.0}, _LATEST),
     'gate+lag+OC': ({'lag': True}, {'observability_constrained': True}),
     'gate+sensor+OC': ({'sensor': True}, {'observability_constrained': True}),
     'gate+long-run+OC': ({'long_run': True}, {'observability_constrained': True}),
@@ -199,7 +205,7 @@ def build(dataset: Path | None, seeds: list[int], robots: list[int], duration: f
     :param seeds: synthetic seeds
     :param robots: MRCLAM robots
     :param duration: seconds of each MRCLAM run (None: all)
-    :param float32: 'all' candidates, 'default' (``gate`` only) or 'none'
+    :param float32: 'all' candidates, 'default' (:data:`DEFAULT_CANDIDATE` only) or 'none'
     :param log: called with each row as it is done
     :param sim_duration: length of the synthetic worlds [s]
     :param only: run only these candidates (None: all); no seeds: no synthetic worlds
@@ -224,7 +230,7 @@ def build(dataset: Path | None, seeds: list[int], robots: list[int], duration: f
                 for noise in noises:
                     base = world.params if noise == 'fitted' else inflate(world.params)
                     precs = ['float64']
-                    if float32 == 'all' or (float32 == 'default' and cand == 'gate'
+                    if float32 == 'all' or (float32 == 'default' and cand == DEFAULT_CANDIDATE
                                             and noise == 'fitted'):
                         precs.append('float32')
                     for prec in precs:
@@ -301,7 +307,8 @@ def summary(rows: list[dict[str, Any]]) -> str:
     """Summarise the float64 rows per candidate and noise against the targets.
 
     MRCLAM: robots with ATE ≤ 1.05 × :data:`TUNED_ATE` and with the NEES share ≥ 0.8;
-    synthetic: the mean ATE against the ``gate`` default's, and the smallest NEES share.
+    synthetic: the mean ATE against ``gate``'s (the filter before the OC default), and the
+    smallest NEES share.
 
     :param rows: the rows of :func:`build`
     :return: markdown
@@ -309,7 +316,7 @@ def summary(rows: list[dict[str, Any]]) -> str:
     keys = sorted({(r['candidate'], r['noise']) for r in rows if r['precision'] == 'float64'},
                   key=lambda k: (k[1], k[0]))
     out = ['| candidate | noise | MRCLAM: ATE ≤ 1.05 × tuned | MRCLAM: share ≥ 0.8 | '
-           'sim: mean ATE / default | sim: min share |', '|---|---|---|---|---|---|']
+           'sim: mean ATE / gate | sim: min share |', '|---|---|---|---|---|---|']
     sim_ref = [r['ate_m'] for r in rows if r['kind'] == 'sim' and r['precision'] == 'float64'
                and r['candidate'] == 'gate' and r['noise'] == 'fitted']
     for cand, noise in keys:

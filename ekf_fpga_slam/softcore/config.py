@@ -53,8 +53,8 @@ class SoftCoreConfig:
         Jacobian F with the last predicted pose in place of the updated one
         (F[0, 2] = −(ŷ' − ŷ⁻), F[1, 2] = x̂' − x̂⁻), so that the filter does not gain
         information about the unobservable global pose from its own linearisation; the
-        innovations and gates still use the latest estimates. False (the default) is the
-        textbook EKF of the interface
+        innovations and gates still use the latest estimates. When true it is used whatever
+        ``observability_constrained`` says
     :ivar observability_constrained: linearise as the observability-constrained EKF
         (OC-EKF, Huang, Mourikis and Roumeliotis, IJRR 2010): the motion Jacobian F as with
         first-estimate Jacobians, which carries the unobservable basis N (global translation
@@ -62,7 +62,7 @@ class SoftCoreConfig:
         at the latest estimates, projected to the nearest Jacobians with H N = 0, N at the
         frame's predicted pose and the landmark's anchor (its augmentation estimate moved by
         the pose's correction since that prediction, the point the augmentation's Jacobian
-        carries N to); not together with ``first_estimate_jacobians``
+        carries N to). The default; with both false the filter is the textbook EKF
     :ivar fej_max_shift: first-estimate (and observability-constrained) Jacobians hold
         only while the estimates stay near their linearisation points: a landmark whose mean
         has moved farther than this from its first estimate (anchor) is re-linearised there
@@ -226,15 +226,20 @@ class SoftCoreConfig:
         if self.tentative_window < self.tentative_hits:
             raise ConfigError(f'tentative_window must be >= tentative_hits = '
                               f'{self.tentative_hits}, not {self.tentative_window!r}')
-        if self.first_estimate_jacobians and self.observability_constrained:
-            raise ConfigError('first_estimate_jacobians and observability_constrained are two '
-                              'linearisations: at most one may be true, not both')
         if self.replay_log_limit < 1:
             raise ConfigError(f'replay_log_limit must be >= 1, not {self.replay_log_limit!r}')
         if self.jcbb_max_nodes < 1:
             raise ConfigError(f'jcbb_max_nodes must be >= 1, not {self.jcbb_max_nodes!r}')
         if not 0.0 < self.fov <= TWO_PI:
             raise ConfigError(f'fov must be in (0, 2π], not {self.fov!r}')
+
+    @property
+    def constrained(self) -> bool:
+        """Whether the observability-constrained linearisation is in effect.
+
+        First-estimate Jacobians take its place when both are set.
+        """
+        return self.observability_constrained and not self.first_estimate_jacobians
 
     @property
     def R(self) -> Array:

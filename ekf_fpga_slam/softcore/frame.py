@@ -417,7 +417,7 @@ def _updates(core: SoftCore, fr: Frame, pairs: list[Pair], cnt: FrameCount) -> T
                 Hv, Hf = fe.Hv, fe.Hf
             except ModelError:
                 pass  # the first estimate sits on the sensor: the latest one is used
-        elif cfg.observability_constrained:
+        elif cfg.constrained:
             anchor = core.table.first
             if math.hypot(*(mu_f - anchor[i])) > cfg.fej_max_shift:
                 anchor[i] = mu_f                 # re-linearise at the current mean
@@ -447,7 +447,7 @@ def _augments(core: SoftCore, fr: Frame, new_known: list[tuple[int, int]],
                                         stamp, (n_now,) if deferred else (), deferred)
         if r.status in APPLIED:
             core.table.append(inv.landmark, lid, core._frame_no)
-            if cfg.observability_constrained:
+            if cfg.constrained:
                 # the augmentation's G_v (at μ_v) carries the robot's basis at the predicted
                 # pose to the landmark's at this anchor: G_v N_v(x̂⁻) = N_f(anchor)
                 core.table.first[n_now] = inv.landmark + (core._lin[:2] - core._mu_v[:2])
@@ -530,7 +530,7 @@ def deferred_updates(core: SoftCore, i: int, seen: Sightings, reply: Reply, stam
             continue
         more = q + 1 < todo
         Hf = mm.Hf
-        if cfg.observability_constrained:
+        if cfg.constrained:
             Hv, Hf = observability_constrained_H(Hv, Hf, core._lin, core.table.first[i])
         r = yield core._channel.request(Update(i, nu, Hv, Hf, R_s), stamp,
                                         (i,) if more else (), more)
