@@ -13,8 +13,8 @@ machine take is not counted; ``elapsed_s_per_frame`` is the wall time):
   (``on_odom``, ``on_frame``, ``flush``, ``next_request``, ``on_reply``), plus the scoring
   the manager adds to each association (likelihood terms, alternatives): soft-core copies,
   the branching decision, renumbering, scoring (``scoring_s_per_frame`` of it), merging;
-  ``copying_s_per_frame`` of it: the soft-core snapshots taken before each frame that may
-  branch and the children made from them;
+  ``copying_s_per_frame`` of it: the soft-core copies taken before each frame that may
+  branch (``SoftCore.copy``) and the children made from them;
 * ``softcore_s_per_frame``: every soft-core-side second (the k soft-cores and the manager);
 * ``emulated_s_per_frame``: the accelerator's emulated time (timing model) summed over every
   reply, the manager's Branch and Drop included, against ``k × emulated_s_per_frame`` of
@@ -86,17 +86,17 @@ def _timed(fn: Callable[..., Any], clock: _Clock, name: str) -> Callable[..., An
 def _instrumented(clock: _Clock) -> Iterator[None]:
     """Time the soft-cores' methods while the block runs."""
     saved = {name: getattr(SoftCore, name) for name in CORE_METHODS}
-    snapshot, child = SoftCore.snapshot, mh.HypothesisManager._child
+    copy, child = SoftCore.copy, mh.HypothesisManager._child
     for name, fn in saved.items():
         setattr(SoftCore, name, _timed(fn, clock, 'core'))
-    SoftCore.snapshot = _timed(snapshot, clock, 'copying')       # type: ignore[method-assign]
+    SoftCore.copy = _timed(copy, clock, 'copying')               # type: ignore[method-assign]
     mh.HypothesisManager._child = _timed(child, clock, 'copying')  # type: ignore[method-assign]
     try:
         yield
     finally:
         for name, fn in saved.items():
             setattr(SoftCore, name, fn)
-        SoftCore.snapshot = snapshot                              # type: ignore[method-assign]
+        SoftCore.copy = copy                                      # type: ignore[method-assign]
         mh.HypothesisManager._child = child                       # type: ignore[method-assign]
 
 

@@ -27,11 +27,13 @@ is :mod:`ekf_fpga_slam.softcore.config`, what the soft-core reports
 """
 from __future__ import annotations
 
+import enum
 import math
 import pickle
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -95,6 +97,87 @@ class _Restart:
 class _Flush:
     """Queue marker of :meth:`SoftCore.flush` (not an input)."""
 
+
+
+#: types whose instances :meth:`SoftCore.copy` shares (immutable)
+_ATOMIC: frozenset[type] = frozenset({int, float, complex, str, bytes, bool, type(None), range})
+#: per type met by :func:`_copy`: whether its instances are values (shared)
+_VALUE_TYPES: dict[type, bool] = {}
+
+
+def _is_value(t: type) -> bool:
+    """Whether a copy shares instances of ``t``: frozen dataclasses, enums, numpy scalars.
+
+    A frozen dataclass is taken as never written after construction (the configuration, the
+    protocol's requests, which copy their arrays when built, and the records).
+    """
+    v = _VALUE_TYPES.get(t)
+    if v is None:
+        params = getattr(t, '__dataclass_params__', None)
+        v = _VALUE_TYPES[t] = bool(params is not None and params.frozen) or \
+            issubclass(t, enum.Enum | np.generic)
+    return v
+
+
+def _copy(o: Any, memo: dict[int, Any]) -> Any:
+    """Return a deep copy of ``o`` as unpickling its pickle would give it, values shared.
+
+    Arrays are copied (C order unless Fortran-contiguous, as pickle stores them), lists,
+    tuples, dicts, deques, sets and plain objects (through ``__dict__``) copied member by
+    member; an object reached twice is copied once (``memo``: id → copy).
+
+    :param o: the object
+    :param memo: copies made so far
+    :return: the copy
+    :raises TypeError: on an object of another kind (a function, a generator)
+    """
+    t = type(o)
+    if t in _ATOMIC:
+        return o
+    i = id(o)
+    c = memo.get(i)
+    if c is not None:
+        return c
+    if t is np.ndarray:
+        c = o.copy(order='A')
+    elif t is dict:
+        if _ATOMIC.issuperset(map(type, o.values())):
+            c = o.copy()
+        else:
+            c = memo[i] = {}
+            for k, v in o.items():
+                c[k] = _copy(v, memo)
+            return c
+    elif t is list or t is deque:
+        if _ATOMIC.issuperset(map(type, o)):
+            c = o.copy()
+        else:
+            c = memo[i] = deque(maxlen=o.maxlen) if t is deque else []
+            c.extend([_copy(x, memo) for x in o])
+            return c
+    elif t is tuple:
+        if _ATOMIC.issuperset(map(type, o)):
+            return o
+        items = [_copy(x, memo) for x in o]
+        c = o if all(a is b for a, b in zip(items, o, strict=True)) else tuple(items)
+    elif t is set or t is frozenset:
+        c = o.copy()                # members are hashable: values
+    elif _is_value(t):
+        return o
+    elif hasattr(o, '__dict__') and not callable(o) and not isinstance(o, np.ndarray):
+        c = memo[i] = object.__new__(t)
+        d = o.__dict__
+        if _ATOMIC.issuperset(map(type, d.values())):
+            c.__dict__.update(d)
+        else:
+            c.__dict__.update({k: v if type(v) in _ATOMIC else _copy(v, memo)
+                               for k, v in d.items()})
+        return c
+    else:
+        raise TypeError(f'a soft-core copy must hold arrays, containers, values and plain '
+                        f'objects, not {t.__name__}')
+    memo[i] = c
+    return c
 
 
 def _as_stamp(stamp_ns: object) -> int:
@@ -521,6 +604,30 @@ class SoftCore:
         finally:
             (self._queue, self._markers_queued, self._last_input, self._estimates,
              self.on_input_done) = kept
+
+    def copy(self) -> SoftCore:
+        """Return an independent copy of the soft-core between two inputs, without serialising.
+
+        The copy holds what :meth:`from_snapshot` of :meth:`snapshot` would (nothing queued,
+        no estimates pending, ``on_input_done`` None) and ``association_hook`` None: arrays,
+        containers and objects are copied, values (numbers, strings, enums and frozen
+        dataclasses: the configuration, the logged requests, the records) shared.
+
+        :return: the copy
+        :raises StateError: if an input is in progress or a request in flight
+        """
+        if not self.between_inputs:
+            raise StateError('copy must be taken between inputs, not with an input in '
+                             'progress or a request in flight')
+        fresh: dict[str, Any] = {'_queue': deque(), '_markers_queued': 0,
+                                 '_last_input': None, '_estimates': deque(),
+                                 'on_input_done': None, 'association_hook': None}
+        memo: dict[int, Any] = {}
+        out = object.__new__(SoftCore)
+        out.__dict__.update({k: fresh[k] if k in fresh else
+                             v if type(v) in _ATOMIC else _copy(v, memo)
+                             for k, v in self.__dict__.items()})
+        return out
 
     @staticmethod
     def from_snapshot(data: bytes, config: SoftCoreConfig) -> SoftCore:

@@ -197,7 +197,8 @@ class Hypothesis:
     parent: int = -1
     _frame_ll: float = 0.0
     _alternatives: list[_Alternative] = field(default_factory=list)
-    _snapshot: bytes | None = None
+    #: its soft-core as the frame found it (``SoftCore.copy``), the children's start
+    _before: SoftCore | None = None
     #: waiting at its frame's association for the branching decision
     _paused: bool = False
     #: the frame's requests (with their replies) sent before its association
@@ -629,11 +630,7 @@ class HypothesisManager:
             h._prefix = []
             h._recording = self._may_branch
             if self._may_branch:
-                hook, h.core.association_hook = h.core.association_hook, None
-                try:
-                    h._snapshot = h.core.snapshot()
-                finally:
-                    h.core.association_hook = hook
+                h._before = h.core.copy()
             h.core.on_frame(stamp_ns, xyz_a, ids_a)
         self.stats.bookkeeping_s += time.perf_counter() - t0
         self._frame = (stamp_ns, xyz_a, ids_a)
@@ -984,7 +981,7 @@ class HypothesisManager:
         self._frame = None
         for h in self.hypotheses:
             h._paused = h._recording = False
-            h._alternatives, h._prefix, h._snapshot = [], [], None
+            h._alternatives, h._prefix, h._before = [], [], None
             h._replay.clear()
             h._frame_ll = 0.0
             h.core.take_estimates()
@@ -1173,6 +1170,9 @@ class HypothesisManager:
             h.slot for h in gone if id(h) not in sources)
         reusable.sort(key=lambda s: s != 0)   # slot 0 first: it must stay live
         made: list[Hypothesis] = []
+        left = {id(h): 0 for h, _ in children}      # children still to make, per parent
+        for parent, _ in children:
+            left[id(parent)] += 1
         for parent, alt in children:
             if any(parent is g for g in gone) and parent.slot not in inherited:
                 slot = parent.slot            # the parent is dropped: its slot, no copy
@@ -1181,17 +1181,27 @@ class HypothesisManager:
                 slot = reusable.pop(0)
                 self._own.append((Branch(parent.slot, slot), parent.slot))
                 self.stats.copies += 1
-            made.append(self._child(parent, alt, slot))
+            left[id(parent)] -= 1
+            made.append(self._child(parent, alt, slot, last=not left[id(parent)]))
         self.stats.branches += len(made)
         hyps = alive + made
         taken = {h.slot for h in hyps}
         self._release([h.slot for h in gone if h.slot not in taken], hyps)
         self.hypotheses = hyps
 
-    def _child(self, parent: Hypothesis, alt: _Alternative, slot: int) -> Hypothesis:
-        """Make a child of ``parent`` with assignment ``alt`` in ``slot``, its frame queued."""
-        assert parent._snapshot is not None and self._frame is not None
-        core = pickle.loads(parent._snapshot)     # SoftCore.snapshot() of the same config
+    def _child(self, parent: Hypothesis, alt: _Alternative, slot: int, last: bool = False
+               ) -> Hypothesis:
+        """Make a child of ``parent`` with assignment ``alt`` in ``slot``, its frame queued.
+
+        Its soft-core is a copy of the parent's before the frame (``last``: the parent's
+        last child this frame takes that copy itself).
+        """
+        before = parent._before
+        assert before is not None and self._frame is not None
+        if last:
+            core, parent._before = before, None
+        else:
+            core = before.copy()
         child = Hypothesis(core, slot, parent.score, self._next_uid, parent.uid)
         self._next_uid += 1
         child._frame_ll = alt.ll
@@ -1222,7 +1232,7 @@ class HypothesisManager:
             h.score += h._frame_ll
             h._frame_ll = 0.0
             h._alternatives = []
-            h._snapshot = None
+            h._before = None
             h._prefix = []
             h._replay.clear()
             h.core.association_hook = self._scoring_hook(h)
