@@ -7,6 +7,8 @@ from typing import Any
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from ekf_fpga_slam.accelerator.config import AcceleratorConfig
 from ekf_fpga_slam.accelerator.machine import Accelerator
@@ -14,7 +16,7 @@ from ekf_fpga_slam.errors import ConfigError, StampOrderError, StateError
 from ekf_fpga_slam.evaluation.softcore_world import config_for, make_world
 from ekf_fpga_slam.protocol import Branch, Drop, Reply, Request, Status
 from ekf_fpga_slam.reference import ReferenceAccelerator
-from ekf_fpga_slam.softcore.association import Association, chi2_gate
+from ekf_fpga_slam.softcore.association import Association, chi2_gate, nearest_neighbour
 from ekf_fpga_slam.softcore.core import SoftCore
 from ekf_fpga_slam.softcore.hypotheses import (
     HypothesisManager,
@@ -97,6 +99,68 @@ def test_alternatives_offer_the_second_candidate_and_a_new_landmark() -> None:
     b2 = Association(np.array([0, 1]), np.array([0.1, 0.2]), clear.min(axis=1), 0.3)
     L2, u2 = frame_terms(clear, S[:2], gate)
     assert alternatives(b2, clear, L2, u2, gate, None, 10.0, 8) == []
+
+
+def _second_options(base: Association, d2: np.ndarray, L: np.ndarray, unpaired: np.ndarray,
+                    gate: float, usable: np.ndarray | None, ratio: float
+                    ) -> list[tuple[int, int]]:
+    """The rule of alternatives() option by option: (detection, its second option or −1)."""
+    ok = d2 <= gate
+    if usable is not None:
+        ok &= usable[None, :]
+    a0 = base.assignment
+    taken = set(a0[a0 >= 0].tolist())
+    out = []
+    for j in range(d2.shape[0]):
+        cur = int(a0[j])
+        here = float(L[j, cur]) if cur >= 0 else float(unpaired[j])
+        opts = [(float(unpaired[j]), -1)] if cur >= 0 else []
+        opts += [(float(L[j, c]), c) for c in np.flatnonzero(ok[j]).tolist()
+                 if c != cur and c not in taken]
+        if opts and here - max(opts)[0] < math.log(ratio):
+            out.append((j, max(opts)[1]))
+    return out
+
+
+@settings(max_examples=200, deadline=None)
+@given(k=st.integers(1, 6), m=st.integers(0, 6), seed=st.integers(0, 2 ** 31 - 1),
+       ties=st.booleans(), some_unusable=st.booleans())
+def test_alternatives_follow_the_option_by_option_rule(k: int, m: int, seed: int, ties: bool,
+                                                       some_unusable: bool) -> None:
+    """Each ambiguous detection's best other option alone, and all of them together, each
+    scored by frame_ll; equal options resolved to the highest candidate, a new landmark
+    last (coarse d² values make ties)."""
+    rng = np.random.default_rng(seed)
+    gate = chi2_gate(0.99)
+    d2 = rng.uniform(0.0, 14.0, (k, m))
+    if ties:
+        d2 = np.round(d2)
+    d2[rng.random((k, m)) < 0.2] = np.inf
+    S = np.tile(np.eye(2), (m, 1, 1)) * (1.0 if ties else rng.uniform(0.5, 2.0, (m, 1, 1)))
+    usable = rng.random(m) < 0.7 if some_unusable else None
+    base = nearest_neighbour(d2, gate, usable)
+    L, unpaired = frame_terms(d2, S, gate)
+    got = alternatives(base, d2, L, unpaired, gate, usable, 10.0, 8)
+    changes = _second_options(base, d2, L, unpaired, gate, usable, 10.0)
+    expect = []
+    for group in [[c] for c in changes] + ([changes] if len(changes) > 1 else []):
+        a = base.assignment.copy()
+        for j, c in group:
+            a[j] = c
+        used = a[a >= 0].tolist()
+        ll = frame_ll(a, L, unpaired)
+        if len(used) == len(set(used)) and \
+                (frame_ll(base.assignment, L, unpaired) - ll) / len(group) < math.log(10.0):
+            expect.append((ll, a.tolist(), [j for j, c in group if c < 0]))
+    expect.sort(key=lambda e: -e[0])
+    assert [(x.ll, x.assoc.assignment.tolist()) for x in got] == [e[:2] for e in expect]
+    for x, (_, a, new) in zip(got, expect, strict=True):
+        rows = np.arange(k)
+        chosen = np.where(np.array(a) >= 0, d2[rows, np.maximum(a, 0)], np.inf)
+        np.testing.assert_array_equal(x.assoc.d2, chosen)
+        assert np.isinf(x.assoc.min_d2[new]).all()
+        keep = np.setdiff1d(rows, new)
+        np.testing.assert_array_equal(x.assoc.min_d2[keep], base.min_d2[keep])
 
 
 def _accelerator(kind: str, cfg: Any, k: int) -> Any:

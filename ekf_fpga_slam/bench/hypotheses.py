@@ -47,7 +47,7 @@ _now = time.thread_time
 #: soft-core methods whose time is the hypotheses' own work, not the manager's
 CORE_METHODS = ('on_odom', 'on_frame', 'flush', 'next_request', 'on_reply')
 #: the manager's scoring, run inside a soft-core's association hook
-SCORING = ('frame_terms', 'frame_ll', 'alternatives', '_terms')
+SCORING = ('frame_terms', 'frame_ll', 'alternatives')
 
 
 class _Clock:

@@ -388,6 +388,34 @@ def associate(z: Array, mu_v: Array, Sigma_vv: Array, mu_f: Array, Sigma_vf: Arr
     """
     pred = predict_measurements(mu_v, mu_f, sensor)
     S = innovation_covariances(pred, Sigma_vv, Sigma_vf, Sigma_ff, R)
+    return associate_predicted(z, pred, S, Sigma_vv, Sigma_vf, Sigma_ff, R, usable,
+                               gate_confidence=gate_confidence, use_jcbb=use_jcbb,
+                               jcbb_max_nodes=jcbb_max_nodes,
+                               ambiguity_margin=ambiguity_margin)
+
+
+def associate_predicted(z: Array, pred: Predicted, S: Array, Sigma_vv: Array,
+                        Sigma_vf: Array, Sigma_ff: Array, R: Array,
+                        usable: BoolArray | None = None, *, gate_confidence: float = 0.99,
+                        use_jcbb: bool = False, jcbb_max_nodes: int = 10000,
+                        ambiguity_margin: float = 0.0) -> tuple[Association, Array, bool]:
+    """:func:`associate` from the candidates' predicted measurements and covariances.
+
+    :param z: observations (range, bearing) (k, 2)
+    :param pred: the candidates' predicted measurements (:func:`predict_measurements`)
+    :param S: their innovation covariances (m, 2, 2) (:func:`innovation_covariances`)
+    :param Sigma_vv: robot covariance (3, 3)
+    :param Sigma_vf: Σ_vfa (m, 3, 2)
+    :param Sigma_ff: Σ_fafa (m, 2, 2)
+    :param R: measurement noise, (2, 2) or one per candidate (m, 2, 2)
+    :param usable: candidates that may be assigned (m,)
+    :param gate_confidence: χ² confidence of the gate
+    :param use_jcbb: joint compatibility instead of nearest neighbour
+    :param jcbb_max_nodes: JCBB search budget
+    :param ambiguity_margin: nearest neighbour's ambiguity margin (:func:`nearest_neighbour`)
+    :return: as :func:`associate`
+    :raises ConfigError: on a bad gate, budget or margin
+    """
     nu, d2 = mahalanobis(z, pred.z, S, pred.valid)
     gate = chi2_gate(gate_confidence, 2)
     if use_jcbb and d2.shape[0] > 1:

@@ -78,6 +78,7 @@ from ekf_fpga_slam.protocol import Branch, Drop, Operation, Read, Reply, Request
 from ekf_fpga_slam.softcore.association import (
     Association,
     associate,
+    associate_predicted,
     chi2_gate,
     innovation_covariances,
     predict_measurements,
@@ -247,13 +248,15 @@ def frame_ll(assignment: IntArray, L: Array, unpaired: Array) -> float:
 
 
 def alternatives(base: Association, d2: Array, L: Array, unpaired: Array, gate: float,
-                 usable: BoolArray | None, ratio: float, limit: int) -> list[_Alternative]:
+                 usable: BoolArray | None, ratio: float, limit: int,
+                 base_ll: float | None = None) -> list[_Alternative]:
     """Return the assignments within ``ratio`` of ``base`` that differ from it, most likely first.
 
     Per detection, its second option: another gated usable candidate not taken by another
     detection, a new landmark instead of its pairing, or the best free candidate when it is
-    unpaired. Each ambiguous detection's second option alone, and (with two or more) all of
-    them together, are offered; the joint one counts as within ``ratio`` when its log-ratio per
+    unpaired (of equally likely options the highest candidate index, a new landmark last).
+    Each ambiguous detection's second option alone, and (with two or more) all of them
+    together, are offered; the joint one counts as within ``ratio`` when its log-ratio per
     changed detection is. A detection made new gets ``min_d2`` inf (the soft-core then starts
     a landmark from it).
 
@@ -265,27 +268,39 @@ def alternatives(base: Association, d2: Array, L: Array, unpaired: Array, gate: 
     :param usable: candidates that may be assigned (m,)
     :param ratio: likelihood ratio of an ambiguity, > 1
     :param limit: alternatives returned at most
+    :param base_ll: ``frame_ll(base.assignment, L, unpaired)`` when known
     :return: the alternatives
     """
-    k = d2.shape[0]
+    k, m = d2.shape
     if limit < 1 or k == 0:
         return []
-    ok = d2 <= gate
-    if usable is not None:
-        ok &= usable[None, :]
     a0 = base.assignment
-    taken = set(a0[a0 >= 0].tolist())
+    rows = np.arange(k)
+    free = d2 <= gate                     # gated usable candidates no detection took
+    if usable is not None:
+        free &= usable[None, :]
+    free[:, a0[a0 >= 0]] = False
+    has: list[bool] = np.any(free, axis=1).tolist()
+    top_ll: list[float] = []
+    top_c: list[int] = []
+    here_pair: list[float] = []
+    if m:                                 # (none: every detection unpaired, without options)
+        Lf = np.where(free, L, -np.inf)
+        top = m - 1 - np.argmax(Lf[:, ::-1], axis=1)  # the last of equal maxima
+        top_ll, top_c = Lf[rows, top].tolist(), top.tolist()
+        here_pair = L[rows, np.maximum(a0, 0)].tolist()
+    un: list[float] = unpaired.tolist()
     log_r = math.log(ratio)
     changes: list[tuple[int, int, float]] = []   # (detection, its new candidate or −1, Δll)
-    for j in range(k):
-        cur = int(a0[j])
-        here = float(L[j, cur]) if cur >= 0 else float(unpaired[j])
+    for j, cur in enumerate(a0.tolist()):
         opts: list[tuple[float, int]] = []
         if cur >= 0:
-            opts.append((float(unpaired[j]), -1))
-        for c in np.flatnonzero(ok[j]).tolist():
-            if c != cur and c not in taken:
-                opts.append((float(L[j, c]), int(c)))
+            here = here_pair[j]
+            opts.append((un[j], -1))
+        else:
+            here = un[j]
+        if has[j]:
+            opts.append((top_ll[j], top_c[j]))
         if not opts:
             continue
         best_ll, best_a = max(opts)
@@ -293,7 +308,8 @@ def alternatives(base: Association, d2: Array, L: Array, unpaired: Array, gate: 
             changes.append((j, best_a, here - best_ll))
     if not changes:
         return []
-    base_ll = frame_ll(a0, L, unpaired)
+    if base_ll is None:
+        base_ll = frame_ll(a0, L, unpaired)
     sets = [[c] for c in changes]
     if len(changes) > 1:
         sets.append(changes)
@@ -304,24 +320,19 @@ def alternatives(base: Association, d2: Array, L: Array, unpaired: Array, gate: 
         for j, c, _ in group:
             a[j] = c
             new[j] = c < 0
-        used = a[a >= 0]
-        if used.size != np.unique(used).size:
-            continue    # two detections on one landmark
+        used = [c for c in a.tolist() if c >= 0]
+        if len(used) != len(set(used)):
+            continue        # two detections on one landmark
+        paired = a >= 0
         ll = frame_ll(a, L, unpaired)
         if (base_ll - ll) / len(group) >= log_r:
             continue
-        chosen = np.where(a >= 0, d2[np.arange(k), np.maximum(a, 0)], np.inf)
+        chosen = np.where(paired, d2[rows, np.maximum(a, 0)], np.inf)
         min_d2 = np.where(new, np.inf, base.min_d2)
-        out.append(_Alternative(Association(a, chosen, min_d2, float(chosen[a >= 0].sum())),
+        out.append(_Alternative(Association(a, chosen, min_d2, float(chosen[paired].sum())),
                                 ll))
     out.sort(key=lambda x: -x.ll)
     return out[:limit]
-
-
-def _terms(z: Array, mu_v: Array, Sigma_vv: Array, mu_f: Array, Sigma_vf: Array,
-           Sigma_ff: Array, R: Array, sensor: SensorPose) -> Array:
-    pred = predict_measurements(mu_v, mu_f, sensor)
-    return innovation_covariances(pred, Sigma_vv, Sigma_vf, Sigma_ff, R)
 
 
 AssociateFn = Callable[..., tuple[Association, Array, bool]]
@@ -439,15 +450,17 @@ class HypothesisManager:
                  Sigma_ff: Array, R: Array, sensor: SensorPose,
                  usable: BoolArray | None = None, **kw: Any
                  ) -> tuple[Association, Array, bool]:
-            assoc, d2, jc = associate(z, mu_v, Sigma_vv, mu_f, Sigma_vf, Sigma_ff, R, sensor,
-                                      usable, **kw)
-            if cfg.max_hypotheses == 1:
-                return assoc, d2, jc    # one hypothesis: its score decides nothing
-            S = _terms(z, mu_v, Sigma_vv, mu_f, Sigma_vf, Sigma_ff, R, sensor)
+            if cfg.max_hypotheses == 1:    # one hypothesis: its score decides nothing
+                return associate(z, mu_v, Sigma_vv, mu_f, Sigma_vf, Sigma_ff, R, sensor,
+                                 usable, **kw)
+            pred = predict_measurements(mu_v, mu_f, sensor)      # associate's own terms,
+            S = innovation_covariances(pred, Sigma_vv, Sigma_vf, Sigma_ff, R)  # kept here
+            assoc, d2, jc = associate_predicted(z, pred, S, Sigma_vv, Sigma_vf, Sigma_ff, R,
+                                                usable, **kw)
             L, unpaired = frame_terms(d2, S, self._gate)
             h._frame_ll = frame_ll(assoc.assignment, L, unpaired)
             h._alternatives = alternatives(assoc, d2, L, unpaired, self._gate, usable,
-                                           cfg.ratio, cfg.max_hypotheses - 1)
+                                           cfg.ratio, cfg.max_hypotheses - 1, h._frame_ll)
             if self._may_branch and h._recording:
                 h._recording = False
                 h._paused = True        # until every hypothesis' frame likelihood is known
