@@ -167,17 +167,31 @@ def _copy(o: Any, memo: dict[int, Any]) -> Any:
     elif hasattr(o, '__dict__') and not callable(o) and not isinstance(o, np.ndarray):
         c = memo[i] = object.__new__(t)
         d = o.__dict__
-        if _ATOMIC.issuperset(map(type, d.values())):
-            c.__dict__.update(d)
-        else:
-            c.__dict__.update({k: v if type(v) in _ATOMIC else _copy(v, memo)
-                               for k, v in d.items()})
+        c.__dict__.update(d if _ATOMIC.issuperset(map(type, d.values())) else
+                          _copy_members(d, memo))
         return c
     else:
         raise TypeError(f'a soft-core copy must hold arrays, containers, values and plain '
                         f'objects, not {t.__name__}')
     memo[i] = c
     return c
+
+
+def _copy_members(d: dict[str, Any], memo: dict[int, Any]) -> dict[str, Any]:
+    """Return a copy of an object's ``__dict__`` (:func:`_copy` of each member, arrays inline)."""
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        t = type(v)
+        if t in _ATOMIC:
+            out[k] = v
+        elif t is np.ndarray:
+            c = memo.get(id(v))
+            if c is None:
+                c = memo[id(v)] = v.copy(order='A')
+            out[k] = c
+        else:
+            out[k] = _copy(v, memo)
+    return out
 
 
 def _as_stamp(stamp_ns: object) -> int:
@@ -622,11 +636,10 @@ class SoftCore:
         fresh: dict[str, Any] = {'_queue': deque(), '_markers_queued': 0,
                                  '_last_input': None, '_estimates': deque(),
                                  'on_input_done': None, 'association_hook': None}
-        memo: dict[int, Any] = {}
+        d = self.__dict__
+        members = _copy_members({k: v for k, v in d.items() if k not in fresh}, {})
         out = object.__new__(SoftCore)
-        out.__dict__.update({k: fresh[k] if k in fresh else
-                             v if type(v) in _ATOMIC else _copy(v, memo)
-                             for k, v in self.__dict__.items()})
+        out.__dict__.update({k: fresh[k] if k in fresh else members[k] for k in d})
         return out
 
     @staticmethod

@@ -66,6 +66,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
+from operator import attrgetter
 from typing import Any, Protocol, TypeVar
 
 import numpy as np
@@ -207,6 +208,9 @@ class Hypothesis:
     _recording: bool = False
     #: a child's requests still answered from its parent's prefix
     _replay: deque[tuple[Request, Reply]] = field(default_factory=deque)
+    #: its soft-core's next_request returned None and no input or reply reached it since
+    #: (it has nothing to send: not asked again)
+    _idle: bool = False
 
 
 def _logdet_2pi(S: Array) -> Array:
@@ -482,7 +486,7 @@ class HypothesisManager:
     @property
     def best(self) -> Hypothesis:
         """The most likely hypothesis (its pose and map are the published ones)."""
-        return max(self.hypotheses, key=lambda h: h.score)
+        return max(self.hypotheses, key=_SCORE)
 
     @property
     def totals(self) -> Totals:
@@ -622,14 +626,17 @@ class HypothesisManager:
         if kind == 'odom':
             self._stamp_ns = args[0]
             for h in self.hypotheses:
+                h._idle = False
                 h.core.on_odom(*args)
         elif kind == 'frame':
             self._start_frame(*args)
         elif kind == 'flush':
             for h in self.hypotheses:
+                h._idle = False
                 h.core.flush()
         else:
             self._collapse('the filter restarts (a clock jump back)', live=True)
+            self.hypotheses[0]._idle = False
             self.hypotheses[0].core.restart()
 
     def _start_frame(self, stamp_ns: int, xyz_a: Array, ids_a: IntArray | None) -> None:
@@ -644,6 +651,7 @@ class HypothesisManager:
             h._recording = self._may_branch
             if self._may_branch:
                 h._before = h.core.copy()
+            h._idle = False
             h.core.on_frame(stamp_ns, xyz_a, ids_a)
         self.stats.bookkeeping_s += time.perf_counter() - t0
         self._frame = (stamp_ns, xyz_a, ids_a)
@@ -700,10 +708,11 @@ class HypothesisManager:
                 return self._wire
             sent = False
             for h in self.hypotheses:
-                if h._paused:
+                if h._paused or h._idle:
                     continue
                 req = h.core.next_request()
                 if req is None:
+                    h._idle = True
                     continue
                 if h._replay:
                     self._answer_locally(h, req)
@@ -750,6 +759,7 @@ class HypothesisManager:
             raise StateError(f"a branched soft-core must repeat its parent's request "
                              f'{old.seq} ({type(old.op).__name__}), not {request.seq} '
                              f'({type(request.op).__name__})')
+        h._idle = False
         h.core.on_reply(_renumbered(reply, cycles=0, emulated_s=0.0))
 
     def handle(self, request: Request) -> Reply:
@@ -801,7 +811,7 @@ class HypothesisManager:
             return True
         if reply.checkpoint_seq > 0:
             self._checkpointed = True
-        self._trim(reply.checkpoint_seq)
+            self._trim(reply.checkpoint_seq)     # (logged seqs are >= 1)
         if self._generation is not None and reply.map_generation != self._generation:
             self._wire = None
             self._generation = reply.map_generation
@@ -845,6 +855,7 @@ class HypothesisManager:
         h, req = self._sender
         out = _renumbered(reply, seq=req.seq, epoch=req.epoch, last_applied=req.seq,
                           checkpoint_seq=0, hypothesis=0)
+        h._idle = False
         try:
             consumed = h.core.on_reply(out)
         except DesyncError:
@@ -1016,6 +1027,7 @@ class HypothesisManager:
         """Re-synchronise the one hypothesis from the accelerator's slot 0."""
         if new_epoch:
             self._new_epoch()
+        self.hypotheses[0]._idle = False
         self.hypotheses[0].core.resync()
         self.last_collapse += (', re-synchronised from the accelerator\'s state (the inputs '
                                'since its state are not in the estimate)')
@@ -1049,6 +1061,7 @@ class HypothesisManager:
         self._wire = None
         epoch = self._new_epoch(epoch)
         self._collapse('a reply contradicted the request in flight twice', live=True)
+        self.hypotheses[0]._idle = False
         self.hypotheses[0].core.resync()
         self.last_collapse += ', re-synchronised from the accelerator\'s state'
         return epoch
@@ -1283,6 +1296,8 @@ class HypothesisManager:
 
 
 _Msg = TypeVar('_Msg', Request, Reply)
+#: a hypothesis' score (the key of :attr:`HypothesisManager.best`)
+_SCORE = attrgetter('score')
 
 
 def _renumbered(msg: _Msg, **fields: int | float) -> _Msg:
@@ -1293,19 +1308,21 @@ def _renumbered(msg: _Msg, **fields: int | float) -> _Msg:
     validated again.
     """
     out = object.__new__(type(msg))
-    out.__dict__.update(msg.__dict__, **fields)
+    d = out.__dict__
+    d.update(msg.__dict__)
+    d.update(fields)
     return out
 
 
 def _agree(a: Hypothesis, b: Hypothesis) -> bool:
     """Whether two hypotheses hold the same map and pose (within the merge tolerances)."""
     ca, cb = a.core, b.core
-    if ca.n_features != cb.n_features or len(ca.tentative) != len(cb.tentative):
+    if len(ca.table) != len(cb.table) or len(ca.tentative) != len(cb.tentative):
         return False
     d = ca.mu_v - cb.mu_v
     if math.hypot(float(d[0]), float(d[1])) > MERGE_POS_M or \
             abs((float(d[2]) + math.pi) % (2.0 * math.pi) - math.pi) > MERGE_YAW_RAD:
         return False
-    if ca.n_features == 0:
+    if len(ca.table) == 0:
         return True
-    return bool(np.max(np.abs(ca.landmark_means - cb.landmark_means)) <= MERGE_POS_M)
+    return bool(np.max(np.abs(ca.table.means - cb.table.means)) <= MERGE_POS_M)
