@@ -66,6 +66,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
+from operator import attrgetter
 from typing import Any, Protocol, TypeVar
 
 import numpy as np
@@ -78,6 +79,7 @@ from ekf_fpga_slam.protocol import Branch, Drop, Operation, Read, Reply, Request
 from ekf_fpga_slam.softcore.association import (
     Association,
     associate,
+    associate_predicted,
     chi2_gate,
     innovation_covariances,
     predict_measurements,
@@ -197,7 +199,8 @@ class Hypothesis:
     parent: int = -1
     _frame_ll: float = 0.0
     _alternatives: list[_Alternative] = field(default_factory=list)
-    _snapshot: bytes | None = None
+    #: its soft-core as the frame found it (``SoftCore.copy``), the children's start
+    _before: SoftCore | None = None
     #: waiting at its frame's association for the branching decision
     _paused: bool = False
     #: the frame's requests (with their replies) sent before its association
@@ -205,6 +208,9 @@ class Hypothesis:
     _recording: bool = False
     #: a child's requests still answered from its parent's prefix
     _replay: deque[tuple[Request, Reply]] = field(default_factory=deque)
+    #: its soft-core's next_request returned None and no input or reply reached it since
+    #: (it has nothing to send: not asked again)
+    _idle: bool = False
 
 
 def _logdet_2pi(S: Array) -> Array:
@@ -246,13 +252,15 @@ def frame_ll(assignment: IntArray, L: Array, unpaired: Array) -> float:
 
 
 def alternatives(base: Association, d2: Array, L: Array, unpaired: Array, gate: float,
-                 usable: BoolArray | None, ratio: float, limit: int) -> list[_Alternative]:
+                 usable: BoolArray | None, ratio: float, limit: int,
+                 base_ll: float | None = None) -> list[_Alternative]:
     """Return the assignments within ``ratio`` of ``base`` that differ from it, most likely first.
 
     Per detection, its second option: another gated usable candidate not taken by another
     detection, a new landmark instead of its pairing, or the best free candidate when it is
-    unpaired. Each ambiguous detection's second option alone, and (with two or more) all of
-    them together, are offered; the joint one counts as within ``ratio`` when its log-ratio per
+    unpaired (of equally likely options the highest candidate index, a new landmark last).
+    Each ambiguous detection's second option alone, and (with two or more) all of them
+    together, are offered; the joint one counts as within ``ratio`` when its log-ratio per
     changed detection is. A detection made new gets ``min_d2`` inf (the soft-core then starts
     a landmark from it).
 
@@ -264,27 +272,39 @@ def alternatives(base: Association, d2: Array, L: Array, unpaired: Array, gate: 
     :param usable: candidates that may be assigned (m,)
     :param ratio: likelihood ratio of an ambiguity, > 1
     :param limit: alternatives returned at most
+    :param base_ll: ``frame_ll(base.assignment, L, unpaired)`` when known
     :return: the alternatives
     """
-    k = d2.shape[0]
+    k, m = d2.shape
     if limit < 1 or k == 0:
         return []
-    ok = d2 <= gate
-    if usable is not None:
-        ok &= usable[None, :]
     a0 = base.assignment
-    taken = set(a0[a0 >= 0].tolist())
+    rows = np.arange(k)
+    free = d2 <= gate                     # gated usable candidates no detection took
+    if usable is not None:
+        free &= usable[None, :]
+    free[:, a0[a0 >= 0]] = False
+    has: list[bool] = np.any(free, axis=1).tolist()
+    top_ll: list[float] = []
+    top_c: list[int] = []
+    here_pair: list[float] = []
+    if m:                                 # (none: every detection unpaired, without options)
+        Lf = np.where(free, L, -np.inf)
+        top = m - 1 - np.argmax(Lf[:, ::-1], axis=1)  # the last of equal maxima
+        top_ll, top_c = Lf[rows, top].tolist(), top.tolist()
+        here_pair = L[rows, np.maximum(a0, 0)].tolist()
+    un: list[float] = unpaired.tolist()
     log_r = math.log(ratio)
     changes: list[tuple[int, int, float]] = []   # (detection, its new candidate or −1, Δll)
-    for j in range(k):
-        cur = int(a0[j])
-        here = float(L[j, cur]) if cur >= 0 else float(unpaired[j])
+    for j, cur in enumerate(a0.tolist()):
         opts: list[tuple[float, int]] = []
         if cur >= 0:
-            opts.append((float(unpaired[j]), -1))
-        for c in np.flatnonzero(ok[j]).tolist():
-            if c != cur and c not in taken:
-                opts.append((float(L[j, c]), int(c)))
+            here = here_pair[j]
+            opts.append((un[j], -1))
+        else:
+            here = un[j]
+        if has[j]:
+            opts.append((top_ll[j], top_c[j]))
         if not opts:
             continue
         best_ll, best_a = max(opts)
@@ -292,7 +312,8 @@ def alternatives(base: Association, d2: Array, L: Array, unpaired: Array, gate: 
             changes.append((j, best_a, here - best_ll))
     if not changes:
         return []
-    base_ll = frame_ll(a0, L, unpaired)
+    if base_ll is None:
+        base_ll = frame_ll(a0, L, unpaired)
     sets = [[c] for c in changes]
     if len(changes) > 1:
         sets.append(changes)
@@ -303,24 +324,19 @@ def alternatives(base: Association, d2: Array, L: Array, unpaired: Array, gate: 
         for j, c, _ in group:
             a[j] = c
             new[j] = c < 0
-        used = a[a >= 0]
-        if used.size != np.unique(used).size:
-            continue    # two detections on one landmark
+        used = [c for c in a.tolist() if c >= 0]
+        if len(used) != len(set(used)):
+            continue        # two detections on one landmark
+        paired = a >= 0
         ll = frame_ll(a, L, unpaired)
         if (base_ll - ll) / len(group) >= log_r:
             continue
-        chosen = np.where(a >= 0, d2[np.arange(k), np.maximum(a, 0)], np.inf)
+        chosen = np.where(paired, d2[rows, np.maximum(a, 0)], np.inf)
         min_d2 = np.where(new, np.inf, base.min_d2)
-        out.append(_Alternative(Association(a, chosen, min_d2, float(chosen[a >= 0].sum())),
+        out.append(_Alternative(Association(a, chosen, min_d2, float(chosen[paired].sum())),
                                 ll))
     out.sort(key=lambda x: -x.ll)
     return out[:limit]
-
-
-def _terms(z: Array, mu_v: Array, Sigma_vv: Array, mu_f: Array, Sigma_vf: Array,
-           Sigma_ff: Array, R: Array, sensor: SensorPose) -> Array:
-    pred = predict_measurements(mu_v, mu_f, sensor)
-    return innovation_covariances(pred, Sigma_vv, Sigma_vf, Sigma_ff, R)
 
 
 AssociateFn = Callable[..., tuple[Association, Array, bool]]
@@ -438,15 +454,17 @@ class HypothesisManager:
                  Sigma_ff: Array, R: Array, sensor: SensorPose,
                  usable: BoolArray | None = None, **kw: Any
                  ) -> tuple[Association, Array, bool]:
-            assoc, d2, jc = associate(z, mu_v, Sigma_vv, mu_f, Sigma_vf, Sigma_ff, R, sensor,
-                                      usable, **kw)
-            if cfg.max_hypotheses == 1:
-                return assoc, d2, jc    # one hypothesis: its score decides nothing
-            S = _terms(z, mu_v, Sigma_vv, mu_f, Sigma_vf, Sigma_ff, R, sensor)
+            if cfg.max_hypotheses == 1:    # one hypothesis: its score decides nothing
+                return associate(z, mu_v, Sigma_vv, mu_f, Sigma_vf, Sigma_ff, R, sensor,
+                                 usable, **kw)
+            pred = predict_measurements(mu_v, mu_f, sensor)      # associate's own terms,
+            S = innovation_covariances(pred, Sigma_vv, Sigma_vf, Sigma_ff, R)  # kept here
+            assoc, d2, jc = associate_predicted(z, pred, S, Sigma_vv, Sigma_vf, Sigma_ff, R,
+                                                usable, **kw)
             L, unpaired = frame_terms(d2, S, self._gate)
             h._frame_ll = frame_ll(assoc.assignment, L, unpaired)
             h._alternatives = alternatives(assoc, d2, L, unpaired, self._gate, usable,
-                                           cfg.ratio, cfg.max_hypotheses - 1)
+                                           cfg.ratio, cfg.max_hypotheses - 1, h._frame_ll)
             if self._may_branch and h._recording:
                 h._recording = False
                 h._paused = True        # until every hypothesis' frame likelihood is known
@@ -468,7 +486,7 @@ class HypothesisManager:
     @property
     def best(self) -> Hypothesis:
         """The most likely hypothesis (its pose and map are the published ones)."""
-        return max(self.hypotheses, key=lambda h: h.score)
+        return max(self.hypotheses, key=_SCORE)
 
     @property
     def totals(self) -> Totals:
@@ -608,14 +626,17 @@ class HypothesisManager:
         if kind == 'odom':
             self._stamp_ns = args[0]
             for h in self.hypotheses:
+                h._idle = False
                 h.core.on_odom(*args)
         elif kind == 'frame':
             self._start_frame(*args)
         elif kind == 'flush':
             for h in self.hypotheses:
+                h._idle = False
                 h.core.flush()
         else:
             self._collapse('the filter restarts (a clock jump back)', live=True)
+            self.hypotheses[0]._idle = False
             self.hypotheses[0].core.restart()
 
     def _start_frame(self, stamp_ns: int, xyz_a: Array, ids_a: IntArray | None) -> None:
@@ -629,11 +650,8 @@ class HypothesisManager:
             h._prefix = []
             h._recording = self._may_branch
             if self._may_branch:
-                hook, h.core.association_hook = h.core.association_hook, None
-                try:
-                    h._snapshot = h.core.snapshot()
-                finally:
-                    h.core.association_hook = hook
+                h._before = h.core.copy()
+            h._idle = False
             h.core.on_frame(stamp_ns, xyz_a, ids_a)
         self.stats.bookkeeping_s += time.perf_counter() - t0
         self._frame = (stamp_ns, xyz_a, ids_a)
@@ -690,10 +708,11 @@ class HypothesisManager:
                 return self._wire
             sent = False
             for h in self.hypotheses:
-                if h._paused:
+                if h._paused or h._idle:
                     continue
                 req = h.core.next_request()
                 if req is None:
+                    h._idle = True
                     continue
                 if h._replay:
                     self._answer_locally(h, req)
@@ -740,6 +759,7 @@ class HypothesisManager:
             raise StateError(f"a branched soft-core must repeat its parent's request "
                              f'{old.seq} ({type(old.op).__name__}), not {request.seq} '
                              f'({type(request.op).__name__})')
+        h._idle = False
         h.core.on_reply(_renumbered(reply, cycles=0, emulated_s=0.0))
 
     def handle(self, request: Request) -> Reply:
@@ -791,7 +811,7 @@ class HypothesisManager:
             return True
         if reply.checkpoint_seq > 0:
             self._checkpointed = True
-        self._trim(reply.checkpoint_seq)
+            self._trim(reply.checkpoint_seq)     # (logged seqs are >= 1)
         if self._generation is not None and reply.map_generation != self._generation:
             self._wire = None
             self._generation = reply.map_generation
@@ -835,6 +855,7 @@ class HypothesisManager:
         h, req = self._sender
         out = _renumbered(reply, seq=req.seq, epoch=req.epoch, last_applied=req.seq,
                           checkpoint_seq=0, hypothesis=0)
+        h._idle = False
         try:
             consumed = h.core.on_reply(out)
         except DesyncError:
@@ -984,7 +1005,7 @@ class HypothesisManager:
         self._frame = None
         for h in self.hypotheses:
             h._paused = h._recording = False
-            h._alternatives, h._prefix, h._snapshot = [], [], None
+            h._alternatives, h._prefix, h._before = [], [], None
             h._replay.clear()
             h._frame_ll = 0.0
             h.core.take_estimates()
@@ -1006,6 +1027,7 @@ class HypothesisManager:
         """Re-synchronise the one hypothesis from the accelerator's slot 0."""
         if new_epoch:
             self._new_epoch()
+        self.hypotheses[0]._idle = False
         self.hypotheses[0].core.resync()
         self.last_collapse += (', re-synchronised from the accelerator\'s state (the inputs '
                                'since its state are not in the estimate)')
@@ -1039,6 +1061,7 @@ class HypothesisManager:
         self._wire = None
         epoch = self._new_epoch(epoch)
         self._collapse('a reply contradicted the request in flight twice', live=True)
+        self.hypotheses[0]._idle = False
         self.hypotheses[0].core.resync()
         self.last_collapse += ', re-synchronised from the accelerator\'s state'
         return epoch
@@ -1173,6 +1196,9 @@ class HypothesisManager:
             h.slot for h in gone if id(h) not in sources)
         reusable.sort(key=lambda s: s != 0)   # slot 0 first: it must stay live
         made: list[Hypothesis] = []
+        left = {id(h): 0 for h, _ in children}      # children still to make, per parent
+        for parent, _ in children:
+            left[id(parent)] += 1
         for parent, alt in children:
             if any(parent is g for g in gone) and parent.slot not in inherited:
                 slot = parent.slot            # the parent is dropped: its slot, no copy
@@ -1181,17 +1207,27 @@ class HypothesisManager:
                 slot = reusable.pop(0)
                 self._own.append((Branch(parent.slot, slot), parent.slot))
                 self.stats.copies += 1
-            made.append(self._child(parent, alt, slot))
+            left[id(parent)] -= 1
+            made.append(self._child(parent, alt, slot, last=not left[id(parent)]))
         self.stats.branches += len(made)
         hyps = alive + made
         taken = {h.slot for h in hyps}
         self._release([h.slot for h in gone if h.slot not in taken], hyps)
         self.hypotheses = hyps
 
-    def _child(self, parent: Hypothesis, alt: _Alternative, slot: int) -> Hypothesis:
-        """Make a child of ``parent`` with assignment ``alt`` in ``slot``, its frame queued."""
-        assert parent._snapshot is not None and self._frame is not None
-        core = pickle.loads(parent._snapshot)     # SoftCore.snapshot() of the same config
+    def _child(self, parent: Hypothesis, alt: _Alternative, slot: int, last: bool = False
+               ) -> Hypothesis:
+        """Make a child of ``parent`` with assignment ``alt`` in ``slot``, its frame queued.
+
+        Its soft-core is a copy of the parent's before the frame (``last``: the parent's
+        last child this frame takes that copy itself).
+        """
+        before = parent._before
+        assert before is not None and self._frame is not None
+        if last:
+            core, parent._before = before, None
+        else:
+            core = before.copy()
         child = Hypothesis(core, slot, parent.score, self._next_uid, parent.uid)
         self._next_uid += 1
         child._frame_ll = alt.ll
@@ -1222,7 +1258,7 @@ class HypothesisManager:
             h.score += h._frame_ll
             h._frame_ll = 0.0
             h._alternatives = []
-            h._snapshot = None
+            h._before = None
             h._prefix = []
             h._replay.clear()
             h.core.association_hook = self._scoring_hook(h)
@@ -1260,6 +1296,8 @@ class HypothesisManager:
 
 
 _Msg = TypeVar('_Msg', Request, Reply)
+#: a hypothesis' score (the key of :attr:`HypothesisManager.best`)
+_SCORE = attrgetter('score')
 
 
 def _renumbered(msg: _Msg, **fields: int | float) -> _Msg:
@@ -1270,19 +1308,21 @@ def _renumbered(msg: _Msg, **fields: int | float) -> _Msg:
     validated again.
     """
     out = object.__new__(type(msg))
-    out.__dict__.update(msg.__dict__, **fields)
+    d = out.__dict__
+    d.update(msg.__dict__)
+    d.update(fields)
     return out
 
 
 def _agree(a: Hypothesis, b: Hypothesis) -> bool:
     """Whether two hypotheses hold the same map and pose (within the merge tolerances)."""
     ca, cb = a.core, b.core
-    if ca.n_features != cb.n_features or len(ca.tentative) != len(cb.tentative):
+    if len(ca.table) != len(cb.table) or len(ca.tentative) != len(cb.tentative):
         return False
     d = ca.mu_v - cb.mu_v
     if math.hypot(float(d[0]), float(d[1])) > MERGE_POS_M or \
             abs((float(d[2]) + math.pi) % (2.0 * math.pi) - math.pi) > MERGE_YAW_RAD:
         return False
-    if ca.n_features == 0:
+    if len(ca.table) == 0:
         return True
-    return bool(np.max(np.abs(ca.landmark_means - cb.landmark_means)) <= MERGE_POS_M)
+    return bool(np.max(np.abs(ca.table.means - cb.table.means)) <= MERGE_POS_M)
