@@ -63,6 +63,10 @@
     clock_mhz: 70.0
     # accelerator: accelerator word type
     precision: float32
+    # accelerator: emulate backend: precision of the PEs' products and sums, 'word' (rounded to the word type, the paper's) or 'float64' (rounded to the word type only when written to a memory bank)
+    accumulator: word
+    # accelerator: emulate backend: precision of μ, Σ_vv and the on-chip registers (S, S⁻¹, the gain's on-chip rows), 'word' or 'float64' (a double-precision register file beside the banks)
+    registers: word
     # accelerator: functional backend: 'emulate' (bit-exact PEs) or 'host' (BLAS)
     backend: emulate
     # accelerator: update schedule: 'paper' (Table 2) or 'reuse' (reuse HΣ̄ of (11) in (12))

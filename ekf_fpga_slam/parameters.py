@@ -199,6 +199,14 @@ class P:
     clock_mhz = Param(70.0, 'accelerator clock', _A, 'MHz', 1.0, 10000.0, read_only=True)
     precision = Param('float32', 'accelerator word type', _A,
                       choices=('float32', 'float64'), read_only=True)
+    accumulator = Param('word', "emulate backend: precision of the PEs' products and sums, "
+                        "'word' (rounded to the word type, the paper's) or 'float64' (rounded "
+                        'to the word type only when written to a memory bank)', _A,
+                        choices=('word', 'float64'), read_only=True)
+    registers = Param('word', "emulate backend: precision of μ, Σ_vv and the on-chip registers "
+                      "(S, S⁻¹, the gain's on-chip rows), 'word' or 'float64' (a "
+                      'double-precision register file beside the banks)', _A,
+                      choices=('word', 'float64'), read_only=True)
     backend = Param('emulate', "functional backend: 'emulate' (bit-exact PEs) or 'host' "
                     '(BLAS)', _A, choices=('emulate', 'host'), read_only=True)
     schedule = Param('paper', "update schedule: 'paper' (Table 2) or 'reuse' (reuse HΣ̄ of "
@@ -604,6 +612,7 @@ def accelerator_config(v: Values) -> AcceleratorConfig:
     from ekf_fpga_slam.accelerator.config import AcceleratorConfig
     return AcceleratorConfig(pes=v[P.pes], buffer=v[P.buffer], banks=v[P.banks],
                              clock_mhz=v[P.clock_mhz], precision=v[P.precision],
+                             accumulator=v[P.accumulator], registers=v[P.registers],
                              backend=v[P.backend], capacity=v[P.capacity],
                              schedule=v[P.schedule], rate_hz=v[P.rate_hz],
                              mapping=v[P.mapping], local_capacity=local_capacity(v))

@@ -135,10 +135,17 @@ def _same(acc: Accelerator, lit: BankedStore, what: str) -> None:
     assert lit.dim == m, what
     assert np.array_equal(acc.store.Sigma[:m, :m], lit.Sigma[:m, :m]), what
     assert np.array_equal(acc.store.mu[:m], lit.mu[:m]), what
+    assert np.array_equal(acc.store.robot_register(), lit.robot_register()), what
 
 
+#: (accumulator, registers): the paper's PEs, wide accumulators, both wide
+ARITHMETIC = [('word', 'word'), ('float64', 'word'), ('word', 'float64'),
+              ('float64', 'float64')]
+
+
+@pytest.mark.parametrize('arith', ARITHMETIC)
 @pytest.mark.parametrize('schedule', ['paper', 'reuse'])
-def test_bit_exact_beyond_64_states_and_after_a_deletion(schedule):
+def test_bit_exact_beyond_64_states_and_after_a_deletion(schedule, arith):
     """The emulate backend against literal word-by-word PE execution, float32, at m = 73 > 64
     (35 landmarks): predictions and updates on the full map, then a landmark in the middle
     deleted (the last one moves into its slot) and updates of the moved landmark and of its
@@ -146,9 +153,11 @@ def test_bit_exact_beyond_64_states_and_after_a_deletion(schedule):
 
     Seen to fail: (a) ``EmulateBackend.correct`` subtracting the two rank-1 terms of (6)
     in reverse order (``reversed(range(S_DIM))``: rounding differs at the first update);
-    (b) ``Backend.delete`` skipping its copies (fails at the deletion).
+    (b) ``Backend.delete`` skipping its copies (fails at the deletion); (c) with a wide
+    accumulator, the frame pass of the vectorised backend subtracting in float32.
     """
-    cfg = AcceleratorConfig(precision='float32', schedule=schedule, capacity=40)
+    cfg = AcceleratorConfig(precision='float32', schedule=schedule, capacity=40,
+                            accumulator=arith[0], registers=arith[1])
     rng = np.random.default_rng(11)
     acc, lit, ops, pose = _grow(cfg, 35, 5)
     for op in ops:

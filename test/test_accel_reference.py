@@ -17,16 +17,26 @@ from ekf_fpga_slam.models import (
 from ekf_fpga_slam.protocol import Augment, Delete, Predict, Update
 from ekf_fpga_slam.reference import ReferenceEkf
 
-#: (backend, precision, schedule) → relative tolerance; add ('host', ...) here
+#: (backend, precision, schedule, accumulator, registers) → relative tolerance
 IMPLEMENTATIONS = {
-    ('emulate', 'float32', 'paper'): 2e-4,
-    ('emulate', 'float32', 'reuse'): 2e-4,
-    ('emulate', 'float64', 'paper'): 1e-9,
-    ('reference', 'float64', 'paper'): 1e-9,
+    ('emulate', 'float32', 'paper', 'word', 'word'): 2e-4,
+    ('emulate', 'float32', 'reuse', 'word', 'word'): 2e-4,
+    ('emulate', 'float32', 'paper', 'float64', 'word'): 2e-4,
+    ('emulate', 'float32', 'paper', 'word', 'float64'): 2e-4,
+    ('emulate', 'float32', 'paper', 'float64', 'float64'): 2e-4,
+    ('emulate', 'float32', 'reuse', 'float64', 'float64'): 2e-4,
+    ('emulate', 'float64', 'paper', 'word', 'word'): 1e-9,
+    ('reference', 'float64', 'paper', 'word', 'word'): 1e-9,
 }
 IDS = ['-'.join(k) for k in IMPLEMENTATIONS]
-#: the 1000-step run: the paper's float32 PE arithmetic (both schedules) and float64 matmul
-LONG = [k for k in IMPLEMENTATIONS if k != ('emulate', 'float64', 'paper')]
+#: the 1000-step run: every float32 PE arithmetic and float64 matmul
+LONG = [k for k in IMPLEMENTATIONS if k[:2] != ('emulate', 'float64')]
+
+
+def _config(impl: tuple[str, ...], capacity: int) -> AcceleratorConfig:
+    backend, precision, schedule, accumulator, registers = impl
+    return AcceleratorConfig(backend=backend, precision=precision, schedule=schedule,
+                             accumulator=accumulator, registers=registers, capacity=capacity)
 
 
 def _rel(a: np.ndarray, b: np.ndarray) -> float:
@@ -83,18 +93,20 @@ def _run(acc: Accelerator, ref: ReferenceEkf, rng: np.random.Generator, lms: np.
 
 @pytest.mark.parametrize('impl', LONG, ids=['-'.join(k) for k in LONG])
 def test_thousand_step_synthetic_run(impl):
-    backend, precision, schedule = impl
+    e_S, e_mu = _thousand_steps(impl)
+    print(f'{impl}: max relative error Sigma {e_S:.2e}, mu {e_mu:.2e}')
+
+
+def _thousand_steps(impl: tuple[str, ...]) -> tuple[float, float]:
     rng = np.random.default_rng(3)
     lms = rng.uniform(-3, 3, (12, 2)) + np.array([0.0, 1.3])   # around the driven loop
     mu0, S0 = np.zeros(3), np.diag([1e-4, 1e-4, 1e-5])
-    acc = Accelerator(AcceleratorConfig(backend=backend, precision=precision,
-                                        schedule=schedule, capacity=12), mu0, S0,
-                      accel_epoch=0)
+    acc = Accelerator(_config(impl, 12), mu0, S0, accel_epoch=0)
     ref = ReferenceEkf(mu0, S0)
     e_S, e_mu = _run(acc, ref, rng, lms, 1000, IMPLEMENTATIONS[impl], 100)
     assert acc.n_features == len(ref.ids) >= 6
     assert list(acc.ids[:acc.n_features]) == ref.ids
-    print(f'{impl}: max relative error Sigma {e_S:.2e}, mu {e_mu:.2e}')
+    return e_S, e_mu
 
 
 @pytest.mark.parametrize('impl', list(IMPLEMENTATIONS), ids=IDS)
@@ -103,13 +115,10 @@ def test_thousand_step_synthetic_run(impl):
 @given(seed=st.integers(0, 2 ** 31), n=st.integers(1, 9), steps=st.integers(1, 12),
        spread=st.floats(1.0, 20.0), sigma=st.floats(1e-4, 1e-1))
 def test_random_sequences(impl, seed, n, steps, spread, sigma):
-    backend, precision, schedule = impl
     rng = np.random.default_rng(seed)
     mu0 = np.array([rng.uniform(-1, 1), rng.uniform(-1, 1), rng.uniform(-3, 3)])
     S0 = np.diag([sigma, sigma, sigma / 10])
-    acc = Accelerator(AcceleratorConfig(backend=backend, precision=precision,
-                                        schedule=schedule, capacity=n), mu0, S0,
-                      accel_epoch=0)
+    acc = Accelerator(_config(impl, n), mu0, S0, accel_epoch=0)
     ref = ReferenceEkf(mu0, S0)
     R = np.diag([sigma, sigma / 10])
     for _ in range(n):
@@ -134,3 +143,15 @@ def test_random_sequences(impl, seed, n, steps, spread, sigma):
         ref.apply(d)
         acc.apply(d)
     _compare(acc, ref, 50 * IMPLEMENTATIONS[impl])
+
+
+def test_wide_arithmetic_is_closer_to_float64_than_the_paper_pes():
+    """On the 1000-step run, float32 banks with float64 accumulators and registers stay
+    closer to ReferenceEkf than the paper's float32 PEs (Σ and μ), and float64
+    accumulators alone bring Σ closer too."""
+    word = _thousand_steps(('emulate', 'float32', 'paper', 'word', 'word'))
+    acc = _thousand_steps(('emulate', 'float32', 'paper', 'float64', 'word'))
+    both = _thousand_steps(('emulate', 'float32', 'paper', 'float64', 'float64'))
+    print(f'word {word}, accumulator {acc}, both {both}')
+    assert both[0] < word[0] and both[1] < word[1]
+    assert acc[0] < word[0]

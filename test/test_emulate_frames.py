@@ -186,21 +186,25 @@ def test_a_frame_moves_fewer_bytes_and_cycles() -> None:
     assert fused.total_flops >= seq.total_flops
 
 
+@pytest.mark.parametrize('arith', [('word', 'word'), ('float64', 'word'),
+                                   ('float64', 'float64')])
 @pytest.mark.parametrize('schedule', ['paper', 'reuse'])
 @pytest.mark.parametrize('pes,buffer,banks', [(4, 8, 4), (3, 2, 2)])
 def test_literal_pes_execute_a_frame_bit_for_bit(schedule: str, pes: int, buffer: int,
-                                                  banks: int) -> None:
+                                                  banks: int, arith: tuple[str, str]) -> None:
     """Word-by-word PEs on the frame schedules (a feature observed twice in the frame) give
-    the vectorised backend's bits; their bytes and busy cycles are the timing model's."""
+    the vectorised backend's bits, for each PE arithmetic (accumulator, registers); their
+    bytes and busy cycles are the timing model's."""
     n = 5
     cfg = AcceleratorConfig(pes=pes, buffer=buffer, banks=banks, schedule=schedule,
-                            capacity=n)
+                            capacity=n, accumulator=arith[0], registers=arith[1])
     acc, _ = _map(n, cfg)
     lit = BankedStore(cfg, gain_columns=acc.backend.gain_columns)
     assert lit.W.shape[1] == 2 * 2 * FRAME_FUSE            # W' and Bᵀ of every slot
     m = acc.store.dim
     lit.dim = m
     lit.Sigma[:m, :m] = acc.store.Sigma[:m, :m]
+    lit.set_robot(acc.store.robot_register())
     lit.mu[:m] = acc.store.mu[:m]
     rng = np.random.default_rng(3)
     for u, i in enumerate((4, 1, 4, 0)):
@@ -210,12 +214,13 @@ def test_literal_pes_execute_a_frame_bit_for_bit(schedule: str, pes: int, buffer
         before, acc_before = lit.traffic(), acc.store.traffic()
         acc.apply(op)
         sched = frame_update_schedule(m, i, buffer, u, schedule)
-        chip = chip_inputs(op, lit.dtype)
-        chip['zero'] = np.zeros((2, 2 * u), dtype=lit.dtype)
+        chip = chip_inputs(op, lit.reg_dtype)
+        chip['zero'] = np.zeros((2, 2 * u), dtype=lit.reg_dtype)
         busy = execute(sched, lit, chip, cfg)
         assert acc.backend.pending_updates == u + 1
         assert np.array_equal(acc.store.Sigma[:m, :m], lit.Sigma[:m, :m]), u
         assert np.array_equal(acc.store.mu[:m], lit.mu[:m]), u
+        assert np.array_equal(acc.store.robot_register(), lit.robot_register()), u
         _same_traffic(sched, cfg, lit, before, acc, acc_before, busy)
     before, acc_before = lit.traffic(), acc.store.traffic()
     acc.end_input()

@@ -45,8 +45,11 @@ from ekf_fpga_slam.softcore.core import SoftCore
 
 
 def _config(text: str) -> dict[str, str]:
-    backend, _, precision = text.partition(':')
-    return {'backend': backend, 'precision': precision or 'float32'}
+    """Parse ``backend:precision[:accumulator[:registers]]`` (the last two: emulate's)."""
+    parts = text.split(':')
+    out = {'backend': parts[0], 'precision': parts[1] if len(parts) > 1 else 'float32'}
+    out.update(zip(('accumulator', 'registers'), parts[2:4], strict=False))
+    return out
 
 
 def _params(pairs: list[str]) -> dict[str, Any]:
@@ -227,7 +230,8 @@ def main(argv: list[str] | None = None) -> int:
         p.add_argument('bag', type=Path)
         p.add_argument('--capacity', type=int, default=2100)
         p.add_argument('--config', action='append', required=True,
-                       help='backend:precision, e.g. emulate:float32 (repeat)')
+                       help='backend:precision[:accumulator[:registers]], e.g. emulate:float32 or '
+                       'emulate:float32:float64:float64 (repeat)')
         p.add_argument('--duration', type=float, default=0.0, help='cut the inputs [s]')
         p.add_argument('--param', action='append', default=[],
                        help='node parameter override NAME=VALUE (repeat)')

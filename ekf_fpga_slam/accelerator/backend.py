@@ -155,6 +155,9 @@ class Backend(ABC):
         """Keep the configuration."""
         self.config = config
         self.dtype = config.dtype
+        #: precision of the on-chip registers (the word's; wider on the emulate backend
+        #: with ``registers: float64``)
+        self.reg_dtype = self.dtype
 
     # -- what a backend implements ----------------------------------------------------------
     @abstractmethod
@@ -210,13 +213,14 @@ class Backend(ABC):
 
     # -- shared data movement ---------------------------------------------------------------
     def cast(self, value: object) -> FloatArray:
-        """Round an input to the configured precision (what the soft-core sends).
+        """Round an input to the registers' precision (what the soft-core sends).
 
         :param value: array-like
-        :return: the array in the store's precision
+        :return: the array in the on-chip registers' precision (the store's, but on the
+            emulate backend with ``registers: float64``)
         """
         with np.errstate(over='ignore'):       # the caller rejects non-finite words
-            return np.asarray(value, dtype=np.float64).astype(self.dtype)
+            return np.asarray(value, dtype=np.float64).astype(self.reg_dtype)
 
     def copy(self, store: BankedStore, op: SmOp, chip: dict[str, FloatArray]) -> list[
             FloatArray]:
@@ -232,7 +236,7 @@ class Backend(ABC):
             if ref.external:
                 store.write(ref, val)
             else:
-                chip[ref.space] = np.array(val, dtype=self.dtype)
+                chip[ref.space] = np.array(val, dtype=self.reg_dtype)
         return values
 
     def delete(self, store: BankedStore, sched: Schedule) -> None:

@@ -20,6 +20,8 @@ from ekf_fpga_slam.models import S_DIM as S_DIM
 from ekf_fpga_slam.parameters import LOCAL_CAPACITY_MARGIN, P
 
 PRECISIONS = P.precision.choices
+ACCUMULATORS = P.accumulator.choices
+REGISTERS = P.registers.choices
 SCHEDULES = P.schedule.choices
 MAPPINGS = P.mapping.choices
 #: backends the Accelerator knows; 'host' is registered by ekf_fpga_slam.accelerator.host
@@ -123,7 +125,12 @@ class AcceleratorConfig:
     :ivar buffer: words of each PE's on-chip buffer (j, the block width)
     :ivar banks: number of external memory banks
     :ivar clock_mhz: system clock [MHz]
-    :ivar precision: 'float32' (the paper's) or 'float64'
+    :ivar precision: 'float32' (the paper's) or 'float64': the word type of the banks
+    :ivar accumulator: 'word' (every PE product and sum rounded to ``precision``, the
+        paper's) or 'float64' (PE products and sums in float64, a result rounded to
+        ``precision`` when it is written to a bank); emulate backend
+    :ivar registers: 'word' or 'float64': the precision of μ, of Σ_vv and of the on-chip
+        registers (a double-precision register file beside the banks); emulate backend
     :ivar backend: functional backend: 'emulate' (PE-exact), 'reference' (float64 textbook
         products on the same store) or 'host' (BLAS, ekf_fpga_slam.accelerator.host)
     :ivar capacity: maximum number of landmarks the store holds
@@ -145,6 +152,8 @@ class AcceleratorConfig:
     banks: int = P.banks.default
     clock_mhz: float = P.clock_mhz.default
     precision: str = P.precision.default
+    accumulator: str = P.accumulator.default
+    registers: str = P.registers.default
     backend: str = P.backend.default
     capacity: int = P.capacity.default
     schedule: str = P.schedule.default
@@ -167,6 +176,11 @@ class AcceleratorConfig:
         _check_pos('rate_hz', self.rate_hz)
         if self.precision not in PRECISIONS:
             raise ConfigError(f'precision must be one of {PRECISIONS}, not {self.precision!r}')
+        if self.accumulator not in ACCUMULATORS:
+            raise ConfigError(f'accumulator must be one of {ACCUMULATORS}, '
+                              f'not {self.accumulator!r}')
+        if self.registers not in REGISTERS:
+            raise ConfigError(f'registers must be one of {REGISTERS}, not {self.registers!r}')
         if self.schedule not in SCHEDULES:
             raise ConfigError(f'schedule must be one of {SCHEDULES}, not {self.schedule!r}')
         if self.backend not in BACKENDS:
@@ -187,6 +201,18 @@ class AcceleratorConfig:
     def dtype(self) -> np.dtype[Any]:
         """The numpy dtype of the configured precision."""
         return np.dtype(self.precision)
+
+    @property
+    def accumulator_dtype(self) -> np.dtype[Any]:
+        """The numpy dtype of the PEs' products and sums (the word's off ``emulate``)."""
+        wide = self.backend == 'emulate' and self.accumulator != 'word'
+        return np.dtype(self.accumulator if wide else self.precision)
+
+    @property
+    def register_dtype(self) -> np.dtype[Any]:
+        """The numpy dtype of μ, Σ_vv and the on-chip registers (the word's off ``emulate``)."""
+        wide = self.backend == 'emulate' and self.registers != 'word'
+        return np.dtype(self.registers if wide else self.precision)
 
     @property
     def word_bytes(self) -> int:

@@ -25,6 +25,8 @@ per-update result. Reads of Σ_ff words while downdates are pending account for 
 """
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from ekf_fpga_slam.accelerator.backend import (
@@ -54,29 +56,36 @@ SCRATCH_ELEMENTS = 1 << 16
 MIN_BLOCK_ROWS = 8
 
 
-def mm00(A: FloatArray, B: FloatArray) -> FloatArray:
-    """R = AB in the PE's order (first product, then accumulate), dtype of A and B.
+def mm00(A: FloatArray, B: FloatArray, dt: np.dtype[Any] | None = None) -> FloatArray:
+    """R = AB in the PE's order (first product, then accumulate).
 
     :param A: (p, M)
     :param B: (M, q)
-    :return: (p, q)
+    :param dt: the accumulator's precision (operands rounded to it first; None: theirs)
+    :return: (p, q) in ``dt``
     """
+    if dt is not None:
+        A, B = A.astype(dt, copy=False), B.astype(dt, copy=False)
     acc = A[:, 0:1] * B[0:1, :]
     for k in range(1, A.shape[1]):
         acc = acc + A[:, k:k + 1] * B[k:k + 1, :]
     return acc
 
 
-def mmacc(C: FloatArray, A: FloatArray, B: FloatArray, sign: int) -> FloatArray:
+def mmacc(C: FloatArray, A: FloatArray, B: FloatArray, sign: int,
+          dt: np.dtype[Any] | None = None) -> FloatArray:
     """R = C + AB (sign +1) or C − AB (sign −1) in the PE's order.
 
     :param C: (p, q)
     :param A: (p, M)
     :param B: (M, q)
     :param sign: +1 or −1
-    :return: (p, q)
+    :param dt: the accumulator's precision (operands rounded to it first; None: theirs)
+    :return: (p, q) in ``dt``
     """
-    acc = np.array(C, copy=True)
+    if dt is not None:
+        A, B = A.astype(dt, copy=False), B.astype(dt, copy=False)
+    acc = np.array(C, copy=True, dtype=dt)
     for k in range(A.shape[1]):
         prod = A[:, k:k + 1] * B[k:k + 1, :]
         acc = acc + prod if sign > 0 else acc - prod
@@ -104,11 +113,17 @@ class EmulateBackend(Backend):
         if isinstance(fuse, bool) or not isinstance(fuse, int) or not 1 <= fuse <= FRAME_FUSE:
             raise ConfigError(f'fuse must be an integer in [1, {FRAME_FUSE}], not {fuse!r}')
         self._fuse = fuse
+        #: the PEs' products and sums (``config.accumulator``) and the registers
+        self.acc = config.accumulator_dtype
+        self.reg_dtype = config.register_dtype
         self.gain_columns = S_DIM if fuse == 1 else 2 * S_DIM * fuse   # W', Bᵀ per slot
         cap = max(config.cap_dim, 1)
         self._scratch: FloatArray = np.zeros(
-            min(max(SCRATCH_ELEMENTS, MIN_BLOCK_ROWS * cap), cap * cap), dtype=self.dtype)
-        self._Y: FloatArray = np.zeros((S_DIM, 0), dtype=self.dtype)
+            min(max(SCRATCH_ELEMENTS, MIN_BLOCK_ROWS * cap), cap * cap), dtype=self.acc)
+        #: a row block of (6) widened to the accumulator (when it is wider than the word)
+        self._wide: FloatArray | None = None if self.acc == self.dtype else \
+            np.zeros_like(self._scratch)
+        self._Y: FloatArray = np.zeros((S_DIM, 0), dtype=self.reg_dtype)
         self._slots = 0
 
     @property
@@ -132,8 +147,8 @@ class EmulateBackend(Backend):
         :return: R (p, q)
         """
         if C is None:
-            return mm00(A, B)
-        return mmacc(C, A, B, +1 if op.code == '10' else -1)
+            return mm00(A, B, self.acc)
+        return mmacc(C, A, B, +1 if op.code == '10' else -1, self.acc)
 
     def block_rows(self, m: int) -> int:
         """Rows of one block of (6) at state dimension m.
@@ -160,13 +175,14 @@ class EmulateBackend(Backend):
         """
         if has_landmark_noise(sched):
             self._require_flushed(sched)            # Σ_ff's diagonal: after the pass
-        m, S = store.dim, store.Sigma
+        m, S, a = store.dim, store.Sigma, self.acc
         charge(store, sched.steps)
         store.mu[:R_DIM, 0] = mu_v
-        T = mm00(F, S[:R_DIM, :m])                  # (3a) and (4): same PE arithmetic
-        S[:R_DIM, :R_DIM] = mmacc(Q, T[:, :R_DIM], F.T, +1)
-        S[:R_DIM, R_DIM:m] = T[:, R_DIM:]
-        S[R_DIM:m, :R_DIM] = T[:, R_DIM:].T
+        T = mm00(F, store.robot_register(), a).astype(self.reg_dtype)      # (3a): register T
+        store.set_robot(mmacc(Q, T, F.T, +1, a).astype(self.reg_dtype))
+        Tf = mm00(F, S[:R_DIM, R_DIM:m], a)                                # (4)
+        S[:R_DIM, R_DIM:m] = Tf
+        S[R_DIM:m, :R_DIM] = Tf.T
         add_landmark_noise(store, sched, Qf)
 
     def innovation(self, store: BankedStore, sched: Schedule, H: FloatArray,
@@ -184,12 +200,27 @@ class EmulateBackend(Backend):
         if 'slot' in sched.meta:                    # inside a frame: see frame_update_schedule
             self._frame_slot(store, sched)
             self._read_through(store, R_DIM + S_DIM * int(sched.meta['index']))
+        a, rd = self.acc, self.reg_dtype
         if self.config.schedule == 'reuse':
-            self._Y = mm00(H, S[nz, :m])
+            self._Y = mm00(H, self._robot_rows(store, S[nz, :m]), a).astype(rd)
             Yi = self._Y[:, nz]
         else:                                       # only the columns S needs are kept
-            Yi = mm00(H, S[np.ix_(nz, nz)])
-        return mmacc(R, Yi, H.T, +1)
+            Yi = mm00(H, self._robot_rows(store, S[np.ix_(nz, nz)]), a).astype(rd)
+        return mmacc(R, Yi, H.T, +1, a).astype(rd)
+
+    def _robot_rows(self, store: BankedStore, block: FloatArray) -> FloatArray:
+        """Return Σ words whose top-left 3 × 3 are Σ_vv with Σ_vv from the register file.
+
+        :param store: the store
+        :param block: a copy of Σ words starting at (0, 0) (rows and columns of nz or
+            0 … m−1: both start with the robot's three)
+        :return: the words, in the registers' precision when they are wider
+        """
+        if store.vv is None:
+            return block
+        out = block.astype(self.reg_dtype)
+        out[:R_DIM, :R_DIM] = store.robot_register()
+        return out
 
     def correct(self, store: BankedStore, sched: Schedule, H: FloatArray, Sinv: FloatArray,
                 nu: FloatArray) -> None:
@@ -208,33 +239,64 @@ class EmulateBackend(Backend):
             self._frame_slot(store, sched)
         else:
             self._require_flushed(sched)
+        a, rd = self.acc, self.reg_dtype
         if self.config.schedule == 'reuse':
             WT = self._Y
-        else:
-            WT = mm00(H, S[:m, nz].T)              # transposed form: (H Σ̄ᵀ)ᵀ
+        else:                                       # transposed form: (H Σ̄ᵀ)ᵀ
+            WT = mm00(H, self._robot_rows(store, S[:m, nz]).T, a)
         c0 = 2 * S_DIM * self._slots if frame else 0
-        store.W[:m, c0:c0 + S_DIM] = WT.T
+        store.W[:m, c0:c0 + S_DIM] = WT.T           # the gain banks' words from here on
         W = store.W[:m, c0:c0 + S_DIM]
-        t = mm00(Sinv, nu.reshape(S_DIM, 1))        # (5)
-        store.mu[:m, 0] = mmacc(store.mu[:m, 0][None, :], t.T, WT, +1)[0]
-        store.mu[2, 0] = wrap_word(store.mu[2, 0], self.dtype)
-        Bm = mm00(Sinv, WT)                          # (6) B = S⁻¹W'ᵀ, on chip
+        t = mm00(Sinv, nu.reshape(S_DIM, 1), a).astype(rd)                 # (5)
+        store.mu[:m, 0] = mmacc(store.mu[:m, 0][None, :], t.T, W.T, +1, a)[0]
+        store.mu[2, 0] = wrap_word(store.mu[2, 0], store.mu.dtype)
+        Bm = mm00(Sinv, W.T, a).astype(rd)           # (6) B = S⁻¹W'ᵀ, on chip
         if frame:                                    # robot rows and columns now, Bᵀ kept
             store.W[:m, c0 + S_DIM:c0 + 2 * S_DIM] = Bm.T
-            S[:R_DIM, :m] = mmacc(S[:R_DIM, :m], W[:R_DIM], Bm, -1)
-            S[R_DIM:m, :R_DIM] = mmacc(S[R_DIM:m, :R_DIM], W[R_DIM:], Bm[:, :R_DIM], -1)
+            vv = mmacc(store.robot_register(), W[:R_DIM], Bm[:, :R_DIM], -1, a)
+            S[:R_DIM, R_DIM:m] = mmacc(S[:R_DIM, R_DIM:m], W[:R_DIM], Bm[:, R_DIM:], -1, a)
+            store.set_robot(vv.astype(rd))
+            S[R_DIM:m, :R_DIM] = mmacc(S[R_DIM:m, :R_DIM], W[R_DIM:], Bm[:, :R_DIM], -1, a)
             self._slots += 1
             return
-        rows = self.block_rows(m)
-        scr = self._scratch[:rows * m].reshape(rows, m)
-        Bk = [Bm[k:k + 1, :] for k in range(S_DIM)]
-        for r0 in range(0, m, rows):
+        vv = mmacc(store.robot_register(), W[:R_DIM], Bm[:, :R_DIM], -1, a)
+        self._downdate_rows(S, W, Bm, 0, m)
+        store.set_robot(vv.astype(rd))
+
+    def _downdate_rows(self, S: FloatArray, A: FloatArray, B: FloatArray, lo: int,
+                       m: int) -> None:
+        """Σ[lo:m, lo:m] −= A[lo:m] B[:, lo:m] in place, in row blocks, k in order (code 11).
+
+        Each word: acc = Σ word, then acc = acc − a_k·b_k in the accumulator's precision,
+        rounded to the word when written back.
+
+        :param S: the store's Σ
+        :param A: (m, K) (the gain banks' columns)
+        :param B: (K, m)
+        :param lo: first row and column
+        :param m: state dimension
+        """
+        d = m - lo
+        if d <= 0:
+            return
+        rows = self.block_rows(d)
+        a = self.acc
+        Ak = A.astype(a, copy=False)
+        Bk = [np.ascontiguousarray(B[k, lo:m], dtype=a)[None, :] for k in range(B.shape[0])]
+        scr = self._scratch[:rows * d].reshape(rows, d)
+        for r0 in range(lo, m, rows):
             r1 = min(m, r0 + rows)
-            blk = S[r0:r1, :m]
+            blk = S[r0:r1, lo:m]
             tmp = scr[:r1 - r0]
-            for k in range(S_DIM):
-                np.multiply(W[r0:r1, k:k + 1], Bk[k], out=tmp)
-                np.subtract(blk, tmp, out=blk)
+            acc = blk if self._wide is None else self._wide[:rows * d].reshape(rows, d)[
+                :r1 - r0]
+            if self._wide is not None:
+                acc[...] = blk
+            for k in range(len(Bk)):
+                np.multiply(Ak[r0:r1, k:k + 1], Bk[k], out=tmp)
+                np.subtract(acc, tmp, out=acc)
+            if self._wide is not None:
+                blk[...] = acc
 
     # -- frames: the landmark-block downdates of a frame's updates in one pass --------------
     def _frame_slot(self, store: BankedStore, sched: Schedule) -> None:
@@ -265,13 +327,14 @@ class EmulateBackend(Backend):
         m, S, Wb = store.dim, store.Sigma, store.W
         Ac, Bc = frame_slot_columns(u)
         Bt = Wb[:m, Bc]
+        dt = self.acc
         S[k:k + S_DIM, R_DIM:m] = mmacc(S[k:k + S_DIM, R_DIM:m], Wb[k:k + S_DIM, Ac],
-                                        Bt[R_DIM:].T, -1)
+                                        Bt[R_DIM:].T, -1, dt)
         if self.config.schedule == 'paper':
             Bk = Bt[k:k + S_DIM].T
             for a, b in ((R_DIM, k), (k + S_DIM, m)):
                 if b > a:
-                    S[a:b, k:k + S_DIM] = mmacc(S[a:b, k:k + S_DIM], Wb[a:b, Ac], Bk, -1)
+                    S[a:b, k:k + S_DIM] = mmacc(S[a:b, k:k + S_DIM], Wb[a:b, Ac], Bk, -1, dt)
             Wb[k:k + S_DIM, Bc] = 0
         Wb[k:k + S_DIM, Ac] = 0
 
@@ -283,19 +346,7 @@ class EmulateBackend(Backend):
 
     def _downdate_block(self, S: FloatArray, A: FloatArray, Bt: FloatArray, m: int) -> None:
         """Σ[3:m, 3:m] −= A Bᵀᵀ in place, in row blocks, k = 0 … s·u − 1 in order (code 11)."""
-        rows = self.block_rows(m)
-        d = m - R_DIM
-        if d <= 0:
-            return
-        scr = self._scratch[:rows * d].reshape(rows, d)
-        Bk = [np.ascontiguousarray(Bt[R_DIM:m, k])[None, :] for k in range(A.shape[1])]
-        for r0 in range(R_DIM, m, rows):
-            r1 = min(m, r0 + rows)
-            blk = S[r0:r1, R_DIM:m]
-            tmp = scr[:r1 - r0]
-            for k in range(A.shape[1]):
-                np.multiply(A[r0:r1, k:k + 1], Bk[k], out=tmp)
-                np.subtract(blk, tmp, out=blk)
+        self._downdate_rows(S, A, Bt.T, R_DIM, m)
 
     def frame_pass(self, store: BankedStore) -> Schedule | None:
         """Apply the pending landmark-block downdates: :func:`~.schedule.frame_pass_schedule`.
@@ -322,9 +373,10 @@ class EmulateBackend(Backend):
             return acc
         A, Bt = self._factors(store)
         r, c = rows[ff], cols[ff]
-        sub = acc[ff]
+        dt = self.acc
+        sub = acc[ff].astype(dt)
         for k in range(A.shape[1]):
-            sub = sub - A[r, k] * Bt[c, k]
+            sub = sub - A[r, k].astype(dt) * Bt[c, k].astype(dt)
         acc[ff] = sub
         return acc
 
@@ -366,6 +418,9 @@ class EmulateBackend(Backend):
         if self._slots:
             A, Bt = self._factors(store)
             self._downdate_block(S, A, Bt, store.dim)
+        if store.vv is not None:
+            S = S.astype(self.reg_dtype)
+            S[:R_DIM, :R_DIM] = store.robot_register()
         return S
 
     def discard_frame(self) -> None:
@@ -416,12 +471,12 @@ class EmulateBackend(Backend):
         :param R: (2, 2)
         """
         self._require_flushed(sched)
-        m, S = store.dim, store.Sigma
+        m, S, a, rd = store.dim, store.Sigma, self.acc, self.reg_dtype
         charge(store, sched.steps)
-        L = mm00(Gv, S[:R_DIM, :m])
-        N2 = mm00(mm00(Gz, R), Gz.T)
+        L = mm00(Gv, self._robot_rows(store, S[:R_DIM, :m]), a)
+        N2 = mm00(mm00(Gz, R, a).astype(rd), Gz.T, a).astype(rd)
         S[m:m + S_DIM, :m] = L
         S[:m, m:m + S_DIM] = L.T
-        S[m:m + S_DIM, m:m + S_DIM] = mmacc(N2, L[:, :R_DIM], Gv.T, +1)
+        S[m:m + S_DIM, m:m + S_DIM] = mmacc(N2, L[:, :R_DIM].astype(rd), Gv.T, +1, a)
         store.mu[m:m + S_DIM, 0] = mu_f
         store.dim = sched.new_dim

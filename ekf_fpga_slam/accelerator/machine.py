@@ -752,7 +752,7 @@ class Accelerator:
             nu = self._cast('nu', op.nu)
             S = be.innovation(store, sched, H, R)
             try:
-                Sinv = invert(S, store.dtype)     # raises before anything is written
+                Sinv = invert(S, be.reg_dtype)    # raises before anything is written
             except NumericalError:
                 self._indefinite_S(op, S)
                 raise
@@ -883,7 +883,7 @@ class Accelerator:
             nu = gb.fuse_nu(gs, fs, H)
             S = gb.innovation(gs, fs, H, R0)
             try:
-                Sinv = invert(S, dt)
+                Sinv = invert(S, gb.reg_dtype)
             except NumericalError:
                 gb.discard()
                 self.unfused += 1

@@ -145,11 +145,17 @@ class _Exec:
         self.store = store
         self.chip = chip
 
+    def _robot(self, ref: Ref, r: int, c: int) -> bool:
+        """Whether (r, c) of ref is a word of Σ_vv held in the register file."""
+        return self.store.vv is not None and ref.space == 'sigma' and r < R_DIM and c < R_DIM
+
     def get(self, ref: Ref, i: int, k: int, *, count: bool = True) -> Word:
         r, c = _phys(ref, i, k)
         if ref.external:
             if count:
                 self.store.count_word(ref.space, r, c)
+            if self._robot(ref, r, c):
+                return self.store.robot_register()[r, c]
             return self.store._array(ref.space)[r, c]
         return self.chip[ref.space][r, c]
 
@@ -157,13 +163,18 @@ class _Exec:
         r, c = _phys(ref, i, k)
         if ref.external:
             self.store.count_word(ref.space, r, c, write=True)
+            if self._robot(ref, r, c):           # the register, and its rounded word
+                vv = np.array(self.store.robot_register(), copy=True)
+                vv[r, c] = self.store.reg_dtype.type(value)
+                self.store.set_robot(vv)
+                return
             self.store._array(ref.space)[r, c] = value
             return
         arr = self.chip.get(ref.space)
         if arr is None or arr.shape[0] <= r or arr.shape[1] <= c:
             shape = (max(r + 1, 0 if arr is None else arr.shape[0]),
                      max(c + 1, 0 if arr is None else arr.shape[1]))
-            grown = np.zeros(shape, dtype=self.store.dtype)
+            grown = np.zeros(shape, dtype=self.store.reg_dtype)
             if arr is not None:
                 grown[:arr.shape[0], :arr.shape[1]] = arr
             self.chip[ref.space] = arr = grown
@@ -177,20 +188,24 @@ def execute(schedule: Schedule, store: BankedStore, chip: dict[str, FloatArray],
     :param schedule: the steps
     :param store: the store (read and written word by word, every word counted)
     :param chip: on-chip registers by name (inputs; results are added)
-    :param config: PEs, buffer, latencies, precision
+    :param config: PEs, buffer, latencies, precision, accumulator
     :return: for each step, the busiest PE's issue cycles (0 for state-machine steps)
+
+    Every PE unit rounds to ``config.accumulator_dtype``; a result is rounded to where it
+    is written: a bank word to the store's precision, μ, Σ_vv and on-chip registers to the
+    registers' (``store.reg_dtype``).
     """
     ex = _Exec(store, chip)
     j, P = config.buffer, config.pes
-    dtype = store.dtype
+    acc, reg = config.accumulator_dtype, store.reg_dtype
     busy: list[int] = []
     for op in schedule.steps:
         if isinstance(op, MatOp):
-            pes = [ProcessingElement(j, dtype, config.timing.add_latency,
+            pes = [ProcessingElement(j, acc, config.timing.add_latency,
                                      config.timing.mult_latency) for _ in range(P)]
             p, M, q = op.p, op.inner, op.q
             nb = math.ceil(q / j)
-            out = np.zeros((p, q), dtype=dtype)
+            out = np.zeros((p, q), dtype=acc)
             for b in range(p * nb):
                 i, cb = divmod(b, nb)
                 cols = range(cb * j, min(q, cb * j + j))
@@ -220,15 +235,15 @@ def execute(schedule: Schedule, store: BankedStore, chip: dict[str, FloatArray],
         elif op.kind == 'inv':
             src = op.src[0]
             S = np.array([[ex.get(src, i, k) for k in range(S_DIM)] for i in range(S_DIM)],
-                         dtype=dtype)
-            Sinv = invert(S, dtype)
+                         dtype=reg)
+            Sinv = invert(S, reg)
             for i in range(S_DIM):
                 for k in range(S_DIM):
                     ex.put(op.dst[0], i, k, Sinv[i, k])
         elif op.kind == 'wrap':
-            ex.put(op.dst[0], 0, 0, wrap_word(ex.get(op.src[0], 0, 0), dtype))
-        elif op.kind == 'addq':
-            q = ex.get(op.src[1], 0, 0)
+            ex.put(op.dst[0], 0, 0, wrap_word(ex.get(op.src[0], 0, 0), store.mu.dtype))
+        elif op.kind == 'addq':                  # the state machine's adder: word precision
+            q = store.dtype.type(ex.get(op.src[1], 0, 0))
             for e in range(op.src[0].shape[0]):
                 ex.put(op.dst[0], e, 0, ex.get(op.src[0], e, 0) + q)
         else:
@@ -298,4 +313,4 @@ def apply_literal(store: BankedStore, op: Operation,
     sched = schedule_for(op, store.dim, config)
     if isinstance(op, Augment):
         store.require(store.dim + S_DIM)
-    return sched, execute(sched, store, chip_inputs(op, store.dtype), config)
+    return sched, execute(sched, store, chip_inputs(op, store.reg_dtype), config)

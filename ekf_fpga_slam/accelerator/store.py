@@ -206,6 +206,16 @@ def _make_index(ref: Ref) -> tuple[Any, ...]:
 _INDEX: weakref.WeakKeyDictionary[Ref, tuple[Any, ...]] = weakref.WeakKeyDictionary()
 
 
+def _touches_robot(ref: Ref) -> bool:
+    """Whether a Σ reference addresses a word of Σ_vv."""
+    r, c = ref.rows, ref.cols
+    if not (r.size and c.size):
+        return False
+    if ref.pairs:
+        return bool(np.any((r < R_DIM) & (c < R_DIM)))
+    return int(r.min()) < R_DIM and int(c.min()) < R_DIM
+
+
 def ref_index(ref: Ref) -> tuple[Any, ...]:
     """Return the numpy index that selects ``ref``'s physical words (memoised if frozen).
 
@@ -448,7 +458,13 @@ class BankedStore:
                                 f'covariance store ({config.precision}), more than this '
                                 f'machine can allocate: lower capacity, or use the host '
                                 f'backend (half of it, packed)') from None
-        self.mu: FloatArray = np.zeros((self.cap_dim, 1), dtype=self.dtype)
+        #: precision of μ and of the Σ_vv register (``config.registers``)
+        self.reg_dtype = config.register_dtype
+        self.mu: FloatArray = np.zeros((self.cap_dim, 1), dtype=self.reg_dtype)
+        #: Σ_vv in the register file when it is wider than the word (None otherwise): the
+        #: banks hold its rounded words as well, see :meth:`robot_register`
+        self.vv: FloatArray | None = None if self.reg_dtype == self.dtype else \
+            np.zeros((R_DIM, R_DIM), dtype=self.reg_dtype)
         self.W: FloatArray = np.zeros((self.cap_dim, self.gain_columns), dtype=self.dtype)
         self.dim = R_DIM
         self.reads = np.zeros(config.banks, dtype=np.int64)
@@ -586,11 +602,27 @@ class BankedStore:
         arr = self._array(ref.space)
         index = ref_index(ref)
         out: FloatArray = arr[index]
+        if self.vv is not None and ref.space == 'sigma' and _touches_robot(ref):
+            out = self._with_register(ref, out)
+        elif ref.pairs:
+            return out[:, None]
+        elif isinstance(index[0], slice):
+            out = out.copy()                 # a view of the store: the caller gets a copy
         if ref.pairs:
             return out[:, None]
-        if isinstance(index[0], slice):
-            out = out.copy()                 # a view of the store: the caller gets a copy
         return out.T if ref.t else out
+
+    def _with_register(self, ref: Ref, out: FloatArray) -> FloatArray:
+        """Return the words ``out`` of a Σ reference with Σ_vv's from the register file."""
+        vv = self.robot_register()
+        got = out.astype(self.reg_dtype)
+        if ref.pairs:
+            keep = (ref.rows < R_DIM) & (ref.cols < R_DIM)
+            got[keep] = vv[ref.rows[keep], ref.cols[keep]]
+            return got
+        ri, ci = np.nonzero(ref.rows < R_DIM)[0], np.nonzero(ref.cols < R_DIM)[0]
+        got[np.ix_(ri, ci)] = vv[np.ix_(ref.rows[ri], ref.cols[ci])]
+        return got
 
     def write(self, ref: Ref, values: FloatArray) -> None:
         """Write the logical matrix of ``ref`` (rounded to the store's precision), count it.
@@ -604,10 +636,21 @@ class BankedStore:
             raise StateError(f'values must have shape {ref.shape}, not {v.shape}')
         self.count(ref, write=True)
         arr = self._array(ref.space)
+        robot = self.vv is not None and ref.space == 'sigma' and _touches_robot(ref)
+        vv = self.robot_register().copy() if robot else None
         if ref.pairs:
             arr[ref.rows, ref.cols] = v[:, 0]
-            return
-        arr[ref_index(ref)] = v.T if ref.t else v
+        else:
+            arr[ref_index(ref)] = v.T if ref.t else v
+        if vv is not None:                  # the register takes the unrounded values
+            if ref.pairs:
+                keep = (ref.rows < R_DIM) & (ref.cols < R_DIM)
+                vv[ref.rows[keep], ref.cols[keep]] = v[:, 0][keep]
+            else:
+                phys = v.T if ref.t else v
+                ri, ci = np.nonzero(ref.rows < R_DIM)[0], np.nonzero(ref.cols < R_DIM)[0]
+                vv[np.ix_(ref.rows[ri], ref.cols[ci])] = phys[np.ix_(ri, ci)]
+            self.set_robot(vv)
 
     def traffic(self) -> tuple[IntArray, IntArray]:
         """Return copies of the words read and written per bank so far.
@@ -618,11 +661,36 @@ class BankedStore:
 
     # -- uncounted views for the functional kernels (they count with count()) ---------------
     def robot_block(self) -> FloatArray:
-        """Return Σ_vv as a view (no counting), kept by every backend.
+        """Return Σ_vv (no counting), kept by every backend: :meth:`robot_register`.
 
         :return: Σ[:3, :3]
         """
-        return self.Sigma[:R_DIM, :R_DIM]
+        return self.robot_register()
+
+    def robot_register(self) -> FloatArray:
+        """Return Σ_vv as the arithmetic reads it (no counting).
+
+        With a register file wider than the word, the register's value while the banks
+        hold its rounding; when something else wrote the banks' Σ_vv words since (a
+        checkpoint restore, a health repair), those words, widened.
+
+        :return: (3, 3): a view of the banks' words, or the register's value
+        """
+        bank = self.Sigma[:R_DIM, :R_DIM]
+        if self.vv is None:
+            return bank
+        if np.array_equal(self.vv.astype(self.dtype), bank):
+            return self.vv
+        return bank.astype(self.reg_dtype)
+
+    def set_robot(self, value: FloatArray) -> None:
+        """Write Σ_vv: the register (when there is one) and its rounded words in the banks.
+
+        :param value: (3, 3)
+        """
+        self.Sigma[:R_DIM, :R_DIM] = value
+        if self.vv is not None:
+            self.vv[...] = value
 
     def sigma_view(self) -> FloatArray:
         """Return the active block of Σ as a view (no counting: the caller counts).
