@@ -391,3 +391,46 @@ def test_host_row_is_measured_with_the_stated_power():
     assert row.energy_j(8) == pytest.approx(row.cpu_s[8] * row.core_w)
     default = measure_host(None, limit=4, grid=(2,), repeats=1, tolerance=0.5)
     assert default.core_w == pytest.approx(HOST_CORE_W)
+
+
+# -- wider arithmetic in the timing model ----------------------------------------------------------
+def test_float64_registers_double_the_words_of_mu_and_wide_arithmetic_the_onchip_bits():
+    """With ``registers: float64`` each element of μ takes two float32 bank words (bank 0):
+    an update's bank-0 traffic grows by exactly the μ words its schedule moves, the other
+    banks' not at all, and the literal executor's counts agree; the on-chip bits count the
+    registers in float64 and, with ``accumulator: float64``, the PE buffers too.
+
+    Seen to fail: ``BankMap.words`` without ``mu_width`` (no change in bank 0);
+    ``onchip_bits_needed`` with ``config.word_bytes`` for every word.
+    """
+    m, i = 41, 7
+    word = AcceleratorConfig(capacity=20)
+    wide = replace(word, registers='float64')
+    sched = update_schedule(m, i, word.buffer, word.schedule)
+    mu_words = sum(ref.rows.size for op in sched.steps
+                   for ref in ((op.a, op.b, op.c, *op.outs) if isinstance(op, MatOp)
+                               else (*op.src, *op.dst))
+                   if ref is not None and ref.space == 'mu')
+    assert mu_words == 2 * m + 2               # (5) reads and writes μ, the wrap θ
+    a, b = time_schedule(sched, word), time_schedule(sched, wide)
+    extra = [(y.read_bytes + y.write_bytes) - (x.read_bytes + x.write_bytes)
+             for x, y in zip(a.bank_bytes, b.bank_bytes, strict=True)]
+    assert extra == [mu_words * word.word_bytes, 0, 0, 0]
+    assert b.cycles >= a.cycles
+    lit = BankedStore(wide)
+    lit.require(m)
+    lit.dim = m
+    rng = np.random.default_rng(1)
+    q = rng.normal(size=(m, m))
+    lit.Sigma[:m, :m] = q @ q.T + m * np.eye(m)
+    lit.set_robot(lit.Sigma[:3, :3].astype(np.float64))
+    chip = {'H': rng.normal(size=(2, 5)), 'R': np.eye(2), 'nu': np.ones((2, 1))}
+    execute(sched, lit, chip, wide)
+    assert [int(r + w) * 4 for r, w in zip(lit.reads, lit.writes, strict=True)] == [
+        x.read_bytes + x.write_bytes for x in b.bank_bytes]
+    n = 30
+    bits = {c: onchip_bits_needed(n, replace(word, accumulator=c[0], registers=c[1]))
+            for c in (('word', 'word'), ('float64', 'word'), ('float64', 'float64'))}
+    pe_bits = word.pes * word.buffer * 32
+    assert bits[('float64', 'word')] == bits[('word', 'word')] + pe_bits
+    assert bits[('float64', 'float64')] == 2 * bits[('word', 'word')] + 9 * 64

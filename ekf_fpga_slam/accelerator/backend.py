@@ -56,7 +56,7 @@ def charge(store: BankedStore, steps: tuple[Step, ...] | list[Step]) -> None:
     :raises CapacityError: if an operand addresses words outside the store
     """
     bmap = store.map
-    key = (bmap.banks, bmap.block, *map(id, steps))
+    key = (bmap.banks, bmap.block, bmap.mu_width, *map(id, steps))
     hit = _CHARGES.get(key)
     if hit is not None and all(a is b for a, b in zip(hit.steps, steps, strict=True)):
         store.count_words(hit.reads, hit.writes, hit.refs, hit)

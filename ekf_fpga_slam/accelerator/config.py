@@ -215,6 +215,11 @@ class AcceleratorConfig:
         return np.dtype(self.registers if wide else self.precision)
 
     @property
+    def mu_width(self) -> int:
+        """Bank words one element of μ takes: 2 when μ is float64 in float32 banks."""
+        return max(1, self.register_dtype.itemsize // self.dtype.itemsize)
+
+    @property
     def word_bytes(self) -> int:
         """Bytes of one word in the external memories."""
         return int(self.dtype.itemsize)

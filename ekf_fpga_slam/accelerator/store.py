@@ -302,12 +302,14 @@ class BankMap:
 
     :param banks: number of banks B
     :param block: column block width j of Σ's mapping
+    :param mu_width: bank words one element of μ takes (2: float64 μ in float32 banks)
     """
 
-    def __init__(self, banks: int, block: int) -> None:
+    def __init__(self, banks: int, block: int, mu_width: int = 1) -> None:
         """Store the geometry."""
         self.banks = int(banks)
         self.block = int(block)
+        self.mu_width = int(mu_width)
         self.w_banks = tuple(b % self.banks for b in (2, 3))
         b = np.arange(self.banks, dtype=np.int64)
         #: (k − b) mod B: words in bank k of a Σ block = Σ_b hr[(k − b) mod B] · hc[b]
@@ -336,7 +338,7 @@ class BankMap:
                 np.bincount((cols // self.block) % B, minlength=B).astype(np.int64)
             out = (hr[self._circ] * hc[None, :]).sum(axis=1)        # cyclic convolution
         elif space == 'mu':
-            out[0] = rows.size * cols.size
+            out[0] = rows.size * cols.size * self.mu_width
         elif space == 'w':
             hw = np.bincount(cols % len(self.w_banks), minlength=len(self.w_banks))
             for a, n_a in enumerate(hw):
@@ -380,7 +382,8 @@ class BankMap:
         if space == 'sigma':
             bank = (rows + cols // self.block) % B
         elif space == 'mu':
-            bank = np.zeros(rows.size, dtype=np.int64)
+            return np.bincount(np.zeros(rows.size * self.mu_width, dtype=np.int64),
+                               minlength=B).astype(np.int64)
         else:
             bank = np.asarray(self.w_banks, dtype=np.int64)[cols % len(self.w_banks)]
         return np.bincount(bank, minlength=B).astype(np.int64)
@@ -412,14 +415,15 @@ class BankMap:
 
 
 @functools.lru_cache(maxsize=64)
-def bank_map(banks: int, block: int) -> BankMap:
+def bank_map(banks: int, block: int, mu_width: int = 1) -> BankMap:
     """Return the shared :class:`BankMap` of a geometry (its memo persists across calls).
 
     :param banks: number of banks B
     :param block: column block width j
+    :param mu_width: bank words per element of μ
     :return: the map
     """
-    return BankMap(banks, block)
+    return BankMap(banks, block, mu_width)
 
 
 class BankedStore:
@@ -442,7 +446,7 @@ class BankedStore:
         """
         self.config = config
         self.dense = dense
-        self.map = bank_map(int(config.banks), int(config.buffer))
+        self.map = bank_map(int(config.banks), int(config.buffer), config.mu_width)
         self._checked: weakref.WeakSet[object] = weakref.WeakSet()
         self.cap_dim = config.cap_dim
         self.dtype = config.dtype
@@ -586,10 +590,11 @@ class BankedStore:
         if not (0 <= r < arr.shape[0] and 0 <= c < arr.shape[1]):
             raise CapacityError(f'{space} address must be inside {arr.shape}, not ({r}, {c})')
         b = self.map.bank_of(space, r, c)
+        n = self.map.mu_width if space == 'mu' else 1
         if write:
-            self.writes[b] += 1
+            self.writes[b] += n
         else:
-            self.reads[b] += 1
+            self.reads[b] += n
 
     def read(self, ref: Ref, *, times: int = 1) -> FloatArray:
         """Read the logical matrix of ``ref`` (a copy) and count it.

@@ -304,7 +304,7 @@ class StepWords:
     frozen: bool
 
 
-_STEP_MEMO: weakref.WeakKeyDictionary[Step, dict[tuple[int, int], StepWords]] = \
+_STEP_MEMO: weakref.WeakKeyDictionary[Step, dict[tuple[int, int, int], StepWords]] = \
     weakref.WeakKeyDictionary()
 
 
@@ -331,7 +331,7 @@ def step_words(op: Step, bmap: BankMap) -> StepWords:
     :param bmap: the placement
     :return: the traffic
     """
-    geo = (bmap.banks, bmap.block)
+    geo = (bmap.banks, bmap.block, bmap.mu_width)
     memo = _STEP_MEMO.get(op)
     if memo is not None:
         got = memo.get(geo)
@@ -375,7 +375,7 @@ def time_schedule(schedule: Schedule, config: AcceleratorConfig, *,
 def _time_schedule(schedule: Schedule, config: AcceleratorConfig) -> OpReport:
     tp = config.timing
     j, P = config.buffer, config.pes
-    bmap = bank_map(int(config.banks), int(j))
+    bmap = bank_map(int(config.banks), int(j), config.mu_width)
     flops = dict.fromkeys(EQ_KEYS, 0)
     reads = np.zeros(config.banks, dtype=np.int64)
     writes = np.zeros(config.banks, dtype=np.int64)
@@ -578,7 +578,9 @@ def onchip_bits_needed(n: int, config: AcceleratorConfig, s: int = S_DIM,
 
     The update's Y = HΣ̄ and B = S⁻¹W'ᵀ (s × m words each) dominate; the augmentation's
     L (s × m) is the other O(m) register. Every register of one schedule is counted as
-    live at once, plus the P PE buffers of j words.
+    live at once, plus the P PE buffers of j words. Registers take
+    ``config.register_dtype``'s bytes (and with a register file wider than the word, its
+    Σ_vv is 9 more words), the PE buffers (accumulators) ``config.accumulator_dtype``'s.
 
     :param n: features (≥ 1; the update needs one)
     :param config: the configuration (word size, PEs, buffer)
@@ -594,7 +596,9 @@ def onchip_bits_needed(n: int, config: AcceleratorConfig, s: int = S_DIM,
     words = max(sum(register_words(sc).values()) for sc in (
         predict_schedule(m, j, r, True), update_schedule(m, n - 1, j, config.schedule, r, s),
         augment_schedule(m, j, r, s)))
-    return (words + config.pes * j) * 8 * config.word_bytes
+    reg = config.register_dtype.itemsize
+    vv = R_DIM * R_DIM if config.register_dtype != config.dtype else 0
+    return ((words + vv) * reg + config.pes * j * config.accumulator_dtype.itemsize) * 8
 
 
 def max_features_onchip(config: AcceleratorConfig, s: int = S_DIM, r: int = R_DIM) -> int:
