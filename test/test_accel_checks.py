@@ -434,3 +434,37 @@ def test_float64_registers_double_the_words_of_mu_and_wide_arithmetic_the_onchip
     pe_bits = word.pes * word.buffer * 32
     assert bits[('float64', 'word')] == bits[('word', 'word')] + pe_bits
     assert bits[('float64', 'float64')] == 2 * bits[('word', 'word')] + 9 * 64
+
+
+def test_the_robot_register_file_follows_branches_and_yields_to_the_banks():
+    """With ``registers: float64`` a Branch copies Σ_vv's register (both slots then run the
+    same operations to the same bits, and keep Σ_vv beyond float32), and when something
+    writes the banks' Σ_vv words directly the register yields to them.
+
+    Seen to fail: ``copy_slot`` without the register (slot 1 starts from the rounded
+    words); ``BankedStore.robot_register`` without its check against the banks.
+    """
+    from ekf_fpga_slam.protocol import Branch
+    cfg = AcceleratorConfig(capacity=6, registers='float64', accumulator='float64')
+    acc = Accelerator(cfg, MU0, S0, accel_epoch=0, max_hypotheses=2)
+    acc0, lit, ops, pose = _grow(cfg, 4, 2)
+    for op in ops:
+        acc.apply(op)
+    vv = acc.store.robot_register()
+    assert vv.dtype == np.float64 and not np.array_equal(vv, vv.astype(np.float32))
+    acc.apply(Branch(0, 1))
+    rng = np.random.default_rng(4)
+    up = _update(pose, acc, 2, rng)
+    mm = motion_model(pose, 0.5, 0.1, 0.1, 0.05, 0.03)
+    for slot in (0, 1):
+        acc.select(slot)
+        acc.apply(Predict(mm.mu_v, mm.F, mm.Q))
+        acc.apply(up)
+        acc.end_input()
+    acc.select(0)
+    a, mu_a = acc.store.robot_register().copy(), acc.mean()
+    acc.select(1)
+    assert np.array_equal(acc.store.robot_register(), a)
+    assert np.array_equal(acc.mean(), mu_a)
+    acc.store.Sigma[:3, :3] = np.diag([1.0, 2.0, 3.0])       # e.g. a repair of the block
+    assert np.array_equal(acc.store.robot_register(), np.diag([1.0, 2.0, 3.0]))

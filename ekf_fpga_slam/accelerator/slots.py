@@ -68,6 +68,8 @@ def copy_slot(src: Slot, dst: Slot, sched: Schedule) -> None:
         d.Sigma[:R_DIM, :R_DIM] = s.Sigma[:R_DIM, :R_DIM]
     else:
         d.Sigma[:m, :m] = s.Sigma[:m, :m]
+        if d.vv is not None:                # the Σ_vv register file (registers: float64)
+            d.set_robot(s.robot_register())
     d.mu[:m] = s.mu[:m]
     d.dim = m
     dst.ids[:] = src.ids
