@@ -447,7 +447,7 @@ def test_the_robot_register_file_follows_branches_and_yields_to_the_banks():
     from ekf_fpga_slam.protocol import Branch
     cfg = AcceleratorConfig(capacity=6, registers='float64', accumulator='float64')
     acc = Accelerator(cfg, MU0, S0, accel_epoch=0, max_hypotheses=2)
-    acc0, lit, ops, pose = _grow(cfg, 4, 2)
+    _, _, ops, pose = _grow(cfg, 4, 2)
     for op in ops:
         acc.apply(op)
     vv = acc.store.robot_register()
