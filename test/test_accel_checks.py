@@ -433,13 +433,14 @@ def test_float64_registers_double_the_words_of_mu_and_wide_arithmetic_the_onchip
             for c in (('word', 'word'), ('float64', 'word'), ('float64', 'float64'))}
     pe_bits = word.pes * word.buffer * 32
     assert bits[('float64', 'word')] == bits[('word', 'word')] + pe_bits
-    assert bits[('float64', 'float64')] == 2 * bits[('word', 'word')] + 9 * 64
+    assert bits[('float64', 'float64')] == 2 * bits[('word', 'word')] + (9 + 3 * 32) * 64
 
 
 def test_the_robot_register_file_follows_branches_and_yields_to_the_banks():
     """With ``registers: float64`` a Branch copies Σ_vv's register (both slots then run the
-    same operations to the same bits, and keep Σ_vv beyond float32), and when something
-    writes the banks' Σ_vv words directly the register yields to them.
+    same operations to the same bits, and keep Σ_vv beyond float32), the gain's robot rows
+    are kept beyond float32 too, and when something writes the banks' words of either
+    directly the register yields to them.
 
     Seen to fail: ``copy_slot`` without the register (slot 1 starts from the rounded
     words); ``BankedStore.robot_register`` without its check against the banks.
@@ -466,5 +467,9 @@ def test_the_robot_register_file_follows_branches_and_yields_to_the_banks():
     acc.select(1)
     assert np.array_equal(acc.store.robot_register(), a)
     assert np.array_equal(acc.mean(), mu_a)
+    g = acc.store.gain_register()                # the robot rows of the last gain W'
+    assert g.dtype == np.float64 and not np.array_equal(g, g.astype(np.float32))
     acc.store.Sigma[:3, :3] = np.diag([1.0, 2.0, 3.0])       # e.g. a repair of the block
     assert np.array_equal(acc.store.robot_register(), np.diag([1.0, 2.0, 3.0]))
+    acc.store.W[:3] = 0.0
+    assert not acc.store.gain_register().any()

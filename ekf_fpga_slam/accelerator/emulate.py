@@ -245,14 +245,15 @@ class EmulateBackend(Backend):
         else:                                       # transposed form: (H Σ̄ᵀ)ᵀ
             WT = mm00(H, self._robot_rows(store, S[:m, nz]).T, a)
         c0 = 2 * S_DIM * self._slots if frame else 0
-        store.W[:m, c0:c0 + S_DIM] = WT.T           # the gain banks' words from here on
-        W = store.W[:m, c0:c0 + S_DIM]
+        wc = slice(c0, c0 + S_DIM)
+        self._write_gain(store, wc, WT.T)           # the gain banks' words from here on
+        W = self._gain(store, wc, m)
         t = mm00(Sinv, nu.reshape(S_DIM, 1), a).astype(rd)                 # (5)
         store.mu[:m, 0] = mmacc(store.mu[:m, 0][None, :], t.T, W.T, +1, a)[0]
         store.mu[2, 0] = wrap_word(store.mu[2, 0], store.mu.dtype)
         Bm = mm00(Sinv, W.T, a).astype(rd)           # (6) B = S⁻¹W'ᵀ, on chip
         if frame:                                    # robot rows and columns now, Bᵀ kept
-            store.W[:m, c0 + S_DIM:c0 + 2 * S_DIM] = Bm.T
+            self._write_gain(store, slice(c0 + S_DIM, c0 + 2 * S_DIM), Bm.T)
             vv = mmacc(store.robot_register(), W[:R_DIM], Bm[:, :R_DIM], -1, a)
             S[:R_DIM, R_DIM:m] = mmacc(S[:R_DIM, R_DIM:m], W[:R_DIM], Bm[:, R_DIM:], -1, a)
             store.set_robot(vv.astype(rd))
@@ -262,6 +263,37 @@ class EmulateBackend(Backend):
         vv = mmacc(store.robot_register(), W[:R_DIM], Bm[:, :R_DIM], -1, a)
         self._downdate_rows(S, W, Bm, 0, m)
         store.set_robot(vv.astype(rd))
+
+    def _write_gain(self, store: BankedStore, cols: slice, value: FloatArray) -> None:
+        """W[:m, cols] = value: the banks' words, and the robot rows in the register file.
+
+        :param store: the store
+        :param cols: gain-bank columns
+        :param value: (m, width)
+        """
+        m = value.shape[0]
+        if store.wv is None:
+            store.W[:m, cols] = value
+            return
+        reg = store.gain_register().copy()          # before its rounding changes
+        reg[:, cols] = value[:R_DIM]
+        store.set_register('w', reg)
+        store.W[R_DIM:m, cols] = value[R_DIM:]
+
+    def _gain(self, store: BankedStore, cols: slice, m: int) -> FloatArray:
+        """Return W[:m, cols] as the PEs read it: the robot rows from the register file.
+
+        :param store: the store
+        :param cols: gain-bank columns
+        :param m: rows
+        :return: a view of the banks' words, or a copy in the registers' precision
+        """
+        W = store.W[:m, cols]
+        if store.wv is None:
+            return W
+        out = W.astype(self.reg_dtype)
+        out[:R_DIM] = store.gain_register()[:, cols]
+        return out
 
     def _downdate_rows(self, S: FloatArray, A: FloatArray, B: FloatArray, lo: int,
                        m: int) -> None:

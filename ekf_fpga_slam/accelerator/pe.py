@@ -146,8 +146,9 @@ class _Exec:
         self.chip = chip
 
     def _robot(self, ref: Ref, r: int, c: int) -> bool:
-        """Whether (r, c) of ref is a word of Σ_vv held in the register file."""
-        return self.store.vv is not None and ref.space == 'sigma' and r < R_DIM and c < R_DIM
+        """Whether (r, c) of ref is held in the register file: Σ_vv or a robot row of W."""
+        return self.store.vv is not None and r < R_DIM and (
+            (ref.space == 'sigma' and c < R_DIM) or ref.space == 'w')
 
     def get(self, ref: Ref, i: int, k: int, *, count: bool = True) -> Word:
         r, c = _phys(ref, i, k)
@@ -155,7 +156,7 @@ class _Exec:
             if count:
                 self.store.count_word(ref.space, r, c)
             if self._robot(ref, r, c):
-                return self.store.robot_register()[r, c]
+                return self.store.register(ref.space)[r, c]
             return self.store._array(ref.space)[r, c]
         return self.chip[ref.space][r, c]
 
@@ -164,9 +165,9 @@ class _Exec:
         if ref.external:
             self.store.count_word(ref.space, r, c, write=True)
             if self._robot(ref, r, c):           # the register, and its rounded word
-                vv = np.array(self.store.robot_register(), copy=True)
+                vv = np.array(self.store.register(ref.space), copy=True)
                 vv[r, c] = self.store.reg_dtype.type(value)
-                self.store.set_robot(vv)
+                self.store.set_register(ref.space, vv)
                 return
             self.store._array(ref.space)[r, c] = value
             return

@@ -206,14 +206,20 @@ def _make_index(ref: Ref) -> tuple[Any, ...]:
 _INDEX: weakref.WeakKeyDictionary[Ref, tuple[Any, ...]] = weakref.WeakKeyDictionary()
 
 
+def _col_limit(space: str) -> int | None:
+    """Columns of a space's register-backed region (rows 0 … 2): Σ_vv's 3, all of W's."""
+    return R_DIM if space == 'sigma' else (1 << 62) if space == 'w' else None
+
+
 def _touches_robot(ref: Ref) -> bool:
-    """Whether a Σ reference addresses a word of Σ_vv."""
+    """Whether a reference addresses a register-backed word: Σ_vv, or a robot row of W."""
+    lim = _col_limit(ref.space)
     r, c = ref.rows, ref.cols
-    if not (r.size and c.size):
+    if lim is None or not (r.size and c.size):
         return False
     if ref.pairs:
-        return bool(np.any((r < R_DIM) & (c < R_DIM)))
-    return int(r.min()) < R_DIM and int(c.min()) < R_DIM
+        return bool(np.any((r < R_DIM) & (c < lim)))
+    return int(r.min()) < R_DIM and int(c.min()) < lim
 
 
 def ref_index(ref: Ref) -> tuple[Any, ...]:
@@ -469,6 +475,9 @@ class BankedStore:
         #: banks hold its rounded words as well, see :meth:`robot_register`
         self.vv: FloatArray | None = None if self.reg_dtype == self.dtype else \
             np.zeros((R_DIM, R_DIM), dtype=self.reg_dtype)
+        #: the robot rows of the gain banks (W'_v, B_vᵀ) in the register file, likewise
+        self.wv: FloatArray | None = None if self.vv is None else \
+            np.zeros((R_DIM, self.gain_columns), dtype=self.reg_dtype)
         self.W: FloatArray = np.zeros((self.cap_dim, self.gain_columns), dtype=self.dtype)
         self.dim = R_DIM
         self.reads = np.zeros(config.banks, dtype=np.int64)
@@ -607,7 +616,7 @@ class BankedStore:
         arr = self._array(ref.space)
         index = ref_index(ref)
         out: FloatArray = arr[index]
-        if self.vv is not None and ref.space == 'sigma' and _touches_robot(ref):
+        if self.vv is not None and _touches_robot(ref):
             out = self._with_register(ref, out)
         elif ref.pairs:
             return out[:, None]
@@ -618,14 +627,16 @@ class BankedStore:
         return out.T if ref.t else out
 
     def _with_register(self, ref: Ref, out: FloatArray) -> FloatArray:
-        """Return the words ``out`` of a Σ reference with Σ_vv's from the register file."""
-        vv = self.robot_register()
+        """Return the words ``out`` of a reference with the register-backed ones replaced."""
+        lim = _col_limit(ref.space)
+        assert lim is not None
+        vv = self.register(ref.space)
         got = out.astype(self.reg_dtype)
         if ref.pairs:
-            keep = (ref.rows < R_DIM) & (ref.cols < R_DIM)
+            keep = (ref.rows < R_DIM) & (ref.cols < lim)
             got[keep] = vv[ref.rows[keep], ref.cols[keep]]
             return got
-        ri, ci = np.nonzero(ref.rows < R_DIM)[0], np.nonzero(ref.cols < R_DIM)[0]
+        ri, ci = np.nonzero(ref.rows < R_DIM)[0], np.nonzero(ref.cols < lim)[0]
         got[np.ix_(ri, ci)] = vv[np.ix_(ref.rows[ri], ref.cols[ci])]
         return got
 
@@ -641,21 +652,23 @@ class BankedStore:
             raise StateError(f'values must have shape {ref.shape}, not {v.shape}')
         self.count(ref, write=True)
         arr = self._array(ref.space)
-        robot = self.vv is not None and ref.space == 'sigma' and _touches_robot(ref)
-        vv = self.robot_register().copy() if robot else None
+        robot = self.vv is not None and _touches_robot(ref)
+        vv = self.register(ref.space).copy() if robot else None
         if ref.pairs:
             arr[ref.rows, ref.cols] = v[:, 0]
         else:
             arr[ref_index(ref)] = v.T if ref.t else v
         if vv is not None:                  # the register takes the unrounded values
+            lim = _col_limit(ref.space)
+            assert lim is not None
             if ref.pairs:
-                keep = (ref.rows < R_DIM) & (ref.cols < R_DIM)
+                keep = (ref.rows < R_DIM) & (ref.cols < lim)
                 vv[ref.rows[keep], ref.cols[keep]] = v[:, 0][keep]
             else:
                 phys = v.T if ref.t else v
-                ri, ci = np.nonzero(ref.rows < R_DIM)[0], np.nonzero(ref.cols < R_DIM)[0]
+                ri, ci = np.nonzero(ref.rows < R_DIM)[0], np.nonzero(ref.cols < lim)[0]
                 vv[np.ix_(ref.rows[ri], ref.cols[ci])] = phys[np.ix_(ri, ci)]
-            self.set_robot(vv)
+            self.set_register(ref.space, vv)
 
     def traffic(self) -> tuple[IntArray, IntArray]:
         """Return copies of the words read and written per bank so far.
@@ -687,6 +700,42 @@ class BankedStore:
         if np.array_equal(self.vv.astype(self.dtype), bank):
             return self.vv
         return bank.astype(self.reg_dtype)
+
+    def gain_register(self) -> FloatArray:
+        """Return the gain banks' robot rows W[:3] as the arithmetic reads them (no counting).
+
+        Like :meth:`robot_register`: the register file's values while the banks hold their
+        rounding, else the banks' words.
+
+        :return: (3, gain columns)
+        """
+        bank = self.W[:R_DIM]
+        if self.wv is None:
+            return bank
+        if np.array_equal(self.wv.astype(self.dtype), bank):
+            return self.wv
+        return bank.astype(self.reg_dtype)
+
+    def register(self, space: str) -> FloatArray:
+        """Return the register-backed words of 'sigma' (Σ_vv) or 'w' (W's robot rows).
+
+        :param space: 'sigma' or 'w'
+        :return: :meth:`robot_register` or :meth:`gain_register`
+        """
+        return self.robot_register() if space == 'sigma' else self.gain_register()
+
+    def set_register(self, space: str, value: FloatArray) -> None:
+        """Write the register-backed words of 'sigma' or 'w' (and their rounding in the banks).
+
+        :param space: 'sigma' or 'w'
+        :param value: (3, 3) or (3, gain columns)
+        """
+        if space == 'sigma':
+            self.set_robot(value)
+            return
+        self.W[:R_DIM] = value
+        if self.wv is not None:
+            self.wv[...] = value
 
     def set_robot(self, value: FloatArray) -> None:
         """Write Σ_vv: the register (when there is one) and its rounded words in the banks.

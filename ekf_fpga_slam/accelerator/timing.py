@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from ekf_fpga_slam.accelerator.config import R_DIM, S_DIM, AcceleratorConfig, PowerParams
+from ekf_fpga_slam.accelerator.host_kernels import MAX_RANK
 from ekf_fpga_slam.accelerator.schedule import (
     EQ_KEYS,
     MatOp,
@@ -579,8 +580,10 @@ def onchip_bits_needed(n: int, config: AcceleratorConfig, s: int = S_DIM,
     The update's Y = HΣ̄ and B = S⁻¹W'ᵀ (s × m words each) dominate; the augmentation's
     L (s × m) is the other O(m) register. Every register of one schedule is counted as
     live at once, plus the P PE buffers of j words. Registers take
-    ``config.register_dtype``'s bytes (and with a register file wider than the word, its
-    Σ_vv is 9 more words), the PE buffers (accumulators) ``config.accumulator_dtype``'s.
+    ``config.register_dtype``'s bytes (and with a register file wider than the word, it
+    also holds Σ_vv, 9 words, and the robot rows of the gain banks, 3 words per column of
+    a frame's gains: 3 · 2 · MAX_RANK), the PE buffers (accumulators)
+    ``config.accumulator_dtype``'s.
 
     :param n: features (≥ 1; the update needs one)
     :param config: the configuration (word size, PEs, buffer)
@@ -597,7 +600,7 @@ def onchip_bits_needed(n: int, config: AcceleratorConfig, s: int = S_DIM,
         predict_schedule(m, j, r, True), update_schedule(m, n - 1, j, config.schedule, r, s),
         augment_schedule(m, j, r, s)))
     reg = config.register_dtype.itemsize
-    vv = R_DIM * R_DIM if config.register_dtype != config.dtype else 0
+    vv = R_DIM * (R_DIM + 2 * MAX_RANK) if config.register_dtype != config.dtype else 0
     return ((words + vv) * reg + config.pes * j * config.accumulator_dtype.itemsize) * 8
 
 
