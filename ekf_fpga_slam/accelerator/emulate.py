@@ -22,6 +22,13 @@ per frame; every word gets the same rounded products in the same order, bit for 
 per-update result. Reads of Σ_ff words while downdates are pending account for them.
 :mod:`ekf_fpga_slam.accelerator.pe` executes the same schedules element by element through
 :class:`~ekf_fpga_slam.accelerator.pe.ProcessingElement` objects; the tests compare bits.
+
+With ``accumulator: float64`` the products and sums above are float64 (operands widened
+exactly) and a result is rounded to the word when it is written to a bank; with
+``registers: float64`` μ, Σ_vv, the gain banks' robot rows and the on-chip registers are
+float64 (:meth:`~ekf_fpga_slam.accelerator.store.BankedStore.robot_register`,
+:meth:`~ekf_fpga_slam.accelerator.store.BankedStore.gain_register`). A result is rounded
+to where it is written, in the PE model and here alike.
 """
 from __future__ import annotations
 

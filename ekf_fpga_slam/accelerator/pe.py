@@ -2,7 +2,8 @@
 
 A :class:`ProcessingElement` holds an on-chip buffer of j words (the accumulators of one
 block's 1 × j slice of R) and separate MULT and ADD/SUB units, each rounding its result to
-the configured precision (no fused multiply-add). It executes the three operations of
+the accumulator's precision (the word's, or float64 with ``accumulator: float64``; no fused
+multiply-add). It executes the three operations of
 Table 3 on a block of 1 × M of A, M × j of B and 1 × j of C; columns of a block narrower
 than j are filled with dummy data and their results rejected.
 
