@@ -19,7 +19,8 @@ rows and columns, the landmark block's W' and Bᵀ kept in slots of the gain ban
 :func:`~ekf_fpga_slam.accelerator.schedule.frame_pass_schedule` per frame
 (:meth:`EmulateBackend.frame_pass`, in the same row blocks), so Σ streams from memory once
 per frame; every word gets the same rounded products in the same order, bit for bit the
-per-update result (with the word's accumulators; float64 ones round a word once per pass). Reads of Σ_ff words while downdates are pending account for them.
+per-update result (with the word's accumulators; float64 ones round a word once per pass).
+Reads of Σ_ff words while downdates are pending account for them.
 :mod:`ekf_fpga_slam.accelerator.pe` executes the same schedules element by element through
 :class:`~ekf_fpga_slam.accelerator.pe.ProcessingElement` objects; the tests compare bits.
 
