@@ -15,6 +15,9 @@ Usage::
         --config emulate:float32 --config host:float32 --config host:float64
     nice -n 10 .venv/bin/python tools/backend_study.py lockstep BAG --capacity 2100 \
         --config emulate:float32 --config host:float32
+
+A configuration is ``backend:precision[:accumulator[:registers]]``; the last two are the
+emulate backend's arithmetic options, e.g. ``emulate:float32:float64:float64``.
 """
 from __future__ import annotations
 
