@@ -135,10 +135,17 @@ def _same(acc: Accelerator, lit: BankedStore, what: str) -> None:
     assert lit.dim == m, what
     assert np.array_equal(acc.store.Sigma[:m, :m], lit.Sigma[:m, :m]), what
     assert np.array_equal(acc.store.mu[:m], lit.mu[:m]), what
+    assert np.array_equal(acc.store.robot_register(), lit.robot_register()), what
 
 
+#: (accumulator, registers): the paper's PEs, wide accumulators, both wide
+ARITHMETIC = [('word', 'word'), ('float64', 'word'), ('word', 'float64'),
+              ('float64', 'float64')]
+
+
+@pytest.mark.parametrize('arith', ARITHMETIC)
 @pytest.mark.parametrize('schedule', ['paper', 'reuse'])
-def test_bit_exact_beyond_64_states_and_after_a_deletion(schedule):
+def test_bit_exact_beyond_64_states_and_after_a_deletion(schedule, arith):
     """The emulate backend against literal word-by-word PE execution, float32, at m = 73 > 64
     (35 landmarks): predictions and updates on the full map, then a landmark in the middle
     deleted (the last one moves into its slot) and updates of the moved landmark and of its
@@ -146,9 +153,11 @@ def test_bit_exact_beyond_64_states_and_after_a_deletion(schedule):
 
     Seen to fail: (a) ``EmulateBackend.correct`` subtracting the two rank-1 terms of (6)
     in reverse order (``reversed(range(S_DIM))``: rounding differs at the first update);
-    (b) ``Backend.delete`` skipping its copies (fails at the deletion).
+    (b) ``Backend.delete`` skipping its copies (fails at the deletion); (c) with a wide
+    accumulator, the frame pass of the vectorised backend subtracting in float32.
     """
-    cfg = AcceleratorConfig(precision='float32', schedule=schedule, capacity=40)
+    cfg = AcceleratorConfig(precision='float32', schedule=schedule, capacity=40,
+                            accumulator=arith[0], registers=arith[1])
     rng = np.random.default_rng(11)
     acc, lit, ops, pose = _grow(cfg, 35, 5)
     for op in ops:
@@ -382,3 +391,85 @@ def test_host_row_is_measured_with_the_stated_power():
     assert row.energy_j(8) == pytest.approx(row.cpu_s[8] * row.core_w)
     default = measure_host(None, limit=4, grid=(2,), repeats=1, tolerance=0.5)
     assert default.core_w == pytest.approx(HOST_CORE_W)
+
+
+# -- wider arithmetic in the timing model ----------------------------------------------------------
+def test_float64_registers_double_the_words_of_mu_and_wide_arithmetic_the_onchip_bits():
+    """With ``registers: float64`` each element of μ takes two float32 bank words (bank 0):
+    an update's bank-0 traffic grows by exactly the μ words its schedule moves, the other
+    banks' not at all, and the literal executor's counts agree; the on-chip bits count the
+    registers in float64 and, with ``accumulator: float64``, the PE buffers too.
+
+    Seen to fail: ``BankMap.words`` without ``mu_width`` (no change in bank 0);
+    ``onchip_bits_needed`` with ``config.word_bytes`` for every word.
+    """
+    m, i = 41, 7
+    word = AcceleratorConfig(capacity=20)
+    wide = replace(word, registers='float64')
+    sched = update_schedule(m, i, word.buffer, word.schedule)
+    mu_words = sum(ref.rows.size for op in sched.steps
+                   for ref in ((op.a, op.b, op.c, *op.outs) if isinstance(op, MatOp)
+                               else (*op.src, *op.dst))
+                   if ref is not None and ref.space == 'mu')
+    assert mu_words == 2 * m + 2               # (5) reads and writes μ, the wrap θ
+    a, b = time_schedule(sched, word), time_schedule(sched, wide)
+    extra = [(y.read_bytes + y.write_bytes) - (x.read_bytes + x.write_bytes)
+             for x, y in zip(a.bank_bytes, b.bank_bytes, strict=True)]
+    assert extra == [mu_words * word.word_bytes, 0, 0, 0]
+    assert b.cycles >= a.cycles
+    lit = BankedStore(wide)
+    lit.require(m)
+    lit.dim = m
+    rng = np.random.default_rng(1)
+    q = rng.normal(size=(m, m))
+    lit.Sigma[:m, :m] = q @ q.T + m * np.eye(m)
+    lit.set_robot(lit.Sigma[:3, :3].astype(np.float64))
+    chip = {'H': rng.normal(size=(2, 5)), 'R': np.eye(2), 'nu': np.ones((2, 1))}
+    execute(sched, lit, chip, wide)
+    assert [int(r + w) * 4 for r, w in zip(lit.reads, lit.writes, strict=True)] == [
+        x.read_bytes + x.write_bytes for x in b.bank_bytes]
+    n = 30
+    bits = {c: onchip_bits_needed(n, replace(word, accumulator=c[0], registers=c[1]))
+            for c in (('word', 'word'), ('float64', 'word'), ('float64', 'float64'))}
+    pe_bits = word.pes * word.buffer * 32
+    assert bits[('float64', 'word')] == bits[('word', 'word')] + pe_bits
+    assert bits[('float64', 'float64')] == 2 * bits[('word', 'word')] + (9 + 3 * 32) * 64
+
+
+def test_the_robot_register_file_follows_branches_and_yields_to_the_banks():
+    """With ``registers: float64`` a Branch copies Σ_vv's register (both slots then run the
+    same operations to the same bits, and keep Σ_vv beyond float32), the gain's robot rows
+    are kept beyond float32 too, and when something writes the banks' words of either
+    directly the register yields to them.
+
+    Seen to fail: ``copy_slot`` without the register (slot 1 starts from the rounded
+    words); ``BankedStore.robot_register`` without its check against the banks.
+    """
+    from ekf_fpga_slam.protocol import Branch
+    cfg = AcceleratorConfig(capacity=6, registers='float64', accumulator='float64')
+    acc = Accelerator(cfg, MU0, S0, accel_epoch=0, max_hypotheses=2)
+    _, _, ops, pose = _grow(cfg, 4, 2)
+    for op in ops:
+        acc.apply(op)
+    vv = acc.store.robot_register()
+    assert vv.dtype == np.float64 and not np.array_equal(vv, vv.astype(np.float32))
+    acc.apply(Branch(0, 1))
+    rng = np.random.default_rng(4)
+    up = _update(pose, acc, 2, rng)
+    mm = motion_model(pose, 0.5, 0.1, 0.1, 0.05, 0.03)
+    for slot in (0, 1):
+        acc.select(slot)
+        acc.apply(Predict(mm.mu_v, mm.F, mm.Q))
+        acc.apply(up)
+        acc.end_input()
+    acc.select(0)
+    a, mu_a = acc.store.robot_register().copy(), acc.mean()
+    acc.select(1)
+    assert np.array_equal(acc.store.robot_register(), a)
+    assert np.array_equal(acc.mean(), mu_a)
+    g = acc.store.gain_register()                # the robot rows of the last gain W'
+    assert g.dtype == np.float64 and not np.array_equal(g, g.astype(np.float32))
+    acc.store.Sigma[:3, :3] = np.diag([1.0, 2.0, 3.0])       # e.g. a repair of the block
+    assert np.array_equal(acc.store.robot_register(), np.diag([1.0, 2.0, 3.0]))
+    acc.store.W[:3] = 0.0
+    assert not acc.store.gain_register().any()

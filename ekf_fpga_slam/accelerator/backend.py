@@ -56,7 +56,7 @@ def charge(store: BankedStore, steps: tuple[Step, ...] | list[Step]) -> None:
     :raises CapacityError: if an operand addresses words outside the store
     """
     bmap = store.map
-    key = (bmap.banks, bmap.block, *map(id, steps))
+    key = (bmap.banks, bmap.block, bmap.mu_width, *map(id, steps))
     hit = _CHARGES.get(key)
     if hit is not None and all(a is b for a, b in zip(hit.steps, steps, strict=True)):
         store.count_words(hit.reads, hit.writes, hit.refs, hit)
@@ -155,6 +155,9 @@ class Backend(ABC):
         """Keep the configuration."""
         self.config = config
         self.dtype = config.dtype
+        #: precision of the on-chip registers (the word's; wider on the emulate backend
+        #: with ``registers: float64``)
+        self.reg_dtype = self.dtype
 
     # -- what a backend implements ----------------------------------------------------------
     @abstractmethod
@@ -210,13 +213,14 @@ class Backend(ABC):
 
     # -- shared data movement ---------------------------------------------------------------
     def cast(self, value: object) -> FloatArray:
-        """Round an input to the configured precision (what the soft-core sends).
+        """Round an input to the registers' precision (what the soft-core sends).
 
         :param value: array-like
-        :return: the array in the store's precision
+        :return: the array in the on-chip registers' precision (the store's, but on the
+            emulate backend with ``registers: float64``)
         """
         with np.errstate(over='ignore'):       # the caller rejects non-finite words
-            return np.asarray(value, dtype=np.float64).astype(self.dtype)
+            return np.asarray(value, dtype=np.float64).astype(self.reg_dtype)
 
     def copy(self, store: BankedStore, op: SmOp, chip: dict[str, FloatArray]) -> list[
             FloatArray]:
@@ -232,7 +236,7 @@ class Backend(ABC):
             if ref.external:
                 store.write(ref, val)
             else:
-                chip[ref.space] = np.array(val, dtype=self.dtype)
+                chip[ref.space] = np.array(val, dtype=self.reg_dtype)
         return values
 
     def delete(self, store: BankedStore, sched: Schedule) -> None:

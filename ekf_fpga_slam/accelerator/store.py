@@ -206,6 +206,22 @@ def _make_index(ref: Ref) -> tuple[Any, ...]:
 _INDEX: weakref.WeakKeyDictionary[Ref, tuple[Any, ...]] = weakref.WeakKeyDictionary()
 
 
+def _col_limit(space: str) -> int | None:
+    """Columns of a space's register-backed region (rows 0 … 2): Σ_vv's 3, all of W's."""
+    return R_DIM if space == 'sigma' else (1 << 62) if space == 'w' else None
+
+
+def _touches_robot(ref: Ref) -> bool:
+    """Whether a reference addresses a register-backed word: Σ_vv, or a robot row of W."""
+    lim = _col_limit(ref.space)
+    r, c = ref.rows, ref.cols
+    if lim is None or not (r.size and c.size):
+        return False
+    if ref.pairs:
+        return bool(np.any((r < R_DIM) & (c < lim)))
+    return int(r.min()) < R_DIM and int(c.min()) < lim
+
+
 def ref_index(ref: Ref) -> tuple[Any, ...]:
     """Return the numpy index that selects ``ref``'s physical words (memoised if frozen).
 
@@ -292,12 +308,14 @@ class BankMap:
 
     :param banks: number of banks B
     :param block: column block width j of Σ's mapping
+    :param mu_width: bank words one element of μ takes (2: float64 μ in float32 banks)
     """
 
-    def __init__(self, banks: int, block: int) -> None:
+    def __init__(self, banks: int, block: int, mu_width: int = 1) -> None:
         """Store the geometry."""
         self.banks = int(banks)
         self.block = int(block)
+        self.mu_width = int(mu_width)
         self.w_banks = tuple(b % self.banks for b in (2, 3))
         b = np.arange(self.banks, dtype=np.int64)
         #: (k − b) mod B: words in bank k of a Σ block = Σ_b hr[(k − b) mod B] · hc[b]
@@ -326,7 +344,7 @@ class BankMap:
                 np.bincount((cols // self.block) % B, minlength=B).astype(np.int64)
             out = (hr[self._circ] * hc[None, :]).sum(axis=1)        # cyclic convolution
         elif space == 'mu':
-            out[0] = rows.size * cols.size
+            out[0] = rows.size * cols.size * self.mu_width
         elif space == 'w':
             hw = np.bincount(cols % len(self.w_banks), minlength=len(self.w_banks))
             for a, n_a in enumerate(hw):
@@ -370,7 +388,8 @@ class BankMap:
         if space == 'sigma':
             bank = (rows + cols // self.block) % B
         elif space == 'mu':
-            bank = np.zeros(rows.size, dtype=np.int64)
+            return np.bincount(np.zeros(rows.size * self.mu_width, dtype=np.int64),
+                               minlength=B).astype(np.int64)
         else:
             bank = np.asarray(self.w_banks, dtype=np.int64)[cols % len(self.w_banks)]
         return np.bincount(bank, minlength=B).astype(np.int64)
@@ -402,14 +421,15 @@ class BankMap:
 
 
 @functools.lru_cache(maxsize=64)
-def bank_map(banks: int, block: int) -> BankMap:
+def bank_map(banks: int, block: int, mu_width: int = 1) -> BankMap:
     """Return the shared :class:`BankMap` of a geometry (its memo persists across calls).
 
     :param banks: number of banks B
     :param block: column block width j
+    :param mu_width: bank words per element of μ
     :return: the map
     """
-    return BankMap(banks, block)
+    return BankMap(banks, block, mu_width)
 
 
 class BankedStore:
@@ -432,7 +452,7 @@ class BankedStore:
         """
         self.config = config
         self.dense = dense
-        self.map = bank_map(int(config.banks), int(config.buffer))
+        self.map = bank_map(int(config.banks), int(config.buffer), config.mu_width)
         self._checked: weakref.WeakSet[object] = weakref.WeakSet()
         self.cap_dim = config.cap_dim
         self.dtype = config.dtype
@@ -448,7 +468,16 @@ class BankedStore:
                                 f'covariance store ({config.precision}), more than this '
                                 f'machine can allocate: lower capacity, or use the host '
                                 f'backend (half of it, packed)') from None
-        self.mu: FloatArray = np.zeros((self.cap_dim, 1), dtype=self.dtype)
+        #: precision of μ and of the Σ_vv register (``config.registers``)
+        self.reg_dtype = config.register_dtype
+        self.mu: FloatArray = np.zeros((self.cap_dim, 1), dtype=self.reg_dtype)
+        #: Σ_vv in the register file when it is wider than the word (None otherwise): the
+        #: banks hold its rounded words as well, see :meth:`robot_register`
+        self.vv: FloatArray | None = None if self.reg_dtype == self.dtype else \
+            np.zeros((R_DIM, R_DIM), dtype=self.reg_dtype)
+        #: the robot rows of the gain banks (W'_v, B_vᵀ) in the register file, likewise
+        self.wv: FloatArray | None = None if self.vv is None else \
+            np.zeros((R_DIM, self.gain_columns), dtype=self.reg_dtype)
         self.W: FloatArray = np.zeros((self.cap_dim, self.gain_columns), dtype=self.dtype)
         self.dim = R_DIM
         self.reads = np.zeros(config.banks, dtype=np.int64)
@@ -570,10 +599,11 @@ class BankedStore:
         if not (0 <= r < arr.shape[0] and 0 <= c < arr.shape[1]):
             raise CapacityError(f'{space} address must be inside {arr.shape}, not ({r}, {c})')
         b = self.map.bank_of(space, r, c)
+        n = self.map.mu_width if space == 'mu' else 1
         if write:
-            self.writes[b] += 1
+            self.writes[b] += n
         else:
-            self.reads[b] += 1
+            self.reads[b] += n
 
     def read(self, ref: Ref, *, times: int = 1) -> FloatArray:
         """Read the logical matrix of ``ref`` (a copy) and count it.
@@ -586,11 +616,29 @@ class BankedStore:
         arr = self._array(ref.space)
         index = ref_index(ref)
         out: FloatArray = arr[index]
+        if self.vv is not None and _touches_robot(ref):
+            out = self._with_register(ref, out)
+        elif ref.pairs:
+            return out[:, None]
+        elif isinstance(index[0], slice):
+            out = out.copy()                 # a view of the store: the caller gets a copy
         if ref.pairs:
             return out[:, None]
-        if isinstance(index[0], slice):
-            out = out.copy()                 # a view of the store: the caller gets a copy
         return out.T if ref.t else out
+
+    def _with_register(self, ref: Ref, out: FloatArray) -> FloatArray:
+        """Return the words ``out`` of a reference with the register-backed ones replaced."""
+        lim = _col_limit(ref.space)
+        assert lim is not None
+        vv = self.register(ref.space)
+        got = out.astype(self.reg_dtype)
+        if ref.pairs:
+            keep = (ref.rows < R_DIM) & (ref.cols < lim)
+            got[keep] = vv[ref.rows[keep], ref.cols[keep]]
+            return got
+        ri, ci = np.nonzero(ref.rows < R_DIM)[0], np.nonzero(ref.cols < lim)[0]
+        got[np.ix_(ri, ci)] = vv[np.ix_(ref.rows[ri], ref.cols[ci])]
+        return got
 
     def write(self, ref: Ref, values: FloatArray) -> None:
         """Write the logical matrix of ``ref`` (rounded to the store's precision), count it.
@@ -604,10 +652,23 @@ class BankedStore:
             raise StateError(f'values must have shape {ref.shape}, not {v.shape}')
         self.count(ref, write=True)
         arr = self._array(ref.space)
+        robot = self.vv is not None and _touches_robot(ref)
+        vv = self.register(ref.space).copy() if robot else None
         if ref.pairs:
             arr[ref.rows, ref.cols] = v[:, 0]
-            return
-        arr[ref_index(ref)] = v.T if ref.t else v
+        else:
+            arr[ref_index(ref)] = v.T if ref.t else v
+        if vv is not None:                  # the register takes the unrounded values
+            lim = _col_limit(ref.space)
+            assert lim is not None
+            if ref.pairs:
+                keep = (ref.rows < R_DIM) & (ref.cols < lim)
+                vv[ref.rows[keep], ref.cols[keep]] = v[:, 0][keep]
+            else:
+                phys = v.T if ref.t else v
+                ri, ci = np.nonzero(ref.rows < R_DIM)[0], np.nonzero(ref.cols < lim)[0]
+                vv[np.ix_(ref.rows[ri], ref.cols[ci])] = phys[np.ix_(ri, ci)]
+            self.set_register(ref.space, vv)
 
     def traffic(self) -> tuple[IntArray, IntArray]:
         """Return copies of the words read and written per bank so far.
@@ -618,11 +679,72 @@ class BankedStore:
 
     # -- uncounted views for the functional kernels (they count with count()) ---------------
     def robot_block(self) -> FloatArray:
-        """Return Σ_vv as a view (no counting), kept by every backend.
+        """Return Σ_vv (no counting), kept by every backend: :meth:`robot_register`.
 
         :return: Σ[:3, :3]
         """
-        return self.Sigma[:R_DIM, :R_DIM]
+        return self.robot_register()
+
+    def robot_register(self) -> FloatArray:
+        """Return Σ_vv as the arithmetic reads it (no counting).
+
+        With a register file wider than the word, the register's value while the banks
+        hold its rounding; when something else wrote the banks' Σ_vv words since (a
+        checkpoint restore, a health repair), those words, widened.
+
+        :return: (3, 3): a view of the banks' words, or the register's value
+        """
+        bank = self.Sigma[:R_DIM, :R_DIM]
+        if self.vv is None:
+            return bank
+        if np.array_equal(self.vv.astype(self.dtype), bank):
+            return self.vv
+        return bank.astype(self.reg_dtype)
+
+    def gain_register(self) -> FloatArray:
+        """Return the gain banks' robot rows W[:3] as the arithmetic reads them (no counting).
+
+        Like :meth:`robot_register`: the register file's values while the banks hold their
+        rounding, else the banks' words.
+
+        :return: (3, gain columns)
+        """
+        bank = self.W[:R_DIM]
+        if self.wv is None:
+            return bank
+        if np.array_equal(self.wv.astype(self.dtype), bank):
+            return self.wv
+        return bank.astype(self.reg_dtype)
+
+    def register(self, space: str) -> FloatArray:
+        """Return the register-backed words of 'sigma' (Σ_vv) or 'w' (W's robot rows).
+
+        :param space: 'sigma' or 'w'
+        :return: :meth:`robot_register` or :meth:`gain_register`
+        """
+        return self.robot_register() if space == 'sigma' else self.gain_register()
+
+    def set_register(self, space: str, value: FloatArray) -> None:
+        """Write the register-backed words of 'sigma' or 'w' (and their rounding in the banks).
+
+        :param space: 'sigma' or 'w'
+        :param value: (3, 3) or (3, gain columns)
+        """
+        if space == 'sigma':
+            self.set_robot(value)
+            return
+        self.W[:R_DIM] = value
+        if self.wv is not None:
+            self.wv[...] = value
+
+    def set_robot(self, value: FloatArray) -> None:
+        """Write Σ_vv: the register (when there is one) and its rounded words in the banks.
+
+        :param value: (3, 3)
+        """
+        self.Sigma[:R_DIM, :R_DIM] = value
+        if self.vv is not None:
+            self.vv[...] = value
 
     def sigma_view(self) -> FloatArray:
         """Return the active block of Σ as a view (no counting: the caller counts).
