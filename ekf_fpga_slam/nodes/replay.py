@@ -455,6 +455,9 @@ def _play(cfg: ReplayConfig, executor: Executor, player: _ReplayNode,
 
     A restarted soft-core's resume point (:meth:`_ReplayNode.take_rewind`) sends the
     lossless player back to its stamp; in real time the inputs it missed are counted lost.
+    From a soft-core's respawn until its session announcement the lossless player sends
+    nothing: an input sent then could reach the new soft-core before the inputs from its
+    resume point, which it would then refuse as older than that one.
     """
     result = ReplayResult(played={t: 0 for t in topics})
     progress = _Progress(total, not cfg.quiet)
@@ -469,12 +472,19 @@ def _play(cfg: ReplayConfig, executor: Executor, player: _ReplayNode,
     ended = False
     before, progress_at = player.processed, t0
     readers = player.input_readers()
+    awaiting = False      # a respawned soft-core has not announced its session yet
+
+    def poll() -> None:
+        nonlocal awaiting
+        if 'softcore_node' in sup.poll():
+            awaiting = clock is None
 
     def rewind() -> None:
-        nonlocal messages, pending, target, ended, readers
+        nonlocal messages, pending, target, ended, readers, awaiting
         point = player.take_rewind()
         if point is None:
             return
+        awaiting = False
         stamp, processed = point
         result.rewinds += 1
         if clock is not None:      # a live robot's inputs of the downtime are lost
@@ -486,7 +496,7 @@ def _play(cfg: ReplayConfig, executor: Executor, player: _ReplayNode,
         deadline = time.monotonic() + RENEW_WAIT_S
         while not player.readers_renewed(readers) and time.monotonic() < deadline:
             executor.spin_once(timeout_sec=0.01)
-            sup.poll()
+            poll()
         readers = player.input_readers()
         gate.sent = processed
         # (/tf_static needs no second delivery: it is transient local)
@@ -499,7 +509,7 @@ def _play(cfg: ReplayConfig, executor: Executor, player: _ReplayNode,
     def spin() -> None:
         nonlocal before, progress_at
         executor.spin_once(timeout_sec=0.01)
-        sup.poll()
+        poll()
         if player.processed != before:
             before, progress_at = player.processed, time.monotonic()
         elif time.monotonic() - progress_at > cfg.timeout_s:
@@ -531,10 +541,11 @@ def _play(cfg: ReplayConfig, executor: Executor, player: _ReplayNode,
             due = clock.due_s(msg.log_time_ns)
             while time.monotonic() < due:
                 executor.spin_once(timeout_sec=min(0.01, max(due - time.monotonic(), 0.0)))
-                sup.poll()
+                poll()
             player.publish_clock(msg.log_time_ns)
         elif _tf_topic(msg.topic) is None:
-            while not gate.may_send(msg.topic, player.processed) and player.rewind is None:
+            while (awaiting or not gate.may_send(msg.topic, player.processed)) \
+                    and player.rewind is None:
                 spin()
             if player.rewind is not None:
                 pending = msg
