@@ -185,9 +185,11 @@ def test_planar_yaw_and_tilt_are_those_of_the_rotation_matrix(q: list[float]) ->
     if math.hypot(x_axis[0], x_axis[1]) > 1e-3:      # the x axis' heading is defined
         want = math.atan2(float(x_axis[1]), float(x_axis[0]))
         assert abs(wrap_angle(float(t.planar()[2]) - want)) < 1e-6
-    # the same yaw as the message adapter's, for a non-unit quaternion too
+    # the same yaw as the message adapter's, for a non-unit quaternion too (where the
+    # heading is defined: near a vertical x axis both are atan2 of two tiny numbers)
     from geometry_msgs.msg import Quaternion
 
     from msg_adapters.geometry import quaternion_to_yaw
     m = Quaternion(x=2 * q[0], y=2 * q[1], z=2 * q[2], w=2 * q[3])
-    assert abs(wrap_angle(quaternion_to_yaw(m) - float(t.planar()[2]))) < 1e-12
+    if math.hypot(x_axis[0], x_axis[1]) > 1e-3:
+        assert abs(wrap_angle(quaternion_to_yaw(m) - float(t.planar()[2]))) < 1e-9

@@ -315,6 +315,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     every = {'accelerator_node': args.kill_accelerator_s * 1e9,
              'softcore_node': args.kill_softcore_s * 1e9}
     every_both = getattr(args, 'kill_both_s', 0.0) * 1e9
+    # no kill in the bag's last KILL_GAP_S: the run could end before the node is respawned
+    from ekf_fpga_slam.bags.streams import read_input_bag
+    odom_ns = read_input_bag(clean_bag, with_truth=False).odom.stamps
+    last_kill_at = float(odom_ns[-1] - odom_ns[0]) - KILL_GAP_S * 1e9
     both = 0
     last_look = 0.0
     first_ns: int | None = None
@@ -337,6 +341,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             if first_ns is None:
                 continue
             elapsed = relay.stamp_ns - first_ns
+            if elapsed > last_kill_at:
+                continue
             if every_both and elapsed >= (both + 1) * every_both and (
                     last_kill_ns is None or elapsed - last_kill_ns >= KILL_GAP_S * 1e9) \
                     and now - last_look >= 0.1:
